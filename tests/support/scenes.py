@@ -65,7 +65,7 @@ def blur(image: np.ndarray, sigma: float) -> np.ndarray:
 
 def light(image: np.ndarray, gain: float = 1.0, gradient: float = 0.0) -> np.ndarray:
     """Apply a gain and a linear illumination ramp: ``gradient`` is the gain change across x."""
-    h, w = image.shape
+    w = image.shape[1]
     ramp = 1.0 + gradient * (np.arange(w) / max(w - 1, 1) - 0.5)
     return image * gain * ramp[None, :]
 
