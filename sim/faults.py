@@ -1,0 +1,319 @@
+"""Fault injection board of the simulated machine.
+
+Faults come from the loopback control endpoint (one JSON command each) or from the config's
+``[[faults.scheduled]]`` list (the same command plus ``at``, machine seconds). Components ask
+the board, at the moment they act, whether a fault applies to them. All methods are
+thread-safe. Commands (``kind`` and its keys):
+
+==================  ====================================  =====================================
+kind                keys                                  effect
+==================  ====================================  =====================================
+drive_alarm         axis, code (int, default 0x10)        the drive enters alarm now
+drive_silent        axis, seconds (> 0)                   the drive answers nothing for a while
+modbus_exception    axis, code (1..11), count (>= 1)      next ``count`` Modbus requests get it
+can_frame_loss      count (>= 1) or rate (0..1)           drop next frames, or a random share
+vacuum_leak         kpa (>= 0)                            nozzle vacuum falls by ``kpa``
+vacuum_supply       kpa (>= 0)                            supply pressure reads ``kpa``
+camera_black        camera (top|bottom), count (>= 1)     next frames are all black
+camera_missing      camera (top|bottom), count (>= 1)     next grabs return no frame
+die_missing         die (die id)                          that die is gone when picked
+estop               on (bool)                             e-stop input pressed / released
+door                open (bool)                           door interlock open / closed
+clear               (none)                                clear every active fault
+==================  ====================================  =====================================
+
+Every applied fault is appended to :attr:`FaultBoard.log` as ``{"t", "kind", "detail"}``.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+AXES = ("x", "y", "z", "theta")
+CAMERAS = ("top", "bottom")
+
+
+class FaultCommandError(ValueError):
+    """A fault command with a missing, unknown or out-of-range key (the message names it)."""
+
+
+@dataclass
+class _DriveFaults:
+    pending_alarm: int | None = None
+    silent_until: float = -math.inf
+    exception_code: int = 0
+    exception_count: int = 0
+
+
+@dataclass
+class _CameraFaults:
+    black: int = 0
+    missing: int = 0
+
+
+@dataclass
+class FaultBoard:
+    """Active faults, asked by each component when it acts. ``clock`` gives machine seconds."""
+
+    clock: Callable[[], float]
+    seed: int = 0
+    log: list[dict[str, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+        self._drives = {axis: _DriveFaults() for axis in AXES}
+        self._cameras = {cam: _CameraFaults() for cam in CAMERAS}
+        self._can_drop_count = 0
+        self._can_drop_rate = 0.0
+        self._rng = random.Random(self.seed)
+        self.vacuum_leak_kpa = 0.0
+        self.vacuum_supply_kpa: float | None = None
+        self.missing_dies: set[str] = set()
+        self.estop = False
+        self.door_open = False
+        self._scheduled: list[tuple[float, dict[str, Any]]] = []
+        self._listeners: list[Callable[[dict[str, Any]], None]] = []
+
+    # --- commands -------------------------------------------------------------------------
+    def apply(self, command: Mapping[str, Any]) -> dict[str, Any]:
+        """Validate and apply one command; returns the log entry. Raises FaultCommandError."""
+        kind = _get(command, "kind", str)
+        handler = _HANDLERS.get(kind)
+        if handler is None:
+            raise FaultCommandError(
+                f"fault kind {kind!r} is unknown; known: {', '.join(sorted(_HANDLERS))}"
+            )
+        with self._lock:
+            detail = handler(self, command)
+            entry = {"t": round(self.clock(), 6), "kind": kind, "detail": detail}
+            self.log.append(entry)
+            listeners = list(self._listeners)
+        for listener in listeners:
+            listener(entry)
+        return entry
+
+    def on_fault(self, listener: Callable[[dict[str, Any]], None]) -> None:
+        """Call ``listener(entry)`` after each applied fault (e.g. to update the truth file)."""
+        self._listeners.append(listener)
+
+    def schedule(self, commands: Iterable[Mapping[str, Any]]) -> None:
+        """Queue commands that carry ``at`` (machine s); validated now, applied by poll()."""
+        for command in commands:
+            at = _get(command, "at", float)
+            body = {k: v for k, v in command.items() if k != "at"}
+            kind = _get(body, "kind", str)
+            if kind not in _HANDLERS:
+                raise FaultCommandError(f"faults.scheduled: unknown kind {kind!r}")
+            self._scheduled.append((at, body))
+        self._scheduled.sort(key=lambda item: item[0])
+
+    def poll(self) -> None:
+        """Apply every scheduled command whose time has come."""
+        now = self.clock()
+        while self._scheduled and self._scheduled[0][0] <= now:
+            _, body = self._scheduled.pop(0)
+            self.apply(body)
+
+    # --- queries by components --------------------------------------------------------------
+    def take_drive_alarm(self, axis: str) -> int | None:
+        """Alarm code injected for ``axis`` since the last call, or None."""
+        with self._lock:
+            drive = self._drives[axis]
+            code, drive.pending_alarm = drive.pending_alarm, None
+            return code
+
+    def drive_silent(self, axis: str) -> bool:
+        """True while ``axis`` must not answer any request."""
+        with self._lock:
+            return self.clock() < self._drives[axis].silent_until
+
+    def take_modbus_exception(self, axis: str) -> int | None:
+        """Exception code the next Modbus request to ``axis`` must get, or None."""
+        with self._lock:
+            drive = self._drives[axis]
+            if drive.exception_count <= 0:
+                return None
+            drive.exception_count -= 1
+            return drive.exception_code
+
+    def drop_can_frame(self) -> bool:
+        """True if the CAN frame being relayed now is lost."""
+        with self._lock:
+            if self._can_drop_count > 0:
+                self._can_drop_count -= 1
+                return True
+            return self._can_drop_rate > 0 and self._rng.random() < self._can_drop_rate
+
+    def take_camera_fault(self, camera: str) -> str | None:
+        """"black", "missing" or None for the frame ``camera`` is about to deliver."""
+        with self._lock:
+            cam = self._cameras[camera]
+            if cam.missing > 0:
+                cam.missing -= 1
+                return "missing"
+            if cam.black > 0:
+                cam.black -= 1
+                return "black"
+            return None
+
+    def snapshot(self) -> dict[str, Any]:
+        """Active faults as plain data (for the control endpoint's ``status``)."""
+        with self._lock:
+            now = self.clock()
+            return {
+                "drives": {
+                    axis: {
+                        "silent_for": max(0.0, d.silent_until - now),
+                        "pending_alarm": d.pending_alarm,
+                        "exceptions_left": d.exception_count,
+                    }
+                    for axis, d in self._drives.items()
+                },
+                "cameras": {c: vars(v).copy() for c, v in self._cameras.items()},
+                "can_drop_count": self._can_drop_count,
+                "can_drop_rate": self._can_drop_rate,
+                "vacuum_leak_kpa": self.vacuum_leak_kpa,
+                "vacuum_supply_kpa": self.vacuum_supply_kpa,
+                "missing_dies": sorted(self.missing_dies),
+                "estop": self.estop,
+                "door_open": self.door_open,
+            }
+
+    # --- handlers (called with the lock held) -----------------------------------------------
+    def _drive_alarm(self, c: Mapping[str, Any]) -> str:
+        axis = _axis(c)
+        code = _get(c, "code", int, default=0x10)
+        if not 1 <= code <= 0xFF:
+            raise FaultCommandError(f"drive_alarm.code must be 1..255, got {code}")
+        self._drives[axis].pending_alarm = code
+        return f"axis {axis} alarm 0x{code:02X}"
+
+    def _drive_silent(self, c: Mapping[str, Any]) -> str:
+        axis = _axis(c)
+        seconds = _positive(c, "seconds")
+        self._drives[axis].silent_until = self.clock() + seconds
+        return f"axis {axis} silent for {seconds} s"
+
+    def _modbus_exception(self, c: Mapping[str, Any]) -> str:
+        axis = _axis(c)
+        code = _get(c, "code", int, default=4)
+        count = _get(c, "count", int, default=1)
+        if not 1 <= code <= 11:
+            raise FaultCommandError(f"modbus_exception.code must be 1..11, got {code}")
+        if count < 1:
+            raise FaultCommandError(f"modbus_exception.count must be >= 1, got {count}")
+        self._drives[axis].exception_code = code
+        self._drives[axis].exception_count = count
+        return f"axis {axis}: next {count} request(s) get exception {code}"
+
+    def _can_frame_loss(self, c: Mapping[str, Any]) -> str:
+        if "rate" in c:
+            rate = _get(c, "rate", float)
+            if not 0.0 <= rate <= 1.0:
+                raise FaultCommandError(f"can_frame_loss.rate must be 0..1, got {rate}")
+            self._can_drop_rate = rate
+            return f"drop {rate:.0%} of CAN frames"
+        count = _get(c, "count", int)
+        if count < 1:
+            raise FaultCommandError(f"can_frame_loss.count must be >= 1, got {count}")
+        self._can_drop_count += count
+        return f"drop next {count} CAN frame(s)"
+
+    def _vacuum_leak(self, c: Mapping[str, Any]) -> str:
+        self.vacuum_leak_kpa = _non_negative(c, "kpa")
+        return f"vacuum leak {self.vacuum_leak_kpa} kPa"
+
+    def _vacuum_supply(self, c: Mapping[str, Any]) -> str:
+        self.vacuum_supply_kpa = _non_negative(c, "kpa")
+        return f"vacuum supply {self.vacuum_supply_kpa} kPa"
+
+    def _camera(self, c: Mapping[str, Any], what: str) -> str:
+        camera = _get(c, "camera", str)
+        if camera not in CAMERAS:
+            raise FaultCommandError(f"camera must be one of {CAMERAS}, got {camera!r}")
+        count = _get(c, "count", int, default=1)
+        if count < 1:
+            raise FaultCommandError(f"camera_{what}.count must be >= 1, got {count}")
+        setattr(self._cameras[camera], what, getattr(self._cameras[camera], what) + count)
+        return f"{camera} camera: next {count} frame(s) {what}"
+
+    def _die_missing(self, c: Mapping[str, Any]) -> str:
+        die = _get(c, "die", str)
+        self.missing_dies.add(die)
+        return f"die {die} missing"
+
+    def _estop(self, c: Mapping[str, Any]) -> str:
+        self.estop = _get(c, "on", bool)
+        return "e-stop pressed" if self.estop else "e-stop released"
+
+    def _door(self, c: Mapping[str, Any]) -> str:
+        self.door_open = _get(c, "open", bool)
+        return "door open" if self.door_open else "door closed"
+
+    def _clear(self, c: Mapping[str, Any]) -> str:
+        self._drives = {axis: _DriveFaults() for axis in AXES}
+        self._cameras = {cam: _CameraFaults() for cam in CAMERAS}
+        self._can_drop_count, self._can_drop_rate = 0, 0.0
+        self.vacuum_leak_kpa, self.vacuum_supply_kpa = 0.0, None
+        self.estop = self.door_open = False
+        return "all faults cleared"
+
+
+_HANDLERS: dict[str, Callable[[FaultBoard, Mapping[str, Any]], str]] = {
+    "drive_alarm": FaultBoard._drive_alarm,
+    "drive_silent": FaultBoard._drive_silent,
+    "modbus_exception": FaultBoard._modbus_exception,
+    "can_frame_loss": FaultBoard._can_frame_loss,
+    "vacuum_leak": FaultBoard._vacuum_leak,
+    "vacuum_supply": FaultBoard._vacuum_supply,
+    "camera_black": lambda b, c: b._camera(c, "black"),
+    "camera_missing": lambda b, c: b._camera(c, "missing"),
+    "die_missing": FaultBoard._die_missing,
+    "estop": FaultBoard._estop,
+    "door": FaultBoard._door,
+    "clear": FaultBoard._clear,
+}
+
+_MISSING = object()
+
+
+def _get(c: Mapping[str, Any], key: str, kind: type, default: Any = _MISSING) -> Any:
+    kind_name = c.get("kind", "fault")
+    if key not in c:
+        if default is _MISSING:
+            raise FaultCommandError(f"{kind_name}: missing key {key!r}")
+        return default
+    value = c[key]
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if (kind is not bool and isinstance(value, bool)) or not isinstance(value, kind):
+        raise FaultCommandError(
+            f"{kind_name}.{key} must be {kind.__name__}, got {type(value).__name__}"
+        )
+    return value
+
+
+def _axis(c: Mapping[str, Any]) -> str:
+    axis = _get(c, "axis", str)
+    if axis not in AXES:
+        raise FaultCommandError(f"{c.get('kind')}.axis must be one of {AXES}, got {axis!r}")
+    return axis
+
+
+def _positive(c: Mapping[str, Any], key: str) -> float:
+    value = _get(c, key, float)
+    if not value > 0:
+        raise FaultCommandError(f"{c.get('kind')}.{key} must be > 0, got {value}")
+    return float(value)
+
+
+def _non_negative(c: Mapping[str, Any], key: str) -> float:
+    value = _get(c, key, float)
+    if not value >= 0:
+        raise FaultCommandError(f"{c.get('kind')}.{key} must be >= 0, got {value}")
+    return float(value)
