@@ -1,0 +1,172 @@
+"""Zernike moment masks for sub-pixel edge detection, derived by integration over pixel areas.
+
+Derivation (the paper's Ref. [25] is not available, so the masks are computed here):
+
+* An N x N window (N = 5 for Ghosal, 7 for the improved method) is centred on a pixel. The unit
+  disc of the Zernike polynomials is inscribed in the window, so its radius is R = N / 2 pixels
+  and pixel (i, j) of the window (i, j in -(N-1)/2 .. (N-1)/2, x right, y down) covers the
+  normalised square [(i - 1/2)/R, (i + 1/2)/R] x [(j - 1/2)/R, (j + 1/2)/R].
+* Treating the grey level as constant over each pixel, a moment is
+  ``A_nm = sum_ij f_ij * M_nm[j, i]`` with ``M_nm[j, i] = integral of V_nm over
+  (pixel ij intersected with the unit disc)``, in normalised area units.
+* That integral is done exactly in y (the kernels are polynomials, so each column of the pixel
+  is integrated analytically between the pixel's y limits clipped to the disc chord
+  +-sqrt(1 - x^2)) and numerically in x with the midpoint rule on ``samples`` sub-columns per
+  pixel (default 4000; the result changes by < 1e-7 when doubling it). Sanity checks in the
+  tests: sum(M00) = pi and the odd masks sum to zero.
+
+Moments are *unnormalised* (no (n + 1)/pi factor), matching the paper's eqs. (23)-(29). For the
+m = 1 moments the real kernels R_n1(rho) cos(theta) and R_n1(rho) sin(theta) are kept separately
+("x" and "y" parts), so projecting onto an edge normal needs no complex conjugation convention.
+
+Kernels (x right, y down, rho^2 = x^2 + y^2):
+
+=======  =============================================
+M00      1
+M11x/y   x, y
+M20      2 rho^2 - 1
+M22x/y   x^2 - y^2, 2 x y
+M31x/y   (3 rho^2 - 2) x, (3 rho^2 - 2) y
+M40      6 rho^4 - 6 rho^2 + 1
+=======  =============================================
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+# kernel name -> {(p, q): coefficient of x^p y^q}
+KERNELS: dict[str, dict[tuple[int, int], float]] = {
+    "00": {(0, 0): 1.0},
+    "11x": {(1, 0): 1.0},
+    "11y": {(0, 1): 1.0},
+    "20": {(2, 0): 2.0, (0, 2): 2.0, (0, 0): -1.0},
+    "22x": {(2, 0): 1.0, (0, 2): -1.0},
+    "22y": {(1, 1): 2.0},
+    "31x": {(3, 0): 3.0, (1, 2): 3.0, (1, 0): -2.0},
+    "31y": {(0, 3): 3.0, (2, 1): 3.0, (0, 1): -2.0},
+    "40": {(4, 0): 6.0, (2, 2): 12.0, (0, 4): 6.0, (2, 0): -6.0, (0, 2): -6.0, (0, 0): 1.0},
+}
+
+GHOSAL_KERNELS = ("00", "11x", "11y", "20")
+IMPROVED_KERNELS = ("00", "11x", "11y", "20", "22x", "22y", "31x", "31y", "40")
+
+
+def _column_integrals(
+    terms: dict[tuple[int, int], float], x: np.ndarray, y_lo: float, y_hi: float
+) -> np.ndarray:
+    """Exact integral in y of the kernel over [y_lo, y_hi] clipped to the disc chord, per x."""
+    chord = np.sqrt(np.clip(1.0 - x * x, 0.0, None))
+    a = np.maximum(y_lo, -chord)
+    b = np.minimum(y_hi, chord)
+    valid = b > a
+    total = np.zeros_like(x)
+    for (p, q), c in terms.items():
+        total += c * x**p * (b ** (q + 1) - a ** (q + 1)) / (q + 1)
+    return np.where(valid, total, 0.0)
+
+
+@lru_cache(maxsize=8)
+def masks(size: int, samples: int = 4000) -> dict[str, np.ndarray]:
+    """Zernike masks (size x size, float64, read-only) for every kernel in :data:`KERNELS`.
+
+    ``size`` is the window width in pixels (odd, >= 3); ``samples`` the midpoint sub-columns per
+    pixel for the x integration. Array index [row, col] = [j, i], row = y offset.
+    """
+    if size < 3 or size % 2 == 0:
+        raise ValueError(f"mask size must be odd and >= 3, got {size}")
+    radius = size / 2.0
+    half = (size - 1) // 2
+    out: dict[str, np.ndarray] = {}
+    # midpoints of the sub-columns of one pixel, normalised
+    for name, terms in KERNELS.items():
+        m = np.zeros((size, size), dtype=np.float64)
+        for i in range(-half, half + 1):
+            x0, x1 = (i - 0.5) / radius, (i + 0.5) / radius
+            dx = (x1 - x0) / samples
+            x = x0 + dx * (np.arange(samples) + 0.5)
+            for j in range(-half, half + 1):
+                y0, y1 = (j - 0.5) / radius, (j + 0.5) / radius
+                m[j + half, i + half] = float(np.sum(_column_integrals(terms, x, y0, y1)) * dx)
+        m.setflags(write=False)
+        out[name] = m
+    return out
+
+
+class ShiftedMasks:
+    """Masks for a unit disc centred at a sub-pixel offset from a pixel centre.
+
+    For re-centring the window on an edge, the disc of radius R = size / 2 is centred at
+    ``base + offset`` with ``base`` an integer pixel and ``|offset| <= 0.5`` per axis; it then
+    touches a (size + 2) x (size + 2) block of pixels around ``base``. The masks are integrals of
+    the kernels over each (pixel intersected with the shifted disc), as for :func:`masks`.
+
+    They come from a fine table: the kernels are integrated (exactly in y, midpoint rule in x
+    with 8 sub-columns) over cells of 1/``resolution`` pixel around the disc, the table is
+    turned into a summed-area table, and a pixel's mask value for an offset on the 1/resolution
+    grid is one box sum. Offsets between grid nodes are bilinearly interpolated, an error of
+    O(1/resolution^2) in the mask values.
+    """
+
+    def __init__(self, size: int, kernels: tuple[str, ...], resolution: int = 64) -> None:
+        if size < 3 or size % 2 == 0 or resolution % 2:
+            raise ValueError("size must be odd >= 3 and resolution even")
+        self.size = size
+        self.kernels = kernels
+        self.resolution = resolution
+        self.block = size + 2
+        radius = size / 2.0
+        self._half_extent = (size + 2) / 2.0 + 0.5  # pixels covered around the disc centre
+        n = int(round(2 * self._half_extent * resolution))
+        edges = (np.arange(n + 1) / resolution - self._half_extent) / radius
+        sub = 8
+        dx = (edges[1] - edges[0]) / sub
+        xs = edges[0] + dx * (np.arange(n * sub) + 0.5)
+        tables = []
+        for name in kernels:
+            terms = KERNELS[name]
+            fine = np.empty((n, n), dtype=np.float64)
+            for r in range(n):
+                col = _column_integrals(terms, xs, float(edges[r]), float(edges[r + 1]))
+                fine[r] = col.reshape(n, sub).sum(axis=1) * dx
+            sat = np.zeros((n + 1, n + 1), dtype=np.float64)
+            sat[1:, 1:] = fine.cumsum(axis=0).cumsum(axis=1)
+            tables.append(sat)
+        self._sat = np.stack(tables)  # (K, n + 1, n + 1)
+
+    def at(self, offsets: np.ndarray) -> np.ndarray:
+        """Masks (N, K, block, block) for disc-centre offsets (N, 2) = (ox, oy) in [-0.5, 0.5]."""
+        s = self.resolution
+        off = np.clip(np.asarray(offsets, dtype=np.float64), -0.5, 0.5)
+        half = self.block // 2
+        pix = np.arange(-half, half + 1)
+        # fine index of a pixel's low edge for offset a / s: ((i - 0.5 - a/s) + E) * s
+        base = (pix - 0.5 + self._half_extent) * s  # (block,) integers for zero offset
+        q = off * s
+        q0 = np.floor(q)
+        t = q - q0
+        q0 = q0.astype(np.int64)
+        out = np.zeros((len(off), len(self.kernels), self.block, self.block))
+        for ax in (0, 1):
+            for ay in (0, 1):
+                w = (t[:, 0] if ax else 1 - t[:, 0]) * (t[:, 1] if ay else 1 - t[:, 1])
+                u0 = (base[None, :] - (q0[:, 0:1] + ax)).astype(np.int64)  # (N, block)
+                v0 = (base[None, :] - (q0[:, 1:2] + ay)).astype(np.int64)
+                u1, v1 = u0 + s, v0 + s
+                sat = self._sat
+                box = (
+                    sat[:, v1[:, :, None], u1[:, None, :]]
+                    - sat[:, v0[:, :, None], u1[:, None, :]]
+                    - sat[:, v1[:, :, None], u0[:, None, :]]
+                    + sat[:, v0[:, :, None], u0[:, None, :]]
+                )  # (K, N, block, block)
+                out += w[:, None, None, None] * np.moveaxis(box, 0, 1)
+        return out
+
+
+@lru_cache(maxsize=4)
+def shifted_masks(size: int, kernels: tuple[str, ...]) -> ShiftedMasks:
+    """Cached :class:`ShiftedMasks` for a window size and kernel tuple."""
+    return ShiftedMasks(size, kernels)
