@@ -1,0 +1,336 @@
+"""Coarse-to-fine search pipeline shared by :class:`vision.LIGHT` and :class:`vision.GHT`.
+
+1. Build a Gaussian pyramid of the image (``vision._pyramid``); pick the voting level from
+   the template size (its smaller side >= 40 px there).
+2. Vote at that level (the subclass: LI-GHT's 2-D position + 1-D rotation accumulators, or the
+   conventional GHT's 3-D accumulator) -> candidate poses, best first.
+3. Refine each candidate with the paper's eq. (9) 3x3x3 quadratic fit of the similarity at
+   the voting level, then with the photometric Gauss-Newton alignment at each finer level
+   down to level 0 (``vision._refine``).
+4. Score at level 0 with the normalised gradient-direction similarity; drop hits below
+   ``min_score``; suppress hits closer than half the template's smaller side to a better
+   one; return the best ``max_matches``.
+
+Poses are (x, y, angle): template origin in image pixels, angle in degrees CCW on screen.
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Self
+
+import cv2
+import numpy as np
+
+from vision import _inputs, _pyramid, edges
+from vision import _refine as refine
+from vision import _similarity as sim
+from vision.match import Match
+
+_FORMAT = 1  # bump when the pickled model layout changes
+
+
+@dataclass(frozen=True)
+class LevelModel:
+    """Template edge points at one pyramid level.
+
+    ``rel``/``unit`` (N,) complex: offsets of the edge points from the template origin and
+    their unit gradients (level px, image coordinates); ``strength``: median gradient
+    magnitude on the edges (grey levels/px), used to set image edge thresholds; ``points``:
+    the raw edge points (template pixel coordinates at this level).
+    """
+
+    level: int
+    origin: tuple[float, float]
+    points: edges.EdgePoints
+    rel: np.ndarray
+    unit: np.ndarray
+    strength: float
+    radius: float
+    edge_mask: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+
+
+def _template_thresholds(mag: np.ndarray) -> tuple[float, float]:
+    """Canny (low, high) for a template: relative to its strongest gradients."""
+    ref = float(np.percentile(mag, 99.5)) if mag.size else 0.0
+    high = 0.3 * ref
+    return 0.5 * high, high
+
+
+def level_model(template_f: np.ndarray, origin: tuple[float, float], level: int) -> LevelModel:
+    """Edge model of a float32 template already reduced to ``level``."""
+    gx, gy = edges.gradient(template_f)
+    mag = edges.magnitude(gx, gy)
+    low, high = _template_thresholds(mag)
+    pts = edges.edge_points(gx, gy, low, high, border=2)
+    s = _pyramid.scale(level)
+    o = (origin[0] * s, origin[1] * s)
+    rel = (pts.x - o[0]) + 1j * (pts.y - o[1])
+    mask = np.zeros(template_f.shape, dtype=bool)
+    mask[pts.y.astype(int), pts.x.astype(int)] = True
+    strength = float(np.median(np.hypot(pts.gx, pts.gy))) if len(pts) else 0.0
+    radius = float(np.abs(rel).max()) if len(pts) else 0.0
+    return LevelModel(level=level, origin=o, points=pts, rel=rel, unit=pts.unit,
+                      strength=strength, radius=radius, edge_mask=mask, gx=gx, gy=gy)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """Voted poses (x, y, angle) at the voting level (level px, degrees) for one accumulator
+    peak (several when the rotation accumulator has several strong peaks), and its height."""
+
+    poses: tuple[tuple[float, float, float], ...]
+    votes: float
+
+
+class Locator:
+    """Template model + search; subclasses implement :meth:`_vote` (see module docstring)."""
+
+    kind: ClassVar[str] = "locator"
+
+    def __init__(
+        self,
+        template: np.ndarray,
+        origin: tuple[float, float] | None = None,
+        *,
+        ignore_polarity: bool = False,
+        level: int | None = None,
+        max_align_points: int = 3000,
+    ) -> None:
+        tpl = _inputs.grey_image(template, "template")
+        h, w = tpl.shape
+        if min(h, w) < 8:
+            raise _inputs.TemplateTooLargeError(
+                f"template must be at least 8x8 px, got {w}x{h}")
+        self.template_shape: tuple[int, int] = (h, w)
+        self.origin: tuple[float, float] = _inputs.origin_point(origin, (h, w))
+        self.ignore_polarity = bool(ignore_polarity)
+        auto = _pyramid.choose_level((h, w))
+        if level is not None and (not isinstance(level, int) or level < 0 or level > 6):
+            raise _inputs.SearchParameterError(f"level must be an int in 0..6, got {level!r}")
+        self.level: int = auto if level is None else level
+        pyr = _pyramid.build(tpl.astype(np.float32), self.level)
+        self.levels: list[LevelModel] = []
+        self.align_models: list[refine.AlignModel] = []
+        for lv, img in enumerate(pyr):
+            lm = level_model(img, self.origin, lv)
+            self.levels.append(lm)
+            self.align_models.append(refine.AlignModel.from_template(
+                img, lm.gx, lm.gy, lm.origin, max_points=max(max_align_points >> (2 * lv), 200)))
+        if len(self.levels[0].points) < 8 or len(self.levels[-1].points) < 8:
+            raise _inputs.NoEdgesError(
+                "template has no usable edges (flat or too faint); it cannot be matched")
+        self._build_tables()
+
+    # -- subclass hooks -------------------------------------------------------------------
+    def _build_tables(self) -> None:
+        """Build the voting tables from ``self.levels[self.level]``."""
+        raise NotImplementedError
+
+    def _vote(
+        self,
+        top: np.ndarray,
+        pts: edges.EdgePoints,
+        angle_range: tuple[float, float] | None,
+        n_candidates: int,
+    ) -> list[Candidate]:
+        """Candidate poses at the voting level, best first."""
+        raise NotImplementedError
+
+    # -- construction / persistence ---------------------------------------------------------
+    @classmethod
+    def from_template(cls, template: np.ndarray, origin: Any = None, **options: Any) -> Self:
+        """Train a model from a 2-D uint8 template; origin (x, y) in template px."""
+        return cls(template, origin, **options)
+
+    def save(self, path: str | Path) -> None:
+        """Write the trained model to ``path`` (pickle; load only files you wrote)."""
+        with open(path, "wb") as fh:
+            pickle.dump({"format": _FORMAT, "kind": self.kind, "model": self}, fh)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Self:
+        """Read a model written by :meth:`save`."""
+        with open(path, "rb") as fh:
+            data = pickle.load(fh)
+        if (not isinstance(data, dict) or data.get("format") != _FORMAT
+                or not isinstance(data.get("model"), cls)):
+            raise _inputs.SearchParameterError(f"{path} does not hold a {cls.__name__} model")
+        model: Self = data["model"]
+        return model
+
+    # -- search ---------------------------------------------------------------------------
+    def find(
+        self,
+        image: np.ndarray,
+        max_matches: int = 1,
+        min_score: float = 0.5,
+        angle_range: tuple[float, float] | None = None,
+        *,
+        roi: tuple[int, int, int, int] | None = None,
+    ) -> list[Match]:
+        """Locate up to ``max_matches`` instances, best first.
+
+        ``angle_range`` (lo, hi): degrees CCW, searched counter-clockwise from lo to hi;
+        None = full circle. ``roi`` (x, y, w, h): only these image pixels are searched;
+        results are still in full-image coordinates.
+        """
+        img = _inputs.grey_image(image, "image")
+        n_max = _inputs.check_max_matches(max_matches)
+        score_min = _inputs.check_min_score(min_score)
+        arange = _inputs.check_angle_range(angle_range)
+        rx, ry, rw, rh = _inputs.check_roi(roi, img.shape)
+        th, tw = self.template_shape
+        if th > rh or tw > rw:
+            where = "image" if roi is None else "roi"
+            raise _inputs.TemplateTooLargeError(
+                f"template {tw}x{th} is larger than the {where} {rw}x{rh}")
+        crop = img[ry:ry + rh, rx:rx + rw]
+        hits = self._search(crop, n_max, score_min, arange)
+        return [Match(x=m.x + rx, y=m.y + ry, angle=m.angle, score=m.score, votes=m.votes,
+                      residual=m.residual, level=m.level) for m in hits]
+
+    def _image_edges(self, top: np.ndarray) -> tuple[edges.EdgePoints, np.ndarray, np.ndarray]:
+        """Edge points and gradients of the image at the voting level."""
+        gx, gy = edges.gradient(top)
+        mag = edges.magnitude(gx, gy)
+        noise = edges.noise_gradient_level(mag)
+        ref = self.levels[self.level].strength
+        high = max(0.25 * ref, 4.0 * noise)
+        low = max(0.1 * ref, 2.0 * noise)
+        return edges.edge_points(gx, gy, low, min(max(high, low), 1e9), border=2), gx, gy
+
+    def _search(
+        self,
+        img: np.ndarray,
+        max_matches: int,
+        min_score: float,
+        angle_range: tuple[float, float] | None,
+    ) -> list[Match]:
+        L = self.level
+        pyr = _pyramid.build(img, L)
+        top = pyr[L].astype(np.float32)
+        pts, gx, gy = self._image_edges(top)
+        if len(pts) < 8:
+            return []
+        lm = self.levels[L]
+        field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength)
+        n_cand = max(2 * max_matches, max_matches + 3)
+        cands = self._vote(top, pts, angle_range, n_cand)
+        angle_step = float(np.rad2deg(1.0 / max(_rms(lm.rel), 1.0)))
+        coarse: list[tuple[float, np.ndarray, float]] = []
+        for cand in cands:
+            best: tuple[float, np.ndarray] | None = None
+            options = []
+            for start in cand.poses:
+                pose, value = refine.eq9_refine(field, lm.rel, lm.unit, np.array(start),
+                                                angle_step, self.ignore_polarity)
+                options.append((value, pose))
+                if best is None or value > best[0]:
+                    best = (value, pose)
+            if best is None or best[0] < 0.6 * min_score:
+                continue
+            # near-symmetric dies: keep every angle option close to the best for level 0
+            for value, pose in options:
+                if value >= 0.9 * best[0]:
+                    coarse.append((value, pose, cand.votes))
+        coarse.sort(key=lambda t: -t[0])
+        hits: list[Match] = []
+        tried: list[np.ndarray] = []
+        sep = 0.5 * min(self.template_shape)
+        for value, pose, votes in coarse:
+            full = np.array([pose[0] * 2.0 ** L, pose[1] * 2.0 ** L, pose[2]])
+            if any(np.hypot(*(full[:2] - t[:2])) < 0.25 * sep
+                   and abs(float(sim.wrap_deg(full[2] - t[2]))) < 2.0 for t in tried):
+                continue
+            tried.append(full)
+            m = self._refine(pyr, full, votes)
+            if m is None or m.score < min_score:
+                continue
+            hits.append(m)
+            if len(hits) >= 4 * max_matches + 4:
+                break
+        hits.sort(key=lambda m: -m.score)
+        kept: list[Match] = []
+        for m in hits:
+            if all(np.hypot(m.x - k.x, m.y - k.y) >= sep for k in kept):
+                kept.append(m)
+            if len(kept) == max_matches:
+                break
+        return kept
+
+    def _refine(self, pyr: list[np.ndarray], pose0: np.ndarray, votes: float) -> Match | None:
+        """Align from the voting level's pose down to level 0; score at level 0."""
+        L = self.level
+        pose = pose0.copy()
+        residual = float("nan")
+        for lv in range(max(L - 1, 0), -1, -1):
+            s = 2.0 ** -lv
+            local, x0, y0 = _window(pyr[lv], pose[0] * s, pose[1] * s,
+                                    self.levels[lv].radius + 8.0)
+            if local is None:
+                return None
+            start = np.array([pose[0] * s - x0, pose[1] * s - y0, pose[2]])
+            res = refine.align(local, self.align_models[lv], start,
+                               max_iterations=12 if lv == 0 else 6)
+            if not np.all(np.isfinite(res.pose)):
+                return None
+            moved = np.hypot(res.pose[0] - start[0], res.pose[1] - start[1])
+            if moved > 3.0:  # diverged: keep the previous estimate
+                continue
+            pose = np.array([(res.pose[0] + x0) / s, (res.pose[1] + y0) / s, res.pose[2]])
+            residual = res.residual
+        score = self._score0(pyr[0], pose)
+        return Match(x=float(pose[0]), y=float(pose[1]), angle=float(sim.wrap_deg(pose[2])),
+                     score=score, votes=float(votes), residual=residual, level=L)
+
+    def _score0(self, image: np.ndarray, pose: np.ndarray) -> float:
+        """Normalised gradient-direction similarity at level 0."""
+        lm = self.levels[0]
+        local, x0, y0 = _window(image, pose[0], pose[1], lm.radius + 4.0)
+        if local is None:
+            return 0.0
+        gx, gy = edges.gradient(local)
+        field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength, x0=x0, y0=y0)
+        return float(sim.scores(field, lm.rel, lm.unit, pose[None, :], self.ignore_polarity)[0])
+
+
+def _rms(rel: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.abs(rel) ** 2))) if rel.size else 0.0
+
+
+def _window(
+    image: np.ndarray, x: float, y: float, radius: float
+) -> tuple[np.ndarray | None, int, int]:
+    """Float32 crop of ``image`` covering a disc (x, y, radius), clipped; with its offset."""
+    h, w = image.shape
+    x0 = max(int(np.floor(x - radius)), 0)
+    y0 = max(int(np.floor(y - radius)), 0)
+    x1 = min(int(np.ceil(x + radius)) + 1, w)
+    y1 = min(int(np.ceil(y + radius)) + 1, h)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None, x0, y0
+    crop = image[y0:y1, x0:x1]
+    return np.ascontiguousarray(crop, dtype=np.float32), x0, y0
+
+
+def peaks_2d(acc: np.ndarray, radius: int, count: int, floor: float) -> list[tuple[int, int]]:
+    """Up to ``count`` local maxima (x, y) of ``acc`` >= ``floor``, >= ``radius`` px apart."""
+    k = 2 * max(radius, 1) + 1
+    dil = cv2.dilate(acc, np.ones((k, k), np.uint8))
+    ys, xs = np.nonzero((acc >= dil) & (acc >= floor) & (acc > 0))
+    if len(xs) == 0:
+        return []
+    order = np.argsort(-acc[ys, xs], kind="stable")
+    out: list[tuple[int, int]] = []
+    for i in order:
+        x, y = int(xs[i]), int(ys[i])
+        if all((x - px) ** 2 + (y - py) ** 2 >= radius * radius for px, py in out):
+            out.append((x, y))
+        if len(out) == count:
+            break
+    return out

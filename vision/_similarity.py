@@ -1,0 +1,92 @@
+"""Gradient-direction similarity between a posed model and an image, and pose helpers.
+
+A pose is ``(x, y, angle)``: the template origin at image point (x, y) (pixels of the level
+the pose is expressed in) and a rotation ``angle`` in degrees, counter-clockwise on screen.
+In image coordinates (y down), such a rotation multiplies the complex vector ``dx + i dy`` by
+``exp(-i angle)``; this is exactly ``cv2.getRotationMatrix2D``'s matrix.
+
+Similarity (the normalised score the issue asks for, Steger's measure): for model edge points
+with unit gradient ``m_k`` at offsets ``r_k`` from the origin,
+
+    s = (1 / N) * sum_k  cos(angle between m_k rotated by the pose and the image gradient at
+                              the posed point),
+
+where image gradients weaker than a threshold count as 0. ``s`` is clipped to [0, 1]. With
+``ignore_polarity`` the absolute value of the sum is used instead, so a globally
+contrast-inverted object scores like the original; random clutter scores near 0 either way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision import edges
+
+
+def rotor(angle_deg: np.ndarray | float) -> np.ndarray:
+    """Complex factor ``exp(-i angle)`` rotating image vectors CCW on screen by ``angle_deg``."""
+    return np.exp(-1j * np.deg2rad(angle_deg))
+
+
+def wrap_deg(angle: np.ndarray | float) -> np.ndarray:
+    """Angles wrapped into (-180, 180] degrees."""
+    a = np.asarray(angle, dtype=np.float64)
+    w = np.mod(a + 180.0, 360.0) - 180.0
+    return np.where(w == -180.0, 180.0, w)
+
+
+@dataclass(frozen=True)
+class DirectionField:
+    """Unit image gradient (nx, ny), zero where the gradient is weak; float32 (h, w).
+
+    ``x0``, ``y0``: position of the field's pixel (0, 0) in the coordinates of the level.
+    """
+
+    nx: np.ndarray
+    ny: np.ndarray
+    x0: float = 0.0
+    y0: float = 0.0
+
+    @classmethod
+    def from_gradient(
+        cls, gx: np.ndarray, gy: np.ndarray, threshold: float, x0: float = 0.0, y0: float = 0.0
+    ) -> DirectionField:
+        """Normalise gradients; magnitudes below ``threshold`` (grey levels/px) become 0."""
+        mag = edges.magnitude(gx, gy)
+        inv = np.where(mag >= max(threshold, 1e-6), 1.0 / np.maximum(mag, 1e-6), 0.0)
+        inv = inv.astype(np.float32)
+        return cls(nx=gx * inv, ny=gy * inv, x0=x0, y0=y0)
+
+
+def posed_points(rel: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Image points (P, N) complex of model offsets ``rel`` (N,) complex under ``poses`` (P, 3)."""
+    c = poses[:, 0] + 1j * poses[:, 1]
+    return c[:, None] + rel[None, :] * rotor(poses[:, 2])[:, None]
+
+
+def scores(
+    field: DirectionField,
+    rel: np.ndarray,
+    unit: np.ndarray,
+    poses: np.ndarray,
+    ignore_polarity: bool = False,
+) -> np.ndarray:
+    """Similarity (P,) in [0, 1] of the model (``rel``, ``unit``: (N,) complex) at ``poses``."""
+    if rel.size == 0:
+        return np.zeros(len(poses))
+    pts = posed_points(rel, poses)
+    mx = (pts.real - field.x0).astype(np.float32)
+    my = (pts.imag - field.y0).astype(np.float32)
+    sx = cv2.remap(field.nx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                   borderValue=0.0)
+    sy = cv2.remap(field.ny, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                   borderValue=0.0)
+    m = unit[None, :] * rotor(poses[:, 2])[:, None]
+    cos = m.real * sx + m.imag * sy
+    total = cos.mean(axis=1)
+    if ignore_polarity:
+        total = np.abs(total)
+    return np.clip(total, 0.0, 1.0)

@@ -1,0 +1,199 @@
+"""LI-GHT: local-invariant generalised Hough transform chip locator (Wei et al., §II.B).
+
+Training (A1-A5) on the template at the voting pyramid level: Canny edges with 5-tap
+gradients; for each edge point its pair point on the circle of radius lambda; the
+rotation-invariant index beta (angle between the two gradients); an R-table beta -> (phi, d)
+and an A-table phi -> (theta, d). See :mod:`vision.light_tables` for the readings chosen where
+the paper is ambiguous.
+
+Search (B1-B6): every image edge point looks up its beta bin and casts one vote per entry into
+a 2-D position accumulator (5x5 Gaussian fuzzy vote, the paper's kernel; voting single cells
+and convolving once with the kernel is the same sum). At each position peak, a 1-D rotation
+accumulator collects ``theta_n - theta_i`` (eq. 8) from the A-table. The voted poses are then
+refined (eq. 9 and the alignment in :mod:`vision._refine`) and scored, see
+:mod:`vision._locator`.
+
+Voting runs on a coarse pyramid level (template's smaller side >= 40 px), which is what makes
+an 800x800 frame take milliseconds; refinement climbs back to full resolution.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vision import _inputs, edges
+from vision import light_tables as tables
+from vision._locator import Candidate, Locator, peaks_2d
+
+#: the paper's 5x5 fuzzy-vote kernel (B3)
+FUZZY_KERNEL: np.ndarray = np.array(
+    [[2, 4, 5, 4, 2], [4, 9, 12, 9, 4], [5, 12, 15, 12, 5], [4, 9, 12, 9, 4], [2, 4, 5, 4, 2]],
+    dtype=np.float32,
+) / 159.0
+
+
+class LIGHT(Locator):
+    """LI-GHT locator. Build with :meth:`from_template`, search with :meth:`find`.
+
+    Options (keywords of ``from_template``): ``lam`` pair-circle radius in voting-level px
+    (default 5, the paper's); ``beta_bin`` and ``beta_tol`` R-table bin width and +-Delta in
+    degrees (3, 3); ``phi_bin`` A-table bin (2 degrees); ``ignore_polarity`` score
+    contrast-inverted instances as matches; ``level`` voting pyramid level (default: auto);
+    ``max_votes`` cap on position votes per search (image points are subsampled beyond it).
+    """
+
+    kind = "LIGHT"
+
+    def __init__(
+        self,
+        template: np.ndarray,
+        origin: tuple[float, float] | None = None,
+        *,
+        lam: float = 5.0,
+        beta_bin: float = 3.0,
+        beta_tol: float = 3.0,
+        phi_bin: float = 2.0,
+        max_votes: int = 400_000,
+        **options: Any,
+    ) -> None:
+        for name, value in (("lam", lam), ("beta_bin", beta_bin), ("phi_bin", phi_bin)):
+            if not (isinstance(value, int | float) and 0 < value <= 90):
+                raise _inputs.SearchParameterError(f"{name} must be in (0, 90], got {value!r}")
+        if not (isinstance(beta_tol, int | float) and 0 <= beta_tol <= 45):
+            raise _inputs.SearchParameterError(f"beta_tol must be in [0, 45], got {beta_tol!r}")
+        self.lam = float(lam)
+        self.beta_bins = round(360.0 / beta_bin)
+        self.beta_tol = np.deg2rad(beta_tol)
+        self.phi_bins = round(360.0 / phi_bin)
+        self.max_votes = int(max_votes)
+        super().__init__(template, origin, **options)
+
+    def _build_tables(self) -> None:
+        lm = self.levels[self.level]
+        has, beta = tables.pair_points(lm.points, lm.edge_mask, lm.gx, lm.gy, self.lam)
+        self.ref_rel: complex = complex(lm.rel.mean())
+        to_ref = self.ref_rel - lm.rel  # P_r - P_n
+        # R-table entries: w_n = d_n exp(i phi_n), phi_n = arg((P_r - P_n) / G_n)
+        w = to_ref * np.conj(lm.unit)
+        keep = np.nonzero(has)[0]
+        self.r_w = w[keep]
+        self.r_unit = lm.unit[keep]
+        self.r_table = tables.BinnedTable.build(beta[keep], self.beta_bins, self.beta_tol)
+        # A-table: phi -> (theta via unit gradient, d)
+        self.a_phi = np.angle(w)
+        self.a_d = np.abs(w)
+        self.a_unit = lm.unit
+        self.a_table = tables.BinnedTable.build(self.a_phi, self.phi_bins,
+                                                2.0 * np.pi / self.phi_bins)
+        self.max_d = float(self.a_d.max())
+        if len(keep) < 8:
+            raise _inputs.NoEdgesError("template has too few edge pairs for LI-GHT")
+
+    def _vote(
+        self,
+        top: np.ndarray,
+        pts: edges.EdgePoints,
+        angle_range: tuple[float, float] | None,
+        n_candidates: int,
+    ) -> list[Candidate]:
+        h, w = top.shape
+        gx, gy = edges.gradient(top)
+        mask = np.zeros((h, w), dtype=bool)
+        mask[pts.y.astype(int), pts.x.astype(int)] = True
+        has, beta = tables.pair_points(pts, mask, gx, gy, self.lam)
+        idx = np.nonzero(has)[0]
+        bins = tables.angle_bins(beta[idx], self.beta_bins)
+        sizes = self.r_table.sizes(bins)
+        total = int(sizes.sum())
+        if total > self.max_votes:  # cluttered frame: subsample image points evenly
+            keep = np.random.default_rng(0).random(len(idx)) < self.max_votes / total
+            idx, bins = idx[keep], bins[keep]
+        q, e = self.r_table.expand(bins)
+        if len(q) == 0:
+            return []
+        src = idx[q]
+        u = pts.unit[src]
+        if angle_range is not None:  # vote only for pairs implying an allowed rotation
+            rot = np.rad2deg(np.angle(self.r_unit[e] * np.conj(u)))
+            ok = _in_range(rot, angle_range, 3.0)
+            src, u, e = src[ok], u[ok], e[ok]
+        vote = (pts.x[src] + 1j * pts.y[src]) + u * self.r_w[e]
+        vx = np.rint(vote.real).astype(np.int64)
+        vy = np.rint(vote.imag).astype(np.int64)
+        ok = (vx >= 0) & (vx < w) & (vy >= 0) & (vy < h)
+        acc = np.bincount(vy[ok] * w + vx[ok], minlength=h * w).astype(np.float32)
+        acc = cv2.filter2D(acc.reshape(h, w), cv2.CV_32F, FUZZY_KERNEL,
+                           borderType=cv2.BORDER_CONSTANT)
+        th, tw = self.levels[self.level].edge_mask.shape
+        radius = max(int(0.4 * min(th, tw)), 2)
+        peak_max = float(acc.max())
+        found = peaks_2d(acc, radius, n_candidates, 0.2 * peak_max)
+        out = []
+        for x, y in found:
+            angles = self._rotation(pts, float(x), float(y), angle_range)
+            if not angles:
+                continue
+            rho = np.exp(-1j * np.deg2rad(np.array(angles)))
+            origin = (x + 1j * y) - rho * self.ref_rel
+            poses = tuple((float(o.real), float(o.imag), float(a))
+                          for o, a in zip(origin, angles, strict=True))
+            out.append(Candidate(poses=poses, votes=float(acc[y, x])))
+        return out
+
+    def _rotation(
+        self,
+        pts: edges.EdgePoints,
+        x: float,
+        y: float,
+        angle_range: tuple[float, float] | None,
+        d_tol: float = 1.5,
+    ) -> list[float]:
+        """B5-B6: rotation accumulator (1 degree bins) at reference position (x, y)."""
+        to_ref = (x - pts.x) + 1j * (y - pts.y)
+        d = np.abs(to_ref)
+        near = np.nonzero(d <= self.max_d + d_tol)[0]
+        if len(near) == 0:
+            return []
+        phi = np.angle(to_ref[near] * np.conj(pts.unit[near]))
+        q, e = self.a_table.expand(tables.angle_bins(phi, self.phi_bins))
+        src = near[q]
+        ok = np.abs(self.a_d[e] - d[src]) <= d_tol
+        src, e = src[ok], e[ok]
+        rot = np.rad2deg(np.angle(self.a_unit[e] * np.conj(pts.unit[src])))
+        if angle_range is not None:
+            rot = rot[_in_range(rot, angle_range, 1.0)]
+        if len(rot) == 0:
+            return []
+        hist = np.bincount(np.floor(np.mod(rot, 360.0)).astype(np.int64) % 360,
+                           minlength=360).astype(np.float64)
+        return rotation_peaks(hist)
+
+
+def rotation_peaks(hist: np.ndarray, max_peaks: int = 4, ratio: float = 0.5) -> list[float]:
+    """Peaks (deg, sub-bin by a parabola) of a cyclic 1-degree histogram, strongest first."""
+    k = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+    padded = np.concatenate([hist[-2:], hist, hist[:2]])
+    sm = np.convolve(padded, k, mode="valid")
+    left, right = np.roll(sm, 1), np.roll(sm, -1)
+    is_peak = (sm >= left) & (sm > right) & (sm >= ratio * sm.max()) & (sm > 0)
+    order = [int(i) for i in np.argsort(-sm) if is_peak[i]]
+    out: list[float] = []
+    for i in order:
+        denom = left[i] - 2 * sm[i] + right[i]
+        frac = 0.5 * (left[i] - right[i]) / denom if denom < 0 else 0.0
+        a = i + 0.5 + float(np.clip(frac, -0.5, 0.5))
+        if all(abs((a - b + 180.0) % 360.0 - 180.0) >= 10.0 for b in out):
+            out.append(a)
+        if len(out) == max_peaks:
+            break
+    return out
+
+
+def _in_range(angle: np.ndarray, angle_range: tuple[float, float], tol: float) -> np.ndarray:
+    """Mask of angles (deg) inside the CCW span (start, width), widened by ``tol`` deg."""
+    start, width = angle_range
+    off = np.mod(angle - start + tol, 360.0)
+    return off <= width + 2.0 * tol
