@@ -124,6 +124,8 @@ class Locator:
         if len(self.levels[0].points) < 8 or len(self.levels[-1].points) < 8:
             raise _inputs.NoEdgesError(
                 "template has no usable edges (flat or too faint); it cannot be matched")
+        #: reference point P_r (edge centroid) relative to the origin, voting-level px
+        self.ref_rel: complex = complex(self.levels[self.level].rel.mean())
         self._build_tables()
 
     # -- subclass hooks -------------------------------------------------------------------
@@ -134,11 +136,12 @@ class Locator:
     def _vote(
         self,
         top: np.ndarray,
+        grad: tuple[np.ndarray, np.ndarray],
         pts: edges.EdgePoints,
         angle_range: tuple[float, float] | None,
         n_candidates: int,
     ) -> list[Candidate]:
-        """Candidate poses at the voting level, best first."""
+        """Candidate poses at the voting level, best first (``grad``: 5-tap gx, gy of top)."""
         raise NotImplementedError
 
     # -- construction / persistence ---------------------------------------------------------
@@ -220,40 +223,40 @@ class Locator:
         lm = self.levels[L]
         field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength)
         n_cand = max(2 * max_matches, max_matches + 3)
-        cands = self._vote(top, pts, angle_range, n_cand)
+        cands = self._vote(top, (gx, gy), pts, angle_range, n_cand)
         angle_step = float(np.rad2deg(1.0 / max(_rms(lm.rel), 1.0)))
-        coarse: list[tuple[float, np.ndarray, float]] = []
+        # eq. (9) at the voting level for every (position, rotation peak) option
+        coarse: list[tuple[float, np.ndarray, list[float], float]] = []
         for cand in cands:
-            best: tuple[float, np.ndarray] | None = None
             options = []
             for start in cand.poses:
                 pose, value = refine.eq9_refine(field, lm.rel, lm.unit, np.array(start),
                                                 angle_step, self.ignore_polarity)
                 options.append((value, pose))
-                if best is None or value > best[0]:
-                    best = (value, pose)
-            if best is None or best[0] < 0.6 * min_score:
+            options.sort(key=lambda t: -t[0])
+            value, pose = options[0]
+            if value < 0.6 * min_score:
                 continue
-            # near-symmetric dies: keep every angle option close to the best for level 0
-            for value, pose in options:
-                if value >= 0.9 * best[0]:
-                    coarse.append((value, pose, cand.votes))
+            # other rotation peaks nearly as good (near-symmetric die): decided at level 0
+            alternatives = [float(p[2] - pose[2]) for v, p in options[1:] if v >= 0.85 * value]
+            coarse.append((value, pose, alternatives, cand.votes))
         coarse.sort(key=lambda t: -t[0])
         hits: list[Match] = []
-        tried: list[np.ndarray] = []
+        accepted_coarse: list[float] = []
         sep = 0.5 * min(self.template_shape)
-        for value, pose, votes in coarse:
+        for value, pose, alternatives, votes in coarse:
+            if len(hits) >= max_matches and value < 0.85 * min(accepted_coarse):
+                break  # the rest are clearly weaker than every hit found so far
             full = np.array([pose[0] * 2.0 ** L, pose[1] * 2.0 ** L, pose[2]])
-            if any(np.hypot(*(full[:2] - t[:2])) < 0.25 * sep
-                   and abs(float(sim.wrap_deg(full[2] - t[2]))) < 2.0 for t in tried):
+            if any(np.hypot(full[0] - m.x, full[1] - m.y) < sep for m in hits):
                 continue
-            tried.append(full)
-            m = self._refine(pyr, full, votes)
+            m = self._refine(pyr, full, alternatives, votes)
             if m is None or m.score < min_score:
                 continue
+            if angle_range is not None and not _angle_in(m.angle, angle_range, angle_step):
+                continue
             hits.append(m)
-            if len(hits) >= 4 * max_matches + 4:
-                break
+            accepted_coarse.append(value)
         hits.sort(key=lambda m: -m.score)
         kept: list[Match] = []
         for m in hits:
@@ -263,30 +266,60 @@ class Locator:
                 break
         return kept
 
-    def _refine(self, pyr: list[np.ndarray], pose0: np.ndarray, votes: float) -> Match | None:
-        """Align from the voting level's pose down to level 0; score at level 0."""
+    def _refine(
+        self, pyr: list[np.ndarray], pose0: np.ndarray, alternatives: list[float], votes: float
+    ) -> Match | None:
+        """Align from the voting level's pose down to level 0; score at level 0.
+
+        ``alternatives``: rotation offsets (deg) of other strong rotation peaks; each is tried
+        about the refined reference point at level 0 and wins if it scores higher.
+        """
         L = self.level
         pose = pose0.copy()
         residual = float("nan")
         for lv in range(max(L - 1, 0), -1, -1):
-            s = 2.0 ** -lv
-            local, x0, y0 = _window(pyr[lv], pose[0] * s, pose[1] * s,
-                                    self.levels[lv].radius + 8.0)
-            if local is None:
-                return None
-            start = np.array([pose[0] * s - x0, pose[1] * s - y0, pose[2]])
-            res = refine.align(local, self.align_models[lv], start,
-                               max_iterations=12 if lv == 0 else 6)
-            if not np.all(np.isfinite(res.pose)):
-                return None
-            moved = np.hypot(res.pose[0] - start[0], res.pose[1] - start[1])
-            if moved > 3.0:  # diverged: keep the previous estimate
-                continue
-            pose = np.array([(res.pose[0] + x0) / s, (res.pose[1] + y0) / s, res.pose[2]])
-            residual = res.residual
+            aligned = self._align(pyr[lv], lv, pose)
+            if aligned is not None:
+                pose, residual = aligned
         score = self._score0(pyr[0], pose)
+        if alternatives:
+            ref0 = self.ref_rel * 2.0 ** L
+            p_ref = pose[0] + 1j * pose[1] + ref0 * sim.rotor(pose[2])
+            for offset in alternatives:
+                a = pose[2] + offset
+                c = p_ref - ref0 * sim.rotor(a)
+                alt = np.array([c.real, c.imag, a])
+                aligned = self._align(pyr[0], 0, alt)
+                if aligned is None:
+                    continue
+                alt_score = self._score0(pyr[0], aligned[0])
+                if alt_score > score:
+                    pose, residual = aligned
+                    score = alt_score
         return Match(x=float(pose[0]), y=float(pose[1]), angle=float(sim.wrap_deg(pose[2])),
                      score=score, votes=float(votes), residual=residual, level=L)
+
+    def _align(
+        self, image: np.ndarray, lv: int, pose: np.ndarray
+    ) -> tuple[np.ndarray, float] | None:
+        """Photometric alignment at level ``lv`` of a level-0 pose; None if it fails."""
+        s = 2.0 ** -lv
+        local, x0, y0 = _window(image, pose[0] * s, pose[1] * s, self.levels[lv].radius + 8.0)
+        if local is None:
+            return None
+        start = np.array([pose[0] * s - x0, pose[1] * s - y0, pose[2]])
+        if lv == 0:
+            res = refine.align(local, self.align_models[0], start, max_iterations=10,
+                               tolerance=1e-3)
+        else:
+            res = refine.align(local, self.align_models[lv], start, max_iterations=4,
+                               tolerance=1e-2, robust_after=4)
+        if not np.all(np.isfinite(res.pose)):
+            return None
+        if np.hypot(res.pose[0] - start[0], res.pose[1] - start[1]) > 3.0:
+            return None  # diverged: keep the previous estimate
+        out = np.array([(res.pose[0] + x0) / s, (res.pose[1] + y0) / s, res.pose[2]])
+        return out, res.residual
 
     def _score0(self, image: np.ndarray, pose: np.ndarray) -> float:
         """Normalised gradient-direction similarity at level 0."""
@@ -297,6 +330,12 @@ class Locator:
         gx, gy = edges.gradient(local)
         field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength, x0=x0, y0=y0)
         return float(sim.scores(field, lm.rel, lm.unit, pose[None, :], self.ignore_polarity)[0])
+
+
+def _angle_in(angle: float, angle_range: tuple[float, float], tol: float) -> bool:
+    """Whether ``angle`` (deg) lies in the CCW span (start, width), widened by ``tol``."""
+    start, width = angle_range
+    return float(np.mod(angle - start + tol, 360.0)) <= width + 2.0 * tol
 
 
 def _rms(rel: np.ndarray) -> float:

@@ -24,7 +24,9 @@ def scale(level: int) -> float:
     return float(2.0 ** -level)
 
 
-def choose_level(template_shape: tuple[int, int], min_size: float = 40.0, max_level: int = 4) -> int:
+def choose_level(
+    template_shape: tuple[int, int], min_size: float = 40.0, max_level: int = 4
+) -> int:
     """Coarsest level at which the template's smaller side is still >= ``min_size`` px."""
     side = float(min(template_shape))
     level = 0

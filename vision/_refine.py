@@ -172,7 +172,7 @@ def align(
     residual = float("nan")
     converged = False
     it = 0
-    for it in range(1, max_iterations + 1):  # noqa: B007 - reported after the loop
+    for it in range(1, max_iterations + 1):
         a = np.deg2rad(p[2])
         c, s = np.cos(a), np.sin(a)
         qx = p[0] + c * rx + s * ry
@@ -199,12 +199,11 @@ def align(
         J = np.concatenate(
             [np.stack([gix, giy, (gix * dqx + giy * dqy) * (np.pi / 180.0)], axis=1),
              -photo_cols], axis=1)
-        sigma = 1.4826 * float(np.median(np.abs(r[ok]))) + 1e-6
-        k = 2.0 * sigma
-        absr = np.abs(r)
         if it <= robust_after:  # plain least squares while far from the optimum
             weights = ok.astype(np.float64)
         else:
+            absr = np.abs(r)
+            k = 2.0 * (1.4826 * float(np.median(absr[ok])) + 1e-6)
             weights = np.where(absr <= k, 1.0, k / np.maximum(absr, 1e-12)) * ok
         Jw = J * weights[:, None]
         H = Jw.T @ J

@@ -74,7 +74,6 @@ class LIGHT(Locator):
     def _build_tables(self) -> None:
         lm = self.levels[self.level]
         has, beta = tables.pair_points(lm.points, lm.edge_mask, lm.gx, lm.gy, self.lam)
-        self.ref_rel: complex = complex(lm.rel.mean())
         to_ref = self.ref_rel - lm.rel  # P_r - P_n
         # R-table entries: w_n = d_n exp(i phi_n), phi_n = arg((P_r - P_n) / G_n)
         w = to_ref * np.conj(lm.unit)
@@ -95,12 +94,13 @@ class LIGHT(Locator):
     def _vote(
         self,
         top: np.ndarray,
+        grad: tuple[np.ndarray, np.ndarray],
         pts: edges.EdgePoints,
         angle_range: tuple[float, float] | None,
         n_candidates: int,
     ) -> list[Candidate]:
         h, w = top.shape
-        gx, gy = edges.gradient(top)
+        gx, gy = grad
         mask = np.zeros((h, w), dtype=bool)
         mask[pts.y.astype(int), pts.x.astype(int)] = True
         has, beta = tables.pair_points(pts, mask, gx, gy, self.lam)
@@ -124,8 +124,8 @@ class LIGHT(Locator):
         vx = np.rint(vote.real).astype(np.int64)
         vy = np.rint(vote.imag).astype(np.int64)
         ok = (vx >= 0) & (vx < w) & (vy >= 0) & (vy < h)
-        acc = np.bincount(vy[ok] * w + vx[ok], minlength=h * w).astype(np.float32)
-        acc = cv2.filter2D(acc.reshape(h, w), cv2.CV_32F, FUZZY_KERNEL,
+        cells = np.bincount(vy[ok] * w + vx[ok], minlength=h * w).astype(np.float32)
+        acc = cv2.filter2D(cells.reshape(h, w), cv2.CV_32F, FUZZY_KERNEL,
                            borderType=cv2.BORDER_CONSTANT)
         th, tw = self.levels[self.level].edge_mask.shape
         radius = max(int(0.4 * min(th, tw)), 2)

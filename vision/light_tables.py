@@ -60,7 +60,7 @@ def pair_points(
     yi = pts.y.astype(np.int64)
     X = xi[:, None] + ox[None, :]
     Y = yi[:, None] + oy[None, :]
-    inside = (X >= 0) & (X < w) & (Y >= 0) & (Y < h)
+    inside = (X >= 0) & (X < w) & (Y >= 0) & (Y < h)  # noqa: SIM300
     Xc = np.clip(X, 0, w - 1)
     Yc = np.clip(Y, 0, h - 1)
     hit = mask[Yc, Xc] & inside
