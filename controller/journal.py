@@ -86,9 +86,10 @@ class UnitResult(StrEnum):
 
     PENDING = "pending"
     PLACED = "placed"  # on its site
-    BAD = "bad"  # inked die, skipped on the wafer
+    SKIPPED_BAD = "skipped_bad"  # inked die (or on the recipe's bad list), left on the wafer
     MISSING = "missing"  # no die found at its wafer position
     SKIPPED = "skipped"  # skipped by the recipe skip list or by fault policy (left on the wafer)
+    PICK_FAILED = "pick_failed"  # no vacuum after the pick retries; die left on the wafer
     DROPPED = "dropped"  # lost from the nozzle (vacuum lost in the air)
     FAILED = "failed"  # gave up on it for another reason (see ``reason``)
 
@@ -309,9 +310,10 @@ class Counters:
     planned: int
     pending: int
     placed: int
-    bad: int
+    skipped_bad: int
     missing: int
     skipped: int
+    pick_failed: int
     dropped: int
     failed: int
     faults: int
@@ -323,13 +325,13 @@ class Counters:
 
     @property
     def skipped_total(self) -> int:
-        """Dies left on the wafer on purpose: bad + missing + skipped."""
-        return self.bad + self.missing + self.skipped
+        """Dies left on the wafer on purpose: skipped_bad + missing + skipped."""
+        return self.skipped_bad + self.missing + self.skipped
 
     @property
     def failed_total(self) -> int:
-        """Dies lost or given up: dropped + failed."""
-        return self.dropped + self.failed
+        """Dies lost or given up: pick_failed + dropped + failed."""
+        return self.pick_failed + self.dropped + self.failed
 
     @property
     def finished(self) -> int:
@@ -958,9 +960,10 @@ class Journal:
             planned=job.die_count,
             pending=counts["pending"],
             placed=counts["placed"],
-            bad=counts["bad"],
+            skipped_bad=counts["skipped_bad"],
             missing=counts["missing"],
             skipped=counts["skipped"],
+            pick_failed=counts["pick_failed"],
             dropped=counts["dropped"],
             failed=counts["failed"],
             faults=int(n_faults[0]["n"]),
