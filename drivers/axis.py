@@ -1,0 +1,262 @@
+"""The one motion-axis interface every backend implements, plus group moves.
+
+Public methods live in :class:`Axis`; a backend (Modbus, CANopen, a test double) fills the
+private hooks, which work in drive counts. The base class converts units (mm or deg) to counts
+with the configured ``scale`` (counts per unit) and runs the waiting loops with an injected
+clock, so every wait has a timeout and unit tests need no real sleeps.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Protocol
+
+from drivers.errors import DriveAlarm, MotionTimeout
+
+UNITS = ("mm", "deg")
+
+
+@dataclass(frozen=True)
+class AxisStatus:
+    """What a drive reports, in axis units (``position`` in mm or deg)."""
+
+    enabled: bool
+    homed: bool
+    moving: bool
+    in_position: bool
+    alarm_code: int
+    alarm_text: str
+    position: float
+
+
+@dataclass(frozen=True)
+class DriveState:
+    """What a backend hook reports, in drive counts."""
+
+    enabled: bool
+    homed: bool
+    moving: bool
+    in_position: bool
+    alarm_code: int
+    alarm_text: str
+    position_counts: int
+
+
+class Axis(ABC):
+    """A motion axis. ``name`` (e.g. "x"), ``unit`` ("mm" | "deg"), ``scale`` counts per unit.
+
+    ``default_velocity`` (unit/s) and ``default_accel`` (unit/s^2) apply when a move gives none.
+    ``tolerance`` (unit) is how close to the target the position must be for a move to be done.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        unit: str,
+        scale: float,
+        *,
+        default_velocity: float,
+        default_accel: float,
+        tolerance: float = 0.001,
+        poll_interval: float = 0.002,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if unit not in UNITS:
+            raise ValueError(f"axis {name}: unit must be one of {UNITS}, got {unit!r}")
+        if not scale > 0:
+            raise ValueError(f"axis {name}: scale must be > 0 counts/{unit}, got {scale}")
+        if not (default_velocity > 0 and default_accel > 0):
+            raise ValueError(f"axis {name}: default velocity and acceleration must be > 0")
+        self.name = name
+        self.unit = unit
+        self.scale = float(scale)
+        self.default_velocity = float(default_velocity)
+        self.default_accel = float(default_accel)
+        self.tolerance = float(tolerance)
+        self.poll_interval = float(poll_interval)
+        self._clock = clock
+        self._sleep = sleep
+        self._target_counts: int | None = None
+
+    # --- unit conversion ------------------------------------------------------------------
+    def to_counts(self, value: float) -> int:
+        """Axis units -> drive counts (rounded)."""
+        return round(value * self.scale)
+
+    def from_counts(self, counts: int) -> float:
+        """Drive counts -> axis units."""
+        return counts / self.scale
+
+    # --- public interface -----------------------------------------------------------------
+    def enable(self) -> None:
+        """Energise the drive (idempotent)."""
+        self._enable()
+
+    def disable(self) -> None:
+        """De-energise the drive (idempotent)."""
+        self._disable()
+
+    def home(self, timeout: float = 30.0) -> None:
+        """Run the drive's homing and wait until it reports homed (MotionTimeout, DriveAlarm)."""
+        self._target_counts = None
+        self._start_homing()
+        deadline = self._clock() + timeout
+        while True:
+            state = self._read_state()
+            self._raise_if_alarm(state)
+            if state.homed and not state.moving:
+                break
+            if self._clock() > deadline:
+                raise MotionTimeout(f"axis {self.name}: homing did not finish within {timeout} s",
+                                    self.name)
+            self._sleep(self.poll_interval)
+        self._finish_homing()
+
+    def check_move(  # noqa: B027
+        self, position: float, velocity: float | None = None, accel: float | None = None
+    ) -> None:
+        """Raise if a move to ``position`` would be refused; sends nothing. Base: no checks."""
+
+    def move_to(self, position: float, velocity: float | None = None,
+                accel: float | None = None) -> None:
+        """Start an absolute move (unit, unit/s, unit/s^2); returns once the drive accepted it."""
+        self.check_move(position, velocity, accel)
+        v = self.default_velocity if velocity is None else velocity
+        a = self.default_accel if accel is None else accel
+        if not (v > 0 and a > 0):
+            raise ValueError(f"axis {self.name}: velocity and acceleration must be > 0, "
+                             f"got {v}, {a}")
+        counts = self.to_counts(position)
+        self._start_move(counts, max(1, round(v * self.scale)), max(1, round(a * self.scale)))
+        self._target_counts = counts
+
+    def wait_in_position(self, timeout: float) -> None:
+        """Wait until the last move is done (MotionTimeout after ``timeout`` s, DriveAlarm)."""
+        deadline = self._clock() + timeout
+        tolerance_counts = self.tolerance * self.scale
+        while True:
+            state = self._read_state()
+            self._raise_if_alarm(state)
+            near = (self._target_counts is None
+                    or abs(state.position_counts - self._target_counts) <= tolerance_counts)
+            if state.in_position and not state.moving and near:
+                return
+            if self._clock() > deadline:
+                raise MotionTimeout(
+                    f"axis {self.name}: not in position within {timeout} s (at "
+                    f"{self.from_counts(state.position_counts):g} {self.unit}, moving="
+                    f"{state.moving})", self.name)
+            self._sleep(self.poll_interval)
+
+    def stop(self) -> None:
+        """Decelerate to a stop with the configured deceleration."""
+        self._target_counts = None
+        self._stop()
+
+    def quick_stop(self) -> None:
+        """Stop as fast as the drive can."""
+        self._target_counts = None
+        self._quick_stop()
+
+    def reset_alarm(self) -> None:
+        """Clear a drive alarm / fault (the cause must be gone)."""
+        self._reset_alarm()
+
+    def close(self) -> None:
+        """Release this axis' resources (a shared link is closed by its owner)."""
+        self._close()
+
+    @property
+    def position(self) -> float:
+        """Present (feedback) position in axis units."""
+        return self.from_counts(self._read_position_counts())
+
+    @property
+    def status(self) -> AxisStatus:
+        """Present drive status in axis units."""
+        s = self._read_state()
+        return AxisStatus(s.enabled, s.homed, s.moving, s.in_position, s.alarm_code,
+                          s.alarm_text, self.from_counts(s.position_counts))
+
+    @property
+    def target(self) -> float | None:
+        """Target of the last accepted move (unit), None after homing/stop or before any move."""
+        return None if self._target_counts is None else self.from_counts(self._target_counts)
+
+    def _raise_if_alarm(self, state: DriveState) -> None:
+        if state.alarm_code:
+            raise DriveAlarm(self.name, state.alarm_code, state.alarm_text)
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name} ({self.unit})>"
+
+    # --- backend hooks (counts) -------------------------------------------------------------
+    @abstractmethod
+    def _enable(self) -> None: ...
+
+    @abstractmethod
+    def _disable(self) -> None: ...
+
+    @abstractmethod
+    def _start_homing(self) -> None: ...
+
+    def _finish_homing(self) -> None:  # noqa: B027
+        """Called once the drive reports homed (e.g. to switch back to position mode)."""
+
+    @abstractmethod
+    def _start_move(self, target: int, velocity: int, accel: int) -> None: ...
+
+    @abstractmethod
+    def _stop(self) -> None: ...
+
+    def _quick_stop(self) -> None:
+        self._stop()
+
+    @abstractmethod
+    def _reset_alarm(self) -> None: ...
+
+    @abstractmethod
+    def _read_state(self) -> DriveState: ...
+
+    def _read_position_counts(self) -> int:
+        return self._read_state().position_counts
+
+    def _close(self) -> None:  # noqa: B027
+        """Nothing to release by default."""
+
+
+class GroupChecker(Protocol):
+    """Something that checks several axis moves jointly (see drivers.safety.MotionGuard)."""
+
+    def check_group(self, targets: Mapping[str, float]) -> None: ...
+
+
+def move_together(targets: Mapping[Axis, float], velocity: float | None = None) -> None:
+    """Start every move in ``targets`` ({axis: position}); all are checked before any is sent.
+
+    Guarded axes sharing a guard are also checked as a group (e.g. Z down with X moving).
+    ``velocity`` (unit/s) applies to every axis, clamped per axis by its guard.
+    """
+    for axis, position in targets.items():
+        axis.check_move(position, velocity)
+    guards: dict[int, tuple[GroupChecker, dict[str, float]]] = {}
+    for axis, position in targets.items():
+        guard = getattr(axis, "guard", None)
+        if guard is not None:
+            guards.setdefault(id(guard), (guard, {}))[1][axis.name] = position
+    for guard, group in guards.values():
+        guard.check_group(group)
+    for axis, position in targets.items():
+        axis.move_to(position, velocity)
+
+
+def wait_all(axes: Iterable[Axis], timeout: float, clock: Callable[[], float] = time.monotonic
+             ) -> None:
+    """Wait until every axis is in position, ``timeout`` s in all (MotionTimeout, DriveAlarm)."""
+    deadline = clock() + timeout
+    for axis in axes:
+        axis.wait_in_position(max(0.0, deadline - clock()))

@@ -1,0 +1,170 @@
+"""A Modbus drive axis driven through a register map (default: Oriental AZ direct data).
+
+The register map is data (:class:`drivers.protocol.az_map.RegisterMap`); this module reads and
+writes by role. A move is one function-16 write of the direct-data block (operation data
+number .. trigger) when those registers are contiguous, so the drive gets the whole move, or
+nothing. Input-command bits act on their rising edge: each command is a pulse (bit, then 0),
+with FREE kept as the level that de-energises the motor.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable, Iterable
+
+from drivers.axis import Axis, DriveState
+from drivers.modbus_link import RegisterLink
+from drivers.protocol.az_map import (
+    INPUT_ALM_RST,
+    INPUT_FREE,
+    INPUT_STOP,
+    INPUT_ZHOME,
+    OPERATION_ABSOLUTE,
+    ORIENTAL_AZ,
+    OUTPUT_ALM_A,
+    OUTPUT_HOME_END,
+    OUTPUT_IN_POS,
+    OUTPUT_MOVE,
+    TRIGGER_START_ALL,
+    Register,
+    RegisterMap,
+    alarm_text,
+    join32,
+    split32,
+)
+
+STATUS_ROLES = ("input_command", "output_status", "present_alarm", "feedback_position")
+
+
+class ModbusAxis(Axis):
+    """One Modbus drive (``device_id``) on a shared :class:`RegisterLink`.
+
+    ``operating_current`` is in 0.1 % (1000 = 100 %). Other keywords as :class:`Axis`.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        link: RegisterLink,
+        device_id: int,
+        *,
+        unit: str,
+        scale: float,
+        default_velocity: float,
+        default_accel: float,
+        register_map: RegisterMap = ORIENTAL_AZ,
+        operating_current: int = 1000,
+        tolerance: float = 0.001,
+        poll_interval: float = 0.002,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        super().__init__(name, unit, scale, default_velocity=default_velocity,
+                         default_accel=default_accel, tolerance=tolerance,
+                         poll_interval=poll_interval, clock=clock, sleep=sleep)
+        if not 1 <= device_id <= 247:
+            raise ValueError(f"axis {name}: Modbus device id must be 1..247, got {device_id}")
+        self.link = link
+        self.device_id = device_id
+        self.map = register_map
+        self.operating_current = operating_current
+        self._level = 0  # input-command bits held high (FREE when disabled)
+
+    # --- register access by role ------------------------------------------------------------
+    def _what(self, role: str) -> str:
+        reg: Register = getattr(self.map, role)
+        return f"{role}@0x{reg.address:04X}"
+
+    def read_roles(self, roles: Iterable[str]) -> dict[str, int]:
+        """Read registers by role, one request per contiguous run of addresses."""
+        regs = sorted(((role, getattr(self.map, role)) for role in roles),
+                      key=lambda item: item[1].address)
+        runs: list[list[tuple[str, Register]]] = []
+        for role, reg in regs:
+            if runs and runs[-1][-1][1].address + runs[-1][-1][1].words == reg.address:
+                runs[-1].append((role, reg))
+            else:
+                runs.append([(role, reg)])
+        values: dict[str, int] = {}
+        for run in runs:
+            start = run[0][1].address
+            count = run[-1][1].address + run[-1][1].words - start
+            what = "+".join(self._what(role) for role, _ in run)
+            words = self.link.read_registers(self.device_id, start, count, what, self.name)
+            for role, reg in run:
+                part = words[reg.address - start: reg.address - start + reg.words]
+                values[role] = join32(part[0], part[1], reg.signed) if reg.words == 2 else part[0]
+        return values
+
+    def write_role(self, role: str, value: int) -> None:
+        """Write one register (pair) by role."""
+        reg: Register = getattr(self.map, role)
+        words = list(split32(value, reg.signed)) if reg.words == 2 else [value & 0xFFFF]
+        self.link.write_registers(self.device_id, reg.address, words, self._what(role), self.name)
+
+    def _pulse(self, bit: int) -> None:
+        self.write_role("input_command", self._level | bit)
+        self.write_role("input_command", self._level)
+
+    # --- hooks ------------------------------------------------------------------------------
+    def _enable(self) -> None:
+        self._level = 0
+        self.write_role("input_command", self._level)
+
+    def _disable(self) -> None:
+        self._level = INPUT_FREE
+        self.write_role("input_command", self._level)
+
+    def _start_homing(self) -> None:
+        self._pulse(INPUT_ZHOME)
+
+    def _start_move(self, target: int, velocity: int, accel: int) -> None:
+        values = {
+            "operation_data_number": 0,
+            "operation_type": OPERATION_ABSOLUTE,
+            "target_position": target,
+            "speed": velocity,
+            "acceleration": accel,
+            "deceleration": accel,
+            "operating_current": self.operating_current,
+            "trigger": TRIGGER_START_ALL,
+        }
+        roles = sorted(self.map.direct_data_roles, key=lambda r: getattr(self.map, r).address)
+        regs = [getattr(self.map, r) for r in roles]
+        contiguous = all(a.address + a.words == b.address for a, b in itertools.pairwise(regs))
+        if contiguous and roles[-1] == "trigger":
+            words: list[int] = []
+            for role, reg in zip(roles, regs, strict=True):
+                words.extend(split32(values[role], reg.signed) if reg.words == 2
+                             else [values[role] & 0xFFFF])
+            what = f"direct data {self._what(roles[0])}..{self._what(roles[-1])}"
+            self.link.write_registers(self.device_id, regs[0].address, words, what, self.name)
+        else:
+            for role in [r for r in roles if r != "trigger"] + ["trigger"]:
+                self.write_role(role, values[role])
+
+    def _stop(self) -> None:
+        self._pulse(INPUT_STOP)
+
+    def _reset_alarm(self) -> None:
+        self._pulse(INPUT_ALM_RST)
+
+    def _read_state(self) -> DriveState:
+        v = self.read_roles(STATUS_ROLES)
+        out = v["output_status"]
+        code = v["present_alarm"]
+        if not code and out & OUTPUT_ALM_A:
+            code = 0xFF
+        return DriveState(
+            enabled=not (v["input_command"] & INPUT_FREE) and not code,
+            homed=bool(out & OUTPUT_HOME_END),
+            moving=bool(out & OUTPUT_MOVE),
+            in_position=bool(out & OUTPUT_IN_POS),
+            alarm_code=code,
+            alarm_text=alarm_text(code) if code else "",
+            position_counts=v["feedback_position"],
+        )
+
+    def _read_position_counts(self) -> int:
+        return self.read_roles(("feedback_position",))["feedback_position"]
