@@ -1,0 +1,226 @@
+"""The die model of a job: taught template, locating dies in a top-camera frame, ink check.
+
+Teaching: the square outline of a reference die gives its absolute centre and angle (mod 90)
+without any model (Otsu threshold, outer contour, polygon moments for the centre, a line fit
+per side for the angle). The die is then cut out upright around its centre: that crop is the
+LI-GHT template, whose origin is the die centre and whose angle 0 is "edges along the image
+axes". Because the die pattern (pads + mark) is asymmetric, LI-GHT then gives a unique angle.
+
+Ink check (choice and why): an ink dot is a *dark blob inside the die area* that a good die
+does not have. We warp the frame into the template's frame at the located pose, match the gain
+(median ratio), and threshold "template minus frame" (darker than the good die by more than
+``ink_delta`` grey levels) inside the die, inset by a margin. A morphological opening removes
+the one- or two-pixel seams that sub-pixel misalignment leaves along pad edges, and a blob of at
+least ``ink_min_area_px`` pixels flags the die. This is independent of the LI-GHT score, which an
+ink dot lowers only a little (the outline and pads still vote) and which noise and light move
+just as much, so a score threshold could not tell an inked die from a noisy good one.
+
+Pixel convention as in ``vision``: pixel (0, 0)'s centre is (0, 0), x right, y down, angles
+counter-clockwise on screen.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+import vision
+
+
+class TeachError(ValueError):
+    """No die outline of the expected size near the expected point of the teach frame."""
+
+
+@dataclass(frozen=True)
+class DieSighting:
+    """A located die in one frame: pixel pose, LI-GHT score and the ink verdict."""
+
+    u: float
+    v: float
+    angle: float  # image degrees, CCW on screen
+    score: float
+    inked: bool
+
+
+def square_pose(
+    image: np.ndarray, size_px: float, near: tuple[float, float] | None = None
+) -> tuple[float, float, float]:
+    """Centre (u, v) px and angle (deg, CCW on screen, in (-45, 45]) of a square die outline.
+
+    ``size_px`` is the die's side in pixels (within 25 %); ``near`` the expected centre
+    (default the image centre). Raises TeachError if no such outline is there.
+    """
+    img = _as_gray(image)
+    h, w = img.shape
+    cx0, cy0 = near if near is not None else ((w - 1) / 2.0, (h - 1) / 2.0)
+    blurred = cv2.GaussianBlur(img, (5, 5), 1.0)
+    _, binary = cv2.threshold(blurred, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    want = size_px * size_px
+    best: tuple[float, np.ndarray] | None = None
+    for mask in (binary, 255 - binary):
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for contour in contours:
+            area = cv2.contourArea(contour)
+            if not 0.56 * want <= area <= 1.56 * want:
+                continue
+            m = cv2.moments(contour)
+            u, v = m["m10"] / m["m00"], m["m01"] / m["m00"]
+            dist = math.hypot(u - cx0, v - cy0)
+            if dist < 0.5 * size_px and (best is None or dist < best[0]):
+                best = (dist, contour)
+    if best is None:
+        raise TeachError(
+            f"no square die outline of about {size_px:.0f} px near ({cx0:.0f}, {cy0:.0f}) px"
+        )
+    contour = best[1]
+    m = cv2.moments(contour)
+    u, v = m["m10"] / m["m00"], m["m01"] / m["m00"]
+    return u, v, _outline_angle(contour.reshape(-1, 2).astype(np.float64), size_px)
+
+
+def _outline_angle(points: np.ndarray, size_px: float) -> float:
+    """Angle (mod 90, in (-45, 45]) of a square outline from a line fit per side."""
+    rect = cv2.minAreaRect(points.astype(np.float32))
+    centre = np.array(rect[0], dtype=np.float64)
+    a0 = math.radians(rect[2])
+    ux = np.array([math.cos(a0), math.sin(a0)])  # image direction of one side pair
+    uy = np.array([-math.sin(a0), math.cos(a0)])
+    rel = points - centre
+    px, py = rel @ ux, rel @ uy
+    half = size_px / 2.0
+    angles: list[float] = []
+    weights: list[float] = []
+    corner_cut = 0.2 * size_px
+    sides = (
+        (px > half * 0.5) & (np.abs(py) < half - corner_cut),
+        (px < -half * 0.5) & (np.abs(py) < half - corner_cut),
+        (py > half * 0.5) & (np.abs(px) < half - corner_cut),
+        (py < -half * 0.5) & (np.abs(px) < half - corner_cut),
+    )
+    for sel in sides:
+        pts = points[sel]
+        if len(pts) < 10:
+            continue
+        vx, vy, _, _ = cv2.fitLine(pts.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        # image direction (vx, vy), y down -> CCW-on-screen angle atan2(-vy, vx); mod 90
+        angles.append(4.0 * math.atan2(-float(vy), float(vx)))
+        weights.append(float(len(pts)))
+    if not angles:
+        return _wrap45(-rect[2])
+    s = sum(wt * math.sin(a) for a, wt in zip(angles, weights, strict=True))
+    c = sum(wt * math.cos(a) for a, wt in zip(angles, weights, strict=True))
+    return _wrap45(math.degrees(math.atan2(s, c)) / 4.0)
+
+
+def _wrap45(angle: float) -> float:
+    """Angle folded into (-45, 45]."""
+    a = (angle + 45.0) % 90.0 - 45.0
+    return 45.0 if a == -45.0 else a
+
+
+def wrap180(angle: float) -> float:
+    """Angle folded into (-180, 180]."""
+    a = (angle + 180.0) % 360.0 - 180.0
+    return 180.0 if a == -180.0 else a
+
+
+def upright_crop(
+    image: np.ndarray, u: float, v: float, angle: float, size: int
+) -> np.ndarray:
+    """A ``size`` x ``size`` crop of ``image`` centred on (u, v), turned by -``angle``.
+
+    The point (u, v) lands on the crop centre ((size-1)/2, (size-1)/2).
+    """
+    img = _as_gray(image)
+    c = (size - 1) / 2.0
+    m = cv2.getRotationMatrix2D((float(u), float(v)), -float(angle), 1.0)
+    m[0, 2] += c - u
+    m[1, 2] += c - v
+    out: np.ndarray = cv2.warpAffine(
+        img, m, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    return out
+
+
+class DieModel:
+    """A taught die: LI-GHT template + the good-die appearance for the ink check."""
+
+    def __init__(
+        self,
+        template: np.ndarray,
+        size_px: float,
+        min_score: float = 0.6,
+        ink_delta: float = 50.0,
+        ink_min_area_px: int = 60,
+        angle_range: tuple[float, float] | None = None,
+        matcher: Any | None = None,
+    ) -> None:
+        self.template = _as_gray(template)
+        self.size_px = float(size_px)
+        self.min_score = min_score
+        self.ink_delta = ink_delta
+        self.ink_min_area_px = ink_min_area_px
+        self.angle_range = angle_range
+        self.matcher = matcher if matcher is not None else vision.LIGHT.from_template(self.template)
+
+    @classmethod
+    def teach(
+        cls,
+        image: np.ndarray,
+        size_px: float,
+        near: tuple[float, float] | None = None,
+        margin_px: int = 14,
+        **kwargs: Any,
+    ) -> DieModel:
+        """Teach from a frame showing a good die near ``near`` (default: image centre)."""
+        u, v, angle = square_pose(image, size_px, near)
+        size = round(size_px) + 2 * margin_px
+        size += size % 2 == 0  # odd: the centre is a pixel centre
+        return cls(upright_crop(image, u, v, angle, size), size_px, **kwargs)
+
+    def locate(
+        self, image: np.ndarray, expect: tuple[float, float], radius_px: float
+    ) -> DieSighting | None:
+        """The die nearest ``expect`` (u, v) within ``radius_px``, or None if there is none."""
+        hits = self.matcher.find(
+            image, max_matches=9, min_score=self.min_score, angle_range=self.angle_range
+        )
+        best = None
+        best_d = radius_px
+        for hit in hits:
+            d = math.hypot(hit.x - expect[0], hit.y - expect[1])
+            if d <= best_d:
+                best, best_d = hit, d
+        if best is None:
+            return None
+        inked = self.is_inked(image, best.x, best.y, best.angle)
+        return DieSighting(best.x, best.y, best.angle, best.score, inked)
+
+    def is_inked(self, image: np.ndarray, u: float, v: float, angle: float) -> bool:
+        """True if a dark blob (ink dot) lies inside the die at pixel pose (u, v, angle)."""
+        size = self.template.shape[0]
+        seen = upright_crop(image, u, v, angle, size).astype(np.float32)
+        good = self.template.astype(np.float32)
+        c = (size - 1) / 2.0
+        inner = int(self.size_px / 2.0 - 6)
+        lo, hi = round(c - inner), round(c + inner) + 1
+        seen_in, good_in = seen[lo:hi, lo:hi], good[lo:hi, lo:hi]
+        gain = float(np.median(seen_in)) / max(float(np.median(good_in)), 1.0)
+        diff = cv2.GaussianBlur(good_in * gain - seen_in, (5, 5), 1.2)
+        dark0 = (diff > self.ink_delta).astype(np.uint8)
+        dark = cv2.morphologyEx(dark0, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+        n, _, stats, _ = cv2.connectedComponentsWithStats(dark)
+        return any(stats[i, cv2.CC_STAT_AREA] >= self.ink_min_area_px for i in range(1, n))
+
+
+def _as_gray(image: np.ndarray) -> np.ndarray:
+    arr = np.asarray(image)
+    if arr.ndim == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY)
+    if arr.ndim != 2 or arr.size == 0:
+        raise ValueError(f"expected a 2-D image, got shape {arr.shape}")
+    return np.ascontiguousarray(arr, dtype=np.uint8)
