@@ -241,8 +241,6 @@ def move_together(targets: Mapping[Axis, float], velocity: float | None = None) 
     Guarded axes sharing a guard are also checked as a group (e.g. Z down with X moving).
     ``velocity`` (unit/s) applies to every axis, clamped per axis by its guard.
     """
-    for axis, position in targets.items():
-        axis.check_move(position, velocity)
     guards: dict[int, tuple[GroupChecker, dict[str, float]]] = {}
     for axis, position in targets.items():
         guard = getattr(axis, "guard", None)
@@ -250,6 +248,8 @@ def move_together(targets: Mapping[Axis, float], velocity: float | None = None) 
             guards.setdefault(id(guard), (guard, {}))[1][axis.name] = position
     for guard, group in guards.values():
         guard.check_group(group)
+    for axis, position in targets.items():
+        axis.check_move(position, velocity)
     for axis, position in targets.items():
         axis.move_to(position, velocity)
 

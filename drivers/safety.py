@@ -141,9 +141,13 @@ class MotionGuard:
                 self._anchor[xy] = self.axes[xy].inner.position if here is None else here
 
     # --- bookkeeping by the guarded axes ------------------------------------------------------
-    def moved(self, name: str, target: float) -> None:
+    def about_to_move(self, name: str, target: float) -> None:
+        """Called after the checks, before the move is sent: Z going down fixes the X/Y window."""
         if name == self.z_axis and target < self.z_safe and not self.z_down():
             self._set_anchors()
+
+    def moved(self, name: str, target: float) -> None:
+        """Called once the drive accepted a move to ``target``."""
         self._commanded[name] = target
 
     def stopped(self, name: str) -> None:
@@ -172,6 +176,7 @@ class GuardedAxis(Axis):
     def move_to(self, position: float, velocity: float | None = None,
                 accel: float | None = None) -> None:
         v, a = self.guard.check_move(self.name, position, velocity, accel)
+        self.guard.about_to_move(self.name, position)
         self.inner.move_to(position, v, a)
         self.guard.moved(self.name, position)
 
