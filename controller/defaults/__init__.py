@@ -1,0 +1,1 @@
+"""Embedded default station.toml and job.toml (package data, read via importlib.resources)."""

@@ -1,0 +1,386 @@
+"""job.toml -> :class:`Job`: wafer map, substrate layout, die model and die count.
+
+Checked when loaded, before anything moves: a missing, unknown or out-of-range key raises
+:class:`RecipeError` (``ValueError``) whose message starts with the dotted key
+(``wafer.rows: must be >= 1, got 0``). Lengths mm, angles deg, machine frame. The example
+(24 dies on the simulator's default wafer and substrate) is ``controller/defaults/job.toml``
+(:func:`default_job_path`)::
+
+    [job]
+    id = "demo-24"               # job id (journal key); non-empty
+    die_count = 24               # good dies to place, 1 .. sites available
+
+    [wafer]
+    id = "W1"                    # die ids are "<id>-R<row:02>C<col:02>", e.g. "W1-R03C07"
+    rows = 8
+    cols = 8
+    pitch_mm = 1.2               # die pitch, both directions
+    origin_mm = [60.0, 140.0]    # nominal centre of die (row 0, col 0)
+    row_direction = "-y"         # machine direction of increasing row: +x | -x | +y | -y
+    col_direction = "+x"         # machine direction of increasing col (perpendicular to rows)
+    reference_dies = [[0, 0], [0, 7], [7, 0]]   # [row, col] dies to map the wafer from (>= 2)
+    bad = []                     # [row, col] dies known bad (e.g. prober map): never picked
+    skip = []                    # [row, col] dies not to pick in this job
+    order = "serpentine"         # pick order: "rows" or "serpentine"
+
+    [substrate]
+    rows = 2                     # sites per strip: rows x cols, ids "S<strip>-<index:02>",
+    cols = 6                     #   index = row * cols + col
+    pitch_mm = 4.0
+    origin_mm = [200.0, 120.0]   # nominal cross of site (row 0, col 0) of the strip in place
+    row_direction = "-y"
+    col_direction = "+x"
+    strips = 2                   # strips available to this job (indexed in one after another)
+    first_strip = 1              # number of the strip in place at the start
+
+    [die]
+    size_mm = [0.9, 0.9]         # die outline (width, height)
+    teach = { row = 0, col = 0 } # teach the model from this die at job start, or:
+    # template = "die.png"       # a template image (path relative to job.toml)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tomllib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from controller.config import TableReader
+
+__all__ = [
+    "DieModelSpec",
+    "Job",
+    "RecipeError",
+    "SiteRef",
+    "SubstrateLayout",
+    "WaferMap",
+    "default_job_path",
+    "load_default_job",
+    "load_job",
+    "parse_job",
+]
+
+DIRECTIONS: Mapping[str, tuple[float, float]] = {
+    "+x": (1.0, 0.0),
+    "-x": (-1.0, 0.0),
+    "+y": (0.0, 1.0),
+    "-y": (0.0, -1.0),
+}
+_MAX_GRID = 1000
+_MAX_DIES = 1_000_000
+
+
+class RecipeError(ValueError):
+    """A job.toml key that is missing, unknown, of the wrong type or out of range (message
+    starts with the dotted key), or an unreadable / invalid file (message names the file)."""
+
+
+RowCol = tuple[int, int]
+
+
+def _grid_position(
+    origin: tuple[float, float],
+    pitch: float,
+    row_direction: str,
+    col_direction: str,
+    row: int,
+    col: int,
+) -> tuple[float, float]:
+    rx, ry = DIRECTIONS[row_direction]
+    cx, cy = DIRECTIONS[col_direction]
+    return (
+        origin[0] + pitch * (row * rx + col * cx),
+        origin[1] + pitch * (row * ry + col * cy),
+    )
+
+
+@dataclass(frozen=True)
+class WaferMap:
+    """The wafer's die grid and which dies to leave alone."""
+
+    wafer_id: str
+    rows: int
+    cols: int
+    pitch_mm: float
+    origin_mm: tuple[float, float]
+    row_direction: str
+    col_direction: str
+    reference_dies: tuple[RowCol, ...]
+    bad: frozenset[RowCol]
+    skip: frozenset[RowCol]
+    order: str
+
+    def position(self, row: int, col: int) -> tuple[float, float]:
+        """Nominal machine (x, y) mm of die (row, col) (before wafer mapping)."""
+        return _grid_position(
+            self.origin_mm, self.pitch_mm, self.row_direction, self.col_direction, row, col
+        )
+
+    def die_id(self, row: int, col: int) -> str:
+        """Die id, e.g. ``"W1-R03C07"``."""
+        return f"{self.wafer_id}-R{row:02d}C{col:02d}"
+
+    def pick_order(self) -> list[RowCol]:
+        """Every die (row, col) in pick order, bad and skipped ones included (the cycle
+        records those as skipped so every die is accounted for)."""
+        out: list[RowCol] = []
+        for r in range(self.rows):
+            cols: Iterable[int] = range(self.cols)
+            if self.order == "serpentine" and r % 2 == 1:
+                cols = reversed(range(self.cols))
+            out.extend((r, c) for c in cols)
+        return out
+
+    @property
+    def die_total(self) -> int:
+        """Dies on the wafer grid."""
+        return self.rows * self.cols
+
+
+@dataclass(frozen=True)
+class SiteRef:
+    """One substrate site: strip number (1-based), index in the strip, grid cell, id, nominal
+    cross position (mm)."""
+
+    strip: int
+    index: int
+    row: int
+    col: int
+    site_id: str
+    x_mm: float
+    y_mm: float
+
+
+@dataclass(frozen=True)
+class SubstrateLayout:
+    """Sites of one strip, and how many strips the job may use."""
+
+    rows: int
+    cols: int
+    pitch_mm: float
+    origin_mm: tuple[float, float]
+    row_direction: str
+    col_direction: str
+    strips: int
+    first_strip: int
+
+    @property
+    def sites_per_strip(self) -> int:
+        """Sites on one strip."""
+        return self.rows * self.cols
+
+    @property
+    def site_total(self) -> int:
+        """Sites on all the job's strips."""
+        return self.sites_per_strip * self.strips
+
+    @staticmethod
+    def site_id(strip: int, index: int) -> str:
+        """Site id, e.g. ``"S1-05"`` (strip 1, index 5)."""
+        return f"S{strip}-{index:02d}"
+
+    def position(self, row: int, col: int) -> tuple[float, float]:
+        """Nominal machine (x, y) mm of site (row, col) of the strip in place."""
+        return _grid_position(
+            self.origin_mm, self.pitch_mm, self.row_direction, self.col_direction, row, col
+        )
+
+    def sites(self, strip: int) -> list[SiteRef]:
+        """Sites of strip number ``strip`` in fill order (index order)."""
+        out = []
+        for index in range(self.sites_per_strip):
+            row, col = divmod(index, self.cols)
+            x, y = self.position(row, col)
+            out.append(SiteRef(strip, index, row, col, self.site_id(strip, index), x, y))
+        return out
+
+    def strip_numbers(self) -> list[int]:
+        """The job's strip numbers in use order."""
+        return list(range(self.first_strip, self.first_strip + self.strips))
+
+
+@dataclass(frozen=True)
+class DieModelSpec:
+    """How to get the die model: teach from die ``teach`` (row, col), or a ``template`` image."""
+
+    size_mm: tuple[float, float]
+    teach: RowCol | None
+    template: Path | None
+
+
+@dataclass(frozen=True)
+class Job:
+    """A checked recipe. ``digest`` is the SHA-256 of the recipe's canonical content (the
+    journal refuses to resume a job whose recipe changed)."""
+
+    job_id: str
+    die_count: int
+    wafer: WaferMap
+    substrate: SubstrateLayout
+    die: DieModelSpec
+    digest: str
+    source: Path | None = None
+
+
+def _cells(reader: TableReader, name: str, rows: int, cols: int, default: Any) -> list[RowCol]:
+    raw = reader.raw(name, default)
+    where = reader.key(name)
+    if not isinstance(raw, list):
+        raise RecipeError(f"{where}: must be a list of [row, col] pairs, got {raw!r}")
+    out: list[RowCol] = []
+    for i, item in enumerate(raw):
+        if (
+            not isinstance(item, list)
+            or len(item) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in item)
+        ):
+            raise RecipeError(f"{where}[{i}]: must be [row, col] integers, got {item!r}")
+        r, c = item
+        if not (0 <= r < rows and 0 <= c < cols):
+            raise RecipeError(f"{where}[{i}]: die [{r}, {c}] is outside the {rows} x {cols} wafer")
+        out.append((r, c))
+    return out
+
+
+def _directions(reader: TableReader) -> tuple[str, str]:
+    row_dir = reader.string("row_direction", "-y", choices=tuple(DIRECTIONS))
+    col_dir = reader.string("col_direction", "+x", choices=tuple(DIRECTIONS))
+    if row_dir[1] == col_dir[1]:
+        raise RecipeError(
+            f"{reader.key('col_direction')}: must be perpendicular to row_direction "
+            f"({row_dir}), got {col_dir}"
+        )
+    return row_dir, col_dir
+
+
+def _digest(data: Mapping[str, Any]) -> str:
+    def canon(obj: Any) -> str:
+        if isinstance(obj, Mapping):
+            return "{" + ",".join(f"{k!r}:{canon(obj[k])}" for k in sorted(obj)) + "}"
+        if isinstance(obj, list):
+            return "[" + ",".join(canon(v) for v in obj) + "]"
+        return repr(obj)
+
+    return hashlib.sha256(canon(data).encode("utf-8")).hexdigest()
+
+
+def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -> Job:
+    """Check a parsed job.toml mapping; ``base`` resolves a relative template path."""
+    top = TableReader(data, "", RecipeError)
+
+    with top.section("wafer") as w:
+        wafer_id = w.string("id", nonempty=True)
+        if any(ch.isspace() for ch in wafer_id):
+            raise RecipeError(f"wafer.id: must not contain spaces, got {wafer_id!r}")
+        rows = w.integer("rows", ge=1, le=_MAX_GRID)
+        cols = w.integer("cols", ge=1, le=_MAX_GRID)
+        pitch = w.number("pitch_mm", gt=0.0, le=100.0)
+        origin = w.pair("origin_mm")
+        row_dir, col_dir = _directions(w)
+        refs = _cells(w, "reference_dies", rows, cols, _default_refs(rows, cols))
+        if len(set(refs)) < 2 and rows * cols > 1:
+            raise RecipeError("wafer.reference_dies: need at least 2 distinct dies")
+        bad = frozenset(_cells(w, "bad", rows, cols, []))
+        skip = frozenset(_cells(w, "skip", rows, cols, []))
+        order = w.string("order", "serpentine", choices=("rows", "serpentine"))
+    wafer = WaferMap(
+        wafer_id, rows, cols, pitch, origin, row_dir, col_dir, tuple(refs), bad, skip, order
+    )
+
+    with top.section("substrate") as s:
+        s_rows = s.integer("rows", ge=1, le=_MAX_GRID)
+        s_cols = s.integer("cols", ge=1, le=_MAX_GRID)
+        s_pitch = s.number("pitch_mm", gt=0.0, le=500.0)
+        s_origin = s.pair("origin_mm")
+        s_row_dir, s_col_dir = _directions(s)
+        strips = s.integer("strips", 1, ge=1, le=10_000)
+        first_strip = s.integer("first_strip", 1, ge=1, le=10_000)
+    substrate = SubstrateLayout(
+        s_rows, s_cols, s_pitch, s_origin, s_row_dir, s_col_dir, strips, first_strip
+    )
+
+    with top.section("die") as d:
+        size = d.pair("size_mm")
+        for i, v in enumerate(size):
+            if not 0.0 < v <= 50.0:
+                raise RecipeError(f"die.size_mm[{i}]: must be in (0, 50] mm, got {v}")
+        if min(size) >= pitch:
+            raise RecipeError(
+                f"die.size_mm: die ({min(size)} mm) must be smaller than wafer.pitch_mm ({pitch})"
+            )
+        teach: RowCol | None = None
+        template: Path | None = None
+        if d.has("teach") and d.has("template"):
+            raise RecipeError("die.template: give either die.teach or die.template, not both")
+        if d.has("template"):
+            template = d.path("template", base)
+        else:
+            with d.section("teach") as t:
+                tr = t.integer("row", ge=0, le=rows - 1)
+                tc = t.integer("col", ge=0, le=cols - 1)
+            teach = (tr, tc)
+    die = DieModelSpec(size, teach, template)
+
+    with top.section("job") as j:
+        job_id = j.string("id", nonempty=True)
+        pickable = rows * cols - len(bad | skip)
+        die_count = j.integer("die_count", ge=1, le=_MAX_DIES)
+        if die_count > substrate.site_total:
+            raise RecipeError(
+                f"job.die_count: {die_count} dies need more sites than the "
+                f"{substrate.site_total} on {strips} strip(s) of {substrate.sites_per_strip}"
+            )
+        if die_count > pickable:
+            raise RecipeError(
+                f"job.die_count: {die_count} exceeds the {pickable} dies not bad or skipped"
+            )
+
+    top.finish()
+    return Job(job_id, die_count, wafer, substrate, die, _digest(data), source)
+
+
+def _default_refs(rows: int, cols: int) -> list[list[int]]:
+    cells = [[0, 0], [0, cols - 1], [rows - 1, 0]]
+    unique: list[list[int]] = []
+    for c in cells:
+        if c not in unique:
+            unique.append(c)
+    return unique
+
+
+def load_job(path: str | Path) -> Job:
+    """Read and check job.toml at ``path`` (format: see the module doc)."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise RecipeError(f"{p}: no such file") from exc
+    except OSError as exc:
+        raise RecipeError(f"{p}: cannot read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise RecipeError(f"{p}: not valid TOML: {exc}") from exc
+    return parse_job(data, p.resolve().parent, source=p)
+
+
+def default_job_path() -> Path:
+    """The packaged example job.toml (24 dies on the simulator's default wafer/substrate)."""
+    return Path(str(resources.files("controller") / "defaults" / "job.toml"))
+
+
+def load_default_job(die_count: int | None = None) -> Job:
+    """The packaged example job, optionally with another ``die_count`` (checked the same way;
+    the strip count grows to hold that many dies)."""
+    text = (resources.files("controller") / "defaults" / "job.toml").read_text("utf-8")
+    data = tomllib.loads(text)
+    if die_count is not None:
+        data["job"]["die_count"] = die_count
+        sub = data["substrate"]
+        per_strip = int(sub["rows"]) * int(sub["cols"])
+        if isinstance(die_count, int) and per_strip > 0:
+            sub["strips"] = max(int(sub.get("strips", 1)), -(-die_count // per_strip))
+    return parse_job(data, default_job_path().parent, source=default_job_path())
