@@ -339,6 +339,7 @@ def _family(exc: BaseException) -> str:
 
 _DRIVER_FAULTS: dict[str, str] = {
     "DriveAlarm": DRIVE_ALARM,
+    "MotionTimeout": STEP_TIMEOUT,
     "CommunicationTimeout": COMMUNICATION,
     "ProtocolError": COMMUNICATION,
     "InterlockViolation": INTERLOCK,
