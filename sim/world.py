@@ -1,0 +1,476 @@
+"""The simulated station's physical world: wafer, substrate, nozzle, vacuum, cameras, truth.
+
+Geometry (machine frame, mm; angles deg CCW from above):
+
+- axis readings x, y are where the drives say the head is; the true theta (nozzle) axis is at
+  ``x + y * tan(skew), y`` (gantry non-squareness);
+- the nozzle tip sits at the theta axis plus the run-out vector turned by theta;
+- the top camera's optical axis is the true theta axis plus the true camera offset;
+- the bottom camera is fixed; its reticle cross lies on its optical axis.
+
+Physics rules, checked on every :meth:`World.tick` and at every IO event:
+
+- pick: vacuum on, z within ``z_tolerance`` of ``pick_z`` and the tip within
+  ``capture_radius`` of a die's centre: the die rides on the nozzle, keeping its true pose
+  relative to the theta axis (it turns with theta about that axis);
+- a die the fault board lists as missing vanishes when picked (fault ``die_missing``);
+- vacuum off (or blow on) with a die at ``place_z``: the die lies where it is now ("placed"),
+  on the nearest free site within ``site_capture`` if any; vacuum off elsewhere: "dropped"
+  (fault ``drop``); vacuum too weak to hold (leak, low supply): dropped (fault ``drop``);
+- X or Y motion while z is below ``safe_z``: fault ``crash`` (once per episode).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+import numpy as np
+
+from sim import render
+from sim.clock import Clock
+from sim.faults import FaultBoard
+from sim.imperfections import Imperfections, draw_imperfections, true_head
+from sim.render_bottom import BottomRenderer, BottomScene
+from sim.render_top import FaceUpDies, TopRenderer, TopScene
+from sim.substrate import Site, Strip, make_strip
+from sim.truth import TruthWriter
+from sim.wafer import Die, make_dies
+from sim.world_config import WorldConfig
+
+_MOTION_EPS = 1e-6  # mm or mm/s: below this an axis counts as standing still
+
+
+class AxisState(Protocol):
+    """One axis as the world sees it: position and velocity at machine time ``t`` (s), in
+    machine units (mm, or deg for theta)."""
+
+    def position(self, t: float) -> float: ...
+
+    def velocity(self, t: float) -> float: ...
+
+
+class WorldError(ValueError):
+    """A bad argument to a world method (unknown camera or light, level out of range)."""
+
+
+class World:
+    """Wafer, substrate, nozzle and cameras with their ground truth; thread-safe."""
+
+    def __init__(self, config: WorldConfig, clock: Clock, axes: Mapping[str, AxisState],
+                 faults: FaultBoard, seed: int, truth_out: str | None = None) -> None:
+        missing = {"x", "y", "z", "theta"} - set(axes)
+        if missing:
+            raise WorldError(f"axes: missing {', '.join(sorted(missing))}")
+        self.config = config
+        self.clock = clock
+        self.axes = axes
+        self.faults = faults
+        self.seed = seed
+        self.imperfections: Imperfections = draw_imperfections(config, seed)
+        self._lock = threading.RLock()
+        self._dies = make_dies(config.wafer, np.random.default_rng([seed, 1]))
+        self._by_id = {d.id: d for d in self._dies}
+        self._strip: Strip | None = make_strip(config.substrate, 1, seed)
+        self._strip_number = 1
+        self._sites: dict[str, Site] = {s.id: s for s in self._strip.sites}
+        self._events: list[dict[str, Any]] = []
+        self._carried: Die | None = None
+        self._vacuum = False
+        self._blow = False
+        self._lights = {"top": config.lights.top, "bottom": config.lights.bottom}
+        self._index_started: float | None = None
+        self._index_done = True
+        self._p_start = 0.0
+        self._t_start = clock.now()
+        self._target = 0.0
+        self._rng = np.random.default_rng([seed, 5])
+        self._last_xy: tuple[float, float] | None = None
+        self._last_low = False
+        self._crash_active = False
+        self._frames = {"top": 0, "bottom": 0}
+        self._top = TopRenderer(self.imperfections.top, config)
+        self._bottom = BottomRenderer(self.imperfections.bottom, config)
+        cams = {"top": config.top_camera, "bottom": config.bottom_camera}
+        self._noise = {name: render.NoiseBank((c.height, c.width),
+                                              np.random.default_rng([seed, 4, i]))
+                       for i, (name, c) in enumerate(cams.items())}
+        self._truth = TruthWriter(truth_out) if truth_out else None
+        self._closed = False
+        faults.on_fault(self._on_fault)
+        self._write_truth()
+
+    # --- geometry ---------------------------------------------------------------------------
+    def readings(self, t: float) -> dict[str, float]:
+        """Axis readings (mm, deg) at machine time ``t``."""
+        return {name: float(self.axes[name].position(t)) for name in ("x", "y", "z", "theta")}
+
+    def head(self, t: float) -> tuple[float, float]:
+        """True theta-axis (nozzle axis) position, mm, at ``t``."""
+        return true_head(self.imperfections, self.axes["x"].position(t),
+                         self.axes["y"].position(t))
+
+    def tip(self, t: float) -> tuple[float, float]:
+        """True nozzle-tip centre, mm, at ``t``."""
+        hx, hy = self.head(t)
+        imp = self.imperfections
+        a = math.radians(self.axes["theta"].position(t) + imp.runout_phase_deg)
+        return (hx + imp.runout_radius * math.cos(a), hy + imp.runout_radius * math.sin(a))
+
+    def top_camera_axis(self, t: float) -> tuple[float, float]:
+        """True machine position (mm) of the top camera's optical axis at ``t``."""
+        hx, hy = self.head(t)
+        ox, oy = self.imperfections.camera_offset
+        return (hx + ox, hy + oy)
+
+    def _carried_pose(self, die: Die, t: float) -> tuple[float, float, float]:
+        if die.rel is None:
+            return (die.x, die.y, die.angle)
+        hx, hy = self.head(t)
+        theta = self.axes["theta"].position(t)
+        a = math.radians(theta)
+        dx, dy, da = die.rel
+        return (hx + math.cos(a) * dx - math.sin(a) * dy,
+                hy + math.sin(a) * dx + math.cos(a) * dy, theta + da)
+
+    # --- IO board side ----------------------------------------------------------------------
+    def set_vacuum(self, on: bool) -> None:
+        """Vacuum valve: on may pick a die, off releases a carried one (place or drop)."""
+        with self._lock:
+            now = self.clock.now()
+            self._vacuum = bool(on)
+            if on:
+                self._try_pick(now)
+            elif self._carried is not None:
+                self._release(now, "vacuum off")
+            self._update_target(now)
+
+    def set_blow(self, on: bool) -> None:
+        """Blow-off valve: blowing releases a carried die like vacuum off does."""
+        with self._lock:
+            now = self.clock.now()
+            self._blow = bool(on)
+            if on and self._carried is not None:
+                self._release(now, "blow-off")
+            self._update_target(now)
+
+    @property
+    def vacuum(self) -> bool:
+        return self._vacuum
+
+    @property
+    def blow(self) -> bool:
+        return self._blow
+
+    def set_light(self, which: str, level: int) -> None:
+        """Light intensity 0..255 of ``which`` ("top" | "bottom")."""
+        if which not in self._lights:
+            raise WorldError(f"light must be 'top' or 'bottom', got {which!r}")
+        if not 0 <= int(level) <= 255:
+            raise WorldError(f"light level must be 0..255, got {level}")
+        with self._lock:
+            self._lights[which] = int(level)
+
+    def light(self, which: str) -> int:
+        return self._lights[which]
+
+    def start_index(self) -> None:
+        """Start bringing the next substrate strip (``index_time`` s); the current one leaves."""
+        with self._lock:
+            if self._index_started is not None:
+                return
+            now = self.clock.now()
+            self._index_started = now
+            self._index_done = False
+            if self._strip is not None:
+                for site in self._strip.sites:
+                    site.present = False
+            self._strip = None
+            self._event(now, "index", f"strip {self._strip_number} leaves")
+
+    @property
+    def indexing(self) -> bool:
+        return self._index_started is not None
+
+    @property
+    def index_done(self) -> bool:
+        """True once the last index finished (and before any index)."""
+        return self._index_done
+
+    def vacuum_kpa(self) -> float:
+        """Nozzle vacuum sensor reading, kPa below ambient (>= 0), with noise."""
+        with self._lock:
+            now = self.clock.now()
+            self._update_target(now)
+            value = self._pressure(now) + self.config.vacuum.noise_kpa * self._rng.standard_normal()
+            return max(0.0, float(value))
+
+    def supply_kpa(self) -> float:
+        """Vacuum supply reading, kPa below ambient, with noise."""
+        with self._lock:
+            noise = self.config.vacuum.noise_kpa * self._rng.standard_normal()
+            return max(0.0, float(self._supply() + noise))
+
+    # --- physics ------------------------------------------------------------------------------
+    def tick(self) -> None:
+        """Advance the world to the clock's now: index progress, picks, drops, crashes."""
+        with self._lock:
+            if self._closed:
+                return
+            now = self.clock.now()
+            self._check_index(now)
+            self._update_target(now)
+            if self._carried is not None and self._vacuum and self._target < \
+                    self.config.vacuum.hold_kpa:
+                self._release(now, "vacuum too weak to hold the die", force_drop=True)
+            if self._vacuum and self._carried is None:
+                self._try_pick(now)
+            self._check_crash(now)
+
+    def _check_index(self, now: float) -> None:
+        started = self._index_started
+        if started is None or now < started + self.config.substrate.index_time:
+            return
+        self._strip_number += 1
+        self._strip = make_strip(self.config.substrate, self._strip_number, self.seed)
+        for site in self._strip.sites:
+            self._sites[site.id] = site
+        self._index_started = None
+        self._index_done = True
+        self._event(now, "index", f"strip {self._strip_number} in place")
+        self._write_truth()
+
+    def _check_crash(self, now: float) -> None:
+        r = self.readings(now)
+        xy = (r["x"], r["y"])
+        low = r["z"] < self.config.nozzle.safe_z
+        moving = (abs(self.axes["x"].velocity(now)) > _MOTION_EPS
+                  or abs(self.axes["y"].velocity(now)) > _MOTION_EPS)
+        if self._last_xy is not None:
+            moving = moving or math.hypot(xy[0] - self._last_xy[0],
+                                          xy[1] - self._last_xy[1]) > _MOTION_EPS
+        last_low = self._last_low if self._last_xy is not None else low
+        self._last_xy, self._last_low = xy, low
+        if low and last_low and moving:
+            if not self._crash_active:
+                self._crash_active = True
+                self._event(now, "crash",
+                            f"XY motion with z = {r['z']:.3f} below safe "
+                            f"{self.config.nozzle.safe_z} at x = {xy[0]:.3f}, y = {xy[1]:.3f}")
+                self._write_truth()
+        elif not low:
+            self._crash_active = False
+
+    def _at(self, z: float, height: float) -> bool:
+        return abs(z - height) <= self.config.nozzle.z_tolerance
+
+    def _try_pick(self, now: float) -> None:
+        if self._carried is not None or self._blow:
+            return
+        cfg = self.config
+        if not self._at(self.axes["z"].position(now), cfg.nozzle.pick_z):
+            return
+        if self._hold_level(with_die=True) < cfg.vacuum.hold_kpa:
+            return
+        tx, ty = self.tip(now)
+        best: Die | None = None
+        best_d = cfg.nozzle.capture_radius
+        for die in self._dies:
+            if die.state != "on_wafer" or die.missing:
+                continue
+            d = math.hypot(die.x - tx, die.y - ty)
+            if d <= best_d:
+                best, best_d = die, d
+        if best is None:
+            return
+        if best.id in self.faults.missing_dies:
+            best.missing = True
+            self._event(now, "die_missing", f"die {best.id} was not there at pick")
+            self._write_truth()
+            return
+        hx, hy = self.head(now)
+        theta = self.axes["theta"].position(now)
+        a = math.radians(-theta)
+        dx, dy = best.x - hx, best.y - hy
+        best.rel = (math.cos(a) * dx - math.sin(a) * dy, math.sin(a) * dx + math.cos(a) * dy,
+                    best.angle - theta)
+        best.state = "on_nozzle"
+        self._carried = best
+        self._update_target(now)
+        self._write_truth()
+
+    def _release(self, now: float, why: str, force_drop: bool = False) -> None:
+        die = self._carried
+        if die is None:
+            return
+        x, y, angle = self._carried_pose(die, now)
+        die.x, die.y, die.angle = x, y, angle
+        die.rel = None
+        self._carried = None
+        z = self.axes["z"].position(now)
+        if not force_drop and self._at(z, self.config.nozzle.place_z):
+            die.state = "placed"
+            site = self._site_under(x, y)
+            if site is not None:
+                die.site = site.id
+                site.die = die.id
+                site.die_pose = {"x": x, "y": y, "angle": angle}
+        else:
+            die.state = "dropped"
+            self._event(now, "drop", f"die {die.id} dropped ({why}) at z = {z:.3f}, "
+                                     f"x = {x:.3f}, y = {y:.3f}")
+        self._update_target(now)
+        self._write_truth()
+
+    def _site_under(self, x: float, y: float) -> Site | None:
+        if self._strip is None:
+            return None
+        best: Site | None = None
+        best_d = self.config.substrate.site_capture
+        for site in self._strip.sites:
+            d = math.hypot(site.x - x, site.y - y)
+            if site.die is None and d <= best_d:
+                best, best_d = site, d
+        return best
+
+    # --- vacuum model ---------------------------------------------------------------------
+    def _supply(self) -> float:
+        supply = self.faults.vacuum_supply_kpa
+        return self.config.vacuum.supply_kpa if supply is None else float(supply)
+
+    def _hold_level(self, with_die: bool) -> float:
+        v = self.config.vacuum
+        base = v.sealed_kpa if with_die else v.open_kpa
+        level = base * self._supply() / v.supply_kpa if v.supply_kpa > 0 else 0.0
+        return max(0.0, level - float(self.faults.vacuum_leak_kpa))
+
+    def _update_target(self, now: float) -> None:
+        target = 0.0
+        if self._vacuum and not self._blow:
+            target = self._hold_level(with_die=self._carried is not None)
+        if target != self._target:
+            self._p_start = self._pressure(now)
+            self._t_start = now
+            self._target = target
+
+    def _pressure(self, now: float) -> float:
+        tau = self.config.vacuum.time_constant
+        decay = math.exp(-max(0.0, now - self._t_start) / tau)
+        return self._target + (self._p_start - self._target) * decay
+
+    # --- cameras ------------------------------------------------------------------------------
+    def grab(self, camera: str) -> tuple[np.ndarray, dict[str, Any]]:
+        """Expose ``camera`` ("top" | "bottom") now: (uint8 image (h, w), meta)."""
+        if camera not in self._frames:
+            raise WorldError(f"camera must be 'top' or 'bottom', got {camera!r}")
+        cam_cfg = self.config.top_camera if camera == "top" else self.config.bottom_camera
+        t0 = self.clock.now()
+        exposure = cam_cfg.exposure
+        t_mid, t_end = t0 + exposure / 2.0, t0 + exposure
+        with self._lock:
+            self._frames[camera] += 1
+            seq = self._frames[camera]
+            light = self._lights[camera] / 255.0
+            scene = self._top_scene(t_mid) if camera == "top" else self._bottom_scene(t_mid)
+            noise = self._noise[camera].take()
+        if isinstance(scene, TopScene):
+            start, end = self.top_camera_axis(t0), self.top_camera_axis(t_end)
+            model = self.imperfections.top
+            reflectance = self._top.render(scene)
+        else:
+            start, end = self.tip(t0), self.tip(t_end)
+            model = self.imperfections.bottom
+            reflectance = self._bottom.render(scene)
+        motion = model.linear() @ np.array([end[0] - start[0], end[1] - start[1]])
+        moving = any(abs(self.axes[a].velocity(t)) > _MOTION_EPS
+                     for a in (("x", "y") if camera == "top" else ("x", "y", "theta"))
+                     for t in (t0, t_end))
+        image = render.finish(reflectance, light, cam_cfg.gain, cam_cfg.blur_sigma,
+                              (float(motion[0]), float(motion[1])), noise, cam_cfg.noise_sigma)
+        meta = {"camera": camera, "seq": seq, "timestamp": t0, "exposure": exposure,
+                "moving": moving, "light": round(light * 255)}
+        return image, meta
+
+    def _top_scene(self, t: float) -> TopScene:
+        face_up = [d for d in self._dies
+                   if (d.state == "on_wafer" and not d.missing) or d.state in ("placed",
+                                                                               "dropped")]
+        if face_up:
+            dies = FaceUpDies(np.array([[d.x, d.y] for d in face_up]),
+                              np.array([d.angle for d in face_up]),
+                              np.array([d.bad for d in face_up]))
+        else:
+            dies = FaceUpDies.none()
+        strip = self._strip
+        if strip is not None:
+            cross_xy = np.array([[s.x, s.y] for s in strip.sites])
+            cross_angle = np.array([s.angle for s in strip.sites])
+            outline: np.ndarray | None = strip.outline
+        else:
+            cross_xy, cross_angle, outline = np.zeros((0, 2)), np.zeros(0), None
+        return TopScene(self.top_camera_axis(t), dies, outline, cross_xy, cross_angle)
+
+    def _bottom_scene(self, t: float) -> BottomScene:
+        die = self._carried
+        return BottomScene(self.tip(t), self._carried_pose(die, t) if die is not None else None)
+
+    # --- truth ----------------------------------------------------------------------------------
+    def _event(self, t: float, kind: str, detail: str) -> None:
+        self._events.append({"t": round(t, 6), "kind": kind, "detail": detail,
+                             "source": "world"})
+
+    def _on_fault(self, entry: dict[str, Any]) -> None:
+        with self._lock:
+            self._write_truth()
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth now (schema of issue 4 plus extras), plain JSON-able data."""
+        with self._lock:
+            now = self.clock.now()
+            dies = []
+            for die in self._dies:
+                entry = die.to_dict()
+                if die.state == "on_nozzle":
+                    x, y, angle = self._carried_pose(die, now)
+                    entry.update(x=x, y=y, angle=angle)
+                dies.append(entry)
+            injected = [dict(e, source="injected") for e in list(self.faults.log)]
+            faults = sorted(self._events_physical() + injected, key=lambda e: e["t"])
+            tip = self.tip(now)
+            head = self.head(now)
+            return {
+                "units": {"length": "mm", "angle": "deg", "time": "s (machine)"},
+                "time": now,
+                "seed": self.seed,
+                "dies": dies,
+                "sites": [s.to_dict() for s in self._sites.values()],
+                "strip": {"current": self._strip_number if self._strip is not None else None,
+                          "indexing": self._index_started is not None,
+                          "index_done": self._index_done},
+                "nozzle": {"axis": list(head), "tip": list(tip),
+                           "carrying": self._carried.id if self._carried else None,
+                           "vacuum": self._vacuum, "blow": self._blow},
+                "top_camera_axis": list(self.top_camera_axis(now)),
+                "marks": {"fiducial": list(self.config.marks.fiducial),
+                          "reticle": list(self.config.bottom_camera.position)},
+                "imperfections": self.imperfections.to_dict(),
+                "faults": faults,
+                "events": list(self._events),
+            }
+
+    def _events_physical(self) -> list[dict[str, Any]]:
+        return [e for e in self._events if e["kind"] != "index"]
+
+    def _write_truth(self) -> None:
+        if self._truth is not None and not self._closed:
+            self._truth.write(self.truth())
+
+    def close(self) -> None:
+        """Write the final truth; later ticks do nothing."""
+        with self._lock:
+            if self._closed:
+                return
+            self._write_truth()
+            self._closed = True
