@@ -43,7 +43,7 @@ METHODS: dict[str, tuple[int, tuple[str, ...]]] = {
     "ghosal5": (5, GHOSAL_KERNELS),
     "zernike7": (7, IMPROVED_KERNELS),
 }
-RECENTRE_KERNELS = ("00", "11x", "11y", "20")
+RECENTRE_KERNELS = ("11x", "11y", "20")
 # windows whose step k is below this (grey levels) hold no edge: the point is returned unchanged
 MIN_STEP = 1e-6
 
@@ -146,13 +146,16 @@ def edge_from_moments(
         ell = np.where(a11 > 0, moments["20"] / a11, 0.0)
     ell = np.clip(ell, -0.95, 0.95)
     k = 1.5 * a11 / (1.0 - ell**2) ** 1.5
-    h = (moments["00"] - k * (np.pi / 2 - np.arcsin(ell) - ell * np.sqrt(1 - ell**2))) / np.pi
+    if "00" in moments:
+        h = (moments["00"] - k * (np.pi / 2 - np.arcsin(ell) - ell * np.sqrt(1 - ell**2))) / np.pi
+    else:
+        h = np.full_like(k, np.nan)
     offset = radius * ell[:, None] * np.stack([np.cos(phi), np.sin(phi)], axis=1)
     return offset, phi, k, h
 
 
 def estimate_edges(
-    image: np.ndarray, points: object, method: Method = "zernike7", iterations: int = 2
+    image: np.ndarray, points: object, method: Method = "zernike7", iterations: int = 3
 ) -> EdgeEstimate:
     """Sub-pixel edge estimates near pixel-level edge ``points`` (N, 2) (x, y); see module doc.
 
@@ -186,27 +189,35 @@ def _recentre(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Repeat the estimate with the disc centred on the previous estimate (sub-pixel masks)."""
     shifted = shifted_masks(size, RECENTRE_KERNELS)
-    pad = size // 2 + 2
+    pad = size // 2 + 3
     padded = np.pad(grey, pad, mode="edge")
     hgt, wid = grey.shape
     for _ in range(iterations):
         centre = np.floor(est + 0.5).astype(np.int64)
         centre[:, 0] = np.clip(centre[:, 0], -1, wid)
         centre[:, 1] = np.clip(centre[:, 1], -1, hgt)
-        table = shifted.at(est - centre)  # (N, K, size + 2, size + 2)
-        block = windows(padded, centre + pad, size + 2)
-        values = np.einsum("nij,nkij->nk", block, table)
+        table = shifted.at(est - centre)  # (N, K, 3, size + 2, size + 2)
+        block = windows(padded, centre + pad, size + 4)
+        mid = block[:, 1:-1, 1:-1]
+        gx = 0.5 * (block[:, 1:-1, 2:] - block[:, 1:-1, :-2])
+        gy = 0.5 * (block[:, 2:, 1:-1] - block[:, :-2, 1:-1])
+        values = (
+            np.einsum("nij,nkij->nk", mid, table[:, :, 0])
+            + np.einsum("nij,nkij->nk", gx, table[:, :, 1])
+            + np.einsum("nij,nkij->nk", gy, table[:, :, 2])
+        )
         moments = {name: values[:, i] for i, name in enumerate(RECENTRE_KERNELS)}
-        offset, phi_new, k_new, h_new = edge_from_moments(moments, size)
+        offset, phi_new, k_new, _ = edge_from_moments(moments, size)
         ok = (k_new > MIN_STEP) & (np.hypot(offset[:, 0], offset[:, 1]) < 1.5)
         est = np.where(ok[:, None], est + offset, est)
         phi = np.where(ok, phi_new, phi)
         k = np.where(ok, k_new, k)
-        h = np.where(ok, h_new, h)
     return est, phi, k, h
 
 
-def refine_edge_points(image: np.ndarray, points: object, method: Method = "zernike7") -> np.ndarray:
+def refine_edge_points(
+    image: np.ndarray, points: object, method: Method = "zernike7"
+) -> np.ndarray:
     """Sub-pixel edge points (N, 2) (x, y) for pixel-level edge ``points`` (N, 2).
 
     ``method`` is ``"zernike7"`` (improved: 7x7 masks and re-centring, the default) or

@@ -68,6 +68,19 @@ def _column_integrals(
     return np.where(valid, total, 0.0)
 
 
+def _integral_below(
+    terms: dict[tuple[int, int], float], x: np.ndarray, y_edges: np.ndarray
+) -> np.ndarray:
+    """(len(y_edges), len(x)): exact integral in y of the kernel from -chord to min(y, chord)."""
+    chord = np.sqrt(np.clip(1.0 - x * x, 0.0, None))[None, :]
+    top = np.clip(y_edges[:, None], -chord, chord)
+    total = np.zeros((len(y_edges), len(x)))
+    for (p, q), c in terms.items():
+        xp = x[None, :] ** p
+        total += c * xp * (top ** (q + 1) - (-chord) ** (q + 1)) / (q + 1)
+    return total
+
+
 @lru_cache(maxsize=8)
 def masks(size: int, samples: int = 4000) -> dict[str, np.ndarray]:
     """Zernike masks (size x size, float64, read-only) for every kernel in :data:`KERNELS`.
@@ -100,14 +113,20 @@ class ShiftedMasks:
 
     For re-centring the window on an edge, the disc of radius R = size / 2 is centred at
     ``base + offset`` with ``base`` an integer pixel and ``|offset| <= 0.5`` per axis; it then
-    touches a (size + 2) x (size + 2) block of pixels around ``base``. The masks are integrals of
-    the kernels over each (pixel intersected with the shifted disc), as for :func:`masks`.
+    touches a (size + 2) x (size + 2) block of pixels around ``base``.
 
-    They come from a fine table: the kernels are integrated (exactly in y, midpoint rule in x
-    with 8 sub-columns) over cells of 1/``resolution`` pixel around the disc, the table is
-    turned into a summed-area table, and a pixel's mask value for an offset on the 1/resolution
-    grid is one box sum. Offsets between grid nodes are bilinearly interpolated, an error of
-    O(1/resolution^2) in the mask values.
+    Three masks per kernel V: ``T = integral of V`` over each (pixel intersected with the shifted
+    disc), and ``Gx``, ``Gy`` = integrals of ``V * (x - x_pixel)``, ``V * (y - y_pixel)`` (x in
+    pixels). With them a moment can treat the grey level as linear inside each pixel,
+    ``f = f_ij + g_ij . (p - p_ij)`` with ``g`` the central-difference gradient (which keeps the
+    pixel mean at f_ij), instead of constant: the constant model leaves a bias of ~0.01 px where
+    the edge crosses the pixels cut by the disc boundary.
+
+    They come from fine tables: V, V*u and V*v (u, v normalised coordinates from the disc
+    centre) are integrated (exactly in y, midpoint rule in x with 8 sub-columns) over cells of
+    1/``resolution`` pixel, turned into summed-area tables, and a pixel's value for an offset on
+    the 1/resolution grid is one box sum. Offsets between grid nodes are bilinearly
+    interpolated, an error of O(1/resolution^2) in the mask values (< 1e-5 measured).
     """
 
     def __init__(self, size: int, kernels: tuple[str, ...], resolution: int = 64) -> None:
@@ -117,52 +136,63 @@ class ShiftedMasks:
         self.kernels = kernels
         self.resolution = resolution
         self.block = size + 2
-        radius = size / 2.0
+        self.radius = size / 2.0
         self._half_extent = (size + 2) / 2.0 + 0.5  # pixels covered around the disc centre
-        n = int(round(2 * self._half_extent * resolution))
-        edges = (np.arange(n + 1) / resolution - self._half_extent) / radius
+        n = round(2 * self._half_extent * resolution)
+        edges = (np.arange(n + 1) / resolution - self._half_extent) / self.radius
         sub = 8
         dx = (edges[1] - edges[0]) / sub
         xs = edges[0] + dx * (np.arange(n * sub) + 0.5)
         tables = []
         for name in kernels:
-            terms = KERNELS[name]
-            fine = np.empty((n, n), dtype=np.float64)
-            for r in range(n):
-                col = _column_integrals(terms, xs, float(edges[r]), float(edges[r + 1]))
-                fine[r] = col.reshape(n, sub).sum(axis=1) * dx
-            sat = np.zeros((n + 1, n + 1), dtype=np.float64)
-            sat[1:, 1:] = fine.cumsum(axis=0).cumsum(axis=1)
-            tables.append(sat)
-        self._sat = np.stack(tables)  # (K, n + 1, n + 1)
+            for extra in ((0, 0), (1, 0), (0, 1)):
+                terms = {(p + extra[0], q + extra[1]): c for (p, q), c in KERNELS[name].items()}
+                # exact y-integrals from the chord bottom up to each cell edge, per sub-column:
+                # a cell's integral is the difference of two of them
+                cum = _integral_below(terms, xs, edges)  # (n + 1, n * sub)
+                fine = (cum[1:] - cum[:-1]).reshape(n, n, sub).sum(axis=2) * dx
+                sat = np.zeros((n + 1, n + 1), dtype=np.float64)
+                sat[1:, 1:] = fine.cumsum(axis=0).cumsum(axis=1)
+                tables.append(sat)
+        self._sat = np.stack(tables)  # (3K, n + 1, n + 1): V, V*u, V*v per kernel
 
     def at(self, offsets: np.ndarray) -> np.ndarray:
-        """Masks (N, K, block, block) for disc-centre offsets (N, 2) = (ox, oy) in [-0.5, 0.5]."""
+        """Masks (N, K, 3, block, block): T, Gx, Gy per kernel for offsets (N, 2) (ox, oy)."""
         s = self.resolution
         off = np.clip(np.asarray(offsets, dtype=np.float64), -0.5, 0.5)
         half = self.block // 2
         pix = np.arange(-half, half + 1)
         # fine index of a pixel's low edge for offset a / s: ((i - 0.5 - a/s) + E) * s
-        base = (pix - 0.5 + self._half_extent) * s  # (block,) integers for zero offset
+        base = (pix - 0.5 + self._half_extent) * s
         q = off * s
-        q0 = np.floor(q)
-        t = q - q0
-        q0 = q0.astype(np.int64)
-        out = np.zeros((len(off), len(self.kernels), self.block, self.block))
+        q0f = np.floor(q)
+        t = q - q0f
+        q0 = q0f.astype(np.int64)
+        raw = np.zeros((len(off), len(self._sat), self.block, self.block))
+        sat = self._sat
         for ax in (0, 1):
             for ay in (0, 1):
                 w = (t[:, 0] if ax else 1 - t[:, 0]) * (t[:, 1] if ay else 1 - t[:, 1])
                 u0 = (base[None, :] - (q0[:, 0:1] + ax)).astype(np.int64)  # (N, block)
                 v0 = (base[None, :] - (q0[:, 1:2] + ay)).astype(np.int64)
                 u1, v1 = u0 + s, v0 + s
-                sat = self._sat
                 box = (
                     sat[:, v1[:, :, None], u1[:, None, :]]
                     - sat[:, v0[:, :, None], u1[:, None, :]]
                     - sat[:, v1[:, :, None], u0[:, None, :]]
                     + sat[:, v0[:, :, None], u0[:, None, :]]
-                )  # (K, N, block, block)
-                out += w[:, None, None, None] * np.moveaxis(box, 0, 1)
+                )  # (3K, N, block, block)
+                raw += w[:, None, None, None] * np.moveaxis(box, 0, 1)
+        raw = raw.reshape(len(off), len(self.kernels), 3, self.block, self.block)
+        # V * (x - x_pixel) = R * V * u - (x_pixel - x_centre) * V, x in pixels
+        rel_x = pix[None, None, :] - off[:, 0, None, None]  # (N, 1, block)
+        rel_y = pix[None, :, None] - off[:, 1, None, None]  # (N, block, 1)
+        r = self.radius
+        rx, ry = rel_x[:, None], rel_y[:, None]
+        out = np.empty_like(raw)
+        out[:, :, 0] = raw[:, :, 0]
+        out[:, :, 1] = r * raw[:, :, 1] - rx * raw[:, :, 0]
+        out[:, :, 2] = r * raw[:, :, 2] - ry * raw[:, :, 0]
         return out
 
 

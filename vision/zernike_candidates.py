@@ -1,0 +1,67 @@
+"""Pixel-level edge points to feed the Zernike refiner.
+
+Gradient magnitude (Sobel on a lightly smoothed copy), non-maximum suppression across the
+edge (gradient direction quantised to 4 directions) and a threshold. The threshold defaults to
+the larger of a fraction of the strongest gradient and a multiple of the noise, estimated from
+the median absolute deviation of the image's second differences.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from vision.preprocess import as_grey
+
+
+def noise_sigma(image: np.ndarray) -> float:
+    """Robust estimate (grey levels) of white-noise sigma from horizontal second differences."""
+    grey = as_grey(image)
+    if grey.shape[1] < 3:
+        return 0.0
+    d2 = grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2]  # var = 6 sigma^2
+    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
+
+
+def gradient(image: np.ndarray, smooth: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Sobel gradients (gx, gy) of the image smoothed with a Gaussian of ``smooth`` px."""
+    grey = as_grey(image)
+    if smooth > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), smooth, borderType=cv2.BORDER_REPLICATE)
+    gx = cv2.Sobel(grey, cv2.CV_64F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE) / 8.0
+    gy = cv2.Sobel(grey, cv2.CV_64F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE) / 8.0
+    return gx, gy
+
+
+def edge_pixels(
+    image: np.ndarray,
+    margin: int = 3,
+    relative: float = 0.25,
+    noise_factor: float = 6.0,
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
+    """Pixel edge points (N, 2) float64 (x, y): local maxima of |grad| across the edge.
+
+    Kept when |grad| > max(``relative`` * max |grad|, ``noise_factor`` * gradient noise) and at
+    least ``margin`` px from the border (3 suits the 7x7 masks); ``mask`` (h, w) restricts them.
+    """
+    grey = as_grey(image)
+    gx, gy = gradient(grey)
+    mag = np.hypot(gx, gy)
+    # Sobel/8 after a sigma-1 Gaussian: noise on each gradient component ~ 0.12 sigma
+    level = max(relative * float(mag.max()), noise_factor * 0.12 * noise_sigma(grey), 1e-9)
+    angle = np.mod(np.arctan2(gy, gx), np.pi)
+    sector = np.floor((angle + np.pi / 8) / (np.pi / 4)).astype(np.int64) % 4
+    steps = np.array([[1, 0], [1, 1], [0, 1], [-1, 1]])  # (dx, dy) per sector
+    h, w = grey.shape
+    padded = np.pad(mag, 1)
+    ys, xs = np.nonzero(mag > level)
+    dx, dy = steps[sector[ys, xs], 0], steps[sector[ys, xs], 1]
+    centre = mag[ys, xs]
+    ahead = padded[ys + 1 + dy, xs + 1 + dx]
+    behind = padded[ys + 1 - dy, xs + 1 - dx]
+    keep = (centre >= ahead) & (centre > behind)
+    keep &= (xs >= margin) & (xs < w - margin) & (ys >= margin) & (ys < h - margin)
+    if mask is not None:
+        keep &= np.asarray(mask, dtype=bool)[ys, xs]
+    return np.stack([xs[keep], ys[keep]], axis=1).astype(np.float64)
