@@ -1,0 +1,377 @@
+"""A CANopen CiA 402 drive axis (canopen ``BaseNode402`` over a shared :class:`CanNetwork`).
+
+- Connect: NMT pre-operational, PDO mapping read from the drive (SDO), NMT operational; the
+  statusword and actual position then arrive by TPDO on every SYNC (``_read_state`` sends
+  nothing). A TPDO older than ``status_timeout`` s means the drive is silent:
+  CommunicationTimeout.
+- Enable through the CiA 402 state machine (``BaseNode402.state``).
+- Homing: mode 6, controlword bit 4 rising edge, done when the statusword shows homing
+  attained + target reached; then 0x0F is sent (``homing()`` in canopen leaves bit 4 set, so
+  the next set-point would have no rising edge) and the mode goes back to profile position.
+- Profile-position move: target by RPDO, then the set-point handshake: controlword
+  new-set-point (bit 4, with change-immediately), wait for set-point acknowledge (statusword
+  bit 12), clear bit 4. A lost frame (no acknowledge in time) is retried a bounded number of
+  times. Profile velocity / acceleration go by SDO, only when they change.
+- EMCY (or the fault state) -> :class:`DriveAlarm` with the error code.
+- SDO requests are retried ``retries`` more times before CommunicationTimeout.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import can
+from canopen.emcy import EmcyError
+from canopen.profiles.p402 import BaseNode402
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from drivers.axis import Axis, DriveState
+from drivers.can_network import CanNetwork
+from drivers.errors import CommunicationTimeout, DriveAlarm, ProtocolError
+
+T = TypeVar("T")
+
+# statusword / controlword (CiA 402)
+SW_FAULT_MASK, SW_FAULT = 0x4F, 0x08
+SW_STATE_MASK, SW_OPERATION_ENABLED = 0x6F, 0x27
+SW_TARGET_REACHED = 1 << 10
+SW_SET_POINT_ACK = 1 << 12
+SW_HOMING_ERROR = 1 << 13
+CW_ENABLE_OPERATION = 0x0F
+CW_NEW_SET_POINT = 1 << 4
+CW_CHANGE_IMMEDIATELY = 1 << 5
+CW_HALT = 1 << 8
+CW_QUICK_STOP = 0x0B
+CW_FAULT_RESET = 0x80
+MODE_PROFILE_POSITION = 1
+MODE_HOMING = 6
+ALARM_HOMING_ERROR = 0x4A
+
+_LIBRARY_ERRORS = (SdoCommunicationError, SdoAbortedError, RuntimeError, ValueError, KeyError,
+                   can.CanError, OSError, AssertionError)
+
+
+def default_eds() -> Path:
+    """The EDS of the chipcell CiA 402 axis (beside drivers/protocol/cia402.py)."""
+    return Path(__file__).with_name("protocol") / "cia402_axis.eds"
+
+
+class CanopenAxis(Axis):
+    """CiA 402 node ``node_id`` on ``network``; ``eds`` its object dictionary file.
+
+    ``ack_timeout`` (s) is how long a set-point may wait for its acknowledge per try,
+    ``status_timeout`` (s) how old the last TPDO may be, ``homing_method`` (0x6098) is
+    written before homing when given.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        network: CanNetwork,
+        node_id: int,
+        *,
+        unit: str,
+        scale: float,
+        default_velocity: float,
+        default_accel: float,
+        eds: str | Path | None = None,
+        homing_method: int | None = None,
+        sdo_timeout: float = 0.2,
+        retries: int = 2,
+        ack_timeout: float = 0.1,
+        status_timeout: float = 0.5,
+        tolerance: float = 0.001,
+        poll_interval: float = 0.002,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        super().__init__(name, unit, scale, default_velocity=default_velocity,
+                         default_accel=default_accel, tolerance=tolerance,
+                         poll_interval=poll_interval, clock=clock, sleep=sleep)
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"axis {name}: CANopen node id must be 1..127, got {node_id}")
+        self.network = network
+        self.node_id = node_id
+        self.eds = Path(eds) if eds else default_eds()
+        self.homing_method = homing_method
+        self.retries = retries
+        self.ack_timeout = ack_timeout
+        self.status_timeout = status_timeout
+        self.node = BaseNode402(node_id, str(self.eds))
+        self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout
+        self._lock = threading.RLock()
+        self._last_tpdo = -1.0
+        self._emcy: EmcyError | None = None
+        self._controlword = 0
+        self._homing = False
+        self._homed = False
+        self._want_enabled = False
+        self._profile: dict[int, int] = {}
+        self._connected = False
+
+    # --- connection -------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Attach to the network, read the PDO mapping, go NMT operational."""
+        net = self.network.network
+        net.add_node(self.node)
+        try:
+            self._retry("read device type", lambda: self.node.sdo[0x1000].raw)
+            self.node.nmt.state = "PRE-OPERATIONAL"
+            self._retry("read PDO mapping", lambda: self.node.setup_402_state_machine(True))
+            for index in (0x6040, 0x607A):
+                if index not in self.node.rpdo_pointers:
+                    raise ProtocolError(f"axis {self.name}: object 0x{index:04X} is not in an "
+                                        "RPDO of the drive", self.name)
+            if 0x6041 not in self.node.tpdo_pointers or 0x6064 not in self.node.tpdo_pointers:
+                raise ProtocolError(f"axis {self.name}: statusword/position are not in a TPDO",
+                                    self.name)
+            self._pointer(0x6041, tpdo=True).pdo_parent.add_callback(self._on_tpdo)
+            self.node.emcy.add_callback(self._on_emcy)
+            self.node.nmt.state = "OPERATIONAL"
+            self._wait_tpdo(max(self.status_timeout, 0.5))
+        except Exception:
+            self._detach()
+            raise
+        self._connected = True
+
+    def _on_tpdo(self, _map: Any) -> None:
+        self._last_tpdo = time.monotonic()
+
+    def _on_emcy(self, emcy: EmcyError) -> None:
+        self._emcy = emcy if emcy.code else None
+
+    def _wait_tpdo(self, timeout: float) -> None:
+        start = self._last_tpdo
+        deadline = time.monotonic() + timeout
+        while self._last_tpdo == start:
+            if time.monotonic() > deadline:
+                raise CommunicationTimeout(f"axis {self.name}: no TPDO from node {self.node_id} "
+                                           f"within {timeout} s (is SYNC running?)", self.name)
+            time.sleep(0.0005)
+
+    def _detach(self) -> None:
+        net = self.network.network
+        self.node.pdo.stop()
+        if net.nodes.get(self.node_id) is self.node:
+            del net[self.node_id]
+
+    def _close(self) -> None:
+        if self._connected:
+            self._connected = False
+            self._detach()
+
+    # --- helpers ----------------------------------------------------------------------------
+    def _retry(self, what: str, call: Callable[[], T]) -> T:
+        last: Exception | None = None
+        for _ in range(self.retries + 1):
+            try:
+                return call()
+            except SdoAbortedError as exc:
+                raise ProtocolError(f"axis {self.name}: {what}: SDO abort {exc}",
+                                    self.name) from exc
+            except _LIBRARY_ERRORS as exc:
+                last = exc
+        raise CommunicationTimeout(f"axis {self.name}: {what} failed after {self.retries + 1} "
+                                   f"tries: {last}", self.name) from last
+
+    def _pointer(self, index: int, tpdo: bool = False) -> Any:
+        """The PDO variable mapping ``index`` (typed loosely by canopen)."""
+        return (self.node.tpdo_pointers if tpdo else self.node.rpdo_pointers)[index]
+
+    def _sdo_write(self, index: int, value: int) -> None:
+        def write() -> None:
+            self.node.sdo[index].raw = value
+
+        self._retry(f"write 0x{index:04X}", write)
+
+    def _send_controlword(self, value: int) -> None:
+        self._controlword = value
+        pdo = self._pointer(0x6040)
+        pdo.raw = value
+        self._transmit(pdo.pdo_parent)
+
+    def _transmit(self, pdo_map: Any) -> None:
+        try:
+            pdo_map.transmit()
+        except (can.CanError, OSError) as exc:
+            raise CommunicationTimeout(f"axis {self.name}: cannot send RPDO: {exc}",
+                                       self.name) from exc
+
+    def _statusword(self) -> int:
+        age = time.monotonic() - self._last_tpdo
+        if age > self.status_timeout:
+            raise CommunicationTimeout(f"axis {self.name}: node {self.node_id} silent (last TPDO"
+                                       f" {age:.2f} s ago)", self.name)
+        return int(self.node.tpdo_values.get(0x6041, 0))
+
+    def _wait_status(self, done: Callable[[int], bool], timeout: float) -> int | None:
+        """Poll TPDO statusword until ``done`` (returns it) or timeout (returns None)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            sw = self._statusword()
+            if done(sw):
+                return sw
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.0005)
+
+    def _mode_display(self) -> int:
+        return int(self.node.tpdo_values.get(0x6061, -1))
+
+    def _set_mode(self, mode: int) -> None:
+        if 0x6061 in self.node.tpdo_pointers and self._mode_display() == mode:
+            return
+        self._sdo_write(0x6060, mode)
+        if 0x6061 not in self.node.tpdo_pointers:
+            return
+        deadline = time.monotonic() + max(0.5, 5 * self.ack_timeout)
+        while self._mode_display() != mode:
+            self._statusword()
+            if time.monotonic() > deadline:
+                raise CommunicationTimeout(f"axis {self.name}: drive did not switch to mode "
+                                           f"{mode}", self.name)
+            time.sleep(0.0005)
+
+    def _state_to(self, target: str) -> None:
+        def change() -> None:
+            self.node.state = target
+
+        self._raise_if_faulted()
+        self._retry(f"state {target}", change)
+
+    def _raise_if_faulted(self) -> None:
+        state = self._read_state()
+        if state.alarm_code:
+            raise DriveAlarm(self.name, state.alarm_code, state.alarm_text)
+
+    # --- hooks ------------------------------------------------------------------------------
+    def _enable(self) -> None:
+        with self._lock:
+            self._want_enabled = True
+            self._set_mode(MODE_PROFILE_POSITION)
+            self._state_to("OPERATION ENABLED")
+            self._controlword = CW_ENABLE_OPERATION
+
+    def _disable(self) -> None:
+        with self._lock:
+            self._want_enabled = False
+            self._state_to("SWITCH ON DISABLED")
+
+    def _start_homing(self) -> None:
+        with self._lock:
+            if self.homing_method is not None:
+                self._sdo_write(0x6098, self.homing_method)
+            self._homed = False
+            self._set_mode(MODE_HOMING)
+            self._state_to("OPERATION ENABLED")
+            self._send_controlword(CW_ENABLE_OPERATION)
+            self._homing = True
+            self._send_controlword(CW_ENABLE_OPERATION | CW_NEW_SET_POINT)
+            # two fresh TPDOs: the statusword now reflects the homing start, not the past
+            self._wait_tpdo(self.status_timeout)
+            self._wait_tpdo(self.status_timeout)
+
+    def _finish_homing(self) -> None:
+        with self._lock:
+            self._send_controlword(CW_ENABLE_OPERATION)  # bit 4 low again (NOTES: canopen quirk)
+            self._homing = False
+            self._homed = True
+            self._set_mode(MODE_PROFILE_POSITION)
+
+    def _start_move(self, target: int, velocity: int, accel: int) -> None:
+        with self._lock:
+            sw = self._statusword()
+            self._raise_if_faulted()
+            if sw & SW_STATE_MASK != SW_OPERATION_ENABLED:
+                raise ProtocolError(f"axis {self.name}: drive is not enabled (statusword "
+                                    f"0x{sw:04X}); enable() first", self.name)
+            if self._homing:
+                raise ProtocolError(f"axis {self.name}: homing in progress", self.name)
+            self._set_mode(MODE_PROFILE_POSITION)
+            for index, value in ((0x6081, velocity), (0x6083, accel), (0x6084, accel)):
+                if self._profile.get(index) != value:
+                    self._sdo_write(index, value)
+                    self._profile[index] = value
+            self._pointer(0x607A).raw = target
+            for _ in range(self.retries + 1):
+                # bit 4 low first, so the set-point below is a rising edge; ack must be clear
+                self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
+                self._wait_status(lambda s: not s & SW_SET_POINT_ACK, self.ack_timeout)
+                self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY
+                                       | CW_NEW_SET_POINT)
+                if self._wait_status(lambda s: bool(s & SW_SET_POINT_ACK),
+                                     self.ack_timeout) is not None:
+                    self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
+                    return
+                self._raise_if_faulted()
+            self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
+            raise CommunicationTimeout(f"axis {self.name}: set-point to {target} counts not "
+                                       f"acknowledged after {self.retries + 1} tries", self.name)
+
+    def _stop(self) -> None:
+        with self._lock:
+            self._send_controlword(CW_ENABLE_OPERATION | CW_HALT)
+
+    def _quick_stop(self) -> None:
+        with self._lock:
+            self._send_controlword(CW_QUICK_STOP)
+
+    def _reset_alarm(self) -> None:
+        with self._lock:
+            self._send_controlword(0)
+            self._send_controlword(CW_FAULT_RESET)
+            cleared = self._wait_status(lambda s: s & SW_FAULT_MASK != SW_FAULT,
+                                        max(0.5, 5 * self.ack_timeout))
+            self._send_controlword(0)
+            if cleared is None:
+                code = self._alarm_code()
+                raise DriveAlarm(self.name, code, _emcy_text(code) + " (reset refused)")
+            self._emcy = None
+            self._homing = False
+            if self._want_enabled:
+                self._enable()
+
+    def _alarm_code(self) -> int:
+        if self._emcy is not None:
+            return int(self._emcy.code)
+        try:
+            return int(self._retry("read error code", lambda: self.node.sdo[0x603F].raw))
+        except (CommunicationTimeout, ProtocolError):
+            return 0xFFFF
+
+    def _read_state(self) -> DriveState:
+        sw = self._statusword()
+        faulted = sw & SW_FAULT_MASK == SW_FAULT
+        code, text = 0, ""
+        if faulted or self._emcy is not None:
+            code = self._alarm_code() or 0xFFFF
+            text = _emcy_text(code)
+        elif self._homing and sw & SW_HOMING_ERROR:
+            code, text = ALARM_HOMING_ERROR, "homing error"
+        reached = bool(sw & SW_TARGET_REACHED)
+        enabled = sw & SW_STATE_MASK == SW_OPERATION_ENABLED
+        if self._homing:
+            homed = reached and bool(sw & SW_SET_POINT_ACK)
+            moving = not homed
+        else:
+            homed = self._homed
+            moving = enabled and not reached
+        return DriveState(
+            enabled=enabled, homed=homed, moving=moving,
+            in_position=enabled and reached and not self._homing,
+            alarm_code=code, alarm_text=text,
+            position_counts=int(self.node.tpdo_values.get(0x6064, 0)),
+        )
+
+    def sdo_read(self, index: int, subindex: int = 0) -> int:
+        """Read one object by SDO (for diagnostics and the benchmark)."""
+        obj = self.node.sdo[index] if subindex == 0 else self.node.sdo[index][subindex]
+        return int(self._retry(f"read 0x{index:04X}", lambda: obj.raw))
+
+
+def _emcy_text(code: int) -> str:
+    return EmcyError(code, 0, b"", 0.0).get_desc() or f"error 0x{code:04X}"
