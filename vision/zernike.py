@@ -12,19 +12,22 @@ The edge point is ``centre + R * l * (cos phi, sin phi)`` with R = size / 2 pixe
 
 * ``"ghosal5"`` is Ghosal and Mehrotra's method as published: one 5x5 evaluation at the pixel.
 * ``"zernike7"`` is the improved method: 7x7 masks, and then the window is re-centred on the
-  estimate (masks integrated over the pixels for a disc at a sub-pixel centre, see
-  :class:`vision.zernike_masks.ShiftedMasks`) and the estimate repeated twice.
+  estimate and the estimate repeated (3 times). The re-centred masks are integrated over the
+  pixels for a disc at a sub-pixel centre and treat the grey level as linear inside each pixel
+  (central-difference gradient), see :class:`vision.zernike_masks.ShiftedMasks`.
 
-Why re-centring rather than the closed forms from A31 and A40: the paper gives A'31 and A40
+Why re-centring rather than closed forms from A31 and A40: the paper gives A'31 and A40
 (eqs. 28, 29, which check out by direct integration) but no formula for ``l`` from them. The
 obvious ones, l^2 = (5 A'31 / A'11 + 1) / 6 and l^2 = (5 A40 / A20 + 3) / 8, are ill-conditioned
 near l = 0 (dl/d(ratio) ~ 1/l) and, with per-pixel masks on a sharp edge, A'31 is 15 % off when
-the edge crosses the centre pixel (the odd masks are zero on the centre column), which gives
-errors of tenths of a pixel. The blur and pixel-averaging biases of A20 / A'11 are odd in l and
-vanish when the edge passes through the disc centre (mirror symmetry), so driving l to 0 by
-re-centring removes them: measured < 0.01 px mean on blurred straight edges (see the tests and
-``python -m vision.bench_subpixel``). A'31 and A40 are still computed for the intersection test
-(:mod:`vision.zernike_corners`).
+the edge crosses the centre pixel (the odd masks are zero on the centre column): tenths of a
+pixel of error. The blur and window-truncation biases of A20 / A'11 are odd in l and vanish when
+the edge passes through the disc centre (mirror symmetry), so driving l to 0 by re-centring
+removes them: < 0.003 px mean on blurred straight edges (tests, ``python -m
+vision.bench_subpixel``). What is left is the pixel-model error at the pixels the edge crosses;
+it is larger (up to 0.013 px, axis-aligned edges) when an image was blurred *after* pixel
+sampling, which keeps a sharp sub-pixel step inside each pixel. A'31 and A40 are used by the
+intersection test (:mod:`vision.zernike_corners`).
 """
 
 from __future__ import annotations

@@ -156,8 +156,35 @@ class ShiftedMasks:
                 tables.append(sat)
         self._sat = np.stack(tables)  # (3K, n + 1, n + 1): V, V*u, V*v per kernel
 
+        # masks at every node of an offset grid of spacing 1 / nodes, blended bilinearly by at()
+        self.nodes = resolution // 2
+        grid = np.arange(-self.nodes // 2, self.nodes // 2 + 1) / self.nodes
+        gx, gy = np.meshgrid(grid, grid)
+        node_offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        self._node_masks = self._from_tables(node_offsets).reshape(
+            len(grid), len(grid), len(kernels), 3, self.block, self.block
+        )
+
     def at(self, offsets: np.ndarray) -> np.ndarray:
-        """Masks (N, K, 3, block, block): T, Gx, Gy per kernel for offsets (N, 2) (ox, oy)."""
+        """Masks (N, K, 3, block, block): T, Gx, Gy per kernel for offsets (N, 2) (ox, oy).
+
+        Bilinear blend of the precomputed masks at the four nearest offset-grid nodes.
+        """
+        off = np.clip(np.asarray(offsets, dtype=np.float64), -0.5, 0.5)
+        q = (off + 0.5) * self.nodes
+        q0 = np.clip(np.floor(q).astype(np.int64), 0, self.nodes - 1)
+        t = q - q0
+        m = self._node_masks
+        tx, ty = t[:, 0, None, None, None, None], t[:, 1, None, None, None, None]
+        return (
+            m[q0[:, 1], q0[:, 0]] * (1 - tx) * (1 - ty)
+            + m[q0[:, 1], q0[:, 0] + 1] * tx * (1 - ty)
+            + m[q0[:, 1] + 1, q0[:, 0]] * (1 - tx) * ty
+            + m[q0[:, 1] + 1, q0[:, 0] + 1] * tx * ty
+        )
+
+    def _from_tables(self, offsets: np.ndarray) -> np.ndarray:
+        """Masks (N, K, 3, block, block) from the summed-area tables (any offsets)."""
         s = self.resolution
         off = np.clip(np.asarray(offsets, dtype=np.float64), -0.5, 0.5)
         half = self.block // 2

@@ -1,0 +1,237 @@
+"""Substrate cross-mark locator: sub-pixel centre and angle of a "+" of two perpendicular bars.
+
+Method:
+
+1. Flatten the light: a white top-hat (bright cross) or black top-hat (dark cross) with a
+   41 x 41 square removes illumination that varies slower than the bars (<= 16 px wide).
+2. Otsu threshold of the top-hat (and at least 5 noise sigmas), 3x3 opening, connected
+   components. Each large component gets a coarse pose: orientation (mod 90 degrees) from the
+   4th-harmonic mean of its gradient directions, centre at its centroid, arm lengths and bar
+   widths from percentiles of its pixels in the rotated frame.
+3. Score = intersection-over-union of the component with the ideal cross of that coarse pose.
+   The best component with score >= ``MIN_SCORE`` is the cross; none -> no cross (None).
+4. Sub-pixel: pixel edge points around that component are refined with the improved Zernike
+   method (7x7, re-centred; it fits a local step, so it is insensitive to a light gradient)
+   and those on the four long bar edges, away from the corners, are kept. One Gauss-Newton fit
+   finds a common angle and the four edge-line offsets (the bars are perpendicular), and the
+   centre is the intersection of the two bar centre lines (midway between each bar's edges).
+
+Conventions: (x, y) px with pixel (0, 0)'s centre at (0.0, 0.0), y down; ``angle`` in degrees,
+counter-clockwise on screen, of the bar directions, reported in (-45, 45] (a "+" repeats every
+90 degrees).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.preprocess import as_grey, to_uint8
+from vision.zernike import estimate_edges
+from vision.zernike_candidates import edge_pixels, noise_sigma
+
+HAT_SIZE = 41  # px, > 2.5 x the widest bar
+MIN_AREA = 150  # px
+MIN_SCORE = 0.6
+CORNER_CLEARANCE = 5.0  # px: edge points this close (along the edge) to a bar corner are unused
+
+
+class CrossMarkError(ValueError):
+    """Internal: a candidate region cannot be fitted as a cross (never escapes this module)."""
+
+
+@dataclass(frozen=True)
+class CrossMark:
+    """A located cross: centre (x, y) px, angle deg in (-45, 45], shape score in [0, 1]."""
+
+    x: float
+    y: float
+    angle: float
+    score: float
+
+
+@dataclass(frozen=True)
+class _Coarse:
+    theta: float  # rad, image axes: direction of bar "u"
+    centre: np.ndarray
+    half_len: np.ndarray  # (2,) half lengths of the u and v bars
+    half_width: np.ndarray  # (2,) half widths of the u and v bars
+    score: float
+    mask: np.ndarray
+
+
+def _frames(theta: float) -> tuple[np.ndarray, np.ndarray]:
+    return np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta), np.cos(theta)])
+
+
+def _cross_polygons(c: _Coarse) -> list[np.ndarray]:
+    eu, ev = _frames(c.theta)
+    polys = []
+    for along, across, hl, hw in ((eu, ev, c.half_len[0], c.half_width[0]),
+                                  (ev, eu, c.half_len[1], c.half_width[1])):
+        corners = [c.centre + sa * hl * along + sb * hw * across
+                   for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        polys.append(np.array(corners))
+    return polys
+
+
+def _coarse(hat: np.ndarray, region: np.ndarray) -> _Coarse | None:
+    ys, xs = np.nonzero(region)
+    pts = np.stack([xs, ys], axis=1).astype(np.float64)
+    gx = cv2.Sobel(hat, cv2.CV_64F, 1, 0, ksize=3)
+    gy = cv2.Sobel(hat, cv2.CV_64F, 0, 1, ksize=3)
+    square = np.ones((3, 3), np.uint8)
+    band = cv2.dilate(region, square) > cv2.erode(region, square)
+    by, bx = np.nonzero(band)
+    g2 = gx[by, bx] ** 2 + gy[by, bx] ** 2
+    phi = np.arctan2(gy[by, bx], gx[by, bx])
+    theta = float(np.angle(np.sum(g2 * np.exp(4j * phi))) / 4.0)
+    eu, ev = _frames(theta)
+    centre = pts.mean(axis=0)
+    u, v = (pts - centre) @ eu, (pts - centre) @ ev
+    half_len = np.array([np.percentile(np.abs(u), 99.5), np.percentile(np.abs(v), 99.5)])
+    if min(half_len) < 8:
+        return None
+    arm_u = np.abs(u) > 0.5 * half_len[0]
+    arm_v = np.abs(v) > 0.5 * half_len[1]
+    if arm_u.sum() < 10 or arm_v.sum() < 10:
+        return None
+    half_width = np.array([np.percentile(np.abs(v[arm_u]), 98),
+                           np.percentile(np.abs(u[arm_v]), 98)]) + 0.5
+    shape = _Coarse(theta, centre, half_len + 0.5, half_width, 0.0, region)
+    ideal = np.zeros(region.shape, np.uint8)
+    for poly in _cross_polygons(shape):
+        cv2.fillPoly(ideal, [np.rint(poly).astype(np.int32)], 1)
+    inter = np.logical_and(ideal > 0, region > 0).sum()
+    union = np.logical_or(ideal > 0, region > 0).sum()
+    score = float(inter / max(union, 1))
+    return _Coarse(theta, centre, half_len + 0.5, half_width, score, region)
+
+
+def _candidates(grey: np.ndarray, sigma: float) -> list[_Coarse]:
+    img8 = to_uint8(grey)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (HAT_SIZE, HAT_SIZE))
+    found: list[_Coarse] = []
+    for op in (cv2.MORPH_TOPHAT, cv2.MORPH_BLACKHAT):
+        hat = cv2.morphologyEx(img8, op, kernel).astype(np.float64)
+        if hat.max() <= 0:
+            continue
+        otsu, _ = cv2.threshold(to_uint8(hat), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        level = max(float(otsu), 5.0 * sigma, 4.0)
+        mask = cv2.morphologyEx((hat > level).astype(np.uint8), cv2.MORPH_OPEN,
+                                np.ones((3, 3), np.uint8))
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        for i in range(1, count):
+            if stats[i, cv2.CC_STAT_AREA] < MIN_AREA:
+                continue
+            coarse = _coarse(hat, (labels == i).astype(np.uint8))
+            if coarse is not None and coarse.score >= MIN_SCORE:
+                found.append(coarse)
+    return sorted(found, key=lambda c: -c.score)
+
+
+def _edge_groups(
+    points: np.ndarray, normals: np.ndarray, c: _Coarse
+) -> tuple[np.ndarray, np.ndarray]:
+    """Label (N,) in {-1: unused, 0/1: u-bar edges at -/+ v, 2/3: v-bar edges at -/+ u}."""
+    eu, ev = _frames(c.theta)
+    u, v = (points - c.centre) @ eu, (points - c.centre) @ ev
+    nu = np.cos(normals) * eu[0] + np.sin(normals) * eu[1]
+    nv = np.cos(normals) * ev[0] + np.sin(normals) * ev[1]
+    label = np.full(len(points), -1)
+    hw, hl = c.half_width, c.half_len
+    tol = 2.5
+    on_u_bar = (np.abs(nv) > 0.94) & (np.abs(np.abs(v) - hw[0]) < tol)
+    on_u_bar &= (np.abs(u) > hw[1] + CORNER_CLEARANCE) & (np.abs(u) < hl[0] - CORNER_CLEARANCE)
+    on_v_bar = (np.abs(nu) > 0.94) & (np.abs(np.abs(u) - hw[1]) < tol)
+    on_v_bar &= (np.abs(v) > hw[0] + CORNER_CLEARANCE) & (np.abs(v) < hl[1] - CORNER_CLEARANCE)
+    label[on_u_bar] = np.where(v[on_u_bar] > 0, 1, 0)
+    label[on_v_bar] = np.where(u[on_v_bar] > 0, 3, 2)
+    return label, np.stack([u, v], axis=1)
+
+
+def _fit(points: np.ndarray, label: np.ndarray, c: _Coarse) -> tuple[float, np.ndarray, float]:
+    """Common angle, centre, rms (px) of the four bar edge lines (Gauss-Newton, 6 steps)."""
+    use = label >= 0
+    pts, lab = points[use], label[use]
+    if any(np.sum(lab == g) < 5 for g in range(4)):
+        raise CrossMarkError("too few edge points on a bar edge")
+    theta = c.theta
+    offsets = np.zeros(4)
+    origin = c.centre
+    for _ in range(6):
+        eu, ev = _frames(theta)
+        d = pts - origin
+        u, v = d @ eu, d @ ev
+        coord = np.where(lab < 2, v, u)  # v for u-bar edges, u for v-bar edges
+        # d(v)/d(theta) = -u, d(u)/d(theta) = v
+        dcoord = np.where(lab < 2, -u, v)
+        jac = np.zeros((len(pts), 5))
+        jac[:, 0] = dcoord
+        jac[np.arange(len(pts)), 1 + lab] = -1.0
+        resid = coord - offsets[lab]
+        step, *_ = np.linalg.lstsq(jac, -resid, rcond=None)
+        theta += float(step[0])
+        offsets = offsets + step[1:]
+        if abs(step[0]) < 1e-10 and np.all(np.abs(step[1:]) < 1e-8):
+            break
+    eu, ev = _frames(theta)
+    d = pts - origin
+    resid = np.where(lab < 2, d @ ev, d @ eu) - offsets[lab]
+    centre = origin + 0.5 * (offsets[2] + offsets[3]) * eu + 0.5 * (offsets[0] + offsets[1]) * ev
+    return theta, centre, float(np.sqrt(np.mean(resid**2)))
+
+
+def _refine(grey: np.ndarray, c: _Coarse) -> tuple[float, np.ndarray]:
+    kernel = np.ones((7, 7), np.uint8)
+    band = cv2.dilate(c.mask, kernel) > cv2.erode(c.mask, kernel)
+    px = edge_pixels(grey, margin=5, relative=0.2, mask=band)
+    if len(px) < 20:
+        raise CrossMarkError("too few edge pixels")
+    est = estimate_edges(grey, px, "zernike7")
+    ok = (est.step > 0) & (np.hypot(*(est.points - px).T) < 1.5)
+    points, normals = est.points[ok], est.normal[ok]
+    coarse = c
+    theta, centre = c.theta, c.centre
+    for _ in range(2):  # second pass re-classifies with the refined pose
+        label, _ = _edge_groups(points, normals, coarse)
+        theta, centre, rms = _fit(points, label, coarse)
+        resid_gate = max(4.0 * rms, 0.3)
+        keep = np.ones(len(points), bool)
+        eu, ev = _frames(theta)
+        d = points - centre
+        u, v = d @ eu, d @ ev
+        for g, coord in ((0, v), (1, v), (2, u), (3, u)):
+            sel = label == g
+            if sel.any():
+                med = np.median(coord[sel])
+                keep[sel] = np.abs(coord[sel] - med) < resid_gate
+        points, normals = points[keep], normals[keep]
+        coarse = _Coarse(theta, centre, c.half_len, c.half_width, c.score, c.mask)
+    return theta, centre
+
+
+def _wrap_quarter_deg(a: float) -> float:
+    a = (a + 45.0) % 90.0 - 45.0
+    return a + 90.0 if a <= -45.0 else a
+
+
+def locate_cross(image: np.ndarray) -> CrossMark | None:
+    """Find the cross mark in a grey image; None when there is none (e.g. a blank frame).
+
+    Bright-on-dark and dark-on-bright crosses are both found; see the module docstring.
+    """
+    grey = as_grey(image)
+    if min(grey.shape) < 32:
+        return None
+    sigma = noise_sigma(grey)
+    for coarse in _candidates(grey, sigma):
+        try:
+            theta, centre = _refine(grey, coarse)
+        except (CrossMarkError, np.linalg.LinAlgError):
+            continue
+        angle = _wrap_quarter_deg(-float(np.degrees(theta)))
+        return CrossMark(x=float(centre[0]), y=float(centre[1]), angle=angle, score=coarse.score)
+    return None
