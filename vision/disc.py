@@ -2,8 +2,10 @@
 
 Method:
 
-1. Otsu threshold, largest bright connected component -> coarse centre and radius; a blob that
-   touches the image border, is too small, or has too little contrast gives ``None``.
+1. Otsu threshold (first of the bright class, for a bright tip inside a grey nozzle body, then
+   of the whole image), largest compact bright component -> coarse centre and radius; a blob
+   that touches the image border, is not compact, is out of the radius range, or has too
+   little contrast gives ``None``.
 2. Sub-pixel edge points on ``n`` rays from the centre: each ray's profile is sampled bilinearly
    across the boundary, and the edge is placed where the area between the profile and its outer
    level equals a step's (``s_edge = s0 + integral (p - outer) / (inner - outer) ds``). For a
@@ -62,35 +64,71 @@ def _edge_points(
     return pts, ok
 
 
-def locate_disc(
-    image: np.ndarray, n_rays: int = 180, max_radius_px: float | None = None
-) -> tuple[float, float, float] | None:
-    """Centre (x, y) and radius r (px) of the brightest disc in ``image``, or ``None``.
+def _thresholds(img: np.ndarray) -> list[float]:
+    """Candidate thresholds, brightest first: Otsu of the bright class, then Otsu of all.
 
-    ``image`` is a 2-D uint8 array. ``None`` means no trustworthy disc: too little contrast, the
-    blob touches the border, is smaller than 4 px radius (or larger than ``max_radius_px``), or
-    its boundary does not fit a circle to within a pixel.
+    The two-level split finds a bright tip inside a less bright nozzle body on a dark sky.
     """
-    img = grey_image(image, "image")
+    t1, _ = cv2.threshold(img, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    out = [float(t1)]
+    upper = img[img > t1]
+    if upper.size > 16:
+        t2, _ = cv2.threshold(upper.reshape(1, -1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        hi, mid = upper[upper > t2], upper[upper <= t2]
+        if hi.size and mid.size and float(hi.mean()) - float(mid.mean()) >= MIN_CONTRAST:
+            out.insert(0, float(t2))
+    return out
+
+
+def _blob(
+    img: np.ndarray, threshold: float, min_r: float, max_r: float
+) -> tuple[np.ndarray, float] | None:
+    """Coarse centre and radius of the largest compact blob above ``threshold``, or None."""
     h, w = img.shape
-    _thr, mask = cv2.threshold(img, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    bright = img[mask > 0]
-    dark = img[mask == 0]
+    mask = (img > threshold).astype(np.uint8)
+    bright, dark = img[mask > 0], img[mask == 0]
     if bright.size == 0 or dark.size == 0:
         return None
     if float(np.median(bright)) - float(np.median(dark)) < MIN_CONTRAST:
         return None
-    count, _labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    if count < 2:
+    _count, _labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    order = 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA])
+    for label in order[:3]:
+        x0, y0, bw, bh, area = (int(v) for v in stats[label])
+        radius = math.sqrt(area / math.pi)
+        if not min_r <= radius <= max_r:
+            continue
+        if x0 <= 0 or y0 <= 0 or x0 + bw >= w or y0 + bh >= h:
+            continue
+        if abs(bw - bh) > 0.2 * max(bw, bh) + 2 or not 0.6 <= area / (bw * bh) <= 0.95:
+            continue
+        return np.asarray(centroids[label], dtype=np.float64), radius
+    return None
+
+
+def locate_disc(
+    image: np.ndarray,
+    n_rays: int = 180,
+    min_radius_px: float | None = None,
+    max_radius_px: float | None = None,
+) -> tuple[float, float, float] | None:
+    """Centre (x, y) and radius r (px) of the brightest disc in ``image``, or ``None``.
+
+    ``image`` is a 2-D uint8 array. ``None`` means no trustworthy disc: too little contrast, the
+    blob touches the border, is not compact, its radius is outside ``min_radius_px`` (default
+    4 px) .. ``max_radius_px``, or its boundary does not fit a circle to within a pixel.
+    """
+    img = grey_image(image, "image")
+    min_r = MIN_RADIUS_PX if min_radius_px is None else max(float(min_radius_px), 1.0)
+    max_r = math.inf if max_radius_px is None else float(max_radius_px)
+    blob = None
+    for threshold in _thresholds(img):
+        blob = _blob(img, threshold, min_r, max_r)
+        if blob is not None:
+            break
+    if blob is None:
         return None
-    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    x0, y0, bw, bh, area = (int(v) for v in stats[best])
-    if x0 <= 0 or y0 <= 0 or x0 + bw >= w or y0 + bh >= h:
-        return None
-    radius = math.sqrt(area / math.pi)
-    if radius < MIN_RADIUS_PX or (max_radius_px is not None and radius > max_radius_px):
-        return None
-    centre = np.asarray(centroids[best], dtype=np.float64)
+    centre, radius = blob
     fimg = img.astype(np.float32)
     for _ in range(2):
         pts, ok = _edge_points(fimg, centre, radius, n_rays)

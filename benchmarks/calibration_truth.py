@@ -1,0 +1,93 @@
+"""Calibration errors against the simulator's ground truth (the truth file's "imperfections").
+
+Everything the calibration holds is in the axis frame; the truth is in the machine frame. The
+two differ by the gantry skew ``G = [[1, tan(skew)], [0, 1]]`` (machine = G @ axis), which this
+comparison applies with the true skew so that only the calibration's own errors remain.
+
+Errors reported (um, %, deg):
+
+- ``top_scale_x_pct`` / ``top_scale_y_pct``: relative pixel-size error along image x / y;
+- ``top_rotation_deg``: camera rotation error;
+- ``top_fov_max_um``: largest error over a 41 x 41 grid covering the whole image (corners
+  included) of the mapping pixel -> machine offset from the camera axis (offset error excluded);
+- ``camera_offset_um``: nozzle -> top camera offset error (vector length);
+- ``theta_centre_um``: error of the tip's offset from the theta axis (run-out vector);
+- ``bottom_*``: the same for the bottom camera (``bottom_fov_max_um`` is absolute: it includes
+  the camera's position);
+- ``fiducial_um``, ``skew_deg``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from controller.calibration_model import StationCalibration
+from sim.optics import CameraModel
+
+
+def camera_model(d: dict[str, Any]) -> CameraModel:
+    """The sim's true camera model from its truth-file dict."""
+    return CameraModel(int(d["width"]), int(d["height"]), float(d["pixel_size_x"]),
+                       float(d["pixel_size_y"]), float(d["rotation_deg"]), float(d["k1"]),
+                       bool(d["mirror"]))
+
+
+def _pixels(width: int, height: int, n: int = 41) -> np.ndarray:
+    u = np.linspace(0.0, width - 1.0, n)
+    v = np.linspace(0.0, height - 1.0, n)
+    return np.array([[a, b] for a in u for b in v])
+
+
+def calibration_errors(cal: StationCalibration, truth: dict[str, Any]) -> dict[str, float]:
+    """Errors of ``cal`` against a truth file's content (dict with "imperfections", "marks")."""
+    imp = truth["imperfections"]
+    skew = float(imp["gantry"]["skew_deg"])
+    g = np.array([[1.0, math.tan(math.radians(skew))], [0.0, 1.0]])
+    top_true, bottom_true = camera_model(imp["top_camera"]), camera_model(imp["bottom_camera"])
+    out: dict[str, float] = {}
+
+    uv = _pixels(top_true.width, top_true.height)
+    mine = (cal.top.apply(uv) - cal.top.offset) @ g.T
+    out["top_fov_max_um"] = float(np.max(np.linalg.norm(mine - top_true.to_machine(uv),
+                                                        axis=1)) * 1e3)
+    out["top_scale_x_pct"] = (cal.top.scale_x / top_true.pixel_size_x - 1.0) * 100.0
+    out["top_scale_y_pct"] = (abs(cal.top.scale_y) / top_true.pixel_size_y - 1.0) * 100.0
+    out["top_rotation_deg"] = cal.top.rotation_deg - top_true.rotation_deg
+    true_offset = np.array([imp["camera_offset"]["x"], imp["camera_offset"]["y"]])
+    out["camera_offset_um"] = float(np.linalg.norm(g @ cal.top.offset - true_offset) * 1e3)
+
+    radius, phase = float(imp["runout"]["radius"]), math.radians(imp["runout"]["phase_deg"])
+    true_runout = radius * np.array([math.cos(phase), math.sin(phase)])
+    out["theta_centre_um"] = float(np.linalg.norm(g @ np.array(cal.runout) - true_runout) * 1e3)
+
+    uvb = _pixels(bottom_true.width, bottom_true.height)
+    position = np.array(truth["marks"]["reticle"], dtype=np.float64)  # bottom camera axis
+    mine_b = cal.bottom.apply(uvb) @ g.T
+    true_b = position + bottom_true.to_machine(uvb)
+    out["bottom_fov_max_um"] = float(np.max(np.linalg.norm(mine_b - true_b, axis=1)) * 1e3)
+    out["bottom_scale_x_pct"] = (cal.bottom.scale_x / bottom_true.pixel_size_x - 1.0) * 100.0
+    out["bottom_scale_y_pct"] = (abs(cal.bottom.scale_y) / bottom_true.pixel_size_y - 1.0) * 100
+    # the bottom image is mirrored: its image x axis angle is the camera rotation
+    out["bottom_rotation_deg"] = cal.bottom.rotation_deg - bottom_true.rotation_deg
+    fid = np.array(truth["marks"]["fiducial"], dtype=np.float64)
+    out["fiducial_um"] = float(np.linalg.norm(g @ np.array(cal.fiducial) - fid) * 1e3)
+    if cal.gantry_skew_deg is not None:
+        out["skew_deg"] = cal.gantry_skew_deg - skew
+    return out
+
+
+#: issue 7 targets: |error| must be at most these
+TARGETS: dict[str, float] = {
+    "top_scale_x_pct": 0.05, "top_scale_y_pct": 0.05, "top_rotation_deg": 0.01,
+    "bottom_scale_x_pct": 0.05, "bottom_scale_y_pct": 0.05, "bottom_rotation_deg": 0.01,
+    "camera_offset_um": 2.0, "theta_centre_um": 2.0, "top_fov_max_um": 1.0,
+    "bottom_fov_max_um": 1.0,
+}
+
+
+def misses(errors: dict[str, float]) -> dict[str, float]:
+    """The errors that miss their target (empty when all are met)."""
+    return {k: v for k, v in errors.items() if k in TARGETS and abs(v) > TARGETS[k]}

@@ -1,0 +1,503 @@
+"""The unattended calibration routine (`chipcell calibrate`) and the drift check at job start.
+
+What is measured, all in the frame of the axis readings (mm, deg CCW from above):
+
+1. **Top camera -> stage.** The head moves the top camera over the machine fiducial through an
+   n x n grid of positions, so that the fiducial appears all over the image; the fiducial is
+   located sub-pixel in each frame, and pixel -> (minus head position) is fitted
+   (:func:`vision.calibration.fit_pixel_to_stage`: rotation, scale per axis, shear, radial
+   distortion about the image centre). This gives the camera's mapping up to one translation
+   (fiducial - camera offset).
+2. **Bottom camera -> stage.** The nozzle tip (theta at 0) is presented over an n x n grid of
+   positions above the fixed up-looking camera; pixel -> head position is fitted the same way.
+3. **Theta centre and run-out.** At the camera centre the nozzle turns through a full turn in
+   equal steps; the tip positions fit ``q_k = a + R(theta_k) r`` (linear least squares), which
+   gives the run-out vector ``r`` (tip - theta axis at theta 0) and so the bottom camera's
+   mapping to machine positions of the tip. A circle fit reports the radius and residuals.
+4. **Nozzle <-> top camera offset.** The reticle sits on the up-looking camera's window at its
+   optical axis, so its machine position is the bottom camera's centre pixel mapped by step 3.
+   The top camera then locates the reticle (twice, re-centred), which fixes the camera offset,
+   and with it the fiducial's machine position.
+5. **Gantry non-squareness.** It is observable only as the shear of the camera fits (moves are
+   in skewed axis coordinates, pixel rows and columns are taken as perpendicular), so it cannot
+   be told apart from a sensor shear without an external square artifact. Both cameras give an
+   estimate; their mean is reported. Because every position is measured and commanded in the
+   axis frame, a linear skew cancels out of camera -> nozzle moves and needs no correction term.
+
+Safety: z goes to the travel height first and every XY move checks z is at or above the safe
+height. A mark that cannot be found aborts the routine (:class:`CalibrationAbortedError`, naming the
+step and grid point) and nothing moves after it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.calibration_model import (
+    CALIBRATION_VERSION,
+    StationCalibration,
+    nominal_calibration,
+    save_calibration,
+    software_version,
+    utc_now_iso,
+)
+from controller.geometry import NominalGeometry
+from drivers.axis import move_together, wait_all
+from vision.calibration import PixelToStage, fit_circle, fit_pixel_to_stage
+from vision.disc import locate_disc
+
+Log = Callable[[str], None]
+#: image (2-D uint8) -> sub-pixel (u, v) of the mark, or None if it is not found
+MarkFinder = Callable[[np.ndarray], "tuple[float, float] | None"]
+
+
+class CalibrationError(RuntimeError):
+    """The calibration could not be completed (bad plan, unsafe state, fit failure)."""
+
+
+class CalibrationAbortedError(CalibrationError):
+    """A mark (fiducial, reticle, nozzle tip) was not found: the routine stopped where it was,
+    without moving further. The message names the step and the grid point."""
+
+
+@dataclass(frozen=True)
+class CalibrationPlan:
+    """How the routine measures. Spans are fractions of the half image size covered by the
+    mark's centre; moves and grabs have timeouts in s (wall clock)."""
+
+    grid: int = 5
+    top_span: float = 0.70
+    bottom_span: float = 0.80
+    theta_steps: int = 12
+    radial_terms: int = 1  # 1: k1; 2: k1 and k2 (k2 extrapolates poorly to the image corners)
+    light_top: int = 200
+    light_bottom: int = 200
+    move_timeout_s: float = 10.0
+    grab_timeout_s: float = 3.0
+    xy_velocity: float | None = None  # None: the axes' defaults
+    window_px: int = 320  # search window around the predicted mark position, px
+
+    def check(self) -> None:
+        """Raise CalibrationError naming the field that is out of range."""
+        if self.grid < 3:
+            raise CalibrationError(f"plan.grid must be >= 3, got {self.grid}")
+        for name in ("top_span", "bottom_span"):
+            value = getattr(self, name)
+            if not 0.1 <= value <= 0.95:
+                raise CalibrationError(f"plan.{name} must be in 0.1..0.95, got {value}")
+        if self.theta_steps < 4:
+            raise CalibrationError(f"plan.theta_steps must be >= 4, got {self.theta_steps}")
+        if self.radial_terms not in (0, 1, 2):
+            raise CalibrationError(f"plan.radial_terms must be 0, 1 or 2, got {self.radial_terms}")
+
+
+def find_cross(image: np.ndarray) -> tuple[float, float] | None:
+    """Sub-pixel centre (u, v) of the cross mark in ``image`` (vision.locate_cross), or None."""
+    from vision import locate_cross  # lazy: the cross locator is its own module
+
+    found = locate_cross(image)
+    if found is None:
+        return None
+    return float(found.x), float(found.y)
+
+
+def tip_finder(nominal: NominalGeometry) -> MarkFinder:
+    """Nozzle-tip finder for the bottom camera: the bright disc of the nominal tip size."""
+    radius_px = nominal.nozzle_tip_diameter_mm / 2.0 / nominal.bottom_pixel_mm
+
+    def find(image: np.ndarray) -> tuple[float, float] | None:
+        found = locate_disc(image, min_radius_px=0.6 * radius_px, max_radius_px=1.6 * radius_px)
+        return None if found is None else (found[0], found[1])
+
+    return find
+
+
+class _Routine:
+    """One run of the routine against one station (keeps its own measurements)."""
+
+    def __init__(self, station: Any, nominal: NominalGeometry, log: Log, plan: CalibrationPlan,
+                 cross: MarkFinder, tip: MarkFinder) -> None:
+        self.st = station
+        self.g = nominal
+        self.log = log
+        self.plan = plan
+        self.cross = cross
+        self.tip = tip
+        self.nominal_cal = nominal_calibration(nominal)
+        tw, th = nominal.top_image_size
+        bw, bh = nominal.bottom_image_size
+        self.top_centre = np.array([(tw - 1) / 2.0, (th - 1) / 2.0])
+        self.bottom_centre = np.array([(bw - 1) / 2.0, (bh - 1) / 2.0])
+        self.top_half = np.array([tw / 2.0, th / 2.0])
+        self.bottom_half = np.array([bw / 2.0, bh / 2.0])
+
+    # --- motion and imaging ------------------------------------------------------------------
+    def axis(self, name: str) -> Any:
+        return self.st.axes[name]
+
+    def z_safe_travel(self) -> None:
+        z = self.axis("z")
+        move_together({z: self.g.z_travel})
+        wait_all([z], self.plan.move_timeout_s)
+
+    def move_xy(self, xy: Sequence[float] | np.ndarray, what: str) -> None:
+        x, y = float(xy[0]), float(xy[1])
+        z = self.axis("z").position
+        if z < self.g.z_safe:
+            raise CalibrationError(
+                f"{what}: z is at {z:.3f} mm, below the safe height {self.g.z_safe} mm; "
+                "no XY move made"
+            )
+        ax, ay = self.axis("x"), self.axis("y")
+        move_together({ax: float(x), ay: float(y)}, velocity=self.plan.xy_velocity)
+        wait_all([ax, ay], self.plan.move_timeout_s)
+
+    def move_theta(self, theta: float) -> None:
+        t = self.axis("theta")
+        move_together({t: float(theta)})
+        wait_all([t], self.plan.move_timeout_s)
+
+    def head(self) -> np.ndarray:
+        return np.array([self.axis("x").position, self.axis("y").position])
+
+    def look(self, camera: str, finder: MarkFinder, what: str,
+             expect: np.ndarray | None = None) -> np.ndarray:
+        """Grab and locate; with ``expect`` (px) only a window around it is searched."""
+        frame = self.st.cameras[camera].grab(timeout=self.plan.grab_timeout_s)
+        image = frame.image
+        x0 = y0 = 0
+        if expect is not None:
+            half = self.plan.window_px // 2
+            h, w = image.shape
+            x0 = int(np.clip(round(expect[0]) - half, 0, max(w - 2 * half, 0)))
+            y0 = int(np.clip(round(expect[1]) - half, 0, max(h - 2 * half, 0)))
+            image = image[y0:y0 + 2 * half, x0:x0 + 2 * half]
+        found = finder(image)
+        if found is not None:
+            found = (found[0] + x0, found[1] + y0)
+        if found is None:
+            h = self.head()
+            raise CalibrationAbortedError(
+                f"{what} not found (head at x={h[0]:.4f}, y={h[1]:.4f} mm); calibration "
+                "aborted, nothing moved after this point"
+            )
+        return np.array(found, dtype=np.float64)
+
+    # --- steps -------------------------------------------------------------------------------
+    def grid_offsets(self, half: np.ndarray, span: float) -> list[tuple[int, int, np.ndarray]]:
+        n = self.plan.grid
+        steps = np.linspace(-1.0, 1.0, n)
+        return [(r, c, np.array([steps[c], steps[r]]) * half * span)
+                for r in range(n) for c in range(n)]
+
+    def top_grid(self) -> tuple[PixelToStage, np.ndarray, np.ndarray, np.ndarray]:
+        """Fiducial grid: (pixel -> minus head fit, uv, heads, fiducial - camera offset)."""
+        self.st.io.set_light("top", self.plan.light_top)
+        nominal_top = self.nominal_cal.top.matrix
+        start = np.array(self.nominal_cal.head_for_camera_at(*self.g.fiducial_xy))
+        self.move_xy(start, "top camera, fiducial search")
+        uv0 = self.look("top", self.cross, "top camera: machine fiducial at the start position")
+        # head that puts the fiducial on the centre pixel (nominal scale is good enough here)
+        centre_head = start + nominal_top @ (uv0 - self.top_centre)
+        uvs, heads = [], []
+        n = self.plan.grid
+        for r, c, offset_px in self.grid_offsets(self.top_half, self.plan.top_span):
+            head = centre_head - nominal_top @ offset_px
+            what = f"top camera: machine fiducial at grid point (row {r}, col {c}) of {n}x{n}"
+            self.move_xy(head, what)
+            uvs.append(self.look("top", self.cross, what, self.top_centre + offset_px))
+            heads.append(self.head())
+        uv, hd = np.array(uvs), np.array(heads)
+        fit = self.fit(uv, -hd, self.top_centre, self.top_half[0])
+        self.log(f"top camera: {n}x{n} fiducial grid fitted, rms {fit.rms_mm * 1e3:.3f} um, "
+                 f"max {fit.max_mm * 1e3:.3f} um")
+        return fit, uv, hd, -fit.offset
+
+    def bottom_grid(self) -> tuple[PixelToStage, np.ndarray, np.ndarray]:
+        """Nozzle-tip grid at theta 0: (pixel -> head fit, uv, heads)."""
+        self.st.io.set_light("bottom", self.plan.light_bottom)
+        nominal_bottom = self.nominal_cal.bottom.matrix
+        self.move_theta(0.0)
+        start = np.array(self.g.bottom_camera_xy)
+        self.move_xy(start, "bottom camera, nozzle tip search")
+        uv0 = self.look("bottom", self.tip, "bottom camera: nozzle tip at the start position")
+        centre_head = start - nominal_bottom @ (uv0 - self.bottom_centre)
+        uvs, heads = [], []
+        n = self.plan.grid
+        for r, c, offset_px in self.grid_offsets(self.bottom_half, self.plan.bottom_span):
+            head = centre_head + nominal_bottom @ offset_px
+            what = f"bottom camera: nozzle tip at grid point (row {r}, col {c}) of {n}x{n}"
+            self.move_xy(head, what)
+            uvs.append(self.look("bottom", self.tip, what, self.bottom_centre + offset_px))
+            heads.append(self.head())
+        uv, hd = np.array(uvs), np.array(heads)
+        fit = self.fit(uv, hd, self.bottom_centre, self.bottom_half[0])
+        self.log(f"bottom camera: {n}x{n} nozzle-tip grid fitted, rms {fit.rms_mm * 1e3:.3f} um, "
+                 f"max {fit.max_mm * 1e3:.3f} um")
+        return fit, uv, hd
+
+    def theta_turn(self, bottom_fit: PixelToStage) -> dict[str, Any]:
+        """Full turn over the bottom camera: run-out vector at theta 0 and fit residuals."""
+        centre_head = bottom_fit.apply(self.bottom_centre)[0]
+        self.move_xy(centre_head, "theta turn")
+        head = self.head()
+        thetas = np.linspace(-180.0, 180.0, self.plan.theta_steps, endpoint=False)
+        points = []
+        for k, theta in enumerate(thetas):
+            self.move_theta(float(theta))
+            what = (f"bottom camera: nozzle tip at theta step {k + 1} of {len(thetas)} "
+                    f"({theta:.1f} deg)")
+            uv = self.look("bottom", self.tip, what, self.bottom_centre)
+            points.append(bottom_fit.apply(uv)[0])
+        self.move_theta(0.0)
+        q = np.array(points)
+        a = np.radians(thetas)
+        cos, sin = np.cos(a), np.sin(a)
+        one, zero = np.ones_like(a), np.zeros_like(a)
+        design = np.vstack([np.column_stack([one, zero, cos, -sin]),
+                            np.column_stack([zero, one, sin, cos])])
+        sol, *_ = np.linalg.lstsq(design, np.concatenate([q[:, 0], q[:, 1]]), rcond=None)
+        resid = np.concatenate([q[:, 0], q[:, 1]]) - design @ sol
+        axis_in_fit, runout = sol[:2], sol[2:]
+        # with theta at 0 the tip is at head + runout, and the grid fit says it is at head
+        closure = (axis_in_fit + runout) - head
+        cx, cy, radius, circle_res = fit_circle(q)
+        self.log(f"theta: run-out {np.linalg.norm(runout) * 1e3:.2f} um at "
+                 f"{math.degrees(math.atan2(runout[1], runout[0])):.1f} deg, circle fit "
+                 f"r = {radius * 1e3:.2f} um")
+        return {
+            "runout": runout, "thetas": thetas, "points": q,
+            "rms_mm": float(np.sqrt(np.mean(resid**2)) * math.sqrt(2.0)),
+            "closure_mm": float(np.linalg.norm(closure)),
+            "circle": (cx, cy, radius, float(np.sqrt(np.mean(circle_res**2)))),
+        }
+
+    def reticle(self, top_rel: PixelToStage, reticle_xy: np.ndarray) -> dict[str, Any]:
+        """Camera offset from the reticle, located twice (the second time re-centred)."""
+        self.st.io.set_light("top", self.plan.light_top)
+        offset = np.array(self.g.top_camera_offset)
+        seen = []
+        for attempt in ("first look", "re-centred"):
+            head = reticle_xy - offset
+            what = f"top camera: reticle on the bottom camera window ({attempt})"
+            self.move_xy(head, what)
+            uv = self.look("top", self.cross, what)
+            offset = reticle_xy - self.head() - top_rel.apply(uv)[0]
+            seen.append((uv, offset))
+        shift = float(np.linalg.norm(seen[1][1] - seen[0][1]))
+        return {"offset": seen[1][1], "uv": seen[1][0], "recentre_shift_mm": shift}
+
+    def fit(self, uv: np.ndarray, xy: np.ndarray, centre: np.ndarray,
+            norm: float) -> PixelToStage:
+        terms = self.plan.radial_terms
+        return fit_pixel_to_stage(uv, xy, centre=centre, norm_px=float(norm),
+                                  distortion=terms > 0, radial_terms=max(terms, 1))
+
+    # --- the whole routine -------------------------------------------------------------------
+    def run(self, station_id: str) -> StationCalibration:
+        self.plan.check()
+        self.log("calibration: z to travel height")
+        self.z_safe_travel()
+        top_fit, top_uv, top_heads, fid_minus_cam = self.top_grid()
+        bottom_fit, bottom_uv, bottom_heads = self.bottom_grid()
+        theta = self.theta_turn(bottom_fit)
+        runout = theta["runout"]
+        bottom = bottom_fit.with_offset(bottom_fit.offset + runout)
+        reticle_xy = bottom.apply(self.bottom_centre)[0]
+        top_rel = top_fit.with_offset((0.0, 0.0))
+        ret = self.reticle(top_rel, reticle_xy)
+        top = top_fit.with_offset(ret["offset"])
+        fiducial = fid_minus_cam + ret["offset"]
+        skew_top, skew_bottom = -top.shear_deg, -bottom.shear_deg
+        skew = 0.5 * (skew_top + skew_bottom)
+        self.log(f"camera offset {ret['offset'][0]:.4f}, {ret['offset'][1]:.4f} mm; fiducial "
+                 f"{fiducial[0]:.4f}, {fiducial[1]:.4f} mm; gantry skew ~{skew:.4f} deg")
+        residuals = {
+            "top_rms_um": top.rms_mm * 1e3, "top_max_um": top.max_mm * 1e3,
+            "bottom_rms_um": bottom.rms_mm * 1e3, "bottom_max_um": bottom.max_mm * 1e3,
+            "theta_rms_um": theta["rms_mm"] * 1e3,
+            "theta_closure_um": theta["closure_mm"] * 1e3,
+            "reticle_recentre_um": ret["recentre_shift_mm"] * 1e3,
+            "skew_disagreement_deg": abs(skew_top - skew_bottom),
+        }
+        cx, cy, radius, circle_rms = theta["circle"]
+        details = {
+            "plan": asdict(self.plan),
+            "nominal_geometry": self.g.to_mapping(),
+            "top_grid": {"uv_px": top_uv.tolist(), "head_mm": top_heads.tolist()},
+            "bottom_grid": {"uv_px": bottom_uv.tolist(), "head_mm": bottom_heads.tolist()},
+            "theta_turn": {"theta_deg": theta["thetas"].tolist(),
+                           "tip_in_grid_frame_mm": theta["points"].tolist(),
+                           "circle_centre_mm": [cx, cy], "circle_radius_um": radius * 1e3,
+                           "circle_rms_um": circle_rms * 1e3},
+            "reticle_uv_px": ret["uv"].tolist(),
+            "gantry_skew_estimates_deg": {"top_camera": skew_top, "bottom_camera": skew_bottom},
+            "runout_radius_um": float(np.linalg.norm(runout) * 1e3),
+            "runout_phase_deg": math.degrees(math.atan2(runout[1], runout[0])),
+        }
+        return StationCalibration(
+            version=CALIBRATION_VERSION, station_id=station_id, created=utc_now_iso(),
+            software_version=software_version(), residuals=residuals,
+            fiducial=(float(fiducial[0]), float(fiducial[1])), top=top, bottom=bottom,
+            runout=(float(runout[0]), float(runout[1])), theta_ref_deg=0.0,
+            reticle=(float(reticle_xy[0]), float(reticle_xy[1])), gantry_skew_deg=skew,
+            details=details,
+        )
+
+
+def run_calibration(
+    station: Any,
+    nominal: NominalGeometry,
+    log: Log,
+    plan: CalibrationPlan | None = None,
+    station_id: str = "station",
+    cross_finder: MarkFinder | None = None,
+    tip_finder_fn: MarkFinder | None = None,
+) -> StationCalibration:
+    """Run the whole routine on a connected, homed ``station`` (drivers.station.Station).
+
+    ``log`` receives one line per step. Raises :class:`CalibrationAbortedError` when a mark is not
+    found (nothing moves after that), :class:`CalibrationError` on an unsafe state or a bad
+    plan, and driver errors (drivers.errors.DriverError) as they come.
+    """
+    routine = _Routine(station, nominal, log, plan or CalibrationPlan(),
+                       cross_finder or find_cross, tip_finder_fn or tip_finder(nominal))
+    return routine.run(station_id)
+
+
+# --- drift check ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DriftResult:
+    """Outcome of a drift check: ``error_mm`` is the distance between the fiducial as seen now
+    and as calibrated (``math.inf`` if it was not found)."""
+
+    ok: bool
+    error_mm: float
+    message: str
+
+
+def check_drift(
+    station: Any,
+    cal: StationCalibration,
+    tolerance_mm: float,
+    cross_finder: MarkFinder | None = None,
+    move_timeout_s: float = 10.0,
+    grab_timeout_s: float = 3.0,
+    z_safe: float = -1.0,
+) -> DriftResult:
+    """Put the top camera over the calibrated fiducial, locate it once, compare.
+
+    ``ok`` is False (with a message saying to recalibrate) when the error exceeds
+    ``tolerance_mm`` or the fiducial is not found. z must already be at or above ``z_safe``.
+    """
+    if not tolerance_mm > 0:
+        raise ValueError(f"tolerance_mm must be > 0, got {tolerance_mm}")
+    finder = cross_finder or find_cross
+    ax, ay, az = station.axes["x"], station.axes["y"], station.axes["z"]
+    if az.position < z_safe:
+        raise CalibrationError(
+            f"drift check: z is at {az.position:.3f} mm, below the safe height {z_safe} mm"
+        )
+    hx, hy = cal.head_for_camera_at(*cal.fiducial)
+    move_together({ax: hx, ay: hy})
+    wait_all([ax, ay], move_timeout_s)
+    frame = station.cameras["top"].grab(timeout=grab_timeout_s)
+    found = finder(frame.image)
+    if found is None:
+        return DriftResult(False, math.inf, "drift check: machine fiducial not found where the "
+                           "calibration puts it; recalibrate (chipcell calibrate)")
+    x, y = cal.top_point(found[0], found[1], ax.position, ay.position)
+    error = math.hypot(x - cal.fiducial[0], y - cal.fiducial[1])
+    if error > tolerance_mm:
+        return DriftResult(False, error, f"drift check: fiducial {error * 1e3:.1f} um from its "
+                           f"calibrated position (tolerance {tolerance_mm * 1e3:.1f} um); "
+                           "recalibrate (chipcell calibrate)")
+    return DriftResult(True, error, f"drift check: fiducial within {error * 1e3:.1f} um")
+
+
+# --- command line --------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="chipcell calibrate",
+                                description="Calibrate the station's cameras, nozzle and theta.")
+    p.add_argument("--config", required=True, help="station.toml")
+    p.add_argument("--out", help="calibration file to write (default: [calibration] path)")
+    p.add_argument("--ready", help="file with the simulator's ready line, used for [drivers] "
+                   "when station.toml has none")
+    p.add_argument("--grid", type=int, default=CalibrationPlan.grid, help="grid size n (n x n)")
+    p.add_argument("--theta-steps", type=int, default=CalibrationPlan.theta_steps)
+    p.add_argument("--no-home", action="store_true", help="axes are already homed")
+    return p
+
+
+def _home(station: Any, log: Log) -> None:
+    for name in ("z", "theta", "x", "y"):
+        axis = station.axes[name]
+        axis.enable()
+        if not axis.status.homed:
+            log(f"homing {name}")
+            axis.home()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`chipcell calibrate --config station.toml [--out FILE]`; returns the exit code
+    (0 done, 2 bad config/arguments, 3 station/driver failure, 4 calibration aborted)."""
+    from controller.config import load_station_config
+    from drivers.config import DriversConfig
+    from drivers.errors import DriverError
+    from drivers.station import Station
+
+    args = _parser().parse_args(argv)
+
+    def log(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    try:
+        config = load_station_config(args.config)
+        drivers = config.drivers
+        if args.ready:
+            ready = json.loads(Path(args.ready).read_text(encoding="utf-8").splitlines()[0])
+            drivers = DriversConfig.for_sim(ready)
+        if drivers is None:
+            raise ValueError(f"{args.config}: no [drivers] table; add one or pass --ready")
+        plan = CalibrationPlan(grid=args.grid, theta_steps=args.theta_steps)
+        plan.check()
+    except (ValueError, OSError, IndexError, CalibrationError) as exc:
+        print(f"chipcell calibrate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else config.calibration.path
+    try:
+        station = Station.connect(drivers)
+    except DriverError as exc:
+        print(f"chipcell calibrate: cannot connect the station: {exc}", file=sys.stderr)
+        return 3
+    try:
+        if not args.no_home:
+            _home(station, log)
+        cal = run_calibration(station, config.geometry, log, plan, config.station_id)
+    except CalibrationAbortedError as exc:
+        print(f"chipcell calibrate: aborted: {exc}", file=sys.stderr)
+        return 4
+    except (CalibrationError, DriverError, ValueError) as exc:
+        print(f"chipcell calibrate: failed: {exc}", file=sys.stderr)
+        return 3
+    finally:
+        station.close()
+    save_calibration(cal, out)
+    summary = {"file": str(out), "station_id": cal.station_id, "residuals": cal.residuals,
+               "camera_offset_mm": list(cal.camera_offset), "fiducial_mm": list(cal.fiducial),
+               "runout_mm": list(cal.runout), "gantry_skew_deg": cal.gantry_skew_deg,
+               "top": {k: cal.top.to_dict()[k] for k in ("rotation_deg", "scale_x_um",
+                                                         "scale_y_um", "shear_deg", "k1")},
+               "bottom": {k: cal.bottom.to_dict()[k] for k in ("rotation_deg", "scale_x_um",
+                                                               "scale_y_um", "shear_deg", "k1")}}
+    print(json.dumps(summary, indent=1))
+    return 0
