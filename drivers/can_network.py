@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import socket
 import threading
 from typing import Any
 
@@ -64,6 +65,8 @@ class CanNetwork:
             if self._open:
                 return self
             try:
+                if self.interface == "socketcand":
+                    self._probe_server()
                 self.network.connect(**self.kwargs)
             except (can.CanError, OSError, ValueError) as exc:
                 self._shutdown()
@@ -76,6 +79,12 @@ class CanNetwork:
                 self.network.sync.start(self.sync_period)
             self._open = True
             return self
+
+    def _probe_server(self) -> None:
+        """python-can's socketcand client retries a refused connection for 10 s (and leaks
+        its socket): check the server is there first."""
+        with socket.create_connection((self.kwargs["host"], self.kwargs["port"]), timeout=2.0):
+            pass
 
     def close(self) -> None:
         """Stop SYNC and PDO tasks, stop the notifier thread and shut the bus. Safe twice."""

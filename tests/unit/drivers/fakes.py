@@ -7,7 +7,7 @@ import contextlib
 import socket
 import struct
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from drivers.axis import Axis, DriveState
 
@@ -184,7 +184,7 @@ class ScriptedSerial:
 
 
 @contextlib.contextmanager
-def peer(answer: Callable[[bytes], bytes | None]):  # type: ignore[no-untyped-def]
+def peer(answer: Callable[[bytes], bytes | None]) -> Iterator[RecordingModbusPeer]:
     server = RecordingModbusPeer(answer)
     try:
         yield server

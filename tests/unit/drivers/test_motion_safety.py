@@ -65,7 +65,7 @@ def test_homing_through_the_guard_allows_moves() -> None:
 
 
 def test_xy_move_with_z_down_is_refused_and_sends_nothing() -> None:
-    guard, link, z = station()
+    guard, link, _z = station()
     guard.axes["x"].move_to(100.0)
     guard.axes["z"].move_to(-8.0)  # z down over x=100
     link.requests.clear()
@@ -111,7 +111,7 @@ def test_velocity_and_accel_are_clamped_to_the_maxima() -> None:
 
 
 def test_group_move_checks_all_before_sending_any() -> None:
-    guard, link, z = station()
+    guard, link, _z = station()
     with pytest.raises(LimitViolation):
         move_together({guard.axes["x"]: 10.0, guard.axes["y"]: 999.0})
     assert link.requests == []
