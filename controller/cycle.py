@@ -176,6 +176,8 @@ class UnitState:
     place_target: tuple[float, float, float] | None = None  # head x, y mm, theta deg
     post_place: tuple[float, float, float] | None = None  # dx um, dy um, dangle deg
     outcome: str | None = None
+    released: bool = False  # vacuum was switched off at place height (the die left the nozzle)
+    unit_id: int | None = None  # journal row
     step_times: dict[str, float] = field(default_factory=dict)
     motion_times: dict[str, float] = field(default_factory=dict)
 
@@ -553,6 +555,7 @@ class Place(Step):
         s = cx.settings
         cx.motion.move({"z": s.z_place}, self.name, deadline.remaining())
         cx.io.set_vacuum(False)
+        unit.released = True
         cx.io.set_blow(True)
         cx.sleep(s.blow_s)
         cx.io.set_blow(False)
