@@ -1,0 +1,81 @@
+"""`chipcell calibrate` against `chipcell-sim` over the real wires, judged by the sim's truth.
+
+Issue 7 targets (calibration vs the truth file's imperfections): camera scale <= 0.05 %,
+rotation <= 0.01 deg, nozzle offset <= 2 um, theta centre <= 2 um, any point of the field of
+view within 1 um; for three seeds.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from benchmarks.calibration_truth import calibration_errors, misses
+from controller.calibration import CalibrationAbortedError, find_cross, main, run_calibration
+from controller.calibration_model import load_calibration
+from controller.config import default_station_path
+from controller.geometry import NominalGeometry
+from drivers.config import DriversConfig
+from drivers.station import Station
+from tests.support.simproc import SimProcess
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_calibrate_recovers_the_seeded_imperfections(
+    seed: int, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "calibration.json"
+    with SimProcess("--seed", str(seed), "--time-scale", "10", truth=True) as sim:
+        ready = tmp_path / "ready.json"
+        ready.write_text(json.dumps(sim.ready) + "\n")
+        code = main(["--config", str(default_station_path()), "--ready", str(ready),
+                     "--out", str(out)])
+        truth = sim.truth()
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    summary = json.loads(captured.out)
+    assert summary["file"] == str(out)
+    cal = load_calibration(out, "sim-1", max_age_s=3600.0)
+    errors = calibration_errors(cal, truth)
+    print(f"seed {seed}: " + json.dumps({k: round(v, 5) for k, v in errors.items()}))
+    assert misses(errors) == {}, errors
+    # the machine really was imperfect: nominal values would be off by much more
+    assert np.hypot(*(np.array(cal.camera_offset) - (-40.0, 0.0))) > 0.002
+
+
+def test_lost_fiducial_aborts_and_nothing_moves_after(tmp_path: Path) -> None:
+    with SimProcess("--seed", "5", "--time-scale", "10") as sim:
+        station = Station.connect(DriversConfig.for_sim(sim.ready))
+        try:
+            station.enable_all()
+            station.home_all()
+            calls = 0
+
+            def finder(image: np.ndarray) -> Any:
+                nonlocal calls
+                calls += 1
+                if calls == 7:  # after the start shot and 6 grid points: black frames
+                    sim.control({"cmd": "fault", "kind": "camera_black", "camera": "top",
+                                 "count": 5})
+                return find_cross(image)
+
+            with pytest.raises(CalibrationAbortedError,
+                               match=r"grid point \(row 1, col 1\) of 5x5") as info:
+                run_calibration(station, NominalGeometry(), lambda line: None,
+                                cross_finder=finder)
+            where = {n: station.axes[n].position for n in ("x", "y", "z", "theta")}
+            status = sim.control({"cmd": "status"})
+        finally:
+            station.close()
+    assert "nothing moved" in str(info.value)
+    assert calls == 8
+    axes = status["axes"]
+    # the sim's axes stand where the routine stopped, z up
+    for name in ("x", "y", "z"):
+        reported = axes[name]["position"] if isinstance(axes[name], dict) else axes[name]
+        assert reported == pytest.approx(where[name], abs=1e-3)
+    assert where["z"] >= -1.0
