@@ -20,10 +20,16 @@ PREWITT_X = np.array([[-1.0, 0.0, 1.0]] * 3)
 HARRIS_ALPHA = 0.04
 WINDOW_SIZE = 9
 WINDOW_SIGMA = 1.5  # px; +-3 sigma nearly fills the 9x9 window
+# R of an ideal corner is ~0.2 x trace^2; a straight edge has R = -alpha x trace^2 < 0
+MIN_CORNERNESS = 0.005
 
 
 def harris_response(image: np.ndarray, alpha: float = HARRIS_ALPHA) -> np.ndarray:
     """Harris response R (h, w) float64 of a grey image (grey levels^4 units)."""
+    return _response_and_trace(image, alpha)[0]
+
+
+def _response_and_trace(image: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
     grey = as_grey(image)
     ix = cv2.filter2D(grey, cv2.CV_64F, PREWITT_X, borderType=cv2.BORDER_REPLICATE)
     iy = cv2.filter2D(grey, cv2.CV_64F, PREWITT_X.T, borderType=cv2.BORDER_REPLICATE)
@@ -35,7 +41,7 @@ def harris_response(image: np.ndarray, alpha: float = HARRIS_ALPHA) -> np.ndarra
     a = weigh(ix * ix)
     b = weigh(iy * iy)
     c = weigh(ix * iy)
-    return a * b - c * c - alpha * (a + b) ** 2
+    return a * b - c * c - alpha * (a + b) ** 2, a + b
 
 
 def harris_corners(
@@ -49,17 +55,20 @@ def harris_corners(
     A pixel is a corner when its response R exceeds the threshold and is the maximum of its
     3x3 neighbourhood. ``threshold`` is a fraction of the image's largest response when
     ``relative`` (default 0.05), else an absolute response. Corners closer than ``border``
-    pixels to the image edge are dropped (use 3 before a 7x7 Zernike refinement).
+    pixels to the image edge are dropped (use 3 before a 7x7 Zernike refinement). Responses
+    below ``MIN_CORNERNESS`` x (largest trace)^2 never count, so an image with edges but no
+    corner (R <= 0 there up to rounding) has none.
     """
     if relative and not 0.0 < threshold < 1.0:
         raise VisionInputError(f"relative threshold must be in (0, 1), got {threshold}")
     if border < 0:
         raise VisionInputError(f"border must be >= 0, got {border}")
-    response = harris_response(image)
+    response, trace = _response_and_trace(image, HARRIS_ALPHA)
     top = float(response.max())
-    if top <= 0.0:
+    floor = MIN_CORNERNESS * float(trace.max()) ** 2
+    if top <= floor:
         return np.zeros((0, 2), dtype=np.float64)
-    level = threshold * top if relative else threshold
+    level = max(threshold * top if relative else threshold, floor)
     peak = cv2.dilate(response, np.ones((3, 3), np.uint8))
     keep = (response >= peak) & (response > level)
     if border:

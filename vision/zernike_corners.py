@@ -45,9 +45,12 @@ from vision.zernike_candidates import edge_pixels
 from vision.zernike_masks import masks
 
 CornerMethod = Literal["lines", "moments"]
-T_ETA = 0.5
-T_EPS = 0.3
-T_CORNER = 0.12
+# Thresholds for dimensionless values. Harris pixels sit ~2 px inside the apex, where eta ~ 1-1.8
+# and eps ~ 0.1, so T1 and T2 only reject windows far from any apex; T3 does the work
+# (corners 0.35-0.45, straight edges < 0.05, a 30 px circle ~0.03).
+T_ETA = 2.5
+T_EPS = 0.4
+T_CORNER = 0.15
 
 
 @dataclass(frozen=True)
