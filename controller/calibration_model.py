@@ -27,13 +27,13 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from controller.geometry import NominalGeometry
+from controller.version import software_version
 from vision.calibration import PixelToStage, PointSetError
 
 FILE_FORMAT = "chipcell-calibration"
@@ -47,14 +47,6 @@ class CalibrationFileError(ValueError):
     """The calibration file is missing, unreadable, corrupt, of another version, for another
     station, stale, or a nominal (uncalibrated) placeholder. The message says which and what
     to do (usually: run ``chipcell calibrate``)."""
-
-
-def software_version() -> str:
-    """Version of the installed chipcell package ("unknown" if it is not installed)."""
-    try:
-        return metadata.version("chipcell")
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def utc_now_iso() -> str:
