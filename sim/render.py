@@ -196,16 +196,18 @@ def compose(
 class NoiseBank:
     """Pre-drawn unit Gaussian noise; each frame takes a window at a seeded random offset."""
 
+    SLACK = 96  # px of extra rows and columns: SLACK**2 different windows
+
     def __init__(self, shape: tuple[int, int], rng: np.random.Generator) -> None:
         h, w = shape
         self._rng = rng
         self._shape = shape
-        self._bank = rng.standard_normal((2 * h, 2 * w), dtype=np.float32)
+        self._bank = rng.standard_normal((h + self.SLACK, w + self.SLACK), dtype=np.float32)
 
     def take(self) -> np.ndarray:
+        """A (h, w) view of unit-variance noise."""
         h, w = self._shape
-        r = int(self._rng.integers(0, h))
-        c = int(self._rng.integers(0, w))
+        r, c = (int(v) for v in self._rng.integers(0, self.SLACK, 2))
         return self._bank[r : r + h, c : c + w]
 
 

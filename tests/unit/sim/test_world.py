@@ -1,0 +1,267 @@
+"""World physics on a manual clock: pick, carry, place, drop, crash, vacuum, index, truth."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import pytest
+from world_fakes import FakeAxis, make_world, perfect
+
+from sim.world import World, WorldError
+from sim.world_config import WorldConfig
+
+
+def _die(world: World, die_id: str) -> dict[str, Any]:
+    return next(d for d in world.truth()["dies"] if d["id"] == die_id)
+
+
+def _present_die(world: World) -> dict[str, Any]:
+    return next(d for d in world.truth()["dies"] if not d["missing"])
+
+
+def _put_tip_over(world: World, axes: dict[str, FakeAxis], x: float, y: float) -> None:
+    """Move x, y so that the true tip lands on (x, y) (inverting skew and run-out)."""
+    imp = world.imperfections
+    a = math.radians(axes["theta"].value + imp.runout_phase_deg)
+    hx, hy = x - imp.runout_radius * math.cos(a), y - imp.runout_radius * math.sin(a)
+    axes["y"].value = hy
+    axes["x"].value = hx - hy * math.tan(math.radians(imp.skew_deg))
+
+
+def _pick(world: World, axes: dict[str, FakeAxis], die: dict[str, Any],
+          dx: float = 0.0) -> None:
+    axes["z"].value = 0.0
+    _put_tip_over(world, axes, die["x"] + dx, die["y"])
+    axes["z"].value = -8.0
+    world.set_vacuum(True)
+
+
+def test_pick_keeps_the_dies_pose_relative_to_the_nozzle_while_carried() -> None:
+    world, axes, clock, _ = make_world(seed=3)
+    die = _present_die(world)
+    _pick(world, axes, die, dx=0.05)
+    assert _die(world, die["id"])["state"] == "on_nozzle"
+    head0 = world.head(clock.now())
+    rel0 = (die["x"] - head0[0], die["y"] - head0[1])
+    # carry: lift, move, turn theta by 90 deg
+    axes["z"].value = 0.0
+    axes["x"].value += 25.0
+    axes["y"].value -= 10.0
+    axes["theta"].value = 90.0
+    world.tick()
+    now = _die(world, die["id"])
+    head = world.head(clock.now())
+    rel = (now["x"] - head[0], now["y"] - head[1])
+    assert rel[0] == pytest.approx(-rel0[1], abs=1e-9)  # turned 90 deg CCW about the axis
+    assert rel[1] == pytest.approx(rel0[0], abs=1e-9)
+    assert now["angle"] == pytest.approx(die["angle"] + 90.0, abs=1e-9)
+
+
+def test_place_on_a_site_records_the_pose_on_die_and_site() -> None:
+    world, axes, _, _ = make_world(seed=4)
+    die = _present_die(world)
+    _pick(world, axes, die)
+    site = world.truth()["sites"][5]
+    axes["z"].value = 0.0
+    _put_tip_over(world, axes, site["x"] + 0.01, site["y"])
+    axes["z"].value = -8.05
+    world.set_vacuum(False)
+    placed = _die(world, die["id"])
+    assert placed["state"] == "placed"
+    assert placed["site"] == site["id"]
+    site_now = next(s for s in world.truth()["sites"] if s["id"] == site["id"])
+    assert site_now["die"] == die["id"]
+    assert site_now["die_pose"] == {"x": placed["x"], "y": placed["y"],
+                                    "angle": placed["angle"]}
+    assert placed["x"] == pytest.approx(site["x"] + 0.01, abs=1e-9)  # picked centred on the tip
+    assert placed["y"] == pytest.approx(site["y"], abs=1e-9)
+
+
+def test_vacuum_off_in_the_air_drops_the_die_and_records_it() -> None:
+    world, axes, _, _ = make_world(seed=5)
+    die = _present_die(world)
+    _pick(world, axes, die)
+    axes["z"].value = -3.0
+    world.set_vacuum(False)
+    assert _die(world, die["id"])["state"] == "dropped"
+    kinds = [f["kind"] for f in world.truth()["faults"]]
+    assert kinds == ["drop"]
+
+
+def test_no_pick_outside_the_capture_radius_or_away_from_pick_height() -> None:
+    world, axes, _, _ = make_world(seed=6)
+    die = _present_die(world)
+    _pick(world, axes, die, dx=0.16)
+    assert _die(world, die["id"])["state"] == "on_wafer"
+    world.set_vacuum(False)
+    _put_tip_over(world, axes, die["x"], die["y"])
+    axes["z"].value = -7.85
+    world.set_vacuum(True)
+    assert _die(world, die["id"])["state"] == "on_wafer"
+    axes["z"].value = -7.95  # descending with vacuum already on picks at pick height
+    world.tick()
+    assert _die(world, die["id"])["state"] == "on_nozzle"
+
+
+def test_a_die_the_board_lists_as_missing_is_not_picked() -> None:
+    world, axes, _, faults = make_world(seed=7)
+    die = _present_die(world)
+    faults.apply({"kind": "die_missing", "die": die["id"]})
+    _pick(world, axes, die)
+    now = _die(world, die["id"])
+    assert (now["state"], now["missing"]) == ("on_wafer", True)
+    assert "die_missing" in [f["kind"] for f in world.truth()["faults"]]
+    assert world.vacuum_kpa() < 20.0
+
+
+def test_xy_motion_with_z_down_is_one_crash_per_episode() -> None:
+    world, axes, clock, _ = make_world(seed=8)
+    axes["x"].value, axes["y"].value = 100.0, 100.0
+    world.tick()
+    axes["z"].value = -5.0
+    clock.advance(0.01)
+    world.tick()  # z down, standing still: fine
+    assert world.truth()["faults"] == []
+    axes["x"].move_linear(clock.now(), 100.0, 110.0, 0.1)
+    for _ in range(10):
+        clock.advance(0.01)
+        world.tick()
+    crashes = [f for f in world.truth()["faults"] if f["kind"] == "crash"]
+    assert len(crashes) == 1
+    axes["z"].value = 0.0
+    clock.advance(0.01)
+    world.tick()
+    axes["z"].value = -2.0
+    axes["y"].value = 105.0  # a jump between ticks counts as motion too
+    clock.advance(0.01)
+    world.tick()
+    clock.advance(0.01)
+    axes["y"].value = 106.0
+    world.tick()
+    assert len([f for f in world.truth()["faults"] if f["kind"] == "crash"]) == 2
+
+
+def test_xy_motion_above_safe_height_is_no_crash() -> None:
+    world, axes, clock, _ = make_world(seed=8)
+    axes["z"].value = -0.9
+    axes["x"].move_linear(0.0, 0.0, 50.0, 0.1)
+    for _ in range(12):
+        clock.advance(0.01)
+        world.tick()
+    assert world.truth()["faults"] == []
+
+
+def test_vacuum_sensor_open_sealed_off_and_leak() -> None:
+    world, axes, clock, faults = make_world(seed=9)
+    assert world.vacuum_kpa() < 1.5
+    world.set_vacuum(True)
+    clock.advance(0.2)
+    open_kpa = world.vacuum_kpa()
+    assert 13.0 < open_kpa < 17.0
+    world.set_vacuum(False)
+    die = _present_die(world)
+    _pick(world, axes, die)
+    clock.advance(0.005)
+    rising = world.vacuum_kpa()
+    clock.advance(0.2)
+    sealed = world.vacuum_kpa()
+    assert 58.0 < sealed < 62.0
+    assert rising < sealed - 5.0  # it takes time to build up
+    faults.apply({"kind": "vacuum_leak", "kpa": 20.0})
+    world.tick()
+    clock.advance(0.2)
+    assert 38.0 < world.vacuum_kpa() < 42.0
+    assert _die(world, die["id"])["state"] == "on_nozzle"
+    faults.apply({"kind": "vacuum_leak", "kpa": 40.0})
+    world.tick()  # 20 kPa cannot hold the die
+    assert _die(world, die["id"])["state"] == "dropped"
+
+
+def test_supply_reading_follows_the_fault_board() -> None:
+    world, _, _, faults = make_world(seed=9)
+    assert 78.0 < world.supply_kpa() < 82.0
+    faults.apply({"kind": "vacuum_supply", "kpa": 30.0})
+    assert 28.0 < world.supply_kpa() < 32.0
+
+
+def test_index_brings_the_next_strip_after_the_index_time() -> None:
+    world, _, clock, _ = make_world(seed=10)
+    first = {s["id"] for s in world.truth()["sites"]}
+    world.start_index()
+    assert not world.index_done
+    clock.advance(1.4)
+    world.tick()
+    assert not world.index_done
+    clock.advance(0.2)
+    world.tick()
+    assert world.index_done
+    sites = world.truth()["sites"]
+    assert {s["id"] for s in sites if s["present"]} == {f"S2-{i:02d}" for i in range(12)}
+    assert all(not s["present"] for s in sites if s["id"] in first)
+    s1 = [s for s in sites if s["strip"] == 1]
+    s2 = [s for s in sites if s["strip"] == 2]
+    assert s1[0]["x"] != s2[0]["x"]  # each strip lies a little differently
+
+
+def test_gantry_skew_and_runout_shape_the_true_tip() -> None:
+    world, axes, clock, _ = make_world(config=WorldConfig.from_mapping({"imperfections": {
+        "gantry_skew": 0.05, "runout_radius": 0.004, "runout_phase": 30.0}}))
+    axes["x"].value, axes["y"].value, axes["theta"].value = 10.0, 100.0, 60.0
+    hx, hy = world.head(clock.now())
+    assert hx == pytest.approx(10.0 + 100.0 * math.tan(math.radians(0.05)), abs=1e-12)
+    tx, ty = world.tip(clock.now())
+    assert tx - hx == pytest.approx(0.004 * math.cos(math.radians(90.0)), abs=1e-12)
+    assert ty - hy == pytest.approx(0.004, abs=1e-12)
+
+
+def test_truth_file_is_written_on_die_state_changes(tmp_path: Any) -> None:
+    path = tmp_path / "truth.json"
+    world, axes, _, _ = make_world(seed=11, truth_out=str(path))
+    first = json.loads(path.read_text())
+    assert first["units"] == {"length": "mm", "angle": "deg", "time": "s (machine)"}
+    assert {"dies", "sites", "imperfections", "faults"} <= set(first)
+    die = _present_die(world)
+    _pick(world, axes, die)
+    after = json.loads(path.read_text())
+    state = next(d for d in after["dies"] if d["id"] == die["id"])["state"]
+    assert state == "on_nozzle"
+    assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
+    world.close()
+
+
+def test_seeded_wafer_has_inked_and_missing_dies_and_repeats() -> None:
+    cfg = WorldConfig.from_mapping({"wafer": {"rows": 20, "cols": 20}})
+    a, *_ = make_world(config=cfg, seed=12)
+    b, *_ = make_world(config=cfg, seed=12)
+    c, *_ = make_world(config=cfg, seed=13)
+    dies = a.truth()["dies"]
+    assert dies == b.truth()["dies"]
+    assert dies != c.truth()["dies"]
+    bad = sum(d["bad"] for d in dies)
+    missing = sum(d["missing"] for d in dies)
+    assert 5 <= bad <= 40 and 2 <= missing <= 30
+    first = dies[0]
+    assert first["id"] == "W1-R00C00"
+    assert abs(first["x"] - 60.0) < 0.1 and abs(first["y"] - 140.0) < 0.1
+
+
+def test_perfect_machine_has_nominal_geometry() -> None:
+    world, axes, clock, _ = make_world(config=perfect())
+    axes["x"].value, axes["y"].value = 100.0, 50.0
+    assert world.top_camera_axis(clock.now()) == (60.0, 50.0)
+    assert world.tip(clock.now()) == pytest.approx((100.0, 50.0))
+    imp = world.truth()["imperfections"]
+    assert imp["top_camera"]["rotation_deg"] == 0.0
+    assert imp["runout"]["radius"] == 0.0
+
+
+def test_bad_arguments_are_typed_errors() -> None:
+    world, *_ = make_world()
+    with pytest.raises(WorldError, match="light"):
+        world.set_light("side", 10)
+    with pytest.raises(WorldError, match=r"0\.\.255"):
+        world.set_light("top", 300)
+    with pytest.raises(WorldError, match="camera"):
+        world.grab("left")
