@@ -14,15 +14,15 @@ def test_nominal_down_looking_axes() -> None:
     cam = CameraModel(800, 800, 0.005, 0.005)
     pp = np.array(cam.principal_point)
     assert np.allclose(cam.to_pixel(np.array([0.0, 0.0])), pp)
-    assert np.allclose(cam.to_pixel(np.array([0.5, 0.0])), [*pp, 100.0, 0.0])
-    assert np.allclose(cam.to_pixel(np.array([0.0, 0.5])), [*pp, 0.0, -100.0])  # y up = image up
+    assert np.allclose(cam.to_pixel(np.array([0.5, 0.0])), pp + np.array([100.0, 0.0]))
+    assert np.allclose(cam.to_pixel(np.array([0.0, 0.5])), pp + np.array([0.0, -100.0]))  # y up = image up
 
 
 def test_mirrored_up_looking_axes() -> None:
     cam = CameraModel(640, 640, 0.005, 0.005, mirror=True)
     pp = np.array(cam.principal_point)
-    assert np.allclose(cam.to_pixel(np.array([0.5, 0.0])), [*pp, 100.0, 0.0])
-    assert np.allclose(cam.to_pixel(np.array([0.0, 0.5])), [*pp, 0.0, 100.0])
+    assert np.allclose(cam.to_pixel(np.array([0.5, 0.0])), pp + np.array([100.0, 0.0]))
+    assert np.allclose(cam.to_pixel(np.array([0.0, 0.5])), pp + np.array([0.0, 100.0]))
 
 
 def test_rotation_and_scale_per_axis() -> None:

@@ -107,7 +107,7 @@ def test_distortion_moves_marks_near_the_corner() -> None:
     undistorted = np.array(model.principal_point) + np.array([-260.0, -260.0])
     assert np.hypot(*(truth - undistorted)) > 2.0  # a visible effect
     # expected: centroid of the cross outline mapped through the lens in 0.5 px steps
-    outline = [*densify(cross_outline(1.0, 0.1), 0.0025), 20.0, 20.0]
+    outline = densify(cross_outline(1.0, 0.1), 0.0025) + np.array([20.0, 20.0])
     px = model.to_pixel(outline - np.array(world.top_camera_axis(0.0)))
     x, y = px[:, 0], px[:, 1]
     xn, yn = np.roll(x, -1), np.roll(y, -1)
