@@ -56,6 +56,8 @@ class CanNetwork:
         self.name = name
         self.sync_period = sync_period
         self.network = canopen.Network()
+        # the notifier thread sees a stop request only between recv() calls: keep them short
+        self.network.NOTIFIER_CYCLE = 0.05
         self._lock = threading.Lock()
         self._open = False
 
