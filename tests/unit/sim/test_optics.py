@@ -15,7 +15,7 @@ def test_nominal_down_looking_axes() -> None:
     pp = np.array(cam.principal_point)
     assert np.allclose(cam.to_pixel(np.array([0.0, 0.0])), pp)
     assert np.allclose(cam.to_pixel(np.array([0.5, 0.0])), pp + np.array([100.0, 0.0]))
-    assert np.allclose(cam.to_pixel(np.array([0.0, 0.5])), pp + np.array([0.0, -100.0]))  # y up = image up
+    assert np.allclose(cam.to_pixel(np.array([0.0, 0.5])), pp + np.array([0.0, -100.0]))  # image up
 
 
 def test_mirrored_up_looking_axes() -> None:
