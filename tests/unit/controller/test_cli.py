@@ -1,0 +1,272 @@
+"""The chipcell CLI: API client commands against a real loopback API, delegation to the
+run / demo / calibrate modules, and one-line user errors with exit code 2."""
+
+from __future__ import annotations
+
+import sys
+import types
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from controller.api import ControlApi
+from controller.cli import main
+from controller.config import default_station_text
+from controller.recipe import default_job_path
+from controller.states import State, StateMachine
+
+
+@pytest.fixture
+def served() -> Iterator[tuple[StateMachine, list[str]]]:
+    machine = StateMachine()
+    with ControlApi(machine) as api:
+        yield machine, ["--host", "127.0.0.1", "--port", str(api.port)]
+
+
+def test_status_prints_state(served: tuple[StateMachine, list[str]], capsys: Any) -> None:
+    _, opts = served
+    assert main(["status", *opts], environ={}) == 0
+    out = capsys.readouterr().out
+    assert "state: Stopped" in out and "commands: Reset, Abort" in out
+
+
+def test_status_json(served: tuple[StateMachine, list[str]], capsys: Any) -> None:
+    _, opts = served
+    assert main(["status", "--json", *opts], environ={}) == 0
+    assert '"state": "Stopped"' in capsys.readouterr().out
+
+
+def test_commands_change_the_state(served: tuple[StateMachine, list[str]], capsys: Any) -> None:
+    machine, opts = served
+    assert main(["reset", *opts], environ={}) == 0
+    assert machine.state == State.RESETTING
+    assert "Reset accepted: state Resetting" in capsys.readouterr().out
+    machine.complete_transition()
+    assert main(["start", *opts], environ={}) == 0
+    assert machine.state == State.STARTING
+
+
+def test_refused_command_is_a_one_line_error(
+    served: tuple[StateMachine, list[str]], capsys: Any
+) -> None:
+    machine, opts = served
+    assert main(["unhold", *opts], environ={}) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("chipcell: error: Unhold refused in state Stopped")
+    assert "\n" not in err and "Traceback" not in err
+    assert machine.state == State.STOPPED
+
+
+def test_port_from_environment(served: tuple[StateMachine, list[str]]) -> None:
+    machine, opts = served
+    env = {"CHIPCELL_API_HOST": "127.0.0.1", "CHIPCELL_API_PORT": opts[-1]}
+    assert main(["abort"], environ=env) == 0
+    assert machine.state == State.ABORTING
+
+
+def test_api_from_station_config(served: tuple[StateMachine, list[str]], tmp_path: Path) -> None:
+    machine, opts = served
+    path = tmp_path / "station.toml"
+    path.write_text(default_station_text().replace("port = 8765", f"port = {opts[-1]}"))
+    assert main(["mode", "manual", "--config", str(path)], environ={}) == 0
+    assert machine.mode.value == "Manual"
+
+
+def test_token_is_sent(capsys: Any) -> None:
+    machine = StateMachine()
+    with ControlApi(machine, token="tok") as api:
+        opts = ["--port", str(api.port)]
+        assert main(["reset", *opts], environ={}) == 2
+        assert "bearer token" in capsys.readouterr().err
+        assert main(["reset", *opts], environ={"CHIPCELL_TOKEN": "tok"}) == 0
+    assert machine.state == State.RESETTING
+
+
+def test_unreachable_api(capsys: Any, unused_port: int) -> None:
+    assert main(["status", "--port", str(unused_port), "--timeout", "2"], environ={}) == 2
+    assert "no chipcell control API at http://127.0.0.1:" in capsys.readouterr().err
+
+
+@pytest.fixture
+def unused_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_bad_port_values(capsys: Any) -> None:
+    assert main(["status", "--port", "0"], environ={}) == 2
+    assert main(["status"], environ={"CHIPCELL_API_PORT": "http"}) == 2
+    err = capsys.readouterr().err
+    assert "--port: must be 1..65535" in err and "CHIPCELL_API_PORT" in err
+
+
+def fake_module(monkeypatch: pytest.MonkeyPatch, name: str, **attrs: Any) -> types.ModuleType:
+    module = types.ModuleType(name)
+    for key, value in attrs.items():
+        setattr(module, key, value)
+    monkeypatch.setitem(sys.modules, name, module)
+    return module
+
+
+def test_run_checks_both_files_then_delegates(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    calls: list[dict[str, Any]] = []
+
+    def run_job(**kw: Any) -> int:
+        calls.append(kw)
+        return 0
+
+    fake_module(monkeypatch, "controller.operation", run_job=run_job)
+    station = tmp_path / "station.toml"
+    station.write_text(default_station_text())
+    args = ["run", "--config", str(station), "--job", str(default_job_path())]
+    assert main([*args, "--resume"], environ={}) == 0
+    (kw,) = calls
+    assert kw["resume"] is True
+    assert kw["config"].station_id == "sim-1" and kw["job"].job_id == "demo-24"
+
+
+def test_run_with_a_bad_recipe_never_reaches_the_station(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: Any
+) -> None:
+    calls: list[Any] = []
+    fake_module(monkeypatch, "controller.operation", run_job=lambda **kw: calls.append(kw))
+    station = tmp_path / "station.toml"
+    station.write_text(default_station_text())
+    job = tmp_path / "job.toml"
+    job.write_text(default_job_path().read_text().replace("rows = 8", "rows = 0", 1))
+    assert main(["run", "--config", str(station), "--job", str(job)], environ={}) == 2
+    assert capsys.readouterr().err.strip() == "chipcell: error: wafer.rows: must be >= 1, got 0"
+    assert calls == []
+
+
+def test_demo_and_calibrate_get_their_own_arguments(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: dict[str, list[str]] = {}
+    fake_module(monkeypatch, "controller.demo", main=lambda argv: seen.setdefault("demo", argv))
+    fake_module(
+        monkeypatch, "controller.calibration", main=lambda argv: seen.setdefault("cal", argv) and 3
+    )
+    assert main(["demo", "--dies", "12", "--seed", "4"], environ={}) == 0
+    assert main(["calibrate", "--config", "x.toml"], environ={}) == 3
+    assert seen == {"demo": ["--dies", "12", "--seed", "4"], "cal": ["--config", "x.toml"]}
+
+
+def test_missing_module_gives_a_clear_message(monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
+    monkeypatch.setitem(sys.modules, "controller.demo", None)
+    assert main(["demo"], environ={}) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "chipcell: error: chipcell demo is not available in this installation "
+        "(controller.demo missing)"
+    )
+
+
+def test_internal_error_is_one_line_without_traceback(
+    monkeypatch: pytest.MonkeyPatch, capsys: Any
+) -> None:
+    def broken(argv: list[str]) -> int:
+        raise KeyError("bug")
+
+    fake_module(monkeypatch, "controller.demo", main=broken)
+    assert main(["demo"], environ={}) == 1
+    err = capsys.readouterr().err
+    assert "internal error: KeyError" in err and "Traceback" not in err
+    with pytest.raises(KeyError):
+        main(["--debug", "demo"], environ={})
+
+
+def test_version_and_no_command(capsys: Any) -> None:
+    assert main(["version"], environ={}) == 0
+    assert capsys.readouterr().out.strip()
+    assert main([], environ={}) == 2
+
+
+# ---- progress display (used by run / demo and `status --watch`) ------------------------------
+
+
+def _snap(**kw: Any) -> Any:
+    from controller.progress import ProgressSnapshot
+
+    base: dict[str, Any] = {"state": "Execute", "done": 3, "total": 24, "uph": 312.4}
+    base.update(kw)
+    return ProgressSnapshot(**base)
+
+
+def test_progress_line_text() -> None:
+    from controller.progress import format_line
+
+    line = format_line(_snap(placed=2, skipped=1, failed=0, last_fault="no_vacuum W1-R00C02"))
+    assert line == (
+        "Execute | 3/24 units | 312 UPH | placed 2, skipped 1, failed 0 | "
+        "last fault: no_vacuum W1-R00C02"
+    )
+    assert len(format_line(_snap(last_fault="x" * 200), width=40)) == 40
+
+
+def test_progress_on_a_tty_rewrites_one_line_rate_limited() -> None:
+    import io
+
+    from controller.progress import Progress
+
+    now = [0.0]
+    out = io.StringIO()
+    p = Progress(out, tty=True, min_interval_s=0.5, clock=lambda: now[0])
+    assert p.update(_snap(done=1))
+    now[0] = 0.1
+    assert not p.update(_snap(done=2))  # too soon, same state: deferred
+    now[0] = 0.2
+    assert p.update(_snap(state="Held", done=2))  # a state change shows at once
+    now[0] = 0.3
+    assert not p.update(_snap(state="Held", done=3))  # deferred ...
+    p.close()  # ... and flushed on close
+    text = out.getvalue()
+    assert "\n" not in text[:-1] and text.endswith("\n")
+    assert text.count("\r") == 3
+    assert "Held | 2/24" in text and text.rstrip().endswith("Held | 3/24 units | 312 UPH")
+
+
+def test_progress_without_tty_prints_lines_on_change_only() -> None:
+    import io
+
+    from controller.progress import Progress
+
+    out = io.StringIO()
+    p = Progress(out, tty=False)
+    p.update(_snap(done=1))
+    p.update(_snap(done=1, uph=500.0))  # only UPH changed: no new line
+    p.update(_snap(done=2))
+    p.message("fault: vacuum_lost W1-R00C03")
+    p.close()
+    lines = out.getvalue().splitlines()
+    assert [ln.split(" | ")[1] for ln in lines[:2]] == ["1/24 units", "2/24 units"]
+    assert lines[2] == "fault: vacuum_lost W1-R00C03" and "\r" not in out.getvalue()
+
+
+def test_progress_snapshot_from_api_status() -> None:
+    from controller.progress import snapshot_from_status
+
+    snap = snapshot_from_status(
+        {
+            "state": "Execute",
+            "uph": 250.0,
+            "counters": {
+                "planned": 24,
+                "finished": 5,
+                "placed": 4,
+                "skipped_total": 1,
+                "failed_total": 0,
+            },
+            "current_unit": {"die_id": "W1-R00C05"},
+            "last_faults": [
+                {"fault_class": "die_not_found", "die_id": "W1-R00C04", "action": "skip_unit"}
+            ],
+        }
+    )
+    assert (snap.done, snap.total, snap.placed, snap.unit) == (5, 24, 4, "W1-R00C05")
+    assert snap.last_fault == "die_not_found W1-R00C04 (skip_unit)"
