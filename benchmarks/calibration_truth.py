@@ -1,5 +1,7 @@
 """Calibration errors against the simulator's ground truth (the truth file's "imperfections").
 
+Run: ``python -m benchmarks.calibration_truth --seeds 1 2 3`` (starts chipcell-sim per seed).
+
 Everything the calibration holds is in the axis frame; the truth is in the machine frame. The
 two differ by the gantry skew ``G = [[1, tan(skew)], [0, 1]]`` (machine = G @ axis), which this
 comparison applies with the true skew so that only the calibration's own errors remain.
@@ -19,7 +21,14 @@ Errors reported (um, %, deg):
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import io
+import json
 import math
+import tempfile
+import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -91,3 +100,50 @@ TARGETS: dict[str, float] = {
 def misses(errors: dict[str, float]) -> dict[str, float]:
     """The errors that miss their target (empty when all are met)."""
     return {k: v for k, v in errors.items() if k in TARGETS and abs(v) > TARGETS[k]}
+
+
+def run_seed(seed: int, workdir: Path, time_scale: float = 10.0) -> dict[str, Any]:
+    """Start ``chipcell-sim --seed N``, run ``chipcell calibrate`` on it, compare with truth."""
+    from controller.calibration import main as calibrate
+    from controller.calibration_model import load_calibration
+    from controller.config import default_station_path
+    from tests.support.simproc import SimProcess
+
+    out = workdir / f"calibration-seed{seed}.json"
+    ready = workdir / f"ready-seed{seed}.json"
+    with SimProcess("--seed", str(seed), "--time-scale", str(time_scale), truth=True) as sim:
+        ready.write_text(json.dumps(sim.ready) + "\n")
+        started = time.perf_counter()
+        with contextlib.redirect_stdout(io.StringIO()):
+            code = calibrate(["--config", str(default_station_path()), "--ready", str(ready),
+                              "--out", str(out)])
+        wall = time.perf_counter() - started
+        truth = sim.truth()
+    if code != 0:
+        raise RuntimeError(f"seed {seed}: chipcell calibrate exited with {code}")
+    cal = load_calibration(out, "sim-1", None)
+    errors = calibration_errors(cal, truth)
+    return {"seed": seed, "wall_s": wall, "errors": errors, "misses": misses(errors),
+            "residuals_um": cal.residuals}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m benchmarks.calibration_truth [--seeds 1 2 3] [--out FILE]``: JSON table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--out", help="write the JSON here too")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="calib-bench-") as tmp:
+        rows = [run_seed(seed, Path(tmp)) for seed in args.seeds]
+    worst = {k: max(abs(r["errors"][k]) for r in rows) for k in rows[0]["errors"]}
+    result = {"targets": TARGETS, "per_seed": rows, "worst": worst,
+              "all_met": all(not r["misses"] for r in rows)}
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0 if result["all_met"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -491,7 +491,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 3
     finally:
         station.close()
-    save_calibration(cal, out)
+    try:
+        save_calibration(cal, out)
+    except OSError as exc:
+        print(f"chipcell calibrate: cannot write {out}: {exc}", file=sys.stderr)
+        return 3
     summary = {"file": str(out), "station_id": cal.station_id, "residuals": cal.residuals,
                "camera_offset_mm": list(cal.camera_offset), "fiducial_mm": list(cal.fiducial),
                "runout_mm": list(cal.runout), "gantry_skew_deg": cal.gantry_skew_deg,

@@ -7,6 +7,7 @@ then compared with the world's ground truth (benchmarks/calibration_truth.py).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -143,7 +144,7 @@ def test_drift_check_passes_then_fails_after_a_shift(calibrated: Any) -> None:
     result = check_drift(station, cal, tolerance_mm=0.005)
     assert result.ok, result.message
     assert result.error_mm < 0.002
-    shifted = type(cal)(**{**cal.__dict__, "fiducial": (cal.fiducial[0] + 0.02, cal.fiducial[1])})
+    shifted = dataclasses.replace(cal, fiducial=(cal.fiducial[0] + 0.02, cal.fiducial[1]))
     bad = check_drift(station, shifted, tolerance_mm=0.005)
     assert not bad.ok
     assert "recalibrate" in bad.message
