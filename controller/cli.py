@@ -10,7 +10,8 @@ Control a running station through its control API (see :mod:`controller.api`)::
 
 Run things::
 
-    chipcell run --config station.toml --job job.toml [--resume]   # controller.operation
+    chipcell run --config station.toml --job job.toml [--resume] [--nominal]
+                 [--time-scale K] [--no-api] [--no-progress]        # controller.operation
     chipcell demo [demo options]                                   # controller.demo
     chipcell calibrate --config station.toml [options]             # controller.calibration
     chipcell version
@@ -161,6 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="station.toml")
     p.add_argument("--job", required=True, help="job.toml (recipe)")
     p.add_argument("--resume", action="store_true", help="resume the job from its journal")
+    p.add_argument(
+        "--nominal",
+        action="store_true",
+        help="run on nominal geometry without a calibration file (baseline runs only)",
+    )
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="machine time per wall second of a simulator (default 1)",
+    )
+    p.add_argument("--no-api", action="store_true", help="do not serve the control API")
+    p.add_argument("--no-progress", action="store_true", help="no live progress line")
 
     sub.add_parser(
         "demo", help="run the simulator demo (options: chipcell demo --help)", add_help=False
@@ -294,10 +308,30 @@ def _cmd_run(args: argparse.Namespace, environ: Any) -> int:
     from controller.recipe import load_job
 
     # check both files completely before anything connects or moves
+    if not args.time_scale > 0:
+        raise UserError(f"--time-scale: must be > 0, got {args.time_scale}")
     config = load_station_config(args.config)
     job = load_job(args.job)
     operation = _import("controller.operation", "chipcell run")
-    return _exit_code(operation.run_job(config=config, job=job, resume=args.resume))
+    start_error = getattr(operation, "JobStartError", None)
+    try:
+        result = operation.run_job(
+            config,
+            job,
+            resume=args.resume,
+            nominal=args.nominal,
+            time_scale=args.time_scale,
+            api=not args.no_api,
+            progress=not args.no_progress,
+        )
+    except Exception as exc:
+        if isinstance(start_error, type) and isinstance(exc, start_error):
+            raise UserError(str(exc)) from exc
+        raise
+    words = [str(getattr(result, k, "") or "") for k in ("status", "message")]
+    if any(words):
+        print("chipcell run: " + ": ".join(w for w in words if w))
+    return _exit_code(result)
 
 
 def _cmd_delegate(module: str, what: str, argv: Sequence[str]) -> int:

@@ -118,25 +118,44 @@ def test_run_checks_both_files_then_delegates(
 ) -> None:
     calls: list[dict[str, Any]] = []
 
-    def run_job(**kw: Any) -> int:
-        calls.append(kw)
-        return 0
+    def run_job(config: Any, job: Any, **kw: Any) -> Any:
+        calls.append({"config": config, "job": job, **kw})
+        return types.SimpleNamespace(status="complete", exit_code=0, message="24 placed")
 
     fake_module(monkeypatch, "controller.operation", run_job=run_job)
     station = tmp_path / "station.toml"
     station.write_text(default_station_text())
     args = ["run", "--config", str(station), "--job", str(default_job_path())]
-    assert main([*args, "--resume"], environ={}) == 0
+    assert main([*args, "--resume", "--time-scale", "10"], environ={}) == 0
     (kw,) = calls
-    assert kw["resume"] is True
+    assert kw["resume"] is True and kw["time_scale"] == 10.0 and kw["api"] is True
     assert kw["config"].station_id == "sim-1" and kw["job"].job_id == "demo-24"
+
+
+def test_run_start_error_is_a_user_error(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: Any
+) -> None:
+    class JobStartError(RuntimeError):
+        pass
+
+    def run_job(config: Any, job: Any, **kw: Any) -> Any:
+        raise JobStartError("station not connected; unreachable parts:\n  x: timeout")
+
+    fake_module(monkeypatch, "controller.operation", run_job=run_job, JobStartError=JobStartError)
+    station = tmp_path / "station.toml"
+    station.write_text(default_station_text())
+    args = ["run", "--config", str(station), "--job", str(default_job_path())]
+    assert main(args, environ={}) == 2
+    assert capsys.readouterr().err.strip() == (
+        "chipcell: error: station not connected; unreachable parts: x: timeout"
+    )
 
 
 def test_run_with_a_bad_recipe_never_reaches_the_station(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: Any
 ) -> None:
     calls: list[Any] = []
-    fake_module(monkeypatch, "controller.operation", run_job=lambda **kw: calls.append(kw))
+    fake_module(monkeypatch, "controller.operation", run_job=lambda *a, **kw: calls.append(kw))
     station = tmp_path / "station.toml"
     station.write_text(default_station_text())
     job = tmp_path / "job.toml"
