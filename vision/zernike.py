@@ -199,7 +199,7 @@ def _recentre(
         centre = np.floor(est + 0.5).astype(np.int64)
         centre[:, 0] = np.clip(centre[:, 0], -1, wid)
         centre[:, 1] = np.clip(centre[:, 1], -1, hgt)
-        table = shifted.at(est - centre)  # (N, K, 3, size + 2, size + 2)
+        snapped, table = shifted.snapped(est - centre)  # table (N, K, 3, size + 2, size + 2)
         block = windows(padded, centre + pad, size + 4)
         mid = block[:, 1:-1, 1:-1]
         gx = 0.5 * (block[:, 1:-1, 2:] - block[:, 1:-1, :-2])
@@ -212,7 +212,7 @@ def _recentre(
         moments = {name: values[:, i] for i, name in enumerate(RECENTRE_KERNELS)}
         offset, phi_new, k_new, _ = edge_from_moments(moments, size)
         ok = (k_new > MIN_STEP) & (np.hypot(offset[:, 0], offset[:, 1]) < 1.5)
-        est = np.where(ok[:, None], est + offset, est)
+        est = np.where(ok[:, None], centre + snapped + offset, est)
         phi = np.where(ok, phi_new, phi)
         k = np.where(ok, k_new, k)
     return est, phi, k, h

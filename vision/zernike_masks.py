@@ -157,13 +157,25 @@ class ShiftedMasks:
         self._sat = np.stack(tables)  # (3K, n + 1, n + 1): V, V*u, V*v per kernel
 
         # masks at every node of an offset grid of spacing 1 / nodes, blended bilinearly by at()
-        self.nodes = resolution // 2
+        self.nodes = resolution
         grid = np.arange(-self.nodes // 2, self.nodes // 2 + 1) / self.nodes
         gx, gy = np.meshgrid(grid, grid)
         node_offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)
-        self._node_masks = self._from_tables(node_offsets).reshape(
-            len(grid), len(grid), len(kernels), 3, self.block, self.block
+        self._node_masks = (
+            self._from_tables(node_offsets)
+            .astype(np.float32)
+            .reshape(len(grid), len(grid), len(kernels), 3, self.block, self.block)
         )
+
+    def snapped(self, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(offsets snapped to the nearest grid node (N, 2), their masks (N, K, 3, b, b)).
+
+        A re-centred estimate only needs the window *near* the edge: measured from the snapped
+        centre it is exact, so snapping costs no accuracy and saves the blend of :meth:`at`.
+        """
+        off = np.clip(np.asarray(offsets, dtype=np.float64), -0.5, 0.5)
+        q = np.rint((off + 0.5) * self.nodes).astype(np.int64)
+        return q / self.nodes - 0.5, self._node_masks[q[:, 1], q[:, 0]]
 
     def at(self, offsets: np.ndarray) -> np.ndarray:
         """Masks (N, K, 3, block, block): T, Gx, Gy per kernel for offsets (N, 2) (ox, oy).
