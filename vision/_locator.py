@@ -100,6 +100,7 @@ class Locator:
         ignore_polarity: bool = False,
         level: int | None = None,
         max_align_points: int = 3000,
+        align_smoothing: float = 0.7,
     ) -> None:
         tpl = _inputs.grey_image(template, "template")
         h, w = tpl.shape
@@ -113,14 +114,18 @@ class Locator:
         if level is not None and (not isinstance(level, int) or level < 0 or level > 6):
             raise _inputs.SearchParameterError(f"level must be an int in 0..6, got {level!r}")
         self.level: int = auto if level is None else level
+        #: Gaussian sigma (px) applied to template and image before the level-0 alignment
+        self.align_smoothing = float(align_smoothing)
         pyr = _pyramid.build(tpl.astype(np.float32), self.level)
         self.levels: list[LevelModel] = []
         self.align_models: list[refine.AlignModel] = []
         for lv, img in enumerate(pyr):
             lm = level_model(img, self.origin, lv)
             self.levels.append(lm)
+            smooth = refine.presmooth(img, self.align_smoothing if lv == 0 else 0.0)
+            sgx, sgy = edges.gradient(smooth)
             self.align_models.append(refine.AlignModel.from_template(
-                img, lm.gx, lm.gy, lm.origin, max_points=max(max_align_points >> (2 * lv), 200)))
+                smooth, sgx, sgy, lm.origin, max_points=max(max_align_points >> (2 * lv), 200)))
         if len(self.levels[0].points) < 8 or len(self.levels[-1].points) < 8:
             raise _inputs.NoEdgesError(
                 "template has no usable edges (flat or too faint); it cannot be matched")
@@ -224,13 +229,21 @@ class Locator:
         field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength)
         n_cand = max(2 * max_matches, max_matches + 3)
         cands = self._vote(top, (gx, gy), pts, angle_range, n_cand)
+        if self.ignore_polarity:  # vote again as if the image were contrast-inverted
+            flipped = edges.EdgePoints(x=pts.x, y=pts.y, gx=-pts.gx, gy=-pts.gy)
+            cands += self._vote(top, (-gx, -gy), flipped, angle_range, n_cand)
+            cands.sort(key=lambda c: -c.votes)
         angle_step = float(np.rad2deg(1.0 / max(_rms(lm.rel), 1.0)))
         # eq. (9) at the voting level for every (position, rotation peak) option
         coarse: list[tuple[float, np.ndarray, list[float], float]] = []
         for cand in cands:
+            starts = np.array(cand.poses, dtype=np.float64).reshape(-1, 3)
+            quick = sim.scores(field, lm.rel, lm.unit, starts, self.ignore_polarity)
             options = []
-            for start in cand.poses:
-                pose, value = refine.eq9_refine(field, lm.rel, lm.unit, np.array(start),
+            for start, q in zip(starts, quick, strict=True):
+                if q < 0.8 * quick.max():
+                    continue  # a clearly worse rotation peak: not worth the 3x3x3 fit
+                pose, value = refine.eq9_refine(field, lm.rel, lm.unit, start,
                                                 angle_step, self.ignore_polarity)
                 options.append((value, pose))
             options.sort(key=lambda t: -t[0])
@@ -277,10 +290,18 @@ class Locator:
         L = self.level
         pose = pose0.copy()
         residual = float("nan")
+        photo: np.ndarray | None = None
         for lv in range(max(L - 1, 0), -1, -1):
-            aligned = self._align(pyr[lv], lv, pose)
+            aligned = self._align(pyr[lv], lv, pose, photo)
             if aligned is not None:
-                pose, residual = aligned
+                pose, residual, photo = aligned
+        if not residual <= self._residual_limit(pyr[0], pose):
+            # a false minimum (seen with occlusion when the start was > 1 px off): restart
+            # from 1 px steps around the estimate, keep the best fit
+            for dx, dy in ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)):
+                retry = self._align(pyr[0], 0, pose + np.array([dx, dy, 0.0]))
+                if retry is not None and retry[1] < residual:
+                    pose, residual, photo = retry
         score = self._score0(pyr[0], pose)
         if alternatives:
             ref0 = self.ref_rel * 2.0 ** L
@@ -289,37 +310,62 @@ class Locator:
                 a = pose[2] + offset
                 c = p_ref - ref0 * sim.rotor(a)
                 alt = np.array([c.real, c.imag, a])
-                aligned = self._align(pyr[0], 0, alt)
+                aligned = self._align(pyr[0], 0, alt, photo)
                 if aligned is None:
                     continue
                 alt_score = self._score0(pyr[0], aligned[0])
                 if alt_score > score:
-                    pose, residual = aligned
+                    pose, residual, photo = aligned
                     score = alt_score
         return Match(x=float(pose[0]), y=float(pose[1]), angle=float(sim.wrap_deg(pose[2])),
                      score=score, votes=float(votes), residual=residual, level=L)
 
+    def _residual_limit(self, image: np.ndarray, pose: np.ndarray) -> float:
+        """Largest plausible RMS alignment residual at level 0 (grey levels).
+
+        Four times the noise of the smoothed image (estimated from the median absolute
+        4-neighbour Laplacian, whose variance is 20 sigma^2 for white noise), at least 3.
+        """
+        local, _, _ = _window(image, pose[0], pose[1], self.levels[0].radius + 8.0)
+        if local is None:
+            return float("inf")
+        smooth = refine.presmooth(local, self.align_smoothing)
+        lap = cv2.Laplacian(smooth, cv2.CV_32F, ksize=1)
+        sigma = 1.4826 * float(np.median(np.abs(lap))) / np.sqrt(20.0)
+        return max(4.0 * sigma, 3.0)
+
     def _align(
-        self, image: np.ndarray, lv: int, pose: np.ndarray
-    ) -> tuple[np.ndarray, float] | None:
-        """Photometric alignment at level ``lv`` of a level-0 pose; None if it fails."""
+        self,
+        image: np.ndarray,
+        lv: int,
+        pose: np.ndarray,
+        photometric: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """Photometric alignment at level ``lv`` of a level-0 pose; None if it fails.
+
+        Returns the level-0 pose, the RMS residual and the photometric parameters.
+        """
         s = 2.0 ** -lv
         local, x0, y0 = _window(image, pose[0] * s, pose[1] * s, self.levels[lv].radius + 8.0)
         if local is None:
             return None
         start = np.array([pose[0] * s - x0, pose[1] * s - y0, pose[2]])
+        clipped = refine.clipped_mask(local)
         if lv == 0:
+            local = refine.presmooth(local, self.align_smoothing)
             res = refine.align(local, self.align_models[0], start, max_iterations=10,
-                               tolerance=1e-3)
+                               tolerance=1e-3, photometric=photometric, clipped=clipped)
         else:
             res = refine.align(local, self.align_models[lv], start, max_iterations=4,
-                               tolerance=1e-2, robust_after=4)
+                               tolerance=1e-2, photometric=photometric, clipped=clipped)
         if not np.all(np.isfinite(res.pose)):
             return None
         if np.hypot(res.pose[0] - start[0], res.pose[1] - start[1]) > 3.0:
             return None  # diverged: keep the previous estimate
         out = np.array([(res.pose[0] + x0) / s, (res.pose[1] + y0) / s, res.pose[2]])
-        return out, res.residual
+        photo = res.photometric.copy()
+        photo[4] = 0.0  # the blur term is level-specific
+        return out, res.residual, photo
 
     def _score0(self, image: np.ndarray, pose: np.ndarray) -> float:
         """Normalised gradient-direction similarity at level 0."""
@@ -358,18 +404,21 @@ def _window(
 
 
 def peaks_2d(acc: np.ndarray, radius: int, count: int, floor: float) -> list[tuple[int, int]]:
-    """Up to ``count`` local maxima (x, y) of ``acc`` >= ``floor``, >= ``radius`` px apart."""
-    k = 2 * max(radius, 1) + 1
-    dil = cv2.dilate(acc, np.ones((k, k), np.uint8))
+    """Up to ``count`` local maxima (x, y) of ``acc`` >= ``floor``, >= ``radius`` px apart.
+
+    Local maxima over 5x5 neighbourhoods, then greedy suppression by distance, best first.
+    """
+    dil = cv2.dilate(acc, np.ones((5, 5), np.uint8))
     ys, xs = np.nonzero((acc >= dil) & (acc >= floor) & (acc > 0))
     if len(xs) == 0:
         return []
     order = np.argsort(-acc[ys, xs], kind="stable")
     out: list[tuple[int, int]] = []
+    r2 = radius * radius
     for i in order:
         x, y = int(xs[i]), int(ys[i])
-        if all((x - px) ** 2 + (y - py) ** 2 >= radius * radius for px, py in out):
+        if all((x - px) ** 2 + (y - py) ** 2 >= r2 for px, py in out):
             out.append((x, y))
-        if len(out) == count:
-            break
+            if len(out) == count:
+                break
     return out

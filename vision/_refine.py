@@ -13,10 +13,13 @@ This gives roughly 0.1 px. To reach a few hundredths of a pixel we add a final s
 does not have (documented here as our extension): a Gauss-Newton least-squares alignment of
 the template's edge-band pixels to the image, with a photometric model (gain linear in the
 template coordinates, plus offset) so gain changes and linear illumination ramps are absorbed,
-and Huber re-weighting so occluded pixels lose their pull. The image is sampled with Lanczos-4
+and Tukey re-weighting (after a least-median-of-squares photometric start) so occluded
+pixels lose their pull. The image is sampled with Lanczos-4
 interpolation at the posed template pixels; the geometric Jacobian uses the template's
 gradient rotated into the image (an ESM-style constant-Jacobian approximation), which changes
-only the convergence path, not the least-squares optimum.
+only the convergence path, not the least-squares optimum. A template-Laplacian column absorbs
+a blur difference between template and image, and pixels next to clipped (0/255) pixels are
+left out.
 """
 
 from __future__ import annotations
@@ -84,15 +87,18 @@ def eq9_refine(
 class AlignModel:
     """Template edge-band pixels for the photometric alignment at one pyramid level.
 
-    ``rel``: (N, 2) float64 offsets of the pixels from the template origin (level px);
-    ``value``: (N,) template grey levels; ``grad``: (N, 2) template 5-tap gradients;
-    ``norm``: (N, 2) offsets scaled to about [-1, 1] (for the spatial gain terms).
+    ``rel``: (N, 2) offsets of the pixels from the template origin (level px); ``grad``:
+    (N, 2) template 5-tap gradients; ``cols``: (N, 5) photometric design columns
+    ``T, T u, T v, 1, L`` with T the template grey level, (u, v) = rel scaled to about
+    [-1, 1] (spatial gain terms) and L the template Laplacian (to first order a blur
+    difference between template and image adds a multiple of it); ``basis``: (N, 3)
+    ``1, u, v``, so the local gain is ``basis @ photometric[:3]``.
     """
 
     rel: np.ndarray
-    value: np.ndarray
     grad: np.ndarray
-    norm: np.ndarray
+    cols: np.ndarray
+    basis: np.ndarray
 
     @classmethod
     def from_template(
@@ -119,104 +125,227 @@ class AlignModel:
             pick.sort()
             ys, xs = ys[pick], xs[pick]
         rel = np.stack([xs - origin[0], ys - origin[1]], axis=1).astype(np.float64)
-        half = max(w, h) / 2.0
+        norm = rel / (max(w, h) / 2.0)
+        value = template[ys, xs].astype(np.float64)
+        lap = cv2.Laplacian(template.astype(np.float32), cv2.CV_32F, ksize=1)[ys, xs]
+        one = np.ones_like(value)
         return cls(
             rel=rel,
-            value=template[ys, xs].astype(np.float64),
             grad=np.stack([gx[ys, xs], gy[ys, xs]], axis=1).astype(np.float64),
-            norm=rel / half,
+            cols=np.stack([value, value * norm[:, 0], value * norm[:, 1], one,
+                           lap.astype(np.float64)], axis=1),
+            basis=np.stack([one, norm[:, 0], norm[:, 1]], axis=1),
         )
 
 
 @dataclass(frozen=True)
 class AlignResult:
-    """Outcome of :func:`align`: pose (3,), RMS residual (grey levels), iterations run."""
+    """Outcome of :func:`align`: pose (3,), RMS residual (grey levels), iterations run,
+    photometric parameters (g0, g1, g2, e, b) (reusable as the start at another level)."""
 
     pose: np.ndarray
     residual: float
     iterations: int
     converged: bool
+    photometric: np.ndarray
 
 
-def _sample(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Lanczos-4 samples of a float32 image at points (N,); NaN outside the image."""
-    mx = x.astype(np.float32).reshape(1, -1)
-    my = y.astype(np.float32).reshape(1, -1)
-    out = cv2.remap(image, mx, my, cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REPLICATE)
+def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bicubic (Catmull-Rom, a = -0.5) samples of ``image`` at points (N,), float64.
+
+    Not ``cv2.remap``: it rounds sub-pixel positions to 1/32 px and its cubic (a = -0.75)
+    does not reproduce linear ramps, which together bias a pose by up to 0.05 px when all
+    samples share one sub-pixel phase (a die at 0 or 90 degrees). Catmull-Rom reproduces
+    quadratics exactly. Points are clamped to the image.
+    """
     h, w = image.shape
-    inside = (x >= 2) & (x <= w - 3) & (y >= 2) & (y <= h - 3)
-    return np.where(inside, out.reshape(-1).astype(np.float64), np.nan)
+    xc = np.clip(x, 1.0, w - 3.0 + 0.999999)
+    yc = np.clip(y, 1.0, h - 3.0 + 0.999999)
+    ix = np.floor(xc).astype(np.int64)
+    iy = np.floor(yc).astype(np.int64)
+    wx = _cr_weights(xc - ix)
+    wy = _cr_weights(yc - iy)
+    flat = image.reshape(-1)
+    base = (iy - 1) * w + (ix - 1)
+    out = np.zeros(len(x))
+    for j in range(4):
+        row = base + j * w
+        acc = (wx[:, 0] * flat[row] + wx[:, 1] * flat[row + 1] + wx[:, 2] * flat[row + 2]
+               + wx[:, 3] * flat[row + 3])
+        out += wy[:, j] * acc
+    return out
+
+
+def _cr_weights(t: np.ndarray) -> np.ndarray:
+    """Catmull-Rom weights (N, 4) for taps at -1, 0, 1, 2 and fractional offsets t (N,)."""
+    t2 = t * t
+    t3 = t2 * t
+    return np.stack([
+        0.5 * (-t3 + 2 * t2 - t),
+        0.5 * (3 * t3 - 5 * t2 + 2),
+        0.5 * (-3 * t3 + 4 * t2 + t),
+        0.5 * (t3 - t2),
+    ], axis=1)
+
+
+def presmooth(image: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing (float32) applied identically to template and image before the
+    alignment: it removes the frequencies that sub-pixel interpolation gets wrong (an area-
+    sampled edge is not band-limited, so at 0/90 degrees, where every sample has the same
+    sub-pixel phase, cubic interpolation alone biases the pose by up to ~0.05 px)."""
+    img = image.astype(np.float32, copy=False)
+    if sigma <= 0:
+        return img
+    return cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma,
+                            borderType=cv2.BORDER_REPLICATE)
+
+
+def clipped_mask(image: np.ndarray) -> np.ndarray | None:
+    """uint8 mask of pixels within 2 px of a clipped (0 or 255) pixel, or None if none."""
+    bad = (image >= 254.5) | (image <= 0.5)
+    if not bad.any():
+        return None
+    return cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8))
+
+
+def _median(values: np.ndarray, max_count: int = 800) -> float:
+    """Median of (an evenly strided subsample of at most ~``max_count`` of) ``values``."""
+    if values.size == 0:
+        return 0.0
+    sub = values[:: max(values.size // max_count, 1)]
+    k = sub.size // 2
+    return float(np.partition(sub, k)[k])
+
+
+def _tukey(residual: np.ndarray, sigma: float) -> np.ndarray:
+    """Tukey biweight weights for residuals, tuning constant 4.685 sigma."""
+    t = np.minimum(np.abs(residual) / (4.685 * sigma + 1e-9), 1.0)
+    return (1.0 - t * t) ** 2
+
+
+def _huber(residual: np.ndarray, sigma: float) -> np.ndarray:
+    """Huber weights for residuals, k = 2 sigma (convex: one minimum, bounded bias)."""
+    k = 2.0 * sigma + 1e-9
+    return np.minimum(1.0, k / np.maximum(np.abs(residual), 1e-12))
+
+
+def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 2) -> np.ndarray:
+    """Photometric parameters, robust to occlusion.
+
+    Least median of squares over 40 random pixel pairs gives a gain and offset that ignore up
+    to half of the pixels; Tukey-reweighted least squares over all columns follows. (Plain
+    least squares first would let an occluded quarter skew gain and offset so much that every
+    pixel looks like an outlier afterwards.) ``cols`` columns: T, T u, T v, 1, Laplacian.
+    """
+    T = cols[:, 0]
+    n = len(T)
+    photo = np.zeros(cols.shape[1])
+    photo[0] = 1.0
+    rng = np.random.default_rng(0)
+    i = rng.integers(0, n, 40)
+    j = rng.integers(0, n, 40)
+    dt = T[j] - T[i]
+    good = np.abs(dt) > 10.0
+    if good.any():
+        i, j, dt = i[good], j[good], dt[good]
+        gain = (sample[j] - sample[i]) / dt
+        offset = sample[i] - gain * T[i]
+        sub = np.arange(0, n, max(n // 300, 1))  # the median of 300 pixels is enough
+        med = np.median(np.abs(sample[None, sub] - gain[:, None] * T[None, sub]
+                               - offset[:, None]), axis=1)
+        best = int(np.argmin(med))
+        photo[0], photo[3] = gain[best], offset[best]
+    for _ in range(rounds):
+        r = sample - cols @ photo
+        w = _tukey(r, 1.4826 * _median(np.abs(r)))
+        cw = cols * w[:, None]
+        photo = np.linalg.solve(cw.T @ cols + 1e-9 * np.eye(cols.shape[1]), cw.T @ sample)
+    return photo
 
 
 def align(
     image: np.ndarray,
     model: AlignModel,
     pose: np.ndarray,
-    max_iterations: int = 12,
-    tolerance: float = 2e-4,
-    robust_after: int = 3,
+    max_iterations: int = 10,
+    tolerance: float = 1e-3,
+    photometric: np.ndarray | None = None,
+    huber_iterations: int = 0,
+    clipped: np.ndarray | None = None,
 ) -> AlignResult:
     """Gauss-Newton alignment of ``model`` to a float32 ``image`` from ``pose`` (x, y, deg).
 
-    Minimises sum_k w_k (I(c + R(a) r_k) - (g0 + g1 u_k + g2 v_k) T_k - e)^2 over the pose
-    (c, a) and photometric (g0, g1, g2, e), with Huber weights w_k (k = 2 sigma, sigma from
-    the median absolute residual) from iteration ``robust_after + 1`` on (plain least
-    squares before, so large residuals can pull a pose that starts a pixel or two off).
-    Stops when the pose step moves every model point by less than ``tolerance`` px.
+    Minimises sum_k w_k (I(c + R(a) r_k) - (g0 + g1 u_k + g2 v_k) T_k - e - b L_k)^2 over
+    the pose (c, a) and the photometric parameters (g0, g1, g2, e, b) (see
+    :class:`AlignModel`), with Huber weights (k = 2 sigma) for the first ``huber_iterations``
+    iterations (convex: a start a pixel or two off cannot fall into a false minimum) and
+    Tukey biweights (c = 4.685 sigma) after, so occluded pixels drop out; sigma = 1.4826
+    median |r|, re-estimated every iteration. The photometric start is
+    ``photometric`` or a robust fit at the starting pose. Image pixels within 2 px of a
+    clipped (0 or 255) pixel (``clipped``: mask from :func:`clipped_mask` of the raw image,
+    nonzero = leave out) are left out: saturation is not in the model. Stops (converged)
+    when the pose step moves the model by less than ``tolerance`` px, from the second
+    iteration on.
     """
     p = np.asarray(pose, dtype=np.float64).copy()
     rx, ry = model.rel[:, 0], model.rel[:, 1]
-    radius = float(np.sqrt(np.mean(rx * rx + ry * ry))) if len(rx) else 1.0
-    photo: np.ndarray | None = None
-    weights = np.ones(len(rx))
+    gtx, gty = model.grad[:, 0], model.grad[:, 1]
+    n = len(rx)
+    h, w = image.shape
+    radius = float(np.sqrt(np.mean(rx * rx + ry * ry))) if n else 1.0
+    photo = None if photometric is None else np.asarray(photometric, dtype=np.float64).copy()
+    J = np.empty((n, 8))
+    J[:, 3:] = -model.cols
     residual = float("nan")
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
         a = np.deg2rad(p[2])
         c, s = np.cos(a), np.sin(a)
-        qx = p[0] + c * rx + s * ry
-        qy = p[1] - s * rx + c * ry
-        sample = _sample(image, qx, qy)
-        ok = np.isfinite(sample)
-        if ok.sum() < 20:
+        ox = c * rx + s * ry  # rotated offsets
+        oy = c * ry - s * rx
+        qx = ox + p[0]
+        qy = oy + p[1]
+        ok = (qx >= 2) & (qx <= w - 3) & (qy >= 2) & (qy <= h - 3)
+        sample = catmull_rom(image, qx, qy)
+        if clipped is not None:
+            ok &= _nearest(clipped, qx, qy) == 0
+        if np.count_nonzero(ok) < 20:
             break
-        T = model.value
-        u, v = model.norm[:, 0], model.norm[:, 1]
-        photo_cols = np.stack([T, T * u, T * v, np.ones_like(T)], axis=1)
-        if photo is None:  # initial photometric fit at the starting pose
-            photo, *_ = np.linalg.lstsq(photo_cols[ok], sample[ok], rcond=None)
-        gain = photo[0] + photo[1] * u + photo[2] * v
-        predicted = photo_cols @ photo
-        r = np.where(ok, sample - predicted, 0.0)
-        # image gradient predicted from the template gradient rotated into the image frame
-        gtx, gty = model.grad[:, 0], model.grad[:, 1]
-        gix = gain * (c * gtx + s * gty)
-        giy = gain * (-s * gtx + c * gty)
-        # d q / d a for q = c + R(a) r, R = [[cos, sin], [-sin, cos]]
-        dqx = -s * rx + c * ry
-        dqy = -c * rx - s * ry
-        J = np.concatenate(
-            [np.stack([gix, giy, (gix * dqx + giy * dqy) * (np.pi / 180.0)], axis=1),
-             -photo_cols], axis=1)
-        if it <= robust_after:  # plain least squares while far from the optimum
-            weights = ok.astype(np.float64)
-        else:
-            absr = np.abs(r)
-            k = 2.0 * (1.4826 * float(np.median(absr[ok])) + 1e-6)
-            weights = np.where(absr <= k, 1.0, k / np.maximum(absr, 1e-12)) * ok
-        Jw = J * weights[:, None]
+        if photo is None:
+            photo = _robust_photometric(model.cols[ok], sample[ok])
+        r = sample - model.cols @ photo
+        r[~ok] = 0.0
+        gain = model.basis @ photo[:3]
+        J[:, 0] = gain * (c * gtx + s * gty)  # image gradient predicted from the template's
+        J[:, 1] = gain * (c * gty - s * gtx)
+        J[:, 2] = (J[:, 0] * oy - J[:, 1] * ox) * (np.pi / 180.0)  # dq/da = (oy, -ox)
+        sigma = 1.4826 * _median(np.abs(r[ok]))
+        wts = _huber(r, sigma) if it <= huber_iterations else _tukey(r, sigma)
+        wts[~ok] = 0.0
+        Jw = J * wts[:, None]
         H = Jw.T @ J
-        g = Jw.T @ r
         try:
-            delta = -np.linalg.solve(H + 1e-9 * np.eye(7), g)
+            delta = -np.linalg.solve(H + 1e-9 * np.eye(8), Jw.T @ r)
         except np.linalg.LinAlgError:
             break
         p += delta[:3]
         photo = photo + delta[3:]
-        residual = float(np.sqrt(np.sum(weights * r * r) / max(np.sum(weights), 1.0)))
+        residual = float(np.sqrt(np.sum(wts * r * r) / max(float(np.sum(wts)), 1.0)))
         step_px = np.hypot(delta[0], delta[1]) + abs(np.deg2rad(delta[2])) * radius
-        if step_px < tolerance:
+        if step_px < tolerance and it > huber_iterations + 1:
             converged = True
             break
-    return AlignResult(pose=p, residual=residual, iterations=it, converged=converged)
+    if photo is None:
+        photo = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+    return AlignResult(pose=p, residual=residual, iterations=it, converged=converged,
+                       photometric=photo)
+
+
+def _nearest(mask: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Nearest-pixel samples of a uint8 mask at points (N,); 1 outside."""
+    mx = x.astype(np.float32).reshape(1, -1)
+    my = y.astype(np.float32).reshape(1, -1)
+    out = cv2.remap(mask, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=1)
+    return out.reshape(-1)

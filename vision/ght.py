@@ -64,8 +64,12 @@ class GHT(Locator):
         self.r_table = tables.BinnedTable.build(np.angle(lm.unit), self.theta_bins,
                                                 self.theta_tol)
 
-    def angles(self, angle_range: tuple[float, float] | None) -> np.ndarray:
-        """Quantised rotations phi_k (deg) searched for ``angle_range`` (start, width)."""
+    def angles(self, angle_range: tuple[float, float] | None = None) -> np.ndarray:
+        """Quantised rotations phi_k (deg) searched for ``angle_range`` (lo, hi) as in find."""
+        return self._angles(_inputs.check_angle_range(angle_range))
+
+    def _angles(self, angle_range: tuple[float, float] | None) -> np.ndarray:
+        """Quantised rotations for a checked range (start, width) (None = full circle)."""
         if angle_range is None:
             return np.arange(0.0, 360.0, self.angle_step)
         start, width = angle_range
@@ -81,7 +85,7 @@ class GHT(Locator):
         n_candidates: int,
     ) -> list[Candidate]:
         h, w = top.shape
-        phis = self.angles(angle_range)
+        phis = self._angles(angle_range)
         theta = np.angle(pts.unit)
         pos = pts.x + 1j * pts.y
         acc = np.zeros((len(phis), h, w), dtype=np.float32)
@@ -101,7 +105,7 @@ class GHT(Locator):
         best = acc.max(axis=0)
         th, tw = self.levels[self.level].edge_mask.shape
         radius = max(int(0.4 * min(th, tw)), 2)
-        found = peaks_2d(best, radius, n_candidates, 0.2 * float(best.max()))
+        found = peaks_2d(best, radius, n_candidates, 0.35 * float(best.max()))
         out = []
         for x, y in found:
             profile = acc[:, y, x].astype(np.float64)

@@ -130,7 +130,7 @@ class LIGHT(Locator):
         th, tw = self.levels[self.level].edge_mask.shape
         radius = max(int(0.4 * min(th, tw)), 2)
         peak_max = float(acc.max())
-        found = peaks_2d(acc, radius, n_candidates, 0.2 * peak_max)
+        found = peaks_2d(acc, radius, n_candidates, 0.35 * peak_max)
         out = []
         for x, y in found:
             angles = self._rotation(pts, float(x), float(y), angle_range)
