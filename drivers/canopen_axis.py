@@ -153,6 +153,11 @@ class CanopenAxis(Axis):
                                            f"within {timeout} s (is SYNC running?)", self.name)
             time.sleep(0.0005)
 
+    def _fresh(self) -> None:
+        """Wait for two TPDOs: the cached statusword then reflects every frame sent before."""
+        self._wait_tpdo(self.status_timeout)
+        self._wait_tpdo(self.status_timeout)
+
     def _detach(self) -> None:
         net = self.network.network
         self.node.pdo.stop()
@@ -252,6 +257,7 @@ class CanopenAxis(Axis):
     def _enable(self) -> None:
         with self._lock:
             self._want_enabled = True
+            self._fresh()
             self._set_mode(MODE_PROFILE_POSITION)
             self._state_to("OPERATION ENABLED")
             self._controlword = CW_ENABLE_OPERATION
@@ -259,6 +265,7 @@ class CanopenAxis(Axis):
     def _disable(self) -> None:
         with self._lock:
             self._want_enabled = False
+            self._fresh()
             self._state_to("SWITCH ON DISABLED")
 
     def _start_homing(self) -> None:
@@ -271,9 +278,7 @@ class CanopenAxis(Axis):
             self._send_controlword(CW_ENABLE_OPERATION)
             self._homing = True
             self._send_controlword(CW_ENABLE_OPERATION | CW_NEW_SET_POINT)
-            # two fresh TPDOs: the statusword now reflects the homing start, not the past
-            self._wait_tpdo(self.status_timeout)
-            self._wait_tpdo(self.status_timeout)
+            self._fresh()  # the statusword now reflects the homing start, not the past
 
     def _finish_homing(self) -> None:
         with self._lock:
@@ -322,8 +327,10 @@ class CanopenAxis(Axis):
 
     def _reset_alarm(self) -> None:
         with self._lock:
+            self._fresh()  # the fault state may not have reached the cache yet
             self._send_controlword(0)
             self._send_controlword(CW_FAULT_RESET)
+            self._fresh()
             cleared = self._wait_status(lambda s: s & SW_FAULT_MASK != SW_FAULT,
                                         max(0.5, 5 * self.ack_timeout))
             self._send_controlword(0)
