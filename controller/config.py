@@ -477,12 +477,12 @@ def load_station_config(
 
 def default_station_path() -> Path:
     """The packaged example station.toml for the simulator (``controller/defaults``)."""
-    return Path(str(resources.files("controller") / "defaults" / "station.toml"))
+    return Path(str(resources.files("controller.defaults") / "station.toml"))
 
 
 def default_station_text() -> str:
     """The packaged example station.toml, as text."""
-    return (resources.files("controller") / "defaults" / "station.toml").read_text("utf-8")
+    return (resources.files("controller.defaults") / "station.toml").read_text("utf-8")
 
 
 def load_default_station_config(

@@ -369,13 +369,13 @@ def load_job(path: str | Path) -> Job:
 
 def default_job_path() -> Path:
     """The packaged example job.toml (24 dies on the simulator's default wafer/substrate)."""
-    return Path(str(resources.files("controller") / "defaults" / "job.toml"))
+    return Path(str(resources.files("controller.defaults") / "job.toml"))
 
 
 def load_default_job(die_count: int | None = None) -> Job:
     """The packaged example job, optionally with another ``die_count`` (checked the same way;
     the strip count grows to hold that many dies)."""
-    text = (resources.files("controller") / "defaults" / "job.toml").read_text("utf-8")
+    text = (resources.files("controller.defaults") / "job.toml").read_text("utf-8")
     data = tomllib.loads(text)
     if die_count is not None:
         data["job"]["die_count"] = die_count
