@@ -28,6 +28,14 @@ vision.bench_subpixel``). What is left is the pixel-model error at the pixels th
 it is larger (up to 0.013 px, axis-aligned edges) when an image was blurred *after* pixel
 sampling, which keeps a sharp sub-pixel step inside each pixel. A'31 and A40 are used by the
 intersection test (:mod:`vision.zernike_corners`).
+
+Curvature term (improved method only). The step model is straight, so a curved edge through
+the centre still gives A20 != 0 (a 30 px circle: 0.046 px bias). For an edge
+x' = l + c y'^2 (disc units), to first order in c and l, integrating the removed sliver along
+the edge: A20 = (2/3) k l - (2/15) k c and A'22 = (2/3) k l + (2/5) k c, where A'22 is the
+m = 2 moment rotated by 2 phi (for a straight edge A'22 = A20 exactly). Eliminating c:
+``l = A20 / A'11 + (A'22 - A20) / (4 A'11)``. With it the 30 px circle's bias drops to
+< 0.001 px and straight edges are unchanged.
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ METHODS: dict[str, tuple[int, tuple[str, ...]]] = {
     "ghosal5": (5, GHOSAL_KERNELS),
     "zernike7": (7, IMPROVED_KERNELS),
 }
-RECENTRE_KERNELS = ("11x", "11y", "20")
+RECENTRE_KERNELS = ("11x", "11y", "20", "22x", "22y")
 # windows whose step k is below this (grey levels) hold no edge: the point is returned unchanged
 MIN_STEP = 1e-6
 
@@ -147,6 +155,9 @@ def edge_from_moments(
     a11 = np.hypot(gx, gy)
     with np.errstate(divide="ignore", invalid="ignore"):
         ell = np.where(a11 > 0, moments["20"] / a11, 0.0)
+        if "22x" in moments:  # curvature term, see the module docstring
+            a22 = np.cos(2 * phi) * moments["22x"] + np.sin(2 * phi) * moments["22y"]
+            ell = ell + np.where(a11 > 0, 0.25 * (a22 - moments["20"]) / a11, 0.0)
     ell = np.clip(ell, -0.95, 0.95)
     k = 1.5 * a11 / (1.0 - ell**2) ** 1.5
     if "00" in moments:

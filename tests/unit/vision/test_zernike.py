@@ -60,9 +60,9 @@ def test_round_edge_table5() -> None:
     scene = ss.round_edge()
     improved = _edge_errors(scene, "zernike7")
     ghosal = _edge_errors(scene, "ghosal5")
-    # the step model is straight: a 30 px circle's sagitta over the 7x7 window biases it
-    assert improved.mean() <= 0.06  # the paper's Table 5: 0.057
-    assert ghosal.mean() > 2 * improved.mean()
+    # the improved method's curvature term removes the straight-step model's 0.046 px bias
+    assert improved.mean() <= 0.02  # the paper's Table 5: 0.057
+    assert ghosal.mean() > 10 * improved.mean()
 
 
 def test_edges_blurred_after_sampling_stay_within_target() -> None:
