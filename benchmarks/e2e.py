@@ -212,8 +212,11 @@ def plot(runs: list[dict[str, Any]], out: Path) -> list[Path]:
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for ax, key, unit in zip(axes, ("dx_um", "dy_um", "dtheta_deg"), ("um", "um", "deg"),
                              strict=True):
+        values = [p[key] for run in runs for p in run["units"]]
+        edges = np.linspace(min(values), max(values), 41) if values else 10
         for run in runs:
-            ax.hist([p[key] for p in run["units"]], bins=25, alpha=0.6, label=run["label"])
+            ax.hist([p[key] for p in run["units"]], bins=edges, alpha=0.6,
+                    label=run["label"])
         ax.set_xlabel(f"{key.split('_')[0][1:]} error ({unit})")
         ax.legend(fontsize=8)
     axes[0].set_ylabel("units")
