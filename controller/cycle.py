@@ -215,6 +215,7 @@ class CycleSettings:
     camera_retries: int = 2
     grab_timeout: float = 2.0
     search_radius_mm: float = 0.35
+    cross_reach_mm: float = 0.7  # half-size of the window searched for the cross (arms + slack)
     pixel_mm: float = 0.005  # nominal top-camera pixel size, for the search radius
     timeouts: Mapping[str, float] = field(default_factory=dict)
     default_timeout: float = 10.0
@@ -522,7 +523,13 @@ class LocateSite(Step):
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> str | None:
         image = cx.grab(cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
-        cross = cx.locate_cross(image)
+        h, w = image.shape[:2]
+        reach = cx.settings.cross_reach_mm / cx.settings.pixel_mm
+        x0, y0 = max(0, int((w - 1) / 2.0 - reach)), max(0, int((h - 1) / 2.0 - reach))
+        window = image[y0:min(h, int((h - 1) / 2.0 + reach) + 1),
+                       x0:min(w, int((w - 1) / 2.0 + reach) + 1)]
+        found = cx.locate_cross(window)
+        cross = None if found is None else _Shifted(found, x0, y0)
         if cross is None:
             raise CycleError(
                 CROSS_NOT_FOUND, f"no cross mark at site {unit.site.site_id}", self.name,
@@ -531,6 +538,20 @@ class LocateSite(Step):
         x, y = cx.calibration.top_point(float(cross.x), float(cross.y), hx, hy)
         unit.site_pose = Pose(x, y, fold90(cx.calibration.top_angle(float(cross.angle))))
         return None
+
+
+@dataclass(frozen=True)
+class _Shifted:
+    """A cross found in a window, in full-image pixels."""
+
+    x: float
+    y: float
+    angle: float
+
+    def __init__(self, found: Any, x0: int, y0: int) -> None:
+        object.__setattr__(self, "x", float(found.x) + x0)
+        object.__setattr__(self, "y", float(found.y) + y0)
+        object.__setattr__(self, "angle", float(found.angle))
 
 
 class MoveToPlace(Step):

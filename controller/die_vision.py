@@ -156,7 +156,7 @@ class DieModel:
         min_score: float = 0.6,
         ink_delta: float = 50.0,
         ink_min_area_px: int = 60,
-        angle_range: tuple[float, float] | None = None,
+        angle_range: tuple[float, float] | None = (-20.0, 20.0),
         matcher: Any | None = None,
     ) -> None:
         self.template = _as_gray(template)
@@ -186,8 +186,13 @@ class DieModel:
         self, image: np.ndarray, expect: tuple[float, float], radius_px: float
     ) -> DieSighting | None:
         """The die nearest ``expect`` (u, v) within ``radius_px``, or None if there is none."""
+        h, w = image.shape[:2]
+        reach = radius_px + self.template.shape[0] / 2.0 + 8.0
+        x0, y0 = max(0, int(expect[0] - reach)), max(0, int(expect[1] - reach))
+        x1, y1 = min(w, int(expect[0] + reach) + 1), min(h, int(expect[1] + reach) + 1)
         hits = self.matcher.find(
-            image, max_matches=9, min_score=self.min_score, angle_range=self.angle_range
+            image, max_matches=2, min_score=self.min_score, angle_range=self.angle_range,
+            roi=(x0, y0, x1 - x0, y1 - y0),
         )
         best = None
         best_d = radius_px

@@ -273,7 +273,10 @@ def make_locate_cross(world: World) -> Any:
         for pose in world.crosses.values():
             if abs(pose.x - cx) < 2.0 and abs(pose.y - cy) < 2.0:
                 u, v = world.pixel_of(pose.x, pose.y)
-                return Cross(u, v, pose.angle)
+                # the cycle searches a window around the image centre (default reach)
+                reach = CycleSettings().cross_reach_mm / PIXEL_MM
+                x0 = int(CENTRE_PX - reach)
+                return Cross(u - x0, v - x0, pose.angle)
         return None
 
     return locate

@@ -1,0 +1,179 @@
+"""``chipcell demo``: the main job on embedded defaults, against a simulator it starts itself.
+
+Steps: start ``chipcell-sim --truth-out OUT/truth.json`` (seed, time scale), build the drivers
+config from its ready line, calibrate unless ``OUT/calibration.json`` is valid for this station,
+run the packaged 24-die job (``--dies N`` places N good dies; inked and missing ones are skipped)
+with live progress and the chosen fault profile, then write ``OUT/report.json``,
+``OUT/report.md`` and ``OUT/post_place.png`` and print a summary (with the placement error
+against the simulator's ground truth). Exit 0 when the job completes; the simulator is stopped
+in every case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from controller.fault_profiles import PROFILES, FaultInjector, SimControl, profile
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="chipcell demo", description=__doc__.splitlines()[0])
+    p.add_argument("--dies", type=int, default=None, help="good dies to place (default 24)")
+    p.add_argument("--time-scale", type=float, default=5.0,
+                   help="simulator speed-up (machine s per wall s; default 5)")
+    p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
+    p.add_argument("--out", default="chipcell-demo-out", help="output folder")
+    p.add_argument("--faults", default="none", choices=sorted(PROFILES),
+                   help="fault-injection profile (default none)")
+    p.add_argument("--nominal", action="store_true",
+                   help="use nominal geometry instead of calibrating (a baseline run)")
+    p.add_argument("--recalibrate", action="store_true",
+                   help="calibrate even if a valid calibration file is present")
+    p.add_argument("--no-progress", action="store_true", help="no live progress line")
+    return p
+
+
+def truth_errors(truth: dict[str, Any], units: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Placement error of every placed unit against the simulator's truth (um, deg)."""
+    dies = {d["id"]: d for d in truth.get("dies", [])}
+    sites = {s["id"]: s for s in truth.get("sites", [])}
+    rows = []
+    for u in units:
+        if u.get("result") != "placed":
+            continue
+        die, site = dies.get(u["die_id"]), sites.get(u.get("site_id") or "")
+        if die is None or site is None:
+            continue
+        da = (die["angle"] - site["angle"] + 45.0) % 90.0 - 45.0
+        rows.append({"die_id": u["die_id"], "site_id": site["id"],
+                     "dx_um": (die["x"] - site["x"]) * 1000.0,
+                     "dy_um": (die["y"] - site["y"]) * 1000.0, "dtheta_deg": da})
+    out: dict[str, Any] = {"n": len(rows), "units": rows}
+    for key in ("dx_um", "dy_um", "dtheta_deg"):
+        vals = [r[key] for r in rows]
+        if len(vals) > 1:
+            mean = sum(vals) / len(vals)
+            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1))
+            out[key] = {"mean": mean, "std": std, "three_sigma": 3 * std,
+                        "max_abs": max(abs(v) for v in vals)}
+    return out
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the demo; returns the exit code (0 complete, 1 job not complete, 2 setup error)."""
+    args = _parser().parse_args(list(argv) if argv is not None else None)
+    from controller.calibration import run_calibration
+    from controller.calibration_model import (
+        CalibrationFileError,
+        load_calibration,
+        save_calibration,
+    )
+    from controller.config import load_default_station_config
+    from controller.operation import JobStartError, run_job
+    from controller.recipe import load_default_job
+    from controller.report import build_report, render_summary, write_report
+    from controller.sim_launch import SimLaunchError, SimSubprocess
+    from drivers.config import DriversConfig
+    from drivers.station import Station
+
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    triggers = profile(args.faults)
+    job = load_default_job(args.dies)
+    for stale in out.glob("journal.sqlite*"):
+        stale.unlink()
+    truth_path = out / "truth.json"
+    try:
+        sim = SimSubprocess(["--seed", str(args.seed), "--time-scale", str(args.time_scale),
+                             "--truth-out", str(truth_path)], log_path=out / "sim.log")
+    except SimLaunchError as exc:
+        _say(f"chipcell demo: {exc} (see {out / 'sim.log'})")
+        return 2
+    control: SimControl | None = None
+    injector: FaultInjector | None = None
+    try:
+        ready = sim.ready
+        _say(f"simulator ready (pid {ready.get('pid')}, time scale {args.time_scale:g}, "
+             f"seed {args.seed})")
+        config = load_default_station_config(out)
+        config = dataclasses.replace(config, drivers=DriversConfig.for_sim(ready))
+        cal_path = config.calibration.path
+        if not args.nominal:
+            cal = None
+            if not args.recalibrate:
+                try:
+                    cal = load_calibration(cal_path, config.station_id,
+                                           config.calibration.max_age_s)
+                    _say(f"calibration {cal_path} is valid: not recalibrating")
+                except CalibrationFileError as exc:
+                    _say(f"calibration needed: {exc}")
+            if cal is None:
+                t0 = time.monotonic()
+                station = Station.connect(config.drivers)  # type: ignore[arg-type]
+                try:
+                    for name in ("z", "theta", "x", "y"):
+                        station.axes[name].enable()
+                        if not station.axes[name].status.homed:
+                            station.axes[name].home()
+                    cal = run_calibration(station, config.geometry, _say,
+                                          station_id=config.station_id)
+                finally:
+                    station.close()
+                save_calibration(cal, cal_path)
+                _say(f"calibrated in {time.monotonic() - t0:.1f} s -> {cal_path}")
+        control_ep = ready["control"]
+        control = SimControl(control_ep["host"], int(control_ep["port"]))
+        injector = FaultInjector(triggers, control.send, log=_say)
+        t0 = time.monotonic()
+        try:
+            result = run_job(config, job, nominal=args.nominal, time_scale=args.time_scale,
+                             observers=[injector], on_ready=injector.attach,
+                             progress=not args.no_progress, say=_say,
+                             operator_timeout_s=60.0)
+        except JobStartError as exc:
+            _say(f"chipcell demo: {exc}")
+            return 2
+        wall = time.monotonic() - t0
+        injector.close()
+        truth = json.loads(truth_path.read_text()) if truth_path.exists() else {}
+        report = build_report(
+            result.units, result.faults, elapsed_s=result.elapsed_s or wall,
+            time_scale=args.time_scale,
+            meta={**result.meta, "seed": args.seed, "faults_profile": args.faults,
+                  "status": result.status, "dies_wanted": job.die_count},
+        )
+        report["truth"] = truth_errors(truth, result.units)
+        report["events"] = result.events
+        paths = write_report(report, out)
+        print(render_summary(report))
+        t = report["truth"]
+        if t.get("dx_um"):
+            print(f"truth (sim): 3 sigma x {t['dx_um']['three_sigma']:.2f} um, "
+                  f"y {t['dy_um']['three_sigma']:.2f} um, "
+                  f"theta {t['dtheta_deg']['three_sigma']:.4f} deg; max |dx| "
+                  f"{t['dx_um']['max_abs']:.2f} um, |dy| {t['dy_um']['max_abs']:.2f} um")
+        print(f"report: {paths['markdown']}  {paths['json']}  {paths['plot']}")
+        print(f"job {result.status}: {result.message}")
+        return 0 if result.status == "complete" else 1
+    finally:
+        if injector is not None:
+            injector.close()
+        if control is not None:
+            control.close()
+        sim.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
