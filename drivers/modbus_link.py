@@ -9,19 +9,44 @@ for the answer to a later request. An exception reply is not retried: it becomes
 from __future__ import annotations
 
 import logging
+import select
 import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
-from pymodbus.exceptions import ModbusException
+from pymodbus.exceptions import ConnectionException, ModbusException
 from pymodbus.framer import FramerType
 
 from drivers.errors import CommunicationTimeout, ModbusExceptionError, ProtocolError
 from drivers.protocol.az_map import EXCEPTION_TEXT
 
 log = logging.getLogger(__name__)
+
+
+class SelectSerialClient(ModbusSerialClient):
+    """pymodbus' sync serial client polls in steps of at least 1 ms and ends a reply only after
+    a quiet step, so every RTU reply costs >= 2 ms. This one wakes on the first byte
+    (``select``) and hands over what has arrived; pymodbus' RTU framer asks again until the
+    frame (with its CRC) is complete."""
+
+    def recv(self, size: int | None) -> bytes:
+        sock = self.socket
+        if sock is None or size is not None:
+            return bytes(super().recv(size))
+        try:
+            fd = sock.fileno()
+        except (AttributeError, OSError, ValueError):
+            return bytes(super().recv(size))
+        try:
+            ready, _, _ = select.select([fd], [], [], self.comm_params.timeout_connect)
+            if not ready:
+                return b""
+            return bytes(sock.read(sock.in_waiting or 1))
+        except OSError:
+            self.close()
+            raise ConnectionException(str(self)) from None
 
 
 class RegisterLink(Protocol):
@@ -69,7 +94,7 @@ class ModbusLink:
     def rtu(cls, port: str, baudrate: int = 115200, parity: str = "N", stopbits: int = 1,
             timeout: float = 0.25, retries: int = 2) -> ModbusLink:
         """Modbus RTU on serial ``port``; ``timeout`` s per try."""
-        return cls(lambda: ModbusSerialClient(port, framer=FramerType.RTU, baudrate=baudrate,
+        return cls(lambda: SelectSerialClient(port, framer=FramerType.RTU, baudrate=baudrate,
                                               parity=parity, stopbits=stopbits, bytesize=8,
                                               timeout=timeout, retries=0),
                    f"modbus-rtu {port}", retries)
