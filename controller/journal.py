@@ -982,6 +982,14 @@ class Journal:
             return 0.0
         return 3600.0 * n / (float(last) - job.started)
 
+    def settings(self) -> dict[str, Any]:
+        """The durability settings in force: ``journal_mode`` (``"wal"``) and ``synchronous``
+        (2 = FULL)."""
+        with self._lock:
+            mode = self._conn.execute("PRAGMA journal_mode").fetchone()[0]
+            sync = self._conn.execute("PRAGMA synchronous").fetchone()[0]
+        return {"journal_mode": str(mode), "synchronous": int(sync)}
+
     def integrity_check(self) -> str:
         """SQLite's ``PRAGMA integrity_check`` answer (``"ok"`` for a sound file)."""
         with self._lock:

@@ -53,7 +53,7 @@ def test_open_uses_wal_and_full_sync(tmp_path: Path) -> None:
     finally:
         conn.close()
     with Journal.open(path) as j:
-        assert j._conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        assert j.settings() == {"journal_mode": "wal", "synchronous": 2}  # 2 = FULL
 
 
 def test_a_non_journal_file_is_refused(tmp_path: Path) -> None:
