@@ -65,9 +65,8 @@ from typing import TYPE_CHECKING, Any
 from controller.fault_policy import FaultPolicy, FaultPolicyError
 
 if TYPE_CHECKING:
-    from drivers.config import DriversConfig
-
     from controller.geometry import NominalGeometry
+    from drivers.config import DriversConfig
 
 __all__ = [
     "ApiConfig",
