@@ -102,7 +102,7 @@ class CalibrationPlan:
 
 def find_cross(image: np.ndarray) -> tuple[float, float] | None:
     """Sub-pixel centre (u, v) of the cross mark in ``image`` (vision.locate_cross), or None."""
-    from vision import locate_cross  # lazy: the cross locator is its own module
+    from vision.cross import locate_cross  # lazy: only when a cross is looked for
 
     found = locate_cross(image)
     if found is None:
@@ -438,6 +438,20 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _read_ready(path: Path) -> dict[str, Any]:
+    """The simulator's ready line (first line of ``path``, JSON) as a dict."""
+    lines = path.read_text(encoding="utf-8").splitlines()
+    if not lines:
+        raise ValueError(f"--ready {path}: the file is empty (is chipcell-sim running?)")
+    try:
+        ready = json.loads(lines[0])
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--ready {path}: first line is not JSON: {exc}") from exc
+    if not isinstance(ready, dict) or ready.get("event") != "ready":
+        raise ValueError(f"--ready {path}: first line is not the simulator's ready line")
+    return ready
+
+
 def _home(station: Any, log: Log) -> None:
     for name in ("z", "theta", "x", "y"):
         axis = station.axes[name]
@@ -464,13 +478,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = load_station_config(args.config)
         drivers = config.drivers
         if args.ready:
-            ready = json.loads(Path(args.ready).read_text(encoding="utf-8").splitlines()[0])
-            drivers = DriversConfig.for_sim(ready)
+            drivers = DriversConfig.for_sim(_read_ready(Path(args.ready)))
         if drivers is None:
             raise ValueError(f"{args.config}: no [drivers] table; add one or pass --ready")
         plan = CalibrationPlan(grid=args.grid, theta_steps=args.theta_steps)
         plan.check()
-    except (ValueError, OSError, IndexError, CalibrationError) as exc:
+    except (ValueError, OSError, CalibrationError) as exc:
         print(f"chipcell calibrate: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else config.calibration.path
