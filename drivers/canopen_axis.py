@@ -18,9 +18,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -121,7 +123,9 @@ class CanopenAxis(Axis):
         try:
             self._retry("read device type", lambda: self.node.sdo[0x1000].raw)
             self.node.nmt.state = "PRE-OPERATIONAL"
-            self._retry("read PDO mapping", lambda: self.node.setup_402_state_machine(True))
+            with _quiet_mode_warnings():
+                self._retry("read PDO mapping",
+                            lambda: self.node.setup_402_state_machine(True))
             for index in (0x6040, 0x607A):
                 if index not in self.node.rpdo_pointers:
                     raise ProtocolError(f"axis {self.name}: object 0x{index:04X} is not in an "
@@ -382,3 +386,22 @@ class CanopenAxis(Axis):
 
 def _emcy_text(code: int) -> str:
     return EmcyError(code, 0, b"", 0.0).get_desc() or f"error 0x{code:04X}"
+
+
+class _ModeWarningFilter(logging.Filter):
+    """Drops canopen's "Operation Mode not configured in node N's PDOs" warning: a drive that
+    maps 0x6060 to no RPDO is fine here (the mode is set by SDO, rarely)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Operation Mode not configured" not in record.getMessage()
+
+
+@contextlib.contextmanager
+def _quiet_mode_warnings() -> Iterator[None]:
+    p402_log = logging.getLogger("canopen.profiles.p402")
+    flt = _ModeWarningFilter()
+    p402_log.addFilter(flt)
+    try:
+        yield
+    finally:
+        p402_log.removeFilter(flt)

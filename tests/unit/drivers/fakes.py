@@ -59,6 +59,13 @@ class RecordingModbusPeer:
                         reply = frame[:4] + struct.pack(">H", len(pdu) + 1) + frame[6:7] + pdu
                         conn.sendall(reply)
 
+    def drop_connections(self) -> None:
+        """Close every accepted connection (a dropped link, seen by the client)."""
+        for conn in self._conns:
+            with contextlib.suppress(OSError):
+                conn.shutdown(socket.SHUT_RDWR)
+            conn.close()
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(2.0)

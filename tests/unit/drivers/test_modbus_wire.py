@@ -48,7 +48,7 @@ GOLDEN_FREE = bytes.fromhex("0000 000B 01 10 007C 0002 04 0000 0040")
 
 
 def make_axis(port: int, device_id: int = 1, current: int = 1000) -> tuple[ModbusAxis, ModbusLink]:
-    link = ModbusLink.tcp("127.0.0.1", port, timeout=0.5, retries=0)
+    link = ModbusLink.tcp("127.0.0.1", port, timeout=0.5, retries=1)
     axis = ModbusAxis("x" if device_id == 1 else "y", link, device_id, unit="mm", scale=10000,
                       default_velocity=50.0, default_accel=1000.0, operating_current=current)
     return axis, link
@@ -185,3 +185,17 @@ def test_unreachable_link_is_a_communication_timeout() -> None:
             link.read_registers(1, 0x7C, 6, "status", "x")
     finally:
         link.close()
+
+
+def test_dropped_link_is_reopened_on_the_next_request() -> None:
+    with peer(standard_answer({})) as server:
+        axis, link = make_axis(server.port)
+        try:
+            axis.enable()
+            server.drop_connections()
+            axis.enable()  # the first try finds the link dead, the retry reconnects
+            axis.enable()
+        finally:
+            link.close()
+    assert link.connect_count == 2
+    assert bodies(server.frames) == [GOLDEN_ENABLE] * 3
