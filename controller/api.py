@@ -2,7 +2,8 @@
 
 Endpoints (JSON bodies, ``Content-Type: application/json``):
 
-- ``GET /status`` -> 200 ``{"state", "mode", "since", "legal_commands", "interlocks",
+- ``GET /status`` -> 200 ``{"state", "mode", "since", "legal_commands" (by the state table
+  and mode), "allowed_commands" (also passing the interlock guards), "interlocks",
   "job", "counters", "uph", "current_unit", "last_faults", "software_version", ...}``
   (job fields only when a journal with a current job is attached; ``extra_status`` keys
   merged last).
@@ -32,7 +33,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 from controller.config import is_loopback
-from controller.states import CommandRefused, Mode, StateMachine
+from controller.states import Command, CommandRefused, Mode, StateMachine
 from controller.version import software_version
 
 if TYPE_CHECKING:
@@ -190,6 +191,7 @@ class ControlApi:
             "mode": mode.value,
             "since": self.machine.since,
             "legal_commands": [c.value for c in self.machine.legal_commands()],
+            "allowed_commands": [c.value for c in Command if self.machine.can(c)],
             "interlocks": [] if self.interlocks is None else self.interlocks.describe(),
             "software_version": software_version(),
             "job": None,

@@ -108,6 +108,8 @@ def test_status_with_journal_interlocks_and_extra(tmp_path: Path, machine: State
     assert doc["current_unit"]["unit_id"] == unit
     assert doc["last_faults"][0]["fault_class"] == "vacuum_not_reached"
     assert doc["interlocks"] == ["door open"]
+    assert doc["legal_commands"] == ["Reset", "Abort"]
+    assert doc["allowed_commands"] == ["Abort"]  # no Reset with the door open
     assert doc["uph"] == 321.0
 
 

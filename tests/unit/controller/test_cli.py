@@ -59,6 +59,13 @@ def test_refused_command_is_a_one_line_error(
     assert machine.state == State.STOPPED
 
 
+def test_status_watch_ends_in_a_final_state(capsys: Any) -> None:
+    machine = StateMachine(initial=State.COMPLETE)
+    with ControlApi(machine) as api:
+        assert main(["status", "--watch", "--port", str(api.port)], environ={}) == 0
+    assert capsys.readouterr().out.startswith("Complete | 0/0 units")
+
+
 def test_port_from_environment(served: tuple[StateMachine, list[str]]) -> None:
     machine, opts = served
     env = {"CHIPCELL_API_HOST": "127.0.0.1", "CHIPCELL_API_PORT": opts[-1]}
