@@ -475,14 +475,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(line, file=sys.stderr, flush=True)
 
     try:
+        plan = CalibrationPlan(grid=args.grid, theta_steps=args.theta_steps)
+        plan.check()
         config = load_station_config(args.config)
         drivers = config.drivers
         if args.ready:
             drivers = DriversConfig.for_sim(_read_ready(Path(args.ready)))
         if drivers is None:
             raise ValueError(f"{args.config}: no [drivers] table; add one or pass --ready")
-        plan = CalibrationPlan(grid=args.grid, theta_steps=args.theta_steps)
-        plan.check()
     except (ValueError, OSError, CalibrationError) as exc:
         print(f"chipcell calibrate: {exc}", file=sys.stderr)
         return 2

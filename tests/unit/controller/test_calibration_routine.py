@@ -174,3 +174,19 @@ def test_bad_plan_is_refused_before_any_motion() -> None:
     with pytest.raises(CalibrationError, match=r"plan\.grid"):
         run_calibration(station, NominalGeometry(), lambda line: None, CalibrationPlan(grid=2))
     assert station.moves == []
+
+
+def test_cli_rejects_a_missing_config_and_an_empty_ready_file(
+    tmp_path: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.calibration import main
+    from controller.config import default_station_path
+
+    assert main(["--config", str(tmp_path / "none.toml")]) == 2
+    assert "none.toml" in capsys.readouterr().err
+    empty = tmp_path / "ready.json"
+    empty.write_text("")
+    assert main(["--config", str(default_station_path()), "--ready", str(empty)]) == 2
+    assert "empty" in capsys.readouterr().err
+    assert main(["--config", str(default_station_path()), "--grid", "2"]) == 2
+    assert "plan.grid" in capsys.readouterr().err
