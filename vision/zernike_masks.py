@@ -68,19 +68,6 @@ def _column_integrals(
     return np.where(valid, total, 0.0)
 
 
-def _integral_below(
-    terms: dict[tuple[int, int], float], x: np.ndarray, y_edges: np.ndarray
-) -> np.ndarray:
-    """(len(y_edges), len(x)): exact integral in y of the kernel from -chord to min(y, chord)."""
-    chord = np.sqrt(np.clip(1.0 - x * x, 0.0, None))[None, :]
-    top = np.clip(y_edges[:, None], -chord, chord)
-    total = np.zeros((len(y_edges), len(x)))
-    for (p, q), c in terms.items():
-        xp = x[None, :] ** p
-        total += c * xp * (top ** (q + 1) - (-chord) ** (q + 1)) / (q + 1)
-    return total
-
-
 @lru_cache(maxsize=8)
 def masks(size: int, samples: int = 4000) -> dict[str, np.ndarray]:
     """Zernike masks (size x size, float64, read-only) for every kernel in :data:`KERNELS`.
@@ -123,7 +110,7 @@ class ShiftedMasks:
     the edge crosses the pixels cut by the disc boundary.
 
     They come from fine tables: V, V*u and V*v (u, v normalised coordinates from the disc
-    centre) are integrated (exactly in y, midpoint rule in x with 8 sub-columns) over cells of
+    centre) are integrated (exactly in y, midpoint rule in x with 4 sub-columns) over cells of
     1/``resolution`` pixel, turned into summed-area tables, and a pixel's value for an offset on
     the 1/resolution grid is one box sum. Offsets between grid nodes are bilinearly
     interpolated, an error of O(1/resolution^2) in the mask values (< 1e-5 measured).
@@ -140,32 +127,55 @@ class ShiftedMasks:
         self._half_extent = (size + 2) / 2.0 + 0.5  # pixels covered around the disc centre
         n = round(2 * self._half_extent * resolution)
         edges = (np.arange(n + 1) / resolution - self._half_extent) / self.radius
-        sub = 8
+        sub = 4
         dx = (edges[1] - edges[0]) / sub
         xs = edges[0] + dx * (np.arange(n * sub) + 0.5)
+        # exact y-integrals of y^q from the chord bottom up to each cell edge, per sub-column;
+        # a cell's integral is the difference of two of them
+        chord = np.sqrt(np.clip(1.0 - xs * xs, 0.0, None))[None, :]
+        top = np.clip(edges[:, None], -chord, chord)  # (n + 1, n * sub)
+        y_int = {q: (top ** (q + 1) - (-chord) ** (q + 1)) / (q + 1) for q in range(7)}
+        x_pow = {p: xs[None, :] ** p for p in range(7)}
         tables = []
         for name in kernels:
             for extra in ((0, 0), (1, 0), (0, 1)):
-                terms = {(p + extra[0], q + extra[1]): c for (p, q), c in KERNELS[name].items()}
-                # exact y-integrals from the chord bottom up to each cell edge, per sub-column:
-                # a cell's integral is the difference of two of them
-                cum = _integral_below(terms, xs, edges)  # (n + 1, n * sub)
+                cum = np.zeros_like(top)
+                for (p, q), c in KERNELS[name].items():
+                    cum += c * x_pow[p + extra[0]] * y_int[q + extra[1]]
                 fine = (cum[1:] - cum[:-1]).reshape(n, n, sub).sum(axis=2) * dx
                 sat = np.zeros((n + 1, n + 1), dtype=np.float64)
                 sat[1:, 1:] = fine.cumsum(axis=0).cumsum(axis=1)
                 tables.append(sat)
         self._sat = np.stack(tables)  # (3K, n + 1, n + 1): V, V*u, V*v per kernel
 
-        # masks at every node of an offset grid of spacing 1 / nodes, blended bilinearly by at()
+        # masks at every node of the 1/resolution offset grid; at() blends, snapped() picks
         self.nodes = resolution
-        grid = np.arange(-self.nodes // 2, self.nodes // 2 + 1) / self.nodes
-        gx, gy = np.meshgrid(grid, grid)
-        node_offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)
-        self._node_masks = (
-            self._from_tables(node_offsets)
-            .astype(np.float32)
-            .reshape(len(grid), len(grid), len(kernels), 3, self.block, self.block)
-        )
+        self._node_masks = self._node_table().astype(np.float32)
+
+    def _node_table(self) -> np.ndarray:
+        """Masks (Q, Q, K, 3, block, block) for offsets (qx, qy) / resolution, Q = res + 1."""
+        s = self.resolution
+        sat = self._sat
+        # box sums of s x s fine cells starting at every fine index (v, u)
+        box = sat[:, s:, s:] - sat[:, :-s, s:] - sat[:, s:, :-s] + sat[:, :-s, :-s]
+        half = self.block // 2
+        pix = np.arange(-half, half + 1)
+        base = np.rint((pix - 0.5 + self._half_extent) * s).astype(np.int64)
+        q = np.arange(-(s // 2), s // 2 + 1)
+        idx = base[None, :] - q[:, None]  # (Q, block): first fine index of pixel, per offset
+        raw = box[:, idx[:, None, :, None], idx[None, :, None, :]]  # (3K, Q, Q, b, b)
+        nq, k = len(q), len(self.kernels)
+        raw = np.moveaxis(raw, 0, 2).reshape(nq, nq, k, 3, self.block, self.block)
+        off = q / s
+        # V * (x - x_pixel) = R * V * u - (x_pixel - x_centre) * V, x in pixels
+        rel_x = (pix[None, :] - off[:, None])[None, :, None, None, :]  # (1, Q, 1, 1, b)
+        rel_y = (pix[None, :] - off[:, None])[:, None, None, :, None]  # (Q, 1, 1, b, 1)
+        r = self.radius
+        out = np.empty_like(raw)
+        out[:, :, :, 0] = raw[:, :, :, 0]
+        out[:, :, :, 1] = r * raw[:, :, :, 1] - rel_x * raw[:, :, :, 0]
+        out[:, :, :, 2] = r * raw[:, :, :, 2] - rel_y * raw[:, :, :, 0]
+        return out
 
     def snapped(self, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(offsets snapped to the nearest grid node (N, 2), their masks (N, K, 3, b, b)).
@@ -194,45 +204,6 @@ class ShiftedMasks:
             + m[q0[:, 1] + 1, q0[:, 0]] * (1 - tx) * ty
             + m[q0[:, 1] + 1, q0[:, 0] + 1] * tx * ty
         )
-
-    def _from_tables(self, offsets: np.ndarray) -> np.ndarray:
-        """Masks (N, K, 3, block, block) from the summed-area tables (any offsets)."""
-        s = self.resolution
-        off = np.clip(np.asarray(offsets, dtype=np.float64), -0.5, 0.5)
-        half = self.block // 2
-        pix = np.arange(-half, half + 1)
-        # fine index of a pixel's low edge for offset a / s: ((i - 0.5 - a/s) + E) * s
-        base = (pix - 0.5 + self._half_extent) * s
-        q = off * s
-        q0f = np.floor(q)
-        t = q - q0f
-        q0 = q0f.astype(np.int64)
-        raw = np.zeros((len(off), len(self._sat), self.block, self.block))
-        sat = self._sat
-        for ax in (0, 1):
-            for ay in (0, 1):
-                w = (t[:, 0] if ax else 1 - t[:, 0]) * (t[:, 1] if ay else 1 - t[:, 1])
-                u0 = (base[None, :] - (q0[:, 0:1] + ax)).astype(np.int64)  # (N, block)
-                v0 = (base[None, :] - (q0[:, 1:2] + ay)).astype(np.int64)
-                u1, v1 = u0 + s, v0 + s
-                box = (
-                    sat[:, v1[:, :, None], u1[:, None, :]]
-                    - sat[:, v0[:, :, None], u1[:, None, :]]
-                    - sat[:, v1[:, :, None], u0[:, None, :]]
-                    + sat[:, v0[:, :, None], u0[:, None, :]]
-                )  # (3K, N, block, block)
-                raw += w[:, None, None, None] * np.moveaxis(box, 0, 1)
-        raw = raw.reshape(len(off), len(self.kernels), 3, self.block, self.block)
-        # V * (x - x_pixel) = R * V * u - (x_pixel - x_centre) * V, x in pixels
-        rel_x = pix[None, None, :] - off[:, 0, None, None]  # (N, 1, block)
-        rel_y = pix[None, :, None] - off[:, 1, None, None]  # (N, block, 1)
-        r = self.radius
-        rx, ry = rel_x[:, None], rel_y[:, None]
-        out = np.empty_like(raw)
-        out[:, :, 0] = raw[:, :, 0]
-        out[:, :, 1] = r * raw[:, :, 1] - rx * raw[:, :, 0]
-        out[:, :, 2] = r * raw[:, :, 2] - ry * raw[:, :, 0]
-        return out
 
 
 @lru_cache(maxsize=4)

@@ -8,7 +8,12 @@ import pytest
 import vision
 from tests.support import scenes
 from tests.unit.vision import subpixel_scenes as ss
-from vision.zernike import PointNearBorderError, PointOutsideImageError, estimate_edges
+from vision.zernike import (
+    RECENTRE_KERNELS,
+    PointNearBorderError,
+    PointOutsideImageError,
+    estimate_edges,
+)
 from vision.zernike_masks import masks, shifted_masks
 
 
@@ -37,11 +42,12 @@ def test_masks_integrate_the_kernels_over_the_disc(size: int) -> None:
 
 
 def test_shifted_masks_agree_with_centred_masks_at_zero_offset() -> None:
-    table = shifted_masks(7, ("11x", "11y", "20")).at(np.zeros((1, 2)))[0]
+    shifted = shifted_masks(7, RECENTRE_KERNELS)  # the instance the refiner uses (cached)
+    table = shifted.at(np.zeros((1, 2)))[0]
     assert np.allclose(table[0, 0, 1:-1, 1:-1], masks(7)["11x"], atol=1e-4)
     assert np.allclose(table[2, 0, 1:-1, 1:-1], masks(7)["20"], atol=1e-4)
     assert np.allclose(table[:, 0, [0, -1], :], 0.0) and np.allclose(table[:, 0, :, [0, -1]], 0.0)
-    moved = shifted_masks(7, ("11x", "11y", "20")).at(np.array([[0.3, -0.2]]))[0]
+    moved = shifted.at(np.array([[0.3, -0.2]]))[0]
     assert moved[0, 0].sum() == pytest.approx(0.0, abs=1e-4)  # still an odd kernel about c
 
 
