@@ -16,8 +16,8 @@ import numpy as np
 
 from sim.world_config import SubstrateConfig
 
-STRIP_LEVEL = 165.0
-CROSS_LEVEL = 35.0
+STRIP_LEVEL = 95.0
+CROSS_LEVEL = 20.0
 
 
 @dataclass

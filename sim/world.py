@@ -98,6 +98,8 @@ class World:
                                               np.random.default_rng([seed, 4, i]))
                        for i, (name, c) in enumerate(cams.items())}
         self._truth = TruthWriter(truth_out) if truth_out else None
+        self._truth_version = 0
+        self._face_up_cache: tuple[int, FaceUpDies] | None = None
         self._closed = False
         faults.on_fault(self._on_fault)
         self._write_truth()
@@ -277,7 +279,7 @@ class World:
         tx, ty = self.tip(now)
         best: Die | None = None
         best_d = cfg.nozzle.capture_radius
-        for die in self._dies:
+        for die in self._dies_near(tx, ty):
             if die.state != "on_wafer" or die.missing:
                 continue
             d = math.hypot(die.x - tx, die.y - ty)
@@ -300,6 +302,15 @@ class World:
         self._carried = best
         self._update_target(now)
         self._write_truth()
+
+    def _dies_near(self, x: float, y: float) -> list[Die]:
+        """Dies whose grid cell is within one pitch of (x, y) (dies stay near their cell)."""
+        w = self.config.wafer
+        col = round((x - w.origin[0]) / w.pitch)
+        row = round((w.origin[1] - y) / w.pitch)
+        return [self._dies[r * w.cols + c]
+                for r in range(max(row - 1, 0), min(row + 2, w.rows))
+                for c in range(max(col - 1, 0), min(col + 2, w.cols))]
 
     def _release(self, now: float, why: str, force_drop: bool = False) -> None:
         die = self._carried
@@ -393,7 +404,11 @@ class World:
                 "moving": moving, "light": round(light * 255)}
         return image, meta
 
-    def _top_scene(self, t: float) -> TopScene:
+    def _face_up(self) -> FaceUpDies:
+        """Dies lying face up (on the wafer, placed, dropped), rebuilt after state changes."""
+        version = self._truth_version
+        if self._face_up_cache is not None and self._face_up_cache[0] == version:
+            return self._face_up_cache[1]
         face_up = [d for d in self._dies
                    if (d.state == "on_wafer" and not d.missing) or d.state in ("placed",
                                                                                "dropped")]
@@ -403,6 +418,11 @@ class World:
                               np.array([d.bad for d in face_up]))
         else:
             dies = FaceUpDies.none()
+        self._face_up_cache = (version, dies)
+        return dies
+
+    def _top_scene(self, t: float) -> TopScene:
+        dies = self._face_up()
         strip = self._strip
         if strip is not None:
             cross_xy = np.array([[s.x, s.y] for s in strip.sites])
@@ -464,6 +484,7 @@ class World:
         return [e for e in self._events if e["kind"] != "index"]
 
     def _write_truth(self) -> None:
+        self._truth_version += 1  # every die state change comes through here
         if self._truth is not None and not self._closed:
             self._truth.write(self.truth())
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 from world_fakes import FakeAxis, make_world
@@ -230,3 +231,42 @@ def test_opaque_dies_hide_what_lies_below() -> None:
     assert image[2, 2] == pytest.approx(50.0)
     cov = raster.coverage(shape, square)
     assert image[5, 10] == pytest.approx(50.0 * (1 - cov[5, 10]) + 200.0 * cov[5, 10])
+
+
+def _screen_angle_mod_90(mask: np.ndarray) -> float:
+    """CCW-on-screen angle (deg, mod 90) of the biggest square in a boolean ``mask``."""
+    mask = mask.astype(np.uint8)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    box = cv2.boxPoints(cv2.minAreaRect(max(contours, key=cv2.contourArea)))
+    v = box[1] - box[0]
+    return math.degrees(math.atan2(-v[1], v[0])) % 90.0
+
+
+def _close_mod_90(a: float, b: float) -> float:
+    d = (a - b) % 90.0
+    return min(d, 90.0 - d)
+
+
+def test_placed_die_seen_from_above_ccw_and_from_below_cw() -> None:
+    world, axes, _, _ = make_world(config=WorldConfig.from_mapping(
+        {**QUIET, "imperfections": {"enabled": False}}), seed=10)
+    die = next(d for d in world.truth()["dies"] if not d["missing"] and not d["bad"])
+    axes["x"].value, axes["y"].value, axes["z"].value = die["x"], die["y"], -8.0
+    world.set_vacuum(True)
+    axes["z"].value, axes["theta"].value = -2.0, 25.0
+    axes["x"].value, axes["y"].value = 150.0, 20.0
+    below, _ = world.grab("bottom")
+    angle = die["angle"] + 25.0
+    assert _close_mod_90(_screen_angle_mod_90(below > 150), -angle) < 0.3  # mirrored: CW
+    site = world.truth()["sites"][0]
+    axes["x"].value, axes["y"].value, axes["z"].value = site["x"], site["y"], -8.0
+    world.set_vacuum(False)
+    placed = next(d for d in world.truth()["dies"] if d["id"] == die["id"])
+    assert placed["site"] == site["id"]
+    axes["z"].value = 0.0
+    _look_at(world, axes, site["x"], site["y"])
+    above, _ = world.grab("top")
+    assert _close_mod_90(_screen_angle_mod_90(above > 100), angle) < 0.3  # CCW from above
+    gain = world.light("top") / 255.0
+    centre = above[390:410, 390:410].astype(float)
+    assert abs(centre.mean() - wafer.BODY_LEVEL * gain) < 2.0  # the die hides the cross
