@@ -130,3 +130,24 @@ def test_folder_camera_replays_in_name_order(tmp_path: Path) -> None:
     cam.close()
     with pytest.raises(CameraError):
         FolderCamera(tmp_path / "missing")
+
+
+def test_can_network_interfaces_and_a_clean_virtual_bus() -> None:
+    from drivers.can_network import CanNetwork, bus_kwargs
+    from drivers.errors import DriverConfigError
+
+    assert bus_kwargs("socketcand", "can0", 500_000, "127.0.0.1", 29536)["tcp_tune"] is True
+    assert bus_kwargs("slcan", "/dev/ttyACM0", 500_000)["sleep_after_open"] == 0
+    assert bus_kwargs("socketcan", "can0", 500_000) == {"interface": "socketcan",
+                                                        "channel": "can0"}
+    with pytest.raises(DriverConfigError, match=r"^drivers\.can\.interface:"):
+        bus_kwargs("pcan", "x", 500_000)
+    with pytest.raises(DriverConfigError, match=r"^drivers\.can\.host:"):
+        bus_kwargs("socketcand", "can0", 500_000)
+    import can
+
+    net = CanNetwork("virtual", "chipcell-unit", sync_period=0.01)
+    with can.Bus(interface="virtual", channel="chipcell-unit") as listener, net:
+        msg = listener.recv(timeout=1.0)  # SYNC produced by the network
+        assert msg is not None and msg.arbitration_id == 0x80
+    net.close()  # twice is fine
