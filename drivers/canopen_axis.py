@@ -121,7 +121,10 @@ class CanopenAxis(Axis):
         net = self.network.network
         net.add_node(self.node)
         try:
-            self._retry("read device type", lambda: self.node.sdo[0x1000].raw)
+            device_type = int(self._retry("read device type", lambda: self.node.sdo[0x1000].raw))
+            if device_type & 0xFFFF != 402:
+                raise ProtocolError(f"axis {self.name}: node {self.node_id} is not a CiA 402 "
+                                    f"drive (device type 0x{device_type:08X})", self.name)
             self.node.nmt.state = "PRE-OPERATIONAL"
             with _quiet_mode_warnings():
                 self._retry("read PDO mapping",
@@ -343,6 +346,7 @@ class CanopenAxis(Axis):
                 raise DriveAlarm(self.name, code, _emcy_text(code) + " (reset refused)")
             self._emcy = None
             self._homing = False
+            self._profile.clear()  # rewrite profile velocity/accel with the next move
             if self._want_enabled:
                 self._enable()
 
