@@ -216,12 +216,12 @@ def motion_kernel(dx: float, dy: float) -> np.ndarray | None:
     length = math.hypot(dx, dy)
     if length < 0.05:
         return None
-    half = math.ceil(max(abs(dx), abs(dy)) / 2.0) + 1
-    size = 2 * half + 1
-    kernel = np.zeros((size, size), dtype=np.float32)
+    half_x = math.ceil(abs(dx) / 2.0) + 1
+    half_y = math.ceil(abs(dy) / 2.0) + 1
+    kernel = np.zeros((2 * half_y + 1, 2 * half_x + 1), dtype=np.float32)
     n = max(math.ceil(length * 4), 2)
     t = (np.arange(n) + 0.5) / n - 0.5
-    xs, ys = half + t * dx, half + t * dy
+    xs, ys = half_x + t * dx, half_y + t * dy
     x0, y0 = np.floor(xs).astype(np.int64), np.floor(ys).astype(np.int64)
     fx, fy = (xs - x0).astype(np.float32), (ys - y0).astype(np.float32)
     np.add.at(kernel, (y0, x0), (1 - fx) * (1 - fy))
