@@ -90,6 +90,7 @@ class CameraServer:
                 self._clients.add(client)
             thread = threading.Thread(target=self._serve, args=(client,),
                                       name="sim-camera-client", daemon=True)
+            self._threads = [t for t in self._threads if t.is_alive()]
             self._threads.append(thread)
             thread.start()
 
