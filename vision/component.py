@@ -87,11 +87,11 @@ class _LineSet:
 
 
 def find_outline(image: np.ndarray, method: PoseMethod = "zernike7") -> Outline:
-    """Sub-pixel outline points of the component in ``image``; see the module docstring."""
+    """Sub-pixel outline points of the (brighter than background) component in ``image``."""
     grey = as_grey(image)
     binary = preprocess(grey)
-    regions = [r for r in label_regions(binary, MIN_AREA)]
-    if not regions or not binary.any() or binary.all():
+    regions = label_regions(binary, MIN_AREA)
+    if not regions or binary.all():
         raise NoComponentError("no component found: no foreground region after thresholding")
     inside = grey[binary > 0].mean()
     outside = grey[binary == 0].mean()
