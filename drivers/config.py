@@ -39,7 +39,7 @@ class _Section:
         self.key = key
         self.used: set[str] = set()
 
-    def _raw(self, name: str, default: Any) -> Any:
+    def raw(self, name: str, default: Any) -> Any:
         self.used.add(name)
         if name not in self.data:
             if default is _MISSING:
@@ -49,7 +49,7 @@ class _Section:
 
     def number(self, name: str, default: Any = _MISSING, *, positive: bool = False,
                minimum: float | None = None) -> float:
-        value = self._raw(name, default)
+        value = self.raw(name, default)
         where = f"{self.key}.{name}"
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise DriverConfigError(where, f"must be a number, got {value!r}")
@@ -63,7 +63,7 @@ class _Section:
 
     def integer(self, name: str, default: Any = _MISSING, *, lo: int | None = None,
                 hi: int | None = None) -> int:
-        value = self._raw(name, default)
+        value = self.raw(name, default)
         where = f"{self.key}.{name}"
         if isinstance(value, bool) or not isinstance(value, int):
             raise DriverConfigError(where, f"must be an integer, got {value!r}")
@@ -73,7 +73,7 @@ class _Section:
 
     def text(self, name: str, default: Any = _MISSING, choices: tuple[str, ...] | None = None
              ) -> str:
-        value = self._raw(name, default)
+        value = self.raw(name, default)
         where = f"{self.key}.{name}"
         if not isinstance(value, str) or not value:
             raise DriverConfigError(where, f"must be a non-empty string, got {value!r}")
@@ -82,13 +82,13 @@ class _Section:
         return value
 
     def flag(self, name: str, default: Any = _MISSING) -> bool:
-        value = self._raw(name, default)
+        value = self.raw(name, default)
         if not isinstance(value, bool):
             raise DriverConfigError(f"{self.key}.{name}", f"must be true or false, got {value!r}")
         return value
 
     def table(self, name: str, default: Any = _MISSING) -> Mapping[str, Any]:
-        value = self._raw(name, default)
+        value = self.raw(name, default)
         if not isinstance(value, Mapping):
             raise DriverConfigError(f"{self.key}.{name}", "must be a table")
         return value
@@ -204,13 +204,13 @@ def _axis(name: str, data: Any, key: str) -> AxisConfig:
             stopbits=s.integer("stopbits", 1, lo=1, hi=2) if transport == "rtu" else 1,
             timeout=s.number("timeout", 0.25, positive=True),
             retries=s.integer("retries", 2, lo=0, hi=10),
-            register_map=_register_map(s._raw("register_map", "oriental_az"),
+            register_map=_register_map(s.raw("register_map", "oriental_az"),
                                        f"{key}.register_map"),
             operating_current=s.integer("operating_current", 1000, lo=0, hi=1000),
         )
         s.done()
         return AxisConfig(**common, modbus=modbus)  # type: ignore[arg-type]
-    method = s._raw("homing_method", None)
+    method = s.raw("homing_method", None)
     canopen = CanopenConfig(
         node_id=s.integer("node_id", lo=1, hi=127),
         eds=s.text("eds") if "eds" in s.data else None,
@@ -310,7 +310,7 @@ def _camera(name: str, data: Any, key: str) -> CameraConfig:
                            port=s.integer("port", lo=1, hi=65535),
                            camera=s.text("camera", name, ("top", "bottom")), timeout=timeout)
     elif kind == "opencv":
-        source = s._raw("source", _MISSING)
+        source = s.raw("source", _MISSING)
         if isinstance(source, bool) or not isinstance(source, int | str) or source == "":
             raise DriverConfigError(f"{key}.source", "must be a device index or a URL/path")
         width = s.integer("width", lo=1) if "width" in s.data else None
@@ -341,7 +341,7 @@ def _safety(data: Any, key: str, axes: Mapping[str, AxisConfig]) -> SafetyConfig
         if axis not in limits:
             raise DriverConfigError(f"{key}.limits.{axis}", "missing (every axis needs soft "
                                     "limits)")
-    xy = s._raw("xy_axes", ["x", "y"])
+    xy = s.raw("xy_axes", ["x", "y"])
     if not isinstance(xy, list | tuple) or not all(isinstance(a, str) for a in xy):
         raise DriverConfigError(f"{key}.xy_axes", "must be a list of axis names")
     cfg = SafetyConfig(limits=limits, z_axis=s.text("z_axis", "z"), xy_axes=tuple(xy),
