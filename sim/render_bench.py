@@ -2,7 +2,8 @@
 
 Times ``World.grab`` (scene snapshot, exact-coverage rasterisation, light, blur, noise, uint8)
 with the default config and imperfections, in typical views, and prints the median per view
-in ms, plus each median as a ratio to one 800x800 float32 Gaussian blur timed in the same
+in ms (wall clock, and CPU time of this process, which a busy machine inflates less), plus
+each wall-clock median as a ratio to one 800x800 float32 Gaussian blur timed in the same
 process (a yardstick for the machine's speed).
 """
 
@@ -35,12 +36,13 @@ class _Axis:
         return self.speed
 
 
-def _median_ms(action: Callable[[], object], frames: int) -> float:
+def _median_ms(action: Callable[[], object], frames: int,
+               clock: Callable[[], float] = time.perf_counter) -> float:
     times = []
     for _ in range(frames):
-        start = time.perf_counter()
+        start = clock()
         action()
-        times.append(time.perf_counter() - start)
+        times.append(clock() - start)
     return 1000.0 * statistics.median(times)
 
 
@@ -64,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         axes["x"].value, axes["y"].value, axes["x"].speed = x, y, speed
         world.grab(camera)  # warm up buffers
         ms = _median_ms(partial(world.grab, camera), frames)
-        print(f"{label:34s} median {ms:6.1f} ms  ({ms / yardstick:5.1f} x yardstick)")
+        cpu = _median_ms(partial(world.grab, camera), frames, time.process_time)
+        print(f"{label:34s} median {ms:6.1f} ms wall, {cpu:6.1f} ms CPU "
+              f"({ms / yardstick:5.1f} x yardstick)")
     world.close()
     return 0
 

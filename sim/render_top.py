@@ -16,6 +16,7 @@ import numpy as np
 
 from sim import render, wafer
 from sim.optics import CameraModel, densify
+from sim.render import Ring
 from sim.substrate import CROSS_LEVEL, STRIP_LEVEL, cross_outline
 from sim.world_config import WorldConfig
 
@@ -28,15 +29,18 @@ EDGE_STEP_PX = 16.0  # longest straight edge mapped through a distorting lens
 
 @dataclass(frozen=True)
 class FaceUpDies:
-    """Dies lying face up: centres (N, 2) mm, angles (N,) deg, inked flags (N,)."""
+    """Dies lying face up: centres (N, 2) mm, angles (N,) deg, inked flags (N,), and whether
+    each still lies on the wafer tape (N,) (then nothing but tape is under it)."""
 
     xy: np.ndarray
     angle: np.ndarray
     bad: np.ndarray
+    on_tape: np.ndarray
 
     @classmethod
     def none(cls) -> FaceUpDies:
-        return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool))
+        return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool),
+                   np.zeros(0, dtype=bool))
 
 
 @dataclass(frozen=True)
@@ -135,14 +139,22 @@ class TopRenderer:
         content: list[render.Ring] = []
         dies = scene.dies
         near = self._near(dies.xy, centre, self._die_radius)
-        if near.any():
-            xy, angle, bad = dies.xy[near], dies.angle[near], dies.bad[near]
-            body = self._px(render.posed(self._die_body, xy, angle), centre)
-            masks.append((body, 1.0))
-            content.append((body, wafer.BODY_LEVEL))
-            for template, weight in self._die_features:
-                content.append((self._px(render.posed(template, xy, angle), centre), weight))
-            if bad.any():
-                ink = render.posed(self._ink, xy[bad], angle[bad])
-                content.append((self._px(ink, centre), wafer.INK_LEVEL - wafer.BODY_LEVEL))
+        # dies on the uniform tape add their level difference; others hide what is below
+        self._dies(dies, near & dies.on_tape, centre, base, wafer.BODY_LEVEL - wafer.TAPE_LEVEL)
+        if self._dies(dies, near & ~dies.on_tape, centre, content, wafer.BODY_LEVEL):
+            masks.append((content[0][0], 1.0))
         return render.compose(shape, BED_LEVEL, base, masks, content)
+
+    def _dies(self, dies: FaceUpDies, which: np.ndarray, centre: np.ndarray,
+              out: list[Ring], body_weight: float) -> bool:
+        """Append the rings of the selected dies (body first) to ``out``; False if none."""
+        if not which.any():
+            return False
+        xy, angle, bad = dies.xy[which], dies.angle[which], dies.bad[which]
+        out.append((self._px(render.posed(self._die_body, xy, angle), centre), body_weight))
+        for template, weight in self._die_features:
+            out.append((self._px(render.posed(template, xy, angle), centre), weight))
+        if bad.any():
+            ink = render.posed(self._ink, xy[bad], angle[bad])
+            out.append((self._px(ink, centre), wafer.INK_LEVEL - wafer.BODY_LEVEL))
+        return True

@@ -415,7 +415,8 @@ class World:
         if face_up:
             dies = FaceUpDies(np.array([[d.x, d.y] for d in face_up]),
                               np.array([d.angle for d in face_up]),
-                              np.array([d.bad for d in face_up]))
+                              np.array([d.bad for d in face_up]),
+                              np.array([d.state == "on_wafer" for d in face_up]))
         else:
             dies = FaceUpDies.none()
         self._face_up_cache = (version, dies)
