@@ -2,7 +2,7 @@
 
 Run::
 
-    python -m benchmarks.e2e --units 100 --out bench-out        # calibrated + nominal runs
+    python -m benchmarks.e2e --out bench-out        # 99 units, calibrated + nominal runs
 
 For each run (``calibrated``: ``chipcell calibrate``'s routine then the job; ``nominal``: the
 same job with design values instead of a calibration) it starts a fresh simulator (same seed,
@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import json
 import math
+import signal
 import sys
 import time
 import tomllib
@@ -36,7 +37,9 @@ import numpy as np
 
 SPEC_UM = 15.0
 SPEC_DEG = 0.5
-SITES_PER_STRIP = 12
+#: one substrate strip big enough for the whole job (the sim allows rows * cols <= 99): the
+#: benchmark measures placement, not strip indexing
+STRIP_ROWS, STRIP_COLS, STRIP_PITCH = 9, 11, 3.5
 EXPOSURE_S = 0.002  # sim default exposure (machine s)
 FRAMES_PER_UNIT = {"locate_die": 1, "measure_on_nozzle": 1, "locate_site": 1, "verify": 1}
 
@@ -73,8 +76,9 @@ def truth_errors(truth: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def sim_config_text(rows: int, cols: int) -> str:
-    """Sim TOML with a wafer big enough for the job (everything else: defaults)."""
-    return f"[world.wafer]\nrows = {rows}\ncols = {cols}\n"
+    """Sim TOML: a wafer big enough for the job and one large strip (else: defaults)."""
+    return (f"[world.wafer]\nrows = {rows}\ncols = {cols}\n\n[world.substrate]\n"
+            f"rows = {STRIP_ROWS}\ncols = {STRIP_COLS}\npitch = {STRIP_PITCH}\n")
 
 
 def job_for(units: int, rows: int, cols: int, job_id: str) -> Any:
@@ -85,7 +89,7 @@ def job_for(units: int, rows: int, cols: int, job_id: str) -> Any:
     data["job"].update(id=job_id, die_count=units)
     data["wafer"].update(rows=rows, cols=cols, reference_dies=[
         [0, 0], [0, cols - 1], [rows - 1, 0], [rows - 1, cols - 1]])
-    data["substrate"]["strips"] = math.ceil(units / SITES_PER_STRIP) + 1
+    data["substrate"].update(rows=STRIP_ROWS, cols=STRIP_COLS, pitch_mm=STRIP_PITCH, strips=1)
     return parse_job(data, default_job_path().parent)
 
 
@@ -229,12 +233,17 @@ def plot(runs: list[dict[str, Any]], out: Path) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="chipcell end-to-end benchmark")
-    parser.add_argument("--units", type=int, default=100)
+    parser.add_argument("--units", type=int, default=STRIP_ROWS * STRIP_COLS,
+                        help=f"dies to place (<= {STRIP_ROWS * STRIP_COLS}, one strip)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--time-scale", type=float, default=10.0)
     parser.add_argument("--out", default="bench-e2e")
     parser.add_argument("--no-nominal", action="store_true", help="skip the nominal run")
     args = parser.parse_args(argv)
+    if not 1 <= args.units <= STRIP_ROWS * STRIP_COLS:
+        parser.error(f"--units must be 1..{STRIP_ROWS * STRIP_COLS}")
+    # SIGTERM ends the run through the context managers (the sims are stopped)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     plan = [("calibrated", False)] + ([] if args.no_nominal else [("nominal", True)])
