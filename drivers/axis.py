@@ -81,6 +81,7 @@ class Axis(ABC):
         self._clock = clock
         self._sleep = sleep
         self._target_counts: int | None = None
+        self.home_settle = 0.1  # s: how long "homed, at rest" must hold if no start was seen
 
     # --- unit conversion ------------------------------------------------------------------
     def to_counts(self, value: float) -> int:
@@ -104,11 +105,15 @@ class Axis(ABC):
         """Run the drive's homing and wait until it reports homed (MotionTimeout, DriveAlarm)."""
         self._target_counts = None
         self._start_homing()
-        deadline = self._clock() + timeout
+        started = self._clock()
+        deadline = started + timeout
+        seen_start = False  # a drive may report the old HOME-END for a moment
         while True:
             state = self._read_state()
             self._raise_if_alarm(state)
-            if state.homed and not state.moving:
+            seen_start = seen_start or state.moving or not state.homed
+            settled = seen_start or self._clock() - started >= self.home_settle
+            if state.homed and not state.moving and settled:
                 break
             if self._clock() > deadline:
                 raise MotionTimeout(f"axis {self.name}: homing did not finish within {timeout} s",

@@ -151,3 +151,16 @@ def test_can_network_interfaces_and_a_clean_virtual_bus() -> None:
         msg = listener.recv(timeout=1.0)  # SYNC produced by the network
         assert msg is not None and msg.arbitration_id == 0x80
     net.close()  # twice is fine
+
+
+def test_homing_waits_for_a_drive_that_still_shows_the_old_home_end() -> None:
+    clock = ManualClock()
+    axis = MemoryAxis("x", homed=True)
+    axis._clock, axis._sleep = clock.now, clock.sleep
+    axis.home(timeout=5.0)  # never saw it start: "homed, at rest" must hold home_settle
+    assert axis.home_settle <= clock.now() < axis.home_settle + 0.01
+    slow = MemoryAxis("y", homed=False)
+    slow._clock, slow._sleep = clock.now, clock.sleep
+    slow._start_homing = lambda: None  # type: ignore[method-assign]
+    with pytest.raises(MotionTimeout):
+        slow.home(timeout=1.0)

@@ -129,8 +129,11 @@ def test_homing_pulses_zhome_then_polls_until_home_end() -> None:
             axis.home(timeout=1.0)
         finally:
             link.close()
-    assert bodies(server.frames)[:2] == [GOLDEN_ZHOME_ON, GOLDEN_ENABLE]
-    assert bodies(server.frames)[2:] == [GOLDEN_READ_STATUS, GOLDEN_READ_POSITION]
+    sent = bodies(server.frames)
+    assert sent[:2] == [GOLDEN_ZHOME_ON, GOLDEN_ENABLE]
+    polls = sent[2:]
+    assert polls and len(polls) % 2 == 0
+    assert polls == [GOLDEN_READ_STATUS, GOLDEN_READ_POSITION] * (len(polls) // 2)
 
 
 def test_exception_reply_names_register_and_drive() -> None:
