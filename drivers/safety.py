@@ -96,10 +96,14 @@ class MotionGuard:
             self._check_in_window(name, target)
         if name == self.z_axis and target < self.z_safe and not self.z_down():
             for xy in self.xy_axes:
-                if xy in self.axes and self.axes[xy].inner.status.moving:
+                if xy not in self.axes:
+                    continue
+                status = self.axes[xy].inner.status
+                commanded = self._commanded.get(xy, status.position)
+                if status.moving or abs(status.position - commanded) > self.xy_window:
                     raise InterlockViolation(
-                        f"axis {name}: refusing to lower Z to {target:g} while {xy} moves; "
-                        "nothing sent", name)
+                        f"axis {name}: refusing to lower Z to {target:g} while {xy} moves "
+                        f"(at {status.position:g}, going to {commanded:g}); nothing sent", name)
         return min(v, lim.max_velocity), min(a, lim.max_accel)
 
     def check_group(self, targets: Mapping[str, float]) -> None:

@@ -117,3 +117,18 @@ def test_group_move_checks_all_before_sending_any() -> None:
     assert link.requests == []
     move_together({guard.axes["x"]: 10.0, guard.axes["y"]: 20.0})
     assert [(r[0], r[1]) for r in link.requests] == [("write", 1), ("write", 2)]
+
+
+def test_z_may_not_go_down_while_x_is_still_on_its_way() -> None:
+    guard, link, z = station()
+    link.set32(1, 0x7E, OUTPUT_READY | OUTPUT_HOME_END | (1 << 13))  # MOVE
+    guard.axes["x"].move_to(150.0)
+    with pytest.raises(InterlockViolation):
+        guard.axes["z"].move_to(-8.0)
+    link.set32(1, 0x7E, OUTPUT_READY | OUTPUT_HOME_END | OUTPUT_IN_POS)  # at rest, but at 100
+    with pytest.raises(InterlockViolation):
+        guard.axes["z"].move_to(-8.0)
+    assert [c for c in z.calls if c[0] == "move"] == []
+    link.set32(1, 0xCC, 150_0000)  # arrived
+    guard.axes["z"].move_to(-8.0)
+    assert z.calls[-1][0] == "move"
