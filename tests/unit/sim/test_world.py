@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 from world_fakes import FakeAxis, make_world, perfect
 
+from sim.optics import CameraModel
 from sim.world import World, WorldError
 from sim.world_config import WorldConfig
 
@@ -265,3 +266,25 @@ def test_bad_arguments_are_typed_errors() -> None:
         world.set_light("top", 300)
     with pytest.raises(WorldError, match="camera"):
         world.grab("left")
+
+
+def test_truth_reports_the_exact_imperfections_in_force() -> None:
+    cfg = WorldConfig.from_mapping({"imperfections": {"top_rotation": 0.25, "top_k1": -0.002,
+                                                      "camera_offset_x": 0.1,
+                                                      "bottom_scale_y": 0.004}})
+    world, axes, clock, _ = make_world(config=cfg, seed=14)
+    imp = world.truth()["imperfections"]
+    top = imp["top_camera"]
+    assert (top["rotation_deg"], top["k1"]) == (0.25, -0.002)
+    assert imp["bottom_camera"]["pixel_size_y"] == pytest.approx(0.005 * 1.004, rel=1e-12)
+    assert imp["camera_offset"]["x"] == pytest.approx(-40.0 + 0.1, abs=1e-12)
+    rebuilt = CameraModel(top["width"], top["height"], top["pixel_size_x"], top["pixel_size_y"],
+                          top["rotation_deg"], top["k1"], top["mirror"])
+    assert rebuilt == world.imperfections.top
+    axes["x"].value, axes["y"].value = 100.0, 100.0
+    ox, oy = imp["camera_offset"]["x"], imp["camera_offset"]["y"]
+    hx, hy = world.head(clock.now())
+    assert world.top_camera_axis(clock.now()) == pytest.approx((hx + ox, hy + oy), abs=1e-12)
+    other, *_ = make_world(config=cfg, seed=15)
+    assert other.truth()["imperfections"]["top_camera"]["rotation_deg"] == 0.25  # fixed
+    assert other.truth()["imperfections"]["gantry"] != imp["gantry"]  # drawn by the seed
