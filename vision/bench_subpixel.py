@@ -67,15 +67,16 @@ def edge_tables(ss: Any, quick: bool) -> None:
                 scenes_ = [ss.round_edge(optics=optics)]
             else:
                 scenes_ = [ss.straight_edge(angle, e, optics=optics) for e in offsets]
+            s0 = scenes_[0]
+            reps = int(np.ceil(1000 / len(s0.pixels)))
+            pts = np.tile(s0.pixels, (reps, 1))[:1000]
+            seconds = {m: _median_time(functools.partial(_refine, m, s0.image, pts),
+                                       3 if quick else 5) for m in METHODS}
             for method in METHODS:
                 errs = np.concatenate([s.errors(_refine(method, s.image, s.pixels))
                                        for s in scenes_])
-                s0 = scenes_[0]
-                reps = int(np.ceil(1000 / len(s0.pixels)))
-                pts = np.tile(s0.pixels, (reps, 1))[:1000]
-                seconds = _median_time(functools.partial(_refine, method, s0.image, pts),
-                                       3 if quick else 5)
-                print(_row(method, errs, seconds))
+                ratio = seconds[method] / seconds["ghosal5"]
+                print(_row(method, errs, seconds[method]) + f"  ({ratio:5.1f} x ghosal5)")
 
 
 def _nearest_abs(found: np.ndarray, truth: np.ndarray) -> np.ndarray:

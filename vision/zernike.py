@@ -140,9 +140,11 @@ def centred_moments(
     image: np.ndarray, centres: np.ndarray, size: int, kernels: tuple[str, ...]
 ) -> dict[str, np.ndarray]:
     """Unnormalised moments (N,) per kernel of ``size`` windows on integer ``centres``."""
-    block = windows(image, centres, size)
+    block = windows(image, centres, size).reshape(len(centres), -1)
     table = masks(size)
-    return {name: np.einsum("nij,ij->n", block, table[name]) for name in kernels}
+    stacked = np.stack([table[name].ravel() for name in kernels], axis=1)  # (size^2, K)
+    values = block @ stacked
+    return {name: values[:, i] for i, name in enumerate(kernels)}
 
 
 def edge_from_moments(
