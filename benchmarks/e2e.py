@@ -2,7 +2,7 @@
 
 Run::
 
-    python -m benchmarks.e2e --out bench-out        # 99 units, calibrated + nominal runs
+    python -m benchmarks.e2e --out bench-out   # seeds 1 2, 99 dies each, calibrated + nominal
 
 For each run (``calibrated``: ``chipcell calibrate``'s routine then the job; ``nominal``: the
 same job with design values instead of a calibration) it starts a fresh simulator (same seed,
@@ -145,11 +145,6 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         per_unit.append({"die_id": die_id, **e,
                          "journal_dx_um": u.get("post_dx_um"), "journal_dy_um": u.get("post_dy_um"),
                          "journal_dtheta_deg": u.get("post_dtheta_deg")})
-    accuracy = {
-        "x_um": stats([p["dx_um"] for p in per_unit], SPEC_UM),
-        "y_um": stats([p["dy_um"] for p in per_unit], SPEC_UM),
-        "theta_deg": stats([p["dtheta_deg"] for p in per_unit], SPEC_DEG),
-    }
     with_journal = [p for p in per_unit if p["journal_dx_um"] is not None]
     journal_vs_truth = {
         "n": len(with_journal),
@@ -160,7 +155,7 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     }
     return {"label": label, "nominal": nominal, "status": result.status,
             "message": result.message, "calibration_wall_s": calibration_s,
-            "placed": len(per_unit), "accuracy_vs_truth": accuracy,
+            "placed": len(per_unit), "accuracy_vs_truth": accuracy(per_unit),
             "journal_minus_truth": journal_vs_truth, "throughput": throughput(report, result),
             "report": {k: report[k] for k in ("counts", "time", "steps", "faults")},
             "units": per_unit, "log_tail": notes[-20:]}
@@ -231,14 +226,22 @@ def plot(runs: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
+def accuracy(units: list[dict[str, Any]]) -> dict[str, Any]:
+    """Truth-based placement statistics of a list of per-unit rows."""
+    return {"x_um": stats([p["dx_um"] for p in units], SPEC_UM),
+            "y_um": stats([p["dy_um"] for p in units], SPEC_UM),
+            "theta_deg": stats([p["dtheta_deg"] for p in units], SPEC_DEG)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="chipcell end-to-end benchmark")
     parser.add_argument("--units", type=int, default=STRIP_ROWS * STRIP_COLS,
-                        help=f"dies to place (<= {STRIP_ROWS * STRIP_COLS}, one strip)")
-    parser.add_argument("--seed", type=int, default=1)
+                        help=f"dies per job (<= {STRIP_ROWS * STRIP_COLS}, one strip)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2],
+                        help="one machine (sim seed) per job; units add up over seeds")
     parser.add_argument("--time-scale", type=float, default=10.0)
     parser.add_argument("--out", default="bench-e2e")
-    parser.add_argument("--no-nominal", action="store_true", help="skip the nominal run")
+    parser.add_argument("--no-nominal", action="store_true", help="skip the nominal runs")
     args = parser.parse_args(argv)
     if not 1 <= args.units <= STRIP_ROWS * STRIP_COLS:
         parser.error(f"--units must be 1..{STRIP_ROWS * STRIP_COLS}")
@@ -248,12 +251,28 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     plan = [("calibrated", False)] + ([] if args.no_nominal else [("nominal", True)])
     runs = []
-    for label, nominal in plan:
-        print(f"e2e: {label} run, {args.units} units, seed {args.seed}", file=sys.stderr)
-        runs.append(run_once(label, nominal, args.units, args.seed, args.time_scale, out))
-    plots = plot(runs, out)
-    summary = {"units": args.units, "seed": args.seed, "time_scale": args.time_scale,
+    for seed in args.seeds:
+        for label, nominal in plan:
+            print(f"e2e: {label} run, {args.units} units, seed {seed}", file=sys.stderr)
+            run = run_once(f"{label}-seed{seed}", nominal, args.units, seed, args.time_scale,
+                           out)
+            run.update(kind=label, seed=seed)
+            runs.append(run)
+    combined: list[dict[str, Any]] = []
+    for label, _ in plan:
+        mine = [r for r in runs if r["kind"] == label]
+        units = [u for r in mine for u in r["units"]]
+        combined.append({"label": label, "units": units, "placed": len(units),
+                         "accuracy_vs_truth": accuracy(units),
+                         "uph_machine_mean": float(np.mean([r["throughput"]["uph_machine"]
+                                                            for r in mine])),
+                         "ratio_mean": float(np.mean([r["throughput"]
+                                                      ["actual_over_motion_limited"]
+                                                      for r in mine]))})
+    plots = plot(combined, out)
+    summary = {"units_per_job": args.units, "seeds": args.seeds, "time_scale": args.time_scale,
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
+               "combined": [{k: v for k, v in c.items() if k != "units"} for c in combined],
                "runs": runs, "plots": [str(p) for p in plots]}
     (out / "e2e.json").write_text(json.dumps(summary, indent=1, default=str))
     for run in runs:
@@ -262,11 +281,18 @@ def main(argv: list[str] | None = None) -> int:
               f"{_f(acc['x_um']['three_sigma'])} um, y {_f(acc['y_um']['three_sigma'])} um, "
               f"theta {_f(acc['theta_deg']['three_sigma'], '.4f')} deg; mean x "
               f"{_f(acc['x_um']['mean'])} y {_f(acc['y_um']['mean'])} um theta "
-              f"{_f(acc['theta_deg']['mean'], '.4f')} deg; Cpk x {_f(acc['x_um']['cpk'])} "
-              f"y {_f(acc['y_um']['cpk'])} theta {_f(acc['theta_deg']['cpk'])}; UPH "
-              f"{_f(tp['uph_machine'], '.0f')}; cycle {_f(tp['cycle_p50_machine_s'])} s vs "
-              f"motion-limited {_f(tp['motion_limited_p50_s'])} s (ratio "
+              f"{_f(acc['theta_deg']['mean'], '.4f')} deg; UPH {_f(tp['uph_machine'], '.0f')}; "
+              f"cycle {_f(tp['cycle_p50_machine_s'])} s vs motion-limited "
+              f"{_f(tp['motion_limited_p50_s'])} s (ratio "
               f"{_f(tp['actual_over_motion_limited'])})")
+    for c in combined:
+        acc = c["accuracy_vs_truth"]
+        print(f"ALL {c['label']}: n={c['placed']}; x mean {_f(acc['x_um']['mean'])} 3s "
+              f"{_f(acc['x_um']['three_sigma'])} Cpk {_f(acc['x_um']['cpk'])}; y mean "
+              f"{_f(acc['y_um']['mean'])} 3s {_f(acc['y_um']['three_sigma'])} Cpk "
+              f"{_f(acc['y_um']['cpk'])}; theta mean {_f(acc['theta_deg']['mean'], '.4f')} 3s "
+              f"{_f(acc['theta_deg']['three_sigma'], '.4f')} Cpk {_f(acc['theta_deg']['cpk'])}; "
+              f"UPH {_f(c['uph_machine_mean'], '.0f')}; ratio {_f(c['ratio_mean'])}")
     print(f"written: {out / 'e2e.json'}, {', '.join(str(p) for p in plots)}")
     return 0
 
