@@ -2,8 +2,9 @@
 
 Outputs drive the world (vacuum and blow-off valves, light levels, substrate index); inputs
 read it (nozzle vacuum, supply pressure, index done) and the fault board (e-stop, door).
-Every line gets exactly one reply: a malformed, garbled or over-long line gets an ``ERR``
-reply, never silence, and nothing a client sends can stop the board. ``SET INDEX 1`` is
+Lines end in LF (CR and CR LF are taken too). Every line gets exactly one reply: a
+malformed, garbled or over-long line gets an ``ERR`` reply, never silence, and nothing a
+client sends can stop the board. ``SET INDEX 1`` is
 refused (``E06``) while the door is open or the e-stop pressed.
 """
 
@@ -34,6 +35,7 @@ class IoBoardServer:
         self._thread: threading.Thread | None = None
         self._buffer = b""
         self._discarding = False
+        self._after_cr = False
         self.lines_served = 0
 
     @property
@@ -68,8 +70,8 @@ class IoBoardServer:
         self._buffer += data
         replies: list[bytes] = []
         while True:
-            end = self._buffer.find(b"\n")
-            if end < 0:
+            ends = [i for i in (self._buffer.find(b"\n"), self._buffer.find(b"\r")) if i >= 0]
+            if not ends:
                 if len(self._buffer) > proto.MAX_LINE:
                     if not self._discarding:
                         replies.append(_error(None, proto.ERR_TOO_LONG,
@@ -77,7 +79,12 @@ class IoBoardServer:
                     self._discarding = True
                     self._buffer = b""
                 return replies
-            line, self._buffer = self._buffer[: end + 1], self._buffer[end + 1 :]
+            end = min(ends)
+            terminator = self._buffer[end : end + 1]
+            line, self._buffer = self._buffer[:end] + b"\n", self._buffer[end + 1 :]
+            after_cr, self._after_cr = self._after_cr, terminator == b"\r"
+            if after_cr and terminator == b"\n" and line == b"\n":
+                continue  # the LF of a CR LF pair
             if self._discarding:  # the tail of a line already answered as too long
                 self._discarding = False
                 continue

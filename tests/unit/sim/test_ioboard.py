@@ -121,3 +121,13 @@ def test_plain_pyserial_client_over_the_pty(rig: tuple) -> None:
     while board.lines_served < 3 and time.monotonic() < deadline:
         time.sleep(0.01)
     assert world.vacuum
+
+
+def test_cr_and_crlf_line_ends_get_one_reply_each(rig: tuple) -> None:
+    board = rig[0]
+    ping = proto.Request(3, "PING").encode()[:-1]  # without its LF
+    replies = board.feed(ping + b"\r")
+    replies += board.feed(b"\n" + ping + b"\r\n" + ping + b"\n\n")
+    decoded = [proto.decode_reply(r) for r in replies]
+    assert [r.ok for r in decoded] == [True, True, True, False]  # the bare LF is an error
+    assert decoded[3].code == proto.ERR_MALFORMED
