@@ -17,7 +17,8 @@ EDS). Positions in counts (``counts_per_unit`` per mm or deg), velocities in cou
   reached.
 - Homing (0x6060 = 6): the rising edge of bit 4 searches the home switch (every method does;
   position 0 there). Statusword bit 12 (attained) and bit 10 only once homing has completed;
-  bit 13 on a homing error; bit 4 falling during homing interrupts it.
+  bit 13 on a homing error; bit 4 falling during homing interrupts it (then bit 10 alone).
+  Before the first start bits 10/12/13 are all clear.
 - RPDO1 (transmission type 255) is applied on receipt, target before controlword; with a
   synchronous type (0..240) it is applied at the next SYNC. TPDOs with types 1..240 go out
   on every n-th SYNC, 254/255 when their data changes.
@@ -106,6 +107,7 @@ class Cia402Drive:
         self._internal_limit = False
         self._homing_requested = False
         self._homing_error = False
+        self._homing_interrupted = False
         self._error_code = 0
         self._emcy_pending: list[tuple[int, int, bytes]] = []
         self._estop_seen = False
@@ -227,8 +229,10 @@ class Cia402Drive:
                         word |= cia402.SW_TARGET_REACHED
                 elif self.axis.homed:
                     word |= cia402.SW_SET_POINT_ACK | cia402.SW_TARGET_REACHED
-                elif not moving:
-                    word |= cia402.SW_TARGET_REACHED  # not started / interrupted
+                elif self._homing_interrupted and not moving:
+                    word |= cia402.SW_TARGET_REACHED  # interrupted
+                # not started yet: bits 10/12/13 clear, which a master polling a TPDO taken
+                # just before its start command reads as "in progress", not "interrupted"
             else:
                 if self._ack:
                     word |= cia402.SW_SET_POINT_ACK
@@ -428,6 +432,7 @@ class Cia402Drive:
     def _homing_bits(self, rising: int, falling: int) -> None:
         if rising & cia402.CW_NEW_SET_POINT and not self._halted:
             self._homing_error = False
+            self._homing_interrupted = False
             try:
                 self.axis.home()
                 self._homing_requested = True
@@ -436,6 +441,7 @@ class Cia402Drive:
         elif falling & cia402.CW_NEW_SET_POINT and self.axis.homing:
             self.axis.stop()
             self._homing_requested = False
+            self._homing_interrupted = True
 
     def _set_point_bits(self, cw: int, rising: int, falling: int) -> None:
         if falling & cia402.CW_NEW_SET_POINT:

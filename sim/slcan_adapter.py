@@ -20,11 +20,14 @@ command   meaning                                     reply
 ``rIIIL`` / ``RIIIIIIIIL``  remote frames             ``z\\r`` / ``Z\\r``
 ========  ==========================================  =====================================
 
-Frames from the bus reach the client as ``tIIILDD..\\r`` / ``TIIIIIIIILDD..\\r`` while open.
+Frames from the bus reach the client as ``tIIILDD..\\r`` / ``TIIIIIIIILDD..\\r`` while open,
+through a queue of :data:`RX_QUEUE_FRAMES`: a client too slow to read loses frames (counted in
+``frames_overrun``) instead of stalling the bus.
 """
 
 from __future__ import annotations
 
+import queue
 import threading
 
 import can
@@ -33,6 +36,7 @@ from sim.can_bus import CanHub
 from sim.pty_bridge import PtyEndpoint
 
 OK = b"\r"
+RX_QUEUE_FRAMES = 512  # frames buffered toward a slow client before the adapter drops some
 ERROR = b"\a"
 BITRATES = {
     "0": 10_000, "1": 20_000, "2": 50_000, "3": 100_000, "4": 125_000,
@@ -85,9 +89,12 @@ class SlcanAdapter:
         self._open = False
         self._listen_only = False
         self.bitrate = hub.bitrate
+        self._outbox: queue.Queue[bytes] = queue.Queue(maxsize=RX_QUEUE_FRAMES)
+        self.frames_overrun = 0
         self._port = hub.attach(self._deliver)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._writer: threading.Thread | None = None
 
     @property
     def path(self) -> str:
@@ -97,14 +104,36 @@ class SlcanAdapter:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="slcan-adapter", daemon=True)
         self._thread.start()
+        self._writer = threading.Thread(target=self._drain, name="slcan-writer", daemon=True)
+        self._writer.start()
 
     def _write(self, data: bytes) -> None:
         with self._write_lock:
             self._pty.write(data)
 
     def _deliver(self, msg: can.Message) -> None:
-        if self._open:
-            self._write(encode_frame(msg))
+        """Queue a bus frame for the client; a full queue drops it (adapter RX overrun),
+        so a slow client never holds up the bus."""
+        if not self._open:
+            return
+        try:
+            self._outbox.put_nowait(encode_frame(msg))
+        except queue.Full:
+            self.frames_overrun += 1
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            try:
+                first = self._outbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            chunks = [first]
+            while len(chunks) < 64:
+                try:
+                    chunks.append(self._outbox.get_nowait())
+                except queue.Empty:
+                    break
+            self._write(b"".join(chunks))
 
     def _run(self) -> None:
         buffer = b""
@@ -164,7 +193,8 @@ class SlcanAdapter:
     def close(self) -> None:
         """Stop the adapter, leave the bus, close the pty. Safe to call twice."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
         self.hub.detach(self._port)
+        for thread in (self._thread, self._writer):
+            if thread is not None:
+                thread.join(timeout=2.0)
         self._pty.close()

@@ -155,7 +155,7 @@ def test_homing_attained_only_after_the_search(rig: Rig) -> None:
     rig.master.sdo[0x6060].raw = 6
     assert rig.master.sdo[0x6061].raw == 6
     sw = rig.sw()
-    assert sw & 0x3400 == 0x0400  # not started
+    assert sw & 0x3400 == 0x0000  # not started: nothing set yet
     assert rig.master.sdo[0x6064].raw == 0  # counter 0 at power-up (physical -3)
     rig.cw(0x1F)
     assert rig.sw() & 0x3400 == 0x0000  # in progress
