@@ -252,7 +252,9 @@ def finish(
         image = cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REPLICATE)
     if noise is not None and noise_sigma > 0:
         image += noise * np.float32(noise_sigma)
-    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    # clamp below at 0, then OpenCV's saturating round to uint8 (abs of a non-negative value)
+    out: np.ndarray = cv2.convertScaleAbs(cv2.max(image, 0.0))
+    return out
 
 
 def posed(template: np.ndarray, xy: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
