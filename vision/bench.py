@@ -1,0 +1,333 @@
+"""Side-by-side benchmark: LI-GHT, the conventional GHT and OpenCV's GeneralizedHoughGuil.
+
+Run ``python -m vision.bench [--out DIR] [--frames N] [--guil-frames K]``. All three methods
+see the same exactly rendered 800x800 scenes (one ~180 px die at a random pose over the full
+360 degrees, or a 3x3 wafer grid with one die missing) in one process. Prints, per method and
+scenario: median and p95 time per frame, mean / max position error (px), mean / max angle
+error (deg), detection rate and false positives; then the LI-GHT / Guil speed ratio. Times
+are wall-clock per ``find``; the ``cpu ms`` column (process CPU time) shows how much of a slow
+median is the machine being busy with other work. Writes
+``bench.json`` and the paper's Fig. 7 (time against angle search range for LI-GHT and GHT)
+as ``fig7.png`` and ``fig7.json`` into ``--out`` (default ``./bench-out/vision``).
+
+A hit counts as a detection of a die when it lies within 5 px and 3 degrees of it (Guil
+reports whole pixels and whole degrees); a hit that detects no die is a false positive.
+Guil is slow (tens of seconds per frame here), so it runs on the first ``--guil-frames``
+frames of each scenario only; its rows say how many.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vision import _bench_scenes as scenes
+from vision.ght import GHT
+from vision.light import LIGHT
+
+Pose = tuple[float, float, float]
+Finder = Callable[[np.ndarray, int], list[Pose]]
+SHAPE = (800, 800)
+
+
+@dataclass
+class Frame:
+    """One benchmark image and the true poses of the dies in it."""
+
+    image: np.ndarray
+    truth: list[Pose]
+
+
+@dataclass
+class Row:
+    """Results of one method on one scenario."""
+
+    method: str
+    scenario: str
+    frames: int
+    times_ms: list[float] = field(default_factory=list)
+    cpu_ms: list[float] = field(default_factory=list)
+    pos_err: list[float] = field(default_factory=list)
+    ang_err: list[float] = field(default_factory=list)
+    dies: int = 0
+    detected: int = 0
+    false_positives: int = 0
+
+    def summary(self) -> dict[str, float | int | str]:
+        t = np.array(self.times_ms) if self.times_ms else np.array([np.nan])
+        c = np.array(self.cpu_ms) if self.cpu_ms else np.array([np.nan])
+        p = np.array(self.pos_err) if self.pos_err else np.array([np.nan])
+        a = np.array(self.ang_err) if self.ang_err else np.array([np.nan])
+        return {
+            "method": self.method, "scenario": self.scenario, "frames": self.frames,
+            "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
+            "median_cpu_ms": float(np.median(c)),
+            "pos_mean_px": float(p.mean()), "pos_max_px": float(p.max()),
+            "ang_mean_deg": float(a.mean()), "ang_max_deg": float(a.max()),
+            "detection_rate": self.detected / max(self.dies, 1),
+            "false_positives": self.false_positives,
+        }
+
+
+def _angle_diff(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def _random_pose(rng: np.random.Generator, margin: float = 160.0) -> Pose:
+    h, w = SHAPE
+    return (float(rng.uniform(margin, w - margin)), float(rng.uniform(margin, h - margin)),
+            float(rng.uniform(-180.0, 180.0)))
+
+
+def make_scenarios(frames: int, seed: int = 7) -> dict[str, list[Frame]]:
+    """The benchmark scenes, reproducible from ``seed``."""
+    rng = np.random.default_rng(seed)
+    layers = scenes.die_layers()
+    out: dict[str, list[Frame]] = {}
+
+    def single(n: int, **kw: float) -> list[Frame]:
+        result = []
+        for _ in range(n):
+            pose = _random_pose(rng)
+            result.append(Frame(scenes.scene(SHAPE, [pose], layers, rng, **kw), [pose]))
+        return result
+
+    out["near-clean s=1 b=0.8"] = single(frames, blur=0.8, noise=1.0)
+    out["harder s=5 b=1 light"] = single(frames, blur=1.0, noise=5.0, gain=0.7, gradient=0.5)
+    occluded = []
+    for i in range(max(frames // 2, 1)):
+        pose = _random_pose(rng)
+        occ = [scenes.occluder(*pose, corner=i)]
+        img = scenes.scene(SHAPE, [pose], layers, rng, blur=0.8, noise=2.0, occluders=occ)
+        occluded.append(Frame(img, [pose]))
+    out["occluded 25%"] = occluded
+    grid = []
+    for _ in range(max(frames // 6, 2)):
+        dies = [(150.0 + 250 * i + rng.uniform(-4, 4), 150.0 + 250 * j + rng.uniform(-4, 4),
+                 float(rng.uniform(-180, 180))) for j in range(3) for i in range(3)]
+        del dies[int(rng.integers(0, 9))]
+        grid.append(Frame(scenes.scene(SHAPE, dies, layers, rng, blur=0.8, noise=2.0), dies))
+    out["3x3 grid, 1 missing"] = grid
+    return out
+
+
+def _score_frame(row: Row, truth: Sequence[Pose], hits: Sequence[Pose]) -> None:
+    used = [False] * len(hits)
+    for x, y, a in truth:
+        row.dies += 1
+        best, best_d = -1, 5.0
+        for k, (hx, hy, ha) in enumerate(hits):
+            d = float(np.hypot(hx - x, hy - y))
+            if not used[k] and d <= best_d and _angle_diff(ha, a) <= 3.0:
+                best, best_d = k, d
+        if best >= 0:
+            used[best] = True
+            row.detected += 1
+            row.pos_err.append(best_d)
+            row.ang_err.append(_angle_diff(hits[best][2], a))
+    row.false_positives += used.count(False)
+
+
+def run_method(name: str, finder: Finder, scenario: str, frames: Sequence[Frame]) -> Row:
+    """Time ``finder`` on every frame and score it against the truth."""
+    row = Row(method=name, scenario=scenario, frames=len(frames))
+    for frame in frames:
+        n = len(frame.truth) + (1 if len(frame.truth) > 1 else 0)
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        hits = finder(frame.image, n)
+        row.times_ms.append((time.perf_counter() - t0) * 1e3)
+        row.cpu_ms.append((time.process_time() - c0) * 1e3)
+        _score_frame(row, frame.truth, hits)
+    return row
+
+
+def locator_finder(model: LIGHT | GHT) -> Finder:
+    def find(image: np.ndarray, n: int) -> list[Pose]:
+        return [(m.x, m.y, m.angle) for m in model.find(image, max_matches=n, min_score=0.5)]
+    return find
+
+
+def guil_finder(template: np.ndarray) -> Finder:
+    """``cv2.createGeneralizedHoughGuil`` over 0..360 degrees, scale fixed near 1.
+
+    Guil reports the position of template pixel (w // 2, h // 2) and a clockwise angle; both
+    are converted to our origin ((w - 1) / 2, (h - 1) / 2) and counter-clockwise degrees.
+    """
+    g = cv2.createGeneralizedHoughGuil()
+    g.setMinDist(100)
+    g.setLevels(360)
+    g.setDp(2)
+    g.setMaxBufferSize(1000)
+    g.setMinAngle(0)
+    g.setMaxAngle(360)
+    g.setAngleStep(1)
+    g.setAngleThresh(1000)
+    g.setMinScale(0.95)
+    g.setMaxScale(1.05)
+    g.setScaleStep(0.05)
+    g.setScaleThresh(100)
+    g.setPosThresh(50)
+    g.setCannyLowThresh(50)
+    g.setCannyHighThresh(100)
+    g.setTemplate(template)
+    h, w = template.shape
+    shift = np.array([w // 2 - (w - 1) / 2.0, h // 2 - (h - 1) / 2.0])
+
+    def find(image: np.ndarray, n: int) -> list[Pose]:
+        positions, votes = g.detect(image)
+        if positions is None or len(positions) == 0:
+            return []
+        pos = positions.reshape(-1, 4)
+        order = np.argsort(-votes.reshape(len(pos), -1)[:, 0]) if votes is not None else None
+        pos = pos[order] if order is not None else pos
+        out = []
+        for x, y, _scale, angle in pos[:n]:
+            a = float(-angle)
+            r = np.deg2rad(a)
+            c, s = np.cos(r), np.sin(r)
+            dx = c * shift[0] + s * shift[1]
+            dy = -s * shift[0] + c * shift[1]
+            out.append((float(x - dx), float(y - dy), float((a + 180.0) % 360.0 - 180.0)))
+        return out
+    return find
+
+
+def fig7(light: LIGHT, ght: GHT, out: Path, frames: int, seed: int = 11) -> dict[str, list[float]]:
+    """Median time against angle search range for LI-GHT and GHT (paper Fig. 7)."""
+    rng = np.random.default_rng(seed)
+    layers = scenes.die_layers()
+    ranges = [10.0, 30.0, 60.0, 90.0, 180.0, 270.0, 360.0]
+    data: dict[str, list[float]] = {"range_deg": ranges, "LIGHT_ms": [], "GHT_ms": []}
+    for span in ranges:
+        imgs = []
+        for _ in range(frames):
+            x, y, _a = _random_pose(rng)
+            a = float(rng.uniform(-0.4 * span, 0.4 * span))
+            imgs.append(scenes.scene(SHAPE, [(x, y, a)], layers, rng, blur=0.8, noise=1.0))
+        window = (-span / 2.0, span / 2.0)
+        for name, model in (("LIGHT", light), ("GHT", ght)):
+            times = []
+            for img in imgs:
+                t0 = time.perf_counter()
+                model.find(img, angle_range=window)
+                times.append((time.perf_counter() - t0) * 1e3)
+            data[f"{name}_ms"].append(float(np.median(times)))
+    (out / "fig7.json").write_text(json.dumps(data, indent=2))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(ranges, data["GHT_ms"], "o-", label="conventional GHT (3-D accumulator)")
+    ax.plot(ranges, data["LIGHT_ms"], "s-", label="LI-GHT (2-D + 1-D accumulators)")
+    ax.set_xlabel("angle search range (deg)")
+    ax.set_ylabel("median time per 800x800 frame (ms)")
+    ax.set_title("Fig. 7 reproduction: time vs angle search range")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "fig7.png", dpi=120)
+    plt.close(fig)
+    return data
+
+
+def _format(rows: Sequence[dict[str, float | int | str]]) -> str:
+    head = (f"{'method':<7} {'scenario':<22} {'n':>3} {'med ms':>9} {'p95 ms':>9} "
+            f"{'cpu ms':>9} "
+            f"{'pos mean':>9} {'pos max':>8} {'ang mean':>9} {'ang max':>8} {'det':>6} {'FP':>3}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(
+            f"{r['method']:<7} {r['scenario']:<22} {r['frames']:>3} {r['median_ms']:>9.1f} "
+            f"{r['p95_ms']:>9.1f} {r['median_cpu_ms']:>9.1f} "
+            f"{r['pos_mean_px']:>9.4f} {r['pos_max_px']:>8.4f} "
+            f"{r['ang_mean_deg']:>9.4f} {r['ang_max_deg']:>8.4f} "
+            f"{100 * float(r['detection_rate']):>5.0f}% {r['false_positives']:>3}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m vision.bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("bench-out/vision"))
+    parser.add_argument("--frames", type=int, default=30, help="frames per scenario")
+    parser.add_argument("--guil-frames", type=int, default=2,
+                        help="frames per scenario for Guil (0 = skip Guil)")
+    parser.add_argument("--fig7-frames", type=int, default=5)
+    args = parser.parse_args(argv)
+    if args.frames < 1 or args.guil_frames < 0 or args.fig7_frames < 1:
+        parser.error("--frames and --fig7-frames must be >= 1, --guil-frames >= 0")
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    template = scenes.template(scenes.die_layers())
+    t0 = time.perf_counter()
+    light = LIGHT.from_template(template)
+    light_train = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    ght = GHT.from_template(template)
+    ght_train = (time.perf_counter() - t0) * 1e3
+    guil = guil_finder(template) if args.guil_frames else None
+    scen = make_scenarios(args.frames)
+    warm = scen["near-clean s=1 b=0.8"][0].image
+    light.find(warm)
+    ght.find(warm)
+
+    rows: list[dict[str, float | int | str]] = []
+    methods: list[tuple[str, Finder, int]] = [
+        ("LIGHT", locator_finder(light), args.frames),
+        ("GHT", locator_finder(ght), args.frames),
+    ]
+    if guil is not None:
+        methods.append(("Guil", guil, args.guil_frames))
+    for scenario, frames in scen.items():
+        for name, finder, limit in methods:
+            row = run_method(name, finder, scenario, frames[:limit])
+            rows.append(row.summary())
+            print(f"  done {name:<6} {scenario} ({row.frames} frames)", file=sys.stderr,
+                  flush=True)
+
+    print()
+    print(f"chip locator benchmark: {SHAPE[1]}x{SHAPE[0]} frames, ~180 px die, "
+          f"full 360 deg search, {os.cpu_count()} CPUs, cv2 {cv2.__version__}, "
+          f"numpy {np.__version__}")
+    print(f"training: LIGHT {light_train:.0f} ms, GHT {ght_train:.0f} ms")
+    print(_format(rows))
+    ratio = None
+    near = [r for r in rows if r["scenario"] == "near-clean s=1 b=0.8"]
+    by = {str(r["method"]): r for r in near}
+    if "Guil" in by:
+        ratio = float(by["Guil"]["median_ms"]) / float(by["LIGHT"]["median_ms"])
+        ght_ratio = float(by["GHT"]["median_ms"]) / float(by["LIGHT"]["median_ms"])
+        print(f"\nspeed (near-clean wall-time medians): Guil / LIGHT = {ratio:.0f}x, "
+              f"GHT / LIGHT = {ght_ratio:.1f}x")
+    f7 = fig7(light, ght, args.out, args.fig7_frames)
+    print("\nFig. 7 (median ms vs angle search range):")
+    print("  range  " + " ".join(f"{r:>7.0f}" for r in f7["range_deg"]))
+    print("  LIGHT  " + " ".join(f"{t:>7.1f}" for t in f7["LIGHT_ms"]))
+    print("  GHT    " + " ".join(f"{t:>7.1f}" for t in f7["GHT_ms"]))
+    result = {
+        "rows": rows, "guil_over_light": ratio, "fig7": f7,
+        "train_ms": {"LIGHT": light_train, "GHT": ght_train},
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "cv2": cv2.__version__, "numpy": np.__version__},
+        "args": {k: str(v) for k, v in vars(args).items()},
+    }
+    (args.out / "bench.json").write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {args.out / 'bench.json'}, {args.out / 'fig7.png'}, {args.out / 'fig7.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
