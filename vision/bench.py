@@ -95,15 +95,18 @@ def make_scenarios(frames: int, seed: int = 7) -> dict[str, list[Frame]]:
     layers = scenes.die_layers()
     out: dict[str, list[Frame]] = {}
 
-    def single(n: int, **kw: float) -> list[Frame]:
+    def single(n: int, blur: float, noise: float, gain: float = 1.0,
+               gradient: float = 0.0) -> list[Frame]:
         result = []
         for _ in range(n):
             pose = _random_pose(rng)
-            result.append(Frame(scenes.scene(SHAPE, [pose], layers, rng, **kw), [pose]))
+            img = scenes.scene(SHAPE, [pose], layers, rng, blur=blur, noise=noise, gain=gain,
+                               gradient=gradient)
+            result.append(Frame(img, [pose]))
         return result
 
-    out["near-clean s=1 b=0.8"] = single(frames, blur=0.8, noise=1.0)
-    out["harder s=5 b=1 light"] = single(frames, blur=1.0, noise=5.0, gain=0.7, gradient=0.5)
+    out["near-clean s=1 b=0.8"] = single(frames, 0.8, 1.0)
+    out["harder s=5 b=1 light"] = single(frames, 1.0, 5.0, gain=0.7, gradient=0.5)
     occluded = []
     for i in range(max(frames // 2, 1)):
         pose = _random_pose(rng)
