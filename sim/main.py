@@ -21,27 +21,19 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import canopen
-
-from drivers.protocol.cia402 import EDS_PATH
-from sim.camera_server import CameraServer
-from sim.can_bus import CanHub, HubBus
-from sim.can_hub import SocketcandServer
-from sim.cia402_drive import Cia402Drive
 from sim.clock import ScaledClock
 from sim.config import CANOPEN_AXES, MODBUS_AXES, SimConfig, load_config
 from sim.config_errors import SimConfigError
 from sim.control import ControlServer
 from sim.faults import FaultBoard
-from sim.ioboard import IoBoardServer
-from sim.modbus_drive import AzDrive
-from sim.modbus_server import ModbusDriveServer
 from sim.motion import Axis
 from sim.pty_bridge import PtyEndpoint
-from sim.slcan_adapter import SlcanAdapter
-from sim.world import World
+
+if TYPE_CHECKING:
+    from sim.cia402_drive import Cia402Drive
+    from sim.modbus_drive import AzDrive
 
 _log = logging.getLogger("chipcell.sim")
 
@@ -68,6 +60,20 @@ class Machine:
 
     def start(self) -> dict[str, Any]:
         """Open every endpoint and start the physics tick; returns the ready message."""
+        # the protocol stacks, numpy and OpenCV load here, so a bad config fails fast
+        import canopen
+
+        from drivers.protocol.cia402 import EDS_PATH
+        from sim.camera_server import CameraServer
+        from sim.can_bus import CanHub, HubBus
+        from sim.can_hub import SocketcandServer
+        from sim.cia402_drive import Cia402Drive
+        from sim.ioboard import IoBoardServer
+        from sim.modbus_drive import AzDrive
+        from sim.modbus_server import ModbusDriveServer
+        from sim.slcan_adapter import SlcanAdapter
+        from sim.world import World
+
         c, e = self.config, self.config.endpoints
         pty_dir = e.pty_dir or tempfile.mkdtemp(prefix="chipcell-sim-")
         if not e.pty_dir:
