@@ -52,7 +52,11 @@ def square_pose(
     """Centre (u, v) px and angle (deg, CCW on screen, in (-45, 45]) of a square die outline.
 
     ``size_px`` is the die's side in pixels (within 25 %); ``near`` the expected centre
-    (default the image centre). Raises TeachError if no such outline is there.
+    (default the image centre). A rough outline (Otsu threshold, outer contour, minimum-area
+    rectangle) is refined on sub-pixel edges: grey profiles across the middle half of each side
+    (bilinear samples), the half-level crossing on each, one line fitted per side. The angle is
+    the mean of the four sides' (mod 90), the centre the mean of the two mid-lines' crossing.
+    Raises TeachError if no such outline is there.
     """
     img = _as_gray(image)
     h, w = img.shape
@@ -76,44 +80,63 @@ def square_pose(
         raise TeachError(
             f"no square die outline of about {size_px:.0f} px near ({cx0:.0f}, {cy0:.0f}) px"
         )
-    contour = best[1]
-    m = cv2.moments(contour)
-    u, v = m["m10"] / m["m00"], m["m01"] / m["m00"]
-    return u, v, _outline_angle(contour.reshape(-1, 2).astype(np.float64), size_px)
+    (rcx, rcy), (rw, rh), ra = cv2.minAreaRect(best[1].reshape(-1, 2).astype(np.float32))
+    return _refine_square(img.astype(np.float32), (rcx, rcy), 0.25 * (rw + rh), ra)
 
 
-def _outline_angle(points: np.ndarray, size_px: float) -> float:
-    """Angle (mod 90, in (-45, 45]) of a square outline from a line fit per side."""
-    rect = cv2.minAreaRect(points.astype(np.float32))
-    centre = np.array(rect[0], dtype=np.float64)
-    a0 = math.radians(rect[2])
-    ux = np.array([math.cos(a0), math.sin(a0)])  # image direction of one side pair
-    uy = np.array([-math.sin(a0), math.cos(a0)])
-    rel = points - centre
-    px, py = rel @ ux, rel @ uy
-    half = size_px / 2.0
-    angles: list[float] = []
-    weights: list[float] = []
-    corner_cut = 0.2 * size_px
-    sides = (
-        (px > half * 0.5) & (np.abs(py) < half - corner_cut),
-        (px < -half * 0.5) & (np.abs(py) < half - corner_cut),
-        (py > half * 0.5) & (np.abs(px) < half - corner_cut),
-        (py < -half * 0.5) & (np.abs(px) < half - corner_cut),
-    )
-    for sel in sides:
-        pts = points[sel]
-        if len(pts) < 10:
-            continue
-        vx, vy, _, _ = cv2.fitLine(pts.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
-        # image direction (vx, vy), y down -> CCW-on-screen angle atan2(-vy, vx); mod 90
-        angles.append(4.0 * math.atan2(-float(vy), float(vx)))
-        weights.append(float(len(pts)))
-    if not angles:
-        return _wrap45(-rect[2])
-    s = sum(wt * math.sin(a) for a, wt in zip(angles, weights, strict=True))
-    c = sum(wt * math.cos(a) for a, wt in zip(angles, weights, strict=True))
-    return _wrap45(math.degrees(math.atan2(s, c)) / 4.0)
+def _refine_square(
+    img: np.ndarray, centre: tuple[float, float], half: float, angle_deg: float
+) -> tuple[float, float, float]:
+    a = math.radians(angle_deg)
+    ex = np.array([math.cos(a), math.sin(a)])  # image direction of the rectangle's first side
+    ey = np.array([-math.sin(a), math.cos(a)])
+    c = np.array(centre, dtype=np.float64)
+    reach = 8.0
+    offsets = np.linspace(-reach, reach, 33)  # along the normal, px
+    along = np.linspace(-0.5 * half, 0.5 * half, max(16, int(half)))
+    lines: list[tuple[np.ndarray, np.ndarray]] = []  # (point on line, unit direction)
+    for normal, tangent in ((ex, ey), (-ex, ey), (ey, ex), (-ey, ex)):
+        base = c + normal * half
+        pts = (base[None, None, :] + along[:, None, None] * tangent[None, None, :]
+               + offsets[None, :, None] * normal[None, None, :])
+        mx = pts[..., 0].astype(np.float32)
+        my = pts[..., 1].astype(np.float32)
+        prof = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        inside = np.median(prof[:, :4])
+        outside = np.median(prof[:, -4:])
+        level = 0.5 * (inside + outside)
+        sign = 1.0 if outside > inside else -1.0
+        edge: list[np.ndarray] = []
+        for i in range(prof.shape[0]):
+            p = sign * (prof[i] - level)
+            idx = np.nonzero((p[:-1] < 0) & (p[1:] >= 0))[0]
+            if len(idx) != 1:
+                continue
+            k = int(idx[0])
+            t = p[k] / (p[k] - p[k + 1])
+            off = offsets[k] + t * (offsets[k + 1] - offsets[k])
+            edge.append(base + along[i] * tangent + off * normal)
+        if len(edge) < 8:
+            raise TeachError("die outline: too few sub-pixel edge points on a side")
+        e = np.array(edge)
+        mean = e.mean(axis=0)
+        _, _, vt = np.linalg.svd(e - mean)
+        d = vt[0] if float(vt[0] @ tangent) >= 0 else -vt[0]
+        lines.append((mean, d))
+    # angle: each side's direction, folded mod 90 (x4 circular mean)
+    s4 = c4 = 0.0
+    for _, d in lines:
+        ang = math.atan2(-float(d[1]), float(d[0]))  # CCW on screen (y down)
+        s4 += math.sin(4.0 * ang)
+        c4 += math.cos(4.0 * ang)
+    angle = _wrap45(math.degrees(math.atan2(s4, c4)) / 4.0)
+    # centre: the two mid-lines (between opposite sides) cross at the die centre
+    mid1 = 0.5 * (lines[0][0] + lines[1][0]), lines[0][1] + lines[1][1]
+    mid2 = 0.5 * (lines[2][0] + lines[3][0]), lines[2][1] + lines[3][1]
+    a_mat = np.array([mid1[1], -mid2[1]]).T
+    t12 = np.linalg.solve(a_mat, mid2[0] - mid1[0])
+    u, v = mid1[0] + t12[0] * mid1[1]
+    return float(u), float(v), angle
 
 
 def _wrap45(angle: float) -> float:
@@ -166,6 +189,27 @@ class DieModel:
         self.ink_min_area_px = ink_min_area_px
         self.angle_range = angle_range
         self.matcher = matcher if matcher is not None else vision.LIGHT.from_template(self.template)
+        # template bias against the dies' outlines (template frame px, deg): see set_bias
+        self.bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def set_bias(self, samples: list[tuple[DieSighting, tuple[float, float, float]]]) -> None:
+        """Average (LI-GHT pose - outline pose) over dies and subtract it from every locate.
+
+        ``samples``: (sighting with no bias applied, ``square_pose`` of the same die). Removes
+        what one teach die's outline fit left in the template's origin and angle.
+        """
+        if not samples:
+            return
+        du = dv = da = 0.0
+        for seen, (u, v, a) in samples:
+            d_ang = seen.angle - a
+            da += (d_ang + 45.0) % 90.0 - 45.0
+            # position difference turned into the template frame
+            rx, ry = _turn(-seen.angle, seen.u - u, seen.v - v)
+            du += rx
+            dv += ry
+        n = float(len(samples))
+        self.bias = (du / n, dv / n, da / n)
 
     @classmethod
     def teach(
@@ -202,8 +246,11 @@ class DieModel:
                 best, best_d = hit, d
         if best is None:
             return None
-        inked = self.is_inked(image, best.x, best.y, best.angle)
-        return DieSighting(best.x, best.y, best.angle, best.score, inked)
+        bu, bv, ba = self.bias
+        ox, oy = _turn(best.angle, bu, bv)
+        u, v, angle = best.x - ox, best.y - oy, best.angle - ba
+        inked = self.is_inked(image, u, v, angle)
+        return DieSighting(u, v, angle, best.score, inked)
 
     def is_inked(self, image: np.ndarray, u: float, v: float, angle: float) -> bool:
         """True if a dark blob (ink dot) lies inside the die at pixel pose (u, v, angle)."""
@@ -220,6 +267,13 @@ class DieModel:
         dark = cv2.morphologyEx(dark0, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         n, _, stats, _ = cv2.connectedComponentsWithStats(dark)
         return any(stats[i, cv2.CC_STAT_AREA] >= self.ink_min_area_px for i in range(1, n))
+
+
+def _turn(angle_deg: float, x: float, y: float) -> tuple[float, float]:
+    """Image vector (x, y) (y down) turned CCW on screen by ``angle_deg``."""
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return c * x + s * y, -s * x + c * y
 
 
 def _as_gray(image: np.ndarray) -> np.ndarray:

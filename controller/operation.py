@@ -54,7 +54,7 @@ from controller.cycle import (
     SiteTarget,
     UnitState,
 )
-from controller.die_vision import DieModel, TeachError, wrap180
+from controller.die_vision import DieModel, DieSighting, TeachError, square_pose, wrap180
 from controller.fault_policy import FaultPolicy
 from controller.journal import Journal, StepStatus, UnitResult
 from controller.motion import AxisProfile, Motion
@@ -158,7 +158,14 @@ class _Runner:
 
     # ---- state service -----------------------------------------------------------------
     def serve(self) -> JobResult:
-        """Run the state machine until Complete, or a Stop/Abort nobody clears in time."""
+        """Run the state machine until Complete, or a Stop/Abort/Hold nobody clears in time."""
+        try:
+            return self._serve()
+        except _OperatorTimeoutError as exc:
+            self.journal.finish_job("stopped", {"reason": str(exc)})
+            return self.result("held", EXIT_STOPPED, str(exc))
+
+    def _serve(self) -> JobResult:
         sm = self.sm
         waited_since: float | None = None
         while True:
@@ -176,6 +183,7 @@ class _Runner:
                 if time.monotonic() - waited_since > self.operator_timeout_s:
                     status = "aborted" if state is State.ABORTED else "stopped"
                     code = EXIT_ABORTED if state is State.ABORTED else EXIT_STOPPED
+                    self.journal.finish_job(status)
                     return self.result(status, code, f"{state.value}; no operator command")
                 self._wait_change(state, 0.2)
                 continue
@@ -339,6 +347,9 @@ class _Runner:
             if image is not None:
                 model = DieModel(image, size_px)
         if model is not None and mapping_event:
+            bias = mapping_event[-1].data.get("die_bias")
+            if bias is not None and spec.template is None:
+                model.bias = (float(bias[0]), float(bias[1]), float(bias[2]))
             return model, WaferMapping.from_dict(mapping_event[-1].data)
         refs = choose_references(list(wafer.reference_dies), wafer.rows, wafer.cols)
         teach_cells = ([spec.teach] if spec.teach else []) + [c for c in refs if c != spec.teach]
@@ -360,6 +371,7 @@ class _Runner:
             self.journal.end_step(step, StepStatus.FAILED, {"error": "no die to teach from"})
             raise JobStartError("wafer mapping: no die outline found at any reference die")
         found: dict[tuple[int, int], tuple[float, float]] = {}
+        bias_samples: list[tuple[DieSighting, tuple[float, float, float]]] = []
         inked = 0
         h, w = self.config.geometry.top_image_size[1], self.config.geometry.top_image_size[0]
         for cell in refs:
@@ -375,6 +387,10 @@ class _Runner:
                 continue
             inked += seen.inked
             found[cell] = self.cal.top_point(seen.u, seen.v, hx, hy)
+            if not seen.inked:
+                with contextlib.suppress(TeachError):
+                    bias_samples.append((seen, square_pose(image, size_px, (seen.u, seen.v))))
+        model.set_bias(bias_samples)
         try:
             mapping = fit_mapping(found, wafer.position)
         except WaferMappingError as exc:
@@ -385,7 +401,8 @@ class _Runner:
         self.workdir.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(template_path), model.template)
         self.journal.end_step(step, StepStatus.DONE, mapping.to_dict())
-        self.journal.record_event("wafer_mapped", wafer.wafer_id, mapping.to_dict())
+        self.journal.record_event("wafer_mapped", wafer.wafer_id,
+                                  {**mapping.to_dict(), "die_bias": list(model.bias)})
         self.say(f"wafer mapped from {mapping.references} reference dies, "
                  f"residual {mapping.residual_mm * 1000:.1f} um")
         return model, mapping
@@ -480,6 +497,7 @@ class _Runner:
     def gate(self, step: str) -> None:
         """Step boundary: go on in Execute; complete Holding/Unholding; raise on Stop/Abort."""
         sm = self.sm
+        held_since: float | None = None
         while True:
             state = sm.state
             if state is State.EXECUTE:
@@ -491,6 +509,12 @@ class _Runner:
             elif state in (State.UNHOLDING, State.UNSUSPENDING):
                 self._complete(state)
             elif state in (State.HELD, State.SUSPENDED):
+                if held_since is None:
+                    held_since = time.monotonic()
+                elif time.monotonic() - held_since > self.operator_timeout_s:
+                    raise _OperatorTimeoutError(
+                        f"{state.value} for {self.operator_timeout_s:g} s with no operator command"
+                    )
                 self._wait_change(state, 0.2)
             else:
                 raise JobInterruptedError(state)
@@ -676,6 +700,10 @@ class _Runner:
                 "measure_on_nozzle": self.measure_on_nozzle, "time_scale": self.time_scale,
                 "notes": self.notes}
         return JobResult(status, code, message, self.execute_s, units, faults, events, meta)
+
+
+class _OperatorTimeoutError(Exception):
+    """Held (or Suspended) longer than the operator timeout."""
 
 
 class _NoSiteError(Exception):

@@ -1,0 +1,65 @@
+"""A full job against ``chipcell-sim`` (subprocess, 10x): placement against the sim's truth,
+and every die accounted for the same way in the journal and in the truth file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from controller.operation import run_job
+from controller.report import build_report
+from tests.integration.job_support import (
+    TIME_SCALE,
+    calibration_for,
+    check_accounting,
+    job_with,
+    journal_units,
+    placement_errors,
+    station_config,
+)
+from tests.support.simproc import SimProcess
+
+SEED = 1
+
+
+def test_a_12_die_job_places_every_die_on_its_cross_and_accounts_for_all(tmp_path: Path) -> None:
+    calibration_for(SEED, tmp_path)
+    job = job_with(12)
+    with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
+        config = station_config(tmp_path, sim.ready)
+        result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
+                         operator_timeout_s=5.0)
+        truth = sim.truth()
+    assert result.status == "complete", result.message
+    units = journal_units(config.journal_path)
+    assert sum(u["result"] == "placed" for u in units) == 12
+    assert check_accounting(units, truth) == []
+    errors = placement_errors(truth)
+    assert len(errors) == 12
+    worst = max(errors, key=lambda e: e[1])
+    assert worst[1] <= 20.0, f"{worst[0]} placed {worst[1]:.1f} um from its cross"
+    worst_angle = max(errors, key=lambda e: e[2])
+    assert worst_angle[2] <= 0.2, f"{worst_angle[0]} off by {worst_angle[2]:.3f} deg"
+    # the controller's own post-place measurement agrees with the truth within a few um
+    report = build_report(result.units, result.faults, elapsed_s=result.elapsed_s)
+    assert report["post_place"]["x_um"]["n"] == 12
+    assert report["post_place"]["x_um"]["max_abs"] < 5.0
+    assert set(report["steps"]) >= {"move_to_die", "locate_die", "pick", "place", "verify"}
+
+
+@pytest.mark.slow
+def test_a_job_of_two_strips_indexes_the_substrate(tmp_path: Path) -> None:
+    """14 dies: the first strip fills, INDEX brings the second. (Fails while the sim keeps
+    drawing the dies placed on a strip that has left: they hide the new strip's crosses.)"""
+    calibration_for(SEED, tmp_path)
+    with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
+        config = station_config(tmp_path, sim.ready)
+        result = run_job(config, job_with(14), time_scale=float(TIME_SCALE),
+                         say=lambda line: None, operator_timeout_s=5.0)
+        truth = sim.truth()
+    assert result.status == "complete", result.message
+    units = journal_units(config.journal_path)
+    assert check_accounting(units, truth) == []
+    assert [e["kind"] for e in result.events].count("strip_indexed") == 1
+    assert any(str(u["site_id"]).startswith("S2-") for u in units if u["result"] == "placed")
