@@ -250,17 +250,25 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     plan = [("calibrated", False)] + ([] if args.no_nominal else [("nominal", True)])
-    runs = []
+    runs: list[dict[str, Any]] = []
+    failed: list[dict[str, Any]] = []
     for seed in args.seeds:
         for label, nominal in plan:
             print(f"e2e: {label} run, {args.units} units, seed {seed}", file=sys.stderr)
-            run = run_once(f"{label}-seed{seed}", nominal, args.units, seed, args.time_scale,
-                           out)
+            try:
+                run = run_once(f"{label}-seed{seed}", nominal, args.units, seed,
+                               args.time_scale, out)
+            except Exception as exc:  # one failed run must not lose the others
+                print(f"e2e: {label} seed {seed} failed: {exc!r}", file=sys.stderr)
+                failed.append({"kind": label, "seed": seed, "error": repr(exc)})
+                continue
             run.update(kind=label, seed=seed)
             runs.append(run)
     combined: list[dict[str, Any]] = []
     for label, _ in plan:
         mine = [r for r in runs if r["kind"] == label]
+        if not mine:
+            continue
         units = [u for r in mine for u in r["units"]]
         combined.append({"label": label, "units": units, "placed": len(units),
                          "accuracy_vs_truth": accuracy(units),
@@ -273,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"units_per_job": args.units, "seeds": args.seeds, "time_scale": args.time_scale,
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
                "combined": [{k: v for k, v in c.items() if k != "units"} for c in combined],
-               "runs": runs, "plots": [str(p) for p in plots]}
+               "runs": runs, "failed_runs": failed, "plots": [str(p) for p in plots]}
     (out / "e2e.json").write_text(json.dumps(summary, indent=1, default=str))
     for run in runs:
         acc, tp = run["accuracy_vs_truth"], run["throughput"]
@@ -294,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{_f(acc['theta_deg']['three_sigma'], '.4f')} Cpk {_f(acc['theta_deg']['cpk'])}; "
               f"UPH {_f(c['uph_machine_mean'], '.0f')}; ratio {_f(c['ratio_mean'])}")
     print(f"written: {out / 'e2e.json'}, {', '.join(str(p) for p in plots)}")
-    return 0
+    return 1 if failed else 0
 
 
 def _f(value: Any, spec: str = ".2f") -> str:
