@@ -67,6 +67,8 @@ class AzDrive:
         self.axis_name = axis_name
         self.scale = float(counts_per_unit)
         self.map = register_map
+        self._roles = register_map.roles()
+        self._role_at = {a: role for role, reg in self._roles.items() for a in reg.addresses}
         self._lock = threading.RLock()
         self._words: dict[int, int] = {}
         self._input = 0
@@ -89,7 +91,7 @@ class AzDrive:
 
     # --- image ------------------------------------------------------------------------------
     def _reg(self, role: str) -> az_map.Register:
-        return self.map.roles()[role]
+        return self._roles[role]
 
     def _store(self, role: str, value: int) -> None:
         reg = self._reg(role)
@@ -124,23 +126,49 @@ class AzDrive:
             bits |= az_map.OUTPUT_IN_POS
         return bits
 
-    def live_words(self) -> dict[int, int]:
-        """Every register word of the map with its value now (address -> word)."""
+    def _live(self, role: str, t: float) -> int | None:
+        """Value of a read-only (live) role at time ``t``; None for a stored role."""
+        a = self.axis
+        if role == "output_status":
+            return self.output_status()
+        if role == "present_alarm":
+            return a.alarm
+        if role == "command_position":
+            return self._counts(a.command_position(t))
+        if role == "feedback_position":
+            return self._counts(a.drive_position(t))
+        if role == "feedback_speed":
+            return self._counts(a.velocity(t))
+        return None
+
+    def read(self, address: int, count: int) -> list[int]:
+        """The words at ``address``.. now (addresses outside the map read 0)."""
         with self._lock:
             self.poll()
             t = self.axis.clock.now()
-            words = dict(self._words)
-            live = {
-                "output_status": self.output_status(),
-                "present_alarm": self.axis.alarm,
-                "command_position": self._counts(self.axis.command_position(t)),
-                "feedback_position": self._counts(self.axis.drive_position(t)),
-                "feedback_speed": self._counts(self.axis.velocity(t)),
-            }
-            for role, value in live.items():
-                reg = self._reg(role)
-                words[reg.address], words[reg.address + 1] = _clamp_words(value, reg.signed)
-            return words
+            out: list[int] = []
+            cache: dict[str, tuple[int, int]] = {}
+            for addr in range(address, address + count):
+                role = self._role_at.get(addr)
+                if role is None:
+                    out.append(0)
+                    continue
+                reg = self._roles[role]
+                if role not in cache:
+                    value = self._live(role, t)
+                    cache[role] = (
+                        (self._words.get(reg.address, 0), self._words.get(reg.address + 1, 0))
+                        if value is None else _clamp_words(value, reg.signed)
+                    )
+                out.append(cache[role][addr - reg.address])
+            return out
+
+    def live_words(self) -> dict[int, int]:
+        """Every register word of the map with its value now (address -> word)."""
+        with self._lock:
+            addresses = sorted(self._role_at)
+            words = self.read(addresses[0], addresses[-1] - addresses[0] + 1)
+            return {a: words[a - addresses[0]] for a in addresses}
 
     # --- faults -----------------------------------------------------------------------------
     def poll(self) -> None:
@@ -171,8 +199,7 @@ class AzDrive:
             if code is not None:
                 return code
             if values is None:
-                words = self.live_words()
-                return [words.get(address + i, 0) for i in range(count)]
+                return self.read(address, count)
             return self.write(address, list(values))
 
     def write(self, address: int, values: list[int]) -> int | None:
@@ -180,12 +207,12 @@ class AzDrive:
         with self._lock:
             self.poll()
             for i in range(len(values)):
-                role = self.map.role_at(address + i)
+                role = self._role_at.get(address + i)
                 if role is None or not self._reg(role).writable:
                     return az_map.EXC_ILLEGAL_ADDRESS
             for i, word in enumerate(values):
                 self._words[address + i] = word & 0xFFFF
-            touched = {self.map.role_at(address + i) for i in range(len(values))}
+            touched = {self._role_at.get(address + i) for i in range(len(values))}
             if "operation_type" in touched and self._value("operation_type") not in (
                 az_map.OPERATION_ABSOLUTE, az_map.OPERATION_INCREMENTAL,
                 az_map.OPERATION_CONTINUOUS,

@@ -63,19 +63,22 @@ def _device(device_id: int, drive: AzDrive) -> SimDevice:
         set_values: list[int] | list[bool] | None,
     ) -> ExcCodes | None:
         if set_values is None and function_code in _READBACK_FUNCTIONS:
-            result: list[int] | int | None = None
-        else:
-            values = None if set_values is None else [int(v) for v in set_values]
-            try:
-                result = drive.handle(function_code, address, count, values)
-            except DriveSilentError:
-                raise NoSuchIdException(f"drive {drive.axis_name} silent") from None
-            if isinstance(result, int):
-                return _exc(result)
-        for addr, word in drive.live_words().items():
-            index = addr - start_address
-            if 0 <= index < len(registers):
-                registers[index] = word
+            words = drive.live_words()  # pymodbus reads back what a write left
+            for addr, word in words.items():
+                index = addr - start_address
+                if 0 <= index < len(registers):
+                    registers[index] = word
+            return None
+        values = None if set_values is None else [int(v) for v in set_values]
+        try:
+            result = drive.handle(function_code, address, count, values)
+        except DriveSilentError:
+            raise NoSuchIdException(f"drive {drive.axis_name} silent") from None
+        if isinstance(result, int):
+            return _exc(result)
+        if result is not None:  # a read: the words asked for
+            offset = address - start_address
+            registers[offset:offset + len(result)] = result
         return None
 
     return SimDevice(id=device_id, simdata=_simdata(drive.map), action=action)
