@@ -331,7 +331,7 @@ class Locator:
             return float("inf")
         smooth = refine.presmooth(local, self.align_smoothing)
         lap = cv2.Laplacian(smooth, cv2.CV_32F, ksize=1)
-        sigma = 1.4826 * float(np.median(np.abs(lap))) / np.sqrt(20.0)
+        sigma = 1.4826 * float(np.median(np.abs(lap[::3, ::3]))) / np.sqrt(20.0)
         return max(4.0 * sigma, 3.0)
 
     def _align(
@@ -357,7 +357,8 @@ class Locator:
                                tolerance=1e-3, photometric=photometric, clipped=clipped)
         else:
             res = refine.align(local, self.align_models[lv], start, max_iterations=4,
-                               tolerance=1e-2, photometric=photometric, clipped=clipped)
+                               tolerance=1e-2, photometric=photometric, clipped=clipped,
+                               exact=False)
         if not np.all(np.isfinite(res.pose)):
             return None
         if np.hypot(res.pose[0] - start[0], res.pose[1] - start[1]) > 3.0:

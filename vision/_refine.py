@@ -159,45 +159,40 @@ def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     quadratics exactly. Points are clamped to the image.
     """
     h, w = image.shape
-    xc = np.clip(x, 1.0, w - 3.0 + 0.999999)
-    yc = np.clip(y, 1.0, h - 3.0 + 0.999999)
-    ix = np.floor(xc).astype(np.int64)
-    iy = np.floor(yc).astype(np.int64)
+    xc = np.clip(x, 1.0, w - 2.000001)
+    yc = np.clip(y, 1.0, h - 2.000001)
+    ix = xc.astype(np.int64)
+    iy = yc.astype(np.int64)
     wx = _cr_weights(xc - ix)
     wy = _cr_weights(yc - iy)
-    flat = image.reshape(-1)
-    base = (iy - 1) * w + (ix - 1)
-    out = np.zeros(len(x))
-    for j in range(4):
-        row = base + j * w
-        acc = (wx[:, 0] * flat[row] + wx[:, 1] * flat[row + 1] + wx[:, 2] * flat[row + 2]
-               + wx[:, 3] * flat[row + 3])
-        out += wy[:, j] * acc
-    return out
+    offsets = (np.arange(4)[:, None] * w + np.arange(4)[None, :]).reshape(-1)
+    taps = image.reshape(-1)[((iy - 1) * w + (ix - 1))[:, None] + offsets[None, :]]
+    rows = np.einsum("nji,ni->nj", taps.reshape(-1, 4, 4), wx)
+    return np.einsum("nj,nj->n", rows, wy)
 
 
 def _cr_weights(t: np.ndarray) -> np.ndarray:
     """Catmull-Rom weights (N, 4) for taps at -1, 0, 1, 2 and fractional offsets t (N,)."""
     t2 = t * t
     t3 = t2 * t
-    return np.stack([
-        0.5 * (-t3 + 2 * t2 - t),
-        0.5 * (3 * t3 - 5 * t2 + 2),
-        0.5 * (-3 * t3 + 4 * t2 + t),
-        0.5 * (t3 - t2),
-    ], axis=1)
+    out = np.empty((len(t), 4))
+    out[:, 0] = 0.5 * (2 * t2 - t3 - t)
+    out[:, 1] = 1.5 * t3 - 2.5 * t2 + 1.0
+    out[:, 2] = 0.5 * (4 * t2 + t - 3 * t3)
+    out[:, 3] = 0.5 * (t3 - t2)
+    return out
 
 
 def presmooth(image: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian smoothing (float32) applied identically to template and image before the
     alignment: it removes the frequencies that sub-pixel interpolation gets wrong (an area-
-    sampled edge is not band-limited, so at 0/90 degrees, where every sample has the same
-    sub-pixel phase, cubic interpolation alone biases the pose by up to ~0.05 px)."""
-    img = image.astype(np.float32, copy=False)
-    if sigma <= 0:
-        return img
-    return cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma,
-                            borderType=cv2.BORDER_REPLICATE)
+    sampled edge is not band-limited, and at 0/90 degrees every sample has the same sub-pixel
+    phase, so interpolation errors add up instead of averaging out)."""
+    img: np.ndarray = image.astype(np.float32, copy=False)
+    if sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma,
+                               borderType=cv2.BORDER_REPLICATE)
+    return img
 
 
 def clipped_mask(image: np.ndarray) -> np.ndarray | None:
@@ -272,6 +267,7 @@ def align(
     photometric: np.ndarray | None = None,
     huber_iterations: int = 0,
     clipped: np.ndarray | None = None,
+    exact: bool = True,
 ) -> AlignResult:
     """Gauss-Newton alignment of ``model`` to a float32 ``image`` from ``pose`` (x, y, deg).
 
@@ -285,7 +281,8 @@ def align(
     clipped (0 or 255) pixel (``clipped``: mask from :func:`clipped_mask` of the raw image,
     nonzero = leave out) are left out: saturation is not in the model. Stops (converged)
     when the pose step moves the model by less than ``tolerance`` px, from the second
-    iteration on.
+    iteration on. ``exact``: sample with :func:`catmull_rom` (else ``cv2.remap``, faster but
+    biased by up to ~0.05 px; used on the intermediate pyramid levels).
     """
     p = np.asarray(pose, dtype=np.float64).copy()
     rx, ry = model.rel[:, 0], model.rel[:, 1]
@@ -307,7 +304,12 @@ def align(
         qx = ox + p[0]
         qy = oy + p[1]
         ok = (qx >= 2) & (qx <= w - 3) & (qy >= 2) & (qy <= h - 3)
-        sample = catmull_rom(image, qx, qy)
+        if exact:
+            sample = catmull_rom(image, qx, qy)
+        else:  # cv2.remap: faster, up to ~0.05 px phase bias (fine on coarse levels)
+            sample = cv2.remap(image, qx.astype(np.float32).reshape(1, -1),
+                               qy.astype(np.float32).reshape(1, -1), cv2.INTER_CUBIC,
+                               borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
         if clipped is not None:
             ok &= _nearest(clipped, qx, qy) == 0
         if np.count_nonzero(ok) < 20:

@@ -50,7 +50,7 @@ def noise_gradient_level(mag: np.ndarray) -> float:
     """
     if mag.size == 0:
         return 0.0
-    return float(np.median(mag)) / 1.1774
+    return float(np.median(mag[::2, ::2] if mag.ndim == 2 else mag)) / 1.1774
 
 
 def canny(
