@@ -614,6 +614,8 @@ class _Runner:
     def handle_fault(self, unit: UnitState, err: CycleError, attempts: dict[str, int]
                      ) -> str | None:
         """Apply the policy; returns the step to go on from, or None when the unit is done."""
+        if err.fault_class in ("communication", "driver", "step_timeout"):
+            err = self.alarm_behind(err)
         cls = err.fault_class
         attempts[cls] = attempts.get(cls, 0) + 1
         decision = self.policy.decide(cls, attempts[cls])
@@ -634,6 +636,21 @@ class _Runner:
         self._command(command, f"{cls}: {err}")
         self.gate(err.step)  # Held until Unhold; raises on Stop / Abort
         return self.retry_from(unit, err)
+
+    def alarm_behind(self, err: CycleError) -> CycleError:
+        """A refused command or a timeout may hide a drive alarm: ask every drive."""
+        for name, axis in self.station.axes.items():
+            try:
+                status = axis.status
+            except Exception:  # the drive does not answer: keep the original fault
+                continue
+            if status.alarm_code:
+                return CycleError(
+                    "drive_alarm",
+                    f"drive {name} in alarm {status.alarm_code:#x} {status.alarm_text} ({err})",
+                    err.step, {**err.source, "axis": name}, err.outcome,
+                )
+        return err
 
     def retry_from(self, unit: UnitState, err: CycleError) -> str | None:
         """Where to go on after a retried fault; the pick and place steps go through recovery."""
