@@ -4,7 +4,9 @@ The interface is config, not code: ``socketcand`` (TCP to a socketcand server su
 hub), ``slcan`` (a serial USB-CAN adapter, or the sim's emulated one on a pty), ``socketcan``
 (kernel CAN on a real Linux machine, e.g. ``can0``) or ``virtual`` (in one process only).
 This network produces SYNC every ``sync_period`` s when that is > 0 (the SYNC-driven TPDOs of
-the drives depend on it); set 0 when another node is the SYNC producer.
+the drives depend on it); set 0 when another node is the SYNC producer. Every SYNC brings
+TPDOs from every drive, all decoded in Python under the GIL: a shorter period gives fresher
+status but costs CPU, and CPU-bound Python threads in the same process delay that decoding.
 """
 
 from __future__ import annotations
@@ -23,6 +25,17 @@ from drivers.errors import CommunicationTimeout, DriverConfigError
 log = logging.getLogger(__name__)
 
 INTERFACES = ("socketcand", "slcan", "socketcan", "virtual")
+
+
+class _PartialReadFilter(logging.Filter):
+    """python-can's socketcand client logs a WARNING whenever one TCP read ends inside a
+    message; it then waits for the rest, which is normal TCP behaviour, not a fault."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Got incomplete message" not in record.getMessage()
+
+
+_PARTIAL_READ_FILTER = _PartialReadFilter()
 
 
 def bus_kwargs(interface: str, channel: str, bitrate: int, host: str | None = None,
@@ -50,7 +63,7 @@ class CanNetwork:
 
     def __init__(self, interface: str, channel: str, *, bitrate: int = 500_000,
                  host: str | None = None, port: int | None = None,
-                 sync_period: float = 0.005, name: str = "can") -> None:
+                 sync_period: float = 0.01, name: str = "can") -> None:
         self.kwargs = bus_kwargs(interface, channel, bitrate, host, port)
         self.interface = interface
         self.name = name
@@ -69,6 +82,8 @@ class CanNetwork:
             try:
                 if self.interface == "socketcand":
                     self._probe_server()
+                    logging.getLogger("can.interfaces.socketcand.socketcand").addFilter(
+                        _PARTIAL_READ_FILTER)  # adding the same filter twice is a no-op
                 self.network.connect(**self.kwargs)
             except (can.CanError, OSError, ValueError) as exc:
                 self._shutdown()

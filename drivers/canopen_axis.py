@@ -82,10 +82,10 @@ class CanopenAxis(Axis):
         default_accel: float,
         eds: str | Path | None = None,
         homing_method: int | None = None,
-        sdo_timeout: float = 0.2,
+        sdo_timeout: float = 0.3,
         retries: int = 2,
-        ack_timeout: float = 0.1,
-        status_timeout: float = 0.5,
+        ack_timeout: float = 0.3,
+        status_timeout: float = 1.0,
         tolerance: float = 0.001,
         poll_interval: float = 0.002,
         clock: Callable[[], float] = time.monotonic,
@@ -107,6 +107,7 @@ class CanopenAxis(Axis):
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout
         self._lock = threading.RLock()
         self._last_tpdo = -1.0
+        self._tpdo_seen = threading.Condition()  # notified on every TPDO with the statusword
         self._emcy: EmcyError | None = None
         self._controlword = 0
         self._homing = False
@@ -146,19 +147,24 @@ class CanopenAxis(Axis):
         self._connected = True
 
     def _on_tpdo(self, _map: Any) -> None:
-        self._last_tpdo = time.monotonic()
+        with self._tpdo_seen:
+            self._last_tpdo = time.monotonic()
+            self._tpdo_seen.notify_all()
+
+    def _next_tpdo(self, timeout: float) -> bool:
+        """Block until the next TPDO (True) or ``timeout`` s (False); no busy polling."""
+        with self._tpdo_seen:
+            start = self._last_tpdo
+            return self._tpdo_seen.wait_for(lambda: self._last_tpdo != start,
+                                            max(0.0, timeout))
 
     def _on_emcy(self, emcy: EmcyError) -> None:
         self._emcy = emcy if emcy.code else None
 
     def _wait_tpdo(self, timeout: float) -> None:
-        start = self._last_tpdo
-        deadline = time.monotonic() + timeout
-        while self._last_tpdo == start:
-            if time.monotonic() > deadline:
-                raise CommunicationTimeout(f"axis {self.name}: no TPDO from node {self.node_id} "
-                                           f"within {timeout} s (is SYNC running?)", self.name)
-            time.sleep(0.0005)
+        if not self._next_tpdo(timeout):
+            raise CommunicationTimeout(f"axis {self.name}: no TPDO from node {self.node_id} "
+                                       f"within {timeout} s (is SYNC running?)", self.name)
 
     def _fresh(self) -> None:
         """Wait for two TPDOs: the cached statusword then reflects every frame sent before."""
@@ -221,15 +227,16 @@ class CanopenAxis(Axis):
         return int(self.node.tpdo_values.get(0x6041, 0))
 
     def _wait_status(self, done: Callable[[int], bool], timeout: float) -> int | None:
-        """Poll TPDO statusword until ``done`` (returns it) or timeout (returns None)."""
+        """TPDO statusword once ``done`` holds (checked on each TPDO); None after timeout."""
         deadline = time.monotonic() + timeout
         while True:
             sw = self._statusword()
             if done(sw):
                 return sw
-            if time.monotonic() > deadline:
+            left = deadline - time.monotonic()
+            if left <= 0:
                 return None
-            time.sleep(0.0005)
+            self._next_tpdo(min(left, self.status_timeout))
 
     def _mode_display(self) -> int:
         return int(self.node.tpdo_values.get(0x6061, -1))
@@ -243,10 +250,11 @@ class CanopenAxis(Axis):
         deadline = time.monotonic() + max(0.5, 5 * self.ack_timeout)
         while self._mode_display() != mode:
             self._statusword()
-            if time.monotonic() > deadline:
+            left = deadline - time.monotonic()
+            if left <= 0:
                 raise CommunicationTimeout(f"axis {self.name}: drive did not switch to mode "
                                            f"{mode}", self.name)
-            time.sleep(0.0005)
+            self._next_tpdo(min(left, self.status_timeout))
 
     def _state_to(self, target: str) -> None:
         def change() -> None:
@@ -321,8 +329,10 @@ class CanopenAxis(Axis):
                     return
                 self._raise_if_faulted()
             self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
-            raise CommunicationTimeout(f"axis {self.name}: set-point to {target} counts not "
-                                       f"acknowledged after {self.retries + 1} tries", self.name)
+            raise CommunicationTimeout(
+                f"axis {self.name}: set-point to {target} counts not acknowledged after "
+                f"{self.retries + 1} tries (statusword 0x{self._statusword():04X}, mode "
+                f"{self._mode_display()})", self.name)
 
     def _stop(self) -> None:
         with self._lock:

@@ -133,10 +133,10 @@ class CanopenConfig:
     node_id: int
     eds: str | None = None
     homing_method: int | None = None
-    sdo_timeout: float = 0.2
+    sdo_timeout: float = 0.3
     retries: int = 2
-    ack_timeout: float = 0.1
-    status_timeout: float = 0.5
+    ack_timeout: float = 0.3
+    status_timeout: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -215,10 +215,10 @@ def _axis(name: str, data: Any, key: str) -> AxisConfig:
         node_id=s.integer("node_id", lo=1, hi=127),
         eds=s.text("eds") if "eds" in s.data else None,
         homing_method=None if method is None else s.integer("homing_method", lo=-128, hi=127),
-        sdo_timeout=s.number("sdo_timeout", 0.2, positive=True),
+        sdo_timeout=s.number("sdo_timeout", 0.3, positive=True),
         retries=s.integer("retries", 2, lo=0, hi=10),
-        ack_timeout=s.number("ack_timeout", 0.1, positive=True),
-        status_timeout=s.number("status_timeout", 0.5, positive=True),
+        ack_timeout=s.number("ack_timeout", 0.3, positive=True),
+        status_timeout=s.number("status_timeout", 1.0, positive=True),
     )
     s.done()
     return AxisConfig(**common, canopen=canopen)  # type: ignore[arg-type]
@@ -234,7 +234,7 @@ class CanConfig:
     host: str | None = None
     port: int | None = None
     bitrate: int = 500_000
-    sync_period: float = 0.005
+    sync_period: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -286,7 +286,7 @@ def _can(data: Any, key: str) -> CanConfig:
         host=s.text("host", "127.0.0.1") if interface == "socketcand" else None,
         port=s.integer("port", lo=1, hi=65535) if interface == "socketcand" else None,
         bitrate=s.integer("bitrate", 500_000, lo=10_000, hi=1_000_000),
-        sync_period=s.number("sync_period", 0.005, minimum=0.0),
+        sync_period=s.number("sync_period", 0.01, minimum=0.0),
     )
     s.done()
     return cfg
