@@ -134,6 +134,17 @@ def _workspace(source_shape: tuple[int, int],
     return found
 
 
+def _frame_buffer(shape: tuple[int, int], slot: str) -> np.ndarray:
+    """A per-thread float32 frame buffer named ``slot`` (reused between frames)."""
+    frames: dict[tuple[tuple[int, int], str], np.ndarray] = getattr(_local, "frames", {})
+    _local.frames = frames
+    buf = frames.get((shape, slot))
+    if buf is None:
+        buf = np.empty(shape, dtype=np.float32)
+        frames[(shape, slot)] = buf
+    return buf
+
+
 def _split_at_grid(
     p0: np.ndarray, p1: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -174,7 +185,9 @@ def compose(
 ) -> np.ndarray:
     """Reflectance image, float32: ``background`` plus the additive ``base`` rings (weights =
     level differences), then opaque objects on top: ``masks`` (weight 1 per object outline)
-    hide what lies below and ``content`` (absolute levels inside) paints them."""
+    hide what lies below and ``content`` (absolute levels inside) paints them.
+
+    The result is a per-thread buffer, valid until this thread's next call."""
     layer = Coverage(shape, channels=3 if opaque_masks else 1)
     for rings, weights in base:
         layer.add(rings, weights, channel=0)
@@ -183,10 +196,10 @@ def compose(
     for rings, weights in opaque_content:
         layer.add(rings, weights, channel=2)
     images = layer.images()
-    image = np.empty(shape, dtype=np.float32)
+    image = _frame_buffer(shape, "reflectance")
     np.add(images[0], background, out=image, casting="unsafe")
     if opaque_masks and layer.used(1):
-        visible = np.empty(shape, dtype=np.float32)
+        visible = _frame_buffer(shape, "visible")
         np.subtract(1.0, images[1], out=visible, casting="unsafe")
         image *= visible
         np.add(image, images[2], out=image, casting="unsafe")
@@ -194,18 +207,20 @@ def compose(
 
 
 class NoiseBank:
-    """Pre-drawn unit Gaussian noise; each frame takes a window at a seeded random offset."""
+    """Pre-drawn Gaussian noise of ``sigma`` grey levels; each frame takes a window of it at
+    a seeded random offset."""
 
     SLACK = 96  # px of extra rows and columns: SLACK**2 different windows
 
-    def __init__(self, shape: tuple[int, int], rng: np.random.Generator) -> None:
+    def __init__(self, shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> None:
         h, w = shape
         self._rng = rng
         self._shape = shape
         self._bank = rng.standard_normal((h + self.SLACK, w + self.SLACK), dtype=np.float32)
+        self._bank *= np.float32(sigma)
 
     def take(self) -> np.ndarray:
-        """A (h, w) view of unit-variance noise."""
+        """A (h, w) view of noise of the bank's sigma (grey levels)."""
         h, w = self._shape
         r, c = (int(v) for v in self._rng.integers(0, self.SLACK, 2))
         return self._bank[r : r + h, c : c + w]
@@ -239,21 +254,24 @@ def finish(
     blur_sigma: float,
     motion_px: tuple[float, float],
     noise: np.ndarray | None,
-    noise_sigma: float,
 ) -> np.ndarray:
-    """Camera output (uint8) of a reflectance image lit at ``light`` (0..1 of full)."""
+    """Camera output (uint8, a new array) of a reflectance image (float32, changed in place)
+    lit at ``light`` (0..1 of full), with ``noise`` (grey levels) added."""
     image: np.ndarray = reflectance.astype(np.float32, copy=False)
     image *= np.float32(light * gain)
+    spare = _frame_buffer(image.shape, "finish")
     if blur_sigma > 0:
-        image = cv2.GaussianBlur(image, (0, 0), sigmaX=blur_sigma, sigmaY=blur_sigma,
-                                 borderType=cv2.BORDER_REPLICATE)
+        cv2.GaussianBlur(image, (0, 0), dst=spare, sigmaX=blur_sigma, sigmaY=blur_sigma,
+                         borderType=cv2.BORDER_REPLICATE)
+        image, spare = spare, image
     kernel = motion_kernel(*motion_px)
     if kernel is not None:
-        image = cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-    if noise is not None and noise_sigma > 0:
-        image += noise * np.float32(noise_sigma)
-    # clamp below at 0, then OpenCV's saturating round to uint8 (abs of a non-negative value)
-    out: np.ndarray = cv2.convertScaleAbs(cv2.max(image, 0.0))
+        cv2.filter2D(image, -1, kernel, dst=spare, borderType=cv2.BORDER_REPLICATE)
+        image, spare = spare, image
+    if noise is not None:
+        image += noise
+    cv2.max(image, 0.0, dst=image)  # clamp below at 0, then a saturating round to uint8
+    out: np.ndarray = cv2.convertScaleAbs(image)
     return out
 
 

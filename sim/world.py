@@ -94,7 +94,7 @@ class World:
         self._top = TopRenderer(self.imperfections.top, config)
         self._bottom = BottomRenderer(self.imperfections.bottom, config)
         cams = {"top": config.top_camera, "bottom": config.bottom_camera}
-        self._noise = {name: render.NoiseBank((c.height, c.width),
+        self._noise = {name: render.NoiseBank((c.height, c.width), c.noise_sigma,
                                               np.random.default_rng([seed, 4, i]))
                        for i, (name, c) in enumerate(cams.items())}
         self._truth = TruthWriter(truth_out) if truth_out else None
@@ -399,7 +399,8 @@ class World:
                      for a in (("x", "y") if camera == "top" else ("x", "y", "theta"))
                      for t in (t0, t_end))
         image = render.finish(reflectance, light, cam_cfg.gain, cam_cfg.blur_sigma,
-                              (float(motion[0]), float(motion[1])), noise, cam_cfg.noise_sigma)
+                              (float(motion[0]), float(motion[1])),
+                              noise if cam_cfg.noise_sigma > 0 else None)
         meta = {"camera": camera, "seq": seq, "timestamp": t0, "exposure": exposure,
                 "moving": moving, "light": round(light * 255)}
         return image, meta
