@@ -276,3 +276,34 @@ def test_shutdown_command_exits(sim: SimProcess) -> None:
     """Last in this module: it ends the shared sim process."""
     assert sim.control({"cmd": "shutdown"}) == {"ok": True}
     assert sim.wait(timeout=10) == 0
+
+
+@pytest.mark.slow
+def test_soak_many_moves_and_lossy_can() -> None:
+    """Hundreds of direct-data moves land exactly; SDO under 5 % frame loss mostly answers."""
+    with SimProcess("--time-scale", "20", "--seed", "3") as proc:
+        client = _modbus(proc)
+        bus = _can(proc)
+        try:
+            client.write_register(M.input_command.address + 1, az_map.INPUT_ZHOME, device_id=1)
+            client.write_register(M.input_command.address + 1, 0, device_id=1)
+            deadline = time.monotonic() + 10.0
+            while not _read32(client, 1, M.output_status) & az_map.OUTPUT_HOME_END:
+                assert time.monotonic() < deadline
+            for i in range(200):
+                target = (i * 7919) % 2_900_000
+                words: list[int] = []
+                for value in (0, 1, target, 4_000_000, 40_000_000, 40_000_000, 1000, 1):
+                    words.extend(az_map.split32(value))
+                assert not client.write_registers(0x58, words, device_id=1).isError()
+                deadline = time.monotonic() + 5.0
+                while not _read32(client, 1, M.output_status) & az_map.OUTPUT_IN_POS:
+                    assert time.monotonic() < deadline, f"move {i} never in position"
+                assert _read32(client, 1, M.feedback_position) == target
+            _fault(proc, kind="can_frame_loss", rate=0.05)
+            answers = [_sdo_upload(bus, 4, 0x1000, timeout=0.2) for _ in range(300)]
+            answered = sum(a is not None for a in answers)
+            assert 0.8 * 300 <= answered < 300
+        finally:
+            client.close()
+            bus.shutdown()
