@@ -8,9 +8,9 @@
 - Homing: mode 6, controlword bit 4 rising edge, done when the statusword shows homing
   attained + target reached; then 0x0F is sent (``homing()`` in canopen leaves bit 4 set, so
   the next set-point would have no rising edge) and the mode goes back to profile position.
-- Profile-position move: target by RPDO, then the set-point handshake: controlword
-  new-set-point (bit 4, with change-immediately), wait for set-point acknowledge (statusword
-  bit 12), clear bit 4. A lost frame (no acknowledge in time) is retried a bounded number of
+- Profile-position move: target by RPDO (SDO if the drive maps it into none), then the
+  set-point handshake: controlword new-set-point (bit 4, with change-immediately), wait for
+  set-point acknowledge (statusword bit 12), clear bit 4. A lost frame (no acknowledge in time) is retried a bounded number of
   times. Profile velocity / acceleration go by SDO, only when they change.
 - EMCY (or the fault state) -> :class:`DriveAlarm` with the error code.
 - SDO requests are retried ``retries`` more times before CommunicationTimeout.
@@ -130,10 +130,6 @@ class CanopenAxis(Axis):
             with _quiet_mode_warnings():
                 self._retry("read PDO mapping",
                             lambda: self.node.setup_402_state_machine(True))
-            for index in (0x6040, 0x607A):
-                if index not in self.node.rpdo_pointers:
-                    raise ProtocolError(f"axis {self.name}: object 0x{index:04X} is not in an "
-                                        "RPDO of the drive", self.name)
             if 0x6041 not in self.node.tpdo_pointers or 0x6064 not in self.node.tpdo_pointers:
                 raise ProtocolError(f"axis {self.name}: statusword/position are not in a TPDO",
                                     self.name)
@@ -207,7 +203,11 @@ class CanopenAxis(Axis):
         self._retry(f"write 0x{index:04X}", write)
 
     def _send_controlword(self, value: int) -> None:
+        """By RPDO when the drive maps the controlword into one, else by SDO."""
         self._controlword = value
+        if 0x6040 not in self.node.rpdo_pointers:
+            self._sdo_write(0x6040, value)
+            return
         pdo = self._pointer(0x6040)
         pdo.raw = value
         self._transmit(pdo.pdo_parent)
@@ -316,7 +316,10 @@ class CanopenAxis(Axis):
                 if self._profile.get(index) != value:
                     self._sdo_write(index, value)
                     self._profile[index] = value
-            self._pointer(0x607A).raw = target
+            if 0x607A in self.node.rpdo_pointers:
+                self._pointer(0x607A).raw = target  # goes out with the controlword's RPDO
+            else:
+                self._sdo_write(0x607A, target)
             for _ in range(self.retries + 1):
                 # bit 4 low first, so the set-point below is a rising edge; ack must be clear
                 self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
