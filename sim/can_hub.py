@@ -52,7 +52,7 @@ def parse_send(text: str) -> can.Message:
     data = bytes(int(b, 16) for b in parts[3:])
     if not 0 <= dlc <= 8 or len(data) != dlc:
         raise ValueError(f"DLC {dlc} does not match {len(data)} data bytes")
-    extended = len(ident_text) > 3 or ident > 0x7FF
+    extended = len(ident_text) > 3
     if ident > (0x1FFFFFFF if extended else 0x7FF):
         raise ValueError(f"CAN id {ident_text} out of range")
     return can.Message(arbitration_id=ident, is_extended_id=extended, dlc=dlc, data=data)

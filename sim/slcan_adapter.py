@@ -22,7 +22,8 @@ command   meaning                                     reply
 
 Frames from the bus reach the client as ``tIIILDD..\\r`` / ``TIIIIIIIILDD..\\r`` while open,
 through a queue of :data:`RX_QUEUE_FRAMES`: a client too slow to read loses frames (counted in
-``frames_overrun``) instead of stalling the bus.
+``frames_overrun``) instead of stalling the bus. Set to a bitrate other than the bus's
+(``S6`` = 500 kbit/s by default) the adapter neither receives nor sends (``\\a``).
 """
 
 from __future__ import annotations
@@ -114,8 +115,8 @@ class SlcanAdapter:
     def _deliver(self, msg: can.Message) -> None:
         """Queue a bus frame for the client; a full queue drops it (adapter RX overrun),
         so a slow client never holds up the bus."""
-        if not self._open:
-            return
+        if not self._open or self.bitrate != self.hub.bitrate:
+            return  # a wrong bitrate hears only errors
         try:
             self._outbox.put_nowait(encode_frame(msg))
         except queue.Full:
@@ -155,7 +156,7 @@ class SlcanAdapter:
             return OK
         head = line[0]
         if head in ("t", "T", "r", "R"):
-            if not self._open or self._listen_only:
+            if not self._open or self._listen_only or self.bitrate != self.hub.bitrate:
                 return ERROR
             try:
                 msg = decode_frame(line)
