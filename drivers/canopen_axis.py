@@ -10,8 +10,9 @@
   the next set-point would have no rising edge) and the mode goes back to profile position.
 - Profile-position move: target by RPDO (SDO if the drive maps it into none), then the
   set-point handshake: controlword new-set-point (bit 4, with change-immediately), wait for
-  set-point acknowledge (statusword bit 12), clear bit 4. A lost frame (no acknowledge in time) is retried a bounded number of
-  times. Profile velocity / acceleration go by SDO, only when they change.
+  set-point acknowledge (statusword bit 12), clear bit 4. A lost frame (no acknowledge in
+  time) is retried a bounded number of times. Profile velocity / acceleration go by SDO, only
+  when they change.
 - EMCY (or the fault state) -> :class:`DriveAlarm` with the error code.
 - SDO requests are retried ``retries`` more times before CommunicationTimeout.
 """
