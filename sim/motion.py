@@ -422,6 +422,14 @@ class Axis:
         """Target of the last move in drive coordinates, or None."""
         return self._target
 
+    def move_time(self, distance: float, speed: float | None = None,
+                  accel: float | None = None, decel: float | None = None) -> float:
+        """Duration (s) of a rest-to-rest move of ``distance`` units on this axis, at the
+        given rates (default: the axis maxima) and the axis's jerk limit."""
+        c = self.config
+        return move_time(distance, speed or c.max_speed, accel or c.max_accel,
+                         decel or accel or c.max_accel, c.jerk)
+
     def status(self, t: float) -> AxisStatus:
         with self._lock:
             return AxisStatus(

@@ -148,6 +148,18 @@ def test_move_position_follows_the_profile() -> None:
     assert axis.in_position(clock.now())
 
 
+def test_axis_move_time_uses_its_limits_and_jerk() -> None:
+    clock = ManualClock()
+    plain = _x_axis(clock)
+    assert plain.move_time(100.0) == pytest.approx(move_time(100.0, 400.0, 4000.0, 4000.0))
+    assert plain.move_time(100.0, 200.0, 1000.0) == pytest.approx(
+        move_time(100.0, 200.0, 1000.0, 1000.0))
+    jerky = Axis(AxisConfig(name="x", jerk=2e4), clock)
+    assert jerky.move_time(100.0) == pytest.approx(move_time(100.0, 400.0, 4000.0, 4000.0,
+                                                             2e4))
+    assert jerky.move_time(100.0) > plain.move_time(100.0)
+
+
 def test_limits_once_homed() -> None:
     clock = ManualClock()
     axis = _x_axis(clock, start=0.0)
