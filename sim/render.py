@@ -244,7 +244,12 @@ def motion_kernel(dx: float, dy: float) -> np.ndarray | None:
     np.add.at(kernel, (y0 + 1, x0), (1 - fx) * fy)
     np.add.at(kernel, (y0 + 1, x0 + 1), fx * fy)
     kernel /= kernel.sum()
-    return kernel
+    # drop empty border rows / columns in pairs, so the kernel stays centred on the path's middle
+    while kernel.shape[0] > 1 and not kernel[0].any() and not kernel[-1].any():
+        kernel = kernel[1:-1]
+    while kernel.shape[1] > 1 and not kernel[:, 0].any() and not kernel[:, -1].any():
+        kernel = kernel[:, 1:-1]
+    return np.ascontiguousarray(kernel)
 
 
 def finish(
