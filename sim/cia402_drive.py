@@ -391,6 +391,7 @@ class Cia402Drive:
         enable_voltage = bool(cw & cia402.CW_ENABLE_VOLTAGE)
         quick_stop = not cw & cia402.CW_QUICK_STOP
         was_enabled = self.state == OPERATION_ENABLED
+        was_energised = self.state in (OPERATION_ENABLED, QUICK_STOP_ACTIVE)
         if not enable_voltage:
             if self.state in (READY_TO_SWITCH_ON, SWITCHED_ON, OPERATION_ENABLED,
                               QUICK_STOP_ACTIVE):
@@ -409,7 +410,7 @@ class Cia402Drive:
                 self.state = SWITCHED_ON
         elif low == 0x0F and self.state in (READY_TO_SWITCH_ON, SWITCHED_ON, QUICK_STOP_ACTIVE):
             self.state = OPERATION_ENABLED
-        if was_enabled and self.state not in (OPERATION_ENABLED, QUICK_STOP_ACTIVE):
+        if was_energised and self.state not in (OPERATION_ENABLED, QUICK_STOP_ACTIVE):
             self.axis.disable()
             self._buffered = None
         if self.state == OPERATION_ENABLED and not was_enabled:

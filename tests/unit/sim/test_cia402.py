@@ -145,8 +145,11 @@ def test_boot_up_and_state_machine(rig: Rig) -> None:
     assert _state(rig.sw()) == "QUICK STOP ACTIVE"
     rig.cw(0x0F)
     assert _state(rig.sw()) == "OPERATION ENABLED"
-    rig.cw(0x00)
+    assert rig.drive.axis.enabled
+    rig.cw(0x02)
+    rig.cw(0x00)  # quick stop active -> disable voltage
     assert _state(rig.sw()) == "SWITCH ON DISABLED"
+    assert not rig.drive.axis.enabled
     assert rig.master.sdo[0x6502].raw == 0x21
 
 
