@@ -99,7 +99,7 @@ class Locator:
         *,
         ignore_polarity: bool = False,
         level: int | None = None,
-        max_align_points: int = 3000,
+        max_align_points: int = 2000,
         align_smoothing: float = 0.7,
     ) -> None:
         tpl = _inputs.grey_image(template, "template")

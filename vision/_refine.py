@@ -165,10 +165,14 @@ def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     iy = yc.astype(np.int64)
     wx = _cr_weights(xc - ix)
     wy = _cr_weights(yc - iy)
-    offsets = (np.arange(4)[:, None] * w + np.arange(4)[None, :]).reshape(-1)
-    taps = image.reshape(-1)[((iy - 1) * w + (ix - 1))[:, None] + offsets[None, :]]
-    rows = np.einsum("nji,ni->nj", taps.reshape(-1, 4, 4), wx)
-    return np.einsum("nj,nj->n", rows, wy)
+    flat = image.reshape(-1)
+    base = (iy - 1) * w + (ix - 1)
+    out = np.zeros(len(x))
+    for j in range(4):  # 16 flat gathers beat one (N, 16) gather + einsum here
+        r = base + j * w
+        out += wy[:, j] * (wx[:, 0] * flat[r] + wx[:, 1] * flat[r + 1]
+                           + wx[:, 2] * flat[r + 2] + wx[:, 3] * flat[r + 3])
+    return out
 
 
 def _cr_weights(t: np.ndarray) -> np.ndarray:

@@ -12,8 +12,8 @@ as ``fig7.png`` and ``fig7.json`` into ``--out`` (default ``./bench-out/vision``
 
 A hit counts as a detection of a die when it lies within 5 px and 3 degrees of it (Guil
 reports whole pixels and whole degrees); a hit that detects no die is a false positive.
-Guil is slow (tens of seconds per frame here), so it runs on the first ``--guil-frames``
-frames of each scenario only; its rows say how many.
+Guil is slow (seconds per frame), so it runs on the first ``--guil-frames`` frames of each
+scenario only; its rows say how many.
 """
 
 from __future__ import annotations
@@ -162,7 +162,11 @@ def locator_finder(model: LIGHT | GHT) -> Finder:
 
 
 def guil_finder(template: np.ndarray) -> Finder:
-    """``cv2.createGeneralizedHoughGuil`` over 0..360 degrees, scale fixed near 1.
+    """``cv2.createGeneralizedHoughGuil`` over 0..360 degrees in 1 degree steps, scale ~1.
+
+    ``maxBufferSize`` is 100: with 300 one 800x800 frame took 27 s of CPU here, with
+    OpenCV's default of 1000 it did not finish in ten minutes. Hits are ranked by their
+    position votes.
 
     Guil reports the position of template pixel (w // 2, h // 2) and a clockwise angle; both
     are converted to our origin ((w - 1) / 2, (h - 1) / 2) and counter-clockwise degrees.
@@ -170,17 +174,17 @@ def guil_finder(template: np.ndarray) -> Finder:
     g = cv2.createGeneralizedHoughGuil()
     g.setMinDist(100)
     g.setLevels(360)
-    g.setDp(2)
-    g.setMaxBufferSize(1000)
+    g.setDp(1)
+    g.setMaxBufferSize(100)  # OpenCV's default 1000 takes minutes per frame here
     g.setMinAngle(0)
     g.setMaxAngle(360)
     g.setAngleStep(1)
-    g.setAngleThresh(1000)
-    g.setMinScale(0.95)
+    g.setAngleThresh(100)
+    g.setMinScale(0.95)  # Guil needs min < max; three scales around 1
     g.setMaxScale(1.05)
     g.setScaleStep(0.05)
-    g.setScaleThresh(100)
-    g.setPosThresh(50)
+    g.setScaleThresh(50)
+    g.setPosThresh(20)
     g.setCannyLowThresh(50)
     g.setCannyHighThresh(100)
     g.setTemplate(template)
@@ -266,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("bench-out/vision"))
     parser.add_argument("--frames", type=int, default=30, help="frames per scenario")
-    parser.add_argument("--guil-frames", type=int, default=2,
+    parser.add_argument("--guil-frames", type=int, default=3,
                         help="frames per scenario for Guil (0 = skip Guil)")
     parser.add_argument("--fig7-frames", type=int, default=5)
     args = parser.parse_args(argv)
