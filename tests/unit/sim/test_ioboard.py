@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import time
 from collections.abc import Iterator
 
@@ -131,3 +132,18 @@ def test_cr_and_crlf_line_ends_get_one_reply_each(rig: tuple) -> None:
     decoded = [proto.decode_reply(r) for r in replies]
     assert [r.ok for r in decoded] == [True, True, True, False]  # the bare LF is an error
     assert decoded[3].code == proto.ERR_MALFORMED
+
+
+def test_random_garbage_gets_one_decodable_reply_per_line(rig: tuple) -> None:
+    board = rig[0]
+    rng = random.Random(5)
+    lines = []
+    for _ in range(300):
+        body = bytes(rng.choice(b" *0123456789ABCDEF-SETGVACLIHTOP\x00\xff~")
+                     for _ in range(rng.randint(0, 60)))
+        lines.append(body.replace(b"\n", b"").replace(b"\r", b"") + b"\n")
+    replies = board.feed(b"".join(lines))
+    assert len(replies) == len(lines)
+    for reply in replies:
+        proto.decode_reply(reply)  # checksummed and well-formed, whatever came in
+    assert _ask(board, 1, "PING").ok
