@@ -140,15 +140,20 @@ class Axis(ABC):
         self._target_counts = counts
 
     def wait_in_position(self, timeout: float) -> None:
-        """Wait until the last move is done (MotionTimeout after ``timeout`` s, DriveAlarm)."""
+        """Wait until the last move is done: at rest, in position and within ``tolerance`` of
+        its target (after a stop, or with no move yet: at rest). MotionTimeout after
+        ``timeout`` s, DriveAlarm as soon as the drive reports one."""
         deadline = self._clock() + timeout
         tolerance_counts = self.tolerance * self.scale
         while True:
             state = self._read_state()
             self._raise_if_alarm(state)
-            near = (self._target_counts is None
-                    or abs(state.position_counts - self._target_counts) <= tolerance_counts)
-            if state.in_position and not state.moving and near:
+            if self._target_counts is None:
+                done = not state.moving
+            else:
+                done = (state.in_position and not state.moving
+                        and abs(state.position_counts - self._target_counts) <= tolerance_counts)
+            if done:
                 return
             if self._clock() > deadline:
                 raise MotionTimeout(

@@ -3,7 +3,6 @@ Modbus X and Y over TCP and RTU, CANopen Z and theta over the socketcand hub and
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -77,11 +76,8 @@ def test_status_shows_motion_and_stop_ends_it_short_of_the_target(axis: Axis) ->
     axis.move_to(far, velocity=slow)
     assert axis.status.moving
     axis.stop()
-    deadline = time.monotonic() + 2.0
-    while axis.status.moving:
-        if time.monotonic() > deadline:
-            pytest.fail("axis still moving 2 s after stop")
-        time.sleep(0.002)
+    axis.wait_in_position(2.0)  # after a stop: at rest
+    assert not axis.status.moving
     where = axis.position
     assert min(start, far) < where < max(start, far)
     axis.move_to(start)
