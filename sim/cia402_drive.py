@@ -139,9 +139,9 @@ class Cia402Drive:
             (0x6083, 0): round(c.max_accel / 4 * self.scale),
             (0x6084, 0): round(c.max_accel / 4 * self.scale),
             (0x6085, 0): round(c.quick_stop_decel * self.scale),
-            (0x6065, 0): round(c.following_window * self.scale),
+            (0x6065, 0): round(c.following_window * self.scale),  # read-only: the config's
             (0x6099, 1): round(c.home_speed * self.scale),
-            (0x6099, 2): round(c.home_speed / 10 * self.scale),
+            (0x6099, 2): round(c.home_speed / 10 * self.scale),  # stored, not used
             (0x609A, 0): round(c.home_accel * self.scale),
         }
         for (index, sub), value in values.items():
@@ -401,7 +401,7 @@ class Cia402Drive:
                 self.state = SWITCH_ON_DISABLED
             elif self.state == OPERATION_ENABLED:
                 self.state = QUICK_STOP_ACTIVE
-                self.axis.quick_stop()
+                self.axis.quick_stop(self._raw(0x6085) / self.scale)
         elif low & 0x07 == 0x06:
             if self.state in (SWITCH_ON_DISABLED, SWITCHED_ON, OPERATION_ENABLED):
                 self.state = READY_TO_SWITCH_ON
@@ -435,9 +435,9 @@ class Cia402Drive:
             self._homing_error = False
             self._homing_interrupted = False
             try:
-                self.axis.home()
+                self.axis.home(self._raw(0x6099, 1) / self.scale, self._raw(0x609A) / self.scale)
                 self._homing_requested = True
-            except AxisNotReadyError:
+            except (AxisNotReadyError, AxisLimitError):
                 self._homing_error = True
         elif falling & cia402.CW_NEW_SET_POINT and self.axis.homing:
             self.axis.stop()

@@ -494,17 +494,21 @@ class Axis:
             self._target = target
             return self._start(t, physical, speed, accel, decel, c.jerk)
 
-    def home(self) -> float:
-        """Start the return-to-home search; HOME-END (``homed``) comes when it ends."""
+    def home(self, speed: float | None = None, accel: float | None = None) -> float:
+        """Start the return-to-home search (default rates: the config's home_speed and
+        home_accel); HOME-END (``homed``) comes when it ends. Returns that time."""
         with self._lock:
             t = self.clock.now()
             self.update(t)
             self._check_ready("home", allow_homing=True)
             c = self.config
+            v, a = speed or c.home_speed, accel or c.home_accel
+            if not (v > 0 and a > 0 and math.isfinite(v) and math.isfinite(a)):
+                raise AxisLimitError(f"axis {self.name}: homing speed and accel must be > 0")
             self._homing = True
             self._homed = False
             self._target = 0.0
-            end = self._start(t, 0.0, c.home_speed, c.home_accel, c.home_accel, None)
+            end = self._start(t, 0.0, v, a, a, None)
             self._events = [e for e in self._events if e.kind != "homed"]
             self._push(_Event(end + c.home_latch, "homed"))
             return end + c.home_latch
@@ -516,12 +520,12 @@ class Axis:
             self.update(t)
             self._stop_at(t, decel or self.config.max_accel)
 
-    def quick_stop(self) -> None:
-        """Decelerate to rest at the quick-stop deceleration."""
+    def quick_stop(self, decel: float | None = None) -> None:
+        """Decelerate to rest at ``decel`` (default: the quick-stop deceleration)."""
         with self._lock:
             t = self.clock.now()
             self.update(t)
-            self._stop_at(t, self.config.quick_stop_decel)
+            self._stop_at(t, decel or self.config.quick_stop_decel)
 
     def enable(self) -> None:
         with self._lock:

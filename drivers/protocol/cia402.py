@@ -114,7 +114,7 @@ VARIABLES: tuple[Entry, ...] = (
     Entry(0x6061, 0, "Modes of operation display", I8, "ro", MODE_PROFILE_POSITION, pdo=True),
     Entry(0x6062, 0, "Position demand value", I32, "ro", 0, pdo=True),
     Entry(0x6064, 0, "Position actual value", I32, "ro", 0, pdo=True),
-    Entry(0x6065, 0, "Following error window", U32, "rw", 5000),
+    Entry(0x6065, 0, "Following error window", U32, "ro", 5000),
     Entry(0x606C, 0, "Velocity actual value", I32, "ro", 0, pdo=True),
     Entry(0x607A, 0, "Target position", I32, "rw", 0, pdo=True),
     Entry(0x607C, 0, "Home offset", I32, "ro", 0),

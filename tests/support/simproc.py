@@ -58,8 +58,6 @@ class SimProcess:
         self.ready: dict[str, Any] = {}
         self._stderr_chunks: list[bytes] = []
         self._stderr_thread: threading.Thread | None = None
-        self._control: socket.socket | None = None
-        self._control_buffer = b""
         self.returncode: int | None = None
 
     # --- lifecycle --------------------------------------------------------------------------
@@ -127,10 +125,6 @@ class SimProcess:
 
     def stop(self) -> int | None:
         """SIGTERM, wait, SIGKILL if needed; returns the exit code. Safe to call twice."""
-        if self._control is not None:
-            with contextlib.suppress(OSError):
-                self._control.close()
-            self._control = None
         if self.proc is not None and self.returncode is None:
             if self.proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
@@ -167,20 +161,17 @@ class SimProcess:
 
     # --- endpoints --------------------------------------------------------------------------
     def control(self, command: dict[str, Any], timeout: float = 5.0) -> dict[str, Any]:
-        """Send one command to the control endpoint; returns the reply object."""
-        if self._control is None:
-            ep = self.ready["control"]
-            self._control = socket.create_connection((ep["host"], ep["port"]), timeout=timeout)
-        sock = self._control
-        sock.settimeout(timeout)
-        sock.sendall(json.dumps(command).encode() + b"\n")
-        while b"\n" not in self._control_buffer:
-            chunk = sock.recv(65536)
-            if not chunk:
-                raise ConnectionError("control endpoint closed the connection")
-            self._control_buffer += chunk
-        line, _, self._control_buffer = self._control_buffer.partition(b"\n")
-        reply: dict[str, Any] = json.loads(line)
+        """Send one command to the control endpoint (one connection per call); the reply."""
+        ep = self.ready["control"]
+        with socket.create_connection((ep["host"], ep["port"]), timeout=timeout) as sock:
+            sock.sendall(json.dumps(command).encode() + b"\n")
+            buffer = b""
+            while b"\n" not in buffer:
+                chunk = sock.recv(65536)
+                if not chunk:
+                    raise ConnectionError("control endpoint closed the connection")
+                buffer += chunk
+        reply: dict[str, Any] = json.loads(buffer.partition(b"\n")[0])
         return reply
 
     def truth(self) -> dict[str, Any]:
