@@ -164,3 +164,18 @@ def test_homing_waits_for_a_drive_that_still_shows_the_old_home_end() -> None:
     slow._start_homing = lambda: None  # type: ignore[method-assign]
     with pytest.raises(MotionTimeout):
         slow.home(timeout=1.0)
+
+
+def test_after_a_stop_waiting_means_waiting_for_rest() -> None:
+    clock = ManualClock()
+    axis = MemoryAxis("x")
+    axis._clock, axis._sleep = clock.now, clock.sleep
+    axis.move_to(50.0)
+    axis.moving = True
+    axis.stop()
+    assert axis.target is None and axis.calls[-1] == ("stop", ())
+    with pytest.raises(MotionTimeout):
+        axis.wait_in_position(0.1)
+    axis.moving = False
+    axis.counts = axis.to_counts(12.0)  # stopped short of 50: that is fine after a stop
+    axis.wait_in_position(0.1)
