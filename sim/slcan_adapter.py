@@ -28,6 +28,7 @@ through a queue of :data:`RX_QUEUE_FRAMES`: a client too slow to read loses fram
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 
@@ -92,6 +93,7 @@ class SlcanAdapter:
         self.bitrate = hub.bitrate
         self._outbox: queue.Queue[bytes] = queue.Queue(maxsize=RX_QUEUE_FRAMES)
         self.frames_overrun = 0
+        self._pending = 0  # chunks queued or being written by the writer thread
         self._port = hub.attach(self._deliver)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -109,18 +111,30 @@ class SlcanAdapter:
         self._writer.start()
 
     def _write(self, data: bytes) -> None:
+        """Send bytes to the client in order, never blocking the caller: written at once when
+        nothing is queued and the pty takes it all, else queued for the writer thread."""
         with self._write_lock:
-            self._pty.write(data)
+            if self._pending == 0 and self._pty.baudrate is None:
+                try:
+                    n = os.write(self._pty.master_fd, data)
+                except BlockingIOError:
+                    n = 0
+                except OSError:
+                    return  # closed
+                data = data[n:]
+                if not data:
+                    return
+            try:
+                self._outbox.put_nowait(data)
+                self._pending += 1
+            except queue.Full:
+                self.frames_overrun += 1
 
     def _deliver(self, msg: can.Message) -> None:
-        """Queue a bus frame for the client; a full queue drops it (adapter RX overrun),
+        """A bus frame for the client; with the queue full it is lost (adapter RX overrun),
         so a slow client never holds up the bus."""
-        if not self._open or self.bitrate != self.hub.bitrate:
-            return  # a wrong bitrate hears only errors
-        try:
-            self._outbox.put_nowait(encode_frame(msg))
-        except queue.Full:
-            self.frames_overrun += 1
+        if self._open and self.bitrate == self.hub.bitrate:  # a wrong bitrate hears nothing
+            self._write(encode_frame(msg))
 
     def _drain(self) -> None:
         while not self._stop.is_set():
@@ -134,7 +148,9 @@ class SlcanAdapter:
                     chunks.append(self._outbox.get_nowait())
                 except queue.Empty:
                     break
-            self._write(b"".join(chunks))
+            self._pty.write(b"".join(chunks))  # may wait for a slow client
+            with self._write_lock:
+                self._pending -= len(chunks)
 
     def _run(self) -> None:
         buffer = b""
