@@ -14,9 +14,10 @@ rounding to uint8.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -74,15 +75,15 @@ class Coverage:
         block = h + 1  # one spare row per channel, where the row differences end
         rows = self.channels * block
         source, integral = _workspace((rows, stride), (rows + 1, stride + 1))
-        if self._p0:
-            index, values = self._deltas()
+        index, values = self._deltas() if self._p0 else (np.zeros(0, np.int64), np.zeros(0))
+        try:
             np.add.at(source.reshape(-1), index, values)
-        # cv2.integral sums over rows and columns; the +v / -v pair each piece puts in two
-        # consecutive rows cancels across rows, so what is left is a running sum along x:
-        # the area of the piece's cell plus the cover of every cell right of it (sim.raster)
-        cv2.integral(source, integral, sdepth=cv2.CV_64F)
-        if self._p0:
-            source.reshape(-1)[index] = 0.0
+            # cv2.integral sums over rows and columns; the +v / -v pair each piece puts in two
+            # consecutive rows cancels across rows, so what is left is a running sum along x:
+            # the area of the piece's cell plus the cover of every cell right of it (raster)
+            cv2.integral(source, integral, sdepth=cv2.CV_64F)
+        finally:
+            source.reshape(-1)[index] = 0.0  # the source stays all zero between frames
         stacked = integral[1:, 2 : w + 2].reshape(self.channels, block, w)
         return stacked[:, :h, :]
 
@@ -120,29 +121,53 @@ class Coverage:
 
 
 _local = threading.local()
+_pool: list[dict[object, np.ndarray]] = []
+_pool_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def buffers() -> Iterator[None]:
+    """Lend this thread a set of reusable frame buffers for the duration of one frame.
+
+    Sets are pooled across threads, so a camera client on a fresh connection (a fresh
+    thread) does not allocate and page in ~40 MB per frame. Outside this context each thread
+    keeps its own set.
+    """
+    with _pool_lock:
+        lent = _pool.pop() if _pool else {}
+    previous = getattr(_local, "buffers", None)
+    _local.buffers = lent
+    try:
+        yield
+    finally:
+        _local.buffers = previous
+        with _pool_lock:
+            _pool.append(lent)
+
+
+def _buffer(key: tuple[object, ...], shape: tuple[int, int], dtype: type,
+            zeroed: bool = False) -> np.ndarray:
+    store: dict[object, np.ndarray] | None = getattr(_local, "buffers", None)
+    if store is None:
+        store = {}
+        _local.buffers = store
+    buf = store.get(key)
+    if buf is None:
+        buf = np.zeros(shape, dtype=dtype) if zeroed else np.empty(shape, dtype=dtype)
+        store[key] = buf
+    return buf
 
 
 def _workspace(source_shape: tuple[int, int],
                integral_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-thread buffers reused between frames: a zeroed source and an integral output."""
-    cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = getattr(_local, "cache", {})
-    _local.cache = cache
-    found = cache.get(source_shape)
-    if found is None:
-        found = (np.zeros(source_shape), np.empty(integral_shape))
-        cache[source_shape] = found
-    return found
+    """Reused buffers: a zeroed coverage source (left zeroed after use) and an integral."""
+    return (_buffer(("source", source_shape), source_shape, np.float64, zeroed=True),
+            _buffer(("integral", integral_shape), integral_shape, np.float64))
 
 
 def _frame_buffer(shape: tuple[int, int], slot: str) -> np.ndarray:
-    """A per-thread float32 frame buffer named ``slot`` (reused between frames)."""
-    frames: dict[tuple[tuple[int, int], str], np.ndarray] = getattr(_local, "frames", {})
-    _local.frames = frames
-    buf = frames.get((shape, slot))
-    if buf is None:
-        buf = np.empty(shape, dtype=np.float32)
-        frames[(shape, slot)] = buf
-    return buf
+    """A reused float32 frame buffer named ``slot``."""
+    return _buffer(("frame", slot, shape), shape, np.float32)
 
 
 def _split_at_grid(

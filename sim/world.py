@@ -389,18 +389,21 @@ class World:
         if isinstance(scene, TopScene):
             start, end = self.top_camera_axis(t0), self.top_camera_axis(t_end)
             model = self.imperfections.top
-            reflectance = self._top.render(scene)
         else:
             start, end = self.tip(t0), self.tip(t_end)
             model = self.imperfections.bottom
-            reflectance = self._bottom.render(scene)
         motion = model.linear() @ np.array([end[0] - start[0], end[1] - start[1]])
         moving = any(abs(self.axes[a].velocity(t)) > _MOTION_EPS
                      for a in (("x", "y") if camera == "top" else ("x", "y", "theta"))
                      for t in (t0, t_end))
-        image = render.finish(reflectance, light, cam_cfg.gain, cam_cfg.blur_sigma,
-                              (float(motion[0]), float(motion[1])),
-                              noise if cam_cfg.noise_sigma > 0 else None)
+        with render.buffers():
+            if isinstance(scene, TopScene):
+                reflectance = self._top.render(scene)
+            else:
+                reflectance = self._bottom.render(scene)
+            image = render.finish(reflectance, light, cam_cfg.gain, cam_cfg.blur_sigma,
+                                  (float(motion[0]), float(motion[1])),
+                                  noise if cam_cfg.noise_sigma > 0 else None)
         meta = {"camera": camera, "seq": seq, "timestamp": t0, "exposure": exposure,
                 "moving": moving, "light": round(light * 255)}
         return image, meta
