@@ -7,7 +7,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from world_fakes import FakeAxis, make_world
+from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 from drivers.protocol import camera as proto
 from sim.camera_server import CameraServer

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 import pytest
 import serial
-from world_fakes import FakeAxis, make_world
+from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 from drivers.protocol import ioboard as proto
 from sim.clock import ManualClock

@@ -8,7 +8,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-from world_fakes import FakeAxis, make_world
+from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 from sim import raster, render, wafer
 from sim.optics import densify

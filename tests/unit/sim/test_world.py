@@ -7,7 +7,7 @@ import math
 from typing import Any
 
 import pytest
-from world_fakes import FakeAxis, make_world, perfect
+from tests.unit.sim.world_fakes import FakeAxis, make_world, perfect
 
 from sim.optics import CameraModel
 from sim.world import World, WorldError
