@@ -19,7 +19,7 @@ from __future__ import annotations
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, NamedTuple, Self
 
 import cv2
 import numpy as np
@@ -76,6 +76,16 @@ def level_model(template_f: np.ndarray, origin: tuple[float, float], level: int)
     radius = float(np.abs(rel).max()) if len(pts) else 0.0
     return LevelModel(level=level, origin=o, points=pts, rel=rel, unit=pts.unit,
                       strength=strength, radius=radius, edge_mask=mask, gx=gx, gy=gy)
+
+
+class _Aligned(NamedTuple):
+    """Result of one alignment: level-0 pose, RMS residual, photometric parameters, and the
+    largest plausible residual given the image noise (level 0 only, else inf)."""
+
+    pose: np.ndarray
+    residual: float
+    photo: np.ndarray
+    limit: float
 
 
 @dataclass(frozen=True)
@@ -290,18 +300,19 @@ class Locator:
         L = self.level
         pose = pose0.copy()
         residual = float("nan")
+        limit = float("inf")
         photo: np.ndarray | None = None
         for lv in range(max(L - 1, 0), -1, -1):
             aligned = self._align(pyr[lv], lv, pose, photo)
             if aligned is not None:
-                pose, residual, photo = aligned
-        if not residual <= self._residual_limit(pyr[0], pose):
+                pose, residual, photo, limit = aligned
+        if not residual <= limit:
             # a false minimum (seen with occlusion when the start was > 1 px off): restart
             # from 1 px steps around the estimate, keep the best fit
             for dx, dy in ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)):
                 retry = self._align(pyr[0], 0, pose + np.array([dx, dy, 0.0]))
-                if retry is not None and retry[1] < residual:
-                    pose, residual, photo = retry
+                if retry is not None and retry.residual < residual:
+                    pose, residual, photo = retry.pose, retry.residual, retry.photo
         score = self._score0(pyr[0], pose)
         if alternatives:
             ref0 = self.ref_rel * 2.0 ** L
@@ -309,30 +320,15 @@ class Locator:
             for offset in alternatives:
                 a = pose[2] + offset
                 c = p_ref - ref0 * sim.rotor(a)
-                alt = np.array([c.real, c.imag, a])
-                aligned = self._align(pyr[0], 0, alt, photo)
-                if aligned is None:
+                alt = self._align(pyr[0], 0, np.array([c.real, c.imag, a]), photo)
+                if alt is None:
                     continue
-                alt_score = self._score0(pyr[0], aligned[0])
+                alt_score = self._score0(pyr[0], alt.pose)
                 if alt_score > score:
-                    pose, residual, photo = aligned
+                    pose, residual, photo = alt.pose, alt.residual, alt.photo
                     score = alt_score
         return Match(x=float(pose[0]), y=float(pose[1]), angle=float(sim.wrap_deg(pose[2])),
                      score=score, votes=float(votes), residual=residual, level=L)
-
-    def _residual_limit(self, image: np.ndarray, pose: np.ndarray) -> float:
-        """Largest plausible RMS alignment residual at level 0 (grey levels).
-
-        Four times the noise of the smoothed image (estimated from the median absolute
-        4-neighbour Laplacian, whose variance is 20 sigma^2 for white noise), at least 3.
-        """
-        local, _, _ = _window(image, pose[0], pose[1], self.levels[0].radius + 8.0)
-        if local is None:
-            return float("inf")
-        smooth = refine.presmooth(local, self.align_smoothing)
-        lap = cv2.Laplacian(smooth, cv2.CV_32F, ksize=1)
-        sigma = 1.4826 * float(np.median(np.abs(lap[::3, ::3]))) / np.sqrt(20.0)
-        return max(4.0 * sigma, 3.0)
 
     def _align(
         self,
@@ -340,10 +336,12 @@ class Locator:
         lv: int,
         pose: np.ndarray,
         photometric: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, float, np.ndarray] | None:
+    ) -> _Aligned | None:
         """Photometric alignment at level ``lv`` of a level-0 pose; None if it fails.
 
-        Returns the level-0 pose, the RMS residual and the photometric parameters.
+        At level 0 the result also carries the largest plausible RMS residual: four times
+        the noise of the smoothed window (from the median absolute 4-neighbour Laplacian,
+        whose variance is 20 sigma^2 for white noise), at least 3 grey levels.
         """
         s = 2.0 ** -lv
         local, x0, y0 = _window(image, pose[0] * s, pose[1] * s, self.levels[lv].radius + 8.0)
@@ -351,8 +349,12 @@ class Locator:
             return None
         start = np.array([pose[0] * s - x0, pose[1] * s - y0, pose[2]])
         clipped = refine.clipped_mask(local)
+        limit = float("inf")
         if lv == 0:
             local = refine.presmooth(local, self.align_smoothing)
+            lap = cv2.Laplacian(local[::2, ::2], cv2.CV_32F, ksize=1)
+            noise = 1.4826 * float(np.median(np.abs(lap))) / np.sqrt(20.0)
+            limit = max(4.0 * noise, 3.0)
             res = refine.align(local, self.align_models[0], start, max_iterations=10,
                                tolerance=1e-3, photometric=photometric, clipped=clipped)
         else:
@@ -366,7 +368,7 @@ class Locator:
         out = np.array([(res.pose[0] + x0) / s, (res.pose[1] + y0) / s, res.pose[2]])
         photo = res.photometric.copy()
         photo[4] = 0.0  # the blur term is level-specific
-        return out, res.residual, photo
+        return _Aligned(out, res.residual, photo, limit)
 
     def _score0(self, image: np.ndarray, pose: np.ndarray) -> float:
         """Normalised gradient-direction similarity at level 0."""

@@ -249,9 +249,10 @@ def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 2) -
         i, j, dt = i[good], j[good], dt[good]
         gain = (sample[j] - sample[i]) / dt
         offset = sample[i] - gain * T[i]
-        sub = np.arange(0, n, max(n // 300, 1))  # the median of 300 pixels is enough
-        med = np.median(np.abs(sample[None, sub] - gain[:, None] * T[None, sub]
-                               - offset[:, None]), axis=1)
+        sub = np.arange(0, n, max(n // 200, 1))  # the median of 200 pixels is enough
+        dev = np.abs(sample[None, sub] - gain[:, None] * T[None, sub] - offset[:, None])
+        k = dev.shape[1] // 2
+        med = np.partition(dev, k, axis=1)[:, k]
         best = int(np.argmin(med))
         photo[0], photo[3] = gain[best], offset[best]
     for _ in range(rounds):
