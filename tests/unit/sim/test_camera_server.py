@@ -7,12 +7,12 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 from drivers.protocol import camera as proto
 from sim.camera_server import CameraServer
 from sim.faults import FaultBoard
 from sim.world import World
+from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 
 @pytest.fixture

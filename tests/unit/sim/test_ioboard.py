@@ -8,7 +8,6 @@ from collections.abc import Iterator
 
 import pytest
 import serial
-from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 from drivers.protocol import ioboard as proto
 from sim.clock import ManualClock
@@ -16,6 +15,7 @@ from sim.faults import FaultBoard
 from sim.ioboard import IoBoardServer
 from sim.pty_bridge import PtyEndpoint
 from sim.world import World
+from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 
 @pytest.fixture

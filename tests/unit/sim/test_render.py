@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any
 
 import cv2
 import numpy as np
 import pytest
-from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 from sim import raster, render, wafer
 from sim.optics import densify
@@ -16,6 +16,7 @@ from sim.render_top import BED_LEVEL
 from sim.substrate import cross_outline
 from sim.world import World
 from sim.world_config import WorldConfig
+from tests.unit.sim.world_fakes import FakeAxis, make_world
 
 QUIET = {"top_camera": {"noise_sigma": 0.0}, "bottom_camera": {"noise_sigma": 0.0}}
 
@@ -270,3 +271,25 @@ def test_placed_die_seen_from_above_ccw_and_from_below_cw() -> None:
     gain = world.light("top") / 255.0
     centre = above[390:410, 390:410].astype(float)
     assert abs(centre.mean() - wafer.BODY_LEVEL * gain) < 2.0  # the die hides the cross
+
+
+def test_concurrent_grabs_do_not_share_buffers() -> None:
+    world, axes, _, _ = make_world(config=_config(), seed=11)
+    _look_at(world, axes, 20.0, 20.0)
+    top_ref, _ = world.grab("top")
+    bottom_ref, _ = world.grab("bottom")
+    mismatches: list[str] = []
+
+    def grab_many(camera: str, reference: np.ndarray) -> None:
+        for _ in range(6):
+            image, _ = world.grab(camera)
+            if not np.array_equal(image, reference):
+                mismatches.append(camera)
+
+    threads = [threading.Thread(target=grab_many, args=args)
+               for args in (("top", top_ref), ("bottom", bottom_ref), ("top", top_ref))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=30.0)
+    assert mismatches == []

@@ -7,11 +7,11 @@ import math
 from typing import Any
 
 import pytest
-from tests.unit.sim.world_fakes import FakeAxis, make_world, perfect
 
 from sim.optics import CameraModel
 from sim.world import World, WorldError
 from sim.world_config import WorldConfig
+from tests.unit.sim.world_fakes import FakeAxis, make_world, perfect
 
 
 def _die(world: World, die_id: str) -> dict[str, Any]:
