@@ -215,7 +215,8 @@ def fig7(light: LIGHT, ght: GHT, out: Path, frames: int, seed: int = 11) -> dict
     rng = np.random.default_rng(seed)
     layers = scenes.die_layers()
     ranges = [10.0, 30.0, 60.0, 90.0, 180.0, 270.0, 360.0]
-    data: dict[str, list[float]] = {"range_deg": ranges, "LIGHT_ms": [], "GHT_ms": []}
+    data: dict[str, list[float]] = {"range_deg": ranges, "LIGHT_ms": [], "GHT_ms": [],
+                                    "LIGHT_cpu_ms": [], "GHT_cpu_ms": []}
     for span in ranges:
         imgs = []
         for _ in range(frames):
@@ -224,12 +225,15 @@ def fig7(light: LIGHT, ght: GHT, out: Path, frames: int, seed: int = 11) -> dict
             imgs.append(scenes.scene(SHAPE, [(x, y, a)], layers, rng, blur=0.8, noise=1.0))
         window = (-span / 2.0, span / 2.0)
         for name, model in (("LIGHT", light), ("GHT", ght)):
-            times = []
+            times, cpu = [], []
             for img in imgs:
+                c0 = time.process_time()
                 t0 = time.perf_counter()
                 model.find(img, angle_range=window)
                 times.append((time.perf_counter() - t0) * 1e3)
+                cpu.append((time.process_time() - c0) * 1e3)
             data[f"{name}_ms"].append(float(np.median(times)))
+            data[f"{name}_cpu_ms"].append(float(np.median(cpu)))
     (out / "fig7.json").write_text(json.dumps(data, indent=2))
     import matplotlib
 
@@ -237,10 +241,14 @@ def fig7(light: LIGHT, ght: GHT, out: Path, frames: int, seed: int = 11) -> dict
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(ranges, data["GHT_ms"], "o-", label="conventional GHT (3-D accumulator)")
-    ax.plot(ranges, data["LIGHT_ms"], "s-", label="LI-GHT (2-D + 1-D accumulators)")
+    ax.plot(ranges, data["GHT_ms"], "o-", color="C0", label="conventional GHT (3-D acc.)")
+    ax.plot(ranges, data["LIGHT_ms"], "s-", color="C1", label="LI-GHT (2-D + 1-D acc.)")
+    ax.plot(ranges, data["GHT_cpu_ms"], "o--", color="C0", alpha=0.5, label="GHT, CPU time")
+    ax.plot(ranges, data["LIGHT_cpu_ms"], "s--", color="C1", alpha=0.5,
+            label="LI-GHT, CPU time")
     ax.set_xlabel("angle search range (deg)")
     ax.set_ylabel("median time per 800x800 frame (ms)")
+    ax.set_yscale("log")
     ax.set_title("Fig. 7 reproduction: time vs angle search range")
     ax.grid(True, alpha=0.3)
     ax.legend()
@@ -324,6 +332,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("  range  " + " ".join(f"{r:>7.0f}" for r in f7["range_deg"]))
     print("  LIGHT  " + " ".join(f"{t:>7.1f}" for t in f7["LIGHT_ms"]))
     print("  GHT    " + " ".join(f"{t:>7.1f}" for t in f7["GHT_ms"]))
+    print("  (CPU)  LIGHT " + " ".join(f"{t:.1f}" for t in f7["LIGHT_cpu_ms"])
+          + " | GHT " + " ".join(f"{t:.1f}" for t in f7["GHT_cpu_ms"]))
     result = {
         "rows": rows, "guil_over_light": ratio, "fig7": f7,
         "train_ms": {"LIGHT": light_train, "GHT": ght_train},
