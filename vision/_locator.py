@@ -98,7 +98,16 @@ class Candidate:
 
 
 class Locator:
-    """Template model + search; subclasses implement :meth:`_vote` (see module docstring)."""
+    """Template model + search; subclasses implement :meth:`_vote` (see module docstring).
+
+    Common options (keywords of ``from_template``): ``ignore_polarity`` also match
+    contrast-inverted instances (votes with both gradient signs, scores ``|sum cos|``);
+    ``level`` voting pyramid level (default: coarsest with the template's smaller side
+    >= 40 px); ``max_align_points`` template pixels used by the level-0 alignment (2000);
+    ``align_smoothing`` Gaussian sigma in px applied to template and image before it (0.7).
+
+    Models are plain Python objects of numpy arrays: picklable, or :meth:`save` / :meth:`load`.
+    """
 
     kind: ClassVar[str] = "locator"
 
