@@ -416,6 +416,8 @@ class _Runner:
                 self.finish_index(s.step_id)
 
     def recover_interrupted(self) -> None:
+        self.current_unit = None
+        self.observer.open_step = None
         rec = self.journal.current_unit()
         if rec is None or self.mapping is None:
             for s in self.journal.pending_steps():
@@ -438,9 +440,8 @@ class _Runner:
                 self.journal.update_unit(rec.unit_id, post_dx_mm=dx / 1000, post_dy_mm=dy / 1000,
                                          post_dtheta_deg=da)
             return
-        if outcome.start_at == "move_to_site" or outcome.reason == "new_site":
-            unit.site = self.next_site() if site is None or outcome.reason == "new_site" \
-                else site
+        if site is None or outcome.reason == "new_site":
+            unit.site = self.next_site()
         self.current_unit = unit
         self._resume_from = outcome.start_at
 
@@ -808,8 +809,8 @@ def run_job(
     observers: Sequence[Any] = (),
     auto_start: bool = True,
     operator_timeout_s: float = 600.0,
-    api: bool = False,
-    progress: bool = False,
+    api: bool = True,
+    progress: bool = True,
     say: Callable[[str], None] | None = None,
     measure_on_nozzle: bool | None = None,
     on_ready: Callable[[StateMachine], None] | None = None,
@@ -872,8 +873,13 @@ def run_job(
 
             server = ControlApi(sm, host=config.api.host, port=config.api.port,
                                 token=config.api.token, journal=journal, interlocks=interlocks)
-            server.start()
-            closers.append(server.close)
+            try:
+                host, port = server.start()
+                closers.append(server.close)
+                speak(f"control API on http://{host}:{port}")
+            except OSError as exc:
+                speak(f"warning: control API not started ({config.api.host}:{config.api.port}: "
+                      f"{exc}); the job runs without it")
         if progress:
             closers.append(_start_progress(sm, journal))
         if on_ready is not None:

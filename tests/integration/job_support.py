@@ -127,7 +127,9 @@ def write_run_files(folder: Path, ready: Mapping[str, Any], dies: int, seed: int
     folder.mkdir(parents=True, exist_ok=True)
     calibration_for(seed, folder)
     station = folder / "station.toml"
-    station.write_text(toml_text(station_data(ready)))
+    data = station_data(ready)
+    data["api"]["port"] = 0  # ephemeral: tests may run side by side
+    station.write_text(toml_text(data))
     job = folder / "job.toml"
     job.write_text(toml_text(job_data(dies)))
     return station, job

@@ -42,7 +42,7 @@ def run_with_faults(tmp_path: Path, triggers: Sequence[Trigger], dies: int = 4
             config = station_config(tmp_path, sim.ready)
             result = run_job(config, job_with(dies), time_scale=float(TIME_SCALE),
                              machine=machine, observers=[injector], say=lambda line: None,
-                             operator_timeout_s=10.0)
+                             operator_timeout_s=10.0, api=False, progress=False)
         finally:
             injector.close()
             control.close()

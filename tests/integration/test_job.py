@@ -29,7 +29,7 @@ def test_a_12_die_job_places_every_die_on_its_cross_and_accounts_for_all(tmp_pat
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
         config = station_config(tmp_path, sim.ready)
         result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
-                         operator_timeout_s=5.0)
+                         operator_timeout_s=5.0, api=False, progress=False)
         truth = sim.truth()
     assert result.status == "complete", result.message
     units = journal_units(config.journal_path)
@@ -56,7 +56,8 @@ def test_a_job_of_two_strips_indexes_the_substrate(tmp_path: Path) -> None:
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
         config = station_config(tmp_path, sim.ready)
         result = run_job(config, job_with(14), time_scale=float(TIME_SCALE),
-                         say=lambda line: None, operator_timeout_s=5.0)
+                         say=lambda line: None, operator_timeout_s=5.0, api=False,
+                         progress=False)
         truth = sim.truth()
     assert result.status == "complete", result.message
     units = journal_units(config.journal_path)
