@@ -143,8 +143,9 @@ class Locator:
             self.levels.append(lm)
             smooth = refine.presmooth(img, self.align_smoothing if lv == 0 else 0.0)
             sgx, sgy = edges.gradient(smooth)
+            n_align = max_align_points if lv == 0 else max(max_align_points >> (2 * lv + 1), 200)
             self.align_models.append(refine.AlignModel.from_template(
-                smooth, sgx, sgy, lm.origin, max_points=max(max_align_points >> (2 * lv), 200)))
+                smooth, sgx, sgy, lm.origin, max_points=n_align))
         if len(self.levels[0].points) < 8 or len(self.levels[-1].points) < 8:
             raise _inputs.NoEdgesError(
                 "template has no usable edges (flat or too faint); it cannot be matched")
@@ -380,14 +381,35 @@ class Locator:
         return _Aligned(out, res.residual, photo, limit)
 
     def _score0(self, image: np.ndarray, pose: np.ndarray) -> float:
-        """Normalised gradient-direction similarity at level 0."""
+        """Normalised gradient-direction similarity at level 0.
+
+        The image gradient at each posed model point is the paper's 5-tap mask applied to
+        bilinear samples at +-1 and +-2 px along x and y (eight ``cv2.remap`` calls on the
+        model's points instead of filtering a whole window).
+        """
         lm = self.levels[0]
-        local, x0, y0 = _window(image, pose[0], pose[1], lm.radius + 4.0)
-        if local is None:
-            return 0.0
-        gx, gy = edges.gradient(local)
-        field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength, x0=x0, y0=y0)
-        return float(sim.scores(field, lm.rel, lm.unit, pose[None, :], self.ignore_polarity)[0])
+        pts = sim.posed_points(lm.rel, pose[None, :])[0]
+        h, w = image.shape
+        src = image if image.dtype == np.float32 else image.astype(np.float32)
+        k = edges.GRADIENT_MASK
+        gx = np.zeros(len(pts))
+        gy = np.zeros(len(pts))
+        for off, weight in ((-2, k[0]), (-1, k[1]), (1, k[3]), (2, k[4])):
+            for axis, acc in ((0, gx), (1, gy)):
+                q = pts + (off if axis == 0 else 1j * off)
+                v = cv2.remap(src, q.real.astype(np.float32).reshape(1, -1),
+                              q.imag.astype(np.float32).reshape(1, -1), cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+                acc += weight * v
+        inside = (pts.real >= 2) & (pts.real <= w - 3) & (pts.imag >= 2) & (pts.imag <= h - 3)
+        mag = np.hypot(gx, gy)
+        ok = inside & (mag >= 0.1 * lm.strength)
+        m = lm.unit * sim.rotor(pose[2])
+        cos = np.where(ok, (m.real * gx + m.imag * gy) / np.maximum(mag, 1e-9), 0.0)
+        total = float(cos.mean())
+        if self.ignore_polarity:
+            total = abs(total)
+        return float(np.clip(total, 0.0, 1.0))
 
 
 def _angle_in(angle: float, angle_range: tuple[float, float], tol: float) -> bool:
