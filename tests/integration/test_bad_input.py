@@ -1,0 +1,92 @@
+"""Bad input at start: a recipe with a missing or out-of-range key is refused naming the key
+before anything moves; an unreachable drive makes the start report every unreachable part,
+with the state left Stopped."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+from pathlib import Path
+
+import pytest
+
+from controller.operation import JobStartError, run_job
+from controller.states import State, StateMachine
+from drivers.config import DriversConfig, sim_mapping
+from tests.integration.job_support import (
+    TIME_SCALE,
+    chipcell_run,
+    job_data,
+    job_with,
+    station_config,
+    toml_text,
+    write_run_files,
+)
+from tests.support.simproc import SimProcess
+
+
+def _positions(sim: SimProcess) -> dict[str, object]:
+    axes = sim.control({"cmd": "status"})["axes"]
+    return {name: (a["drive_position"], a["homed"]) for name, a in axes.items()}
+
+
+@pytest.mark.parametrize(
+    ("edit", "key"),
+    [
+        (lambda d: d["wafer"].pop("rows"), "wafer.rows"),
+        (lambda d: d["substrate"].__setitem__("pitch_mm", -4.0), "substrate.pitch_mm"),
+        (lambda d: d["job"].__setitem__("die_count", 0), "job.die_count"),
+    ],
+    ids=["missing-wafer.rows", "negative-pitch", "zero-die-count"],
+)
+def test_a_bad_recipe_is_refused_naming_the_key_and_nothing_moves(tmp_path: Path, edit: object,
+                                                                  key: str) -> None:
+    with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
+        station, _ = write_run_files(tmp_path, sim.ready, 3, 1)
+        data = job_data(3)
+        edit(data)  # type: ignore[operator]
+        bad = tmp_path / "bad_job.toml"
+        bad.write_text(toml_text(data))
+        before = _positions(sim)
+        proc = chipcell_run(station, bad)
+        out, _ = proc.communicate(timeout=60)
+        after = _positions(sim)
+    text = out.decode(errors="replace")
+    assert proc.returncode == 2, text
+    assert key in text, text
+    assert "Traceback" not in text
+    assert before == after
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_unreachable_drives_and_camera_are_all_reported_and_the_state_stays_stopped(
+        tmp_path: Path) -> None:
+    with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
+        mapping = sim_mapping(sim.ready)
+        dead = _closed_port()
+        for axis in ("x", "y"):
+            mapping["axes"][axis]["port"] = dead
+        for cam in mapping["cameras"].values():
+            cam["port"] = dead
+        config = dataclasses.replace(station_config(tmp_path, sim.ready),
+                                     drivers=DriversConfig.from_mapping(mapping))
+        machine = StateMachine()
+        said: list[str] = []
+        before = _positions(sim)
+        with pytest.raises(JobStartError) as info:
+            run_job(config, job_with(3), machine=machine, say=said.append, api=False,
+                    progress=False)
+        after = _positions(sim)
+    message = str(info.value)
+    for part in ("x", "y", "top", "bottom"):
+        assert any(line.strip().startswith(f"{part}") or f" {part}:" in line
+                   for line in message.splitlines()), f"{part} not reported: {message}"
+    assert "z:" not in message and "io:" not in message
+    assert machine.state is State.STOPPED
+    assert before == after
+    assert said and said[0] == message
