@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -107,6 +108,7 @@ class CanopenAxis(Axis):
         self.node = BaseNode402(node_id, str(self.eds))
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout
         self._lock = threading.RLock()
+        self._sdo_lock = threading.RLock()  # canopen's SDO client runs one transfer at a time
         self._last_tpdo = -1.0
         self._tpdo_seen = threading.Condition()  # notified on every TPDO with the statusword
         self._emcy: EmcyError | None = None
@@ -181,17 +183,32 @@ class CanopenAxis(Axis):
 
     # --- helpers ----------------------------------------------------------------------------
     def _retry(self, what: str, call: Callable[[], T]) -> T:
+        """Run an SDO-based ``call`` with bounded retries, one transfer at a time per node.
+
+        Before each try, replies that came too late for an earlier (timed-out) request are
+        dropped, or they would be taken for the answer to this one.
+        """
         last: Exception | None = None
-        for _ in range(self.retries + 1):
-            try:
-                return call()
-            except SdoAbortedError as exc:
-                raise ProtocolError(f"axis {self.name}: {what}: SDO abort {exc}",
-                                    self.name) from exc
-            except _LIBRARY_ERRORS as exc:
-                last = exc
+        with self._sdo_lock:
+            for attempt in range(self.retries + 1):
+                if attempt:
+                    time.sleep(0.02)  # let a late reply arrive, then drop it
+                self._drain_sdo()
+                try:
+                    return call()
+                except SdoAbortedError as exc:
+                    raise ProtocolError(f"axis {self.name}: {what}: SDO abort {exc}",
+                                        self.name) from exc
+                except _LIBRARY_ERRORS as exc:
+                    last = exc
         raise CommunicationTimeout(f"axis {self.name}: {what} failed after {self.retries + 1} "
                                    f"tries: {last}", self.name) from last
+
+    def _drain_sdo(self) -> None:
+        responses = self.node.sdo.responses
+        while not responses.empty():
+            with contextlib.suppress(queue.Empty):
+                responses.get_nowait()
 
     def _pointer(self, index: int, tpdo: bool = False) -> Any:
         """The PDO variable mapping ``index`` (typed loosely by canopen)."""

@@ -1,8 +1,8 @@
 """A Modbus link (one pymodbus sync client, TCP or RTU) shared by the drives on it.
 
-Every request has a timeout and a bounded number of retries; a timed-out or broken request
-drops the connection and reconnects before the next try, so a late reply can never be taken
-for the answer to a later request. An exception reply is not retried: it becomes a
+Every request has a timeout and a bounded number of retries; a timed-out, broken or
+wrong-length reply drops the connection and reconnects before the next try, so a late reply
+is not taken for the answer to a later request. An exception reply is not retried: it becomes a
 :class:`ModbusExceptionError` naming the register and the drive. Thread-safe.
 """
 
@@ -109,12 +109,8 @@ class ModbusLink:
         """Read ``count`` holding registers from ``address`` (function 3)."""
         response = self._execute(
             lambda c: c.read_holding_registers(address, count=count, device_id=device_id),
-            what, part)
-        registers = list(getattr(response, "registers", []))
-        if len(registers) != count:
-            raise ProtocolError(f"{part}: reading {what} returned {len(registers)} registers, "
-                                f"expected {count}", part)
-        return registers
+            what, part, expect=count)
+        return list(response.registers)
 
     def write_registers(self, device_id: int, address: int, values: Sequence[int], what: str,
                         part: str) -> None:
@@ -130,7 +126,11 @@ class ModbusLink:
             self._drop()
 
     # --- internals ----------------------------------------------------------------------------
-    def _execute(self, call: Callable[[Any], Any], what: str, part: str) -> Any:
+    def _execute(self, call: Callable[[Any], Any], what: str, part: str,
+                 expect: int | None = None) -> Any:
+        """Run ``call(client)`` with retries. ``expect``: the number of registers a read must
+        return; another count (a late reply to an earlier, timed-out request, which RTU cannot
+        tell apart by a transaction id) is retried like a lost reply."""
         last: Exception | None = None
         with self._lock:
             for attempt in range(self.retries + 1):
@@ -153,7 +153,15 @@ class ModbusLink:
                     raise ModbusExceptionError(
                         f"drive {part}: Modbus exception {code} ({text}) on {what}",
                         part, what, code)
+                got = len(getattr(response, "registers", []))
+                if expect is not None and got != expect:
+                    last = ProtocolError(f"drive {part}: reading {what} returned {got} "
+                                         f"registers, expected {expect}", part)
+                    self._drop()
+                    continue
                 return response
+        if isinstance(last, ProtocolError):
+            raise last
         raise CommunicationTimeout(
             f"drive {part}: no valid reply to {what} on {self.name} after "
             f"{self.retries + 1} tries ({last})", part) from last

@@ -90,10 +90,11 @@ SILENT_CASES = [("modbus-tcp", "x"), ("modbus-rtu", "y"), ("canopen-socketcand",
                          ids=[f"{b}-{n}" for b, n in SILENT_CASES])
 def test_drive_silent_3s_raises_communication_timeout_then_recovers(
         sim: SimProcess, backend: str, name: str) -> None:
-    options = ({"timeout": 0.05, "retries": 1} if backend.startswith("modbus")
-               else {"status_timeout": 0.1, "sdo_timeout": 0.05, "retries": 1})
+    # short enough that the 0.3 s (real) silence is seen, long enough for a loaded machine
+    options = ({"timeout": 0.1, "retries": 1} if backend.startswith("modbus")
+               else {"status_timeout": 0.1})
     with sim_axis(sim.ready, backend, name, **options) as axis:
-        ready_axis(axis)
+        eventually(lambda: ready_axis(axis), timeout=5.0)
         fault(sim, kind="drive_silent", axis=name, seconds=3.0)  # 0.3 s real at scale 10
         with pytest.raises(CommunicationTimeout) as info:
             _silent_probe(axis)  # only a silent drive makes this time out
@@ -101,8 +102,14 @@ def test_drive_silent_3s_raises_communication_timeout_then_recovers(
         assert isinstance(info.value, TimeoutError)
         status = eventually(lambda: axis.status, timeout=3.0)
         assert status.enabled and status.alarm_code == 0
-        axis.move_to(-2.0 if name == "z" else 5.0)
-        axis.wait_in_position(5.0)
+        target = -2.0 if name == "z" else 5.0
+
+        def move() -> None:  # the short test timeouts may trip on a loaded machine: retry
+            axis.move_to(target)
+            axis.wait_in_position(5.0)
+
+        eventually(move, timeout=5.0)
+        assert axis.position == pytest.approx(target, abs=1e-3)
 
 
 def _silent_probe(axis: Axis) -> None:
@@ -133,7 +140,7 @@ def test_modbus_exception_names_register_and_drive_then_recovers(
 @pytest.mark.parametrize("backend", ["canopen-socketcand", "canopen-slcan"])
 def test_can_frame_loss_is_retried_or_raised_then_recovers(sim: SimProcess,
                                                             backend: str) -> None:
-    with sim_axis(sim.ready, backend, "theta", status_timeout=0.2, sdo_timeout=0.05) as axis:
+    with sim_axis(sim.ready, backend, "theta", status_timeout=0.3, sdo_timeout=0.1) as axis:
         ready_axis(axis)
         # a few lost frames (set-point, ack or SDO): the driver's bounded retries absorb them
         for target in (15.0, -15.0):

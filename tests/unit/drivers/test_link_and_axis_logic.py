@@ -75,11 +75,14 @@ def test_retries_are_bounded() -> None:
     assert len(FakeClient.script) == 3  # 2 tries used of 5
 
 
-def test_short_reply_is_a_protocol_error() -> None:
+def test_wrong_length_reply_is_retried_then_a_protocol_error() -> None:
     from drivers.errors import ProtocolError
 
-    link, _ = make_link([Response([1])])
-    with pytest.raises(ProtocolError):
+    link, _ = make_link([Response([1])])  # e.g. a late reply to an earlier request
+    assert link.read_registers(1, 0x7C, 3, "status", "x") == [0, 1, 2]
+    assert FakeClient.made == 2
+    link, _ = make_link([Response([1])] * 3, retries=2)
+    with pytest.raises(ProtocolError, match="returned 1 registers, expected 3"):
         link.read_registers(1, 0x7C, 3, "status", "x")
 
 
