@@ -214,6 +214,7 @@ class CycleSettings:
     poll_s: float = 0.001
     camera_retries: int = 2
     grab_timeout: float = 2.0
+    overlap: bool = True  # start the nozzle move while a frame is analysed (then correct)
     search_radius_mm: float = 0.35
     cross_reach_mm: float = 0.7  # half-size of the window searched for the cross (arms + slack)
     pixel_mm: float = 0.005  # nominal top-camera pixel size, for the search radius
@@ -409,9 +410,14 @@ class LocateDie(Step):
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> str | None:
         image = cx.grab(cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
-        h, w = image.shape[:2]
-        radius = cx.settings.search_radius_mm / cx.settings.pixel_mm
-        sighting = cx.die_model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius)
+        if cx.settings.overlap:
+            # the frame is in: bring the nozzle over the mapped die while it is analysed
+            ax, ay = cx.calibration.head_for_tip_at(unit.die.x, unit.die.y, 0.0)
+            cx.motion.start({"x": ax, "y": ay, "theta": 0.0}, self.name)
+        try:
+            sighting = self._analyse(cx, image)
+        finally:
+            cx.motion.wait(deadline.remaining())
         if sighting is None:
             return MISSING
         unit.score = sighting.score
@@ -420,6 +426,12 @@ class LocateDie(Step):
         x, y = cx.calibration.top_point(sighting.u, sighting.v, hx, hy)
         unit.die_pose = Pose(x, y, wrap180(cx.calibration.top_angle(sighting.angle)))
         return None
+
+    @staticmethod
+    def _analyse(cx: CycleContext, image: np.ndarray) -> Any:
+        h, w = image.shape[:2]
+        radius = cx.settings.search_radius_mm / cx.settings.pixel_mm
+        return cx.die_model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius)
 
 
 class MoveToPick(Step):
@@ -523,13 +535,17 @@ class LocateSite(Step):
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> str | None:
         image = cx.grab(cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
-        h, w = image.shape[:2]
-        reach = cx.settings.cross_reach_mm / cx.settings.pixel_mm
-        x0, y0 = max(0, int((w - 1) / 2.0 - reach)), max(0, int((h - 1) / 2.0 - reach))
-        window = image[y0:min(h, int((h - 1) / 2.0 + reach) + 1),
-                       x0:min(w, int((w - 1) / 2.0 + reach) + 1)]
-        found = cx.locate_cross(window)
-        cross = None if found is None else _Shifted(found, x0, y0)
+        if cx.settings.overlap and unit.nozzle_offset is not None:
+            # the frame is in: bring the die over the site's nominal cross while it is analysed
+            ox, oy, _ = unit.nozzle_offset
+            theta = cx.motion.position("theta")
+            dx, dy = _rot(theta, ox, oy)
+            ax, ay = cx.calibration.head_for_tip_at(unit.site.x - dx, unit.site.y - dy, theta)
+            cx.motion.start({"x": ax, "y": ay}, self.name)
+        try:
+            cross = self._analyse(cx, image)
+        finally:
+            cx.motion.wait(deadline.remaining())
         if cross is None:
             raise CycleError(
                 CROSS_NOT_FOUND, f"no cross mark at site {unit.site.site_id}", self.name,
@@ -538,6 +554,16 @@ class LocateSite(Step):
         x, y = cx.calibration.top_point(float(cross.x), float(cross.y), hx, hy)
         unit.site_pose = Pose(x, y, fold90(cx.calibration.top_angle(float(cross.angle))))
         return None
+
+    @staticmethod
+    def _analyse(cx: CycleContext, image: np.ndarray) -> Any:
+        h, w = image.shape[:2]
+        reach = cx.settings.cross_reach_mm / cx.settings.pixel_mm
+        x0, y0 = max(0, int((w - 1) / 2.0 - reach)), max(0, int((h - 1) / 2.0 - reach))
+        window = image[y0:min(h, int((h - 1) / 2.0 + reach) + 1),
+                       x0:min(w, int((w - 1) / 2.0 + reach) + 1)]
+        found = cx.locate_cross(window)
+        return None if found is None else _Shifted(found, x0, y0)
 
 
 @dataclass(frozen=True)

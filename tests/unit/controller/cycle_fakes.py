@@ -77,6 +77,8 @@ class World:
     events: list[str] = field(default_factory=list)
     violations: list[str] = field(default_factory=list)
     frame_loss: int = 0
+    # camera axis at exposure of each frame handed out (by id of its image array)
+    frames: dict[int, tuple[tuple[float, float], np.ndarray]] = field(default_factory=dict)
     move_seconds: float = 0.01
 
     def tip(self) -> tuple[float, float]:
@@ -135,8 +137,16 @@ class World:
             return 60.0
         return 15.0
 
-    def pixel_of(self, x: float, y: float) -> tuple[float, float]:
-        cx, cy = self.camera_axis()
+    def exposed_at(self, image: np.ndarray) -> tuple[float, float]:
+        """Camera axis when ``image`` (or the array it is a window of) was grabbed."""
+        for arr in (image, image.base):
+            if arr is not None and id(arr) in self.frames:
+                return self.frames[id(arr)][0]
+        raise KeyError("image was not grabbed from the fake camera")
+
+    def pixel_of(self, x: float, y: float, camera_at: tuple[float, float] | None = None
+                 ) -> tuple[float, float]:
+        cx, cy = camera_at if camera_at is not None else self.camera_axis()
         return CENTRE_PX + (x - cx) / PIXEL_MM, CENTRE_PX - (y - cy) / PIXEL_MM
 
 
@@ -204,7 +214,9 @@ class FakeCamera:
         if self.world.frame_loss > 0:
             self.world.frame_loss -= 1
             raise CameraError("no frame")
-        return Frame(np.full((800, 800), 100, np.uint8), self.world.camera_axis())
+        image = np.full((800, 800), 100, np.uint8)
+        self.world.frames[id(image)] = (self.world.camera_axis(), image)
+        return Frame(image, self.world.camera_axis())
 
 
 class FakeCalibration:
@@ -245,6 +257,7 @@ class FakeDieModel(DieModel):
     def locate(
         self, image: np.ndarray, expect: tuple[float, float], radius_px: float
     ) -> DieSighting | None:
+        self.world.events.append("locate die")
         best = None
         for die in self.world.dies.values():
             pose = die.placed if die.state == "placed" else die.pose
@@ -252,7 +265,7 @@ class FakeDieModel(DieModel):
                 continue
             if die.state == "on_wafer" and die.gone_at_pick and die.placed is not None:
                 continue
-            u, v = self.world.pixel_of(pose.x, pose.y)
+            u, v = self.world.pixel_of(pose.x, pose.y, self.world.exposed_at(image))
             d = math.hypot(u - expect[0], v - expect[1])
             if d <= radius_px and (best is None or d < best[0]):
                 best = (d, DieSighting(u, v, pose.angle, 0.95, die.inked))
@@ -269,10 +282,10 @@ class Cross:
 
 def make_locate_cross(world: World) -> Any:
     def locate(image: np.ndarray) -> Cross | None:
-        cx, cy = world.camera_axis()
+        cx, cy = world.exposed_at(image)
         for pose in world.crosses.values():
             if abs(pose.x - cx) < 2.0 and abs(pose.y - cy) < 2.0:
-                u, v = world.pixel_of(pose.x, pose.y)
+                u, v = world.pixel_of(pose.x, pose.y, (cx, cy))
                 # the cycle searches a window around the image centre (default reach)
                 reach = CycleSettings().cross_reach_mm / PIXEL_MM
                 x0 = int(CENTRE_PX - reach)

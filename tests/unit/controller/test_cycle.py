@@ -201,3 +201,18 @@ def test_motion_limited_time_is_booked_per_step() -> None:
     assert unit.motion_times["move_to_die"] == pytest.approx(
         abs((d.x + 0.02 + 40.0) - 240.0) / 400.0 + 0.1, rel=1e-9
     )
+
+
+def test_the_nozzle_starts_towards_the_die_while_its_frame_is_analysed() -> None:
+    world = standard_world()
+    run_one(world, "W1-R00C00", "S1-00")
+    first_locate = world.events.index("locate die")
+    grab = max(i for i, e in enumerate(world.events[:first_locate]) if e == "grab")
+    assert any(e.startswith("move") for e in world.events[grab:first_locate])
+    # without overlap nothing moves between the grab and the analysis
+    world2 = standard_world()
+    run_one(world2, "W1-R00C00", "S1-00", settings=CycleSettings(overlap=False))
+    first_locate = world2.events.index("locate die")
+    grab = max(i for i, e in enumerate(world2.events[:first_locate]) if e == "grab")
+    assert not any(e.startswith("move") for e in world2.events[grab:first_locate])
+    assert world2.dies["W1-R00C00"].state == "placed"
