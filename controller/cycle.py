@@ -41,7 +41,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from controller.die_vision import DieModel, wrap180
+from controller.die_vision import DieModel, square_pose, wrap180
 from controller.motion import Motion
 
 # fault classes raised by the cycle (keys of the fault policy)
@@ -218,6 +218,7 @@ class CycleSettings:
     search_radius_mm: float = 0.35
     cross_reach_mm: float = 0.7  # half-size of the window searched for the cross (arms + slack)
     pixel_mm: float = 0.005  # nominal top-camera pixel size, for the search radius
+    bottom_die_px: float = 180.0  # die side in up-looking camera pixels (nominal)
     timeouts: Mapping[str, float] = field(default_factory=dict)
     default_timeout: float = 10.0
 
@@ -481,28 +482,47 @@ class Pick(Step):
 
 
 class MeasureOnNozzle(Step):
-    """Die over the up-looking camera; ``measure_component`` against the taught reference."""
+    """Die over the up-looking camera; its pose on the nozzle replaces the pick estimate.
+
+    The first die measured teaches the reference (its outline, :func:`square_pose`, gives the
+    absolute pose in the reference image); later dies are measured against that reference with
+    ``measure_component`` (offset of the die centre and deflection, px and deg).
+    """
 
     name = "measure_on_nozzle"
 
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> str | None:
-        ref, axis, measure = cx.nozzle_reference, cx.bottom_axis, cx.measure_component
-        if ref is None or axis is None or measure is None or cx.bottom is None:
+        axis, measure = cx.bottom_axis, cx.measure_component
+        if axis is None or measure is None or cx.bottom is None:
             return None
         theta = cx.motion.position("theta")
         hx, hy = cx.calibration.head_for_tip_at(axis[0], axis[1], theta)
         cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining())
         image = cx.grab(cx.bottom, deadline, self.name, "bottom")
-        found = measure(image, ref.image)
-        u, v = ref.u + float(found.dx), ref.v + float(found.dy)
-        x, y = cx.calibration.bottom_point(u, v)
-        angle = cx.calibration.bottom_angle(ref.angle - float(found.angle))
         hx, hy = cx.head()
         theta = cx.motion.position("theta")
-        tx, ty = cx.calibration.tip_position(hx, hy, theta)
-        ox, oy = _rot(-theta, x - tx, y - ty)
-        unit.nozzle_offset = (ox, oy, wrap180(angle - theta))
-        unit.nozzle_measured = True
+
+        def analyse() -> None:
+            ref = cx.nozzle_reference
+            if ref is None:
+                u, v, img_angle = square_pose(image, cx.settings.bottom_die_px)
+                cx.nozzle_reference = NozzleReference(image, u, v, img_angle)
+            else:
+                found = measure(image, ref.image)
+                u, v = ref.u + float(found.dx), ref.v + float(found.dy)
+                img_angle = ref.angle + float(found.angle)
+            x, y = cx.calibration.bottom_point(u, v)
+            angle = cx.calibration.bottom_angle(img_angle)
+            tx, ty = cx.calibration.tip_position(hx, hy, theta)
+            ox, oy = _rot(-theta, x - tx, y - ty)
+            # the outline is 4-fold symmetric: the relative angle nearest the pick estimate
+            r_pick = unit.nozzle_offset[2] if unit.nozzle_offset is not None else 0.0
+            r = r_pick + fold90(angle - theta - r_pick)
+            unit.nozzle_offset = (ox, oy, wrap180(r))
+            unit.nozzle_measured = True
+
+        # analysed while the gantry moves on to the site (move_to_site flushes it)
+        cx.pending.append(analyse)
         return None
 
 
@@ -524,7 +544,9 @@ class MoveToSite(Step):
         offset = _need(unit.nozzle_offset, self.name, "nozzle offset")
         hx, hy = cx.calibration.head_for_camera_at(unit.site.x, unit.site.y)
         theta = wrap180(0.0 - offset[2])  # the place angle if the cross is at its nominal 0
-        cx.motion.move({"x": hx, "y": hy, "theta": theta}, self.name, deadline.remaining())
+        cx.motion.start({"x": hx, "y": hy, "theta": theta}, self.name)
+        cx.flush_pending()  # e.g. the die-on-nozzle measurement, while the gantry moves
+        cx.motion.wait(deadline.remaining())
         _held(cx, unit, self.name)
         return None
 

@@ -137,6 +137,7 @@ class _Runner:
             blow_s=cyc.blow_off_s / time_scale,
             poll_s=0.002 / time_scale,
             pixel_mm=geo.top_pixel_mm,
+            bottom_die_px=job.die.size_mm[0] / geo.bottom_pixel_mm,
             timeouts={k: v for k, v in cyc.timeouts.items() if k != "default"},
             default_timeout=float(cyc.timeouts.get("default", 5.0)),
         )
@@ -312,8 +313,13 @@ class _Runner:
         from vision import locate_cross
 
         measure = None
-        if self.measure_on_nozzle:
-            self.measure_on_nozzle = False  # not wired yet; see the final report
+        bottom_axis = None
+        if self.measure_on_nozzle and "bottom" in self.station.cameras:
+            from vision import measure_component
+
+            measure = measure_component
+            w, h = self.config.geometry.bottom_image_size
+            bottom_axis = self.cal.bottom_point((w - 1) / 2.0, (h - 1) / 2.0)
         assert_model = self.die_model
         if assert_model is None:
             raise JobStartError("no die model")
@@ -322,7 +328,7 @@ class _Runner:
             calibration=self.cal, die_model=assert_model, settings=self.settings,
             locate_cross=locate_cross, clock=time.monotonic, sleep=time.sleep,
             bottom=self.station.cameras.get("bottom"), measure_component=measure,
-            observer=self.observer,
+            bottom_axis=bottom_axis, observer=self.observer,
         )
 
     def look(self, x: float, y: float, what: str) -> np.ndarray:

@@ -24,7 +24,7 @@ def _unit_fields(unit: UnitState, step: str) -> dict[str, Any]:
     if step == "locate_die" and unit.die_pose is not None:
         fields.update(pick_x_mm=unit.die_pose.x, pick_y_mm=unit.die_pose.y,
                       pick_theta_deg=unit.die_pose.angle)
-    if step in ("pick", "measure_on_nozzle") and unit.nozzle_offset is not None:
+    if step in ("pick", "move_to_site") and unit.nozzle_offset is not None:
         fields.update(nozzle_dx_mm=unit.nozzle_offset[0], nozzle_dy_mm=unit.nozzle_offset[1],
                       nozzle_dtheta_deg=unit.nozzle_offset[2])
     if step == "locate_site" and unit.site_pose is not None:
