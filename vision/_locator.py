@@ -103,7 +103,7 @@ class Locator:
     Common options (keywords of ``from_template``): ``ignore_polarity`` also match
     contrast-inverted instances (votes with both gradient signs, scores ``|sum cos|``);
     ``level`` voting pyramid level (default: coarsest with the template's smaller side
-    >= 40 px); ``max_align_points`` template pixels used by the level-0 alignment (2000);
+    >= 40 px); ``max_align_points`` template pixels used by the level-0 alignment (1500);
     ``align_smoothing`` Gaussian sigma in px applied to template and image before it (0.7).
 
     Models are plain Python objects of numpy arrays: picklable, or :meth:`save` / :meth:`load`.
@@ -118,7 +118,7 @@ class Locator:
         *,
         ignore_polarity: bool = False,
         level: int | None = None,
-        max_align_points: int = 2000,
+        max_align_points: int = 1500,
         align_smoothing: float = 0.7,
     ) -> None:
         tpl = _inputs.grey_image(template, "template")
@@ -366,7 +366,7 @@ class Locator:
             noise = 1.4826 * float(np.median(np.abs(lap))) / np.sqrt(20.0)
             limit = max(4.0 * noise, 3.0)
             res = refine.align(local, self.align_models[0], start, max_iterations=10,
-                               tolerance=1e-3, photometric=photometric, clipped=clipped)
+                               tolerance=4e-3, photometric=photometric, clipped=clipped)
         else:
             res = refine.align(local, self.align_models[lv], start, max_iterations=4,
                                tolerance=1e-2, photometric=photometric, clipped=clipped,
