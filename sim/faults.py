@@ -19,7 +19,8 @@ camera_missing      camera (top|bottom), count (>= 1)     next grabs return no f
 die_missing         die (die id)                          that die is gone when picked
 estop               on (bool)                             e-stop input pressed / released
 door                open (bool)                           door interlock open / closed
-clear               (none)                                clear every active fault
+clear               (none)                                clear every active fault, incl.
+                                                          a die_missing not yet picked
 ==================  ====================================  =====================================
 
 Every applied fault is appended to :attr:`FaultBoard.log` as ``{"t", "kind", "detail"}``.
@@ -261,6 +262,7 @@ class FaultBoard:
         self._can_drop_count, self._can_drop_rate = 0, 0.0
         self.vacuum_leak_kpa, self.vacuum_supply_kpa = 0.0, None
         self.estop = self.door_open = False
+        self.missing_dies.clear()  # pending injections; a die already gone stays gone
         return "all faults cleared"
 
 

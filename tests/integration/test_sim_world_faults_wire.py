@@ -394,10 +394,6 @@ def test_die_missing_at_pick_over_the_wire() -> None:
             gantry.close()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "sim bug: FaultBoard._clear (sim/faults.py) resets every fault but not missing_dies, "
-    "although its docstring says 'clear every active fault' and snapshot() reports "
-    "missing_dies among the active faults; a die_missing not yet picked survives a clear"))
 def test_clear_also_drops_a_pending_die_missing(clean: SimProcess) -> None:
     die_id = clean.truth()["dies"][-1]["id"]
     _fault(clean, kind="die_missing", die=die_id)
