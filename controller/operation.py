@@ -156,6 +156,8 @@ class _Runner:
         self.drift_message = ""
         self._auto_done = False
         self._resume_from: str | None = None
+        self.interlocks: Any = None
+        self._noted_interlocks: frozenset[Any] = frozenset()
 
     # ---- state service -----------------------------------------------------------------
     def serve(self) -> JobResult:
@@ -621,7 +623,8 @@ class _Runner:
     def handle_fault(self, unit: UnitState, err: CycleError, attempts: dict[str, int]
                      ) -> str | None:
         """Apply the policy; returns the step to go on from, or None when the unit is done."""
-        if err.fault_class in ("communication", "driver", "step_timeout"):
+        self.note_interlocks()
+        if err.fault_class in ("communication", "driver", "step_timeout", "drive_alarm"):
             err = self.alarm_behind(err)
         cls = err.fault_class
         attempts[cls] = attempts.get(cls, 0) + 1
@@ -643,6 +646,20 @@ class _Runner:
         self._command(command, f"{cls}: {err}")
         self.gate(err.step)  # Held until Unhold; raises on Stop / Abort
         return self.retry_from(unit, err)
+
+    def note_interlocks(self) -> None:
+        """A fault while an interlock is active: record the interlock as its source too."""
+        if self.interlocks is None:
+            return
+        try:
+            self.interlocks.poll()  # a fresh look: the e-stop may be why a drive refused
+        except Exception as exc:  # the poller thread reports unreadable inputs itself
+            log.debug("interlock poll: %s", exc)
+        active = self.interlocks.active
+        if active and active != self._noted_interlocks:
+            self.fault("interlock", "; ".join(self.interlocks.describe()),
+                       source={"part": "io"}, action="(interlock active)")
+        self._noted_interlocks = active
 
     def alarm_behind(self, err: CycleError) -> CycleError:
         """A refused command or a timeout may hide a drive alarm: ask every drive."""
@@ -872,6 +889,7 @@ def run_job(
             on_trip=lambda trip: runner.fault("interlock", trip.message,
                                               action=trip.command.value),
         )
+        runner.interlocks = interlocks
         interlocks.start(config.interlocks.poll_s)
         closers.append(interlocks.close)
         if api:
