@@ -174,7 +174,13 @@ class _Runner:
         while True:
             state = sm.state
             if state is State.COMPLETE:
-                return self.result("complete", EXIT_OK, "job complete")
+                placed, wanted = self.placed_count(), self.job.die_count
+                if placed < wanted:
+                    return self.result(
+                        "incomplete", EXIT_STOPPED,
+                        f"placed {placed} of {wanted}: wafer {self.job.wafer.wafer_id} or the "
+                        "substrate ran out (see the wafer_request / substrate_full event)")
+                return self.result("complete", EXIT_OK, f"job complete: {placed} placed")
             if state in (State.STOPPED, State.IDLE, State.ABORTED):
                 if self.auto_start and not self._auto_done:
                     self._auto(state)
