@@ -14,7 +14,7 @@ import sqlite3
 import subprocess
 import sys
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -164,7 +164,7 @@ def journal_rows(path: Path, sql: str, args: tuple[Any, ...] = ()) -> list[sqlit
 _TRUTH_STATE = {"placed": "placed", "dropped": "dropped"}
 
 
-def check_accounting(units: list[Mapping[str, Any]], truth: Mapping[str, Any]) -> list[str]:
+def check_accounting(units: Sequence[Mapping[str, Any]], truth: Mapping[str, Any]) -> list[str]:
     """Every die the same in journal and truth; every placed die on its own site.
 
     Returns a list of problems (empty when all is well).
