@@ -368,8 +368,8 @@ class Locator:
             res = refine.align(local, self.align_models[0], start, max_iterations=10,
                                tolerance=4e-3, photometric=photometric, clipped=clipped)
         else:
-            res = refine.align(local, self.align_models[lv], start, max_iterations=4,
-                               tolerance=1e-2, photometric=photometric, clipped=clipped,
+            res = refine.align(local, self.align_models[lv], start, max_iterations=3,
+                               tolerance=2e-2, photometric=photometric, clipped=clipped,
                                exact=False)
         if not np.all(np.isfinite(res.pose)):
             return None

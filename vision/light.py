@@ -179,7 +179,8 @@ def rotation_peaks(hist: np.ndarray, max_peaks: int = 4, ratio: float = 0.5) -> 
     sm = np.convolve(padded, k, mode="valid")
     left, right = np.roll(sm, 1), np.roll(sm, -1)
     is_peak = (sm >= left) & (sm > right) & (sm >= ratio * sm.max()) & (sm > 0)
-    order = [int(i) for i in np.argsort(-sm) if is_peak[i]]
+    idx = np.nonzero(is_peak)[0]
+    order = [int(i) for i in idx[np.argsort(-sm[idx], kind="stable")]]
     out: list[float] = []
     for i in order:
         denom = left[i] - 2 * sm[i] + right[i]

@@ -26,6 +26,7 @@ Readings of the paper (§II.B) chosen here, where it is vague or has typos:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,8 +34,10 @@ import numpy as np
 from vision import edges
 
 
+@functools.lru_cache(maxsize=8)
 def ring_offsets(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integer offsets (dx, dy) on the digital circle of ``radius`` px and their atan2 angles."""
+    """Integer offsets (dx, dy) on the digital circle of ``radius`` px and their atan2 angles,
+    sorted by angle (cached; do not modify the arrays)."""
     r = int(np.ceil(radius + 1))
     dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
     keep = np.abs(np.hypot(dx, dy) - radius) <= 0.5
@@ -65,10 +68,14 @@ def pair_points(
     Yc = np.clip(Y, 0, h - 1)
     hit = mask[Yc, Xc] & inside
     theta = np.arctan2(pts.gy, pts.gx)
-    turn = np.mod(theta[:, None] - t[None, :], 2.0 * np.pi)  # anticlockwise on screen
-    turn = np.where(hit, turn, np.inf)
-    j = np.argmin(turn, axis=1)
-    has = np.isfinite(turn[np.arange(n), j])
+    # turning anticlockwise on screen = decreasing atan2 angle: the first ring offset reached
+    # is the one with the largest angle <= theta (cyclically); rank offsets in that order
+    k = len(t)
+    start = np.searchsorted(t, theta, side="right")
+    rank = (start[:, None] - 1 - np.arange(k)[None, :]) % k
+    rank = np.where(hit, rank, k)
+    j = np.argmin(rank, axis=1)
+    has = rank[np.arange(n), j] < k
     px = Xc[np.arange(n), j]
     py = Yc[np.arange(n), j]
     gj = gx[py, px].astype(np.float64) + 1j * gy[py, px].astype(np.float64)
