@@ -294,6 +294,9 @@ class CycleContext:
     measure_component: Callable[[np.ndarray, np.ndarray], Any] | None = None
     observer: CycleObserver = field(default_factory=NullObserver)
     pending: list[Callable[[], None]] = field(default_factory=list)
+    #: faults the steps absorbed themselves (e.g. a lost frame grabbed again):
+    #: (fault class, message, source); the operation loop journals and clears them
+    incidents: list[tuple[str, str, dict[str, Any]]] = field(default_factory=list)
 
     def flush_pending(self) -> None:
         """Run deferred vision work (called while the axes move)."""
@@ -315,10 +318,14 @@ class CycleContext:
                 if _family(exc) not in ("CameraError", "CommunicationTimeout"):
                     raise
                 last = exc
+                self.incidents.append((CAMERA, f"{what} camera: {exc}; grabbing again",
+                                       {"camera": what, "step": step}))
                 continue
             if image.size and float(image.max()) > 8.0:
                 return image
             last = ValueError("black frame")
+            self.incidents.append((CAMERA, f"{what} camera: black frame; grabbing again",
+                                   {"camera": what, "step": step}))
         raise CycleError(
             CAMERA, f"{what}: no usable frame after {self.settings.camera_retries + 1} grabs "
             f"({last})", step, {"camera": what},

@@ -614,6 +614,7 @@ class _Runner:
                 cycle.run_unit(unit, start_at)
             except CycleError as err:
                 self.observer.step_failed(unit, str(err))
+                self.journal_incidents(unit)
                 start_at = self.handle_fault(unit, err, attempts)
                 if start_at is None:
                     return
@@ -623,8 +624,19 @@ class _Runner:
             except Exception as exc:
                 self.observer.step_failed(unit, str(exc))
                 raise
+            self.journal_incidents(unit)
             self.finish_unit(unit, unit.outcome or "failed", "")
             return
+
+    def journal_incidents(self, unit: UnitState) -> None:
+        """Record the faults the steps absorbed themselves (retried within the step)."""
+        cycle = self.cycle
+        if cycle is None:
+            return
+        found, cycle.cx.incidents = cycle.cx.incidents, []
+        for fault_class, message, source in found:
+            self.fault(fault_class, message, unit=unit, source=source,
+                       action="retried in the step")
 
     def handle_fault(self, unit: UnitState, err: CycleError, attempts: dict[str, int]
                      ) -> str | None:

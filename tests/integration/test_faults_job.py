@@ -102,7 +102,10 @@ def test_lost_camera_frames_beyond_the_driver_retries_are_retried_by_policy(tmp_
                                                 "count": 4}),))
     result, units, _, _ = run_with_faults(tmp_path, [trig])
     cam = [f for f in result.faults if f["fault_class"] == "camera_frame_loss"]
-    assert [f["action"] for f in cam] == ["retry 1/3"]
+    # 4 lost frames: 3 grabs of the first try (then the policy's retry 1/3), 1 of the retry
+    assert [f["action"] for f in cam if f["action"] != "retried in the step"] == ["retry 1/3"]
+    assert sum(f["action"] == "retried in the step" for f in cam) == 4
+    assert all(f["die_id"] == units[1]["die_id"] for f in cam)
     assert result.status == "complete"
     assert sum(u["result"] == "placed" for u in units) == 4
 
