@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import math
 import sys
 import time
@@ -27,8 +28,9 @@ from controller.fault_profiles import PROFILES, FaultInjector, SimControl, profi
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="chipcell demo", description=__doc__.splitlines()[0])
     p.add_argument("--dies", type=int, default=None, help="good dies to place (default 24)")
-    p.add_argument("--time-scale", type=float, default=5.0,
-                   help="simulator speed-up (machine s per wall s; default 5)")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="simulator speed-up, machine s per wall s (default 1: real time, so "
+                   "UPH and the overhead ratio are meaningful; 10 for a quick run)")
     p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
     p.add_argument("--out", default="chipcell-demo-out", help="output folder")
     p.add_argument("--faults", default="none", choices=sorted(PROFILES),
@@ -74,6 +76,13 @@ def _say(line: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo; returns the exit code (0 complete, 1 job not complete, 2 setup error)."""
     args = _parser().parse_args(list(argv) if argv is not None else None)
+    if not args.time_scale > 0:
+        _say(f"chipcell demo: --time-scale must be > 0, got {args.time_scale}")
+        return 2
+    # the CAN libraries warn about every partial TCP read and SDO-configured modes: keep the
+    # demo's terminal for the station's own lines
+    for noisy in ("can", "canopen"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
     from controller.calibration import run_calibration
     from controller.calibration_model import (
         CalibrationFileError,

@@ -191,6 +191,19 @@ def render_markdown(report: Mapping[str, Any]) -> str:
             f"| {axis} | {s['n']} | {_fmt(s['mean'])} | {_fmt(s['std'])} | "
             f"{_fmt(s['three_sigma'])} | {_fmt(s['max_abs'])} |"
         )
+    truth = report.get("truth")
+    if truth and truth.get("dx_um"):
+        lines += [
+            "",
+            f"## Placement against the simulator's truth (n = {truth['n']})",
+            "",
+            "| axis | mean | std | 3 sigma | max abs |",
+            "|---|---|---|---|---|",
+        ]
+        for axis in ("dx_um", "dy_um", "dtheta_deg"):
+            s = truth[axis]
+            lines.append(f"| {axis} | {_fmt(s['mean'])} | {_fmt(s['std'])} | "
+                         f"{_fmt(s['three_sigma'])} | {_fmt(s['max_abs'])} |")
     lines += ["", "![post-place offsets](post_place.png)", "", "## Faults", ""]
     f = report["faults"]
     if not f["list"]:
