@@ -948,8 +948,10 @@ def _start_progress(sm: StateMachine, journal: Journal) -> Callable[[], None]:
                 c = journal.counters()
                 faults = journal.faults(limit=1)
                 unit = journal.current_unit()
+                # done / total: good dies placed of the job's die count (skipped dies are
+                # counted in "skipped", they do not count towards the job)
                 display.update(ProgressSnapshot(
-                    state=sm.state.value, done=c.finished, total=c.planned, uph=journal.uph(),
+                    state=sm.state.value, done=c.placed, total=c.planned, uph=journal.uph(),
                     placed=c.placed, skipped=c.skipped_total, failed=c.failed_total,
                     last_fault=(f"{faults[-1].fault_class} {faults[-1].die_id or ''}"
                                 if faults else ""),
