@@ -64,3 +64,26 @@ def test_a_job_of_two_strips_indexes_the_substrate(tmp_path: Path) -> None:
     assert check_accounting(units, truth) == []
     assert [e["kind"] for e in result.events].count("strip_indexed") == 1
     assert any(str(u["site_id"]).startswith("S2-") for u in units if u["result"] == "placed")
+
+
+def test_chipcell_demo_runs_a_short_job_and_writes_its_report(tmp_path: Path) -> None:
+    """`chipcell demo` end to end: own sim subprocess, calibration, job, report files."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "demo"
+    proc = subprocess.run(
+        [sys.executable, "-m", "controller.cli", "demo", "--dies", "3", "--time-scale", "10",
+         "--out", str(out), "--no-progress"],
+        cwd=Path(__file__).resolve().parents[2], capture_output=True, timeout=180,
+    )
+    text = proc.stdout.decode() + proc.stderr.decode()
+    assert proc.returncode == 0, text[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    assert report["counts"]["placed"] == 3
+    assert report["truth"]["n"] == 3
+    assert report["truth"]["dx_um"]["max_abs"] < 20.0
+    assert (out / "post_place.png").read_bytes()[:4] == b"\x89PNG"
+    assert "UPH" in (out / "report.md").read_text()
+    assert "job complete" in text
