@@ -1,4 +1,4 @@
-"""Smoke test of the benchmark script (python -m vision.bench), without Guil."""
+"""Smoke test of the benchmark script (python -m benchmarks.vision_locators), without Guil."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from vision import bench
+from benchmarks import vision_locators as bench
 
 
 @pytest.mark.slow

@@ -1,8 +1,8 @@
 """Side-by-side benchmark: LI-GHT, the conventional GHT and OpenCV's GeneralizedHoughGuil.
 
-Run ``python -m vision.bench [--out DIR] [--frames N] [--guil-frames K]``. All three methods
-see the same exactly rendered 800x800 scenes (one ~180 px die at a random pose over the full
-360 degrees, or a 3x3 wafer grid with one die missing) in one process. Prints, per method and
+Run ``python -m benchmarks.vision_locators [--out DIR] [--frames N] [--guil-frames K]``.
+All three methods see the same exactly rendered 800x800 scenes (one ~180 px die at a
+random pose over the full 360 degrees, or a 3x3 wafer grid with one die missing) in one process. Prints, per method and
 scenario: median and p95 time per frame, mean / max position error (px), mean / max angle
 error (deg), detection rate and false positives; then the LI-GHT / Guil speed ratio. Times
 are wall-clock per ``find``; the ``cpu ms`` column (process CPU time) shows how much of a slow
@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vision import _bench_scenes as scenes
+from benchmarks import vision_scenes as scenes
 from vision.ght import GHT
 from vision.light import LIGHT
 
@@ -274,7 +274,8 @@ def _format(rows: Sequence[dict[str, float | int | str]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m vision.bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.vision_locators",
+                                     description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("bench-out/vision"))
     parser.add_argument("--frames", type=int, default=30, help="frames per scenario")
