@@ -2,7 +2,8 @@
 
 Run ``python -m benchmarks.vision_locators [--out DIR] [--frames N] [--guil-frames K]``.
 All three methods see the same exactly rendered 800x800 scenes (one ~180 px die at a
-random pose over the full 360 degrees, or a 3x3 wafer grid with one die missing) in one process. Prints, per method and
+random pose over the full 360 degrees, or a 3x3 wafer grid with one die missing) in one
+process. Prints, per method and
 scenario: median and p95 time per frame, mean / max position error (px), mean / max angle
 error (deg), detection rate and false positives; then the LI-GHT / Guil speed ratio. Times
 are wall-clock per ``find``; the ``cpu ms`` column (process CPU time) shows how much of a slow
