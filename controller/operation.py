@@ -67,6 +67,9 @@ from controller.wafer_mapping import WaferMapping, WaferMappingError, choose_ref
 log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_STOPPED, EXIT_ABORTED, EXIT_START_FAILED = 0, 1, 3, 2
+#: drift check at job start: the machine fiducial may be this far (mm) from its calibrated
+#: position before the station holds with "recalibrate" (issue 7)
+DRIFT_TOLERANCE_MM = 0.010
 
 
 class JobStartError(RuntimeError):
@@ -278,7 +281,7 @@ class _Runner:
             from controller.calibration import check_drift
 
             if not getattr(self.cal, "nominal", False):
-                drift = check_drift(self.station, self.cal, 0.010)
+                drift = check_drift(self.station, self.cal, DRIFT_TOLERANCE_MM)
                 self.journal.record_event("drift_check", data={"ok": drift.ok,
                                                                "error_mm": drift.error_mm})
                 self.say(drift.message)
