@@ -90,3 +90,23 @@ def test_unreachable_drives_and_camera_are_all_reported_and_the_state_stays_stop
     assert machine.state is State.STOPPED
     assert before == after
     assert said and said[0] == message
+
+
+def test_a_drifted_station_holds_with_a_message_to_recalibrate(tmp_path: Path) -> None:
+    from controller.calibration_model import load_calibration, save_calibration
+    from tests.integration.job_support import calibration_for
+
+    path = calibration_for(1, tmp_path)
+    cal = load_calibration(path, "sim-1", None)
+    fx, fy = cal.fiducial
+    save_calibration(dataclasses.replace(cal, fiducial=(fx + 0.050, fy)), path)
+    machine = StateMachine()
+    with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
+        config = station_config(tmp_path, sim.ready)
+        result = run_job(config, job_with(3), machine=machine, say=lambda line: None,
+                         api=False, progress=False, operator_timeout_s=1.0)
+    assert result.status == "held"
+    drift = [f for f in result.faults if f["fault_class"] == "calibration_drift"]
+    assert drift and "recalibrate" in drift[0]["message"]
+    assert machine.state is State.HELD
+    assert all(u["result"] != "placed" for u in result.units)
