@@ -255,6 +255,8 @@ class NozzleReference:
     u: float
     v: float
     angle: float
+    #: pick estimate minus up-looking reading for the reference die (nozzle frame mm, deg)
+    bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class Deadline:
@@ -513,7 +515,6 @@ class MeasureOnNozzle(Step):
             ref = cx.nozzle_reference
             if ref is None:
                 u, v, img_angle = square_pose(image, cx.settings.bottom_die_px)
-                cx.nozzle_reference = NozzleReference(image, u, v, img_angle)
             else:
                 found = measure(image, ref.image)
                 u, v = ref.u + float(found.dx), ref.v + float(found.dy)
@@ -523,9 +524,16 @@ class MeasureOnNozzle(Step):
             tx, ty = cx.calibration.tip_position(hx, hy, theta)
             ox, oy = _rot(-theta, x - tx, y - ty)
             # the outline is 4-fold symmetric: the relative angle nearest the pick estimate
-            r_pick = unit.nozzle_offset[2] if unit.nozzle_offset is not None else 0.0
-            r = r_pick + fold90(angle - theta - r_pick)
-            unit.nozzle_offset = (ox, oy, wrap180(r))
+            pick = unit.nozzle_offset if unit.nozzle_offset is not None else (ox, oy, 0.0)
+            r = pick[2] + fold90(angle - theta - pick[2])
+            if ref is None:
+                # the first die teaches the reference; its pick estimate (top camera) anchors
+                # the up-looking camera's readings, which then count only as changes
+                bias = (pick[0] - ox, pick[1] - oy, pick[2] - r)
+                cx.nozzle_reference = NozzleReference(image, u, v, img_angle, bias)
+            else:
+                bias = ref.bias
+            unit.nozzle_offset = (ox + bias[0], oy + bias[1], wrap180(r + bias[2]))
             unit.nozzle_measured = True
 
         # analysed while the gantry moves on to the site (move_to_site flushes it)
