@@ -20,7 +20,7 @@ from tests.integration.job_support import (
 )
 from tests.support.simproc import SimProcess
 
-SEED = 1
+SEED = 3  # its first rows hold inked dies: the job must skip them
 
 
 def test_a_12_die_job_places_every_die_on_its_cross_and_accounts_for_all(tmp_path: Path) -> None:
@@ -35,6 +35,11 @@ def test_a_12_die_job_places_every_die_on_its_cross_and_accounts_for_all(tmp_pat
     units = journal_units(config.journal_path)
     assert sum(u["result"] == "placed" for u in units) == 12
     assert check_accounting(units, truth) == []
+    # inked dies: every one the job came to was skipped as bad, and no good die was
+    bad = {d["id"] for d in truth["dies"] if d["bad"]}
+    reached = {u["die_id"] for u in units}
+    assert bad & reached, "seed 3 should put inked dies in the job's way"
+    assert {u["die_id"] for u in units if u["result"] == "skipped_bad"} == bad & reached
     errors = placement_errors(truth)
     assert len(errors) == 12
     worst = max(errors, key=lambda e: e[1])
