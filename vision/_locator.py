@@ -29,7 +29,7 @@ from vision import _refine as refine
 from vision import _similarity as sim
 from vision.match import Match
 
-_FORMAT = 1  # bump when the pickled model layout changes
+_FORMAT = 2  # bump when the pickled model layout changes
 
 
 @dataclass(frozen=True)

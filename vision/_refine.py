@@ -24,6 +24,8 @@ left out.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -87,18 +89,21 @@ def eq9_refine(
 class AlignModel:
     """Template edge-band pixels for the photometric alignment at one pyramid level.
 
-    ``rel``: (N, 2) offsets of the pixels from the template origin (level px); ``grad``:
-    (N, 2) template 5-tap gradients; ``cols``: (N, 5) photometric design columns
-    ``T, T u, T v, 1, L`` with T the template grey level, (u, v) = rel scaled to about
-    [-1, 1] (spatial gain terms) and L the template Laplacian (to first order a blur
-    difference between template and image adds a multiple of it); ``basis``: (N, 3)
-    ``1, u, v``, so the local gain is ``basis @ photometric[:3]``.
+    Arrays are stored one row per quantity (N pixels along the last axis), which keeps the
+    per-iteration arithmetic on contiguous rows. ``rel``: (2, N) offsets x, y of the pixels
+    from the template origin (level px); ``grad``: (2, N) template 5-tap gradients gx, gy;
+    ``cols``: (5, N) photometric design rows ``T, T u, T v, 1, L`` with T the template grey
+    level, (u, v) = rel scaled to about [-1, 1] (spatial gain terms) and L the template
+    Laplacian (to first order a blur difference between template and image adds a multiple
+    of it); ``basis``: (3, N) ``1, u, v``, so the local gain is ``photometric[:3] @ basis``;
+    ``radius``: RMS length of ``rel`` (px), converting an angle step into a pixel motion.
     """
 
     rel: np.ndarray
     grad: np.ndarray
     cols: np.ndarray
     basis: np.ndarray
+    radius: float
 
     @classmethod
     def from_template(
@@ -124,17 +129,19 @@ class AlignModel:
             pick = np.random.default_rng(seed).choice(len(xs), max_points, replace=False)
             pick.sort()
             ys, xs = ys[pick], xs[pick]
-        rel = np.stack([xs - origin[0], ys - origin[1]], axis=1).astype(np.float64)
+        rel = np.stack([xs - origin[0], ys - origin[1]]).astype(np.float64)
         norm = rel / (max(w, h) / 2.0)
         value = template[ys, xs].astype(np.float64)
         lap = cv2.Laplacian(template.astype(np.float32), cv2.CV_32F, ksize=1)[ys, xs]
         one = np.ones_like(value)
+        radius = float(np.sqrt(np.mean(rel[0] ** 2 + rel[1] ** 2))) if len(xs) else 1.0
         return cls(
             rel=rel,
-            grad=np.stack([gx[ys, xs], gy[ys, xs]], axis=1).astype(np.float64),
-            cols=np.stack([value, value * norm[:, 0], value * norm[:, 1], one,
-                           lap.astype(np.float64)], axis=1),
-            basis=np.stack([one, norm[:, 0], norm[:, 1]], axis=1),
+            grad=np.stack([gx[ys, xs], gy[ys, xs]]).astype(np.float64),
+            cols=np.stack([value, value * norm[0], value * norm[1], one,
+                           lap.astype(np.float64)]),
+            basis=np.stack([one, norm[0], norm[1]]),
+            radius=radius,
         )
 
 
@@ -158,32 +165,36 @@ def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     samples share one sub-pixel phase (a die at 0 or 90 degrees). Catmull-Rom reproduces
     quadratics exactly. Points are clamped to the image.
     """
+    return _catmull_rom(image, np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64)]))
+
+
+def _catmull_rom(image: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """:func:`catmull_rom` at points ``q`` (2, N) = (x, y): one (16, N) gather of the 4x4
+    neighbourhoods, then the separable weights by ``einsum``."""
     h, w = image.shape
-    xc = np.clip(x, 1.0, w - 2.000001)
-    yc = np.clip(y, 1.0, h - 2.000001)
-    ix = xc.astype(np.int64)
-    iy = yc.astype(np.int64)
-    wx = _cr_weights(xc - ix)
-    wy = _cr_weights(yc - iy)
-    flat = image.reshape(-1)
-    base = (iy - 1) * w + (ix - 1)
-    out = np.zeros(len(x))
-    for j in range(4):  # 16 flat gathers beat one (N, 16) gather + einsum here
-        r = base + j * w
-        out += wy[:, j] * (wx[:, 0] * flat[r] + wx[:, 1] * flat[r + 1]
-                           + wx[:, 2] * flat[r + 2] + wx[:, 3] * flat[r + 3])
+    qc = np.minimum(np.maximum(q, 1.0), np.array([[w - 2.000001], [h - 2.000001]]))
+    iq = qc.astype(np.int64)
+    wts = _cr_weights(qc - iq)  # (4, 2, N)
+    base = (iq[1] - 1) * w + (iq[0] - 1)
+    block = image.reshape(-1).take(base + _block_offsets(w)).reshape(4, 4, -1)
+    out: np.ndarray = np.einsum("ijn,jn,in->n", block, wts[:, 0, :], wts[:, 1, :])
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _block_offsets(width: int) -> np.ndarray:
+    """Flat offsets (16, 1) of a 4x4 block in an image ``width`` px wide, row by row."""
+    return (np.arange(4)[:, None] * width + np.arange(4)[None, :]).reshape(-1, 1)
+
+
 def _cr_weights(t: np.ndarray) -> np.ndarray:
-    """Catmull-Rom weights (N, 4) for taps at -1, 0, 1, 2 and fractional offsets t (N,)."""
+    """Catmull-Rom weights (4, ...) for taps at -1, 0, 1, 2 and fractional offsets t (...)."""
     t2 = t * t
-    t3 = t2 * t
-    out = np.empty((len(t), 4))
-    out[:, 0] = 0.5 * (2 * t2 - t3 - t)
-    out[:, 1] = 1.5 * t3 - 2.5 * t2 + 1.0
-    out[:, 2] = 0.5 * (4 * t2 + t - 3 * t3)
-    out[:, 3] = 0.5 * (t3 - t2)
+    out = np.empty((4, *t.shape))
+    out[0] = t * (-0.5 + t * (1.0 - 0.5 * t))  # (2 t^2 - t^3 - t) / 2
+    out[1] = 1.0 + t2 * (1.5 * t - 2.5)  # 1.5 t^3 - 2.5 t^2 + 1
+    out[3] = t2 * (0.5 * t - 0.5)  # (t^3 - t^2) / 2
+    out[2] = 1.0 - out[0] - out[1] - out[3]  # (4 t^2 + t - 3 t^3) / 2: weights sum to 1
     return out
 
 
@@ -201,9 +212,10 @@ def presmooth(image: np.ndarray, sigma: float) -> np.ndarray:
 
 def clipped_mask(image: np.ndarray) -> np.ndarray | None:
     """uint8 mask of pixels within 2 px of a clipped (0 or 255) pixel, or None if none."""
-    bad = (image >= 254.5) | (image <= 0.5)
-    if not bad.any():
+    lo, hi = cv2.minMaxLoc(image)[:2]
+    if lo > 0.5 and hi < 254.5:
         return None
+    bad = (image >= 254.5) | (image <= 0.5)
     return cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8))
 
 
@@ -218,8 +230,9 @@ def _median(values: np.ndarray, max_count: int = 800) -> float:
 
 def _tukey(residual: np.ndarray, sigma: float) -> np.ndarray:
     """Tukey biweight weights for residuals, tuning constant 4.685 sigma."""
-    t = np.minimum(np.abs(residual) / (4.685 * sigma + 1e-9), 1.0)
-    return (1.0 - t * t) ** 2
+    t = np.minimum(np.abs(residual) * (1.0 / (4.685 * sigma + 1e-9)), 1.0)
+    t *= t
+    return np.square(1.0 - t)
 
 
 def _huber(residual: np.ndarray, sigma: float) -> np.ndarray:
@@ -228,21 +241,41 @@ def _huber(residual: np.ndarray, sigma: float) -> np.ndarray:
     return np.minimum(1.0, k / np.maximum(np.abs(residual), 1e-12))
 
 
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Solution of the small system ``(a + 1e-9 I) x = b`` (LU; ``cv2.solve`` costs a fifth
+    of ``np.linalg.solve`` at this size), or None if it is singular."""
+    reg = a + np.diag(np.full(len(a), 1e-9))
+    ok, x = cv2.solve(reg, b.reshape(-1, 1), flags=cv2.DECOMP_LU)
+    if not ok:
+        return None
+    out: np.ndarray = x.reshape(-1)
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def _lmeds_pairs(n: int, count: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed pseudo-random pixel pairs (i, j) for the least-median-of-squares start."""
+    rng = np.random.default_rng(0)
+    i = rng.integers(0, n, count)
+    j = rng.integers(0, n, count)
+    i.flags.writeable = False
+    j.flags.writeable = False
+    return i, j
+
+
 def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 2) -> np.ndarray:
     """Photometric parameters, robust to occlusion.
 
     Least median of squares over 40 random pixel pairs gives a gain and offset that ignore up
     to half of the pixels; Tukey-reweighted least squares over all columns follows. (Plain
     least squares first would let an occluded quarter skew gain and offset so much that every
-    pixel looks like an outlier afterwards.) ``cols`` columns: T, T u, T v, 1, Laplacian.
+    pixel looks like an outlier afterwards.) ``cols`` rows (5, N): T, T u, T v, 1, Laplacian.
     """
-    T = cols[:, 0]
+    T = cols[0]
     n = len(T)
-    photo = np.zeros(cols.shape[1])
+    photo = np.zeros(cols.shape[0])
     photo[0] = 1.0
-    rng = np.random.default_rng(0)
-    i = rng.integers(0, n, 40)
-    j = rng.integers(0, n, 40)
+    i, j = _lmeds_pairs(n)
     dt = T[j] - T[i]
     good = np.abs(dt) > 10.0
     if good.any():
@@ -256,10 +289,13 @@ def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 2) -
         best = int(np.argmin(med))
         photo[0], photo[3] = gain[best], offset[best]
     for _ in range(rounds):
-        r = sample - cols @ photo
+        r = sample - photo @ cols
         w = _tukey(r, 1.4826 * _median(np.abs(r)))
-        cw = cols * w[:, None]
-        photo = np.linalg.solve(cw.T @ cols + 1e-9 * np.eye(cols.shape[1]), cw.T @ sample)
+        cw = cols * w
+        x = _solve(cw @ cols.T, cw @ sample)
+        if x is None:
+            break
+        photo = x
     return photo
 
 
@@ -290,56 +326,58 @@ def align(
     biased by up to ~0.05 px; used on the intermediate pyramid levels).
     """
     p = np.asarray(pose, dtype=np.float64).copy()
-    rx, ry = model.rel[:, 0], model.rel[:, 1]
-    gtx, gty = model.grad[:, 0], model.grad[:, 1]
-    n = len(rx)
+    n = model.rel.shape[1]
     h, w = image.shape
-    radius = float(np.sqrt(np.mean(rx * rx + ry * ry))) if n else 1.0
+    lo = np.array([[2.0], [2.0]])
+    hi = np.array([[w - 3.0], [h - 3.0]])
     photo = None if photometric is None else np.asarray(photometric, dtype=np.float64).copy()
-    J = np.empty((n, 8))
-    J[:, 3:] = -model.cols
+    J = np.empty((8, n))  # Jacobian, one row per parameter: x, y, angle, photometric (5)
+    np.negative(model.cols, out=J[3:])
     residual = float("nan")
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        a = np.deg2rad(p[2])
-        c, s = np.cos(a), np.sin(a)
-        ox = c * rx + s * ry  # rotated offsets
-        oy = c * ry - s * rx
-        qx = ox + p[0]
-        qy = oy + p[1]
-        ok = (qx >= 2) & (qx <= w - 3) & (qy >= 2) & (qy <= h - 3)
+        a = math.radians(float(p[2]))
+        c, s = math.cos(a), math.sin(a)
+        rot = np.array([[c, s], [-s, c]])
+        o = rot @ model.rel  # rotated offsets (2, N)
+        q = o + p[:2, None]
+        ok = ((q >= lo) & (q <= hi)).all(axis=0)
         if exact:
-            sample = catmull_rom(image, qx, qy)
+            sample = _catmull_rom(image, q)
         else:  # cv2.remap: faster, up to ~0.05 px phase bias (fine on coarse levels)
-            sample = cv2.remap(image, qx.astype(np.float32).reshape(1, -1),
-                               qy.astype(np.float32).reshape(1, -1), cv2.INTER_CUBIC,
+            q32 = q.astype(np.float32)
+            sample = cv2.remap(image, q32[0:1], q32[1:2], cv2.INTER_CUBIC,
                                borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
         if clipped is not None:
-            ok &= _nearest(clipped, qx, qy) == 0
-        if np.count_nonzero(ok) < 20:
+            ok &= _nearest(clipped, q[0], q[1]) == 0
+        n_ok = int(np.count_nonzero(ok))
+        if n_ok < 20:
             break
+        all_ok = n_ok == n
         if photo is None:
-            photo = _robust_photometric(model.cols[ok], sample[ok])
-        r = sample - model.cols @ photo
-        r[~ok] = 0.0
-        gain = model.basis @ photo[:3]
-        J[:, 0] = gain * (c * gtx + s * gty)  # image gradient predicted from the template's
-        J[:, 1] = gain * (c * gty - s * gtx)
-        J[:, 2] = (J[:, 0] * oy - J[:, 1] * ox) * (np.pi / 180.0)  # dq/da = (oy, -ox)
-        sigma = 1.4826 * _median(np.abs(r[ok]))
+            photo = _robust_photometric(model.cols if all_ok else model.cols[:, ok],
+                                        sample if all_ok else sample[ok])
+        r = sample - photo @ model.cols
+        if not all_ok:
+            r[~ok] = 0.0
+        gain = photo[:3] @ model.basis
+        # image gradient predicted from the template's, rotated into the image
+        np.multiply(rot @ model.grad, gain, out=J[:2])
+        J[2] = (J[0] * o[1] - J[1] * o[0]) * (np.pi / 180.0)  # dq/da = (oy, -ox)
+        sigma = 1.4826 * _median(np.abs(r if all_ok else r[ok]))
         wts = _huber(r, sigma) if it <= huber_iterations else _tukey(r, sigma)
-        wts[~ok] = 0.0
-        Jw = J * wts[:, None]
-        H = Jw.T @ J
-        try:
-            delta = -np.linalg.solve(H + 1e-9 * np.eye(8), Jw.T @ r)
-        except np.linalg.LinAlgError:
+        if not all_ok:
+            wts[~ok] = 0.0
+        wr = wts * r
+        delta = _solve((J * wts) @ J.T, J @ wr)
+        if delta is None:
             break
+        delta = -delta
         p += delta[:3]
         photo = photo + delta[3:]
-        residual = float(np.sqrt(np.sum(wts * r * r) / max(float(np.sum(wts)), 1.0)))
-        step_px = np.hypot(delta[0], delta[1]) + abs(np.deg2rad(delta[2])) * radius
+        residual = math.sqrt(float(wr @ r) / max(float(wts.sum()), 1.0))
+        step_px = math.hypot(delta[0], delta[1]) + abs(math.radians(delta[2])) * model.radius
         if step_px < tolerance and it > huber_iterations + 1:
             converged = True
             break
