@@ -191,6 +191,7 @@ class World:
                     site.present = False
             self._strip = None
             self._event(now, "index", f"strip {self._strip_number} leaves")
+            self._write_truth()  # its placed dies leave the cameras' view with it
 
     @property
     def indexing(self) -> bool:
@@ -409,13 +410,14 @@ class World:
         return image, meta
 
     def _face_up(self) -> FaceUpDies:
-        """Dies lying face up (on the wafer, placed, dropped), rebuilt after state changes."""
+        """Dies lying face up in view (on the wafer, placed on a strip still present, dropped),
+        rebuilt after state changes."""
         version = self._truth_version
         if self._face_up_cache is not None and self._face_up_cache[0] == version:
             return self._face_up_cache[1]
         face_up = [d for d in self._dies
-                   if (d.state == "on_wafer" and not d.missing) or d.state in ("placed",
-                                                                               "dropped")]
+                   if (d.state == "on_wafer" and not d.missing) or d.state == "dropped"
+                   or (d.state == "placed" and self._on_present_site(d))]
         if face_up:
             dies = FaceUpDies(np.array([[d.x, d.y] for d in face_up]),
                               np.array([d.angle for d in face_up]),
@@ -425,6 +427,11 @@ class World:
             dies = FaceUpDies.none()
         self._face_up_cache = (version, dies)
         return dies
+
+    def _on_present_site(self, die: Any) -> bool:
+        """True unless the die was placed on a site whose strip has been indexed away."""
+        site = self._sites.get(die.site) if die.site is not None else None
+        return site is None or site.present
 
     def _top_scene(self, t: float) -> TopScene:
         dies = self._face_up()

@@ -273,6 +273,32 @@ def test_placed_die_seen_from_above_ccw_and_from_below_cw() -> None:
     assert abs(centre.mean() - wafer.BODY_LEVEL * gain) < 2.0  # the die hides the cross
 
 
+def test_a_die_placed_on_a_strip_that_was_indexed_away_is_no_longer_seen() -> None:
+    world, axes, clock, _ = make_world(config=WorldConfig.from_mapping(
+        {**QUIET, "imperfections": {"enabled": False}}), seed=10)
+    die = next(d for d in world.truth()["dies"] if not d["missing"] and not d["bad"])
+    axes["x"].value, axes["y"].value, axes["z"].value = die["x"], die["y"], -8.0
+    world.set_vacuum(True)
+    axes["z"].value = -2.0
+    site = world.truth()["sites"][0]
+    axes["x"].value, axes["y"].value, axes["z"].value = site["x"], site["y"], -8.0
+    world.set_vacuum(False)
+    axes["z"].value = 0.0
+    _look_at(world, axes, site["x"], site["y"])
+    gain = world.light("top") / 255.0
+    with_die, _ = world.grab("top")
+    assert abs(with_die[390:410, 390:410].mean() - wafer.BODY_LEVEL * gain) < 2.0
+    world.start_index()
+    gone, _ = world.grab("top")  # the strip has left with its die
+    assert abs(gone[390:410, 390:410].mean() - wafer.BODY_LEVEL * gain) > 20.0
+    clock.advance(world.config.substrate.index_time + 0.1)
+    world.tick()
+    assert world.index_done
+    fresh, _ = world.grab("top")  # the new strip's cross is not hidden by the old die
+    assert abs(fresh[390:410, 390:410].mean() - wafer.BODY_LEVEL * gain) > 20.0
+    assert next(d for d in world.truth()["dies"] if d["id"] == die["id"])["state"] == "placed"
+
+
 def test_concurrent_grabs_do_not_share_buffers() -> None:
     world, axes, _, _ = make_world(config=_config(), seed=11)
     _look_at(world, axes, 20.0, 20.0)
