@@ -222,15 +222,18 @@ class Locator:
         return [Match(x=m.x + rx, y=m.y + ry, angle=m.angle, score=m.score, votes=m.votes,
                       residual=m.residual, level=m.level) for m in hits]
 
-    def _image_edges(self, top: np.ndarray) -> tuple[edges.EdgePoints, np.ndarray, np.ndarray]:
-        """Edge points and gradients of the image at the voting level."""
+    def _image_edges(
+        self, top: np.ndarray
+    ) -> tuple[edges.EdgePoints, np.ndarray, np.ndarray, np.ndarray]:
+        """Edge points, gradients and gradient magnitude of the image at the voting level."""
         gx, gy = edges.gradient(top)
         mag = edges.magnitude(gx, gy)
         noise = edges.noise_gradient_level(mag)
         ref = self.levels[self.level].strength
         high = max(0.25 * ref, 4.0 * noise)
         low = max(0.1 * ref, 2.0 * noise)
-        return edges.edge_points(gx, gy, low, min(max(high, low), 1e9), border=2), gx, gy
+        pts = edges.edge_points(gx, gy, low, min(max(high, low), 1e9), border=2)
+        return pts, gx, gy, mag
 
     def _search(
         self,
@@ -242,11 +245,11 @@ class Locator:
         L = self.level
         pyr = _pyramid.build(img, L)
         top = pyr[L].astype(np.float32)
-        pts, gx, gy = self._image_edges(top)
+        pts, gx, gy, mag = self._image_edges(top)
         if len(pts) < 8:
             return []
         lm = self.levels[L]
-        field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength)
+        field = sim.DirectionField.from_gradient(gx, gy, 0.1 * lm.strength, magnitude=mag)
         n_cand = max(2 * max_matches, max_matches + 3)
         cands = self._vote(top, (gx, gy), pts, angle_range, n_cand)
         if self.ignore_polarity:  # vote again as if the image were contrast-inverted

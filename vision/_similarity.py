@@ -52,13 +52,22 @@ class DirectionField:
 
     @classmethod
     def from_gradient(
-        cls, gx: np.ndarray, gy: np.ndarray, threshold: float, x0: float = 0.0, y0: float = 0.0
+        cls,
+        gx: np.ndarray,
+        gy: np.ndarray,
+        threshold: float,
+        x0: float = 0.0,
+        y0: float = 0.0,
+        magnitude: np.ndarray | None = None,
     ) -> DirectionField:
-        """Normalise gradients; magnitudes below ``threshold`` (grey levels/px) become 0."""
-        mag = edges.magnitude(gx, gy)
-        inv = np.where(mag >= max(threshold, 1e-6), 1.0 / np.maximum(mag, 1e-6), 0.0)
-        inv = inv.astype(np.float32)
-        return cls(nx=gx * inv, ny=gy * inv, x0=x0, y0=y0)
+        """Normalise gradients; magnitudes below ``threshold`` (grey levels/px) become 0.
+
+        ``magnitude``: ``edges.magnitude(gx, gy)`` if the caller has it already.
+        """
+        mag = edges.magnitude(gx, gy) if magnitude is None else magnitude
+        inv = np.zeros(mag.shape, np.float32)
+        np.divide(np.float32(1.0), mag, out=inv, where=mag >= max(threshold, 1e-6))
+        return cls(nx=cv2.multiply(gx, inv), ny=cv2.multiply(gy, inv), x0=x0, y0=y0)
 
 
 def posed_points(rel: np.ndarray, poses: np.ndarray) -> np.ndarray:

@@ -11,6 +11,7 @@ Canny edges (paper A1 / B2) are computed by ``cv2.Canny`` fed with these gradien
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -50,7 +51,14 @@ def noise_gradient_level(mag: np.ndarray) -> float:
     """
     if mag.size == 0:
         return 0.0
-    return float(np.median(mag[::2, ::2] if mag.ndim == 2 else mag)) / 1.1774
+    sub = (mag[::2, ::2] if mag.ndim == 2 else mag).ravel()
+    k = sub.size // 2
+    if sub.size % 2:
+        median = float(np.partition(sub, k)[k])
+    else:
+        part = np.partition(sub, (k - 1, k))
+        median = 0.5 * (float(part[k - 1]) + float(part[k]))
+    return median / 1.1774
 
 
 def canny(
@@ -61,12 +69,18 @@ def canny(
     ``low`` and ``high`` are hysteresis thresholds on the L2 gradient magnitude, in grey levels
     per pixel (the units of :func:`gradient`).
     """
-    dx = np.clip(np.rint(gx * _CANNY_SCALE), -32767, 32767).astype(np.int16)
-    dy = np.clip(np.rint(gy * _CANNY_SCALE), -32767, 32767).astype(np.int16)
+    return _canny_u8(gx, gy, low, high) > 0
+
+
+def _canny_u8(gx: np.ndarray, gy: np.ndarray, low: float, high: float) -> np.ndarray:
+    """``cv2.Canny`` output (uint8, 255 on edges) for :func:`canny`'s arguments."""
+    # scaled, rounded and saturated to int16 in one pass each (cv2 saturate_cast)
+    dx = cv2.multiply(gx, _CANNY_SCALE, dtype=cv2.CV_16S)
+    dy = cv2.multiply(gy, _CANNY_SCALE, dtype=cv2.CV_16S)
     lo = max(float(low), 1e-3) * _CANNY_SCALE
     hi = max(float(high), float(low), 1e-3) * _CANNY_SCALE
-    edges = cv2.Canny(dx, dy, lo, hi, L2gradient=True)
-    return edges > 0
+    out: np.ndarray = cv2.Canny(dx, dy, lo, hi, L2gradient=True)
+    return out
 
 
 @dataclass(frozen=True)
@@ -90,9 +104,10 @@ class EdgePoints:
         """Gradient direction ``atan2(gy, gx)`` in radians, image coordinates (y down)."""
         return np.arctan2(self.gy, self.gx)
 
-    @property
+    @functools.cached_property
     def unit(self) -> np.ndarray:
-        """Unit gradient as complex numbers ``(gx + i gy) / |g|``, shape (N,)."""
+        """Unit gradient as complex numbers ``(gx + i gy) / |g|``, shape (N,) (computed once;
+        do not modify)."""
         g = self.gx + 1j * self.gy
         return g / np.maximum(np.abs(g), 1e-12)
 
@@ -101,13 +116,15 @@ def edge_points(
     gx: np.ndarray, gy: np.ndarray, low: float, high: float, border: int = 2
 ) -> EdgePoints:
     """Canny edge pixels with their gradients, ignoring ``border`` pixels at the image rim."""
-    mask = canny(gx, gy, low, high)
+    mask = _canny_u8(gx, gy, low, high)
     if border > 0:
-        mask[:border, :] = False
-        mask[-border:, :] = False
-        mask[:, :border] = False
-        mask[:, -border:] = False
-    ys, xs = np.nonzero(mask)
+        mask[:border, :] = 0
+        mask[-border:, :] = 0
+        mask[:, :border] = 0
+        mask[:, -border:] = 0
+    found = cv2.findNonZero(mask)  # (N, 1, 2) x, y in row-major order; None if empty
+    xy = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2)
+    xs, ys = xy[:, 0], xy[:, 1]
     return EdgePoints(
         x=xs.astype(np.float64),
         y=ys.astype(np.float64),

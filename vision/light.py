@@ -73,7 +73,7 @@ class LIGHT(Locator):
 
     def _build_tables(self) -> None:
         lm = self.levels[self.level]
-        has, beta = tables.pair_points(lm.points, lm.edge_mask, lm.gx, lm.gy, self.lam)
+        has, beta = tables.pair_points(lm.points, lm.gx, lm.gy, self.lam)
         to_ref = self.ref_rel - lm.rel  # P_r - P_n
         # R-table entries: w_n = d_n exp(i phi_n), phi_n = arg((P_r - P_n) / G_n)
         w = to_ref * np.conj(lm.unit)
@@ -101,9 +101,7 @@ class LIGHT(Locator):
     ) -> list[Candidate]:
         h, w = top.shape
         gx, gy = grad
-        mask = np.zeros((h, w), dtype=bool)
-        mask[pts.y.astype(int), pts.x.astype(int)] = True
-        has, beta = tables.pair_points(pts, mask, gx, gy, self.lam)
+        has, beta = tables.pair_points(pts, gx, gy, self.lam)
         idx = np.nonzero(has)[0]
         bins = tables.angle_bins(beta[idx], self.beta_bins)
         sizes = self.r_table.sizes(bins)

@@ -48,40 +48,51 @@ def ring_offsets(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def pair_points(
-    pts: edges.EdgePoints, mask: np.ndarray, gx: np.ndarray, gy: np.ndarray, radius: float
+    pts: edges.EdgePoints, gx: np.ndarray, gy: np.ndarray, radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pair-point index feature for every edge point: (has_pair (N,) bool, beta (N,) rad).
 
-    ``mask`` is the Canny edge mask the points came from; ``gx``, ``gy`` the gradient images.
+    The candidates for P_j are the points themselves (they are the Canny edge pixels);
+    ``gx``, ``gy`` are the gradient images they came from (their shape is the image's).
     """
     n = len(pts)
     if n == 0:
         return np.zeros(0, bool), np.zeros(0)
+    h, w = gx.shape
+    pad, order = _ring_search_order(radius)
+    wp = w + 2 * pad
+    # edge mask with a zero border of ``pad`` px, so ring offsets never leave the array
+    mask = np.zeros((h + 2 * pad) * wp, dtype=np.uint8)
+    base = (pts.y.astype(np.int64) + pad) * wp + (pts.x.astype(np.int64) + pad)
+    mask[base] = 1
     ox, oy, t = ring_offsets(radius)
-    h, w = mask.shape
-    xi = pts.x.astype(np.int64)
-    yi = pts.y.astype(np.int64)
-    X = xi[:, None] + ox[None, :]
-    Y = yi[:, None] + oy[None, :]
-    inside = (X >= 0) & (X < w) & (Y >= 0) & (Y < h)  # noqa: SIM300
-    Xc = np.clip(X, 0, w - 1)
-    Yc = np.clip(Y, 0, h - 1)
-    hit = mask[Yc, Xc] & inside
-    theta = np.arctan2(pts.gy, pts.gx)
+    flat = oy * wp + ox  # (k,) flat offsets of the ring, sorted by angle
     # turning anticlockwise on screen = decreasing atan2 angle: the first ring offset reached
-    # is the one with the largest angle <= theta (cyclically); rank offsets in that order
-    k = len(t)
-    start = np.searchsorted(t, theta, side="right")
-    rank = (start[:, None] - 1 - np.arange(k)[None, :]) % k
-    rank = np.where(hit, rank, k)
-    j = np.argmin(rank, axis=1)
-    has = rank[np.arange(n), j] < k
-    px = Xc[np.arange(n), j]
-    py = Yc[np.arange(n), j]
+    # is the one with the largest angle <= theta (cyclically); row s of ``order`` lists the
+    # ring offsets in that turning order for searchsorted position s
+    start = np.searchsorted(t, np.arctan2(pts.gy, pts.gx), side="right")
+    cand = base[:, None] + flat[order[start]]  # (N, k) flat indices, in search order
+    hit = mask[cand]
+    j = np.argmax(hit, axis=1)
+    rows = np.arange(n)
+    has = hit[rows, j] > 0
+    found = np.where(has, cand[rows, j], base)
+    py = found // wp - pad
+    px = found % wp - pad
     gj = gx[py, px].astype(np.float64) + 1j * gy[py, px].astype(np.float64)
     gi = pts.gx + 1j * pts.gy
     beta = np.angle(gj * np.conj(gi))
     return has, beta
+
+
+@functools.lru_cache(maxsize=8)
+def _ring_search_order(radius: float) -> tuple[int, np.ndarray]:
+    """(pad, order): the ring's reach in px, and (k + 1, k) ring indices where row s is
+    ``(s - 1 - r) % k`` for r = 0..k-1 (cached; do not modify)."""
+    k = len(ring_offsets(radius)[2])
+    order = (np.arange(k + 1)[:, None] - 1 - np.arange(k)[None, :]) % k
+    order.flags.writeable = False
+    return int(np.ceil(radius + 1)), order
 
 
 def angle_bins(angle: np.ndarray, n_bins: int) -> np.ndarray:
