@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
-
 from controller.operation import run_job
 from controller.report import build_report
 from tests.integration.job_support import (
@@ -53,10 +51,8 @@ def test_a_12_die_job_places_every_die_on_its_cross_and_accounts_for_all(tmp_pat
     assert set(report["steps"]) >= {"move_to_die", "locate_die", "pick", "place", "verify"}
 
 
-@pytest.mark.slow
 def test_a_job_of_two_strips_indexes_the_substrate(tmp_path: Path) -> None:
-    """14 dies: the first strip fills, INDEX brings the second. (Fails while the sim keeps
-    drawing the dies placed on a strip that has left: they hide the new strip's crosses.)"""
+    """14 dies: the first strip fills, INDEX brings the second, and the job completes."""
     calibration_for(SEED, tmp_path)
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
         config = station_config(tmp_path, sim.ready)
