@@ -29,7 +29,7 @@ from vision import _refine as refine
 from vision import _similarity as sim
 from vision.match import Match
 
-_FORMAT = 2  # bump when the pickled model layout changes
+_FORMAT = 3  # bump when the pickled model layout changes
 
 
 @dataclass(frozen=True)
@@ -445,17 +445,22 @@ def peaks_2d(acc: np.ndarray, radius: int, count: int, floor: float) -> list[tup
 
     Local maxima over 5x5 neighbourhoods, then greedy suppression by distance, best first.
     """
-    dil = cv2.dilate(acc, np.ones((5, 5), np.uint8))
-    ys, xs = np.nonzero((acc >= dil) & (acc >= floor) & (acc > 0))
-    if len(xs) == 0:
+    keep = acc >= cv2.dilate(acc, _NEIGHBOURHOOD_5X5)
+    keep &= (acc >= floor) if floor > 0 else (acc > 0)
+    flat = np.flatnonzero(keep)
+    if len(flat) == 0:
         return []
-    order = np.argsort(-acc[ys, xs], kind="stable")
+    order = np.argsort(-acc.reshape(-1)[flat], kind="stable")
+    width = acc.shape[1]
     out: list[tuple[int, int]] = []
     r2 = radius * radius
-    for i in order:
-        x, y = int(xs[i]), int(ys[i])
+    for i in flat[order].tolist():
+        y, x = divmod(i, width)
         if all((x - px) ** 2 + (y - py) ** 2 >= r2 for px, py in out):
             out.append((x, y))
             if len(out) == count:
                 break
     return out
+
+
+_NEIGHBOURHOOD_5X5 = np.ones((5, 5), np.uint8)

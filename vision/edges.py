@@ -99,10 +99,16 @@ class EdgePoints:
     def __len__(self) -> int:
         return int(self.x.shape[0])
 
-    @property
+    @functools.cached_property
     def theta(self) -> np.ndarray:
-        """Gradient direction ``atan2(gy, gx)`` in radians, image coordinates (y down)."""
+        """Gradient direction ``atan2(gy, gx)`` in radians, image coordinates (y down)
+        (computed once; do not modify)."""
         return np.arctan2(self.gy, self.gx)
+
+    @functools.cached_property
+    def pos(self) -> np.ndarray:
+        """Positions as complex numbers ``x + i y``, shape (N,) (computed once; do not modify)."""
+        return self.x + 1j * self.y
 
     @functools.cached_property
     def unit(self) -> np.ndarray:

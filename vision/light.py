@@ -88,6 +88,11 @@ class LIGHT(Locator):
         self.a_table = tables.BinnedTable.build(self.a_phi, self.phi_bins,
                                                 2.0 * np.pi / self.phi_bins)
         self.max_d = float(self.a_d.max())
+        # the same entries laid out by table slot, so a search gathers them in one step
+        self.r_w_slot = self.r_table.by_slot(self.r_w)
+        self.r_theta_slot = self.r_table.by_slot(np.angle(self.r_unit))
+        self.a_d_slot = self.a_table.by_slot(self.a_d)
+        self.a_theta_slot = self.a_table.by_slot(np.angle(self.a_unit))
         if len(keep) < 8:
             raise _inputs.NoEdgesError("template has too few edge pairs for LI-GHT")
 
@@ -102,23 +107,22 @@ class LIGHT(Locator):
         h, w = top.shape
         gx, gy = grad
         has, beta = tables.pair_points(pts, gx, gy, self.lam)
-        idx = np.nonzero(has)[0]
+        idx = np.flatnonzero(has)
         bins = tables.angle_bins(beta[idx], self.beta_bins)
         sizes = self.r_table.sizes(bins)
         total = int(sizes.sum())
         if total > self.max_votes:  # cluttered frame: subsample image points evenly
             keep = np.random.default_rng(0).random(len(idx)) < self.max_votes / total
             idx, bins = idx[keep], bins[keep]
-        q, e = self.r_table.expand(bins)
+        q, slot = self.r_table.expand_slots(bins)
         if len(q) == 0:
             return []
         src = idx[q]
-        u = pts.unit[src]
         if angle_range is not None:  # vote only for pairs implying an allowed rotation
-            rot = np.rad2deg(np.angle(self.r_unit[e] * np.conj(u)))
+            rot = np.rad2deg(self.r_theta_slot[slot] - pts.theta[src])
             ok = _in_range(rot, angle_range, 3.0)
-            src, u, e = src[ok], u[ok], e[ok]
-        vote = (pts.x[src] + 1j * pts.y[src]) + u * self.r_w[e]
+            src, slot = src[ok], slot[ok]
+        vote = pts.pos[src] + pts.unit[src] * self.r_w_slot[slot]
         vx = np.rint(vote.real).astype(np.int64)
         vy = np.rint(vote.imag).astype(np.int64)
         ok = (vx >= 0) & (vx < w) & (vy >= 0) & (vy < h)
@@ -149,18 +153,21 @@ class LIGHT(Locator):
         angle_range: tuple[float, float] | None,
         d_tol: float = 1.5,
     ) -> list[float]:
-        """B5-B6: rotation accumulator (1 degree bins) at reference position (x, y)."""
-        to_ref = (x - pts.x) + 1j * (y - pts.y)
+        """B5-B6: rotation accumulator (1 degree bins) at reference position (x, y).
+
+        Each vote is ``theta_n - theta_i`` (eq. 8), the model's minus the image point's
+        gradient direction.
+        """
+        to_ref = complex(x, y) - pts.pos
         d = np.abs(to_ref)
-        near = np.nonzero(d <= self.max_d + d_tol)[0]
+        near = np.flatnonzero(d <= self.max_d + d_tol)
         if len(near) == 0:
             return []
         phi = np.angle(to_ref[near] * np.conj(pts.unit[near]))
-        q, e = self.a_table.expand(tables.angle_bins(phi, self.phi_bins))
+        q, slot = self.a_table.expand_slots(tables.angle_bins(phi, self.phi_bins))
         src = near[q]
-        ok = np.abs(self.a_d[e] - d[src]) <= d_tol
-        src, e = src[ok], e[ok]
-        rot = np.rad2deg(np.angle(self.a_unit[e] * np.conj(pts.unit[src])))
+        ok = np.abs(self.a_d_slot[slot] - d[src]) <= d_tol
+        rot = np.rad2deg(self.a_theta_slot[slot[ok]] - pts.theta[src[ok]])
         if angle_range is not None:
             rot = rot[_in_range(rot, angle_range, 1.0)]
         if len(rot) == 0:
@@ -170,20 +177,25 @@ class LIGHT(Locator):
         return rotation_peaks(hist)
 
 
+_PEAK_SMOOTHING = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+
+
 def rotation_peaks(hist: np.ndarray, max_peaks: int = 4, ratio: float = 0.5) -> list[float]:
     """Peaks (deg, sub-bin by a parabola) of a cyclic 1-degree histogram, strongest first."""
-    k = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+    n = len(hist)
     padded = np.concatenate([hist[-2:], hist, hist[:2]])
-    sm = np.convolve(padded, k, mode="valid")
+    sm = np.convolve(padded, _PEAK_SMOOTHING, mode="valid")
     left, right = np.roll(sm, 1), np.roll(sm, -1)
     is_peak = (sm >= left) & (sm > right) & (sm >= ratio * sm.max()) & (sm > 0)
-    idx = np.nonzero(is_peak)[0]
-    order = [int(i) for i in idx[np.argsort(-sm[idx], kind="stable")]]
+    idx = np.flatnonzero(is_peak)
+    order: list[int] = idx[np.argsort(-sm[idx], kind="stable")].tolist()
+    values: list[float] = sm.tolist()
     out: list[float] = []
     for i in order:
-        denom = left[i] - 2 * sm[i] + right[i]
-        frac = 0.5 * (left[i] - right[i]) / denom if denom < 0 else 0.0
-        a = i + 0.5 + float(np.clip(frac, -0.5, 0.5))
+        lv, cv, rv = values[i - 1], values[i], values[(i + 1) % n]
+        denom = lv - 2 * cv + rv
+        frac = 0.5 * (lv - rv) / denom if denom < 0 else 0.0
+        a = i + 0.5 + min(max(frac, -0.5), 0.5)
         if all(abs((a - b + 180.0) % 360.0 - 180.0) >= 10.0 for b in out):
             out.append(a)
         if len(out) == max_peaks:

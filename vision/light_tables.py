@@ -70,7 +70,7 @@ def pair_points(
     # turning anticlockwise on screen = decreasing atan2 angle: the first ring offset reached
     # is the one with the largest angle <= theta (cyclically); row s of ``order`` lists the
     # ring offsets in that turning order for searchsorted position s
-    start = np.searchsorted(t, np.arctan2(pts.gy, pts.gx), side="right")
+    start = np.searchsorted(t, pts.theta, side="right")
     cand = base[:, None] + flat[order[start]]  # (N, k) flat indices, in search order
     hit = mask[cand]
     j = np.argmax(hit, axis=1)
@@ -137,15 +137,26 @@ class BinnedTable:
 
     def expand(self, bins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(query index, entry id) for every entry in each queried bin; shapes (M,)."""
+        q, slot = self.expand_slots(bins)
+        return q, self.order[slot]
+
+    def expand_slots(self, bins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query index, slot) for every entry in each queried bin; slot indexes ``order``
+        (and any per-entry array laid out like it, see :meth:`by_slot`); shapes (M,)."""
         lo = self.start[bins]
         cnt = self.start[bins + 1] - lo
         total = int(cnt.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         q = np.repeat(np.arange(len(bins)), cnt)
-        first = np.repeat(np.cumsum(cnt) - cnt, cnt)
-        pos = np.repeat(lo, cnt) + (np.arange(total) - first)
-        return q, self.order[pos]
+        # slot = lo[q] + rank of the entry within its query's run
+        slot = np.arange(total) + np.repeat(lo - (np.cumsum(cnt) - cnt), cnt)
+        return q, slot
+
+    def by_slot(self, values: np.ndarray) -> np.ndarray:
+        """Per-entry ``values`` rearranged so that ``by_slot(v)[slot] == v[order[slot]]``."""
+        out: np.ndarray = np.ascontiguousarray(values[self.order])
+        return out
 
     def sizes(self, bins: np.ndarray) -> np.ndarray:
         """Number of entries in each queried bin."""
