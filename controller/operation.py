@@ -183,7 +183,7 @@ class _Runner:
                         "incomplete", EXIT_STOPPED,
                         f"placed {placed} of {wanted}: wafer {self.job.wafer.wafer_id} or the "
                         "substrate ran out (see the wafer_request / substrate_full event)")
-                return self.result("complete", EXIT_OK, f"job complete: {placed} placed")
+                return self.result("complete", EXIT_OK, f"{placed} placed")
             if state in (State.STOPPED, State.IDLE, State.ABORTED):
                 if self.auto_start and not self._auto_done:
                     self._auto(state)
