@@ -239,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"dies per job (<= {STRIP_ROWS * STRIP_COLS}, one strip)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2],
                         help="one machine (sim seed) per job; units add up over seeds")
-    parser.add_argument("--time-scale", type=float, default=10.0)
+    parser.add_argument("--time-scale", type=float, default=1.0,
+                        help="sim time scale; the overhead ratio means something only at 1")
     parser.add_argument("--out", default="bench-e2e")
     parser.add_argument("--no-nominal", action="store_true", help="skip the nominal runs")
     args = parser.parse_args(argv)
