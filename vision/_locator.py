@@ -366,7 +366,7 @@ class Locator:
         if lv == 0:
             local = refine.presmooth(local, self.align_smoothing)
             lap = cv2.Laplacian(local[::2, ::2], cv2.CV_32F, ksize=1)
-            noise = 1.4826 * float(np.median(np.abs(lap))) / np.sqrt(20.0)
+            noise = 1.4826 * refine.median_abs(lap, max_count=4000) / np.sqrt(20.0)
             limit = max(4.0 * noise, 3.0)
             res = refine.align(local, self.align_models[0], start, max_iterations=10,
                                tolerance=4e-3, photometric=photometric, clipped=clipped)
@@ -387,24 +387,26 @@ class Locator:
         """Normalised gradient-direction similarity at level 0.
 
         The image gradient at each posed model point is the paper's 5-tap mask applied to
-        bilinear samples at +-1 and +-2 px along x and y (eight ``cv2.remap`` calls on the
-        model's points instead of filtering a whole window).
+        bilinear samples at +-1 and +-2 px along x and y (one ``cv2.remap`` of those eight
+        offsets on a crop around the model's points, instead of filtering a whole window).
         """
         lm = self.levels[0]
         pts = sim.posed_points(lm.rel, pose[None, :])[0]
+        px, py = pts.real, pts.imag
         h, w = image.shape
-        src = image if image.dtype == np.float32 else image.astype(np.float32)
-        k = edges.GRADIENT_MASK
-        gx = np.zeros(len(pts))
-        gy = np.zeros(len(pts))
-        for off, weight in ((-2, k[0]), (-1, k[1]), (1, k[3]), (2, k[4])):
-            for axis, acc in ((0, gx), (1, gy)):
-                q = pts + (off if axis == 0 else 1j * off)
-                v = cv2.remap(src, q.real.astype(np.float32).reshape(1, -1),
-                              q.imag.astype(np.float32).reshape(1, -1), cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_REPLICATE).reshape(-1)
-                acc += weight * v
-        inside = (pts.real >= 2) & (pts.real <= w - 3) & (pts.imag >= 2) & (pts.imag <= h - 3)
+        # crop covering every sample (+-2 px and the bilinear neighbour); replicated borders
+        # agree with the full image's because the crop only ends where the image does
+        x0 = min(max(int(np.floor(px.min())) - 3, 0), w - 1)
+        y0 = min(max(int(np.floor(py.min())) - 3, 0), h - 1)
+        x1 = max(min(int(np.ceil(px.max())) + 4, w), x0 + 1)
+        y1 = max(min(int(np.ceil(py.max())) + 4, h), y0 + 1)
+        src = np.ascontiguousarray(image[y0:y1, x0:x1], dtype=np.float32)
+        mx = ((px - x0)[None, :] + _TAP_DX).astype(np.float32)
+        my = ((py - y0)[None, :] + _TAP_DY).astype(np.float32)
+        v = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        gx = _TAP_WEIGHTS @ v[:4].astype(np.float64)
+        gy = _TAP_WEIGHTS @ v[4:].astype(np.float64)
+        inside = (px >= 2) & (px <= w - 3) & (py >= 2) & (py <= h - 3)
         mag = np.hypot(gx, gy)
         ok = inside & (mag >= 0.1 * lm.strength)
         m = lm.unit * sim.rotor(pose[2])
@@ -412,7 +414,14 @@ class Locator:
         total = float(cos.mean())
         if self.ignore_polarity:
             total = abs(total)
-        return float(np.clip(total, 0.0, 1.0))
+        return min(max(total, 0.0), 1.0)
+
+
+# sample offsets of :meth:`Locator._score0`: rows 0-3 along x, rows 4-7 along y, at -2, -1,
+# 1, 2 px, and the 5-tap mask's weights for them
+_TAP_DX = np.array([-2.0, -1.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0])[:, None]
+_TAP_DY = np.array([0.0, 0.0, 0.0, 0.0, -2.0, -1.0, 1.0, 2.0])[:, None]
+_TAP_WEIGHTS = edges.GRADIENT_MASK[[0, 1, 3, 4]].astype(np.float64)
 
 
 def _angle_in(angle: float, angle_range: tuple[float, float], tol: float) -> bool:

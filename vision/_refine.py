@@ -228,6 +228,13 @@ def _median(values: np.ndarray, max_count: int = 800) -> float:
     return float(np.partition(sub, k)[k])
 
 
+def median_abs(values: np.ndarray, max_count: int = 800) -> float:
+    """Median of ``|values|`` (any shape) over an evenly strided subsample of at most
+    ~``max_count`` of them (the upper median for an even count)."""
+    flat = values.reshape(-1)
+    return _median(np.abs(flat[:: max(flat.size // max_count, 1)]), max_count)
+
+
 def _tukey(residual: np.ndarray, sigma: float) -> np.ndarray:
     """Tukey biweight weights for residuals, tuning constant 4.685 sigma."""
     t = np.minimum(np.abs(residual) * (1.0 / (4.685 * sigma + 1e-9)), 1.0)
@@ -244,7 +251,8 @@ def _huber(residual: np.ndarray, sigma: float) -> np.ndarray:
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
     """Solution of the small system ``(a + 1e-9 I) x = b`` (LU; ``cv2.solve`` costs a fifth
     of ``np.linalg.solve`` at this size), or None if it is singular."""
-    reg = a + np.diag(np.full(len(a), 1e-9))
+    reg = a.copy()
+    reg.flat[:: len(a) + 1] += 1e-9
     ok, x = cv2.solve(reg, b.reshape(-1, 1), flags=cv2.DECOMP_LU)
     if not ok:
         return None

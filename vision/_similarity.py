@@ -83,19 +83,32 @@ def scores(
     poses: np.ndarray,
     ignore_polarity: bool = False,
 ) -> np.ndarray:
-    """Similarity (P,) in [0, 1] of the model (``rel``, ``unit``: (N,) complex) at ``poses``."""
+    """Similarity (P,) in [0, 1] of the model (``rel``, ``unit``: (N,) complex) at ``poses``.
+
+    Computed as ``(cos a * sum(u . s) + sin a * sum(u x s)) / N`` with the image direction s
+    sampled at the posed points: the rotation of the model gradients u is applied to the
+    two sums, not to every point (float32 sampling maps; ``cv2.remap`` resolves 1/32 px).
+    """
     if rel.size == 0:
         return np.zeros(len(poses))
-    pts = posed_points(rel, poses)
-    mx = (pts.real - field.x0).astype(np.float32)
-    my = (pts.imag - field.y0).astype(np.float32)
+    n_pose = len(poses)
+    a = np.deg2rad(poses[:, 2])
+    c, s = np.cos(a), np.sin(a)
+    # posed point = pose centre + rel * exp(-i a): x = c rx + s ry, y = -s rx + c ry
+    rot = np.concatenate([np.stack([c, s], axis=1), np.stack([-s, c], axis=1)])
+    rel_xy = np.stack([rel.real, rel.imag]).astype(np.float32)
+    centre = np.concatenate([poses[:, 0] - field.x0, poses[:, 1] - field.y0])
+    maps = rot.astype(np.float32) @ rel_xy + centre.astype(np.float32)[:, None]
+    mx, my = maps[:n_pose], maps[n_pose:]
     sx = cv2.remap(field.nx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                    borderValue=0.0)
     sy = cv2.remap(field.ny, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                    borderValue=0.0)
-    m = unit[None, :] * rotor(poses[:, 2])[:, None]
-    cos = m.real * sx + m.imag * sy
-    total = cos.mean(axis=1)
+    ux = unit.real.astype(np.float32)
+    uy = unit.imag.astype(np.float32)
+    dot = (sx @ ux + sy @ uy).astype(np.float64)  # sum of u . s per pose
+    cross = (sx @ uy - sy @ ux).astype(np.float64)  # sum of (uy sx - ux sy) per pose
+    total = (c * dot + s * cross) / rel.size
     if ignore_polarity:
         total = np.abs(total)
     return np.clip(total, 0.0, 1.0)
