@@ -183,16 +183,16 @@ _PEAK_SMOOTHING = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 def rotation_peaks(hist: np.ndarray, max_peaks: int = 4, ratio: float = 0.5) -> list[float]:
     """Peaks (deg, sub-bin by a parabola) of a cyclic 1-degree histogram, strongest first."""
     n = len(hist)
-    padded = np.concatenate([hist[-2:], hist, hist[:2]])
-    sm = np.convolve(padded, _PEAK_SMOOTHING, mode="valid")
-    left, right = np.roll(sm, 1), np.roll(sm, -1)
-    is_peak = (sm >= left) & (sm > right) & (sm >= ratio * sm.max()) & (sm > 0)
+    # smoothed histogram with one cyclic neighbour on either side: bins -1 .. n
+    ext = np.convolve(np.concatenate([hist[-3:], hist, hist[:3]]), _PEAK_SMOOTHING, "valid")
+    sm, left, right = ext[1:n + 1], ext[:n], ext[2:]
+    floor = max(ratio * float(sm.max()), 0.0)
+    is_peak = (sm >= left) & (sm > right) & (sm >= floor) & (sm > 0)
     idx = np.flatnonzero(is_peak)
     order: list[int] = idx[np.argsort(-sm[idx], kind="stable")].tolist()
-    values: list[float] = sm.tolist()
     out: list[float] = []
     for i in order:
-        lv, cv, rv = values[i - 1], values[i], values[(i + 1) % n]
+        lv, cv, rv = float(left[i]), float(sm[i]), float(right[i])
         denom = lv - 2 * cv + rv
         frac = 0.5 * (lv - rv) / denom if denom < 0 else 0.0
         a = i + 0.5 + min(max(frac, -0.5), 0.5)
