@@ -57,14 +57,13 @@ def quadratic_peak(values: np.ndarray) -> tuple[np.ndarray, float]:
     a = _PINV @ values
     grad = a[1:4]
     hess = np.array([[2 * a[4], a[5], a[6]], [a[5], 2 * a[7], a[8]], [a[6], a[8], 2 * a[9]]])
-    best = int(np.argmax(values))
-    fallback = _GRID[best].copy(), float(values[best])
-    eig = np.linalg.eigvalsh(hess)
-    if not np.all(eig < -1e-9):
-        return fallback
-    z = -np.linalg.solve(hess, grad)
-    if np.any(np.abs(z) > 1.0):
-        return fallback
+    # cv2's symmetric eigen-solver and LU cost a fifth of numpy's at 3x3
+    eig = cv2.eigen(hess)[1]
+    solved, z = (False, None) if float(eig.max()) >= -1e-9 else cv2.solve(hess, -grad[:, None])
+    if not solved or z is None or float(np.abs(z).max()) > 1.0:
+        best = int(np.argmax(values))
+        return _GRID[best].copy(), float(values[best])
+    z = z.reshape(-1)
     value = float(a[0] + grad @ z + 0.5 * z @ hess @ z)
     return z, value
 
@@ -188,14 +187,23 @@ def _block_offsets(width: int) -> np.ndarray:
 
 
 def _cr_weights(t: np.ndarray) -> np.ndarray:
-    """Catmull-Rom weights (4, ...) for taps at -1, 0, 1, 2 and fractional offsets t (...)."""
-    t2 = t * t
-    out = np.empty((4, *t.shape))
-    out[0] = t * (-0.5 + t * (1.0 - 0.5 * t))  # (2 t^2 - t^3 - t) / 2
-    out[1] = 1.0 + t2 * (1.5 * t - 2.5)  # 1.5 t^3 - 2.5 t^2 + 1
-    out[3] = t2 * (0.5 * t - 0.5)  # (t^3 - t^2) / 2
-    out[2] = 1.0 - out[0] - out[1] - out[3]  # (4 t^2 + t - 3 t^3) / 2: weights sum to 1
+    """Catmull-Rom weights (4, ...) for taps at -1, 0, 1, 2 and fractional offsets t (...):
+    the cubic polynomials ``_CR_COEFFS @ (1, t, t^2, t^3)``."""
+    flat = t.reshape(-1)
+    powers = np.empty((4, flat.size))
+    powers[0] = 1.0
+    powers[1] = flat
+    np.multiply(flat, flat, out=powers[2])
+    np.multiply(powers[2], flat, out=powers[3])
+    out: np.ndarray = (_CR_COEFFS @ powers).reshape(4, *t.shape)
     return out
+
+
+# Catmull-Rom (a = -0.5) tap weights as polynomials in t, rows: taps -1, 0, 1, 2
+_CR_COEFFS = np.array([[0.0, -0.5, 1.0, -0.5],  # (2 t^2 - t^3 - t) / 2
+                       [1.0, 0.0, -2.5, 1.5],  # 1.5 t^3 - 2.5 t^2 + 1
+                       [0.0, 0.5, 2.0, -1.5],  # (4 t^2 + t - 3 t^3) / 2
+                       [0.0, 0.0, -0.5, 0.5]])  # (t^3 - t^2) / 2
 
 
 def presmooth(image: np.ndarray, sigma: float) -> np.ndarray:
@@ -350,7 +358,10 @@ def align(
         rot = np.array([[c, s], [-s, c]])
         o = rot @ model.rel  # rotated offsets (2, N)
         q = o + p[:2, None]
-        ok = ((q >= lo) & (q <= hi)).all(axis=0)
+        qmin, qmax = q.min(axis=1), q.max(axis=1)
+        inside = bool(qmin[0] >= 2.0 and qmin[1] >= 2.0 and qmax[0] <= w - 3.0
+                      and qmax[1] <= h - 3.0)
+        ok = np.ones(n, bool) if inside else ((q >= lo) & (q <= hi)).all(axis=0)
         if exact:
             sample = _catmull_rom(image, q)
         else:  # cv2.remap: faster, up to ~0.05 px phase bias (fine on coarse levels)
@@ -359,7 +370,8 @@ def align(
                                borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
         if clipped is not None:
             ok &= _nearest(clipped, q[0], q[1]) == 0
-        n_ok = int(np.count_nonzero(ok))
+        all_ok = inside and clipped is None
+        n_ok = n if all_ok else int(np.count_nonzero(ok))
         if n_ok < 20:
             break
         all_ok = n_ok == n

@@ -59,19 +59,17 @@ def pair_points(
     if n == 0:
         return np.zeros(0, bool), np.zeros(0)
     h, w = gx.shape
-    pad, order = _ring_search_order(radius)
+    pad, search = _ring_search_offsets(radius, w)
     wp = w + 2 * pad
     # edge mask with a zero border of ``pad`` px, so ring offsets never leave the array
     mask = np.zeros((h + 2 * pad) * wp, dtype=np.uint8)
     base = (pts.y.astype(np.int64) + pad) * wp + (pts.x.astype(np.int64) + pad)
     mask[base] = 1
-    ox, oy, t = ring_offsets(radius)
-    flat = oy * wp + ox  # (k,) flat offsets of the ring, sorted by angle
     # turning anticlockwise on screen = decreasing atan2 angle: the first ring offset reached
-    # is the one with the largest angle <= theta (cyclically); row s of ``order`` lists the
-    # ring offsets in that turning order for searchsorted position s
-    start = np.searchsorted(t, pts.theta, side="right")
-    cand = base[:, None] + flat[order[start]]  # (N, k) flat indices, in search order
+    # is the one with the largest angle <= theta (cyclically); row s of ``search`` lists the
+    # ring's flat offsets in that turning order for searchsorted position s
+    start = np.searchsorted(ring_offsets(radius)[2], pts.theta, side="right")
+    cand = base[:, None] + search[start]  # (N, k) flat indices, in search order
     hit = mask[cand]
     j = np.argmax(hit, axis=1)
     rows = np.arange(n)
@@ -85,14 +83,19 @@ def pair_points(
     return has, beta
 
 
-@functools.lru_cache(maxsize=8)
-def _ring_search_order(radius: float) -> tuple[int, np.ndarray]:
-    """(pad, order): the ring's reach in px, and (k + 1, k) ring indices where row s is
-    ``(s - 1 - r) % k`` for r = 0..k-1 (cached; do not modify)."""
-    k = len(ring_offsets(radius)[2])
+@functools.lru_cache(maxsize=16)
+def _ring_search_offsets(radius: float, width: int) -> tuple[int, np.ndarray]:
+    """(pad, search) for an image ``width`` px wide padded by ``pad`` px on every side:
+    ``pad`` is the ring's reach (px) and row s of ``search`` (k + 1, k) holds the flat
+    offsets of ring points ``(s - 1 - r) % k`` for r = 0..k-1 (cached; do not modify)."""
+    ox, oy, t = ring_offsets(radius)
+    k = len(t)
+    pad = int(np.ceil(radius + 1))
+    flat = oy * (width + 2 * pad) + ox  # (k,) flat offsets of the ring, sorted by angle
     order = (np.arange(k + 1)[:, None] - 1 - np.arange(k)[None, :]) % k
-    order.flags.writeable = False
-    return int(np.ceil(radius + 1)), order
+    search = flat[order]
+    search.flags.writeable = False
+    return pad, search
 
 
 def angle_bins(angle: np.ndarray, n_bins: int) -> np.ndarray:
