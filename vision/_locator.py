@@ -370,8 +370,8 @@ class Locator:
             limit = max(4.0 * noise, 3.0)
             res = refine.align(local, self.align_models[0], start, max_iterations=10,
                                tolerance=4e-3, photometric=photometric, clipped=clipped)
-        else:
-            res = refine.align(local, self.align_models[lv], start, max_iterations=3,
+        else:  # two steps: level 0 converges from there as fast as after a third
+            res = refine.align(local, self.align_models[lv], start, max_iterations=2,
                                tolerance=2e-2, photometric=photometric, clipped=clipped,
                                exact=False)
         if not np.all(np.isfinite(res.pose)):
