@@ -279,11 +279,12 @@ def _lmeds_pairs(n: int, count: int = 40) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
-def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 2) -> np.ndarray:
+def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) -> np.ndarray:
     """Photometric parameters, robust to occlusion.
 
     Least median of squares over 40 random pixel pairs gives a gain and offset that ignore up
-    to half of the pixels; Tukey-reweighted least squares over all columns follows. (Plain
+    to half of the pixels; ``rounds`` of Tukey-reweighted least squares over all columns
+    follow (one is enough: the alignment re-fits all five parameters every step). (Plain
     least squares first would let an occluded quarter skew gain and offset so much that every
     pixel looks like an outlier afterwards.) ``cols`` rows (5, N): T, T u, T v, 1, Laplacian.
     """
