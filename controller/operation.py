@@ -56,7 +56,7 @@ from controller.cycle import (
 )
 from controller.die_vision import DieModel, DieSighting, TeachError, square_pose, wrap180
 from controller.fault_policy import FaultPolicy
-from controller.journal import Journal, StepStatus, UnitResult
+from controller.journal import Journal, JournalError, StepStatus, UnitResult
 from controller.motion import AxisProfile, Motion
 from controller.recipe import Job, SiteRef
 from controller.resume import recover_unit
@@ -687,7 +687,8 @@ class _Runner:
         for name, axis in self.station.axes.items():
             try:
                 status = axis.status
-            except Exception:  # the drive does not answer: keep the original fault
+            except Exception as exc:  # the drive does not answer: keep the original fault
+                log.debug("alarm check on %s failed: %s", name, exc)
                 continue
             if status.alarm_code:
                 return CycleError(
@@ -885,7 +886,7 @@ def run_job(
         try:
             journal.resume_job(job.job_id)
             existing = journal.job
-        except Exception:
+        except JournalError:  # no such job in this journal; a damaged journal propagates
             existing = None
         if resume and existing is None:
             raise JobStartError(f"--resume: journal {config.journal_path} has no job "

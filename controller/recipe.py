@@ -135,11 +135,6 @@ class WaferMap:
             out.extend((r, c) for c in cols)
         return out
 
-    @property
-    def die_total(self) -> int:
-        """Dies on the wafer grid."""
-        return self.rows * self.cols
-
 
 @dataclass(frozen=True)
 class SiteRef:

@@ -44,11 +44,6 @@ class ScaledClock:
         if seconds > 0:
             time.sleep(seconds / self._scale)
 
-    def to_real(self, seconds: float) -> float:
-        """Real seconds that ``seconds`` of machine time take."""
-        return seconds / self._scale
-
-
 class ManualClock:
     """A clock that moves only when told: for unit tests. ``sleep`` advances it."""
 
@@ -74,5 +69,3 @@ class ManualClock:
     def sleep(self, seconds: float) -> None:
         self.advance(max(seconds, 0.0))
 
-    def to_real(self, seconds: float) -> float:
-        return 0.0

@@ -48,7 +48,10 @@ class PtyEndpoint:
         """Bytes the client wrote, waiting at most ``timeout`` s; b"" if none arrived."""
         if self._closed:
             return b""
-        ready, _, _ = select.select([self._master], [], [], timeout)
+        try:
+            ready, _, _ = select.select([self._master], [], [], timeout)
+        except (OSError, ValueError):  # closed under a reader thread that outlived close()
+            return b""
         if not ready:
             return b""
         try:

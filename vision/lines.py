@@ -61,14 +61,3 @@ def intersect(a: Line, b: Line) -> np.ndarray:
     if abs(np.linalg.det(m)) < 1e-9:
         raise LineFitError("lines are parallel: no intersection")
     return np.linalg.solve(m, np.array([a.rho, b.rho]))
-
-
-def line_angle_deg(line: Line) -> float:
-    """Direction angle of the line in degrees, counter-clockwise on screen, in (-90, 90]."""
-    d = line.direction
-    ang = float(np.degrees(np.arctan2(-d[1], d[0])))
-    while ang <= -90.0:
-        ang += 180.0
-    while ang > 90.0:
-        ang -= 180.0
-    return ang

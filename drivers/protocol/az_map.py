@@ -166,13 +166,6 @@ class RegisterMap:
             name: value for name, value in vars(self).items() if isinstance(value, Register)
         }
 
-    def role_at(self, address: int) -> str | None:
-        """Role whose words include ``address``, or None if the address is not in the map."""
-        for name, reg in self.roles().items():
-            if address in reg.addresses:
-                return name
-        return None
-
     @classmethod
     def from_dict(cls, name: str, addresses: dict[str, int]) -> RegisterMap:
         """Build a map from ``{role: address}`` (hex strings allowed in config files upstream).

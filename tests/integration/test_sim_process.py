@@ -240,11 +240,13 @@ def test_estop_alarms_all_four_drives(sim: SimProcess) -> None:
         for device in (1, 2):
             assert _read32(client, device, M.present_alarm) == az_map.ALARM_EMERGENCY_STOP
         codes = {}
+        deadline = time.monotonic() + 4.0
         for _ in range(2):
             msg = bus.recv(2.0)
             while msg is not None and msg.arbitration_id not in (0x83, 0x84):
-                msg = bus.recv(2.0)
-            assert msg is not None
+                left = deadline - time.monotonic()
+                msg = bus.recv(left) if left > 0 else None
+            assert msg is not None, "no EMCY from node 3 or 4 within 4 s"
             codes[msg.arbitration_id] = struct.unpack("<H", msg.data[:2])[0]
         assert codes == {0x83: 0x9000, 0x84: 0x9000}
         for node in (3, 4):

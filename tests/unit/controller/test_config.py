@@ -128,10 +128,9 @@ def test_default_text_documents_every_section() -> None:
 
 
 def test_real_drivers_parser_when_available() -> None:
-    drivers_config = pytest.importorskip("drivers.config")
+    pytest.importorskip("drivers.config")
     with pytest.raises(ConfigError) as info:
         parse_station_config(
             tomllib.loads('[station]\nid = "s"\n[drivers]\nno_such_key = 1\n'), Path("/b")
         )
     assert str(info.value).startswith("drivers")
-    assert drivers_config is not None
