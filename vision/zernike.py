@@ -24,7 +24,8 @@ the edge crosses the centre pixel (the odd masks are zero on the centre column):
 pixel of error. The blur and window-truncation biases of A20 / A'11 are odd in l and vanish when
 the edge passes through the disc centre (mirror symmetry), so driving l to 0 by re-centring
 removes them: < 0.003 px mean on blurred straight edges (tests, ``python -m
-vision.bench_subpixel``). What is left is the pixel-model error at the pixels the edge crosses;
+benchmarks.vision_subpixel``). What is left is the pixel-model error at the pixels the edge
+crosses;
 it is larger (up to 0.013 px, axis-aligned edges) when an image was blurred *after* pixel
 sampling, which keeps a sharp sub-pixel step inside each pixel. A'31 and A40 are used by the
 intersection test (:mod:`vision.zernike_corners`).

@@ -3,7 +3,7 @@
 Run from the repository root (it renders its scenes with ``tests/unit/vision/subpixel_scenes``,
 exact area coverage and known ground truth)::
 
-    python -m vision.bench_subpixel [--quick]
+    python -m benchmarks.vision_subpixel [--quick]
 
 For every row: mean and max absolute error and the run time per 1000 edge points (median of
 repeated runs, after a warm-up that builds the masks), or per call for the pose and cross
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import functools
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -174,12 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer cases, fewer repeats")
     args = parser.parse_args(argv)
-    try:
-        from tests.unit.vision import subpixel_scenes as ss
-    except ImportError:
-        print("run from the repository root: the scenes live in tests/unit/vision/",
-              file=sys.stderr)
-        return 2
+    from tests.unit.vision import subpixel_scenes as ss
     edge_tables(ss, args.quick)
     lattice_table(ss, args.quick)
     pose_tables(ss, args.quick)
