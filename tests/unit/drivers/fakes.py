@@ -1,5 +1,6 @@
-"""Test doubles for the driver unit tests: a recording Modbus TCP peer, a recording register
-link, an in-memory axis and a scripted serial port. None of them uses the code under test."""
+"""Test doubles for the driver unit tests: a loopback TCP peer base, a recording Modbus TCP
+peer, a recording register link, an in-memory axis and a scripted serial port.
+None of them uses the code under test."""
 
 from __future__ import annotations
 
@@ -12,20 +13,25 @@ from collections.abc import Callable, Iterator, Sequence
 from drivers.axis import Axis, DriveState
 
 
-class RecordingModbusPeer:
-    """A Modbus TCP server on 127.0.0.1 that records each request frame (raw bytes) and
-    answers from ``answer(frame) -> reply PDU bytes or None (stay silent)``."""
+class LoopbackPeer:
+    """A TCP server on 127.0.0.1 that feeds each connection's bytes to :meth:`_consume`.
 
-    def __init__(self, answer: Callable[[bytes], bytes | None]) -> None:
-        self.answer = answer
-        self.frames: list[bytes] = []
+    Subclasses parse what they can from the buffer, answer on ``conn`` and return the unparsed
+    rest. Every socket call has a 50 ms timeout, so :meth:`close` never hangs."""
+
+    thread_name = "loopback-peer"
+
+    def __init__(self) -> None:
         self._server = socket.create_server(("127.0.0.1", 0))
         self._server.settimeout(0.05)
         self.port = self._server.getsockname()[1]
         self._stop = threading.Event()
         self._conns: list[socket.socket] = []
-        self._thread = threading.Thread(target=self._run, name="modbus-peer", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=self.thread_name, daemon=True)
         self._thread.start()
+
+    def _consume(self, buf: bytes, conn: socket.socket) -> bytes:
+        raise NotImplementedError
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -47,17 +53,7 @@ class RecordingModbusPeer:
                     break
                 if not data:
                     break
-                buf += data
-                while len(buf) >= 7:
-                    length = struct.unpack(">H", buf[4:6])[0]
-                    if len(buf) < 6 + length:
-                        break
-                    frame, buf = buf[: 6 + length], buf[6 + length:]
-                    self.frames.append(frame)
-                    pdu = self.answer(frame)
-                    if pdu is not None:
-                        reply = frame[:4] + struct.pack(">H", len(pdu) + 1) + frame[6:7] + pdu
-                        conn.sendall(reply)
+                buf = self._consume(buf + data, conn)
 
     def drop_connections(self) -> None:
         """Close every accepted connection (a dropped link, seen by the client)."""
@@ -72,6 +68,31 @@ class RecordingModbusPeer:
         for conn in self._conns:
             conn.close()
         self._server.close()
+
+
+class RecordingModbusPeer(LoopbackPeer):
+    """A Modbus TCP server on 127.0.0.1 that records each request frame (raw bytes) and
+    answers from ``answer(frame) -> reply PDU bytes or None (stay silent)``."""
+
+    thread_name = "modbus-peer"
+
+    def __init__(self, answer: Callable[[bytes], bytes | None]) -> None:
+        self.answer = answer
+        self.frames: list[bytes] = []
+        super().__init__()
+
+    def _consume(self, buf: bytes, conn: socket.socket) -> bytes:
+        while len(buf) >= 7:
+            length = struct.unpack(">H", buf[4:6])[0]
+            if len(buf) < 6 + length:
+                break
+            frame, buf = buf[: 6 + length], buf[6 + length:]
+            self.frames.append(frame)
+            pdu = self.answer(frame)
+            if pdu is not None:
+                reply = frame[:4] + struct.pack(">H", len(pdu) + 1) + frame[6:7] + pdu
+                conn.sendall(reply)
+        return buf
 
 
 def standard_answer(registers: dict[int, int]) -> Callable[[bytes], bytes | None]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import socket
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,64 +20,34 @@ from drivers.protocol.camera import (
     FrameHeader,
     Trigger,
 )
+from tests.unit.drivers.fakes import LoopbackPeer
 
 
-class ScriptedCameraPeer:
+class ScriptedCameraPeer(LoopbackPeer):
     """Answers each trigger with the next action: "ok", "missing", "silent" or "wrong-id"."""
+
+    thread_name = "camera-peer"
 
     def __init__(self, actions: list[str]) -> None:
         self.actions = actions
         self.triggers: list[Trigger] = []
-        self._server = socket.create_server(("127.0.0.1", 0))
-        self._server.settimeout(0.05)
-        self.port = self._server.getsockname()[1]
-        self._stop = threading.Event()
-        self._conns: list[socket.socket] = []
-        self._thread = threading.Thread(target=self._run, name="camera-peer", daemon=True)
-        self._thread.start()
+        super().__init__()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._server.accept()
-            except TimeoutError:
+    def _consume(self, buf: bytes, conn: socket.socket) -> bytes:
+        while len(buf) >= TRIGGER_SIZE:
+            trig, buf = Trigger.decode(buf[:TRIGGER_SIZE]), buf[TRIGGER_SIZE:]
+            self.triggers.append(trig)
+            action = self.actions.pop(0) if self.actions else "ok"
+            if action == "silent":
                 continue
-            except OSError:
-                return
-            conn.settimeout(0.05)
-            self._conns.append(conn)
-            buf = b""
-            while not self._stop.is_set():
-                try:
-                    data = conn.recv(64)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    break
-                if not data:
-                    break
-                buf += data
-                while len(buf) >= TRIGGER_SIZE:
-                    trig, buf = Trigger.decode(buf[:TRIGGER_SIZE]), buf[TRIGGER_SIZE:]
-                    self.triggers.append(trig)
-                    action = self.actions.pop(0) if self.actions else "ok"
-                    if action == "silent":
-                        continue
-                    req = trig.req_id + (1 if action == "wrong-id" else 0)
-                    if action == "missing":
-                        conn.sendall(FrameHeader(STATUS_NO_FRAME, req, 0, 0, 0, 1.0, 0.0)
-                                     .encode())
-                        continue
-                    pixels = np.arange(12, dtype=np.uint8).reshape(3, 4)
-                    header = FrameHeader(STATUS_OK, req, len(self.triggers), 4, 3, 2.5, 0.001)
-                    conn.sendall(header.encode() + pixels.tobytes())
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
-        for conn in self._conns:
-            conn.close()
-        self._server.close()
+            req = trig.req_id + (1 if action == "wrong-id" else 0)
+            if action == "missing":
+                conn.sendall(FrameHeader(STATUS_NO_FRAME, req, 0, 0, 0, 1.0, 0.0).encode())
+                continue
+            pixels = np.arange(12, dtype=np.uint8).reshape(3, 4)
+            header = FrameHeader(STATUS_OK, req, len(self.triggers), 4, 3, 2.5, 0.001)
+            conn.sendall(header.encode() + pixels.tobytes())
+        return buf
 
 
 @pytest.fixture
