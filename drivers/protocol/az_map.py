@@ -25,7 +25,14 @@ present_alarm              0x0080    2      present alarm code (0 = none), see A
 command_position           0x00C6    2      command position (steps, signed)
 feedback_position          0x00CC    2      feedback (encoder) position (steps, signed)
 feedback_speed             0x00D0    2      feedback speed (Hz, signed)
+comm_timeout               0x00F0    2      communication timeout (ms, unsigned; 0 = off)
 =========================  ========  =====  ==========================================
+
+``comm_timeout``: once non-zero, a drive that receives no request addressed to it for that
+long alarms with 0x85 (:data:`ALARM_COMM_TIMEOUT`) and stops at once. The address 0x00F0 is
+chipcell's choice: the AZ's own "communication timeout" parameter address could not be
+confirmed here and must be checked against the drive's manual (HM-60262E) before use on a
+real drive (a different address is a register-map setting, not code).
 
 Input command bits (write ``input_command``; the drive acts on the rising edge of each bit):
 START bit 3, ZHOME bit 4 (return to home), STOP bit 5, FREE bit 6 (de-energise), ALM-RST bit 7.
@@ -92,6 +99,7 @@ ALARM_SOFTWARE_OVERTRAVEL = 0x67
 ALARM_EMERGENCY_STOP = 0x68
 ALARM_OPERATION_DATA = 0x70
 ALARM_NETWORK_BUS = 0x81
+ALARM_COMM_TIMEOUT = 0x85
 
 ALARM_TEXT: dict[int, str] = {
     ALARM_NONE: "no alarm",
@@ -105,6 +113,7 @@ ALARM_TEXT: dict[int, str] = {
     ALARM_EMERGENCY_STOP: "emergency stop",
     ALARM_OPERATION_DATA: "abnormal operation data",
     ALARM_NETWORK_BUS: "network bus error",
+    ALARM_COMM_TIMEOUT: "RS-485 communication timeout",
 }
 
 
@@ -146,6 +155,7 @@ class RegisterMap:
     command_position: Register
     feedback_position: Register
     feedback_speed: Register
+    comm_timeout: Register
     # roles written as one block to start a direct-data move, in address order
     direct_data_roles: tuple[str, ...] = field(
         default=(
@@ -200,6 +210,7 @@ ORIENTAL_AZ = RegisterMap(
     command_position=Register(0x00C6, signed=True, writable=False),
     feedback_position=Register(0x00CC, signed=True, writable=False),
     feedback_speed=Register(0x00D0, signed=True, writable=False),
+    comm_timeout=Register(0x00F0),  # check against the AZ manual (see module docstring)
 )
 
 

@@ -16,7 +16,9 @@ TPDO2    0x280+n  1            0x6061 mode display (8), 0x606C velocity (32) eve
 =======  =======  ===========  ===========================================  =============
 
 PDOs run only in NMT OPERATIONAL. EMCY (0x080+n) on entering FAULT; the error code is in
-0x603F and :data:`EMCY_CODES`.
+0x603F and :data:`EMCY_CODES` (0x8130 :data:`EMCY_HEARTBEAT` when a consumed heartbeat times
+out). Heartbeat: 0x1017 producer time (ms); 0x1016:01 consumer time (bits 16-23 producer node
+id, bits 0-15 time in ms, 0 = off; see :func:`consumer_heartbeat`).
 """
 
 from __future__ import annotations
@@ -68,7 +70,38 @@ EMCY_CODES: dict[int, int] = {
     0x66: 0x8612,  # reference limit (hardware overtravel)
     0x67: 0x8612,  # reference limit (software overtravel)
     0x68: 0x9000,  # external error (emergency stop input)
+    0x85: 0x8130,  # communication timeout: heartbeat error (CiA 301 life guard / heartbeat)
 }
+
+# EMCY / 0x603F codes of the drive's own communication faults (CiA 301)
+EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error (a consumed heartbeat timed out)
+
+EMCY_TEXT: dict[int, str] = {
+    0x8130: "heartbeat error (life guard / heartbeat, CiA 301)",
+    0x8611: "following error",
+    0x8612: "reference limit",
+    0x9000: "external error",
+}
+
+# 0x1016:01 consumer heartbeat time: bits 16-23 producer node id, bits 0-15 time (ms); 0 = off
+HEARTBEAT_CONSUMER_ENTRIES = 1
+
+
+def consumer_heartbeat(producer: int, time_ms: int) -> int:
+    """The 0x1016:01 value for watching ``producer`` (1..127) with ``time_ms`` (0..65535 ms).
+
+    Raises ValueError for a producer id or time out of range.
+    """
+    if not 1 <= producer <= 127:
+        raise ValueError(f"heartbeat producer node id must be 1..127, got {producer}")
+    if not 0 <= time_ms <= 0xFFFF:
+        raise ValueError(f"consumer heartbeat time must be 0..65535 ms, got {time_ms}")
+    return (producer << 16) | time_ms
+
+
+def split_consumer_heartbeat(value: int) -> tuple[int, int]:
+    """(producer node id, time in ms) of a 0x1016 sub-entry value."""
+    return (value >> 16) & 0xFF, value & 0xFFFF
 
 
 def emcy_code(alarm: int) -> int:
@@ -131,6 +164,10 @@ VARIABLES: tuple[Entry, ...] = (
 
 # records and arrays: index -> (name, kind, members)
 RECORDS: dict[int, tuple[str, str, tuple[Entry, ...]]] = {
+    0x1016: ("Consumer heartbeat time", "array", (
+        Entry(0x1016, 0, "Number of entries", U8, "const", HEARTBEAT_CONSUMER_ENTRIES),
+        Entry(0x1016, 1, "Consumer heartbeat time 1", U32, "rw", 0),
+    )),
     0x1018: ("Identity object", "record", (
         Entry(0x1018, 0, "Highest sub-index supported", U8, "const", 4),
         Entry(0x1018, 1, "Vendor-ID", U32, "ro", 0x00000CC1),
