@@ -26,6 +26,14 @@ EDS). Positions in counts (``counts_per_unit`` per mm or deg), velocities in cou
   enters FAULT, sets 0x603F/0x1001 and sends EMCY (code from ``cia402.emcy_code``, data
   byte 0 = the alarm code); a fault reset sends the EMCY error-reset message. While
   ``drive_silent``, the node receives nothing and sends nothing (EMCY waits).
+- Heartbeat consumer (CiA 301): 0x1016:01 = producer node id << 16 | time (ms), 0 = off.
+  Monitoring starts at the first heartbeat (0x700 + producer, 1 byte NMT state; a boot-up,
+  state 0, is not a heartbeat) after the entry is written non-zero. No heartbeat within the
+  time: alarm 0x85, quick stop at the axis's quick-stop deceleration, FAULT with EMCY and
+  0x603F = 0x8130 (motion log stop kind "watchdog"). A fault reset is refused until that
+  producer's heartbeat has been heard again; monitoring restarts at that heartbeat. The time
+  is WALL time (``wall`` clock), not machine time: the master beats on its real clock
+  whatever the sim's time scale.
 """
 
 from __future__ import annotations
@@ -42,6 +50,9 @@ from canopen.sdo import SdoAbortedError
 from drivers.protocol import cia402
 from sim.faults import FaultBoard
 from sim.motion import Axis, AxisLimitError, AxisNotReadyError
+from sim.watchdog import CommWatchdog, WallClock
+
+ALARM_COMM_TIMEOUT = 0x85  # the axis alarm of a communication watchdog (EMCY 0x8130)
 
 NOT_READY = "NOT READY TO SWITCH ON"
 SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
@@ -82,6 +93,7 @@ class Cia402Drive:
         node_id: int,
         counts_per_unit: float,
         network: canopen.Network,
+        wall: WallClock = time.monotonic,
     ) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"CANopen node id must be 1..127, got {node_id}")
@@ -115,6 +127,9 @@ class Cia402Drive:
         self._pending_rpdo: dict[int, bytes] = {}
         self._last_event_data: dict[int, bytes] = {}
         self._last_heartbeat = 0.0
+        self._wall = wall
+        self.heartbeat_watch = CommWatchdog(wall)
+        self._hb_producer: int | None = None  # node id whose heartbeat is consumed
         self._init_parameters()
         axis.disable()  # energised only in OPERATION ENABLED
         network.add_node(self.node)
@@ -194,6 +209,7 @@ class Cia402Drive:
             self.network.unsubscribe(self._sync_cob_id(), self._on_sync)
             self.network.unsubscribe(0, self._on_nmt)
             self.network.unsubscribe(0x600 + self.node_id, self._on_sdo)
+            self._consume_heartbeat(None, 0)
             # not ``del network[id]``: that unsubscribes the handlers replaced in __init__
             if self.network.nodes.get(self.node_id) is self.node:
                 self.network.nodes.pop(self.node_id)
@@ -288,6 +304,33 @@ class Cia402Drive:
             if index in cia402.RPDO_COM and subindex == 1:
                 self._store(index, subindex, int(value))
                 self._subscribe_rpdos()
+            if index == 0x1016 and subindex == 1:
+                producer, time_ms = cia402.split_consumer_heartbeat(int(value))
+                if time_ms and not 1 <= producer <= 127:
+                    raise SdoAbortedError(ABORT_VALUE_RANGE)
+                self._consume_heartbeat(producer if time_ms else None, time_ms)
+
+    # --- heartbeat consumer -----------------------------------------------------------------
+    def _consume_heartbeat(self, producer: int | None, time_ms: int) -> None:
+        if self._hb_producer is not None:
+            self.network.unsubscribe(0x700 + self._hb_producer, self._on_heartbeat)
+        self._hb_producer = producer
+        self.heartbeat_watch.set_time(time_ms / 1000.0 if producer is not None else 0.0)
+        if producer is not None:
+            self.network.subscribe(0x700 + producer, self._on_heartbeat)
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self._lock:
+            if self._silent() or len(data) < 1 or data[0] == NMT_INITIALISING:
+                return
+            self.heartbeat_watch.kick()
+
+    def _check_heartbeat(self) -> None:
+        if not self.heartbeat_watch.expired():
+            return
+        ms = round(self.heartbeat_watch.time * 1000)
+        self.axis.raise_alarm(ALARM_COMM_TIMEOUT, "watchdog",
+                              f"heartbeat of node {self._hb_producer} missing for {ms} ms")
 
     # --- CAN services -----------------------------------------------------------------------
     def _on_sdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -381,7 +424,8 @@ class Cia402Drive:
         rising, falling = cw & ~prev, prev & ~cw
         self._process()
         if self.state == FAULT:
-            if rising & cia402.CW_FAULT_RESET and self.axis.reset_alarm():
+            if (rising & cia402.CW_FAULT_RESET and self.heartbeat_watch.heard_since_trip()
+                    and self.axis.reset_alarm()):
                 self.state = SWITCH_ON_DISABLED
                 self._error_code = 0
                 self._homing_error = False
@@ -491,8 +535,10 @@ class Cia402Drive:
                                       struct.pack("<HB5s", code, register, payload))
 
     def _process(self) -> None:
-        """Apply axis events, injected alarms and the e-stop; enter FAULT on an alarm."""
+        """Apply axis events, injected alarms, the e-stop and the heartbeat watchdog; enter
+        FAULT on an alarm."""
         self.axis.update()
+        self._check_heartbeat()
         code = self.faults.take_drive_alarm(self.axis_name)
         if code is not None:
             self.axis.raise_alarm(code)
@@ -528,7 +574,7 @@ class Cia402Drive:
             if self.nmt_state == NMT_OPERATIONAL:
                 self._send_event_tpdos()
             period_ms = self._raw(0x1017)
-            now = time.monotonic()
+            now = self._wall()
             if period_ms and now - self._last_heartbeat >= period_ms / 1000.0:
                 self._last_heartbeat = now
                 self.network.send_message(0x700 + self.node_id, bytes([self.nmt_state]))
@@ -553,4 +599,10 @@ class Cia402Drive:
                 "homing": s.homing,
                 "moving": s.moving,
                 "alarm": s.alarm,
+                "heartbeat_consumer": {
+                    "producer": self._hb_producer,
+                    "time_s": self.heartbeat_watch.time,
+                    "monitoring": self.heartbeat_watch.monitoring,
+                    "tripped": not self.heartbeat_watch.heard_since_trip(),
+                },
             }

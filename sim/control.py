@@ -7,6 +7,9 @@ Requests and replies:
 - ``{"cmd": "status"}`` -> ``{"ok": true, "t": machine_s, "faults": {...}, "axes": {...},
   "fault_log": [...]}``;
 - ``{"cmd": "time"}`` -> ``{"ok": true, "t": machine_s}``;
+- ``{"cmd": "motion_log"}`` with optional ``"axis": "x"`` and ``"since": machine_s`` ->
+  ``{"ok": true, "time": machine_s, "axes": {"x": [...], ...}}`` (events:
+  ``sim/motion_log.py``; machine time);
 - ``{"cmd": "shutdown"}`` -> ``{"ok": true}``, then the sim exits;
 - anything else (bad JSON, unknown command, bad fault keys) ->
   ``{"ok": false, "error": "..."}``. A line longer than 64 KiB is refused and the connection
@@ -18,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import selectors
 import socket
 import threading
@@ -28,6 +32,10 @@ from sim.faults import FaultBoard, FaultCommandError
 
 _log = logging.getLogger(__name__)
 _MAX_LINE = 65536
+_KNOWN = "fault, status, time, motion_log, shutdown"
+
+MotionLogSource = Callable[[str | None, float | None], dict[str, list[dict[str, Any]]]]
+"""``(axis or None, since or None) -> {axis: events}``; raises ValueError for an unknown axis."""
 
 
 class ControlServer:
@@ -40,9 +48,11 @@ class ControlServer:
         on_shutdown: Callable[[], None],
         host: str = "127.0.0.1",
         port: int = 0,
+        motion_log: MotionLogSource | None = None,
     ) -> None:
         self.faults = faults
         self._status = status
+        self._motion_log = motion_log
         self._on_shutdown = on_shutdown
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -142,10 +152,34 @@ class ControlServer:
             }, False
         if cmd == "time":
             return {"ok": True, "t": self.faults.clock()}, False
+        if cmd == "motion_log":
+            return self._motion_log_reply(request), False
         if cmd == "shutdown":
             return {"ok": True}, True
-        known = "fault, status, time, shutdown"
-        return {"ok": False, "error": f"unknown cmd {cmd!r}; known: {known}"}, False
+        return {"ok": False, "error": f"unknown cmd {cmd!r}; known: {_KNOWN}"}, False
+
+    def _motion_log_reply(self, request: dict[str, Any]) -> dict[str, Any]:
+        if self._motion_log is None:
+            return {"ok": False, "error": "motion_log: this sim keeps no motion log"}
+        unknown = sorted(set(request) - {"cmd", "axis", "since"})
+        if unknown:
+            return {"ok": False, "error": f"motion_log: unknown key(s) {', '.join(unknown)}; "
+                                          "known: axis, since"}
+        axis = request.get("axis")
+        if axis is not None and not isinstance(axis, str):
+            return {"ok": False, "error": f"motion_log.axis must be a string, got "
+                                          f"{type(axis).__name__}"}
+        since = request.get("since")
+        if since is not None and (isinstance(since, bool) or not isinstance(since, int | float)
+                                  or not math.isfinite(since)):
+            return {"ok": False, "error": f"motion_log.since must be a finite number "
+                                          f"(machine s), got {since!r}"}
+        t = self.faults.clock()
+        try:
+            axes = self._motion_log(axis, None if since is None else float(since))
+        except ValueError as exc:
+            return {"ok": False, "error": f"motion_log: {exc}"}
+        return {"ok": True, "time": t, "axes": axes}
 
     def close(self) -> None:
         """Stop serving and close every socket. Safe to call twice."""

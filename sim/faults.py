@@ -17,11 +17,19 @@ vacuum_supply       kpa (>= 0)                            supply pressure reads 
 camera_black        camera (top|bottom), count (>= 1)     next frames are all black
 camera_missing      camera (top|bottom), count (>= 1)     next grabs return no frame
 die_missing         die (die id)                          that die is gone when picked
+vacuum_stuck        count (>= 1, default 1)               next ``count`` releases at place
+                                                          height do not release (valve
+                                                          sticks: die stays, vacuum held)
+place_slip          dx, dy (mm), dtheta (deg), count      next ``count`` dies released at
+                    (>= 1, default 1)                     place height land offset by that
 estop               on (bool)                             e-stop input pressed / released
 door                open (bool)                           door interlock open / closed
 clear               (none)                                clear every active fault, incl.
                                                           a die_missing not yet picked
 ==================  ====================================  =====================================
+
+``vacuum_stuck`` counts add up; a new ``place_slip`` replaces the offsets and count of one
+still pending. Missing ``dx``, ``dy``, ``dtheta`` are 0, but at least one must be given.
 
 Every applied fault is appended to :attr:`FaultBoard.log` as ``{"t", "kind", "detail"}``.
 """
@@ -75,6 +83,9 @@ class FaultBoard:
         self.vacuum_leak_kpa = 0.0
         self.vacuum_supply_kpa: float | None = None
         self.missing_dies: set[str] = set()
+        self._vacuum_stuck = 0
+        self._place_slip: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._place_slip_count = 0
         self.estop = False
         self.door_open = False
         self._scheduled: list[tuple[float, dict[str, Any]]] = []
@@ -162,6 +173,22 @@ class FaultBoard:
                 return "black"
             return None
 
+    def take_vacuum_stuck(self) -> bool:
+        """True if the release being made now does not release (one count used)."""
+        with self._lock:
+            if self._vacuum_stuck <= 0:
+                return False
+            self._vacuum_stuck -= 1
+            return True
+
+    def take_place_slip(self) -> tuple[float, float, float] | None:
+        """(dx mm, dy mm, dtheta deg) the die being placed now slips by, or None."""
+        with self._lock:
+            if self._place_slip_count <= 0:
+                return None
+            self._place_slip_count -= 1
+            return self._place_slip
+
     def snapshot(self) -> dict[str, Any]:
         """Active faults as plain data (for the control endpoint's ``status``)."""
         with self._lock:
@@ -181,6 +208,10 @@ class FaultBoard:
                 "vacuum_leak_kpa": self.vacuum_leak_kpa,
                 "vacuum_supply_kpa": self.vacuum_supply_kpa,
                 "missing_dies": sorted(self.missing_dies),
+                "vacuum_stuck_left": self._vacuum_stuck,
+                "place_slip": {"dx": self._place_slip[0], "dy": self._place_slip[1],
+                               "dtheta": self._place_slip[2],
+                               "left": self._place_slip_count},
                 "estop": self.estop,
                 "door_open": self.door_open,
             }
@@ -248,6 +279,21 @@ class FaultBoard:
         self.missing_dies.add(die)
         return f"die {die} missing"
 
+    def _vacuum_stuck_fault(self, c: Mapping[str, Any]) -> str:
+        count = _count(c)
+        self._vacuum_stuck += count
+        return f"vacuum valve sticks at the next {count} release(s) at place height"
+
+    def _place_slip_fault(self, c: Mapping[str, Any]) -> str:
+        if not any(k in c for k in ("dx", "dy", "dtheta")):
+            raise FaultCommandError("place_slip: give at least one of 'dx', 'dy' (mm), "
+                                    "'dtheta' (deg)")
+        dx, dy, dtheta = (_finite(c, k) for k in ("dx", "dy", "dtheta"))
+        count = _count(c)
+        self._place_slip, self._place_slip_count = (dx, dy, dtheta), count
+        return (f"next {count} place(s) slip by dx = {dx} mm, dy = {dy} mm, "
+                f"dtheta = {dtheta} deg")
+
     def _estop(self, c: Mapping[str, Any]) -> str:
         self.estop = _get(c, "on", bool)
         return "e-stop pressed" if self.estop else "e-stop released"
@@ -263,6 +309,8 @@ class FaultBoard:
         self.vacuum_leak_kpa, self.vacuum_supply_kpa = 0.0, None
         self.estop = self.door_open = False
         self.missing_dies.clear()  # pending injections; a die already gone stays gone
+        self._vacuum_stuck = 0  # a die already stuck on the nozzle stays until released
+        self._place_slip, self._place_slip_count = (0.0, 0.0, 0.0), 0
         return "all faults cleared"
 
 
@@ -276,6 +324,8 @@ _HANDLERS: dict[str, Callable[[FaultBoard, Mapping[str, Any]], str]] = {
     "camera_black": lambda b, c: b._camera(c, "black"),
     "camera_missing": lambda b, c: b._camera(c, "missing"),
     "die_missing": FaultBoard._die_missing,
+    "vacuum_stuck": FaultBoard._vacuum_stuck_fault,
+    "place_slip": FaultBoard._place_slip_fault,
     "estop": FaultBoard._estop,
     "door": FaultBoard._door,
     "clear": FaultBoard._clear,
@@ -311,6 +361,20 @@ def _positive(c: Mapping[str, Any], key: str) -> float:
     value = _get(c, key, float)
     if not value > 0:
         raise FaultCommandError(f"{c.get('kind')}.{key} must be > 0, got {value}")
+    return float(value)
+
+
+def _count(c: Mapping[str, Any]) -> int:
+    count = _get(c, "count", int, default=1)
+    if count < 1:
+        raise FaultCommandError(f"{c.get('kind')}.count must be >= 1, got {count}")
+    return int(count)
+
+
+def _finite(c: Mapping[str, Any], key: str) -> float:
+    value = _get(c, key, float, default=0.0)
+    if not math.isfinite(value):
+        raise FaultCommandError(f"{c.get('kind')}.{key} must be a finite number, got {value}")
     return float(value)
 
 

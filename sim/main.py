@@ -133,7 +133,8 @@ class Machine:
         self.camera.start()
 
         self.control = ControlServer(self.faults, self.status, self.stop_requested.set,
-                                     host=e.host, port=e.control_port)
+                                     host=e.host, port=e.control_port,
+                                     motion_log=self.motion_log)
         self._on_close(self.control.close)
         self.control.start()
 
@@ -200,6 +201,15 @@ class Machine:
         for name, can_drive in self.can_drives.items():
             out[name] = can_drive.status()
         return out
+
+    def motion_log(self, axis: str | None = None,
+                   since: float | None = None) -> dict[str, list[dict[str, Any]]]:
+        """Motion log events by axis (machine time; all axes, or ``axis`` only), at
+        ``t >= since`` if given. Raises ValueError for an unknown axis."""
+        if axis is not None and axis not in self.axes:
+            raise ValueError(f"axis must be one of {', '.join(self.axes)}, got {axis!r}")
+        names = [axis] if axis is not None else list(self.axes)
+        return {name: self.axes[name].motion_log(since) for name in names}
 
     def close(self) -> None:
         """Close everything opened, newest first. Safe to call twice."""

@@ -24,17 +24,25 @@ Behaviour (what a real AZ does, as far as the sim models it):
 - Faults from :class:`sim.faults.FaultBoard`: ``take_drive_alarm`` (enters alarm),
   ``drive_silent`` (no reply at all: :class:`DriveSilentError`), ``take_modbus_exception``
   (the next request gets that code), e-stop (alarm 0x68 while pressed).
+- Communication timeout (``comm_timeout``, ms, 0 = off): once written non-zero, every request
+  the drive receives (any function, read or write) restarts the timer; a silence longer
+  than the time raises alarm 0x85 and stops at once at the axis's quick-stop deceleration
+  (motion log stop kind "watchdog"); ALM-RST clears it. The time is WALL time (``wall``
+  clock), not machine time: the master polls on its real clock whatever the sim's time
+  scale. :meth:`AzDrive.poll` (the sim's tick) checks it, so it trips with no request at all.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Sequence
 
 from drivers.protocol import az_map
 from drivers.protocol.az_map import ORIENTAL_AZ, RegisterMap, join32, split32
 from sim.faults import FaultBoard
 from sim.motion import Axis, AxisLimitError, AxisNotReadyError
+from sim.watchdog import CommWatchdog, WallClock
 
 READ_FUNCTIONS = frozenset({3, 4})
 WRITE_FUNCTIONS = frozenset({6, 16, 23})
@@ -59,6 +67,7 @@ class AzDrive:
         axis_name: str,
         counts_per_unit: float,
         register_map: RegisterMap = ORIENTAL_AZ,
+        wall: WallClock = time.monotonic,
     ) -> None:
         if not counts_per_unit > 0:
             raise ValueError(f"counts_per_unit must be > 0, got {counts_per_unit}")
@@ -74,6 +83,7 @@ class AzDrive:
         self._input = 0
         self._estop_seen = False
         self._stop_held = False
+        self.comm_watch = CommWatchdog(wall)
         c = axis.config
         defaults = {
             "operation_data_number": 0,
@@ -182,6 +192,10 @@ class AzDrive:
             if estop or self._estop_seen:
                 self.axis.hold_estop(estop)
             self._estop_seen = estop
+            if self.comm_watch.expired():
+                ms = round(self.comm_watch.time * 1000)
+                self.axis.raise_alarm(az_map.ALARM_COMM_TIMEOUT, "watchdog",
+                                      f"no Modbus request for {ms} ms")
 
     # --- requests ---------------------------------------------------------------------------
     def handle(
@@ -195,12 +209,15 @@ class AzDrive:
         with self._lock:
             if self.faults.drive_silent(self.axis_name):
                 raise DriveSilentError(self.axis_name)
-            code = self.faults.take_modbus_exception(self.axis_name)
-            if code is not None:
-                return code
-            if values is None:
-                return self.read(address, count)
-            return self.write(address, list(values))
+            try:
+                code = self.faults.take_modbus_exception(self.axis_name)
+                if code is not None:
+                    return code
+                if values is None:
+                    return self.read(address, count)
+                return self.write(address, list(values))
+            finally:
+                self.comm_watch.kick()  # the request was received, whatever its answer
 
     def write(self, address: int, values: list[int]) -> int | None:
         """Store written words and act on them; returns an exception code or None."""
@@ -213,6 +230,8 @@ class AzDrive:
             for i, word in enumerate(values):
                 self._words[address + i] = word & 0xFFFF
             touched = {self._role_at.get(address + i) for i in range(len(values))}
+            if "comm_timeout" in touched:
+                self.comm_watch.set_time(self._value("comm_timeout") / 1000.0)
             if "operation_type" in touched and self._value("operation_type") not in (
                 az_map.OPERATION_ABSOLUTE, az_map.OPERATION_INCREMENTAL,
                 az_map.OPERATION_CONTINUOUS,
@@ -306,4 +325,6 @@ class AzDrive:
                 "moving": s.moving,
                 "alarm": s.alarm,
                 "output_status": self.output_status(),
+                "comm_timeout_s": self.comm_watch.time,
+                "comm_watch_monitoring": self.comm_watch.monitoring,
             }

@@ -15,7 +15,9 @@ position and velocity at any time are evaluated in closed form (no step-by-step 
   and take effect at their exact machine time when :meth:`Axis.update` reaches it.
 - Moves started while the axis is moving, stops and quick stops start from the current
   position and velocity and use trapezoidal segments (the jerk limit applies to rest-to-rest
-  moves only).
+  moves only). A stop while the axis is already stopping at least as hard keeps that stop.
+- Every axis keeps a :class:`sim.motion_log.MotionLog` (moves, stops, rests, machine time):
+  :meth:`Axis.motion_log`.
 """
 
 from __future__ import annotations
@@ -24,9 +26,10 @@ import bisect
 import math
 import threading
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from sim.clock import Clock
+from sim.motion_log import MotionLog, StopKind
 
 # alarm codes (the AZ list in drivers/protocol/az_map.py; the CANopen drive maps them)
 ALARM_FOLLOWING_ERROR = 0x10
@@ -368,6 +371,8 @@ class Axis:
         self._alarm_latched_cause: str | None = None
         self._events: list[_Event] = []
         self._target: float | None = None
+        self._stopping_decel: float | None = None  # decel of the stop in progress, if any
+        self._log = MotionLog()
 
     # --- state (AxisState protocol for the world) ------------------------------------------
     @property
@@ -445,6 +450,13 @@ class Axis:
                 target=self._target,
             )
 
+    def motion_log(self, since: float | None = None) -> list[dict[str, Any]]:
+        """The motion log up to now (events at machine time >= ``since`` if given)."""
+        with self._lock:
+            now = self.clock.now()
+            self.update(now)
+            return self._log.events(now, since)
+
     # --- time -------------------------------------------------------------------------------
     def update(self, t: float | None = None) -> list[int]:
         """Apply every planned event up to ``t`` (default now); returns alarm codes raised."""
@@ -453,6 +465,7 @@ class Axis:
             raised: list[int] = []
             while self._events and self._events[0].t <= now:
                 event = self._events.pop(0)
+                self._log.flush(event.t)
                 if event.kind == "homed":
                     self._homing = False
                     self._homed = True
@@ -460,6 +473,7 @@ class Axis:
                 elif event.kind == "alarm":
                     self._raise_alarm(event.code, event.t)
                     raised.append(event.code)
+            self._log.flush(now)
             return raised
 
     # --- commands ---------------------------------------------------------------------------
@@ -492,6 +506,7 @@ class Axis:
                 self._raise_alarm(ALARM_SOFTWARE_OVERTRAVEL, t)
                 return t
             self._target = target
+            self._log.move(t, self._actual.position(t), physical, speed)
             return self._start(t, physical, speed, accel, decel, c.jerk)
 
     def home(self, speed: float | None = None, accel: float | None = None) -> float:
@@ -508,24 +523,25 @@ class Axis:
             self._homing = True
             self._homed = False
             self._target = 0.0
+            self._log.move(t, self._actual.position(t), 0.0, v, "home")
             end = self._start(t, 0.0, v, a, a, None)
             self._events = [e for e in self._events if e.kind != "homed"]
             self._push(_Event(end + c.home_latch, "homed"))
             return end + c.home_latch
 
-    def stop(self, decel: float | None = None) -> None:
+    def stop(self, decel: float | None = None, detail: str = "stop") -> None:
         """Decelerate to rest now (``decel`` default: the axis's max acceleration)."""
         with self._lock:
             t = self.clock.now()
             self.update(t)
-            self._stop_at(t, decel or self.config.max_accel)
+            self._stop_at(t, decel or self.config.max_accel, "stop", detail)
 
-    def quick_stop(self, decel: float | None = None) -> None:
+    def quick_stop(self, decel: float | None = None, detail: str = "quick stop") -> None:
         """Decelerate to rest at ``decel`` (default: the quick-stop deceleration)."""
         with self._lock:
             t = self.clock.now()
             self.update(t)
-            self._stop_at(t, decel or self.config.quick_stop_decel)
+            self._stop_at(t, decel or self.config.quick_stop_decel, "quick_stop", detail)
 
     def enable(self) -> None:
         with self._lock:
@@ -534,15 +550,16 @@ class Axis:
     def disable(self) -> None:
         """De-energise: the axis quick-stops and holds no torque (stays where it stops)."""
         with self._lock:
-            self.quick_stop()
+            self.quick_stop(detail="disabled")
             self._enabled = False
 
-    def raise_alarm(self, code: int) -> None:
-        """Alarm from outside (fault injection, e-stop): quick stop now."""
+    def raise_alarm(self, code: int, cause: StopKind = "alarm", detail: str = "") -> None:
+        """Alarm from outside (fault injection, e-stop, a communication watchdog with
+        ``cause`` "watchdog"): quick stop now at the quick-stop deceleration."""
         with self._lock:
             t = self.clock.now()
             self.update(t)
-            self._raise_alarm(code, t)
+            self._raise_alarm(code, t, cause, detail)
 
     def reset_alarm(self) -> bool:
         """Clear the alarm; True if cleared (False while still in alarm, e.g. e-stop held)."""
@@ -597,6 +614,9 @@ class Axis:
         if not self._homing:
             self._events = [e for e in self._events if e.kind != "homed"]
         self._command, self._actual = command, actual
+        self._stopping_decel = None
+        self._log.cancel_rest()
+        self._log.expect_rest(max(command.t_end, actual.t_end), actual.final)
         if actual is not command:
             t_fe = _first_deviation(command, actual, c.following_window)
             if t_fe is not None:
@@ -607,17 +627,28 @@ class Axis:
             self._push(_Event(crossing, "alarm", ALARM_HARDWARE_OVERTRAVEL))
         return max(command.t_end, actual.t_end)
 
-    def _stop_at(self, t: float, decel: float) -> None:
+    def _stop_at(self, t: float, decel: float, kind: StopKind, detail: str) -> None:
+        self._events = []
+        self._homing = False
+        moving = self.is_moving(t)
+        if moving and self._stopping_decel is not None and decel <= self._stopping_decel:
+            return  # already stopping at least this hard: that stop goes on
         p, v = self._actual.position(t), self._actual.velocity(t)
         self._actual = plan_stop(t, p, v, decel)
         self._command = self._actual
-        self._events = []
-        self._homing = False
+        if not moving:
+            self._stopping_decel = None
+            return
+        self._stopping_decel = decel
+        self._log.stop(t, kind, detail, p, v)
+        self._log.cancel_rest()
+        self._log.expect_rest(self._actual.t_end, self._actual.final)
 
-    def _raise_alarm(self, code: int, t: float) -> None:
+    def _raise_alarm(self, code: int, t: float, cause: StopKind = "alarm",
+                     detail: str = "") -> None:
         if not self._alarm:
             self._alarm = code
-        self._stop_at(t, self.config.quick_stop_decel)
+        self._stop_at(t, self.config.quick_stop_decel, cause, detail or f"alarm 0x{code:02X}")
 
 
 def _first_deviation(command: Profile, actual: Profile, window: float) -> float | None:

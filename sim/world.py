@@ -17,7 +17,14 @@ Physics rules, checked on every :meth:`World.tick` and at every IO event:
 - vacuum off (or blow on) with a die at ``place_z``: the die lies where it is now ("placed"),
   on the nearest free site within ``site_capture`` if any; vacuum off elsewhere: "dropped"
   (fault ``drop``); vacuum too weak to hold (leak, low supply): dropped (fault ``drop``);
-- X or Y motion while z is below ``safe_z``: fault ``crash`` (once per episode).
+- X or Y motion while z is below ``safe_z``: fault ``crash`` (once per episode);
+- fault ``vacuum_stuck``: a release at ``place_z`` (vacuum off, or blow on) does not release:
+  the die stays on the nozzle, rides up with Z, and the nozzle vacuum keeps reading the
+  sealed level, as with a sticking valve. Switching the vacuum on again (the valve works
+  again) or a later release that is not stuck (vacuum off again after on, or blow) ends it;
+- fault ``place_slip``: a die released at ``place_z`` lands offset by (dx, dy) mm and dtheta
+  deg in the machine frame from where it would have landed; the site it lands on (if any)
+  and the cameras take the slipped pose.
 """
 
 from __future__ import annotations
@@ -80,6 +87,7 @@ class World:
         self._carried: Die | None = None
         self._vacuum = False
         self._blow = False
+        self._stuck = False  # the vacuum valve is stuck open: the carried die stays held
         self._lights = {"top": config.lights.top, "bottom": config.lights.bottom}
         self._index_started: float | None = None
         self._index_done = True
@@ -142,10 +150,11 @@ class World:
         """Vacuum valve: on may pick a die, off releases a carried one (place or drop)."""
         with self._lock:
             now = self.clock.now()
-            self._vacuum = bool(on)
+            was_on, self._vacuum = self._vacuum, bool(on)
             if on:
+                self._stuck = False  # the valve works again: vacuum on
                 self._try_pick(now)
-            elif self._carried is not None:
+            elif self._carried is not None and not (self._stuck and not was_on):
                 self._release(now, "vacuum off")
             self._update_target(now)
 
@@ -153,8 +162,8 @@ class World:
         """Blow-off valve: blowing releases a carried die like vacuum off does."""
         with self._lock:
             now = self.clock.now()
-            self._blow = bool(on)
-            if on and self._carried is not None:
+            was_on, self._blow = self._blow, bool(on)
+            if on and not was_on and self._carried is not None:
                 self._release(now, "blow-off")
             self._update_target(now)
 
@@ -317,12 +326,27 @@ class World:
         die = self._carried
         if die is None:
             return
+        z = self.axes["z"].position(now)
+        at_place = not force_drop and self._at(z, self.config.nozzle.place_z)
+        if at_place and self.faults.take_vacuum_stuck():
+            self._stuck = True
+            self._event(now, "vacuum_stuck", f"die {die.id} stayed on the nozzle at place "
+                                             f"({why}: the vacuum valve stuck)")
+            self._update_target(now)
+            self._write_truth()
+            return
+        self._stuck = False
         x, y, angle = self._carried_pose(die, now)
-        die.x, die.y, die.angle = x, y, angle
         die.rel = None
         self._carried = None
-        z = self.axes["z"].position(now)
-        if not force_drop and self._at(z, self.config.nozzle.place_z):
+        slip = self.faults.take_place_slip() if at_place else None
+        if slip is not None:
+            x, y, angle = x + slip[0], y + slip[1], angle + slip[2]
+            self._event(now, "place_slip", f"die {die.id} slipped at place by dx = {slip[0]} mm, "
+                                           f"dy = {slip[1]} mm, dtheta = {slip[2]} deg to "
+                                           f"x = {x:.4f}, y = {y:.4f}, angle = {angle:.4f}")
+        die.x, die.y, die.angle = x, y, angle
+        if at_place:
             die.state = "placed"
             site = self._site_under(x, y)
             if site is not None:
@@ -360,7 +384,9 @@ class World:
 
     def _update_target(self, now: float) -> None:
         target = 0.0
-        if self._vacuum and not self._blow:
+        if self._stuck and self._carried is not None:
+            target = self._hold_level(with_die=True)  # the stuck valve still holds the die
+        elif self._vacuum and not self._blow:
             target = self._hold_level(with_die=self._carried is not None)
         if target != self._target:
             self._p_start = self._pressure(now)
@@ -483,7 +509,8 @@ class World:
                           "index_done": self._index_done},
                 "nozzle": {"axis": list(head), "tip": list(tip),
                            "carrying": self._carried.id if self._carried else None,
-                           "vacuum": self._vacuum, "blow": self._blow},
+                           "vacuum": self._vacuum, "blow": self._blow,
+                           "valve_stuck": self._stuck},
                 "top_camera_axis": list(self.top_camera_axis(now)),
                 "marks": {"fiducial": list(self.config.marks.fiducial),
                           "reticle": list(self.config.bottom_camera.position)},
