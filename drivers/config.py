@@ -1,103 +1,59 @@
-"""The ``[drivers]`` part of station.toml as typed dataclasses, checked when loaded.
+"""The ``[drivers]`` part of station.toml as typed objects, checked when loaded.
 
-Unknown keys are rejected; every error is a :class:`DriverConfigError` whose message starts with
-the dotted key (``drivers.axes.x.scale: must be > 0, got 0``). Layout (all keys shown in the
-README)::
+The TOML tables are declarative models (:class:`drivers.config_model.ConfigModel`: unknown keys
+rejected, strict types, bounds); every error is a :class:`DriverConfigError` whose message starts
+with the dotted key (``drivers.axes.x.scale: must be > 0, got 0``). Units: mm or deg (``unit``),
+s, counts. Layout (all keys shown in the README)::
 
-    [drivers.axes.<name>]      kind = "modbus" | "canopen", unit, scale (counts/unit),
-                               default_velocity, default_accel, tolerance, + backend keys
-    [drivers.can]              interface, channel, host, port, bitrate, sync_period, ...
-    [drivers.io]               port, baudrate, timeout, retries
-    [drivers.cameras.<name>]   kind = "sim" | "opencv" | "folder", + backend keys
-    [drivers.safety]           z_axis, xy_axes, z_safe, xy_window, require_homing
-    [drivers.safety.limits.<axis>]  min, max, max_velocity, max_accel
+    [drivers.axes.<name>]      kind = "modbus" | "canopen", unit = "mm" | "deg",
+                               scale (counts/unit, > 0), default_velocity (unit/s, > 0),
+                               default_accel (unit/s^2, > 0), tolerance (unit, default 0.001),
+                               watchdog_s (s, >= 0, default 0.5; 0 = off): CANopen: the
+                               heartbeat consumer time written to the drive's 0x1016:01;
+                               Modbus: the AZ-style communication-timeout parameter,
+      modbus:                  transport = "tcp" (host = "127.0.0.1", port) | "rtu" (device,
+                               baudrate = 115200, parity = "N" | "E" | "O", stopbits = 1),
+                               device_id (1..247), timeout (s per try, 0.25), retries (0..10, 2),
+                               register_map ("oriental_az" or a table role = address),
+                               operating_current (0.1 %, 0..1000, 1000)
+      canopen:                 node_id (1..127), eds (path; default chipcell's own),
+                               homing_method (-128..127), sdo_timeout (0.3), retries (2),
+                               ack_timeout (0.3), status_timeout (1.0)
+    [drivers.can]              interface ("socketcand" | "slcan" | "socketcan" | "virtual"),
+                               channel ("can0"), host ("127.0.0.1") and port (socketcand only),
+                               bitrate (10000..1000000, 500000), sync_period (s, 0.01; 0 = none),
+                               heartbeat_s (s, >= 0, default 0.1; period of the controller's own
+                               CANopen heartbeat, 0 = none), master_node_id (1..127, default 127;
+                               the node id of that heartbeat). When a CANopen axis has
+                               watchdog_s > 0, heartbeat_s must be > 0 and at most half of it.
+    [drivers.io]               port, baudrate (115200), timeout (s, 0.2), retries (2)
+    [drivers.cameras.<name>]   kind = "sim" (host, port, camera = "top" | "bottom", default the
+                               table name) | "opencv" (source, width, height) | "folder"
+                               (path, loop = false); timeout (s, 2.0)
+    [drivers.safety]           z_axis ("z"), xy_axes (["x", "y"]), z_safe (mm, -1.0),
+                               xy_window (mm, 0.05), require_homing (true)
+    [drivers.safety.limits.<axis>]  min, max, max_velocity, max_accel (every axis needs one)
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from pydantic import BeforeValidator, Field, InstanceOf, field_validator, model_validator
 
 from drivers.can_network import INTERFACES
+from drivers.config_model import ConfigModel, FieldError, NonEmptyStr, validate
 from drivers.errors import DriverConfigError
 from drivers.protocol.az_map import ORIENTAL_AZ, RegisterMap
 from drivers.safety import AxisLimits
 
 REGISTER_MAPS: dict[str, RegisterMap] = {"oriental_az": ORIENTAL_AZ}
-_MISSING = object()
 
-
-class _Section:
-    """Reads typed keys from one table and rejects the keys nobody asked for."""
-
-    def __init__(self, data: Any, key: str) -> None:
-        if not isinstance(data, Mapping):
-            raise DriverConfigError(key, f"must be a table, got {type(data).__name__}")
-        self.data = data
-        self.key = key
-        self.used: set[str] = set()
-
-    def raw(self, name: str, default: Any) -> Any:
-        self.used.add(name)
-        if name not in self.data:
-            if default is _MISSING:
-                raise DriverConfigError(f"{self.key}.{name}", "missing")
-            return default
-        return self.data[name]
-
-    def number(self, name: str, default: Any = _MISSING, *, positive: bool = False,
-               minimum: float | None = None) -> float:
-        value = self.raw(name, default)
-        where = f"{self.key}.{name}"
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise DriverConfigError(where, f"must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise DriverConfigError(where, f"must be finite, got {value!r}")
-        if positive and not value > 0:
-            raise DriverConfigError(where, f"must be > 0, got {value!r}")
-        if minimum is not None and value < minimum:
-            raise DriverConfigError(where, f"must be >= {minimum:g}, got {value!r}")
-        return float(value)
-
-    def integer(self, name: str, default: Any = _MISSING, *, lo: int | None = None,
-                hi: int | None = None) -> int:
-        value = self.raw(name, default)
-        where = f"{self.key}.{name}"
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise DriverConfigError(where, f"must be an integer, got {value!r}")
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise DriverConfigError(where, f"must be in {lo}..{hi}, got {value}")
-        return value
-
-    def text(self, name: str, default: Any = _MISSING, choices: tuple[str, ...] | None = None
-             ) -> str:
-        value = self.raw(name, default)
-        where = f"{self.key}.{name}"
-        if not isinstance(value, str) or not value:
-            raise DriverConfigError(where, f"must be a non-empty string, got {value!r}")
-        if choices is not None and value not in choices:
-            raise DriverConfigError(where, f"must be one of {', '.join(choices)}, got {value!r}")
-        return value
-
-    def flag(self, name: str, default: Any = _MISSING) -> bool:
-        value = self.raw(name, default)
-        if not isinstance(value, bool):
-            raise DriverConfigError(f"{self.key}.{name}", f"must be true or false, got {value!r}")
-        return value
-
-    def table(self, name: str, default: Any = _MISSING) -> Mapping[str, Any]:
-        value = self.raw(name, default)
-        if not isinstance(value, Mapping):
-            raise DriverConfigError(f"{self.key}.{name}", "must be a table")
-        return value
-
-    def done(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise DriverConfigError(f"{self.key}.{unknown[0]}",
-                                    f"unknown key (known: {', '.join(sorted(self.used))})")
+Positive = Annotated[float, Field(gt=0)]
+Port = Annotated[int, Field(ge=1, le=65535)]
+Retries = Annotated[int, Field(ge=0, le=10)]
 
 
 # --- axes -------------------------------------------------------------------------------------
@@ -141,7 +97,8 @@ class CanopenConfig:
 
 @dataclass(frozen=True)
 class AxisConfig:
-    """One axis: ``kind`` "modbus" (``modbus`` set) or "canopen" (``canopen`` set)."""
+    """One axis: ``kind`` "modbus" (``modbus`` set) or "canopen" (``canopen`` set);
+    ``watchdog_s`` the drive's communication watchdog (s, 0 = off)."""
 
     name: str
     kind: str
@@ -152,99 +109,160 @@ class AxisConfig:
     tolerance: float = 0.001
     modbus: ModbusConfig | None = None
     canopen: CanopenConfig | None = None
+    watchdog_s: float = 0.5
 
 
-def _register_map(value: Any, key: str) -> RegisterMap:
+def _register_map(value: Any) -> RegisterMap:
+    if isinstance(value, RegisterMap):
+        return value
     if isinstance(value, str):
         if value not in REGISTER_MAPS:
-            raise DriverConfigError(key, f"unknown map {value!r} (known: "
-                                    f"{', '.join(REGISTER_MAPS)}) or give a table role = address")
+            raise FieldError("", f"unknown map {value!r} (known: {', '.join(REGISTER_MAPS)}) "
+                                 "or give a table role = address")
         return REGISTER_MAPS[value]
-    if isinstance(value, Mapping):
-        addresses: dict[str, int] = {}
-        for role, address in value.items():
-            if isinstance(address, str):
-                try:
-                    address = int(address, 0)
-                except ValueError:
-                    raise DriverConfigError(f"{key}.{role}",
-                                            f"bad address {address!r}") from None
-            if isinstance(address, bool) or not isinstance(address, int) \
-                    or not 0 <= address <= 0xFFFF:
-                raise DriverConfigError(f"{key}.{role}", f"must be an address 0..0xFFFF, got "
-                                        f"{address!r}")
-            addresses[role] = address
-        try:
-            return RegisterMap.from_dict("custom", addresses)
-        except ValueError as exc:
-            raise DriverConfigError(key, str(exc)) from exc
-    raise DriverConfigError(key, "must be a map name or a table of role = address")
+    if not isinstance(value, Mapping):
+        raise FieldError("", "must be a map name or a table of role = address")
+    addresses: dict[str, int] = {}
+    for role, address in value.items():
+        if isinstance(address, str):
+            try:
+                address = int(address, 0)
+            except ValueError:
+                raise FieldError(role, f"bad address {address!r}") from None
+        if isinstance(address, bool) or not isinstance(address, int) \
+                or not 0 <= address <= 0xFFFF:
+            raise FieldError(role, f"must be an address 0..0xFFFF, got {address!r}")
+        addresses[role] = address
+    try:
+        return RegisterMap.from_dict("custom", addresses)
+    except ValueError as exc:
+        raise FieldError("", str(exc)) from exc
 
 
-def _axis(name: str, data: Any, key: str) -> AxisConfig:
-    s = _Section(data, key)
-    kind = s.text("kind", choices=("modbus", "canopen"))
-    unit = s.text("unit", choices=("mm", "deg"))
-    common = dict(
-        name=name, kind=kind, unit=unit, scale=s.number("scale", positive=True),
-        default_velocity=s.number("default_velocity", positive=True),
-        default_accel=s.number("default_accel", positive=True),
-        tolerance=s.number("tolerance", 0.001, positive=True),
-    )
-    if kind == "modbus":
-        transport = s.text("transport", choices=("tcp", "rtu"))
-        modbus = ModbusConfig(
-            transport=transport,
-            device_id=s.integer("device_id", lo=1, hi=247),
-            host=s.text("host", "127.0.0.1") if transport == "tcp" else "",
-            port=s.integer("port", lo=1, hi=65535) if transport == "tcp" else 0,
-            device=s.text("device") if transport == "rtu" else "",
-            baudrate=s.integer("baudrate", 115200, lo=300) if transport == "rtu" else 115200,
-            parity=s.text("parity", "N", ("N", "E", "O")) if transport == "rtu" else "N",
-            stopbits=s.integer("stopbits", 1, lo=1, hi=2) if transport == "rtu" else 1,
-            timeout=s.number("timeout", 0.25, positive=True),
-            retries=s.integer("retries", 2, lo=0, hi=10),
-            register_map=_register_map(s.raw("register_map", "oriental_az"),
-                                       f"{key}.register_map"),
-            operating_current=s.integer("operating_current", 1000, lo=0, hi=1000),
-        )
-        s.done()
-        return AxisConfig(**common, modbus=modbus)  # type: ignore[arg-type]
-    method = s.raw("homing_method", None)
-    canopen = CanopenConfig(
-        node_id=s.integer("node_id", lo=1, hi=127),
-        eds=s.text("eds") if "eds" in s.data else None,
-        homing_method=None if method is None else s.integer("homing_method", lo=-128, hi=127),
-        sdo_timeout=s.number("sdo_timeout", 0.3, positive=True),
-        retries=s.integer("retries", 2, lo=0, hi=10),
-        ack_timeout=s.number("ack_timeout", 0.3, positive=True),
-        status_timeout=s.number("status_timeout", 1.0, positive=True),
-    )
-    s.done()
-    return AxisConfig(**common, canopen=canopen)  # type: ignore[arg-type]
+class _AxisEntry(ConfigModel):
+    """Keys every axis has."""
+
+    unit: Literal["mm", "deg"]
+    scale: Positive
+    default_velocity: Positive
+    default_accel: Positive
+    tolerance: Positive = 0.001
+    watchdog_s: float = Field(0.5, ge=0)
+
+    def _common(self, name: str, kind: str) -> dict[str, Any]:
+        return dict(name=name, kind=kind, unit=self.unit, scale=self.scale,
+                    default_velocity=self.default_velocity, default_accel=self.default_accel,
+                    tolerance=self.tolerance, watchdog_s=self.watchdog_s)
+
+
+class _ModbusEntry(_AxisEntry):
+    kind: Literal["modbus"]
+    device_id: int = Field(ge=1, le=247)
+    timeout: Positive = 0.25
+    retries: Retries = 2
+    register_map: Annotated[InstanceOf[RegisterMap], BeforeValidator(_register_map)] = \
+        ORIENTAL_AZ
+    operating_current: int = Field(1000, ge=0, le=1000)
+
+    def _modbus(self, **link: Any) -> dict[str, Any]:
+        return dict(device_id=self.device_id, timeout=self.timeout, retries=self.retries,
+                    register_map=self.register_map, operating_current=self.operating_current,
+                    **link)
+
+
+class _TcpEntry(_ModbusEntry):
+    transport: Literal["tcp"]
+    host: NonEmptyStr = "127.0.0.1"
+    port: Port
+
+    def build(self, name: str) -> AxisConfig:
+        modbus = ModbusConfig(**self._modbus(transport="tcp", host=self.host, port=self.port))
+        return AxisConfig(**self._common(name, "modbus"), modbus=modbus)
+
+
+class _RtuEntry(_ModbusEntry):
+    transport: Literal["rtu"]
+    device: NonEmptyStr
+    baudrate: int = Field(115200, ge=300)
+    parity: Literal["N", "E", "O"] = "N"
+    stopbits: int = Field(1, ge=1, le=2)
+
+    def build(self, name: str) -> AxisConfig:
+        modbus = ModbusConfig(**self._modbus(
+            transport="rtu", host="", port=0, device=self.device, baudrate=self.baudrate,
+            parity=self.parity, stopbits=self.stopbits))
+        return AxisConfig(**self._common(name, "modbus"), modbus=modbus)
+
+
+class _CanopenEntry(_AxisEntry):
+    kind: Literal["canopen"]
+    node_id: int = Field(ge=1, le=127)
+    eds: NonEmptyStr | None = None
+    homing_method: Annotated[int, Field(ge=-128, le=127)] | None = None
+    sdo_timeout: Positive = 0.3
+    retries: Retries = 2
+    ack_timeout: Positive = 0.3
+    status_timeout: Positive = 1.0
+
+    def build(self, name: str) -> AxisConfig:
+        canopen = CanopenConfig(
+            node_id=self.node_id, eds=self.eds, homing_method=self.homing_method,
+            sdo_timeout=self.sdo_timeout, retries=self.retries, ack_timeout=self.ack_timeout,
+            status_timeout=self.status_timeout)
+        return AxisConfig(**self._common(name, "canopen"), canopen=canopen)
+
+
+_ModbusEntries = Annotated[_TcpEntry | _RtuEntry, Field(discriminator="transport")]
+_AxisEntries = Annotated[_ModbusEntries | _CanopenEntry, Field(discriminator="kind")]
 
 
 # --- bus, IO, cameras, safety ------------------------------------------------------------------
-@dataclass(frozen=True)
-class CanConfig:
-    """The CAN network of the CANopen axes (see drivers/can_network.py for interfaces)."""
+class CanConfig(ConfigModel):
+    """The CAN network of the CANopen axes (see drivers/can_network.py for interfaces);
+    ``heartbeat_s`` the controller's own heartbeat period (s, 0 = none) as node
+    ``master_node_id``."""
 
     interface: str = "socketcand"
-    channel: str = "can0"
-    host: str | None = None
-    port: int | None = None
-    bitrate: int = 500_000
-    sync_period: float = 0.01
+    channel: NonEmptyStr = "can0"
+    host: NonEmptyStr | None = None
+    port: Port | None = None
+    bitrate: int = Field(500_000, ge=10_000, le=1_000_000)
+    sync_period: float = Field(0.01, ge=0)
+    heartbeat_s: float = Field(0.1, ge=0)
+    master_node_id: int = Field(127, ge=1, le=127)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_host(cls, data: Any) -> Any:
+        if isinstance(data, Mapping) and data.get("interface", "socketcand") == "socketcand":
+            return {"host": "127.0.0.1", **data}
+        return data
+
+    @field_validator("interface")
+    @classmethod
+    def _known_interface(cls, value: str) -> str:
+        if value not in INTERFACES:
+            raise ValueError(f"must be one of {', '.join(INTERFACES)}, got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _socketcand_endpoint(self) -> CanConfig:
+        if self.interface == "socketcand" and self.port is None:
+            raise FieldError("port", "missing (socketcand needs host and port)")
+        if self.interface != "socketcand":
+            for name in ("host", "port"):
+                if getattr(self, name) is not None:
+                    raise FieldError(name, 'unknown key (only with interface = "socketcand")')
+        return self
 
 
-@dataclass(frozen=True)
-class IoConfig:
+class IoConfig(ConfigModel):
     """The IO board's serial port."""
 
-    port: str = ""
-    baudrate: int = 115200
-    timeout: float = 0.2
-    retries: int = 2
+    port: NonEmptyStr
+    baudrate: int = Field(115200, ge=300)
+    timeout: Positive = 0.2
+    retries: Retries = 2
 
 
 @dataclass(frozen=True)
@@ -265,6 +283,52 @@ class CameraConfig:
     timeout: float = 2.0
 
 
+class _CameraEntry(ConfigModel):
+    timeout: Positive = 2.0
+
+
+class _SimCameraEntry(_CameraEntry):
+    kind: Literal["sim"]
+    host: NonEmptyStr = "127.0.0.1"
+    port: Port
+    camera: Literal["top", "bottom"] | None = None  # None: the table's name
+
+    def build(self, name: str) -> CameraConfig:
+        return CameraConfig(name, "sim", host=self.host, port=self.port,
+                            camera=self.camera or name, timeout=self.timeout)
+
+
+def _source(value: Any) -> Any:
+    if isinstance(value, bool) or not isinstance(value, int | str) or value == "":
+        raise ValueError("must be a device index or a URL/path")
+    return value
+
+
+class _OpencvCameraEntry(_CameraEntry):
+    kind: Literal["opencv"]
+    source: Annotated[int | str, BeforeValidator(_source)]
+    width: Annotated[int, Field(ge=1)] | None = None
+    height: Annotated[int, Field(ge=1)] | None = None
+
+    def build(self, name: str) -> CameraConfig:
+        return CameraConfig(name, "opencv", source=self.source, width=self.width,
+                            height=self.height, timeout=self.timeout)
+
+
+class _FolderCameraEntry(_CameraEntry):
+    kind: Literal["folder"]
+    path: NonEmptyStr
+    loop: bool = False
+
+    def build(self, name: str) -> CameraConfig:
+        return CameraConfig(name, "folder", path=self.path, loop=self.loop,
+                            timeout=self.timeout)
+
+
+_CameraEntries = Annotated[_SimCameraEntry | _OpencvCameraEntry | _FolderCameraEntry,
+                           Field(discriminator="kind")]
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """Soft limits per axis and the Z-down interlock (mm)."""
@@ -277,79 +341,81 @@ class SafetyConfig:
     require_homing: bool = True
 
 
-def _can(data: Any, key: str) -> CanConfig:
-    s = _Section(data, key)
-    interface = s.text("interface", "socketcand", INTERFACES)
-    cfg = CanConfig(
-        interface=interface,
-        channel=s.text("channel", "can0"),
-        host=s.text("host", "127.0.0.1") if interface == "socketcand" else None,
-        port=s.integer("port", lo=1, hi=65535) if interface == "socketcand" else None,
-        bitrate=s.integer("bitrate", 500_000, lo=10_000, hi=1_000_000),
-        sync_period=s.number("sync_period", 0.01, minimum=0.0),
-    )
-    s.done()
-    return cfg
+class _LimitsEntry(ConfigModel):
+    min: float
+    max: float
+    max_velocity: Positive
+    max_accel: Positive
+
+    @model_validator(mode="after")
+    def _ordered(self) -> _LimitsEntry:
+        if not self.min < self.max:
+            raise FieldError("max", f"must be > min ({self.min:g}), got {self.max:g}")
+        return self
 
 
-def _io(data: Any, key: str) -> IoConfig:
-    s = _Section(data, key)
-    cfg = IoConfig(port=s.text("port"), baudrate=s.integer("baudrate", 115200, lo=300),
-                   timeout=s.number("timeout", 0.2, positive=True),
-                   retries=s.integer("retries", 2, lo=0, hi=10))
-    s.done()
-    return cfg
+def _names(value: Any) -> Any:
+    if not isinstance(value, list | tuple) or not all(isinstance(a, str) for a in value):
+        raise ValueError("must be a list of axis names")
+    return tuple(value)
 
 
-def _camera(name: str, data: Any, key: str) -> CameraConfig:
-    s = _Section(data, key)
-    kind = s.text("kind", choices=("sim", "opencv", "folder"))
-    timeout = s.number("timeout", 2.0, positive=True)
-    if kind == "sim":
-        cfg = CameraConfig(name, kind, host=s.text("host", "127.0.0.1"),
-                           port=s.integer("port", lo=1, hi=65535),
-                           camera=s.text("camera", name, ("top", "bottom")), timeout=timeout)
-    elif kind == "opencv":
-        source = s.raw("source", _MISSING)
-        if isinstance(source, bool) or not isinstance(source, int | str) or source == "":
-            raise DriverConfigError(f"{key}.source", "must be a device index or a URL/path")
-        width = s.integer("width", lo=1) if "width" in s.data else None
-        height = s.integer("height", lo=1) if "height" in s.data else None
-        cfg = CameraConfig(name, kind, source=source, width=width, height=height,
-                           timeout=timeout)
-    else:
-        cfg = CameraConfig(name, kind, path=s.text("path"), loop=s.flag("loop", False),
-                           timeout=timeout)
-    s.done()
-    return cfg
+class _SafetyTable(ConfigModel):
+    limits: dict[str, _LimitsEntry] = Field(default_factory=dict)
+    z_axis: NonEmptyStr = "z"
+    xy_axes: Annotated[tuple[str, ...], BeforeValidator(_names)] = ("x", "y")
+    z_safe: float = -1.0
+    xy_window: float = Field(0.05, ge=0)
+    require_homing: bool = True
+
+    def build(self) -> SafetyConfig:
+        limits = {axis: AxisLimits(e.min, e.max, e.max_velocity, e.max_accel)
+                  for axis, e in self.limits.items()}
+        return SafetyConfig(limits=limits, z_axis=self.z_axis, xy_axes=self.xy_axes,
+                            z_safe=self.z_safe, xy_window=self.xy_window,
+                            require_homing=self.require_homing)
 
 
-def _safety(data: Any, key: str, axes: Mapping[str, AxisConfig]) -> SafetyConfig:
-    s = _Section(data, key)
-    limits: dict[str, AxisLimits] = {}
-    table = s.table("limits", {})
-    for axis, entry in table.items():
-        ls = _Section(entry, f"{key}.limits.{axis}")
-        lo, hi = ls.number("min"), ls.number("max")
-        if not lo < hi:
-            raise DriverConfigError(f"{key}.limits.{axis}.max", f"must be > min ({lo:g}), got "
-                                    f"{hi:g}")
-        limits[axis] = AxisLimits(lo, hi, ls.number("max_velocity", positive=True),
-                                  ls.number("max_accel", positive=True))
-        ls.done()
-    for axis in axes:
-        if axis not in limits:
-            raise DriverConfigError(f"{key}.limits.{axis}", "missing (every axis needs soft "
-                                    "limits)")
-    xy = s.raw("xy_axes", ["x", "y"])
-    if not isinstance(xy, list | tuple) or not all(isinstance(a, str) for a in xy):
-        raise DriverConfigError(f"{key}.xy_axes", "must be a list of axis names")
-    cfg = SafetyConfig(limits=limits, z_axis=s.text("z_axis", "z"), xy_axes=tuple(xy),
-                       z_safe=s.number("z_safe", -1.0),
-                       xy_window=s.number("xy_window", 0.05, minimum=0.0),
-                       require_homing=s.flag("require_homing", True))
-    s.done()
-    return cfg
+class _DriversTable(ConfigModel):
+    """The whole ``[drivers]`` table, with the rules that span its parts."""
+
+    axes: dict[str, _AxisEntries]
+    can: CanConfig | None = None
+    io: IoConfig
+    cameras: dict[str, _CameraEntries] = Field(default_factory=dict)
+    safety: _SafetyTable
+
+    @model_validator(mode="after")
+    def _consistent(self) -> _DriversTable:
+        if not self.axes:
+            raise FieldError("axes", "needs at least one axis")
+        for name in self.axes:
+            if name not in self.safety.limits:
+                raise FieldError(f"safety.limits.{name}",
+                                 "missing (every axis needs soft limits)")
+        for name, cam in self.cameras.items():
+            if isinstance(cam, _SimCameraEntry) and cam.camera is None \
+                    and name not in ("top", "bottom"):
+                raise FieldError(f"cameras.{name}.camera",
+                                 "missing (the table is not named top or bottom)")
+        canopen = {n: a for n, a in self.axes.items() if isinstance(a, _CanopenEntry)}
+        if not canopen:
+            return self
+        if self.can is None:
+            raise FieldError("can", "missing (CANopen axes need a CAN network)")
+        for name, axis in canopen.items():
+            if axis.node_id == self.can.master_node_id:
+                raise FieldError("can.master_node_id",
+                                 f"same node id as axis {name} ({axis.node_id})")
+        watched = {n: a.watchdog_s for n, a in canopen.items() if a.watchdog_s > 0}
+        if watched:
+            name = min(watched, key=watched.__getitem__)
+            hb, limit = self.can.heartbeat_s, watched[name] / 2
+            if not 0 < hb <= limit:
+                raise FieldError("can.heartbeat_s",
+                                 f"must be > 0 and <= {limit:g} (half of axes.{name}."
+                                 f"watchdog_s = {watched[name]:g}), got {hb:g}")
+        return self
 
 
 @dataclass
@@ -365,28 +431,19 @@ class DriversConfig:
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any], key: str = "drivers") -> DriversConfig:
         """Check and build from the ``[drivers]`` table (DriverConfigError naming the key)."""
-        s = _Section(d, key)
-        axes_table = s.table("axes")
-        axes = {name: _axis(name, entry, f"{key}.axes.{name}")
-                for name, entry in axes_table.items()}
-        if not axes:
-            raise DriverConfigError(f"{key}.axes", "needs at least one axis")
-        can_table = s.table("can", {})
-        if any(a.kind == "canopen" for a in axes.values()) and not can_table:
-            raise DriverConfigError(f"{key}.can", "missing (CANopen axes need a CAN network)")
-        can = _can(can_table, f"{key}.can") if can_table else CanConfig()
-        io = _io(s.table("io"), f"{key}.io")
-        cameras = {name: _camera(name, entry, f"{key}.cameras.{name}")
-                   for name, entry in s.table("cameras", {}).items()}
-        safety = _safety(s.table("safety"), f"{key}.safety", axes)
-        s.done()
-        return cls(axes, can, io, cameras, safety)
+        t = validate(_DriversTable, d, error=DriverConfigError, prefix=key)
+        axes = {name: entry.build(name) for name, entry in t.axes.items()}
+        # no CANopen axis: the bus is never opened, its defaults stand unchecked
+        can = t.can if t.can is not None else CanConfig.model_construct()
+        cameras = {name: entry.build(name) for name, entry in t.cameras.items()}
+        return cls(axes, can, t.io, cameras, t.safety.build())
 
     @classmethod
     def for_sim(cls, ready: Mapping[str, Any], *, modbus: str = "tcp",
                 can: str = "socketcand") -> DriversConfig:
         """The config of the default machine (machine.md) served by a ``chipcell-sim`` whose
-        ready line is ``ready``; ``modbus`` "tcp" | "rtu", ``can`` "socketcand" | "slcan"."""
+        ready line is ``ready``; ``modbus`` "tcp" | "rtu", ``can`` "socketcand" | "slcan".
+        Every axis gets ``watchdog_s`` = 0.5 s, the CAN heartbeat 0.1 s."""
         return cls.from_mapping(sim_mapping(ready, modbus=modbus, can=can))
 
 
@@ -398,6 +455,10 @@ MACHINE_AXES: dict[str, dict[str, Any]] = {
     "theta": {"unit": "deg", "scale": 1000.0, "min": -200.0, "max": 200.0, "v": 720.0,
               "a": 7200.0},
 }
+
+
+SIM_WATCHDOG_S = 0.5  # s, every axis of the sim's machine
+SIM_HEARTBEAT_S = 0.1  # s, the controller's CANopen heartbeat against the sim
 
 
 def sim_mapping(ready: Mapping[str, Any], *, modbus: str = "tcp", can: str = "socketcand"
@@ -414,7 +475,8 @@ def sim_mapping(ready: Mapping[str, Any], *, modbus: str = "tcp", can: str = "so
             m = MACHINE_AXES[name]
             entry: dict[str, Any] = {"kind": "modbus", "unit": m["unit"], "scale": m["scale"],
                                      "default_velocity": m["v"], "default_accel": m["a"],
-                                     "device_id": dev, "transport": modbus}
+                                     "device_id": dev, "transport": modbus,
+                                     "watchdog_s": SIM_WATCHDOG_S}
             if modbus == "tcp":
                 entry.update(host=mb["tcp"]["host"], port=mb["tcp"]["port"])
             else:
@@ -424,15 +486,15 @@ def sim_mapping(ready: Mapping[str, Any], *, modbus: str = "tcp", can: str = "so
             m = MACHINE_AXES[name]
             axes[name] = {"kind": "canopen", "unit": m["unit"], "scale": m["scale"],
                           "default_velocity": m["v"], "default_accel": m["a"],
-                          "node_id": node, "eds": cn["eds"]}
+                          "node_id": node, "eds": cn["eds"], "watchdog_s": SIM_WATCHDOG_S}
         if can == "socketcand":
             can_table = {"interface": "socketcand", "host": cn["socketcand"]["host"],
                          "port": cn["socketcand"]["port"],
                          "channel": cn["socketcand"].get("channel", "can0"),
-                         "bitrate": cn["bitrate"]}
+                         "bitrate": cn["bitrate"], "heartbeat_s": SIM_HEARTBEAT_S}
         else:
             can_table = {"interface": "slcan", "channel": cn["slcan"]["port"],
-                         "bitrate": cn["bitrate"]}
+                         "bitrate": cn["bitrate"], "heartbeat_s": SIM_HEARTBEAT_S}
         cameras = {name: {"kind": "sim", "host": ready["camera"]["host"],
                           "port": ready["camera"]["port"], "camera": name}
                    for name in ("top", "bottom")}

@@ -161,10 +161,10 @@ def _pydantic_message(ctx: Mapping[str, Any], got: Any, err: Any) -> str:
 _Msg = Callable[[Mapping[str, Any], Any, Any], str]
 _MESSAGES: dict[str, _Msg] = {
     "missing": lambda c, g, e: "missing",
-    "greater_than": lambda c, g, e: f"must be > {c['gt']}, got {g!r}",
-    "greater_than_equal": lambda c, g, e: f"must be >= {c['ge']}, got {g!r}",
-    "less_than": lambda c, g, e: f"must be < {c['lt']}, got {g!r}",
-    "less_than_equal": lambda c, g, e: f"must be <= {c['le']}, got {g!r}",
+    "greater_than": lambda c, g, e: f"must be > {_num(c['gt'])}, got {g!r}",
+    "greater_than_equal": lambda c, g, e: f"must be >= {_num(c['ge'])}, got {g!r}",
+    "less_than": lambda c, g, e: f"must be < {_num(c['lt'])}, got {g!r}",
+    "less_than_equal": lambda c, g, e: f"must be <= {_num(c['le'])}, got {g!r}",
     "float_type": lambda c, g, e: f"must be a number, got {g!r}",
     "finite_number": lambda c, g, e: f"must be finite, got {g!r}",
     "int_type": lambda c, g, e: f"must be an integer, got {g!r}",
@@ -178,6 +178,10 @@ _MESSAGES: dict[str, _Msg] = {
     "list_type": lambda c, g, e: f"must be an array, got {type(g).__name__}",
     "tuple_type": lambda c, g, e: f"must be an array, got {type(g).__name__}",
 }
+
+
+def _num(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def _join(prefix: str, parts: list[str]) -> str:
