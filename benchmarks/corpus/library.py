@@ -20,6 +20,7 @@ thin (3 px) or thick (10 px) strokes, with or without a surrounding square frame
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,7 +50,7 @@ def place_shape(shape: Shape, x: float, y: float, angle_deg: float) -> Shape:
     return np.asarray(shape, dtype=np.float64) @ rot.T + np.array([x, y])
 
 
-def place(layers: list[Layer], x: float, y: float, angle_deg: float) -> list[Layer]:
+def place(layers: Sequence[Layer], x: float, y: float, angle_deg: float) -> list[Layer]:
     """Every layer moved to pose (x, y, angle)."""
     return [(place_shape(s, x, y, angle_deg), g) for s, g in layers]
 
@@ -97,7 +98,7 @@ def _leads_on_side(
     return out
 
 
-def _turn(layers: list[Layer], quarter: int) -> list[Layer]:
+def _turn(layers: Sequence[Layer], quarter: int) -> list[Layer]:
     return place(layers, 0.0, 0.0, 90.0 * quarter)
 
 
@@ -239,7 +240,7 @@ def mark(kind: str, bright: bool, stroke: float, framed: bool, arm: float = 36.0
         period = 90.0 if kind == "plus" else 360.0
     extent = arm + 14.0
     if framed:
-        f = arm + 10.0 if kind != "L" else arm + 10.0
+        f = arm + 10.0
         cx = 0.0 if kind != "L" else arm / 2.0
         t = 2.0
         layers += [(rect(2 * f, t, cx, cx - f), fg), (rect(2 * f, t, cx, cx + f), fg),

@@ -192,7 +192,7 @@ def render_fine(
         a0, a1 = max(r0 - halo_px, 0), min(r1 + halo_px, h)  # strip rows with halo
         c0, c1 = 0, w
         fy0, fy1 = a0 * FINE, a1 * FINE
-        fine = np.full((fy1 - fy0, (c1 - c0) * FINE), background, np.float32)
+        fine: np.ndarray = np.full((fy1 - fy0, (c1 - c0) * FINE), background, np.float32)
         for kind, obj, box, grey in prepared:
             bx0 = max(int(np.floor(_to_fine(box[0]))) - 1, 0)
             bx1 = min(int(np.ceil(_to_fine(box[2]))) + 2, w * FINE)

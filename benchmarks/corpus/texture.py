@@ -23,7 +23,7 @@ PHOTOS: tuple[str, ...] = ("camera", "coins", "text", "page", "moon")
 UP = 4  # upsampling factor of the scene
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def photo(name: str) -> np.ndarray:
     """A bundled scikit-image photograph as a grey uint8 array (read-only)."""
     from skimage import data  # imported here: only the texture suite needs scikit-image
@@ -50,7 +50,7 @@ class Motion:
     def matrix(self) -> np.ndarray:
         """2x3 affine matrix of the motion in output pixels."""
         m = cv2.getRotationMatrix2D(self.centre, self.angle, self.scale)
-        m[:, 2] += self.shift
+        m[:, 2] += np.asarray(self.shift, dtype=np.float64)
         return m
 
     def apply(self, points: np.ndarray) -> np.ndarray:
