@@ -2,18 +2,27 @@
 
 These are design values (drawings, datasheets), never measurements: the calibration routine
 measures the real ones. Lengths are mm in the machine frame (x right, y away from the operator,
-z up, 0 = nozzle fully up), angles degrees CCW seen from above, pixel sizes um/px.
+z up, 0 = nozzle fully up), angles degrees CCW seen from above, pixel sizes um/px. Every key is
+optional (defaults: the standard machine, below); unknown keys are rejected.
+
+Field bounds hold for every :class:`NominalGeometry`; the height order (``z_travel`` and
+``z_tip_view`` at or above ``z_safe``) is a rule of the config file, checked by
+:meth:`NominalGeometry.from_mapping`, so code may still build an unsafe geometry on purpose
+(e.g. to test the calibration routine's own guard).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, Field, model_validator
+
+from drivers.config_model import ConfigModel, FieldError, FloatPair, IntPair, keyed, validate
 
 #: allowed values of the ``*_image_y_axis`` keys: the machine direction of image y (down)
 IMAGE_Y_AXES = ("+y", "-y")
+ImageYAxis = Literal["+y", "-y"]
 
 
 class GeometryConfigError(ValueError):
@@ -21,32 +30,48 @@ class GeometryConfigError(ValueError):
     with the dotted key (``geometry.top_pixel_um: ...``)."""
 
 
-@dataclass(frozen=True)
-class NominalGeometry:
+def _image_size(value: tuple[int, int]) -> tuple[int, int]:
+    if value[0] < 16 or value[1] < 16:
+        raise ValueError("must be at least 16 x 16 px")
+    return value
+
+
+def _z_height(value: float) -> float:
+    if value > 0.5:
+        raise ValueError(f"z heights are <= 0 (0 = fully up), got {value:g}")
+    return value
+
+
+ImageSize = Annotated[IntPair, AfterValidator(_image_size)]
+ZHeight = Annotated[float, AfterValidator(_z_height)]
+Positive = Annotated[float, Field(gt=0)]
+
+
+class NominalGeometry(ConfigModel):
     """Nominal (design) geometry of one station; defaults are the standard machine."""
 
     # top (down-looking) camera, on the head
-    top_camera_offset: tuple[float, float] = (-40.0, 0.0)  # camera axis - nozzle axis, mm
-    top_pixel_um: float = 5.0
-    top_image_size: tuple[int, int] = (800, 800)  # (width, height) px
+    top_camera_offset: FloatPair = (-40.0, 0.0)  # camera axis - nozzle axis, mm
+    top_pixel_um: Positive = 5.0
+    top_image_size: ImageSize = (800, 800)  # (width, height) px
     top_rotation_deg: float = 0.0  # machine angle of the image x axis
-    top_image_y_axis: str = "-y"  # image y (down) runs along machine -y
+    top_image_y_axis: ImageYAxis = "-y"  # image y (down) runs along machine -y
     # bottom (up-looking) camera, fixed
-    bottom_camera_xy: tuple[float, float] = (150.0, 20.0)  # optical axis, mm
-    bottom_pixel_um: float = 5.0
-    bottom_image_size: tuple[int, int] = (640, 640)
+    bottom_camera_xy: FloatPair = (150.0, 20.0)  # optical axis, mm
+    bottom_pixel_um: Positive = 5.0
+    bottom_image_size: ImageSize = (640, 640)
     bottom_rotation_deg: float = 0.0
-    bottom_image_y_axis: str = "+y"  # looking up, the image is mirrored
+    bottom_image_y_axis: ImageYAxis = "+y"  # looking up, the image is mirrored
     # marks
-    fiducial_xy: tuple[float, float] = (20.0, 20.0)  # machine fiducial cross on the bed
-    reticle_xy: tuple[float, float] = (150.0, 20.0)  # cross on the bottom camera window
-    nozzle_tip_diameter_mm: float = 0.4
+    fiducial_xy: FloatPair = (20.0, 20.0)  # machine fiducial cross on the bed
+    reticle_xy: FloatPair = (150.0, 20.0)  # cross on the bottom camera window
+    nozzle_tip_diameter_mm: Positive = 0.4
     # z heights, mm (0 = fully up)
-    z_safe: float = -1.0  # XY motion allowed at or above this
-    z_travel: float = 0.0  # height used for XY moves
-    z_pick: float = -8.0
-    z_place: float = -8.0
-    z_tip_view: float = 0.0  # nozzle height when the bottom camera looks at the tip
+    z_safe: ZHeight = -1.0  # XY motion allowed at or above this
+    z_travel: ZHeight = 0.0  # height used for XY moves
+    z_pick: ZHeight = -8.0
+    z_place: ZHeight = -8.0
+    z_tip_view: ZHeight = 0.0  # nozzle height when the bottom camera looks at the tip
 
     @property
     def top_pixel_mm(self) -> float:
@@ -69,74 +94,21 @@ class NominalGeometry:
         """
         if d is None:
             return cls()
-        if not isinstance(d, Mapping):
-            raise GeometryConfigError(f"{section}: must be a table, got {type(d).__name__}")
-        known = {f.name: f for f in fields(cls)}
-        values: dict[str, Any] = {}
-        for key, raw in d.items():
-            where = f"{section}.{key}"
-            if key not in known:
-                raise GeometryConfigError(
-                    f"{where}: unknown key (known: {', '.join(sorted(known))})"
-                )
-            default = getattr(cls(), key)
-            if isinstance(default, str):
-                if raw not in IMAGE_Y_AXES:
-                    raise GeometryConfigError(
-                        f"{where}: must be one of {IMAGE_Y_AXES}, got {raw!r}"
-                    )
-                values[key] = raw
-            elif isinstance(default, tuple):
-                values[key] = _pair(raw, where, integer=isinstance(default[0], int))
-            else:
-                values[key] = _number(raw, where)
-        geometry = cls(**values)
-        geometry._check(section)
-        return geometry
-
-    def _check(self, section: str) -> None:
-        for key in ("top_pixel_um", "bottom_pixel_um", "nozzle_tip_diameter_mm"):
-            if getattr(self, key) <= 0:
-                raise GeometryConfigError(f"{section}.{key}: must be > 0, got {getattr(self, key)}")
-        for key in ("top_image_size", "bottom_image_size"):
-            w, h = getattr(self, key)
-            if w < 16 or h < 16:
-                raise GeometryConfigError(f"{section}.{key}: must be at least 16 x 16 px")
-        for key in ("z_safe", "z_travel", "z_pick", "z_place", "z_tip_view"):
-            if getattr(self, key) > 0.5:
-                raise GeometryConfigError(
-                    f"{section}.{key}: z heights are <= 0 (0 = fully up), got {getattr(self, key)}"
-                )
-        for key in ("z_travel", "z_tip_view"):
-            if getattr(self, key) < self.z_safe:
-                raise GeometryConfigError(
-                    f"{section}.{key}: must be at or above z_safe ({self.z_safe}), "
-                    f"got {getattr(self, key)}"
-                )
+        table = validate(_GeometryTable, d, error=keyed(GeometryConfigError), prefix=section)
+        return cls(**{name: getattr(table, name) for name in cls.model_fields})
 
     def to_mapping(self) -> dict[str, Any]:
         """The [geometry] table that :meth:`from_mapping` reads back to an equal object."""
-        out: dict[str, Any] = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
-        return out
+        return {name: list(v) if isinstance(v, tuple) else v for name, v in self}
 
 
-def _number(raw: Any, where: str) -> float:
-    if isinstance(raw, bool) or not isinstance(raw, int | float):
-        raise GeometryConfigError(f"{where}: must be a number, got {raw!r}")
-    value = float(raw)
-    if not math.isfinite(value):
-        raise GeometryConfigError(f"{where}: must be finite, got {raw!r}")
-    return value
+class _GeometryTable(NominalGeometry):
+    """The [geometry] table: the fields plus the height order a config must keep."""
 
-
-def _pair(raw: Any, where: str, integer: bool) -> tuple[Any, Any]:
-    if isinstance(raw, str | bytes) or not isinstance(raw, list | tuple) or len(raw) != 2:
-        raise GeometryConfigError(f"{where}: must be a pair [a, b], got {raw!r}")
-    if integer:
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in raw):
-            raise GeometryConfigError(f"{where}: must be two integers, got {raw!r}")
-        return int(raw[0]), int(raw[1])
-    return _number(raw[0], where), _number(raw[1], where)
+    @model_validator(mode="after")
+    def _heights_ordered(self) -> _GeometryTable:
+        for key in ("z_travel", "z_tip_view"):
+            if getattr(self, key) < self.z_safe:
+                raise FieldError(key, f"must be at or above z_safe ({self.z_safe:g}), "
+                                      f"got {getattr(self, key):g}")
+        return self

@@ -68,16 +68,28 @@ def _nonblank(value: str) -> str:
 NonEmptyStr = Annotated[str, AfterValidator(_nonblank)]
 
 
-def _pair(value: Any) -> Any:
-    if isinstance(value, list | tuple) and len(value) == 2:
-        return tuple(value)
-    raise ValueError(f"must be a pair [a, b], got {value!r}")
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
-#: ``[a, b]`` of two finite numbers (a TOML array), held as a tuple.
-FloatPair = Annotated[tuple[float, float], BeforeValidator(_pair)]
+def _float_pair(value: Any) -> Any:
+    if isinstance(value, list | tuple) and len(value) == 2 and all(map(_is_number, value)):
+        return (float(value[0]), float(value[1]))
+    raise ValueError(f"must be a pair [a, b] of numbers, got {value!r}")
+
+
+def _int_pair(value: Any) -> Any:
+    if isinstance(value, list | tuple) and len(value) == 2 and all(
+        isinstance(v, int) and not isinstance(v, bool) for v in value
+    ):
+        return (value[0], value[1])
+    raise ValueError(f"must be a pair [a, b] of integers, got {value!r}")
+
+
+#: ``[a, b]`` of two finite numbers (a TOML array), held as a tuple of floats.
+FloatPair = Annotated[tuple[float, float], BeforeValidator(_float_pair)]
 #: ``[a, b]`` of two integers, held as a tuple.
-IntPair = Annotated[tuple[int, int], BeforeValidator(_pair)]
+IntPair = Annotated[tuple[int, int], BeforeValidator(_int_pair)]
 
 
 def keyed(cls: type[ValueError]) -> ErrorFactory:
