@@ -3,18 +3,24 @@
 Public methods live in :class:`Axis`; a backend (Modbus, CANopen, a test double) fills the
 private hooks, which work in drive counts. The base class converts units (mm or deg) to counts
 with the configured ``scale`` (counts per unit) and runs the waiting loops with an injected
-clock, so every wait has a timeout and unit tests need no real sleeps.
+clock, so every wait has a timeout and unit tests need no real sleeps. Every wait also takes an
+optional ``cancel`` event (``threading.Event``), checked on every poll: once it is set the wait
+raises :class:`MotionCancelled` (the axis is not stopped by that; whoever set the event stops
+the drives). :meth:`Axis.stop` and :meth:`Axis.quick_stop` may be called from another thread
+while one thread waits on the same axis; a backend sends them without waiting for that
+thread's poll loop (at most for the one request in flight).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
-from drivers.errors import DriveAlarm, MotionTimeout
+from drivers.errors import DriveAlarm, MotionCancelled, MotionTimeout
 
 UNITS = ("mm", "deg")
 
@@ -101,14 +107,16 @@ class Axis(ABC):
         """De-energise the drive (idempotent)."""
         self._disable()
 
-    def home(self, timeout: float = 30.0) -> None:
-        """Run the drive's homing and wait until it reports homed (MotionTimeout, DriveAlarm)."""
+    def home(self, timeout: float = 30.0, cancel: threading.Event | None = None) -> None:
+        """Run the drive's homing and wait until it reports homed (MotionTimeout after
+        ``timeout`` s, DriveAlarm, MotionCancelled once ``cancel`` is set)."""
         self._target_counts = None
         self._start_homing()
         started = self._clock()
         deadline = started + timeout
         seen_start = False  # a drive may report the old HOME-END for a moment
         while True:
+            self._check_cancel(cancel, "homing")
             state = self._read_state()
             self._raise_if_alarm(state)
             seen_start = seen_start or state.moving or not state.homed
@@ -139,13 +147,15 @@ class Axis(ABC):
         self._start_move(counts, max(1, round(v * self.scale)), max(1, round(a * self.scale)))
         self._target_counts = counts
 
-    def wait_in_position(self, timeout: float) -> None:
+    def wait_in_position(self, timeout: float, cancel: threading.Event | None = None) -> None:
         """Wait until the last move is done: at rest, in position and within ``tolerance`` of
         its target (after a stop, or with no move yet: at rest). MotionTimeout after
-        ``timeout`` s, DriveAlarm as soon as the drive reports one."""
+        ``timeout`` s, DriveAlarm as soon as the drive reports one, MotionCancelled at the
+        next poll once ``cancel`` is set (the axis keeps moving: the canceller stops it)."""
         deadline = self._clock() + timeout
         tolerance_counts = self.tolerance * self.scale
         while True:
+            self._check_cancel(cancel, "wait in position")
             state = self._read_state()
             self._raise_if_alarm(state)
             if self._target_counts is None:
@@ -163,12 +173,15 @@ class Axis(ABC):
             self._sleep(self.poll_interval)
 
     def stop(self) -> None:
-        """Decelerate to a stop with the configured deceleration."""
+        """Decelerate to a stop with the configured deceleration. Callable from any thread,
+        also while another thread waits on this axis."""
         self._target_counts = None
         self._stop()
 
     def quick_stop(self) -> None:
-        """Stop as fast as the drive can."""
+        """Stop as fast as the drive can. Callable from any thread, also while another thread
+        waits on this axis. A CiA 402 drive then stays in QUICK STOP ACTIVE (not enabled):
+        call :meth:`enable` before the next move."""
         self._target_counts = None
         self._quick_stop()
 
@@ -196,6 +209,10 @@ class Axis(ABC):
     def target(self) -> float | None:
         """Target of the last accepted move (unit), None after homing/stop or before any move."""
         return None if self._target_counts is None else self.from_counts(self._target_counts)
+
+    def _check_cancel(self, cancel: threading.Event | None, what: str) -> None:
+        if cancel is not None and cancel.is_set():
+            raise MotionCancelled(self.name, f"axis {self.name}: {what} cancelled")
 
     def _raise_if_alarm(self, state: DriveState) -> None:
         if state.alarm_code:
@@ -264,9 +281,10 @@ def move_together(targets: Mapping[Axis, float], velocity: float | None = None) 
         axis.move_to(position, velocity)
 
 
-def wait_all(axes: Iterable[Axis], timeout: float, clock: Callable[[], float] = time.monotonic
-             ) -> None:
-    """Wait until every axis is in position, ``timeout`` s in all (MotionTimeout, DriveAlarm)."""
+def wait_all(axes: Iterable[Axis], timeout: float, clock: Callable[[], float] = time.monotonic,
+             cancel: threading.Event | None = None) -> None:
+    """Wait until every axis is in position, ``timeout`` s in all (MotionTimeout, DriveAlarm,
+    MotionCancelled at the next poll once ``cancel`` is set)."""
     deadline = clock() + timeout
     for axis in axes:
-        axis.wait_in_position(max(0.0, deadline - clock()))
+        axis.wait_in_position(max(0.0, deadline - clock()), cancel)

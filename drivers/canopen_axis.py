@@ -13,8 +13,16 @@
   set-point acknowledge (statusword bit 12), clear bit 4. A lost frame (no acknowledge in
   time) is retried a bounded number of times. Profile velocity / acceleration go by SDO, only
   when they change.
-- EMCY (or the fault state) -> :class:`DriveAlarm` with the error code.
-- SDO requests are retried ``retries`` more times before CommunicationTimeout.
+- EMCY (or the fault state) -> :class:`DriveAlarm` with the error code (0x8130: "heartbeat
+  lost", the drive stopped hearing the controller's heartbeat).
+- SDO requests are retried ``retries`` more times before CommunicationTimeout; the SDO client is
+  held for one try at a time, not a whole retry loop.
+- Stops from any thread: ``stop``/``quick_stop`` send their controlword at once (by RPDO: one
+  frame), waiting neither for a move's set-point handshake nor for a wait in another thread. A
+  move or homing start overtaken by a stop sends nothing more and raises MotionCancelled.
+- Watchdog: with ``watchdog_s`` > 0, :meth:`CanopenAxis.connect` writes the drive's consumer
+  heartbeat time 0x1016:01 = (master node id << 16) | ms, watching the heartbeat the
+  :class:`CanNetwork` produces; a polite :meth:`CanopenAxis.close` writes 0 (off) again.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -35,13 +44,20 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from drivers.axis import Axis, DriveState
 from drivers.can_network import CanNetwork
-from drivers.errors import CommunicationTimeout, DriveAlarm, ProtocolError
+from drivers.errors import (
+    CommunicationTimeout,
+    DriveAlarm,
+    DriverConfigError,
+    MotionCancelled,
+    ProtocolError,
+)
+from drivers.protocol import cia402
 
 T = TypeVar("T")
 
 # statusword / controlword (CiA 402)
 SW_FAULT_MASK, SW_FAULT = 0x4F, 0x08
-SW_STATE_MASK, SW_OPERATION_ENABLED = 0x6F, 0x27
+SW_STATE_MASK, SW_OPERATION_ENABLED, SW_QUICK_STOP_ACTIVE = 0x6F, 0x27, 0x07
 SW_TARGET_REACHED = 1 << 10
 SW_SET_POINT_ACK = 1 << 12
 SW_HOMING_ERROR = 1 << 13
@@ -54,6 +70,10 @@ CW_FAULT_RESET = 0x80
 MODE_PROFILE_POSITION = 1
 MODE_HOMING = 6
 ALARM_HOMING_ERROR = 0x4A
+HEARTBEAT_LOST_TEXT = "heartbeat lost: the drive's heartbeat consumer timed out (0x1016)"
+SDO_ABORT_NO_OBJECT = 0x06020000
+
+log = logging.getLogger(__name__)
 
 _LIBRARY_ERRORS = (SdoCommunicationError, SdoAbortedError, RuntimeError, ValueError, KeyError,
                    can.CanError, OSError, AssertionError)
@@ -69,7 +89,8 @@ class CanopenAxis(Axis):
 
     ``ack_timeout`` (s) is how long a set-point may wait for its acknowledge per try,
     ``status_timeout`` (s) how old the last TPDO may be, ``homing_method`` (0x6098) is
-    written before homing when given.
+    written before homing when given. ``watchdog_s`` (s, 0 = off, at most 65.535) is the
+    drive's heartbeat consumer time for the network's heartbeat (which must be shorter).
     """
 
     def __init__(
@@ -88,6 +109,7 @@ class CanopenAxis(Axis):
         retries: int = 2,
         ack_timeout: float = 0.3,
         status_timeout: float = 1.0,
+        watchdog_s: float = 0.0,
         tolerance: float = 0.001,
         poll_interval: float = 0.002,
         clock: Callable[[], float] = time.monotonic,
@@ -98,7 +120,16 @@ class CanopenAxis(Axis):
                          poll_interval=poll_interval, clock=clock, sleep=sleep)
         if not 1 <= node_id <= 127:
             raise ValueError(f"axis {name}: CANopen node id must be 1..127, got {node_id}")
+        if not 0.0 <= watchdog_s <= 65.535:
+            raise DriverConfigError(f"drivers.axes.{name}.watchdog_s",
+                                    f"must be 0 (off) .. 65.535 s, got {watchdog_s}")
+        if watchdog_s > 0 and not 0 < network.heartbeat_s < watchdog_s:
+            raise DriverConfigError(
+                f"drivers.axes.{name}.watchdog_s",
+                f"{watchdog_s} s needs a controller heartbeat shorter than that "
+                f"(drivers.can.heartbeat_s is {network.heartbeat_s} s)")
         self.network = network
+        self.watchdog_s = float(watchdog_s)
         self.node_id = node_id
         self.eds = Path(eds) if eds else default_eds()
         self.homing_method = homing_method
@@ -118,6 +149,9 @@ class CanopenAxis(Axis):
         self._want_enabled = False
         self._profile: dict[int, int] = {}
         self._connected = False
+        self._tx_lock = threading.Lock()  # one controlword frame at a time, stops included
+        self._stops = 0  # stops sent so far: a move started before the latest one is void
+        self._watchdog_written = False
 
     # --- connection -------------------------------------------------------------------------
     def connect(self) -> None:
@@ -129,6 +163,7 @@ class CanopenAxis(Axis):
             if device_type & 0xFFFF != 402:
                 raise ProtocolError(f"axis {self.name}: node {self.node_id} is not a CiA 402 "
                                     f"drive (device type 0x{device_type:08X})", self.name)
+            self._write_consumer_heartbeat()
             self.node.nmt.state = "PRE-OPERATIONAL"
             with _quiet_mode_warnings():
                 self._retry("read PDO mapping",
@@ -176,9 +211,40 @@ class CanopenAxis(Axis):
         if net.nodes.get(self.node_id) is self.node:
             del net[self.node_id]
 
+    def _write_consumer_heartbeat(self) -> None:
+        """0x1016:01 = watch the controller's heartbeat for ``watchdog_s`` (0 = off). With
+        the watchdog off, a drive without 0x1016 is fine (it has nothing to switch off)."""
+        value = 0
+        if self.watchdog_s > 0:
+            value = cia402.consumer_heartbeat(self.network.master_node_id,
+                                              round(self.watchdog_s * 1000))
+        data = struct.pack("<I", value)
+        try:
+            self._retry("write consumer heartbeat time 0x1016:01",
+                        lambda: self.node.sdo.download(0x1016, 1, data))
+        except ProtocolError as exc:
+            cause = exc.__cause__
+            if value or getattr(cause, "code", None) != SDO_ABORT_NO_OBJECT:
+                raise
+            return
+        self._watchdog_written = value != 0
+
+    def consumer_heartbeat_time(self) -> tuple[int, int]:
+        """(producer node id, time in ms) the drive's 0x1016:01 holds, read by SDO."""
+        raw = self._retry("read 0x1016:01", lambda: self.node.sdo.upload(0x1016, 1))
+        return cia402.split_consumer_heartbeat(int.from_bytes(raw[:4], "little"))
+
     def _close(self) -> None:
         if self._connected:
             self._connected = False
+            if self._watchdog_written:
+                self._watchdog_written = False
+                try:  # a polite close: the drive must not fault once the heartbeat stops
+                    self._retry("switch the heartbeat consumer off",
+                                lambda: self.node.sdo.download(0x1016, 1, bytes(4)))
+                except (CommunicationTimeout, ProtocolError) as exc:
+                    log.warning("axis %s: could not switch the heartbeat consumer off: %s",
+                                self.name, exc)
             self._detach()
 
     # --- helpers ----------------------------------------------------------------------------
@@ -189,10 +255,10 @@ class CanopenAxis(Axis):
         dropped, or they would be taken for the answer to this one.
         """
         last: Exception | None = None
-        with self._sdo_lock:
-            for attempt in range(self.retries + 1):
-                if attempt:
-                    time.sleep(0.02)  # let a late reply arrive, then drop it
+        for attempt in range(self.retries + 1):
+            if attempt:
+                time.sleep(0.02)  # let a late reply arrive, then drop it
+            with self._sdo_lock:  # held for one try: another thread's SDO may go between
                 self._drain_sdo()
                 try:
                     return call()
@@ -220,15 +286,31 @@ class CanopenAxis(Axis):
 
         self._retry(f"write 0x{index:04X}", write)
 
-    def _send_controlword(self, value: int) -> None:
-        """By RPDO when the drive maps the controlword into one, else by SDO."""
-        self._controlword = value
-        if 0x6040 not in self.node.rpdo_pointers:
-            self._sdo_write(0x6040, value)
-            return
-        pdo = self._pointer(0x6040)
-        pdo.raw = value
-        self._transmit(pdo.pdo_parent)
+    def _send_controlword(self, value: int, stops: int | None = None) -> None:
+        """By RPDO when the drive maps the controlword into one, else by SDO. ``stops``: the
+        stop count when the move sending this began; if a stop came since, nothing is sent
+        and MotionCancelled is raised."""
+        with self._tx_lock:
+            if stops is not None and stops != self._stops:
+                raise MotionCancelled(self.name, f"axis {self.name}: move overtaken by a stop; "
+                                                 f"controlword 0x{value:04X} not sent")
+            self._controlword = value
+            if 0x6040 in self.node.rpdo_pointers:
+                pdo = self._pointer(0x6040)
+                pdo.raw = value
+                self._transmit(pdo.pdo_parent)
+                return
+        self._sdo_write(0x6040, value)
+
+    def _send_stop(self, value: int) -> None:
+        """A stop controlword at once, from any thread: no move lock, one frame. A homing in
+        progress is abandoned (the axis is not homed then)."""
+        with self._tx_lock:
+            self._stops += 1
+            if self._homing:
+                self._homing = False
+                self._homed = False
+        self._send_controlword(value)
 
     def _transmit(self, pdo_map: Any) -> None:
         try:
@@ -305,12 +387,21 @@ class CanopenAxis(Axis):
         with self._lock:
             if self.homing_method is not None:
                 self._sdo_write(0x6098, self.homing_method)
+            stops = self._stops
             self._homed = False
             self._set_mode(MODE_HOMING)
             self._state_to("OPERATION ENABLED")
-            self._send_controlword(CW_ENABLE_OPERATION)
-            self._homing = True
-            self._send_controlword(CW_ENABLE_OPERATION | CW_NEW_SET_POINT)
+            self._send_controlword(CW_ENABLE_OPERATION, stops)
+            with self._tx_lock:
+                if stops != self._stops:
+                    raise MotionCancelled(self.name, f"axis {self.name}: homing overtaken by "
+                                                     "a stop; not started")
+                self._homing = True
+            try:
+                self._send_controlword(CW_ENABLE_OPERATION | CW_NEW_SET_POINT, stops)
+            except MotionCancelled:
+                self._homing = False
+                raise
             self._fresh()  # the statusword now reflects the homing start, not the past
 
     def _finish_homing(self) -> None:
@@ -322,6 +413,7 @@ class CanopenAxis(Axis):
 
     def _start_move(self, target: int, velocity: int, accel: int) -> None:
         with self._lock:
+            stops = self._stops
             sw = self._statusword()
             self._raise_if_faulted()
             if sw & SW_STATE_MASK != SW_OPERATION_ENABLED:
@@ -340,28 +432,26 @@ class CanopenAxis(Axis):
                 self._sdo_write(0x607A, target)
             for _ in range(self.retries + 1):
                 # bit 4 low first, so the set-point below is a rising edge; ack must be clear
-                self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
+                self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY, stops)
                 self._wait_status(lambda s: not s & SW_SET_POINT_ACK, self.ack_timeout)
                 self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY
-                                       | CW_NEW_SET_POINT)
+                                       | CW_NEW_SET_POINT, stops)
                 if self._wait_status(lambda s: bool(s & SW_SET_POINT_ACK),
                                      self.ack_timeout) is not None:
-                    self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
+                    self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY, stops)
                     return
                 self._raise_if_faulted()
-            self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY)
+            self._send_controlword(CW_ENABLE_OPERATION | CW_CHANGE_IMMEDIATELY, stops)
             raise CommunicationTimeout(
                 f"axis {self.name}: set-point to {target} counts not acknowledged after "
                 f"{self.retries + 1} tries (statusword 0x{self._statusword():04X}, mode "
                 f"{self._mode_display()})", self.name)
 
     def _stop(self) -> None:
-        with self._lock:
-            self._send_controlword(CW_ENABLE_OPERATION | CW_HALT)
+        self._send_stop(CW_ENABLE_OPERATION | CW_HALT)
 
     def _quick_stop(self) -> None:
-        with self._lock:
-            self._send_controlword(CW_QUICK_STOP)
+        self._send_stop(CW_QUICK_STOP)
 
     def _reset_alarm(self) -> None:
         with self._lock:
@@ -400,12 +490,13 @@ class CanopenAxis(Axis):
             code, text = ALARM_HOMING_ERROR, "homing error"
         reached = bool(sw & SW_TARGET_REACHED)
         enabled = sw & SW_STATE_MASK == SW_OPERATION_ENABLED
+        quick_stopping = sw & SW_STATE_MASK == SW_QUICK_STOP_ACTIVE  # bit 10: at standstill
         if self._homing:
             homed = reached and bool(sw & SW_SET_POINT_ACK)
             moving = not homed
         else:
             homed = self._homed
-            moving = enabled and not reached
+            moving = (enabled or quick_stopping) and not reached
         return DriveState(
             enabled=enabled, homed=homed, moving=moving,
             in_position=enabled and reached and not self._homing,
@@ -420,7 +511,11 @@ class CanopenAxis(Axis):
 
 
 def _emcy_text(code: int) -> str:
-    return EmcyError(code, 0, b"", 0.0).get_desc() or f"error 0x{code:04X}"
+    """What an EMCY / 0x603F error code means (0x8130 names the lost heartbeat)."""
+    if code == cia402.EMCY_HEARTBEAT:
+        return HEARTBEAT_LOST_TEXT
+    return (cia402.EMCY_TEXT.get(code) or EmcyError(code, 0, b"", 0.0).get_desc()
+            or f"error 0x{code:04X}")
 
 
 class _ModeWarningFilter(logging.Filter):

@@ -54,6 +54,17 @@ class DriveAlarm(DriverError):  # noqa: N818 (names fixed by the contract)
         self.text = text
 
 
+class MotionCancelled(DriverError):  # noqa: N818 (names fixed by the contract)
+    """A wait on ``axis`` (``wait_in_position``, ``home``, ``wait_all``) was cancelled: its
+    ``cancel`` event was set. Raised at the next poll; the axis itself is not stopped (whoever
+    set the event stops the drives). Also raised by a move being started on ``axis`` when a
+    stop from another thread overtakes it (nothing more of that move is sent)."""
+
+    def __init__(self, axis: str, message: str = "") -> None:
+        super().__init__(message or f"axis {axis}: wait cancelled")
+        self.axis = axis
+
+
 class LimitViolation(DriverError, ValueError):  # noqa: N818 (names fixed by the contract)
     """A move of ``axis`` to ``target`` outside its soft ``limits`` (min, max); nothing was sent."""
 

@@ -5,7 +5,8 @@ is missing, garbled (bad checksum, malformed) or answers another sequence number
 to ``retries`` more times with a fresh sequence number; then a missing reply raises
 :class:`CommunicationTimeout` and a garbled one :class:`IoBoardError`. An ``ERR`` reply from the
 board is raised at once as :class:`IoBoardError` with its code, except E01/E05 (our request
-reached the board garbled), which are retried like a garbled reply.
+reached the board garbled), which are retried like a garbled reply. Thread-safe: the port is
+held for one try at a time.
 """
 
 from __future__ import annotations
@@ -160,12 +161,15 @@ class IoBoard:
 
     # --- transactions -----------------------------------------------------------------------
     def request(self, command: str, *args: str) -> Reply:
-        """One request with retries; returns the OK reply (see module doc for the errors)."""
-        with self._lock:
-            if self._closed:
-                raise CommunicationTimeout(f"{self.name} is closed", self.name)
-            garbled: FrameError | IoBoardError | None = None
-            for _ in range(self.retries + 1):
+        """One request with retries; returns the OK reply (see module doc for the errors).
+
+        Thread-safe; the port is held for one try at a time, so another thread's request
+        waits at most for the one in flight, not for this one's retries."""
+        garbled: FrameError | IoBoardError | None = None
+        for _ in range(self.retries + 1):
+            with self._lock:
+                if self._closed:
+                    raise CommunicationTimeout(f"{self.name} is closed", self.name)
                 self._seq = (self._seq + 1) % 256
                 seq = self._seq
                 self._port.reset_input_buffer()
@@ -175,26 +179,26 @@ class IoBoard:
                 except FrameError as exc:
                     garbled = exc
                     continue
-                if reply is None:
+            if reply is None:
+                continue
+            if not reply.ok:
+                err = IoBoardError(f"{self.name}: {command} {' '.join(args)} -> ERR "
+                                   f"{reply.code} {reply.text}".replace("  ", " "),
+                                   reply.code, self.name)
+                if reply.code in _RETRYABLE_ERR:
+                    garbled = err
                     continue
-                if not reply.ok:
-                    err = IoBoardError(f"{self.name}: {command} {' '.join(args)} -> ERR "
-                                       f"{reply.code} {reply.text}".replace("  ", " "),
-                                       reply.code, self.name)
-                    if reply.code in _RETRYABLE_ERR:
-                        garbled = err
-                        continue
-                    raise err
-                return reply
-            what = f"{command} {' '.join(args)}".strip()
-            if garbled is not None:
-                if isinstance(garbled, IoBoardError):
-                    raise garbled
-                raise IoBoardError(f"{self.name}: garbled reply to {what} after "
-                                   f"{self.retries + 1} tries: {garbled}", garbled.code,
-                                   self.name) from garbled
-            raise CommunicationTimeout(f"{self.name}: no reply to {what} within {self.timeout} s"
-                                       f" after {self.retries + 1} tries", self.name)
+                raise err
+            return reply
+        what = f"{command} {' '.join(args)}".strip()
+        if garbled is not None:
+            if isinstance(garbled, IoBoardError):
+                raise garbled
+            raise IoBoardError(f"{self.name}: garbled reply to {what} after "
+                               f"{self.retries + 1} tries: {garbled}", garbled.code,
+                               self.name) from garbled
+        raise CommunicationTimeout(f"{self.name}: no reply to {what} within {self.timeout} s"
+                                   f" after {self.retries + 1} tries", self.name)
 
     def _read_reply(self, seq: int) -> Reply | None:
         """The reply to ``seq``; None if none came in time. Stale replies are skipped."""

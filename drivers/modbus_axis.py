@@ -4,16 +4,25 @@ The register map is data (:class:`drivers.protocol.az_map.RegisterMap`); this mo
 writes by role. A move is one function-16 write of the direct-data block (operation data
 number .. trigger) when those registers are contiguous, so the drive gets the whole move, or
 nothing. Input-command bits act on their rising edge: each command is a pulse (bit, then 0),
-with FREE kept as the level that de-energises the motor.
+with FREE kept as the level that de-energises the motor. A stop pulse is an urgent request on
+the link: it waits at most for the one request in flight, never for another thread's polling.
+
+Communication watchdog: with ``watchdog_s`` > 0, :meth:`ModbusAxis.connect` writes it (in ms)
+to the drive's ``comm_timeout`` register; the drive then alarms (AZ: 0x85, RS-485
+communication timeout) when no request reaches it for that long. A
+:class:`drivers.modbus_link.KeepAlive` calling :meth:`ModbusAxis.keep_alive` keeps an idle
+drive inside it. :meth:`ModbusAxis.close` switches the watchdog off again (0).
 """
 
 from __future__ import annotations
 
 import itertools
+import logging
 import time
 from collections.abc import Callable, Iterable
 
 from drivers.axis import Axis, DriveState
+from drivers.errors import DriverConfigError, DriverError
 from drivers.modbus_link import RegisterLink
 from drivers.protocol.az_map import (
     INPUT_ALM_RST,
@@ -35,12 +44,18 @@ from drivers.protocol.az_map import (
 )
 
 STATUS_ROLES = ("input_command", "output_status", "present_alarm", "feedback_position")
+KEEP_ALIVE_ROLES = ("input_command", "output_status", "present_alarm")  # one request
+COMM_TIMEOUT_ROLE = "comm_timeout"
+
+log = logging.getLogger(__name__)
 
 
 class ModbusAxis(Axis):
     """One Modbus drive (``device_id``) on a shared :class:`RegisterLink`.
 
-    ``operating_current`` is in 0.1 % (1000 = 100 %). Other keywords as :class:`Axis`.
+    ``operating_current`` is in 0.1 % (1000 = 100 %). ``watchdog_s`` (s, 0 = off, at most
+    65.535) is the drive's communication timeout, written by :meth:`connect`. Other keywords
+    as :class:`Axis`.
     """
 
     def __init__(
@@ -55,6 +70,7 @@ class ModbusAxis(Axis):
         default_accel: float,
         register_map: RegisterMap = ORIENTAL_AZ,
         operating_current: int = 1000,
+        watchdog_s: float = 0.0,
         tolerance: float = 0.001,
         poll_interval: float = 0.002,
         clock: Callable[[], float] = time.monotonic,
@@ -65,11 +81,17 @@ class ModbusAxis(Axis):
                          poll_interval=poll_interval, clock=clock, sleep=sleep)
         if not 1 <= device_id <= 247:
             raise ValueError(f"axis {name}: Modbus device id must be 1..247, got {device_id}")
+        if not 0.0 <= watchdog_s <= 65.535:
+            raise DriverConfigError(f"drivers.axes.{name}.watchdog_s",
+                                    f"must be 0 (off) .. 65.535 s, got {watchdog_s}")
         self.link = link
         self.device_id = device_id
         self.map = register_map
         self.operating_current = operating_current
+        self.watchdog_s = float(watchdog_s)
         self._level = 0  # input-command bits held high (FREE when disabled)
+        self._watchdog_written = False
+        self._stops = 0  # stops sent so far: a move started before the latest one is void
 
     # --- register access by role ------------------------------------------------------------
     def _what(self, role: str) -> str:
@@ -97,15 +119,41 @@ class ModbusAxis(Axis):
                 values[role] = join32(part[0], part[1], reg.signed) if reg.words == 2 else part[0]
         return values
 
-    def write_role(self, role: str, value: int) -> None:
-        """Write one register (pair) by role."""
+    def write_role(self, role: str, value: int, *, urgent: bool = False,
+                   skip_if: Callable[[], bool] | None = None) -> None:
+        """Write one register (pair) by role (``urgent``, ``skip_if``: see
+        :meth:`drivers.modbus_link.ModbusLink.write_registers`)."""
         reg: Register = getattr(self.map, role)
         words = list(split32(value, reg.signed)) if reg.words == 2 else [value & 0xFFFF]
-        self.link.write_registers(self.device_id, reg.address, words, self._what(role), self.name)
+        self.link.write_registers(self.device_id, reg.address, words, self._what(role), self.name,
+                                  urgent=urgent, skip_if=skip_if)
 
-    def _pulse(self, bit: int) -> None:
-        self.write_role("input_command", self._level | bit)
-        self.write_role("input_command", self._level)
+    def _pulse(self, bit: int, urgent: bool = False) -> None:
+        self.write_role("input_command", self._level | bit, urgent=urgent)
+        self.write_role("input_command", self._level, urgent=urgent)
+
+    # --- connection and watchdog ------------------------------------------------------------
+    def connect(self) -> None:
+        """Check the drive answers and, with ``watchdog_s`` > 0, write its communication
+        timeout (ms) to ``comm_timeout``."""
+        if self.watchdog_s > 0:
+            self.write_role(COMM_TIMEOUT_ROLE, round(self.watchdog_s * 1000))
+            self._watchdog_written = True
+        self.read_roles(KEEP_ALIVE_ROLES)
+
+    def keep_alive(self) -> None:
+        """One status read (a request that resets the drive's communication timer)."""
+        self.read_roles(KEEP_ALIVE_ROLES)
+
+    def _close(self) -> None:
+        """Switch the drive's watchdog off again (best effort: a failure is logged)."""
+        if self._watchdog_written:
+            self._watchdog_written = False
+            try:
+                self.write_role(COMM_TIMEOUT_ROLE, 0)
+            except DriverError as exc:
+                log.warning("axis %s: could not switch the communication watchdog off: %s",
+                            self.name, exc)
 
     # --- hooks ------------------------------------------------------------------------------
     def _enable(self) -> None:
@@ -120,6 +168,11 @@ class ModbusAxis(Axis):
         self._pulse(INPUT_ZHOME)
 
     def _start_move(self, target: int, velocity: int, accel: int) -> None:
+        stops = self._stops
+
+        def overtaken() -> bool:
+            return self._stops != stops
+
         values = {
             "operation_data_number": 0,
             "operation_type": OPERATION_ABSOLUTE,
@@ -139,13 +192,15 @@ class ModbusAxis(Axis):
                 words.extend(split32(values[role], reg.signed) if reg.words == 2
                              else [values[role] & 0xFFFF])
             what = f"direct data {self._what(roles[0])}..{self._what(roles[-1])}"
-            self.link.write_registers(self.device_id, regs[0].address, words, what, self.name)
+            self.link.write_registers(self.device_id, regs[0].address, words, what, self.name,
+                                      skip_if=overtaken)
         else:
             for role in [r for r in roles if r != "trigger"] + ["trigger"]:
-                self.write_role(role, values[role])
+                self.write_role(role, values[role], skip_if=overtaken)
 
     def _stop(self) -> None:
-        self._pulse(INPUT_STOP)
+        self._stops += 1  # before sending: a move still waiting for the link is not sent
+        self._pulse(INPUT_STOP, urgent=True)
 
     def _reset_alarm(self) -> None:
         self._pulse(INPUT_ALM_RST)

@@ -3,7 +3,12 @@
 Every request has a timeout and a bounded number of retries; a timed-out, broken or
 wrong-length reply drops the connection and reconnects before the next try, so a late reply
 is not taken for the answer to a later request. An exception reply is not retried: it becomes a
-:class:`ModbusExceptionError` naming the register and the drive. Thread-safe.
+:class:`ModbusExceptionError` naming the register and the drive.
+
+Thread-safe: one request is on the wire at a time, and the link is held for one try, not for a
+whole retry loop. An ``urgent`` write (a stop) goes before every ordinary request still waiting,
+so it waits at most for the one request in flight. :class:`KeepAlive` keeps the drives on a
+link inside their communication timeout while the link is otherwise idle.
 """
 
 from __future__ import annotations
@@ -12,14 +17,21 @@ import logging
 import select
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException
 from pymodbus.framer import FramerType
 
-from drivers.errors import CommunicationTimeout, ModbusExceptionError, ProtocolError
+from drivers.errors import (
+    CommunicationTimeout,
+    DriverError,
+    ModbusExceptionError,
+    MotionCancelled,
+    ProtocolError,
+)
 from drivers.protocol.az_map import EXCEPTION_TEXT
 
 log = logging.getLogger(__name__)
@@ -53,14 +65,54 @@ class RegisterLink(Protocol):
     """Holding-register access the Modbus axis needs (a :class:`ModbusLink` or a test double).
 
     ``what`` names the register for error messages (e.g. ``"target_position@0x005C"``),
-    ``part`` the drive (e.g. ``"x"``).
+    ``part`` the drive (e.g. ``"x"``); an ``urgent`` write (a stop) goes before waiting requests.
     """
 
     def read_registers(self, device_id: int, address: int, count: int, what: str,
                        part: str) -> list[int]: ...
 
     def write_registers(self, device_id: int, address: int, values: Sequence[int], what: str,
-                        part: str) -> None: ...
+                        part: str, *, urgent: bool = False,
+                        skip_if: Callable[[], bool] | None = None) -> None: ...
+
+
+class RequestGate:
+    """One request at a time on a link; urgent requests go before the ordinary ones waiting.
+
+    :meth:`turn` waits at most ``busy_timeout`` s (then CommunicationTimeout): the request in
+    flight is bounded by its own timeout, so this only trips if a transport hangs.
+    """
+
+    def __init__(self, name: str, busy_timeout: float = 5.0) -> None:
+        self.name = name
+        self.busy_timeout = busy_timeout
+        self._cond = threading.Condition()
+        self._busy = False
+        self._urgent_waiting = 0
+
+    @contextmanager
+    def turn(self, part: str, urgent: bool = False) -> Iterator[None]:
+        """Hold the link for one request (``urgent``: ahead of every ordinary waiter)."""
+        with self._cond:
+            if urgent:
+                self._urgent_waiting += 1
+                try:
+                    free = self._cond.wait_for(lambda: not self._busy, self.busy_timeout)
+                finally:
+                    self._urgent_waiting -= 1
+            else:
+                free = self._cond.wait_for(lambda: not self._busy and not self._urgent_waiting,
+                                           self.busy_timeout)
+            if not free:
+                raise CommunicationTimeout(f"drive {part}: {self.name} stayed busy for "
+                                           f"{self.busy_timeout} s", part)
+            self._busy = True
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._busy = False
+                self._cond.notify_all()
 
 
 class ModbusLink:
@@ -71,7 +123,8 @@ class ModbusLink:
     """
 
     def __init__(self, client_factory: Callable[[], Any], name: str, retries: int = 2,
-                 retry_delay: float = 0.02, sleep: Callable[[float], None] = time.sleep) -> None:
+                 retry_delay: float = 0.02, sleep: Callable[[float], None] = time.sleep,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
         self.name = name
@@ -79,9 +132,11 @@ class ModbusLink:
         self.retry_delay = retry_delay
         self._factory = client_factory
         self._sleep = sleep
+        self._clock = clock
         self._client: Any = None
-        self._lock = threading.Lock()
+        self._gate = RequestGate(name)
         self._closed = False
+        self._last_reply: dict[int, float] = {}
         self.connect_count = 0  # connections opened (first + reconnects)
 
     @classmethod
@@ -101,7 +156,7 @@ class ModbusLink:
 
     def connect(self) -> None:
         """Open the link now (CommunicationTimeout if it cannot be opened)."""
-        with self._lock:
+        with self._gate.turn("link", urgent=True):
             self._ensure_client("link")
 
     def read_registers(self, device_id: int, address: int, count: int, what: str,
@@ -109,44 +164,61 @@ class ModbusLink:
         """Read ``count`` holding registers from ``address`` (function 3)."""
         response = self._execute(
             lambda c: c.read_holding_registers(address, count=count, device_id=device_id),
-            what, part, expect=count)
+            device_id, what, part, expect=count)
         return list(response.registers)
 
     def write_registers(self, device_id: int, address: int, values: Sequence[int], what: str,
-                        part: str) -> None:
-        """Write holding registers from ``address`` (function 16)."""
+                        part: str, *, urgent: bool = False,
+                        skip_if: Callable[[], bool] | None = None) -> None:
+        """Write holding registers from ``address`` (function 16). ``urgent`` (a stop): before
+        every ordinary request waiting for the link. ``skip_if``: checked once the link is
+        ours, before each try; if true nothing is sent and MotionCancelled is raised (a move
+        overtaken by a stop from another thread)."""
         words = [int(v) & 0xFFFF for v in values]
         self._execute(lambda c: c.write_registers(address, words, device_id=device_id),
-                      what, part)
+                      device_id, what, part, urgent=urgent, skip_if=skip_if)
+
+    def idle_for(self, device_id: int) -> float:
+        """Seconds since ``device_id`` last answered a request (inf if it never did)."""
+        last = self._last_reply.get(device_id)
+        return float("inf") if last is None else self._clock() - last
 
     def close(self) -> None:
         """Close the client; later requests raise CommunicationTimeout. Safe to call twice."""
-        with self._lock:
-            self._closed = True
+        self._closed = True  # a retry loop in another thread gives up at its next try
+        with self._gate.turn("link", urgent=True):
             self._drop()
 
     # --- internals ----------------------------------------------------------------------------
-    def _execute(self, call: Callable[[Any], Any], what: str, part: str,
-                 expect: int | None = None) -> Any:
-        """Run ``call(client)`` with retries. ``expect``: the number of registers a read must
-        return; another count (a late reply to an earlier, timed-out request, which RTU cannot
-        tell apart by a transaction id) is retried like a lost reply."""
+    def _execute(self, call: Callable[[Any], Any], device_id: int, what: str, part: str,
+                 expect: int | None = None, urgent: bool = False,
+                 skip_if: Callable[[], bool] | None = None) -> Any:
+        """Run ``call(client)`` with retries, holding the link for one try at a time.
+        ``expect``: the number of registers a read must return; another count (a late reply
+        to an earlier, timed-out request, which RTU cannot tell apart by a transaction id) is
+        retried like a lost reply."""
         last: Exception | None = None
-        with self._lock:
-            for attempt in range(self.retries + 1):
-                if attempt:
-                    self._sleep(self.retry_delay)
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self._sleep(self.retry_delay)
+            with self._gate.turn(part, urgent):
+                if skip_if is not None and skip_if():
+                    raise MotionCancelled(part, f"drive {part}: {what} overtaken by a stop; "
+                                                "not sent")
                 try:
                     client = self._ensure_client(part)
                     response = call(client)
                 except CommunicationTimeout as exc:
                     last = exc
+                    if self._closed:
+                        break
                     continue
                 except (ModbusException, OSError) as exc:
                     log.debug("%s: %s try %d failed: %s", self.name, what, attempt + 1, exc)
                     last = exc
                     self._drop()
                     continue
+                self._last_reply[device_id] = self._clock()  # even an exception reply
                 if response.isError():
                     code = int(getattr(response, "exception_code", 0))
                     text = EXCEPTION_TEXT.get(code, f"exception {code}")
@@ -189,3 +261,81 @@ class ModbusLink:
                 self._client.close()
             finally:
                 self._client = None
+
+
+class KeepAlive:
+    """Keeps the drives of one link inside their communication timeout (AZ-style watchdog).
+
+    Each drive is added with the longest ``interval`` (s) it may go without a request and a
+    ``probe`` (e.g. a status read). A daemon thread runs every probe whose drive has had no
+    answered request for ``interval`` s; requests the controller makes anyway count, so a busy
+    link costs nothing extra. Probes are ordinary requests: a stop (urgent) goes before them.
+    A failing probe is logged, not raised (the controller's own requests report the error).
+    """
+
+    def __init__(self, link: ModbusLink, clock: Callable[[], float] = time.monotonic) -> None:
+        self.link = link
+        self._clock = clock
+        self._drives: list[tuple[int, float, Callable[[], object], str]] = []
+        self._failing: set[int] = set()
+        self._probed: dict[int, float] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    def add(self, device_id: int, interval: float, probe: Callable[[], object],
+            part: str) -> None:
+        """Probe ``device_id`` (drive ``part``) whenever it has been idle ``interval`` s."""
+        if not interval > 0:
+            raise ValueError(f"drive {part}: keep-alive interval must be > 0 s, got {interval}")
+        with self._lock:
+            self._drives.append((device_id, interval, probe, part))
+
+    def run_due(self) -> float:
+        """Probe every drive that is due; returns the seconds until the next one is due.
+
+        A drive counts as idle since its last answered request or its last probe, whichever
+        is later, so a drive that does not answer is probed once per ``interval``, not in a
+        tight loop."""
+        with self._lock:
+            drives = list(self._drives)
+        wait = 1.0
+        for device_id, interval, probe, part in drives:
+            if self._stop.is_set():
+                break
+            if self._idle(device_id) >= interval:
+                self._probed[device_id] = self._clock()
+                try:
+                    probe()
+                except DriverError as exc:
+                    if device_id not in self._failing:
+                        log.warning("%s: keep-alive of drive %s failed: %s", self.link.name,
+                                    part, exc)
+                    self._failing.add(device_id)
+                else:
+                    self._failing.discard(device_id)
+            wait = min(wait, interval - min(self._idle(device_id), interval))
+        return max(wait, 0.001)
+
+    def _idle(self, device_id: int) -> float:
+        probed = self._probed.get(device_id)
+        since_probe = float("inf") if probed is None else self._clock() - probed
+        return min(self.link.idle_for(device_id), since_probe)
+
+    def start(self) -> KeepAlive:
+        """Start the daemon thread (once)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, daemon=True,
+                                            name=f"keepalive {self.link.name}")
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._stop.wait(self.run_due())
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread (waits at most ``timeout`` s for a probe in flight). Safe twice."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)

@@ -13,6 +13,7 @@ still, and never in the same group move as an X/Y move outside that window.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -184,18 +185,18 @@ class GuardedAxis(Axis):
         self.inner.move_to(position, v, a)
         self.guard.moved(self.name, position)
 
-    def home(self, timeout: float = 30.0) -> None:
+    def home(self, timeout: float = 30.0, cancel: threading.Event | None = None) -> None:
         """Home the axis; X/Y homing is refused while Z is down, like any X/Y motion."""
         if self.name in self.guard.xy_axes and self.guard.z_down():
             raise InterlockViolation(f"axis {self.name}: homing refused while Z is down; "
                                      "nothing sent", self.name)
         self.guard.homed.discard(self.name)
         self.guard.stopped(self.name)
-        self.inner.home(timeout)
+        self.inner.home(timeout, cancel)
         self.guard.homed.add(self.name)
 
-    def wait_in_position(self, timeout: float) -> None:
-        self.inner.wait_in_position(timeout)
+    def wait_in_position(self, timeout: float, cancel: threading.Event | None = None) -> None:
+        self.inner.wait_in_position(timeout, cancel)
 
     def stop(self) -> None:
         self.guard.stopped(self.name)

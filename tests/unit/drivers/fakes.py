@@ -11,6 +11,7 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 
 from drivers.axis import Axis, DriveState
+from drivers.errors import MotionCancelled
 
 
 class LoopbackPeer:
@@ -117,6 +118,7 @@ class RecordingLink:
     def __init__(self) -> None:
         self.words: dict[int, dict[int, int]] = {}
         self.requests: list[tuple[str, int, int, tuple[int, ...]]] = []
+        self.urgent: list[tuple[int, int, tuple[int, ...]]] = []  # writes sent as urgent
 
     def set32(self, device_id: int, address: int, value: int) -> None:
         raw = value & 0xFFFFFFFF
@@ -130,8 +132,13 @@ class RecordingLink:
         return [image.get(address + i, 0) for i in range(count)]
 
     def write_registers(self, device_id: int, address: int, values: Sequence[int], what: str,
-                        part: str) -> None:
+                        part: str, *, urgent: bool = False,
+                        skip_if: Callable[[], bool] | None = None) -> None:
+        if skip_if is not None and skip_if():
+            raise MotionCancelled(part)
         self.requests.append(("write", device_id, address, tuple(values)))
+        if urgent:
+            self.urgent.append((device_id, address, tuple(values)))
         image = self.words.setdefault(device_id, {})
         for i, v in enumerate(values):
             image[address + i] = v
