@@ -1,6 +1,7 @@
 """CiA 402 drive: object dictionary/EDS, state machine, profile position, homing, PDOs, EMCY.
 
-In-process: the drive and a canopen master share a CanHub; machine time is a ManualClock.
+In-process: the drive and a canopen master share a CanHub; machine time is a ManualClock, and
+so is the wall clock the heartbeat consumer counts in.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ class Rig:
     network: canopen.Network
     frames: dict[int, list[bytes]]
     lock: threading.Lock
+    wall: ManualClock
 
     def received(self, cob_id: int) -> list[bytes]:
         with self.lock:
@@ -73,7 +75,8 @@ def rig() -> Iterator[Rig]:
                            hard_max=0.5, max_speed=100.0, max_accel=2000.0,
                            quick_stop_decel=4000.0, home_speed=20.0, home_accel=500.0,
                            home_latch=0.1, start=-3.0), clock)
-    drive = Cia402Drive(axis, faults, "z", NODE, SCALE, drive_net)
+    wall = ManualClock(1000.0)
+    drive = Cia402Drive(axis, faults, "z", NODE, SCALE, drive_net, wall=wall.now)
     master_net = canopen.Network(HubBus(hub))
     master_net.NOTIFIER_CYCLE = 0.05
     master_net.connect()
@@ -92,7 +95,7 @@ def rig() -> Iterator[Rig]:
     master.sdo.MAX_RETRIES = 1  # 1 = one attempt (0 would retry forever)
     drive.start()
     try:
-        yield Rig(clock, faults, drive, master, master_net, frames, lock)
+        yield Rig(clock, faults, drive, master, master_net, frames, lock, wall)
     finally:
         master_net.disconnect()
         drive.close()
@@ -311,6 +314,132 @@ def test_heartbeat_when_configured(rig: Rig) -> None:
     deadline = time.monotonic() + 1.0
     while len(rig.received(0x700 + NODE)) < 3 and time.monotonic() < deadline:
         rig.drive.poll()
+        rig.wall.advance(0.01)
         time.sleep(0.005)
     beats = rig.received(0x700 + NODE)
     assert len(beats) >= 3 and beats[-1] == bytes([127])
+
+
+def test_heartbeat_producer_counts_in_the_injected_wall_clock(rig: Rig) -> None:
+    rig.master.sdo[0x1017].raw = 10  # ms
+    rig.drive.poll()
+    sent = len(rig.wait_for(0x700 + NODE, 2))  # boot-up and the first beat
+    rig.wall.advance(0.005)
+    rig.drive.poll()
+    time.sleep(0.02)
+    assert len(rig.received(0x700 + NODE)) == sent  # 5 ms: not due
+    rig.wall.advance(0.006)
+    rig.drive.poll()
+    assert len(rig.wait_for(0x700 + NODE, sent + 1)) == sent + 1
+
+
+# --- heartbeat consumer (0x1016) ----------------------------------------------------------------
+MASTER = 1
+
+
+def _beat(rig: Rig, state: int = 5) -> None:
+    """One heartbeat of the master, waited for until the drive has taken it."""
+    before = rig.drive.heartbeat_watch.kicks_since_trip
+    rig.network.send_message(0x700 + MASTER, bytes([state]))
+    deadline = time.monotonic() + 1.0
+    while rig.drive.heartbeat_watch.kicks_since_trip == before:
+        assert time.monotonic() < deadline, "the drive never took the heartbeat"
+        time.sleep(0.001)
+
+
+def _moving_z(rig: Rig) -> None:
+    _home(rig)
+    rig.master.sdo[0x6081].raw = 1_000_000  # 100 mm/s
+    rig.master.sdo[0x607A].raw = -100_000
+    rig.cw(0x3F)
+    rig.cw(0x0F)
+    rig.clock.advance(0.04)
+
+
+def test_consumer_heartbeat_object_and_bad_values(rig: Rig) -> None:
+    assert rig.master.sdo[0x1016][0].raw == 1
+    assert rig.master.sdo[0x1016][1].raw == 0
+    value = cia402.consumer_heartbeat(MASTER, 100)
+    rig.master.sdo[0x1016][1].raw = value
+    assert rig.master.sdo[0x1016][1].raw == value == 0x0001_0064
+    assert cia402.split_consumer_heartbeat(value) == (MASTER, 100)
+    with pytest.raises(SdoAbortedError) as err:
+        rig.master.sdo[0x1016][1].raw = 100  # producer node id 0
+    assert err.value.code == 0x06090030
+    with pytest.raises(ValueError, match="producer"):
+        cia402.consumer_heartbeat(0, 100)
+    with pytest.raises(ValueError, match="65535"):
+        cia402.consumer_heartbeat(1, 70_000)
+
+
+def test_no_monitoring_before_the_first_heartbeat(rig: Rig) -> None:
+    rig.enable()
+    rig.master.sdo[0x1016][1].raw = cia402.consumer_heartbeat(MASTER, 100)
+    rig.network.send_message(0x700 + MASTER, bytes([0]))  # a boot-up is not a heartbeat
+    rig.wall.advance(10.0)
+    time.sleep(0.02)
+    rig.drive.poll()
+    assert _state(rig.sw()) == "OPERATION ENABLED"
+    assert not rig.drive.heartbeat_watch.monitoring
+
+
+def test_heartbeats_keep_the_drive_running_and_silence_faults_it(rig: Rig) -> None:
+    _moving_z(rig)
+    rig.master.sdo[0x1016][1].raw = cia402.consumer_heartbeat(MASTER, 100)
+    for _ in range(10):
+        _beat(rig)
+        rig.wall.advance(0.09)
+        rig.drive.poll()
+    assert _state(rig.sw()) == "OPERATION ENABLED"
+    assert rig.drive.axis.is_moving(rig.clock.now())
+    rig.wall.advance(0.009)  # 99 ms since the last beat
+    rig.drive.poll()
+    assert _state(rig.sw()) == "OPERATION ENABLED"
+    rig.wall.advance(0.002)  # 101 ms
+    t_trip = rig.clock.now()
+    v = rig.drive.axis.velocity(t_trip)
+    rig.drive.poll()
+    assert _state(rig.sw()) == "FAULT"
+    code, register, data = struct.unpack("<HB5s", rig.wait_for(0x80 + NODE, 1)[0])
+    assert (code, register, data[0]) == (0x8130, 0x01, 0x85)
+    assert rig.master.sdo[0x603F].raw == 0x8130 == cia402.EMCY_HEARTBEAT
+    stop = [e for e in rig.drive.axis.motion_log() if e["event"] == "stop"]
+    assert [(e["kind"], e["t"]) for e in stop] == [("watchdog", t_trip)]
+    assert "node 1" in stop[0]["detail"]
+    rig.clock.advance(abs(v) / 4000.0 + 1e-6)  # the axis's quick-stop deceleration
+    rest = rig.drive.axis.motion_log()[-1]
+    assert rest["event"] == "rest"
+    assert rest["t"] == pytest.approx(t_trip + abs(v) / 4000.0)
+
+
+def test_fault_reset_only_after_heartbeats_resume(rig: Rig) -> None:
+    rig.enable()
+    rig.master.sdo[0x1016][1].raw = cia402.consumer_heartbeat(MASTER, 50)
+    _beat(rig)
+    rig.wall.advance(0.06)
+    rig.drive.poll()
+    assert _state(rig.sw()) == "FAULT"
+    rig.cw(0x00)
+    rig.cw(0x80)
+    assert _state(rig.sw()) == "FAULT"  # the master is still silent
+    _beat(rig)
+    rig.cw(0x00)
+    rig.cw(0x80)
+    assert _state(rig.sw()) == "SWITCH ON DISABLED"
+    assert rig.master.sdo[0x603F].raw == 0
+    assert struct.unpack("<HB5s", rig.wait_for(0x80 + NODE, 2)[1])[0] == 0  # error reset
+    rig.wall.advance(0.06)  # monitoring restarted at that beat
+    rig.drive.poll()
+    assert _state(rig.sw()) == "FAULT"
+
+
+def test_writing_zero_switches_monitoring_off(rig: Rig) -> None:
+    rig.enable()
+    rig.master.sdo[0x1016][1].raw = cia402.consumer_heartbeat(MASTER, 50)
+    _beat(rig)
+    assert rig.drive.heartbeat_watch.monitoring
+    rig.master.sdo[0x1016][1].raw = 0
+    rig.wall.advance(60.0)
+    rig.drive.poll()
+    assert _state(rig.sw()) == "OPERATION ENABLED"
+    assert not rig.drive.heartbeat_watch.monitoring

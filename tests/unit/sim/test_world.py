@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 
+from sim.faults import FaultCommandError
 from sim.optics import CameraModel
 from sim.world import World, WorldError
 from sim.world_config import WorldConfig
@@ -288,3 +289,151 @@ def test_truth_reports_the_exact_imperfections_in_force() -> None:
     other, *_ = make_world(config=cfg, seed=15)
     assert other.truth()["imperfections"]["top_camera"]["rotation_deg"] == 0.25  # fixed
     assert other.truth()["imperfections"]["gantry"] != imp["gantry"]  # drawn by the seed
+
+
+# --- place faults: vacuum_stuck, place_slip -------------------------------------------------------
+def _to_site(world: World, axes: dict[str, FakeAxis], site: dict[str, Any]) -> None:
+    axes["z"].value = 0.0
+    _put_tip_over(world, axes, site["x"], site["y"])
+    axes["z"].value = -8.0
+
+
+def _world_faults(world: World, kind: str) -> list[dict[str, Any]]:
+    return [f for f in world.truth()["faults"] if f["kind"] == kind]
+
+
+def test_vacuum_stuck_keeps_the_die_on_the_nozzle_and_the_vacuum_reading() -> None:
+    world, axes, clock, faults = make_world(seed=4)
+    die = _present_die(world)
+    _pick(world, axes, die)
+    clock.advance(0.2)
+    faults.apply({"kind": "vacuum_stuck"})
+    site = world.truth()["sites"][3]
+    _to_site(world, axes, site)
+    world.set_vacuum(False)
+    clock.advance(0.2)  # ten time constants: a released nozzle would read ~0
+    truth = world.truth()
+    assert _die(world, die["id"])["state"] == "on_nozzle"
+    assert truth["nozzle"]["carrying"] == die["id"] and truth["nozzle"]["valve_stuck"]
+    assert not truth["nozzle"]["vacuum"]  # the output is off; the valve is not
+    assert 58.0 < world.vacuum_kpa() < 62.0
+    stuck = _world_faults(world, "vacuum_stuck")
+    assert sorted(f["source"] for f in stuck) == ["injected", "world"]
+    world.set_vacuum(False)  # off again: the stuck valve does not move
+    assert _die(world, die["id"])["state"] == "on_nozzle"
+    axes["z"].value = 0.0  # rising Z carries the stuck die up
+    axes["x"].value += 5.0
+    world.tick()
+    carried = _die(world, die["id"])
+    hx, hy = world.head(clock.now())
+    assert math.hypot(carried["x"] - hx, carried["y"] - hy) < 0.2
+    assert site["die"] is None and world.truth()["sites"][3]["die"] is None
+    _to_site(world, axes, site)
+    world.set_vacuum(True)  # on and off again: the valve works, the die is placed
+    assert not world.truth()["nozzle"]["valve_stuck"]
+    world.set_vacuum(False)
+    placed = _die(world, die["id"])
+    assert (placed["state"], placed["site"]) == ("placed", site["id"])
+    clock.advance(0.2)
+    assert world.vacuum_kpa() < 1.5
+
+
+def test_vacuum_stuck_counts_releases_and_blow_releases_after() -> None:
+    world, axes, _, faults = make_world(seed=4)
+    die = _present_die(world)
+    _pick(world, axes, die)
+    faults.apply({"kind": "vacuum_stuck", "count": 2})
+    _to_site(world, axes, world.truth()["sites"][0])
+    world.set_vacuum(False)  # release 1: stuck
+    world.set_blow(True)  # release 2: stuck
+    assert _die(world, die["id"])["state"] == "on_nozzle"
+    world.set_blow(True)  # still on: no new release
+    assert _die(world, die["id"])["state"] == "on_nozzle"
+    world.set_blow(False)
+    world.set_blow(True)  # release 3: not stuck
+    assert _die(world, die["id"])["state"] == "placed"
+    assert faults.snapshot()["vacuum_stuck_left"] == 0
+
+
+def test_vacuum_stuck_acts_only_at_place_height_and_clear_drops_it() -> None:
+    world, axes, _, faults = make_world(seed=5)
+    die = _present_die(world)
+    _pick(world, axes, die)
+    faults.apply({"kind": "vacuum_stuck"})
+    axes["z"].value = -3.0
+    world.set_vacuum(False)  # in the air: a normal drop, the count stays
+    assert _die(world, die["id"])["state"] == "dropped"
+    assert faults.snapshot()["vacuum_stuck_left"] == 1
+    faults.apply({"kind": "clear"})
+    assert faults.snapshot()["vacuum_stuck_left"] == 0
+
+
+def test_place_slip_offsets_the_landing_pose_once() -> None:
+    world, axes, _, faults = make_world(seed=4)
+    dies = [d for d in world.truth()["dies"] if not d["missing"]][:2]
+    sites = world.truth()["sites"][:2]
+    faults.apply({"kind": "place_slip", "dx": 0.04, "dy": -0.03, "dtheta": 0.5})
+    poses = []
+    for die, site in zip(dies, sites, strict=True):
+        _pick(world, axes, die)
+        _to_site(world, axes, site)
+        nominal = world.truth()["dies"]  # the carried pose just before release
+        before = next(d for d in nominal if d["id"] == die["id"])
+        world.set_vacuum(False)
+        after = _die(world, die["id"])
+        poses.append((before, after))
+        assert (after["state"], after["site"]) == ("placed", site["id"])
+    (b1, a1), (b2, a2) = poses
+    assert a1["x"] == pytest.approx(b1["x"] + 0.04, abs=1e-9)
+    assert a1["y"] == pytest.approx(b1["y"] - 0.03, abs=1e-9)
+    assert a1["angle"] == pytest.approx(b1["angle"] + 0.5, abs=1e-9)
+    site1 = next(s for s in world.truth()["sites"] if s["id"] == sites[0]["id"])
+    assert site1["die_pose"] == {"x": a1["x"], "y": a1["y"], "angle": a1["angle"]}
+    assert (a2["x"], a2["y"], a2["angle"]) == pytest.approx((b2["x"], b2["y"], b2["angle"]))
+    slips = _world_faults(world, "place_slip")
+    assert sorted(f["source"] for f in slips) == ["injected", "world"]
+    (slip,) = [f for f in slips if f["source"] == "world"]
+    assert dies[0]["id"] in slip["detail"]
+
+
+def test_a_large_slip_misses_the_site() -> None:
+    world, axes, _, faults = make_world(seed=4)
+    die = _present_die(world)
+    site = world.truth()["sites"][2]
+    faults.apply({"kind": "place_slip", "dx": 3.0})
+    _pick(world, axes, die)
+    _to_site(world, axes, site)
+    world.set_vacuum(False)
+    landed = _die(world, die["id"])
+    assert landed["state"] == "placed" and landed["site"] is None
+    assert landed["x"] == pytest.approx(site["x"] + 3.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(("command", "word"), [
+    ({"kind": "place_slip"}, "at least one"),
+    ({"kind": "place_slip", "dx": "1"}, "place_slip.dx must be float"),
+    ({"kind": "place_slip", "dy": math.nan}, "place_slip.dy must be a finite"),
+    ({"kind": "place_slip", "dtheta": 1.0, "count": 0}, "place_slip.count must be >= 1"),
+    ({"kind": "vacuum_stuck", "count": 0}, "vacuum_stuck.count must be >= 1"),
+    ({"kind": "vacuum_stuck", "count": True}, "vacuum_stuck.count must be int"),
+])
+def test_bad_place_fault_commands_name_the_key(command: dict[str, Any], word: str) -> None:
+    _, _, _, faults = make_world(seed=1)
+    with pytest.raises(FaultCommandError, match=word):
+        faults.apply(command)
+    assert faults.log == []
+
+
+def test_clear_drops_a_pending_place_slip() -> None:
+    world, axes, _, faults = make_world(seed=4)
+    faults.apply({"kind": "place_slip", "dx": 0.2, "count": 3})
+    assert faults.snapshot()["place_slip"]["left"] == 3
+    faults.apply({"kind": "clear"})
+    assert faults.snapshot()["place_slip"] == {"dx": 0.0, "dy": 0.0, "dtheta": 0.0, "left": 0}
+    die = _present_die(world)
+    site = world.truth()["sites"][1]
+    _pick(world, axes, die)
+    _to_site(world, axes, site)
+    before = _die(world, die["id"])
+    world.set_vacuum(False)
+    assert _die(world, die["id"])["x"] == pytest.approx(before["x"], abs=1e-9)
