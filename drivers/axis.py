@@ -180,8 +180,8 @@ class Axis(ABC):
 
     def quick_stop(self) -> None:
         """Stop as fast as the drive can. Callable from any thread, also while another thread
-        waits on this axis. A CiA 402 drive then stays in QUICK STOP ACTIVE (not enabled):
-        call :meth:`enable` before the next move."""
+        waits on this axis. The drive stays energised, holding where it stopped; the next
+        move starts from there."""
         self._target_counts = None
         self._quick_stop()
 

@@ -19,7 +19,9 @@
   held for one try at a time, not a whole retry loop.
 - Stops from any thread: ``stop``/``quick_stop`` send their controlword at once (by RPDO: one
   frame), waiting neither for a move's set-point handshake nor for a wait in another thread. A
-  move or homing start overtaken by a stop sends nothing more and raises MotionCancelled.
+  move or homing start overtaken by a stop sends nothing more and raises MotionCancelled. A
+  quick stop leaves the drive in QUICK STOP ACTIVE, energised and holding (reported enabled);
+  the next move returns it to OPERATION ENABLED first.
 - Watchdog: with ``watchdog_s`` > 0, :meth:`CanopenAxis.connect` writes the drive's consumer
   heartbeat time 0x1016:01 = (master node id << 16) | ms, watching the heartbeat the
   :class:`CanNetwork` produces; a polite :meth:`CanopenAxis.close` writes 0 (off) again.
@@ -416,6 +418,11 @@ class CanopenAxis(Axis):
             stops = self._stops
             sw = self._statusword()
             self._raise_if_faulted()
+            if sw & SW_STATE_MASK == SW_QUICK_STOP_ACTIVE and self._want_enabled:
+                self._state_to("OPERATION ENABLED")  # transition 16: resume after a quick stop
+                self._controlword = CW_ENABLE_OPERATION
+                self._fresh()
+                sw = self._statusword()
             if sw & SW_STATE_MASK != SW_OPERATION_ENABLED:
                 raise ProtocolError(f"axis {self.name}: drive is not enabled (statusword "
                                     f"0x{sw:04X}); enable() first", self.name)
@@ -489,14 +496,14 @@ class CanopenAxis(Axis):
         elif self._homing and sw & SW_HOMING_ERROR:
             code, text = ALARM_HOMING_ERROR, "homing error"
         reached = bool(sw & SW_TARGET_REACHED)
-        enabled = sw & SW_STATE_MASK == SW_OPERATION_ENABLED
-        quick_stopping = sw & SW_STATE_MASK == SW_QUICK_STOP_ACTIVE  # bit 10: at standstill
+        quick_stopped = sw & SW_STATE_MASK == SW_QUICK_STOP_ACTIVE  # energised; bit 10: at rest
+        enabled = sw & SW_STATE_MASK == SW_OPERATION_ENABLED or quick_stopped
         if self._homing:
             homed = reached and bool(sw & SW_SET_POINT_ACK)
             moving = not homed
         else:
             homed = self._homed
-            moving = (enabled or quick_stopping) and not reached
+            moving = enabled and not reached
         return DriveState(
             enabled=enabled, homed=homed, moving=moving,
             in_position=enabled and reached and not self._homing,
