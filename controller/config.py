@@ -1,11 +1,12 @@
 """station.toml -> :class:`StationConfig`, checked when loaded (unknown keys rejected).
 
-Every error is a :class:`ConfigError` (``ValueError``) whose message starts with the dotted key,
-e.g. ``cycle.timeouts.pick: must be > 0, got -1``. Relative paths are relative to the folder
-of the station.toml file. The example for the simulator is ``controller/defaults/station.toml``
-(:func:`default_station_path`).
+The tables are declarative models (:class:`drivers.config_model.ConfigModel`). Every error is a
+:class:`ConfigError` (``ValueError``) whose message starts with the dotted key, e.g.
+``cycle.timeouts.pick: must be > 0, got -1``. Relative paths are relative to the folder of the
+station.toml file. The example for the simulator is ``controller/defaults/station.toml``
+(:func:`default_station_path`). Lengths mm, angles deg, times s, pressures kPa below ambient.
 
-Sections (all optional except ``[station]``)::
+Sections (all optional except ``[station]``; defaults shown)::
 
     [station]
     id = "sim-1"                      # station id (calibration files are bound to it)
@@ -17,8 +18,9 @@ Sections (all optional except ``[station]``)::
     ...                               #    absent: the standard machine's nominal geometry
 
     [calibration]
-    path = "calibration.json"         # StationCalibration file (default shown)
+    path = "calibration.json"         # StationCalibration file
     max_age_h = 168.0                 # refuse an older file; 0 = no age limit
+    drift_tolerance_mm = 0.010        # fiducial drift beyond this: the calibration is stale
 
     [faults]                          # -> controller.fault_policy.FaultPolicy.from_mapping
     drive_alarm = "abort"             #    e.g. vacuum_not_reached = "retry 2 then skip_unit"
@@ -27,12 +29,28 @@ Sections (all optional except ``[station]``)::
     measure_on_nozzle = true          # bottom-camera measurement of the die on the nozzle
     verify_place = true               # look at the placed die (post-place offset)
     vacuum_sealed_kpa = 40.0          # nozzle vacuum above this: a die is on the nozzle
-    blow_off_s = 0.05                 # blow-off pulse after release, s
+    vacuum_timeout_s = 1.0            # how long pick waits for the vacuum to seal
+    blow_off_s = 0.05                 # blow-off pulse after release
     place_tolerance_mm = 0.020        # post-place offset beyond this: place_verify fault
     place_tolerance_deg = 0.2
+    camera_retries = 2                # grabs again after a lost or black frame
+    grab_timeout_s = 2.0              # one camera grab
+    search_radius_mm = 0.35           # die search radius around its mapped position
+    light_top = 200                   # ring light levels (0..255) set at Reset
+    light_bottom = 200
+    max_nozzle_correction_mm = 0.15   # a larger die-on-nozzle correction is refused
+    max_nozzle_correction_deg = 2.0
+    index_timeout_s = 10.0            # substrate strip index
     [cycle.timeouts]                  # per-step timeout, s; "default" for steps not listed
     default = 5.0
     pick = 3.0
+
+    [mapping]
+    teach_search_radius_mm = 0.4      # search radius of the taught reference dies
+    max_residual_mm = 0.030           # reference dies must fit the wafer map within this,
+                                      #   else the station holds
+    max_consecutive_not_found = 3     # that many die-not-found results in a row hold the
+                                      #   station: the map or the teach is suspect
 
     [interlocks]
     supply_min_kpa = 60.0             # vacuum supply below this: Hold
@@ -57,12 +75,15 @@ import os
 import tomllib
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any
+
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from controller.fault_policy import FaultPolicy, FaultPolicyError
+from drivers.config_model import ConfigModel, FieldError, NonEmptyStr, keyed, validate
 
 if TYPE_CHECKING:
     from controller.geometry import NominalGeometry
@@ -74,6 +95,7 @@ __all__ = [
     "ConfigError",
     "CycleConfig",
     "InterlockConfig",
+    "MappingConfig",
     "StationConfig",
     "TableReader",
     "default_station_path",
@@ -237,38 +259,66 @@ class TableReader:
         sub.finish()
 
 
+Seconds = Annotated[float, Field(gt=0, le=3600)]
+Level = Annotated[int, Field(ge=0, le=255)]
+
+
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """Where the station calibration lives and how old it may be (``None``: no limit)."""
+    """Where the station calibration lives, how old it may be (s, ``None``: no limit) and the
+    fiducial drift (mm) beyond which it is stale."""
 
     path: Path
     max_age_s: float | None = 7 * 24 * 3600.0
+    drift_tolerance_mm: float = 0.010
 
 
-@dataclass(frozen=True)
-class CycleConfig:
-    """Options of the pick-place cycle. Timeouts in s, per step name (``default`` for others)."""
+class CycleConfig(ConfigModel):
+    """Options of the pick-place cycle ([cycle]); the module docstring gives units and
+    meanings. Timeouts in s, per step name (``default`` for others)."""
 
-    timeouts: Mapping[str, float] = field(default_factory=lambda: {"default": 5.0})
+    timeouts: dict[str, Seconds] = Field(default_factory=lambda: {"default": 5.0})
     measure_on_nozzle: bool = True
     verify_place: bool = True
-    vacuum_sealed_kpa: float = 40.0
-    blow_off_s: float = 0.05
-    place_tolerance_mm: float = 0.020
-    place_tolerance_deg: float = 0.2
+    vacuum_sealed_kpa: Annotated[float, Field(gt=0, le=200)] = 40.0
+    vacuum_timeout_s: Annotated[float, Field(gt=0, le=60)] = 1.0
+    blow_off_s: Annotated[float, Field(ge=0, le=5)] = 0.05
+    place_tolerance_mm: Annotated[float, Field(gt=0, le=5)] = 0.020
+    place_tolerance_deg: Annotated[float, Field(gt=0, le=45)] = 0.2
+    camera_retries: Annotated[int, Field(ge=0, le=10)] = 2
+    grab_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    search_radius_mm: Annotated[float, Field(gt=0, le=5)] = 0.35
+    light_top: Level = 200
+    light_bottom: Level = 200
+    max_nozzle_correction_mm: Annotated[float, Field(gt=0, le=5)] = 0.15
+    max_nozzle_correction_deg: Annotated[float, Field(gt=0, le=45)] = 2.0
+    index_timeout_s: Seconds = 10.0
+
+    @field_validator("timeouts")
+    @classmethod
+    def _with_default(cls, value: dict[str, float]) -> dict[str, float]:
+        return {"default": 5.0, **value}
 
     def timeout(self, step: str) -> float:
         """Timeout of ``step`` (s): its own entry, else ``default``."""
         return float(self.timeouts.get(step, self.timeouts["default"]))
 
 
-@dataclass(frozen=True)
-class InterlockConfig:
+class MappingConfig(ConfigModel):
+    """Wafer mapping ([mapping]): teach search radius (mm), the largest residual (mm) of the
+    reference dies against the map, and how many die-not-found in a row hold the station."""
+
+    teach_search_radius_mm: Annotated[float, Field(gt=0, le=5)] = 0.4
+    max_residual_mm: Annotated[float, Field(gt=0, le=1)] = 0.030
+    max_consecutive_not_found: Annotated[int, Field(ge=1, le=1000)] = 3
+
+
+class InterlockConfig(ConfigModel):
     """Interlock thresholds (kPa) and timing (s)."""
 
-    supply_min_kpa: float = 60.0
-    debounce_s: float = 0.05
-    poll_s: float = 0.05
+    supply_min_kpa: Annotated[float, Field(ge=0, le=200)] = 60.0
+    debounce_s: Annotated[float, Field(ge=0, le=10)] = 0.05
+    poll_s: Annotated[float, Field(gt=0, le=10)] = 0.05
 
 
 @dataclass(frozen=True)
@@ -306,10 +356,68 @@ class StationConfig:
     calibration: CalibrationConfig
     faults: FaultPolicy
     cycle: CycleConfig
+    mapping: MappingConfig
     interlocks: InterlockConfig
     api: ApiConfig
     journal_path: Path
     source: Path | None = None
+
+
+# --- the station.toml tables ----------------------------------------------------------------
+class _StationTable(ConfigModel):
+    id: NonEmptyStr
+
+
+class _CalibrationTable(ConfigModel):
+    path: NonEmptyStr = "calibration.json"
+    max_age_h: Annotated[float, Field(ge=0)] = 168.0
+    drift_tolerance_mm: Annotated[float, Field(gt=0, le=1)] = 0.010
+
+
+class _ApiTable(ConfigModel):
+    host: NonEmptyStr = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8765
+    token: str = ""
+    token_env: str = ""
+
+    @model_validator(mode="after")
+    def _token_rules(self, info: ValidationInfo) -> _ApiTable:
+        if self.token and self.token_env:
+            raise FieldError("token_env", "give either api.token or api.token_env, not both")
+        if self.token_env and not _environ(info).get(self.token_env):
+            raise FieldError("token_env", f"environment variable {self.token_env} is not set")
+        if not is_loopback(self.host) and not self.token_of(_environ(info)):
+            raise FieldError(
+                "token", f"required when api.host ({self.host}) is not a loopback address"
+            )
+        return self
+
+    def token_of(self, environ: Mapping[str, str]) -> str:
+        return environ.get(self.token_env, "") if self.token_env else self.token
+
+
+def _environ(info: ValidationInfo) -> Mapping[str, str]:
+    env: Mapping[str, str] = (info.context or {}).get("environ", os.environ)
+    return env
+
+
+class _JournalTable(ConfigModel):
+    path: NonEmptyStr = "journal.sqlite"
+
+
+class _StationToml(ConfigModel):
+    """The whole file; [drivers], [geometry] and [faults] are checked by their own readers."""
+
+    station: _StationTable
+    drivers: dict[str, Any] | None = None
+    geometry: dict[str, Any] = Field(default_factory=dict)
+    calibration: _CalibrationTable = _CalibrationTable()
+    faults: dict[str, Any] = Field(default_factory=dict)
+    cycle: CycleConfig = CycleConfig()
+    mapping: MappingConfig = MappingConfig()
+    interlocks: InterlockConfig = InterlockConfig()
+    api: _ApiTable = _ApiTable()
+    journal: _JournalTable = _JournalTable()
 
 
 SectionParser = Callable[[Mapping[str, Any]], Any]
@@ -351,88 +459,42 @@ def parse_station_config(
     :class:`ConfigError` prefixed with the section name unless they already start with it.
     """
     env = os.environ if environ is None else environ
-    top = TableReader(data, "")
-    with top.section("station") as st:
-        station_id = st.string("id", nonempty=True)
-
+    t = validate(_StationToml, data, error=keyed(ConfigError), context={"environ": env})
     drivers = None
-    if top.has("drivers"):
-        raw = top.raw("drivers")
-        drivers = _delegate(drivers_parser or _drivers_parser(), raw, "drivers")
-    geometry = _delegate(geometry_parser or _geometry_parser(), top.raw("geometry", {}), "geometry")
-
-    with top.section("calibration", {}) as cal:
-        max_age_h = cal.number("max_age_h", 168.0, ge=0.0)
-        calibration = CalibrationConfig(
-            path=cal.path("path", base, "calibration.json"),
-            max_age_s=max_age_h * 3600.0 if max_age_h > 0 else None,
-        )
-
+    if t.drivers is not None:
+        drivers = _delegate(drivers_parser or _drivers_parser(), t.drivers, "drivers")
+    geometry = _delegate(geometry_parser or _geometry_parser(), t.geometry, "geometry")
     try:
-        faults = FaultPolicy.from_mapping(top.raw("faults", {}))
+        faults = FaultPolicy.from_mapping(t.faults)
     except FaultPolicyError as exc:
         raise ConfigError(str(exc)) from exc
-
-    with top.section("cycle", {}) as cy:
-        timeouts: dict[str, float] = {"default": 5.0}
-        with cy.section("timeouts", {}) as to:
-            for name in to.names():
-                timeouts[name] = to.number(name, gt=0.0, le=3600.0)
-        cycle = CycleConfig(
-            timeouts=timeouts,
-            measure_on_nozzle=cy.boolean("measure_on_nozzle", True),
-            verify_place=cy.boolean("verify_place", True),
-            vacuum_sealed_kpa=cy.number("vacuum_sealed_kpa", 40.0, gt=0.0, le=200.0),
-            blow_off_s=cy.number("blow_off_s", 0.05, ge=0.0, le=5.0),
-            place_tolerance_mm=cy.number("place_tolerance_mm", 0.020, gt=0.0, le=5.0),
-            place_tolerance_deg=cy.number("place_tolerance_deg", 0.2, gt=0.0, le=45.0),
-        )
-
-    with top.section("interlocks", {}) as il:
-        interlocks = InterlockConfig(
-            supply_min_kpa=il.number("supply_min_kpa", 60.0, ge=0.0, le=200.0),
-            debounce_s=il.number("debounce_s", 0.05, ge=0.0, le=10.0),
-            poll_s=il.number("poll_s", 0.05, gt=0.0, le=10.0),
-        )
-
-    with top.section("api", {}) as ap:
-        host = ap.string("host", "127.0.0.1", nonempty=True)
-        port = ap.integer("port", 8765, ge=0, le=65535)
-        token = ap.string("token", "")
-        token_env = ap.string("token_env", "")
-        if token and token_env:
-            raise ConfigError("api.token_env: give either api.token or api.token_env, not both")
-        if token_env:
-            token = env.get(token_env, "")
-            if not token:
-                raise ConfigError(f"api.token_env: environment variable {token_env} is not set")
-        if not is_loopback(host) and not token:
-            raise ConfigError(
-                f"api.token: required when api.host ({host}) is not a loopback address"
-            )
-        api = ApiConfig(host=host, port=port, token=token)
-
-    with top.section("journal", {}) as jr:
-        journal_path = jr.path("path", base, "journal.sqlite")
-
-    top.finish()
+    cal = t.calibration
     return StationConfig(
-        station_id=station_id,
+        station_id=t.station.id,
         drivers=drivers,
         geometry=geometry,
-        calibration=calibration,
+        calibration=CalibrationConfig(
+            path=_resolve(base, cal.path),
+            max_age_s=cal.max_age_h * 3600.0 if cal.max_age_h > 0 else None,
+            drift_tolerance_mm=cal.drift_tolerance_mm,
+        ),
         faults=faults,
-        cycle=cycle,
-        interlocks=interlocks,
-        api=api,
-        journal_path=journal_path,
+        cycle=t.cycle,
+        mapping=t.mapping,
+        interlocks=t.interlocks,
+        api=ApiConfig(host=t.api.host, port=t.api.port, token=t.api.token_of(env)),
+        journal_path=_resolve(base, t.journal.path),
         source=source,
     )
 
 
-def _delegate(parser: SectionParser, raw: Any, section: str) -> Any:
-    if not isinstance(raw, Mapping):
-        raise ConfigError(f"{section}: must be a table, got {type(raw).__name__}")
+def _resolve(base: Path, text: str) -> Path:
+    """``text`` as a path, relative to ``base`` unless absolute (``~`` expanded)."""
+    p = Path(text).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def _delegate(parser: SectionParser, raw: Mapping[str, Any], section: str) -> Any:
     try:
         return parser(raw)
     except ConfigError:
