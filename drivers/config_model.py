@@ -96,7 +96,7 @@ def keyed(cls: type[ValueError]) -> ErrorFactory:
     """An :data:`ErrorFactory` for an exception that takes one message argument."""
 
     def make(key: str, message: str) -> ValueError:
-        return cls(f"{key}: {message}")
+        return cls(f"{key}: {message}" if key else message)
 
     return make
 
@@ -110,7 +110,8 @@ def validate(
     context: Mapping[str, Any] | None = None,
 ) -> M:
     """``model`` checked from ``data`` (a parsed TOML table); on failure ``error(key, message)``
-    for the first problem, ``key`` dotted under ``prefix``, chained from the pydantic error.
+    for the first problem, ``key`` dotted under ``prefix`` (``""``: the table itself), chained
+    from the pydantic error.
     ``context`` reaches the model's validators (``info.context``)."""
     try:
         return model.model_validate(data, context=dict(context) if context else None)
@@ -203,7 +204,7 @@ def _join(prefix: str, parts: list[str]) -> str:
             out += part
         else:
             out = f"{out}.{part}" if out else part
-    return out or "config"
+    return out
 
 
 def _split(key: str) -> list[str]:
