@@ -225,23 +225,24 @@ def _walk(
     dropped), the type at the end and the model holding the last key (for 'known:')."""
     parts: list[str] = []
     tp: Any = model
+    tag_field: str | None = None
     owner: type[pydantic.BaseModel] | None = model
     for part in loc:
-        tp = _unwrap(tp)
+        tp, tag_field = _unwrap(tp, tag_field)
         if _is_union(tp):
             members = [m for m in get_args(tp) if m is not type(None)]
-            chosen = next((m for m in members if part in _tags(m)), None)
-            if chosen is None:  # a plain union: pydantic names the member type it tried
-                chosen = next((m for m in members if _type_name(m) == part), None)
+            chosen = next((m for m in members if _is_tag(m, tag_field, part)), None)
             if chosen is not None:
-                tp = chosen  # this loc element was the tag, not a key
+                tp = chosen  # this loc element was the union's tag, not a key
                 continue
             if len(members) == 1:
-                tp = _unwrap(members[0])
+                tp, tag_field = _unwrap(members[0], None)
+        tag_field = None
         if isinstance(tp, type) and issubclass(tp, pydantic.BaseModel):
             owner = tp
-            field = tp.model_fields.get(str(part))
-            tp = field.annotation if field is not None else None
+            info = tp.model_fields.get(str(part))
+            tp = info.annotation if info is not None else None
+            tag_field = _tag_field(info.discriminator) if info is not None else None
             parts.append(str(part))
         elif get_origin(tp) in (dict, Mapping):
             owner = None
@@ -254,34 +255,38 @@ def _walk(
         else:
             tp = None
             parts.append(f"[{part}]" if isinstance(part, int) else str(part))
-    return parts, _unwrap(tp), owner
+    return parts, _unwrap(tp, None)[0], owner
 
 
-def _unwrap(tp: Any) -> Any:
+def _tag_field(discriminator: Any) -> str | None:
+    return discriminator if isinstance(discriminator, str) else None
+
+
+def _unwrap(tp: Any, tag_field: str | None) -> tuple[Any, str | None]:
+    """``tp`` without ``Annotated``, and the discriminator field its metadata names."""
     while get_origin(tp) is Annotated:
-        tp = get_args(tp)[0]
-    return tp
+        args = get_args(tp)
+        for meta in args[1:]:
+            tag_field = _tag_field(getattr(meta, "discriminator", None)) or tag_field
+        tp = args[0]
+    return tp, tag_field
 
 
 def _is_union(tp: Any) -> bool:
     return get_origin(tp) in (Union, types.UnionType)
 
 
-def _tags(member: Any) -> set[Any]:
-    """Every Literal value of the member's fields: its discriminator tags."""
-    member = _unwrap(member)
+def _is_tag(member: Any, tag_field: str | None, part: int | str) -> bool:
+    """Whether ``part`` is the tag pydantic put in the loc for ``member`` of a union: the
+    value of its discriminator field, or (plain unions) the member's type name."""
+    member, _ = _unwrap(member, None)
+    if tag_field is None:
+        return getattr(member, "__name__", None) == part
     if _is_union(member):
-        return set().union(*(_tags(m) for m in get_args(member)))
-    if not (isinstance(member, type) and issubclass(member, pydantic.BaseModel)):
-        return set()
-    out: set[Any] = set()
-    for field in member.model_fields.values():
-        ann = _unwrap(field.annotation)
-        if get_origin(ann) is Literal:
-            out.update(get_args(ann))
-    return out
-
-
-def _type_name(tp: Any) -> str:
-    tp = _unwrap(tp)
-    return getattr(tp, "__name__", str(tp))
+        return any(_is_tag(m, tag_field, part) for m in get_args(member))
+    if isinstance(member, type) and issubclass(member, pydantic.BaseModel):
+        info = member.model_fields.get(tag_field)
+        if info is not None:
+            ann, _ = _unwrap(info.annotation, None)
+            return get_origin(ann) is Literal and part in get_args(ann)
+    return False
