@@ -303,3 +303,14 @@ def test_modbus_silence_alarms_0x85_and_stops_the_axis(sim: SimProcess) -> None:
         assert _read32(client, device, M.present_alarm) == 0
     finally:
         client.close()
+
+
+def test_motion_log_over_the_control_endpoint(sim: SimProcess) -> None:
+    reply = sim.control({"cmd": "motion_log"})
+    assert reply["ok"] and set(reply["axes"]) == {"x", "y", "z", "theta"}
+    assert reply["time"] > 0.0
+    later = sim.control({"cmd": "motion_log", "since": reply["time"] + 1e6})
+    assert later["ok"] and all(events == [] for events in later["axes"].values())
+    for bad in ({"axis": "q"}, {"since": "now"}, {"axes": ["x"]}):
+        refused = sim.control({"cmd": "motion_log", **bad})
+        assert refused["ok"] is False and "motion_log" in refused["error"], refused

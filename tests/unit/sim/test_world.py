@@ -8,6 +8,8 @@ from typing import Any
 
 import pytest
 
+from sim.config import load_config
+from sim.config_errors import SimConfigError
 from sim.faults import FaultCommandError
 from sim.optics import CameraModel
 from sim.world import World, WorldError
@@ -437,3 +439,23 @@ def test_clear_drops_a_pending_place_slip() -> None:
     before = _die(world, die["id"])
     world.set_vacuum(False)
     assert _die(world, die["id"])["x"] == pytest.approx(before["x"], abs=1e-9)
+
+
+def test_place_faults_can_be_scheduled_from_the_sim_config(tmp_path: Any) -> None:
+    path = tmp_path / "sim.toml"
+    path.write_text('[[faults.scheduled]]\nat = 1.0\nkind = "vacuum_stuck"\ncount = 2\n'
+                    '[[faults.scheduled]]\nat = 2.0\nkind = "place_slip"\ndx = 0.1\n')
+    config = load_config(path)
+    world, axes, clock, faults = make_world(seed=4)
+    faults.schedule(config.scheduled_faults)
+    faults.poll()
+    assert faults.snapshot()["vacuum_stuck_left"] == 0
+    clock.advance(2.0)
+    faults.poll()
+    snap = faults.snapshot()
+    assert snap["vacuum_stuck_left"] == 2 and snap["place_slip"]["dx"] == 0.1
+    assert [f["kind"] for f in world.truth()["faults"]] == ["vacuum_stuck", "place_slip"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[faults.scheduled]]\nat = 1.0\nkind = "place_slip"\ncount = 1\n')
+    with pytest.raises(SimConfigError, match=r"faults\.scheduled\[0\].*at least one"):
+        load_config(bad)
