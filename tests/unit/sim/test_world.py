@@ -446,7 +446,7 @@ def test_place_faults_can_be_scheduled_from_the_sim_config(tmp_path: Any) -> Non
     path.write_text('[[faults.scheduled]]\nat = 1.0\nkind = "vacuum_stuck"\ncount = 2\n'
                     '[[faults.scheduled]]\nat = 2.0\nkind = "place_slip"\ndx = 0.1\n')
     config = load_config(path)
-    world, axes, clock, faults = make_world(seed=4)
+    world, _, clock, faults = make_world(seed=4)
     faults.schedule(config.scheduled_faults)
     faults.poll()
     assert faults.snapshot()["vacuum_stuck_left"] == 0
