@@ -5,6 +5,8 @@
 - :class:`OpenCVCamera`: ``cv2.VideoCapture`` on a USB/UVC device index or a stream URL.
 - :class:`FolderCamera`: replays the image files of a folder in name order.
 
+Every backend's ``grab`` returns a frame exposed after the call (never one a driver buffered
+before it), so a frame taken after a move shows the stage where the move ended.
 ``Frame.timestamp`` is host ``time.monotonic()`` when the grab was triggered; a backend that
 knows the device's exposure time puts it in ``device_timestamp`` (device clock, s).
 """
@@ -18,6 +20,7 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,7 +59,8 @@ class Camera(ABC):
         self._closed = False
 
     def grab(self, timeout: float = 2.0) -> Frame:
-        """Trigger (if the backend can) and return one frame within ``timeout`` s."""
+        """Trigger (if the backend can) and return one frame within ``timeout`` s; the frame
+        is exposed after this call (see each backend's ``_grab``)."""
         if not timeout > 0:
             raise ValueError(f"camera {self.name}: timeout must be > 0, got {timeout}")
         with self._lock:
@@ -113,6 +117,7 @@ class SimCamera(Camera):
         return self._sock
 
     def _grab(self, timeout: float) -> Frame:
+        """Software trigger, then the frame the sim exposes for it: exposed after the call."""
         deadline = time.monotonic() + timeout
         sock = self._connect(timeout)
         self._req_id = (self._req_id + 1) & 0xFFFFFFFF
@@ -165,16 +170,30 @@ class SimCamera(Camera):
 
 
 class OpenCVCamera(Camera):
-    """A USB/UVC camera (device index) or stream (URL) through ``cv2.VideoCapture``."""
+    """A USB/UVC camera (device index) or stream (URL) through ``cv2.VideoCapture``.
+
+    A live camera keeps exposing while nobody asks, and the capture driver buffers those
+    frames: a plain ``read()`` may return one exposed before the request (before the move
+    that preceded it ended). So the capture's buffer is set to one frame
+    (``CAP_PROP_BUFFERSIZE``, where the backend supports it) and each grab first grabs and
+    discards ``buffered_frames`` frames: by default 1 when the buffer size was accepted,
+    else :data:`DEFAULT_DRIVER_BUFFERS` (V4L2's default buffer count); 0 for a video file,
+    which has no exposure time (every frame is replayed in order).
+    """
+
+    DEFAULT_DRIVER_BUFFERS = 4
 
     def __init__(self, source: int | str, *, name: str = "camera", width: int | None = None,
-                 height: int | None = None, open_timeout: float = 5.0) -> None:
+                 height: int | None = None, open_timeout: float = 5.0,
+                 buffered_frames: int | None = None) -> None:
         import cv2
 
         super().__init__(name)
+        if buffered_frames is not None and buffered_frames < 0:
+            raise ValueError(f"camera {name}: buffered_frames must be >= 0, got "
+                             f"{buffered_frames}")
         self.source = source
-        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout * 1000)]
-        self._cap = cv2.VideoCapture(source, cv2.CAP_ANY, params)
+        self._cap = self._open_capture(source, open_timeout)
         if not self._cap.isOpened():
             self._cap.release()
             raise CameraError(f"camera {name}: cannot open video source {source!r}", name)
@@ -182,13 +201,33 @@ class OpenCVCamera(Camera):
             self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
         if height:
             self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        is_file = self._cap.get(cv2.CAP_PROP_FRAME_COUNT) > 0
+        self.buffer_size_set = not is_file and bool(self._cap.set(cv2.CAP_PROP_BUFFERSIZE, 1))
+        if buffered_frames is None:
+            buffered_frames = 0 if is_file else (
+                1 if self.buffer_size_set else self.DEFAULT_DRIVER_BUFFERS)
+        self.buffered_frames = buffered_frames
         self._seq = 0
 
+    @staticmethod
+    def _open_capture(source: int | str, open_timeout: float) -> Any:
+        """The opened (or not) ``cv2.VideoCapture``; a test may substitute its own."""
+        import cv2
+
+        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout * 1000)]
+        return cv2.VideoCapture(source, cv2.CAP_ANY, params)
+
     def _grab(self, timeout: float) -> Frame:
+        """Discard the ``buffered_frames`` frames the driver holds, then read the next one:
+        exposed after the call (a video file: its next frame)."""
         import cv2
 
         self._cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(timeout * 1000))
         started = time.monotonic()
+        for _ in range(self.buffered_frames):
+            if not self._cap.grab():
+                raise CameraError(f"camera {self.name}: no frame from {self.source!r}",
+                                  self.name)
         ok, image = self._cap.read()
         if not ok or image is None:
             raise CameraError(f"camera {self.name}: no frame from {self.source!r}", self.name)
@@ -218,6 +257,7 @@ class FolderCamera(Camera):
         self._seq = 0
 
     def _grab(self, timeout: float) -> Frame:
+        """The next file, read after the call (a file has no exposure time of its own)."""
         import cv2
 
         if self._next >= len(self.files):

@@ -89,20 +89,30 @@ class RequestGate:
         self._cond = threading.Condition()
         self._busy = False
         self._urgent_waiting = 0
+        self._waiting = 0
+
+    @property
+    def waiting(self) -> int:
+        """Requests waiting for the link now (diagnostics and tests)."""
+        return self._waiting
 
     @contextmanager
     def turn(self, part: str, urgent: bool = False) -> Iterator[None]:
         """Hold the link for one request (``urgent``: ahead of every ordinary waiter)."""
         with self._cond:
+            self._waiting += 1
             if urgent:
                 self._urgent_waiting += 1
-                try:
+            try:
+                if urgent:
                     free = self._cond.wait_for(lambda: not self._busy, self.busy_timeout)
-                finally:
+                else:
+                    free = self._cond.wait_for(
+                        lambda: not self._busy and not self._urgent_waiting, self.busy_timeout)
+            finally:
+                self._waiting -= 1
+                if urgent:
                     self._urgent_waiting -= 1
-            else:
-                free = self._cond.wait_for(lambda: not self._busy and not self._urgent_waiting,
-                                           self.busy_timeout)
             if not free:
                 raise CommunicationTimeout(f"drive {part}: {self.name} stayed busy for "
                                            f"{self.busy_timeout} s", part)

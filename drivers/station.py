@@ -44,12 +44,16 @@ class Station:
     """Guarded ``axes`` ("x", "y", "z", "theta"), the ``io`` board and ``cameras``."""
 
     def __init__(self, axes: dict[str, GuardedAxis], io: IoBoard, cameras: dict[str, Camera],
-                 guard: MotionGuard, closers: list[Callable[[], None]]) -> None:
+                 guard: MotionGuard, closers: list[Callable[[], None]], *,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         self.axes: dict[str, Axis] = dict(axes)
         self.io = io
         self.cameras = cameras
         self.guard = guard
         self._closers = closers
+        self._clock = clock
+        self._sleep = sleep
 
     @classmethod
     def connect(cls, config: DriversConfig, timeout: float = 5.0) -> Station:
@@ -173,9 +177,10 @@ class Station:
     def _wait_still(self, names: list[str], timeout: float, lines: list[str]
                     ) -> dict[str, AxisStatus]:
         """Poll ``names`` until each stands still; their last status, for those that do."""
-        deadline = time.monotonic() + timeout
+        deadline = self._clock() + timeout
         pending = list(names)
         still: dict[str, AxisStatus] = {}
+        alarmed: set[str] = set()
         while pending:
             for name in list(pending):
                 try:
@@ -184,7 +189,8 @@ class Station:
                     pending.remove(name)
                     lines.append(f"{name}: {_failure('status', exc)}")
                     continue
-                if status.alarm_code:
+                if status.alarm_code and name not in alarmed:
+                    alarmed.add(name)
                     lines.append(f"{name}: drive alarm 0x{status.alarm_code:04X} "
                                  f"({status.alarm_text}) at {status.position:g} "
                                  f"{self.axes[name].unit}")
@@ -193,11 +199,11 @@ class Station:
                     still[name] = status
             if not pending:
                 break
-            if time.monotonic() > deadline:
+            if self._clock() > deadline:
                 for name in pending:
                     lines.append(f"{name}: still moving {timeout:g} s after the quick stop")
                 break
-            time.sleep(0.005)
+            self._sleep(0.005)
         return still
 
     def _raise_z(self, z: Axis, status: AxisStatus, z_up_to: float, timeout: float) -> str:
