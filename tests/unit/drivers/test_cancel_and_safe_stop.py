@@ -169,29 +169,36 @@ def test_a_stop_goes_before_a_waiting_move_and_the_move_is_not_sent() -> None:
     assert kinds == ["read", STOP_ON, STOP_OFF, "read"], "the overtaken move is never sent"
 
 
+def gate_order(gate: RequestGate) -> list[str]:
+    """Who enters ``gate`` in what order: "first" holds it while "poll" and "move" (ordinary)
+    and then "stop" (urgent) line up."""
+    order: list[str] = []
+    hold = threading.Event()
+
+    def enter(name: str, urgent: bool) -> None:
+        with gate.turn(name, urgent):
+            order.append(name)
+            if name == "first":
+                hold.wait(2.0)
+
+    threads = [threading.Thread(target=enter, args=("first", False))]
+    threads[0].start()
+    _wait_until(lambda: order == ["first"])
+    for waiting, (name, urgent) in enumerate((("poll", False), ("move", False),
+                                              ("stop", True)), start=1):
+        threads.append(threading.Thread(target=enter, args=(name, urgent)))
+        threads[-1].start()
+        _wait_until(lambda n=waiting: gate.waiting == n)  # type: ignore[misc]
+    hold.set()
+    for thread in threads:
+        thread.join(2.0)
+    return order
+
+
 def test_urgent_requests_enter_the_gate_before_ordinary_ones_waiting() -> None:
     gate = RequestGate("test link")
     for _ in range(20):  # without the priority the order is the scheduler's: it varies
-        order: list[str] = []
-        hold = threading.Event()
-
-        def enter(name: str, urgent: bool) -> None:
-            with gate.turn(name, urgent):
-                order.append(name)
-                if name == "first":
-                    hold.wait(2.0)
-
-        threads = [threading.Thread(target=enter, args=("first", False))]
-        threads[0].start()
-        _wait_until(lambda: order == ["first"])
-        for i, (name, urgent) in enumerate((("poll", False), ("move", False),
-                                            ("stop", True))):
-            threads.append(threading.Thread(target=enter, args=(name, urgent)))
-            threads[-1].start()
-            _wait_until(lambda i=i: gate.waiting == i + 1)  # type: ignore[misc]
-        hold.set()
-        for thread in threads:
-            thread.join(2.0)
+        order = gate_order(gate)
         assert order[:2] == ["first", "stop"], order
 
 
