@@ -134,3 +134,113 @@ def test_real_drivers_parser_when_available() -> None:
             tomllib.loads('[station]\nid = "s"\n[drivers]\nno_such_key = 1\n'), Path("/b")
         )
     assert str(info.value).startswith("drivers")
+
+
+# --- keys added for issue 10 ------------------------------------------------------------------
+NEW_KEYS = [
+    # (section, key, default, out of bound, its message, a value of the wrong type)
+    ("cycle", "vacuum_timeout_s", 1.0, 0, "must be > 0", "1s"),
+    ("cycle", "camera_retries", 2, -1, "must be >= 0", 2.5),
+    ("cycle", "grab_timeout_s", 2.0, -2.0, "must be > 0", True),
+    ("cycle", "search_radius_mm", 0.35, 0, "must be > 0", [0.35]),
+    ("cycle", "light_top", 200, 256, "must be <= 255", 200.0),
+    ("cycle", "light_bottom", 200, -1, "must be >= 0", "200"),
+    ("cycle", "max_nozzle_correction_mm", 0.15, 0, "must be > 0", "0.15"),
+    ("cycle", "max_nozzle_correction_deg", 2.0, -2.0, "must be > 0", False),
+    ("cycle", "index_timeout_s", 10.0, 0, "must be > 0", "10"),
+    ("mapping", "teach_search_radius_mm", 0.4, 0, "must be > 0", "0.4"),
+    ("mapping", "max_residual_mm", 0.030, -0.03, "must be > 0", "30um"),
+    ("mapping", "max_consecutive_not_found", 3, 0, "must be >= 1", 3.0),
+    ("calibration", "drift_tolerance_mm", 0.010, 0, "must be > 0", "0.01"),
+]
+ATTRIBUTE = {"cycle": "cycle", "mapping": "mapping", "calibration": "calibration"}
+
+
+def toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, list):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def with_key(section: str, key: str, value: object, extra: str = "") -> str:
+    return f'[station]\nid = "s"\n[{section}]\n{key} = {toml_value(value)}\n{extra}'
+
+
+@pytest.mark.parametrize(("section", "key", "default", "bad", "message", "wrong"), NEW_KEYS)
+def test_new_key_default_and_value(
+    section: str, key: str, default: object, bad: object, message: str, wrong: object
+) -> None:
+    cfg = parse('[station]\nid = "s"\n')
+    assert getattr(getattr(cfg, ATTRIBUTE[section]), key) == default
+    value = 17 if key.startswith("light_") else default * 2  # type: ignore[operator]
+    cfg = parse(with_key(section, key, value))
+    assert getattr(getattr(cfg, ATTRIBUTE[section]), key) == value
+
+
+@pytest.mark.parametrize(("section", "key", "default", "bad", "message", "wrong"), NEW_KEYS)
+def test_new_key_bound_type_and_unknown_neighbour(
+    section: str, key: str, default: object, bad: object, message: str, wrong: object
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse(with_key(section, key, bad))
+    assert str(info.value) == f"{section}.{key}: {message}, got {bad!r}"
+    with pytest.raises(ConfigError) as info:
+        parse(with_key(section, key, wrong))
+    assert str(info.value).startswith(f"{section}.{key}: must be a"), str(info.value)
+    with pytest.raises(ConfigError) as info:
+        parse(with_key(section, key, default, extra=f"{key}x = 1\n"))
+    assert str(info.value).startswith(f"{section}.{key}x: unknown key (known: "), str(info.value)
+    assert key in str(info.value)
+
+
+def test_mapping_section_is_its_own_table() -> None:
+    cfg = parse('[station]\nid = "s"\n[mapping]\nmax_residual_mm = 0.05\n')
+    assert cfg.mapping.max_residual_mm == 0.05
+    assert cfg.mapping.teach_search_radius_mm == 0.4 and cfg.mapping.max_consecutive_not_found == 3
+    with pytest.raises(ConfigError, match=r"^mapping: must be a table, got int"):
+        parse('mapping = 3\n[station]\nid = "s"\n')
+
+
+def test_every_key_of_the_packaged_station_toml_is_read_and_is_the_default(
+    tmp_path: Path,
+) -> None:
+    """The shipped file documents the real defaults: each key it sets reaches the config
+    with the value written there, and that value is the model's own default."""
+    data = tomllib.loads(default_station_text())
+    cfg = load_default_station_config(tmp_path)
+    assert set(data) == {"station", "geometry", "calibration", "faults", "cycle", "mapping",
+                         "interlocks", "api", "journal"}
+    fresh = parse('[station]\nid = "x"\n')
+    for section in ("cycle", "mapping", "interlocks"):
+        for key, value in data[section].items():
+            if key == "timeouts":
+                continue
+            assert getattr(getattr(cfg, section), key) == value, (section, key)
+            assert getattr(getattr(fresh, section), key) == value, (section, key)
+    for step, seconds in data["cycle"]["timeouts"].items():
+        assert cfg.cycle.timeout(step) == seconds
+    assert cfg.calibration.drift_tolerance_mm == data["calibration"]["drift_tolerance_mm"]
+    assert fresh.calibration.drift_tolerance_mm == data["calibration"]["drift_tolerance_mm"]
+    assert cfg.api.port == data["api"]["port"] == fresh.api.port
+    assert {name: cfg.faults.to_mapping()[name] for name in data["faults"]} == data["faults"]
+
+
+def test_several_problems_are_all_named_in_one_message() -> None:
+    with pytest.raises(ConfigError) as info:
+        parse('[station]\nid = "s"\n[cycle]\nlight_top = 300\nlight_bottom = -1\n')
+    text = str(info.value)
+    assert text.startswith("cycle.light_top: must be <= 255, got 300"), text
+    assert "(and 1 more: cycle.light_bottom)" in text
+
+
+def test_the_error_is_chained_from_pydantic_and_is_not_a_pydantic_error() -> None:
+    import pydantic
+
+    with pytest.raises(ConfigError) as info:
+        parse('[station]\nid = "s"\n[cycle]\nblow_off_s = -1\n')
+    assert not isinstance(info.value, pydantic.ValidationError)
+    assert isinstance(info.value.__cause__, pydantic.ValidationError)

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
+from pathlib import Path
 
-from drivers.config import DriversConfig
+from drivers.config import MACHINE_AXES, DriversConfig
+
+README = Path(__file__).resolve().parents[3] / "README.md"
 
 EXAMPLE = r'''
 [drivers.axes.x]                 # Oriental AZ over Modbus TCP (e.g. through a gateway)
@@ -19,6 +23,7 @@ default_velocity = 200.0         # mm/s
 default_accel = 2000.0           # mm/s^2
 timeout = 0.1                    # s per try
 retries = 2
+watchdog_s = 0.5                 # s: drive's communication timeout; 0 = off
 
 [drivers.axes.y]                 # same drive family on RS-485 (Modbus RTU)
 kind = "modbus"
@@ -39,6 +44,7 @@ kind = "canopen"
 node_id = 3
 eds = "/etc/chipcell/z_drive.eds" # the drive vendor's EDS (default: chipcell's own)
 homing_method = 21
+watchdog_s = 0.3                 # s: heartbeat consumer time (0x1016:01); 0 = off
 unit = "mm"
 scale = 10000.0
 default_velocity = 50.0
@@ -57,6 +63,8 @@ interface = "socketcan"          # or "slcan" (channel = "/dev/ttyACM0") or "soc
 channel = "can0"
 bitrate = 500000
 sync_period = 0.005              # s; 0 if another node produces SYNC
+heartbeat_s = 0.1                # s: the controller's heartbeat; at most half of watchdog_s
+master_node_id = 127             # node id of that heartbeat
 
 [drivers.io]
 port = "/dev/ttyUSB1"
@@ -115,3 +123,22 @@ def test_hardware_example_parses() -> None:
     assert cfg.cameras["top"].kind == "opencv" and cfg.cameras["top"].source == 0
     assert cfg.cameras["bottom"].loop is True
     assert cfg.safety.limits["theta"].max_velocity == 720.0
+    assert cfg.axes["x"].watchdog_s == 0.5 and cfg.axes["z"].watchdog_s == 0.3
+    assert cfg.axes["theta"].watchdog_s == 0.5  # the default
+    assert cfg.can.heartbeat_s == 0.1 and cfg.can.master_node_id == 127
+
+
+def test_every_key_of_the_readme_drivers_example_loads() -> None:
+    """The README's first ```toml block with [drivers.axes.*], as written there (it shows the
+    soft limits of x only; the other axes get the standard machine's)."""
+    blocks = re.findall(r"```toml\n(.*?)```", README.read_text("utf-8"), re.S)
+    examples = [b for b in blocks if "[drivers.axes." in b]
+    assert examples, "no [drivers] example in README.md"
+    drivers = tomllib.loads(examples[0])["drivers"]
+    limits = drivers["safety"].setdefault("limits", {})
+    for name in drivers["axes"]:
+        m = MACHINE_AXES[name]
+        limits.setdefault(name, {"min": m["min"], "max": m["max"], "max_velocity": m["v"],
+                                 "max_accel": m["a"]})
+    cfg = DriversConfig.from_mapping(drivers)
+    assert set(cfg.axes) == set(drivers["axes"])
