@@ -6,7 +6,7 @@ Run::
 
 For each run (``calibrated``: ``chipcell calibrate``'s routine then the job; ``nominal``: the
 same job with design values instead of a calibration) it starts a fresh simulator (same seed,
-so the same machine), runs the job through :func:`controller.operation.run_job`, and reports:
+so the same machine), runs the job through :func:`controller.job.run.run_job`, and reports:
 
 - from the sim's truth file: the placement error of every placed die (die centre - cross
   centre, um; die angle - cross angle, deg) with mean, sigma, 3 sigma and Cpk against
@@ -83,7 +83,7 @@ def sim_config_text(rows: int, cols: int) -> str:
 
 def job_for(units: int, rows: int, cols: int, job_id: str) -> Any:
     """The packaged demo job, scaled to ``units`` dies on a rows x cols wafer."""
-    from controller.recipe import default_job_path, parse_job
+    from controller.job.recipe import default_job_path, parse_job
 
     data = tomllib.loads(default_job_path().read_text(encoding="utf-8"))
     data["job"].update(id=job_id, die_count=units)
@@ -99,7 +99,7 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
-    from controller.operation import run_job
+    from controller.job.run import run_job
     from controller.report import build_report
     from drivers.config import DriversConfig
     from drivers.station import Station

@@ -33,12 +33,12 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 from controller.config import is_loopback
-from controller.states import Command, CommandRefused, Mode, StateMachine
+from controller.station.states import Command, CommandRefused, Mode, StateMachine
 from controller.version import software_version
 
 if TYPE_CHECKING:
-    from controller.interlocks import Interlocks
     from controller.journal import Journal
+    from controller.station.interlocks import Interlocks
 
 __all__ = ["ApiConfigError", "ControlApi", "check_bind", "journal_status"]
 

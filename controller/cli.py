@@ -11,8 +11,8 @@ Control a running station through its control API (see :mod:`controller.api`)::
 Run things::
 
     chipcell run --config station.toml --job job.toml [--resume] [--nominal]
-                 [--time-scale K] [--no-api] [--no-progress]        # controller.operation
-    chipcell demo [demo options]                                   # controller.demo
+                 [--time-scale K] [--no-api] [--no-progress]        # controller.job.run
+    chipcell demo [demo options]                                   # controller.demo.command
     chipcell calibrate --config station.toml [options]             # controller.calibration
     chipcell version
 
@@ -305,14 +305,14 @@ def _exit_code(result: object) -> int:
 
 def _cmd_run(args: argparse.Namespace, environ: Any) -> int:
     from controller.config import load_station_config
-    from controller.recipe import load_job
+    from controller.job.recipe import load_job
 
     # check both files completely before anything connects or moves
     if not args.time_scale > 0:
         raise UserError(f"--time-scale: must be > 0, got {args.time_scale}")
     config = load_station_config(args.config)
     job = load_job(args.job)
-    operation = _import("controller.operation", "chipcell run")
+    operation = _import("controller.job.run", "chipcell run")
     start_error = getattr(operation, "JobStartError", None)
     try:
         result = operation.run_job(
@@ -359,7 +359,7 @@ def main(argv: Sequence[str] | None = None, environ: Any = None) -> int:
     # demo and calibrate take their own options: hand everything after the word over
     rest = [a for a in args_list if a != "--debug"]
     delegated = {
-        "demo": ("controller.demo", "chipcell demo"),
+        "demo": ("controller.demo.command", "chipcell demo"),
         "calibrate": ("controller.calibration", "chipcell calibrate"),
     }
     if rest and rest[0] in delegated:

@@ -12,28 +12,37 @@ table or a short string::
 Fallbacks: ``skip_unit`` (give up this die, record it, go on with the next), ``hold`` (PackML
 Hold: the operator looks, then Unhold), ``stop`` (PackML Stop), ``abort`` (PackML Abort).
 
-Fault classes (:class:`FaultClass`; a few aliases used by the cycle are accepted, see
-:data:`ALIASES`), with the default rule:
+Fault classes (:class:`controller.vocabulary.FaultClass`), with the default rule:
 
-==================  =========================================  =====================
-class               meaning                                    default
-==================  =========================================  =====================
-vacuum_not_reached  no vacuum after pick (die did not seal)    retry 2, skip_unit
-vacuum_lost         vacuum lost with a die in the air          retry 0, skip_unit
-die_not_found       no die at its wafer position               retry 1, skip_unit
-die_on_nozzle       die not seen / out of range on the nozzle  retry 1, skip_unit
-cross_not_found     no cross mark at the site                  retry 2, hold
-place_verify        post-place offset out of tolerance         retry 0, hold
-camera_frame        no frame / bad frame after driver retries  retry 3, hold
-step_timeout        a cycle step exceeded its timeout          retry 0, hold
-index               substrate strip index not done in time     retry 1, hold
-interlock           an interlock tripped during a step         retry 0, hold
-sequence            a step found no result of an earlier step  retry 0, hold
-communication       no reply from a part after driver retries  retry 2, abort
-driver              any other driver error                     retry 0, abort
-drive_alarm         a drive in alarm (incl. CANopen EMCY)      retry 0, abort
-crash               XY motion with Z down / collision          retry 0, abort
-==================  =========================================  =====================
+==================  ============================================  =====================
+class               meaning                                       default
+==================  ============================================  =====================
+vacuum_not_reached  no vacuum after pick (die did not seal)       retry 2, skip_unit
+vacuum_lost         vacuum lost with a die in the air             retry 0, skip_unit
+die_not_found       no die at its mapped wafer position           retry 1, skip_unit
+die_on_nozzle       die still on the nozzle after release, or     retry 0, hold
+                    its nozzle correction beyond the bound
+cross_not_found     no cross mark at the site                     retry 2, hold
+place_verify        placed die not found, or out of tolerance     retry 0, hold
+camera_frame        no frame / bad frame after the step's grabs   retry 3, hold
+vision              a vision function failed on a frame           retry 1, hold
+wafer_map           the map does not fit its reference dies, or   retry 0, hold
+                    too many dies in a row not found
+calibration_drift   fiducial drifted beyond the tolerance         retry 0, hold
+step_timeout        a cycle step exceeded its timeout             retry 0, hold
+index               substrate strip index not done in time        retry 1, hold
+interlock           an interlock tripped during a step            retry 0, hold
+sequence            a step found no result of an earlier step     retry 0, hold
+journal             the journal could not be written              retry 0, abort
+software            an unexpected controller error (a bug)        retry 0, abort
+communication       no reply from a part after driver retries     retry 2, abort
+driver              any other driver error                        retry 0, abort
+drive_alarm         a drive in alarm (EMCY, watchdog)             retry 0, abort
+crash               a drive's following error (obstruction)       retry 0, abort
+==================  ============================================  =====================
+
+Whatever the rule, the cycle first leaves the machine in a known state: the axes stopped and
+Z at travel height; the vacuum is left as it is, so a held die stays held.
 """
 
 from __future__ import annotations
@@ -44,8 +53,9 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
+from controller.vocabulary import FaultClass
+
 __all__ = [
-    "ALIASES",
     "DEFAULT_RULES",
     "Decision",
     "Fallback",
@@ -58,35 +68,6 @@ __all__ = [
 
 class FaultPolicyError(ValueError):
     """A bad ``[faults]`` entry; the message starts with the dotted key (``faults.crash: ...``)."""
-
-
-class FaultClass(StrEnum):
-    """The fault classes the policy knows (values are the station.toml keys)."""
-
-    VACUUM_NOT_REACHED = "vacuum_not_reached"
-    VACUUM_LOST = "vacuum_lost"
-    DIE_NOT_FOUND = "die_not_found"
-    DIE_ON_NOZZLE = "die_on_nozzle"
-    CROSS_NOT_FOUND = "cross_not_found"
-    PLACE_VERIFY = "place_verify"
-    CAMERA_FRAME = "camera_frame"
-    STEP_TIMEOUT = "step_timeout"
-    INDEX = "index"
-    INTERLOCK = "interlock"
-    SEQUENCE = "sequence"
-    COMMUNICATION = "communication"
-    DRIVER = "driver"
-    DRIVE_ALARM = "drive_alarm"
-    CRASH = "crash"
-
-
-#: Other names accepted for a class (in code and in station.toml).
-ALIASES: Mapping[str, FaultClass] = {
-    "no_vacuum": FaultClass.VACUUM_NOT_REACHED,
-    "camera_frame_loss": FaultClass.CAMERA_FRAME,
-    "missing_die": FaultClass.DIE_NOT_FOUND,
-    "timeout": FaultClass.STEP_TIMEOUT,
-}
 
 
 class Fallback(StrEnum):
@@ -143,14 +124,19 @@ DEFAULT_RULES: Mapping[FaultClass, FaultRule] = {
     _FC.VACUUM_NOT_REACHED: FaultRule(2, _FB.SKIP_UNIT),
     _FC.VACUUM_LOST: FaultRule(0, _FB.SKIP_UNIT),
     _FC.DIE_NOT_FOUND: FaultRule(1, _FB.SKIP_UNIT),
-    _FC.DIE_ON_NOZZLE: FaultRule(1, _FB.SKIP_UNIT),
+    _FC.DIE_ON_NOZZLE: FaultRule(0, _FB.HOLD),
     _FC.CROSS_NOT_FOUND: FaultRule(2, _FB.HOLD),
     _FC.PLACE_VERIFY: FaultRule(0, _FB.HOLD),
     _FC.CAMERA_FRAME: FaultRule(3, _FB.HOLD),
+    _FC.VISION: FaultRule(1, _FB.HOLD),
+    _FC.WAFER_MAP: FaultRule(0, _FB.HOLD),
+    _FC.CALIBRATION_DRIFT: FaultRule(0, _FB.HOLD),
     _FC.STEP_TIMEOUT: FaultRule(0, _FB.HOLD),
     _FC.INDEX: FaultRule(1, _FB.HOLD),
     _FC.INTERLOCK: FaultRule(0, _FB.HOLD),
     _FC.SEQUENCE: FaultRule(0, _FB.HOLD),
+    _FC.JOURNAL: FaultRule(0, _FB.ABORT),
+    _FC.SOFTWARE: FaultRule(0, _FB.ABORT),
     _FC.COMMUNICATION: FaultRule(2, _FB.ABORT),
     _FC.DRIVER: FaultRule(0, _FB.ABORT),
     _FC.DRIVE_ALARM: FaultRule(0, _FB.ABORT),
@@ -164,10 +150,8 @@ _TEXT_RULE = re.compile(r"^\s*(?:retry\s+(\d+)\s+then\s+)?([a-z_]+)\s*$")
 
 
 def canonical(fault_class: str | FaultClass) -> FaultClass | None:
-    """The :class:`FaultClass` of a name or alias, or ``None`` if unknown."""
+    """The :class:`FaultClass` named ``fault_class``, or ``None`` if unknown."""
     name = str(fault_class).strip().lower()
-    if name in ALIASES:
-        return ALIASES[name]
     try:
         return FaultClass(name)
     except ValueError:
@@ -244,7 +228,7 @@ class FaultPolicy:
         return cls(rules, default)
 
     def rule(self, fault_class: str | FaultClass) -> FaultRule:
-        """The rule for ``fault_class`` (name or alias); unknown classes get the default rule."""
+        """The rule for ``fault_class`` ; unknown classes get the default rule."""
         known = canonical(fault_class)
         return self._default if known is None else self._rules[known]
 

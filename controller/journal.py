@@ -48,6 +48,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from controller.vocabulary import UnitResult
+
 __all__ = [
     "SCHEMA_VERSION",
     "UNIT_FIELDS",
@@ -79,22 +81,6 @@ class JournalMismatchError(JournalError, ValueError):
 
 class SiteUsedError(JournalMismatchError):
     """A site step was begun for a site that already holds (or may hold) a die."""
-
-
-class UnitResult(StrEnum):
-    """What became of a die. ``pending`` until the cycle decides; every other value is final."""
-
-    PENDING = "pending"
-    PLACED = "placed"  # on its site
-    SKIPPED_BAD = "skipped_bad"  # inked die (or on the recipe's bad list), left on the wafer
-    MISSING = "missing"  # no die found at its wafer position
-    SKIPPED = "skipped"  # skipped by the recipe skip list or by fault policy (left on the wafer)
-    PICK_FAILED = "pick_failed"  # no vacuum after the pick retries; die left on the wafer
-    DROPPED = "dropped"  # lost from the nozzle (vacuum lost in the air)
-    FAILED = "failed"  # gave up on it for another reason (see ``reason``)
-
-
-FINAL_RESULTS = frozenset(UnitResult) - {UnitResult.PENDING}
 
 
 class StepStatus(StrEnum):

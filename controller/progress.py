@@ -10,11 +10,19 @@ last fault changes (UPH alone does not print a new plain line). Time from an inj
 
 from __future__ import annotations
 
+import logging
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
+
+if TYPE_CHECKING:
+    from controller.journal import Journal
+    from controller.station.states import StateMachine
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Progress", "ProgressSnapshot", "format_line", "snapshot_from_status"]
 
@@ -156,3 +164,36 @@ class Progress:
             self._stream.write("\n")
             self._stream.flush()
             self._open = False
+
+
+def start_progress_thread(sm: StateMachine, journal: Journal) -> Callable[[], None]:
+    """A thread refreshing the progress line from the journal; returns its closer."""
+    display = Progress()
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.wait(0.25):
+            try:
+                c = journal.counters()
+                faults = journal.faults(limit=1)
+                unit = journal.current_unit()
+                # done / total: good dies placed of the job's die count (skipped dies are
+                # counted in "skipped", they do not count towards the job)
+                display.update(ProgressSnapshot(
+                    state=sm.state.value, done=c.placed, total=c.planned, uph=journal.uph(),
+                    placed=c.placed, skipped=c.skipped_total, failed=c.failed_total,
+                    last_fault=(f"{faults[-1].fault_class} {faults[-1].die_id or ''}"
+                                if faults else ""),
+                    unit=unit.die_id if unit else ""))
+            except Exception as exc:  # the display must never stop the job
+                log.debug("progress: %s", exc)
+
+    thread = threading.Thread(target=run, name="chipcell-progress", daemon=True)
+    thread.start()
+
+    def close() -> None:
+        stop.set()
+        thread.join(2.0)
+        display.close()
+
+    return close

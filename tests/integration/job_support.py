@@ -21,7 +21,7 @@ from typing import Any
 from controller.calibration import run_calibration
 from controller.calibration_model import save_calibration
 from controller.config import StationConfig, parse_station_config, read_toml
-from controller.recipe import Job, parse_job
+from controller.job.recipe import Job, parse_job
 from drivers.config import DriversConfig, sim_mapping
 from drivers.station import Station
 from tests.support.simproc import SimProcess

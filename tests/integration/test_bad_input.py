@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from controller.operation import JobStartError, run_job
-from controller.states import State, StateMachine
+from controller.job.run import JobStartError, run_job
+from controller.station.states import State, StateMachine
 from drivers.config import DriversConfig, sim_mapping
 from tests.integration.job_support import (
     TIME_SCALE,

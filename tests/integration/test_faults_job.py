@@ -8,9 +8,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from controller.fault_profiles import FaultInjector, SimControl, Trigger, profile
-from controller.operation import JobResult, run_job
-from controller.states import State, StateMachine, Transition
+from controller.demo.fault_profiles import FaultInjector, SimControl, Trigger, profile
+from controller.job.result import JobResult
+from controller.job.run import run_job
+from controller.station.states import State, StateMachine, Transition
 from tests.integration.job_support import (
     TIME_SCALE,
     calibration_for,

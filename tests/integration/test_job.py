@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from controller.operation import run_job
+from controller.job.run import run_job
 from controller.report import build_report
 from tests.integration.job_support import (
     TIME_SCALE,

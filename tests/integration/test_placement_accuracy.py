@@ -8,7 +8,7 @@ from __future__ import annotations
 import statistics
 from pathlib import Path
 
-from controller.operation import run_job
+from controller.job.run import run_job
 from tests.integration.job_support import (
     TIME_SCALE,
     calibration_for,

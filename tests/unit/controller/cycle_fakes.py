@@ -8,6 +8,7 @@ die exactly on its cross. Moves finish at once; the clock is a manual one advanc
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,8 +24,9 @@ from controller.cycle import (
     SiteTarget,
     UnitState,
 )
+from controller.cycle.motion import AxisProfile, Motion
 from controller.die_vision import DieModel, DieSighting
-from controller.motion import Motion
+from drivers.errors import CameraError, MotionCancelled
 
 CAMERA_OFFSET = (-40.0, 0.0)
 RUNOUT_MM = 0.006
@@ -160,8 +162,12 @@ class FakeAxis:
     ) -> None:
         self.world.move(self.name, position)
 
-    def wait_in_position(self, timeout: float) -> None:
-        pass
+    def wait_in_position(self, timeout: float, cancel: threading.Event | None = None) -> None:
+        if cancel is not None and cancel.is_set():
+            raise MotionCancelled(self.name)
+
+    def quick_stop(self) -> None:
+        self.world.events.append(f"quick_stop {self.name}")
 
     @property
     def position(self) -> float:
@@ -173,9 +179,15 @@ def move_together(targets: Mapping[Any, float]) -> None:
         axis.move_to(target)
 
 
-def wait_all(axes: Iterable[Any], timeout: float) -> None:
+def wait_all(axes: Iterable[Any], timeout: float, cancel: threading.Event | None = None) -> None:
     for axis in axes:
-        axis.wait_in_position(timeout)
+        axis.wait_in_position(timeout, cancel)
+
+
+#: the standard machine's trapezoid limits (x, y 400 mm/s, 4000 mm/s^2; z 100, 2000; theta 720,
+#: 7200)
+PROFILES = {"x": AxisProfile(400.0, 4000.0), "y": AxisProfile(400.0, 4000.0),
+            "z": AxisProfile(100.0, 2000.0), "theta": AxisProfile(720.0, 7200.0)}
 
 
 class FakeIo:
@@ -191,10 +203,6 @@ class FakeIo:
 
     def vacuum_kpa(self) -> float:
         return self.world.vacuum_kpa()
-
-
-class CameraError(Exception):
-    """Named like drivers.errors.CameraError: the cycle retries it."""
 
 
 @dataclass
@@ -213,7 +221,7 @@ class FakeCamera:
         self.world.events.append("grab")
         if self.world.frame_loss > 0:
             self.world.frame_loss -= 1
-            raise CameraError("no frame")
+            raise CameraError("no frame", "top")
         image = np.full((800, 800), 100, np.uint8)
         self.world.frames[id(image)] = (self.world.camera_axis(), image)
         return Frame(image, self.world.camera_axis())
@@ -299,7 +307,7 @@ def make_context(
     world: World, settings: CycleSettings | None = None, observer: Any = None
 ) -> CycleContext:
     axes = {n: FakeAxis(world, n) for n in ("x", "y", "z", "theta")}
-    motion = Motion(axes, move_together=move_together, wait_all=wait_all)
+    motion = Motion(axes, PROFILES, move_together=move_together, wait_all=wait_all)
     kwargs: dict[str, Any] = {}
     if observer is not None:
         kwargs["observer"] = observer

@@ -12,9 +12,9 @@ from typing import Any
 import pytest
 
 from controller.api import ApiConfigError, ControlApi, check_bind
-from controller.interlocks import Interlocks, SafetyInputs
 from controller.journal import Journal
-from controller.states import Mode, State, StateMachine
+from controller.station.interlocks import Interlocks, SafetyInputs
+from controller.station.states import Mode, State, StateMachine
 
 
 def call(

@@ -48,7 +48,7 @@ class FakeAxis:
         self._moves.append((self.name, float(position)))
         self.pos = float(position)
 
-    def wait_in_position(self, timeout: float) -> None:
+    def wait_in_position(self, timeout: float, cancel: object = None) -> None:
         return None
 
     # world side (AxisState) and controller side share the attribute name "position":

@@ -14,8 +14,8 @@ import pytest
 from controller.api import ControlApi
 from controller.cli import main
 from controller.config import default_station_text
-from controller.recipe import default_job_path
-from controller.states import State, StateMachine
+from controller.job.recipe import default_job_path
+from controller.station.states import State, StateMachine
 
 
 @pytest.fixture
@@ -129,7 +129,7 @@ def test_run_checks_both_files_then_delegates(
         calls.append({"config": config, "job": job, **kw})
         return types.SimpleNamespace(status="complete", exit_code=0, message="24 placed")
 
-    fake_module(monkeypatch, "controller.operation", run_job=run_job)
+    fake_module(monkeypatch, "controller.job.run", run_job=run_job)
     station = tmp_path / "station.toml"
     station.write_text(default_station_text())
     args = ["run", "--config", str(station), "--job", str(default_job_path())]
@@ -148,7 +148,7 @@ def test_run_start_error_is_a_user_error(
     def run_job(config: Any, job: Any, **kw: Any) -> Any:
         raise JobStartError("station not connected; unreachable parts:\n  x: timeout")
 
-    fake_module(monkeypatch, "controller.operation", run_job=run_job, JobStartError=JobStartError)
+    fake_module(monkeypatch, "controller.job.run", run_job=run_job, JobStartError=JobStartError)
     station = tmp_path / "station.toml"
     station.write_text(default_station_text())
     args = ["run", "--config", str(station), "--job", str(default_job_path())]
@@ -162,7 +162,7 @@ def test_run_with_a_bad_recipe_never_reaches_the_station(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: Any
 ) -> None:
     calls: list[Any] = []
-    fake_module(monkeypatch, "controller.operation", run_job=lambda *a, **kw: calls.append(kw))
+    fake_module(monkeypatch, "controller.job.run", run_job=lambda *a, **kw: calls.append(kw))
     station = tmp_path / "station.toml"
     station.write_text(default_station_text())
     job = tmp_path / "job.toml"
@@ -174,7 +174,8 @@ def test_run_with_a_bad_recipe_never_reaches_the_station(
 
 def test_demo_and_calibrate_get_their_own_arguments(monkeypatch: pytest.MonkeyPatch) -> None:
     seen: dict[str, list[str]] = {}
-    fake_module(monkeypatch, "controller.demo", main=lambda argv: seen.setdefault("demo", argv))
+    fake_module(monkeypatch, "controller.demo.command",
+                main=lambda argv: seen.setdefault("demo", argv))
     fake_module(
         monkeypatch, "controller.calibration", main=lambda argv: seen.setdefault("cal", argv) and 3
     )
@@ -184,12 +185,12 @@ def test_demo_and_calibrate_get_their_own_arguments(monkeypatch: pytest.MonkeyPa
 
 
 def test_missing_module_gives_a_clear_message(monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
-    monkeypatch.setitem(sys.modules, "controller.demo", None)
+    monkeypatch.setitem(sys.modules, "controller.demo.command", None)
     assert main(["demo"], environ={}) == 2
     err = capsys.readouterr().err.strip()
     assert err == (
         "chipcell: error: chipcell demo is not available in this installation "
-        "(controller.demo missing)"
+        "(controller.demo.command missing)"
     )
 
 
@@ -199,7 +200,7 @@ def test_internal_error_is_one_line_without_traceback(
     def broken(argv: list[str]) -> int:
         raise KeyError("bug")
 
-    fake_module(monkeypatch, "controller.demo", main=broken)
+    fake_module(monkeypatch, "controller.demo.command", main=broken)
     assert main(["demo"], environ={}) == 1
     err = capsys.readouterr().err
     assert "internal error: KeyError" in err and "Traceback" not in err

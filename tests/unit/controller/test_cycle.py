@@ -9,20 +9,13 @@ from typing import Any
 import pytest
 
 from controller.cycle import (
-    CAMERA,
-    DROPPED,
-    MISSING,
-    NO_VACUUM,
-    PLACED,
-    SKIPPED_BAD,
     STEP_NAMES,
-    STEP_TIMEOUT,
-    VACUUM_LOST,
     Cycle,
     CycleError,
     CycleSettings,
     UnitState,
 )
+from controller.vocabulary import FaultClass, UnitResult
 from tests.unit.controller.cycle_fakes import (
     World,
     make_context,
@@ -64,7 +57,7 @@ def test_good_die_lands_on_its_cross_with_runout_and_angles() -> None:
     _, unit = run_one(world, "W1-R00C00", "S1-00")
     die = world.dies["W1-R00C00"]
     cross = world.crosses["S1-00"]
-    assert unit.outcome == PLACED and die.state == "placed" and die.placed is not None
+    assert unit.outcome == UnitResult.PLACED and die.state == "placed" and die.placed is not None
     assert math.hypot(die.placed.x - cross.x, die.placed.y - cross.y) < 1e-9
     assert die.placed.angle == pytest.approx(cross.angle, abs=1e-9)
     # the verify step saw it there: post-place offset ~0 um
@@ -114,16 +107,18 @@ def test_verify_locate_runs_while_the_next_move_is_under_way() -> None:
 def test_inked_die_is_skipped_without_touching_it() -> None:
     world = standard_world()
     _, unit = run_one(world, "W1-R00C01", "S1-00")
-    assert unit.outcome == SKIPPED_BAD
+    assert unit.outcome == UnitResult.SKIPPED_BAD
     assert world.dies["W1-R00C01"].state == "on_wafer"
     assert "vacuum 1" not in world.events
 
 
-def test_missing_die_is_reported_missing() -> None:
+def test_missing_die_is_a_die_not_found_fault_for_the_policy_to_retry() -> None:
     world = standard_world()
     world.dies["W1-R00C00"].missing = True
-    _, unit = run_one(world, "W1-R00C00", "S1-00")
-    assert unit.outcome == MISSING
+    with pytest.raises(CycleError) as info:
+        run_one(world, "W1-R00C00", "S1-00")
+    assert info.value.fault_class is FaultClass.DIE_NOT_FOUND
+    assert info.value.step == "locate_die" and info.value.source == {"die": "W1-R00C00"}
     assert "vacuum 1" not in world.events
 
 
@@ -132,7 +127,7 @@ def test_no_vacuum_after_pick_raises_with_the_die_as_source_and_leaves_z_up() ->
     world.dies["W1-R00C00"].gone_at_pick = True
     with pytest.raises(CycleError) as info:
         run_one(world, "W1-R00C00", "S1-00")
-    assert info.value.fault_class == NO_VACUUM
+    assert info.value.fault_class == FaultClass.VACUUM_NOT_REACHED
     assert info.value.source["die"] == "W1-R00C00"
     assert world.pos["z"] >= -1.0 and world.vacuum is False
 
@@ -145,7 +140,8 @@ def test_vacuum_lost_in_the_air_drops_the_die_and_says_so() -> None:
     cycle = Cycle(cx, gate=lambda step: setattr(world, "leak", step == "move_to_site"))
     with pytest.raises(CycleError) as info:
         cycle.run_unit(unit)
-    assert info.value.fault_class == VACUUM_LOST and info.value.outcome == DROPPED
+    assert info.value.fault_class == FaultClass.VACUUM_LOST
+    assert info.value.outcome == UnitResult.DROPPED
     assert world.dies["W1-R00C00"].state == "dropped"
 
 
@@ -153,7 +149,7 @@ def test_lost_camera_frame_is_grabbed_again() -> None:
     world = standard_world()
     world.frame_loss = 1
     _, unit = run_one(world, "W1-R00C00", "S1-00")
-    assert unit.outcome == PLACED
+    assert unit.outcome == UnitResult.PLACED
 
 
 def test_camera_loss_beyond_the_retries_is_a_camera_fault() -> None:
@@ -161,7 +157,7 @@ def test_camera_loss_beyond_the_retries_is_a_camera_fault() -> None:
     world.frame_loss = 3
     with pytest.raises(CycleError) as info:
         run_one(world, "W1-R00C00", "S1-00", settings=CycleSettings(camera_retries=2))
-    assert info.value.fault_class == CAMERA and info.value.step == "locate_die"
+    assert info.value.fault_class == FaultClass.CAMERA_FRAME and info.value.step == "locate_die"
 
 
 def test_a_step_that_overruns_its_timeout_is_a_step_timeout() -> None:
@@ -170,7 +166,7 @@ def test_a_step_that_overruns_its_timeout_is_a_step_timeout() -> None:
     settings = CycleSettings(timeouts={"move_to_pick": 1.0})
     with pytest.raises(CycleError) as info:
         run_one(world, "W1-R00C00", "S1-00", settings=settings)
-    assert info.value.fault_class == STEP_TIMEOUT and info.value.step == "move_to_pick"
+    assert info.value.fault_class == FaultClass.STEP_TIMEOUT and info.value.step == "move_to_pick"
 
 
 def test_resume_from_a_later_step_uses_what_the_unit_already_knows() -> None:

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from controller.cycle import DieTarget, Pose, SiteTarget, UnitState
+from controller.job.resume import recover_unit
 from controller.journal import Journal, SiteUsedError, StepStatus
-from controller.resume import recover_unit
 
 
 class FakeHw:

@@ -28,10 +28,12 @@ def test_defaults_follow_the_issue() -> None:
     assert set(DEFAULT_RULES) == set(FaultClass)
 
 
-def test_aliases_used_by_the_cycle() -> None:
-    p = FaultPolicy.from_mapping({"no_vacuum": "retry 1 then hold"})
+def test_one_vocabulary_no_aliases() -> None:
+    with pytest.raises(FaultPolicyError, match=r"faults\.no_vacuum: unknown fault class .*"
+                       r"vacuum_not_reached"):
+        FaultPolicy.from_mapping({"no_vacuum": "retry 1 then hold"})
+    p = FaultPolicy.from_mapping({"vacuum_not_reached": "retry 1 then hold"})
     assert p.rule("vacuum_not_reached") == FaultRule(1, Fallback.HOLD)
-    assert p.rule("camera_frame_loss") == p.rule("camera_frame")
 
 
 def test_overrides_in_both_forms_and_the_default_rule() -> None:

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from controller.recipe import (
+from controller.job.recipe import (
     RecipeError,
     default_job_path,
     load_default_job,

@@ -7,8 +7,8 @@ import threading
 
 import pytest
 
-from controller.interlocks import Condition, Interlocks, SafetyInputs, Trip
-from controller.states import (
+from controller.station.interlocks import Condition, Interlocks, SafetyInputs, Trip
+from controller.station.states import (
     ACTING_STATES,
     MODE_CHANGE_STATES,
     STATE_COMPLETE,

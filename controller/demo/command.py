@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from controller.fault_profiles import PROFILES, FaultInjector, SimControl, profile
+from controller.demo.fault_profiles import PROFILES, FaultInjector, SimControl, profile
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -90,10 +90,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         save_calibration,
     )
     from controller.config import load_default_station_config
-    from controller.operation import JobStartError, run_job
-    from controller.recipe import load_default_job
+    from controller.demo.sim_process import SimLaunchError, SimSubprocess
+    from controller.job.recipe import load_default_job
+    from controller.job.run import JobStartError, run_job
     from controller.report import build_report, render_summary, write_report
-    from controller.sim_launch import SimLaunchError, SimSubprocess
     from drivers.config import DriversConfig
     from drivers.station import Station
 

@@ -5,14 +5,29 @@ one ``drivers.axis.move_together`` call (checked first, nothing sent if any axis
 waits for all of them with one timeout. For each move it also books the time the trapezoid
 profile allows (the slowest axis of the move, machine seconds) so that the report can compare
 the actual cycle time with the motion-limited one (issue 7).
+
+Every move can be interrupted at once: :attr:`Motion.cancel` is a ``threading.Event`` that the
+station's stop listener (:mod:`controller.station.motion_stop`) sets when the state leaves
+Execute, right after it has stopped the drives. A wait in progress then raises
+:class:`controller.cycle.model.CycleInterrupted`, and no new move starts until the event is
+cleared (on the way back to Execute). :meth:`Motion.halt` quick-stops the axes of the last move
+(the cycle calls it when a step fails while they may still be moving).
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
+
+from controller.cycle.model import CycleInterrupted
+from drivers.axis import move_together, wait_all
+from drivers.errors import DriverError, MotionCancelled
+
+log = logging.getLogger(__name__)
 
 
 class AxisLike(Protocol):
@@ -24,7 +39,10 @@ class AxisLike(Protocol):
         self, position: float, velocity: float | None = None, accel: float | None = None
     ) -> None: ...
 
-    def wait_in_position(self, timeout: float) -> None: ...
+    def wait_in_position(self, timeout: float, cancel: threading.Event | None = None
+                         ) -> None: ...
+
+    def quick_stop(self) -> None: ...
 
     @property
     def position(self) -> float: ...
@@ -48,15 +66,6 @@ class AxisProfile:
         return 2.0 * math.sqrt(d / a)
 
 
-#: machine.md defaults: x, y 400 mm/s, 4000 mm/s^2; z 100 mm/s, 2000; theta 720 deg/s, 7200.
-DEFAULT_PROFILES: dict[str, AxisProfile] = {
-    "x": AxisProfile(400.0, 4000.0),
-    "y": AxisProfile(400.0, 4000.0),
-    "z": AxisProfile(100.0, 2000.0),
-    "theta": AxisProfile(720.0, 7200.0),
-}
-
-
 @dataclass
 class MotionLedger:
     """Profile-limited time of the moves made, per label (machine s)."""
@@ -72,44 +81,39 @@ class MotionLedger:
         return out
 
 
-def _default_move_together(targets: Mapping[Any, float]) -> None:
-    from drivers.axis import move_together
-
-    move_together(targets)
-
-
-def _default_wait_all(axes: Iterable[Any], timeout: float) -> None:
-    from drivers.axis import wait_all
-
-    wait_all(list(axes), timeout)
-
-
 class Motion:
     """Start and finish coordinated moves of named axes.
 
     ``move_together`` and ``wait_all`` default to the drivers' functions; tests may pass
-    their own. ``profiles`` give the motion-limited time booked in :attr:`ledger`.
+    their own. ``profiles`` give the motion-limited time booked in :attr:`ledger` (axes without
+    a profile book nothing).
     """
 
     def __init__(
         self,
         axes: Mapping[str, AxisLike],
-        profiles: Mapping[str, AxisProfile] | None = None,
+        profiles: Mapping[str, AxisProfile],
         move_together: Callable[[Mapping[Any, float]], None] | None = None,
-        wait_all: Callable[[Iterable[Any], float], None] | None = None,
+        wait_all: Callable[..., None] | None = None,
     ) -> None:
         self.axes = dict(axes)
-        self.profiles = dict(profiles or DEFAULT_PROFILES)
-        self._move_together = move_together or _default_move_together
-        self._wait_all = wait_all or _default_wait_all
+        self.profiles = dict(profiles)
+        self._move_together = move_together or _move_together
+        self._wait_all = wait_all or _wait_all
         self.ledger = MotionLedger()
+        self.cancel = threading.Event()
         self._moving: list[str] = []
+        self._label = ""
 
     def position(self, name: str) -> float:
         return self.axes[name].position
 
     def start(self, targets: Mapping[str, float], label: str) -> None:
-        """Start moving every named axis to its target together (returns once accepted)."""
+        """Start moving every named axis to its target together (returns once accepted).
+
+        Raises CycleInterrupted, sending nothing, while :attr:`cancel` is set."""
+        if self.cancel.is_set():
+            raise CycleInterrupted(label)
         moves = {n: float(t) for n, t in targets.items()}
         profile_time = 0.0
         for name, target in moves.items():
@@ -118,17 +122,44 @@ class Motion:
                 profile_time = max(
                     profile_time, profile.move_time(target - self.axes[name].position)
                 )
+        self._moving, self._label = list(moves), label
         self._move_together({self.axes[n]: t for n, t in moves.items()})
-        self._moving = list(moves)
         self.ledger.book(label, profile_time)
 
     def wait(self, timeout: float) -> None:
-        """Wait until the axes of the last :meth:`start` are in position (``timeout`` s)."""
-        names, self._moving = self._moving, []
+        """Wait until the axes of the last :meth:`start` are in position (``timeout`` s);
+        CycleInterrupted as soon as :attr:`cancel` is set."""
+        names = self._moving
         if names:
-            self._wait_all([self.axes[n] for n in names], timeout)
+            try:
+                self._wait_all([self.axes[n] for n in names], timeout, cancel=self.cancel)
+            except MotionCancelled as exc:
+                raise CycleInterrupted(self._label) from exc
+        self._moving = []
 
     def move(self, targets: Mapping[str, float], label: str, timeout: float) -> None:
         """Start a move and wait for it."""
         self.start(targets, label)
         self.wait(timeout)
+
+    def halt(self) -> list[str]:
+        """Quick-stop the axes of the last move that is not known to be finished; returns
+        one line per axis that could not be stopped (each is tried)."""
+        names, self._moving = self._moving, []
+        failed = []
+        for name in names:
+            try:
+                self.axes[name].quick_stop()
+            except DriverError as exc:
+                log.warning("halt %s: %s", name, exc)
+                failed.append(f"{name}: {type(exc).__name__}: {exc}")
+        return failed
+
+
+def _move_together(targets: Mapping[Any, float]) -> None:
+    move_together(targets)
+
+
+def _wait_all(axes: Iterable[Any], timeout: float, cancel: threading.Event | None = None
+              ) -> None:
+    wait_all(list(axes), timeout, cancel=cancel)

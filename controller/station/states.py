@@ -41,7 +41,7 @@ Stopped, Idle or Aborted (:data:`MODE_CHANGE_STATES`).
 
 Refusals raise :class:`CommandRefused` (a ``ValueError``) naming the state and the command; the
 state is unchanged. Guards (see :meth:`StateMachine.add_guard`, used by
-:mod:`controller.interlocks`) may refuse a legal command, e.g. Start while the door is open.
+:mod:`controller.station.interlocks`) may refuse a legal command, e.g. Start while the door is open.
 
 Thread-safe: every method may be called from any thread (the API thread, the operation loop,
 the interlock poller). Listeners run in the thread that caused the change, right after it, in

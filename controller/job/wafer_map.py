@@ -113,3 +113,14 @@ def choose_references(
             if 0 <= cell[0] < rows and 0 <= cell[1] < cols and cell not in out:
                 out.append(cell)
     return out
+
+
+def reference_residuals(
+    mapping: WaferMapping, found: Mapping[tuple[int, int], tuple[float, float]]
+) -> dict[tuple[int, int], float]:
+    """Distance (mm) of each located reference die from where ``mapping`` puts it."""
+    out = {}
+    for (row, col), (x, y) in found.items():
+        px, py = mapping.position(row, col)
+        out[(row, col)] = float(np.hypot(px - x, py - y))
+    return out

@@ -23,9 +23,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from controller.cycle import DROPPED, MISSING, PLACED, Pose, UnitState
+from controller.cycle import Pose, UnitState
+from controller.job.unit_journal import RELEASE_STEP
 from controller.journal import Journal, StepStatus
-from controller.unit_journal import RELEASE_STEP
+from controller.vocabulary import UnitResult
 
 
 class RecoveryHardware(Protocol):
@@ -48,7 +49,7 @@ class Recovery:
 
     unit: UnitState
     start_at: str | None = None
-    result: str | None = None
+    result: UnitResult | None = None
     reason: str = ""
     notes: list[str] = field(default_factory=list)
 
@@ -117,11 +118,11 @@ def recover_unit(
             unit.post_place = ((seen.x - target.x) * 1000.0, (seen.y - target.y) * 1000.0,
                                seen.angle - target.angle)
             note("die found on its site: placed")
-            rec.result = PLACED
+            rec.result = UnitResult.PLACED
             return rec
         close_open(StepStatus.ABANDONED, "die neither on the nozzle nor on its site")
         note("die neither on the nozzle nor on its site: dropped")
-        rec.result, rec.reason = DROPPED, "lost between release and restart"
+        rec.result, rec.reason = UnitResult.DROPPED, "lost between release and restart"
         return rec
 
     if picks:
@@ -136,10 +137,10 @@ def recover_unit(
             return rec
         if pick_sealed:
             note("die was picked, is not on the nozzle nor on the wafer: dropped")
-            rec.result, rec.reason = DROPPED, "lost after pick"
+            rec.result, rec.reason = UnitResult.DROPPED, "lost after pick"
         else:
             note("die not on the wafer and never sealed: missing")
-            rec.result, rec.reason = MISSING, "gone at pick"
+            rec.result, rec.reason = UnitResult.MISSING, "gone at pick"
         return rec
 
     close_open(StepStatus.ABANDONED, "interrupted before any pick")

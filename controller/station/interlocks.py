@@ -6,9 +6,13 @@ debounced set of active :class:`Condition` s, and commands the :class:`StateMach
 
 - ``estop`` (pressed): Abort at once (no debounce), from every state that accepts Abort.
 - ``door_open``, ``supply_low`` (supply below ``supply_min_kpa``) and ``io_lost`` (the safety
-  inputs could not be read ``max_read_failures`` times in a row): Hold where Hold is legal;
-  in Resetting, Starting or Completing (no Hold there) Stop instead. A condition must persist
-  ``debounce_s`` (clock time) to act, and be gone as long to clear.
+  inputs could not be read ``max_read_failures`` times in a row): Hold where the state and the
+  mode allow it; in every other acting state (Resetting, Starting, Completing, Unholding; and
+  Execute in Manual mode, which has no Hold) Stop instead, so every mode keeps these
+  interlocks. A condition must persist ``debounce_s`` (clock time) to act, and be gone as long
+  to clear.
+- The commands go through the state machine, whose stop listener
+  (:mod:`controller.station.motion_stop`) quick-stops the drives in the same call.
 - While a condition is active, a guard on the state machine refuses the commands that would
   move the machine again: Reset, Start, Unhold, Unsuspend (and Clear while the e-stop is
   pressed; Reset is allowed with a low supply). Stop, Abort and Hold are never refused.
@@ -30,7 +34,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
 
-from controller.states import Command, CommandRefused, State, StateMachine
+from controller.station.states import ACTING_STATES, Command, CommandRefused, State, StateMachine
 
 __all__ = ["Condition", "Interlocks", "SafetyInputs", "SafetyReading", "Trip"]
 
@@ -69,7 +73,8 @@ class Condition(StrEnum):
 
 
 _HOLDING = (Condition.DOOR_OPEN, Condition.SUPPLY_LOW, Condition.IO_LOST)
-_NO_HOLD_STOP = frozenset({State.RESETTING, State.STARTING, State.COMPLETING})
+#: acting states in which a holding condition stops the machine when Hold is not possible
+_STOP_INSTEAD = ACTING_STATES - {State.HOLDING, State.STOPPING, State.ABORTING, State.CLEARING}
 _MOVING = frozenset({Command.RESET, Command.START, Command.UNHOLD, Command.UNSUSPEND})
 
 
@@ -197,7 +202,7 @@ class Interlocks:
             if cond not in active:
                 continue
             trip = self._try(cond, Command.HOLD, now)
-            if trip is None and self._machine.state in _NO_HOLD_STOP:
+            if trip is None and self._machine.state in _STOP_INSTEAD:
                 trip = self._try(cond, Command.STOP, now)
             if trip:
                 trips.append(trip)

@@ -1,0 +1,94 @@
+"""Runs units through the cycle's steps, with the gate, the observer and the step deadlines.
+
+A step that fails leaves no axis moving: the cycle quick-stops the axes of the move in flight
+(:meth:`controller.cycle.motion.Motion.halt`) before it reports the fault (a
+:class:`CycleError` with its class, see :func:`controller.cycle.faults.classify`). A wait cut
+short because the state left Execute raises :class:`CycleInterrupted` (the drives were already
+stopped by the station's stop listener).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+from controller.cycle.context import CycleContext, Deadline
+from controller.cycle.faults import classify
+from controller.cycle.model import CycleError, UnitState
+from controller.cycle.steps import DEFAULT_STEPS, Step
+
+#: called with (unit, fault) for a deferred job of another unit than the one running
+DeferredFaultHandler = Callable[[UnitState, CycleError], None]
+
+
+class Cycle:
+    """Runs units through the steps; ``gate(step)`` runs before each (hold / stop / abort).
+
+    ``on_deferred_fault(unit, error)`` hears of a deferred job that failed for a unit other
+    than the one running (e.g. the previous unit's post-place verify); a failed deferred job of
+    the running unit is raised as that unit's fault once the step's move is over.
+    """
+
+    def __init__(
+        self,
+        context: CycleContext,
+        steps: Sequence[Step] = DEFAULT_STEPS,
+        gate: Callable[[str], None] | None = None,
+        on_deferred_fault: DeferredFaultHandler | None = None,
+    ) -> None:
+        self.cx = context
+        self.steps = list(steps)
+        self._gate = gate or (lambda step: None)
+        self._on_deferred = on_deferred_fault or _raise_deferred
+
+    def step_names(self) -> list[str]:
+        return [s.name for s in self.steps]
+
+    def run_unit(self, unit: UnitState, start_at: str | None = None) -> UnitState:
+        """Run ``unit`` from ``start_at`` (default the first step) until it ends.
+
+        Returns the unit with ``outcome`` set; raises CycleError when a step fails and
+        CycleInterrupted when a motion wait was cancelled.
+        """
+        names = self.step_names()
+        first = names.index(start_at) if start_at else 0
+        cx = self.cx
+        for step in self.steps[first:]:
+            self._gate(step.name)
+            cx.observer.step_started(unit, step.name)
+            t0 = cx.clock()
+            deadline = Deadline(cx.clock, cx.settings.timeout(step.name), step.name)
+            try:
+                ended = step.run(cx, unit, deadline)
+                deadline.remaining()  # a step that overran its timeout fails even if it got there
+            except Exception as exc:
+                unit.step_times[step.name] = cx.clock() - t0
+                cx.motion.halt()
+                raise classify(exc, step.name, unit) from exc
+            finally:
+                for label, sec in cx.motion.ledger.take().items():
+                    unit.motion_times[label] = unit.motion_times.get(label, 0.0) + sec
+            unit.step_times[step.name] = cx.clock() - t0
+            self._report_deferred(unit)
+            cx.observer.step_done(unit, step.name, unit.step_times[step.name])
+            if ended is not None:
+                unit.outcome = ended
+                return unit
+        return unit
+
+    def finish(self) -> None:
+        """Run any deferred vision work (end of job, or before a hold) and report its faults."""
+        self.cx.flush_pending()
+        self._report_deferred(None)
+
+    def _report_deferred(self, running: UnitState | None) -> None:
+        faults, self.cx.deferred_faults = self.cx.deferred_faults, []
+        own = [f.error for f in faults if f.unit is running]
+        for fault in faults:
+            if fault.unit is not running:
+                self._on_deferred(fault.unit, fault.error)
+        if own:
+            raise own[0]
+
+
+def _raise_deferred(unit: UnitState, error: CycleError) -> None:
+    raise error

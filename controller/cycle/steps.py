@@ -1,0 +1,414 @@
+"""The pick-then-place cycle's steps: one unit (a die and a site) as a sequence of steps.
+
+Each step is an object of its own with a name and its own timeout (wall seconds):
+
+==================  ======================================================================
+step                what it does
+==================  ======================================================================
+move_to_die         top camera over the die's mapped position (X, Y together)
+locate_die          grab, LI-GHT locate, ink check -> pose, or "skipped_bad"; no die found
+                    is a ``die_not_found`` fault (the policy retries before "missing")
+move_to_pick        nozzle tip over the die centre, theta set to the die angle (X, Y, theta)
+pick                descend, vacuum on, verify vacuum, rise, verify the die is held
+measure_on_nozzle   optional: die over the up-looking camera, ``measure_component``, correct;
+                    a correction beyond the configured bound is refused (``die_on_nozzle``)
+move_to_site        top camera over the site (theta pre-turned), check the die is still held
+locate_site         grab, ``locate_cross`` -> site pose
+move_to_place       tip over the corrected pose: X, Y, theta together; check vacuum
+place               descend, vacuum off (release), blow off, rise; a die still held after
+                    the rise is ``die_on_nozzle``
+verify              (``verify_place``) top camera over the placed die, grab; the locate runs
+                    while the next move is under way (deferred): no die found, or a post-place
+                    offset beyond the tolerance, is ``place_verify``
+==================  ======================================================================
+
+Geometry: with the die at machine pose D (angle a) picked with the nozzle at theta_p, the die
+sits in the nozzle frame at o = R(-theta_p) (D - tip) with relative angle r = a - theta_p. To lay
+it on a site S (angle s) the nozzle turns to theta = s - r and the tip goes to S - R(theta) o;
+``calibration.head_for_tip_at`` turns that into axis positions (run-out compensated).
+
+Overlap of vision with motion: X, Y and theta move together; theta is pre-turned on the long
+move to the site; the post-place verify image is analysed while the gantry already moves to the
+next die. Everything else needs the previous result before the axes may move.
+
+Faults are raised as :class:`CycleError` with a :class:`controller.vocabulary.FaultClass` and a
+source (axis, die, site); the job runner applies the policy. Nothing here sleeps except the
+vacuum poll and the blow-off pulse; every wait has a timeout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controller.cycle.context import CycleContext, Deadline, vision_errors
+from controller.cycle.model import CycleError, NozzleReference, Pose, UnitState
+from controller.die_vision import square_pose, wrap180
+from controller.vocabulary import FaultClass, UnitResult
+
+
+def _rot(angle_deg: float, x: float, y: float) -> tuple[float, float]:
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return c * x - s * y, s * x + c * y
+
+
+def fold90(angle: float) -> float:
+    """Angle of a 4-fold symmetric mark folded into (-45, 45]."""
+    a = (angle + 45.0) % 90.0 - 45.0
+    return 45.0 if a == -45.0 else a
+
+
+class Step:
+    """One state of the cycle; ``run`` returns an outcome that ends the unit, or None."""
+
+    name = ""
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        raise NotImplementedError
+
+
+class MoveToDie(Step):
+    name = "move_to_die"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        hx, hy = cx.calibration.head_for_camera_at(unit.die.x, unit.die.y)
+        cx.motion.start({"x": hx, "y": hy}, self.name)
+        cx.flush_pending()
+        cx.motion.wait(deadline.remaining())
+        return None
+
+
+class LocateDie(Step):
+    name = "locate_die"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        image = cx.grab(cx.top, deadline, self.name, "top")
+        hx, hy = cx.head()
+        if cx.settings.overlap:
+            # the frame is in: bring the nozzle over the mapped die while it is analysed
+            ax, ay = cx.calibration.head_for_tip_at(unit.die.x, unit.die.y, 0.0)
+            cx.motion.start({"x": ax, "y": ay, "theta": 0.0}, self.name)
+        try:
+            with vision_errors(self.name, "die locate", {"die": unit.die.die_id}):
+                sighting = self._analyse(cx, image)
+        finally:
+            cx.motion.wait(deadline.remaining())
+        if sighting is None:
+            raise CycleError(
+                FaultClass.DIE_NOT_FOUND,
+                f"no die at {unit.die.die_id}'s mapped position ({unit.die.x:.3f}, "
+                f"{unit.die.y:.3f}) mm", self.name, {"die": unit.die.die_id},
+            )
+        unit.score = sighting.score
+        if sighting.inked:
+            return UnitResult.SKIPPED_BAD
+        x, y = cx.calibration.top_point(sighting.u, sighting.v, hx, hy)
+        unit.die_pose = Pose(x, y, wrap180(cx.calibration.top_angle(sighting.angle)))
+        return None
+
+    @staticmethod
+    def _analyse(cx: CycleContext, image: np.ndarray) -> Any:
+        h, w = image.shape[:2]
+        radius = cx.settings.search_radius_mm / cx.settings.pixel_mm
+        return cx.die_model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius)
+
+
+class MoveToPick(Step):
+    name = "move_to_pick"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        pose = _need(unit.die_pose, self.name, "die pose")
+        theta = pose.angle
+        hx, hy = cx.calibration.head_for_tip_at(pose.x, pose.y, theta)
+        cx.motion.move({"x": hx, "y": hy, "theta": theta}, self.name, deadline.remaining())
+        unit.pick_theta = theta
+        return None
+
+
+class Pick(Step):
+    name = "pick"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        s = cx.settings
+        pose = _need(unit.die_pose, self.name, "die pose")
+        cx.motion.move({"z": s.z_pick}, self.name, deadline.remaining())
+        cx.io.set_vacuum(True)
+        kpa = cx.wait_vacuum(True, deadline)
+        sealed = kpa >= s.vacuum_sealed_kpa
+        if not sealed:
+            cx.io.set_vacuum(False)
+        cx.motion.move({"z": s.z_travel}, self.name, deadline.remaining())
+        if not sealed:
+            raise CycleError(
+                FaultClass.VACUUM_NOT_REACHED,
+                f"no vacuum after pick of {unit.die.die_id}: {kpa:.1f} kPa",
+                self.name, {"die": unit.die.die_id},
+            )
+        kpa = float(cx.io.vacuum_kpa())
+        if kpa < s.vacuum_sealed_kpa:
+            cx.io.set_vacuum(False)
+            raise CycleError(
+                FaultClass.VACUUM_LOST,
+                f"die {unit.die.die_id} lost while rising: {kpa:.1f} kPa",
+                self.name, {"die": unit.die.die_id}, outcome=UnitResult.DROPPED,
+            )
+        hx, hy = cx.head()
+        theta = cx.motion.position("theta")
+        tx, ty = cx.calibration.tip_position(hx, hy, theta)
+        ox, oy = _rot(-theta, pose.x - tx, pose.y - ty)
+        unit.nozzle_offset = (ox, oy, wrap180(pose.angle - theta))
+        unit.pick_theta = theta
+        return None
+
+
+class MeasureOnNozzle(Step):
+    """Die over the up-looking camera; its pose on the nozzle replaces the pick estimate.
+
+    The first die measured teaches the reference (its outline, :func:`square_pose`, gives the
+    absolute pose in the reference image); later dies are measured against that reference with
+    ``measure_component`` (offset of the die centre and deflection, px and deg).
+    """
+
+    name = "measure_on_nozzle"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        axis, measure = cx.bottom_axis, cx.measure_component
+        if axis is None or measure is None or cx.bottom is None:
+            return None
+        theta = cx.motion.position("theta")
+        hx, hy = cx.calibration.head_for_tip_at(axis[0], axis[1], theta)
+        cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining())
+        image = cx.grab(cx.bottom, deadline, self.name, "bottom")
+        hx, hy = cx.head()
+        theta = cx.motion.position("theta")
+
+        def analyse() -> None:
+            ref = cx.nozzle_reference
+            if ref is None:
+                u, v, img_angle = square_pose(image, cx.settings.bottom_die_px)
+            else:
+                found = measure(image, ref.image)
+                u, v = ref.u + float(found.dx), ref.v + float(found.dy)
+                img_angle = ref.angle + float(found.angle)
+            x, y = cx.calibration.bottom_point(u, v)
+            angle = cx.calibration.bottom_angle(img_angle)
+            tx, ty = cx.calibration.tip_position(hx, hy, theta)
+            ox, oy = _rot(-theta, x - tx, y - ty)
+            # the outline is 4-fold symmetric: the relative angle nearest the pick estimate
+            pick = unit.nozzle_offset if unit.nozzle_offset is not None else (ox, oy, 0.0)
+            r = pick[2] + fold90(angle - theta - pick[2])
+            if ref is None:
+                # the first die teaches the reference; its pick estimate (top camera) anchors
+                # the up-looking camera's readings, which then count only as changes
+                bias = (pick[0] - ox, pick[1] - oy, pick[2] - r)
+                cx.nozzle_reference = NozzleReference(image, u, v, img_angle, bias)
+            else:
+                bias = ref.bias
+            measured = (ox + bias[0], oy + bias[1], wrap180(r + bias[2]))
+            _check_correction(cx, unit, pick, measured)
+            unit.nozzle_offset = measured
+            unit.nozzle_measured = True
+
+        # analysed while the gantry moves on to the site (move_to_site flushes it)
+        cx.defer(unit, self.name, analyse)
+        return None
+
+
+def _check_correction(cx: CycleContext, unit: UnitState, pick: tuple[float, float, float],
+                      measured: tuple[float, float, float]) -> None:
+    """Refuse (``die_on_nozzle``) a nozzle correction beyond the configured bound."""
+    shift_mm = math.hypot(measured[0] - pick[0], measured[1] - pick[1])
+    turn_deg = abs(wrap180(measured[2] - pick[2]))
+    s = cx.settings
+    if shift_mm > s.max_nozzle_correction_mm or turn_deg > s.max_nozzle_correction_deg:
+        raise CycleError(
+            FaultClass.DIE_ON_NOZZLE,
+            f"die {unit.die.die_id} on the nozzle measured {shift_mm * 1000:.0f} um / "
+            f"{turn_deg:.2f} deg from its pick estimate: correction refused (bound "
+            f"{s.max_nozzle_correction_mm * 1000:g} um, {s.max_nozzle_correction_deg:g} deg)",
+            "measure_on_nozzle", {"die": unit.die.die_id},
+        )
+
+
+def _held(cx: CycleContext, unit: UnitState, step: str) -> None:
+    """Raise ``vacuum_lost`` (after dropping the die: vacuum off) if the die is not held."""
+    kpa = float(cx.io.vacuum_kpa())
+    if kpa < cx.settings.vacuum_sealed_kpa:
+        cx.io.set_vacuum(False)
+        raise CycleError(
+            FaultClass.VACUUM_LOST,
+            f"vacuum lost in the air with {unit.die.die_id}: {kpa:.1f} kPa", step,
+            {"die": unit.die.die_id, "site": unit.site.site_id}, outcome=UnitResult.DROPPED,
+        )
+
+
+class MoveToSite(Step):
+    name = "move_to_site"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        offset = _need(unit.nozzle_offset, self.name, "nozzle offset")
+        hx, hy = cx.calibration.head_for_camera_at(unit.site.x, unit.site.y)
+        theta = wrap180(0.0 - offset[2])  # the place angle if the cross is at its nominal 0
+        cx.motion.start({"x": hx, "y": hy, "theta": theta}, self.name)
+        cx.flush_pending()  # e.g. the die-on-nozzle measurement, while the gantry moves
+        cx.motion.wait(deadline.remaining())
+        _held(cx, unit, self.name)
+        return None
+
+
+class LocateSite(Step):
+    name = "locate_site"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        image = cx.grab(cx.top, deadline, self.name, "top")
+        hx, hy = cx.head()
+        if cx.settings.overlap and unit.nozzle_offset is not None:
+            # the frame is in: bring the die over the site's nominal cross while it is analysed
+            ox, oy, _ = unit.nozzle_offset
+            theta = cx.motion.position("theta")
+            dx, dy = _rot(theta, ox, oy)
+            ax, ay = cx.calibration.head_for_tip_at(unit.site.x - dx, unit.site.y - dy, theta)
+            cx.motion.start({"x": ax, "y": ay}, self.name)
+        try:
+            with vision_errors(self.name, "cross locate", {"site": unit.site.site_id}):
+                cross = self._analyse(cx, image)
+        finally:
+            cx.motion.wait(deadline.remaining())
+        if cross is None:
+            raise CycleError(
+                FaultClass.CROSS_NOT_FOUND, f"no cross mark at site {unit.site.site_id}", self.name,
+                {"site": unit.site.site_id, "die": unit.die.die_id},
+            )
+        x, y = cx.calibration.top_point(float(cross.x), float(cross.y), hx, hy)
+        unit.site_pose = Pose(x, y, fold90(cx.calibration.top_angle(float(cross.angle))))
+        return None
+
+    @staticmethod
+    def _analyse(cx: CycleContext, image: np.ndarray) -> Any:
+        h, w = image.shape[:2]
+        reach = cx.settings.cross_reach_mm / cx.settings.pixel_mm
+        x0, y0 = max(0, int((w - 1) / 2.0 - reach)), max(0, int((h - 1) / 2.0 - reach))
+        window = image[y0:min(h, int((h - 1) / 2.0 + reach) + 1),
+                       x0:min(w, int((w - 1) / 2.0 + reach) + 1)]
+        found = cx.locate_cross(window)
+        return None if found is None else _Shifted(found, x0, y0)
+
+
+@dataclass(frozen=True)
+class _Shifted:
+    """A cross found in a window, in full-image pixels."""
+
+    x: float
+    y: float
+    angle: float
+
+    def __init__(self, found: Any, x0: int, y0: int) -> None:
+        object.__setattr__(self, "x", float(found.x) + x0)
+        object.__setattr__(self, "y", float(found.y) + y0)
+        object.__setattr__(self, "angle", float(found.angle))
+
+
+class MoveToPlace(Step):
+    name = "move_to_place"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        site = _need(unit.site_pose, self.name, "site pose")
+        ox, oy, r = _need(unit.nozzle_offset, self.name, "nozzle offset")
+        theta = wrap180(site.angle - r)
+        dx, dy = _rot(theta, ox, oy)
+        hx, hy = cx.calibration.head_for_tip_at(site.x - dx, site.y - dy, theta)
+        unit.place_target = (hx, hy, theta)
+        cx.motion.move({"x": hx, "y": hy, "theta": theta}, self.name, deadline.remaining())
+        _held(cx, unit, self.name)
+        return None
+
+
+class Place(Step):
+    name = "place"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        s = cx.settings
+        cx.motion.move({"z": s.z_place}, self.name, deadline.remaining())
+        cx.io.set_vacuum(False)
+        unit.released = True
+        cx.io.set_blow(True)
+        cx.sleep(s.blow_s)
+        cx.io.set_blow(False)
+        cx.motion.move({"z": s.z_travel}, self.name, deadline.remaining())
+        kpa = float(cx.io.vacuum_kpa())
+        if kpa >= s.vacuum_sealed_kpa:
+            # the die came up with the nozzle (valve stuck, die stuck): it is not on its site
+            unit.released = False
+            raise CycleError(
+                FaultClass.DIE_ON_NOZZLE,
+                f"die {unit.die.die_id} still on the nozzle after release at site "
+                f"{unit.site.site_id}: {kpa:.1f} kPa", self.name,
+                {"die": unit.die.die_id, "site": unit.site.site_id},
+            )
+        unit.outcome = UnitResult.PLACED
+        return None
+
+
+class Verify(Step):
+    """Camera over the placed die; grab now, locate while the next move runs (deferred).
+
+    No die found at the site, or a post-place offset beyond ``place_tolerance_mm`` /
+    ``place_tolerance_deg``, is a ``place_verify`` fault of this unit, reported when the move
+    during which it was analysed is over. With ``verify_place`` off the step only ends the unit.
+    """
+
+    name = "verify"
+
+    def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
+        if not cx.settings.verify_place:
+            return UnitResult.PLACED
+        site = _need(unit.site_pose, self.name, "site pose")
+        hx, hy = cx.calibration.head_for_camera_at(site.x, site.y)
+        cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining())
+        image = cx.grab(cx.top, deadline, self.name, "top")
+        hx, hy = cx.head()
+
+        def measure() -> None:
+            h, w = image.shape[:2]
+            radius = cx.settings.search_radius_mm / cx.settings.pixel_mm
+            seen = cx.die_model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius)
+            source = {"die": unit.die.die_id, "site": unit.site.site_id}
+            if seen is None:
+                cx.observer.unit_verified(unit)
+                raise CycleError(FaultClass.PLACE_VERIFY,
+                                 f"no die found at site {unit.site.site_id} after placing "
+                                 f"{unit.die.die_id}", self.name, source)
+            x, y = cx.calibration.top_point(seen.u, seen.v, hx, hy)
+            angle = cx.calibration.top_angle(seen.angle)
+            dx, dy, da = (x - site.x) * 1000.0, (y - site.y) * 1000.0, wrap180(angle - site.angle)
+            unit.post_place = (dx, dy, da)
+            cx.observer.unit_verified(unit)
+            tol_um = cx.settings.place_tolerance_mm * 1000.0
+            tol_deg = cx.settings.place_tolerance_deg
+            if math.hypot(dx, dy) > tol_um or abs(da) > tol_deg:
+                raise CycleError(
+                    FaultClass.PLACE_VERIFY,
+                    f"die {unit.die.die_id} at site {unit.site.site_id} off by dx {dx:.1f} um, "
+                    f"dy {dy:.1f} um, dtheta {da:.3f} deg (tolerance {tol_um:g} um, "
+                    f"{tol_deg:g} deg)", self.name, source)
+
+        cx.defer(unit, self.name, measure)
+        return UnitResult.PLACED
+
+
+def _need(value: Any, step: str, what: str) -> Any:
+    if value is None:
+        raise CycleError(FaultClass.SEQUENCE, f"{step}: no {what} yet", step)
+    return value
+
+
+DEFAULT_STEPS: tuple[Step, ...] = (
+    MoveToDie(), LocateDie(), MoveToPick(), Pick(), MeasureOnNozzle(), MoveToSite(),
+    LocateSite(), MoveToPlace(), Place(), Verify(),
+)
+
+

@@ -1,0 +1,82 @@
+"""The work of the acting states other than Execute (PackML Resetting, Stopping, Aborting, ...).
+
+- Resetting: enable every drive, home (Z first; axes already homed are only enabled; homing is
+  cancelled at once by a Stop or Abort), Z to travel height, ring lights to ``[cycle]
+  light_top`` / ``light_bottom``, blow off.
+- Stopping: the stop listener already quick-stopped every drive; Z goes up to travel height
+  (straight up, when it is homed and not in alarm) so the machine stops in a known state.
+- Aborting: the stop listener quick-stopped every drive; nothing else moves (the vacuum stays as
+  it is: a carried die is not dropped).
+- Clearing: drive alarms reset (the cause must be gone).
+- Completing: deferred vision work finished, the job closed in the journal.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+from controller.job.context import JobContext
+from drivers.errors import DriverError
+
+log = logging.getLogger(__name__)
+
+
+class ActingRoutines:
+    """The acting-state routines of ``ctx``'s station; ``finish_cycle()`` runs deferred work."""
+
+    def __init__(self, ctx: JobContext, finish_cycle: Callable[[], None]) -> None:
+        self.ctx = ctx
+        self._finish_cycle = finish_cycle
+
+    def reset(self) -> None:
+        ctx = self.ctx
+        axes, cancel = ctx.station.axes, ctx.motion.cancel
+        for name in ("z", "theta", "x", "y"):
+            axes[name].enable()
+        if not axes["z"].status.homed:
+            axes["z"].home(cancel=cancel)
+        else:
+            ctx.motion.move({"z": ctx.settings.z_travel}, "reset", 10.0)
+        for name in ("theta", "x", "y"):
+            if not axes[name].status.homed:
+                axes[name].home(cancel=cancel)
+        io, cyc = ctx.station.io, ctx.config.cycle
+        io.set_light("top", cyc.light_top)
+        io.set_light("bottom", cyc.light_bottom)
+        io.set_blow(False)
+
+    def complete(self) -> None:
+        self._finish_cycle()
+        self.ctx.journal.finish_job("complete")
+
+    def stop(self) -> None:
+        for line in self._each_axis("stop"):
+            self.ctx.say(line)
+        z = self.ctx.station.axes["z"]
+        try:
+            status = z.status
+            if status.homed and not status.alarm_code and \
+                    status.position < self.ctx.settings.z_travel - 0.05:
+                z.move_to(self.ctx.settings.z_travel)
+                z.wait_in_position(10.0)
+        except DriverError as exc:
+            self.ctx.say(f"stopping: Z not raised ({type(exc).__name__}: {exc})")
+
+    def abort(self) -> None:
+        for line in self._each_axis("quick_stop"):
+            self.ctx.say(line)
+
+    def clear(self) -> None:
+        for line in self._each_axis("reset_alarm"):
+            self.ctx.say(line)
+
+    def _each_axis(self, what: str) -> list[str]:
+        """Call ``what`` on every axis, each one whatever the others do; the failures."""
+        failed = []
+        for axis in self.ctx.station.axes.values():
+            try:
+                getattr(axis, what)()
+            except DriverError as exc:
+                failed.append(f"{what} {axis.name}: {type(exc).__name__}: {exc}")
+        return failed

@@ -1,0 +1,188 @@
+"""Teach the die model and map the wafer from its reference dies, checked before any pick.
+
+The recipe names reference dies; each has fall-backs (its inward neighbours,
+:func:`~controller.job.wafer_map.choose_references`), so a missing reference die is replaced by
+the next candidate. The map (an affine fit, :func:`~controller.job.wafer_map.fit_mapping`)
+must place every reference die it uses within ``[mapping] max_residual_mm`` of where the camera
+found it. When one does not, that die is set aside and the next candidate is located instead
+(a die found at the wrong place is outvoted by its neighbours); when the candidates run out
+the map is refused with :class:`WaferMapRefusedError`, whose message names every reference die
+tried and its residual. The job runner then holds the station: no die is picked from a map
+that does not fit.
+
+The taught model and the map are kept in the journal folder, so a resume uses the same ones.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from controller.die_vision import DieModel, DieSighting, TeachError, square_pose
+from controller.job.context import JobContext
+from controller.job.wafer_map import (
+    WaferMapping,
+    WaferMappingError,
+    choose_references,
+    fit_mapping,
+    reference_residuals,
+)
+from controller.journal import StepStatus
+
+__all__ = ["WaferMapRefusedError", "WaferMapper"]
+
+
+class WaferMapRefusedError(Exception):
+    """The wafer cannot be mapped from its reference dies (the message says why, per die)."""
+
+
+class WaferMapper:
+    """Teaches and maps for ``ctx``; ``look(x, y, what)`` puts the top camera over (x, y) mm
+    and returns a frame (the head's position is read from ``ctx.motion`` afterwards)."""
+
+    def __init__(self, ctx: JobContext, look: Callable[[float, float, str], np.ndarray]
+                 ) -> None:
+        self.ctx = ctx
+        self.look = look
+
+    def restore(self) -> tuple[DieModel, WaferMapping] | None:
+        """The model and map of this job from the journal folder (a resume), if any."""
+        ctx, spec = self.ctx, self.ctx.job.die
+        size_px = spec.size_mm[0] / ctx.config.geometry.top_pixel_mm
+        event = ctx.journal.events("wafer_mapped")
+        if not event:
+            return None
+        model = self._recipe_model(size_px)
+        if model is None:
+            image = cv2.imread(str(self.template_path), cv2.IMREAD_GRAYSCALE)
+            if image is None:
+                return None
+            model = DieModel(image, size_px)
+            bias = event[-1].data.get("die_bias")
+            if bias is not None:
+                model.bias = (float(bias[0]), float(bias[1]), float(bias[2]))
+        return model, WaferMapping.from_dict(event[-1].data)
+
+    @property
+    def template_path(self) -> Path:
+        return self.ctx.workdir / f"{self.ctx.job.job_id}-die-template.png"
+
+    def _recipe_model(self, size_px: float) -> DieModel | None:
+        spec = self.ctx.job.die
+        if spec.template is None:
+            return None
+        image = cv2.imread(str(spec.template), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise WaferMapRefusedError(f"die.template: cannot read {spec.template}")
+        return DieModel(image, size_px)
+
+    def teach_and_map(self) -> tuple[DieModel, WaferMapping]:
+        """Teach (unless the recipe names a template), locate the reference dies, fit and check
+        the map; WaferMapRefusedError when it cannot be made."""
+        ctx = self.ctx
+        wafer, spec, geo = ctx.job.wafer, ctx.job.die, ctx.config.geometry
+        size_px = spec.size_mm[0] / geo.top_pixel_mm
+        wanted = len(wafer.reference_dies)
+        candidates = choose_references(list(wafer.reference_dies), wafer.rows, wafer.cols)
+        teach_cells = ([spec.teach] if spec.teach else []) + [c for c in candidates
+                                                              if c != spec.teach]
+        step = ctx.journal.begin_step(None, "wafer_mapping", {"references": candidates})
+        try:
+            model, frames = self._teach(teach_cells, size_px)
+            mapping, residuals = self._map(model, candidates, frames, wanted, size_px)
+        except WaferMapRefusedError as exc:
+            ctx.journal.end_step(step, StepStatus.FAILED, {"error": str(exc)})
+            raise
+        ctx.workdir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(self.template_path), model.template)
+        data = {**mapping.to_dict(), "reference_residuals_um": residuals}
+        ctx.journal.end_step(step, StepStatus.DONE, data)
+        ctx.journal.record_event("wafer_mapped", wafer.wafer_id,
+                                 {**data, "die_bias": list(model.bias)})
+        worst = max(residuals.values()) if residuals else 0.0
+        ctx.say(f"wafer mapped from {mapping.references} reference dies, "
+                f"residual {mapping.residual_mm * 1000:.1f} um (worst die {worst:.1f} um)")
+        return model, mapping
+
+    def _teach(self, cells: list[tuple[int, int]], size_px: float
+               ) -> tuple[DieModel, dict[tuple[int, int], np.ndarray]]:
+        ctx, wafer = self.ctx, self.ctx.job.wafer
+        frames: dict[tuple[int, int], np.ndarray] = {}
+        model = self._recipe_model(size_px)
+        if model is not None:
+            return model, frames
+        for cell in cells:
+            frames[cell] = self.look(*wafer.position(*cell), "wafer_mapping")
+            try:
+                model = DieModel.teach(frames[cell], size_px)
+            except TeachError as exc:
+                ctx.say(f"teach at die {wafer.die_id(*cell)}: {exc}")
+                continue
+            ctx.say(f"die model taught from {wafer.die_id(*cell)}")
+            return model, frames
+        raise WaferMapRefusedError("wafer mapping: no die outline found at any reference die "
+                              f"({', '.join(wafer.die_id(*c) for c in cells)})")
+
+    def _map(self, model: DieModel, candidates: list[tuple[int, int]],
+             frames: dict[tuple[int, int], np.ndarray], wanted: int, size_px: float
+             ) -> tuple[WaferMapping, dict[str, float]]:
+        ctx, wafer, geo = self.ctx, self.ctx.job.wafer, self.ctx.config.geometry
+        limit_mm = ctx.config.mapping.max_residual_mm
+        w, h = geo.top_image_size
+        radius_px = ctx.config.mapping.teach_search_radius_mm / geo.top_pixel_mm
+        found: dict[tuple[int, int], tuple[float, float]] = {}
+        tried: dict[tuple[int, int], str] = {}  # die -> what became of it
+        bias_samples: list[tuple[DieSighting, tuple[float, float, float]]] = []
+        queue = list(candidates)
+        mapping: WaferMapping | None = None
+        while True:
+            while len(found) < wanted and queue:
+                cell = queue.pop(0)
+                image = frames.get(cell)
+                if image is None:
+                    image = self.look(*wafer.position(*cell), "wafer_mapping")
+                hx, hy = ctx.motion.position("x"), ctx.motion.position("y")
+                seen = model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius_px)
+                if seen is None:
+                    tried[cell] = "not found"
+                    continue
+                found[cell] = ctx.cal.top_point(seen.u, seen.v, hx, hy)
+                tried[cell] = "found"
+                if not seen.inked:
+                    with contextlib.suppress(TeachError):
+                        bias_samples.append((seen, square_pose(image, size_px,
+                                                               (seen.u, seen.v))))
+            try:
+                mapping = fit_mapping(found, wafer.position)
+            except WaferMappingError as exc:
+                raise WaferMapRefusedError(f"{exc}; tried {_describe(wafer, tried)}") from exc
+            residuals = reference_residuals(mapping, found)
+            worst = max(residuals, key=lambda c: residuals[c])
+            if residuals[worst] <= limit_mm and len(found) >= min(wanted, 3):
+                break
+            if residuals[worst] <= limit_mm:
+                raise WaferMapRefusedError(
+                    f"wafer {wafer.wafer_id}: only {len(found)} of {wanted} reference dies "
+                    f"found (tried {_describe(wafer, tried)})")
+            if len(found) > 1 and queue:
+                tried[worst] = f"set aside, {residuals[worst] * 1000:.1f} um off the map"
+                del found[worst]
+                continue
+            detail = ", ".join(f"{wafer.die_id(*c)} {r * 1000:.1f} um"
+                               for c, r in sorted(residuals.items()))
+            raise WaferMapRefusedError(
+                f"wafer {wafer.wafer_id}: the reference dies do not fit one map within "
+                f"{limit_mm * 1000:g} um (residuals: {detail}; tried {_describe(wafer, tried)}); "
+                "check the wafer's position and the recipe's reference dies, then Unhold to "
+                "map again")
+        model.set_bias(bias_samples)
+        return mapping, {wafer.die_id(*c): round(r * 1000.0, 2) for c, r in residuals.items()}
+
+
+def _describe(wafer: Any, tried: dict[tuple[int, int], str]) -> str:
+    return ", ".join(f"{wafer.die_id(*c)} {what}" for c, what in tried.items()) or "none"

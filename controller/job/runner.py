@@ -1,0 +1,259 @@
+"""One job on one station: the parts of a run, wired together.
+
+:class:`JobRunner` builds the cycle and the job's parts on a :class:`JobContext` and gives the
+state service its routines:
+
+- Starting: drift check (beyond ``[calibration] drift_tolerance_mm``: Hold with "recalibrate"),
+  the strip count and an interrupted index from the journal, the die model and the wafer map
+  (:mod:`controller.job.mapping`; a map that does not fit its reference dies holds the station,
+  with the dies and their residuals named, before any pick), and the interrupted unit
+  (:mod:`controller.job.resume`).
+- Execute: :class:`controller.job.units.UnitRunner`.
+- the other acting states: :mod:`controller.job.acting`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from controller.cycle import Cycle, CycleContext, CycleError
+from controller.job.acting import ActingRoutines
+from controller.job.context import JobContext
+from controller.job.fault_log import FaultLog
+from controller.job.mapping import WaferMapper, WaferMapRefusedError
+from controller.job.recovery import StationRecovery
+from controller.job.result import (
+    EXIT_ABORTED,
+    EXIT_OK,
+    EXIT_STOPPED,
+    JobResult,
+    build_result,
+)
+from controller.job.resume import recover_unit
+from controller.job.sites import Sites
+from controller.job.unit_journal import unit_from_record
+from controller.job.units import UnitRunner
+from controller.journal import JournalError, StepStatus, UnitResult
+from controller.station.service import JobInterruptedError, OperatorTimeoutError, StateService
+from controller.station.states import Command, State
+from controller.vocabulary import FaultClass
+from drivers.errors import DriverError
+
+log = logging.getLogger(__name__)
+
+
+class JobRunner:
+    """Serves ``ctx``'s job; see the module doc. ``clock``/``sleep`` are wall time."""
+
+    def __init__(self, ctx: JobContext, *, auto_start: bool, operator_timeout_s: float,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.ctx = ctx
+        self._clock = clock
+        self._sleep = sleep
+        self.faults = FaultLog(ctx.journal, ctx.station.axes, ctx.say)
+        self.acting = ActingRoutines(ctx, self.finish_cycle)
+        self.service = StateService(
+            ctx.sm,
+            {State.RESETTING: self.acting.reset, State.STARTING: self.start,
+             State.COMPLETING: self.acting.complete, State.STOPPING: self.acting.stop,
+             State.ABORTING: self.acting.abort, State.CLEARING: self.acting.clear},
+            self.execute, on_error=self.routine_failed, on_pause=self.finish_cycle,
+            say=ctx.say, auto_start=auto_start, operator_timeout_s=operator_timeout_s,
+            clock=clock)
+        self.sites = Sites(ctx, self.service.gate, sleep, clock)
+        self.mapper = WaferMapper(ctx, self.look)
+        self.recovery = StationRecovery(ctx, self.look)
+        self.units = UnitRunner(ctx, self.service, self.sites, self.faults, self.recovery, clock)
+        self.hold_messages: list[tuple[FaultClass, str]] = []
+        self.execute_s = 0.0
+
+    # ---- the run -----------------------------------------------------------------------
+    def serve(self) -> JobResult:
+        """Run the state machine until Complete, or a wait nobody ends in time."""
+        ctx = self.ctx
+        try:
+            self.service.serve()
+        except OperatorTimeoutError as exc:
+            aborted = exc.state is State.ABORTED
+            status = "aborted" if aborted else ("held" if exc.state in (
+                State.HELD, State.SUSPENDED) else "stopped")
+            ctx.journal.finish_job("aborted" if aborted else "stopped", {"reason": str(exc)})
+            reason = self.last_hold_reason()
+            message = f"{exc}" + (f" (last fault: {reason})" if reason else "")
+            return self.result(status, EXIT_ABORTED if aborted else EXIT_STOPPED, message)
+        placed, wanted = self.units.placed(), ctx.job.die_count
+        if placed < wanted:
+            return self.result(
+                "incomplete", EXIT_STOPPED,
+                f"placed {placed} of {wanted}: wafer {ctx.job.wafer.wafer_id} or the "
+                "substrate ran out (see the wafer_request / substrate_full event)")
+        return self.result("complete", EXIT_OK, f"{placed} placed")
+
+    def result(self, status: str, code: int, message: str) -> JobResult:
+        return build_result(self.ctx, status, code, message, self.execute_s)
+
+    def last_hold_reason(self) -> str:
+        faults = self.ctx.journal.faults(limit=1)
+        return f"{faults[-1].fault_class}: {faults[-1].message}" if faults else ""
+
+    def routine_failed(self, state: State, exc: Exception) -> None:
+        """An acting state's routine raised: a named fault (the service then aborts)."""
+        cls = FaultClass.DRIVER if isinstance(exc, DriverError) else (
+            FaultClass.JOURNAL if isinstance(exc, JournalError) else
+            exc.fault_class if isinstance(exc, CycleError) else FaultClass.SOFTWARE)
+        if cls is FaultClass.SOFTWARE:
+            log.error("%s failed", state.value, exc_info=exc)
+        quiet = state in (State.ABORTING, State.CLEARING, State.STOPPING)
+        message = f"{state.value}: {type(exc).__name__}: {exc}"
+        if quiet:
+            self.ctx.say(message)
+            return
+        try:
+            self.faults.record(cls, message, action="abort")
+        except JournalError as jexc:
+            self.ctx.say(f"{message} (not journaled: {jexc})")
+
+    def finish_cycle(self) -> None:
+        if self.ctx.cycle is not None:
+            self.ctx.cycle.finish()
+
+    # ---- Starting ----------------------------------------------------------------------
+    def start(self) -> None:
+        ctx = self.ctx
+        if not ctx.cal.nominal and not self.hold_messages:
+            from controller.calibration import check_drift
+
+            drift = check_drift(ctx.station, ctx.cal, ctx.config.calibration.drift_tolerance_mm)
+            ctx.journal.record_event("drift_check", data={"ok": drift.ok,
+                                                          "error_mm": drift.error_mm})
+            ctx.say(drift.message)
+            if not drift.ok:
+                self.hold_messages.append((FaultClass.CALIBRATION_DRIFT, drift.message))
+        self.sites.resume_index()
+        self.ensure_models()
+        if ctx.mapping is not None:
+            self.recover_interrupted()
+
+    def ensure_models(self) -> None:
+        """The die model and the wafer map (from the journal on a resume); a refused map is
+        kept as a hold message for Execute (no Hold in Starting)."""
+        ctx = self.ctx
+        if ctx.die_model is None or ctx.mapping is None:
+            restored = self.mapper.restore()
+            try:
+                ctx.die_model, ctx.mapping = restored or self.mapper.teach_and_map()
+            except WaferMapRefusedError as exc:
+                self.hold_messages.append((FaultClass.WAFER_MAP, str(exc)))
+                return
+        ctx.cycle = Cycle(self.cycle_context(), gate=self.service.gate,
+                          on_deferred_fault=self.units.on_deferred_fault)
+
+    def cycle_context(self) -> CycleContext:
+        from vision import locate_cross
+
+        ctx = self.ctx
+        measure = None
+        bottom_axis = None
+        if ctx.measure_on_nozzle and "bottom" in ctx.station.cameras:
+            from vision import measure_component
+
+            measure = measure_component
+            w, h = ctx.config.geometry.bottom_image_size
+            bottom_axis = ctx.cal.bottom_point((w - 1) / 2.0, (h - 1) / 2.0)
+        if ctx.die_model is None:
+            raise CycleError(FaultClass.SEQUENCE, "no die model", "start")
+        return CycleContext(
+            motion=ctx.motion, io=ctx.station.io, top=ctx.station.cameras["top"],
+            calibration=ctx.cal, die_model=ctx.die_model, settings=ctx.settings,
+            locate_cross=locate_cross, clock=self._clock, sleep=self._sleep,
+            bottom=ctx.station.cameras.get("bottom"), measure_component=measure,
+            bottom_axis=bottom_axis, observer=ctx.observer,
+        )
+
+    def look(self, x: float, y: float, what: str) -> np.ndarray:
+        """Top camera over (x, y) mm; one frame."""
+        ctx = self.ctx
+        hx, hy = ctx.cal.head_for_camera_at(x, y)
+        ctx.motion.move({"x": hx, "y": hy}, what, ctx.settings.timeout("move_to_die"))
+        frame = ctx.station.cameras["top"].grab(timeout=ctx.settings.grab_timeout)
+        return np.asarray(frame.image)
+
+    def recover_interrupted(self) -> None:
+        ctx = self.ctx
+        ctx.current_unit = None
+        ctx.observer.open_step = None
+        rec = ctx.journal.current_unit()
+        if rec is None or ctx.mapping is None:
+            for s in ctx.journal.pending_steps():
+                if s.unit_id is None and s.step not in ("index", "wafer_mapping"):
+                    ctx.journal.end_step(s.step_id, StepStatus.ABANDONED, {"resume": "restart"})
+            return
+        site = self.sites.target_for(rec.site_id) if rec.site_id else None
+        pending_release = [s for s in ctx.journal.steps(rec.unit_id)
+                           if s.step == "place" and s.site_id]
+        if site is None and pending_release:
+            site = self.sites.target_for(pending_release[-1].site_id or "")
+        unit = unit_from_record(rec, site or self.sites.placeholder(), ctx.mapping.position)
+        outcome = recover_unit(ctx.journal, unit, self.recovery,
+                               ctx.settings.vacuum_sealed_kpa, ctx.say)
+        ctx.journal.record_event("resume", rec.die_id, {"notes": outcome.notes})
+        if outcome.result is not None:
+            self.units.finish_unit(unit, UnitResult(outcome.result), outcome.reason)
+            if outcome.result == UnitResult.PLACED and unit.post_place is not None:
+                dx, dy, da = unit.post_place
+                ctx.journal.update_unit(rec.unit_id, post_dx_mm=dx / 1000,
+                                        post_dy_mm=dy / 1000, post_dtheta_deg=da)
+            return
+        if site is None or outcome.reason == "new_site":
+            unit.site = self.sites.next_site()
+        ctx.current_unit = unit
+        ctx.resume_from = outcome.start_at
+
+    # ---- Execute -----------------------------------------------------------------------
+    def execute(self) -> None:
+        t0 = self._clock()
+        try:
+            self.service.gate("start")
+            self.hold_until_clear()
+            self.units.execute_units()
+            self.finish_cycle()
+            self.service.complete(State.EXECUTE)
+        except CycleError as err:  # outside a unit (e.g. an index): the policy, then Execute
+            self.fault_outside_unit(err)
+        except (JobInterruptedError, OperatorTimeoutError):
+            raise
+        except Exception as exc:  # journal, driver or a bug outside a unit: named, then Abort
+            self.units.make_safe()
+            self.routine_failed(State.EXECUTE, exc)
+            self.service.command(Command.ABORT, f"Execute failed: {type(exc).__name__}")
+        finally:
+            self.execute_s += self._clock() - t0
+
+    def hold_until_clear(self) -> None:
+        """Hold for each pending reason (drift, a refused map) until the map is made."""
+        ctx = self.ctx
+        while self.hold_messages or ctx.cycle is None:
+            if not self.hold_messages:
+                self.ensure_models()
+                if ctx.cycle is not None:
+                    self.recover_interrupted()
+                continue
+            cls, message = self.hold_messages.pop(0)
+            self.faults.record(cls, message, action="hold")
+            self.service.command(Command.HOLD, message)
+            self.service.gate(str(cls))
+
+    def fault_outside_unit(self, err: CycleError) -> None:
+        decision = self.ctx.config.faults.decide(err.fault_class, 10**6)
+        self.faults.record(FaultClass(err.fault_class), str(err), source=err.source,
+                           action=str(decision))
+        command = {"hold": Command.HOLD, "stop": Command.STOP}.get(decision.action,
+                                                                    Command.ABORT)
+        self.service.command(command, f"{err.fault_class}: {err}")
+
+
