@@ -71,3 +71,33 @@ def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
         load_config(bad)
     with pytest.raises(SimConfigError, match="--time-scale"):
         SimConfig.default().with_overrides(time_scale=-1.0)
+
+
+def test_a_partial_axis_table_keeps_the_other_defaults() -> None:
+    c = SimConfig.from_mapping({"axes": {"y": {"soft_max": 150.0}},
+                                "drives": {"z": {"address": 9}}})
+    y = c.axes["y"]
+    assert y.soft_max == 150.0 and (y.hard_max, y.max_speed, y.start) == (202.0, 400.0, 100.0)
+    assert c.axes["x"] == SimConfig.default().axes["x"]
+    assert c.drives["z"].address == 9 and c.drives["z"].counts_per_unit == 10000.0
+
+
+@pytest.mark.parametrize(("doc", "message"), [
+    ({"drives": {"z": {"address": 200}}}, "drives.z.address: must be <= 127 (CANopen), got 200"),
+    ({"drives": {"y": {"address": 1}}}, "drives.y.address: same address as x"),
+    ({"endpoints": {"camera_port": 4000, "control_port": 4000}},
+     "endpoints: two endpoints share one fixed port"),
+    ({"axes": {"x": {"hard_min": 1.0, "soft_min": 2.0}}},
+     "axes.x.hard_min: the home switch (0) must lie within the hard limits"),
+    ({"axes": {"x": {"jerk": -1.0}}}, "axes.x.jerk: must be >= 0, got -1.0"),
+    ({"axes": {"x": {"max_accel": True}}}, "axes.x.max_accel: must be a number, got True"),
+    ({"axes": {"x": 3}}, "axes.x: must be a table, got int"),
+    ({"sim": {"tick_ms": 500.0}}, "sim.tick_ms: must be <= 100, got 500.0"),
+    ({"faults": {"scheduled": [3]}}, "faults.scheduled[0]: must be a table, got int"),
+    ({"faults": {"scheduled": "estop"}}, "faults.scheduled: must be an array"),
+    ({"world": {"wafer": {"pitch": 0}}}, "world.wafer.pitch: must be > 0, got 0"),
+])
+def test_messages_name_the_key_and_the_rule(doc: dict[str, object], message: str) -> None:
+    with pytest.raises(SimConfigError) as err:
+        SimConfig.from_mapping(doc)
+    assert str(err.value).startswith(message), str(err.value)

@@ -50,3 +50,35 @@ def test_bad_values_name_their_key(mapping: dict[str, object], key: str) -> None
     with pytest.raises(SimConfigError) as err:
         WorldConfig.from_mapping(mapping)
     assert str(err.value).startswith(key + ":")
+
+
+def test_defaults_round_trip_and_imperfection_forms() -> None:
+    cfg = WorldConfig.default()
+    assert WorldConfig.from_mapping(cfg.to_dict()) == cfg
+    imp = WorldConfig.from_mapping({"imperfections": {
+        "top_k1": 0.002, "gantry_skew": {"sigma": 0.1, "mean": 0.5},
+        "runout_phase": {"min": 10, "max": 20}}}).imperfections
+    assert imp.top_k1 == ImperfectionSpec(value=0.002)
+    assert imp.gantry_skew == ImperfectionSpec(mean=0.5, sigma=0.1)
+    assert imp.runout_phase == ImperfectionSpec(low=10.0, high=20.0)
+
+
+@pytest.mark.parametrize(("mapping", "message"), [
+    ({"wafer": {"die_size": 1.5}}, "world.wafer.die_size: must be < pitch (1.2), got 1.5"),
+    ({"substrate": {"rows": 10, "cols": 10}}, "world.substrate.cols: rows * cols must be <= 99"),
+    ({"marks": {"reticle_width": 0.7}}, "world.marks.reticle_width: must be < reticle_arm"),
+    ({"imperfections": {"top_k1": {"sigma": 1, "min": 0}}},
+     "world.imperfections.top_k1.min: unknown key (known: mean, sigma)"),
+    ({"imperfections": {"top_k1": {"min": 2, "max": 1}}},
+     "world.imperfections.top_k1.max: must be >= min (2), got 1"),
+    ({"imperfections": {"top_k1": "big"}},
+     "world.imperfections.top_k1: must be a number, {sigma = s} or {min = a, max = b}"),
+    ({"imperfections": {"top_k1": float("nan")}}, "world.imperfections.top_k1: must be finite"),
+    ({"imperfections": {"top_scale_y": 0.3}},
+     "world.imperfections.top_scale_y: must be within +-0.2"),
+    ({"substrate": {"origin": [1.0, "a"]}}, "world.substrate.origin: must be a pair [a, b]"),
+])
+def test_cross_field_rules_name_the_key(mapping: dict[str, object], message: str) -> None:
+    with pytest.raises(SimConfigError) as err:
+        WorldConfig.from_mapping(mapping)
+    assert str(err.value).startswith(message), str(err.value)
