@@ -147,7 +147,7 @@ class _AxisEntry(ConfigModel):
     default_velocity: Positive
     default_accel: Positive
     tolerance: Positive = 0.001
-    watchdog_s: float = Field(0.5, ge=0)
+    watchdog_s: Annotated[float, Field(ge=0)] = 0.5
 
     def _common(self, name: str, kind: str) -> dict[str, Any]:
         return dict(name=name, kind=kind, unit=self.unit, scale=self.scale,
@@ -157,12 +157,12 @@ class _AxisEntry(ConfigModel):
 
 class _ModbusEntry(_AxisEntry):
     kind: Literal["modbus"]
-    device_id: int = Field(ge=1, le=247)
+    device_id: Annotated[int, Field(ge=1, le=247)]
     timeout: Positive = 0.25
     retries: Retries = 2
     register_map: Annotated[InstanceOf[RegisterMap], BeforeValidator(_register_map)] = \
         ORIENTAL_AZ
-    operating_current: int = Field(1000, ge=0, le=1000)
+    operating_current: Annotated[int, Field(ge=0, le=1000)] = 1000
 
     def _modbus(self, **link: Any) -> dict[str, Any]:
         return dict(device_id=self.device_id, timeout=self.timeout, retries=self.retries,
@@ -183,9 +183,9 @@ class _TcpEntry(_ModbusEntry):
 class _RtuEntry(_ModbusEntry):
     transport: Literal["rtu"]
     device: NonEmptyStr
-    baudrate: int = Field(115200, ge=300)
+    baudrate: Annotated[int, Field(ge=300)] = 115200
     parity: Literal["N", "E", "O"] = "N"
-    stopbits: int = Field(1, ge=1, le=2)
+    stopbits: Annotated[int, Field(ge=1, le=2)] = 1
 
     def build(self, name: str) -> AxisConfig:
         modbus = ModbusConfig(**self._modbus(
@@ -196,7 +196,7 @@ class _RtuEntry(_ModbusEntry):
 
 class _CanopenEntry(_AxisEntry):
     kind: Literal["canopen"]
-    node_id: int = Field(ge=1, le=127)
+    node_id: Annotated[int, Field(ge=1, le=127)]
     eds: NonEmptyStr | None = None
     homing_method: Annotated[int, Field(ge=-128, le=127)] | None = None
     sdo_timeout: Positive = 0.3
@@ -226,10 +226,10 @@ class CanConfig(ConfigModel):
     channel: NonEmptyStr = "can0"
     host: NonEmptyStr | None = None
     port: Port | None = None
-    bitrate: int = Field(500_000, ge=10_000, le=1_000_000)
-    sync_period: float = Field(0.01, ge=0)
-    heartbeat_s: float = Field(0.1, ge=0)
-    master_node_id: int = Field(127, ge=1, le=127)
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 500_000
+    sync_period: Annotated[float, Field(ge=0)] = 0.01
+    heartbeat_s: Annotated[float, Field(ge=0)] = 0.1
+    master_node_id: Annotated[int, Field(ge=1, le=127)] = 127
 
     @model_validator(mode="before")
     @classmethod
@@ -260,7 +260,7 @@ class IoConfig(ConfigModel):
     """The IO board's serial port."""
 
     port: NonEmptyStr
-    baudrate: int = Field(115200, ge=300)
+    baudrate: Annotated[int, Field(ge=300)] = 115200
     timeout: Positive = 0.2
     retries: Retries = 2
 
@@ -365,7 +365,7 @@ class _SafetyTable(ConfigModel):
     z_axis: NonEmptyStr = "z"
     xy_axes: Annotated[tuple[str, ...], BeforeValidator(_names)] = ("x", "y")
     z_safe: float = -1.0
-    xy_window: float = Field(0.05, ge=0)
+    xy_window: Annotated[float, Field(ge=0)] = 0.05
     require_homing: bool = True
 
     def build(self) -> SafetyConfig:
