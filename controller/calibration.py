@@ -438,20 +438,6 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _read_ready(path: Path) -> dict[str, Any]:
-    """The simulator's ready line (first line of ``path``, JSON) as a dict."""
-    lines = path.read_text(encoding="utf-8").splitlines()
-    if not lines:
-        raise ValueError(f"--ready {path}: the file is empty (is chipcell-sim running?)")
-    try:
-        ready = json.loads(lines[0])
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--ready {path}: first line is not JSON: {exc}") from exc
-    if not isinstance(ready, dict) or ready.get("event") != "ready":
-        raise ValueError(f"--ready {path}: first line is not the simulator's ready line")
-    return ready
-
-
 def _home(station: Any, log: Log) -> None:
     for name in ("z", "theta", "x", "y"):
         axis = station.axes[name]
@@ -465,7 +451,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """`chipcell calibrate --config station.toml [--out FILE]`; returns the exit code
     (0 done, 2 bad config/arguments, 3 station/driver failure, 4 calibration aborted)."""
     from controller.config import load_station_config
-    from drivers.config import DriversConfig
     from drivers.errors import DriverError
     from drivers.station import Station
 
@@ -480,7 +465,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = load_station_config(args.config)
         drivers = config.drivers
         if args.ready:
-            drivers = DriversConfig.for_sim(_read_ready(Path(args.ready)))
+            from controller.demo.ready import read_ready, sim_drivers
+
+            drivers = sim_drivers(read_ready(Path(args.ready)))
         if drivers is None:
             raise ValueError(f"{args.config}: no [drivers] table; add one or pass --ready")
     except (ValueError, OSError, CalibrationError) as exc:

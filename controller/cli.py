@@ -11,7 +11,7 @@ Control a running station through its control API (see :mod:`controller.api`)::
 Run things::
 
     chipcell run --config station.toml --job job.toml [--resume] [--nominal]
-                 [--time-scale K] [--no-api] [--no-progress]        # controller.job.run
+                 [--ready READY.json] [--no-api] [--no-progress]    # controller.job.run
     chipcell demo [demo options]                                   # controller.demo.command
     chipcell calibrate --config station.toml [options]             # controller.calibration
     chipcell version
@@ -25,6 +25,7 @@ the code their module returns.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import os
@@ -34,6 +35,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable, Sequence
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 from controller.version import software_version
@@ -168,10 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="run on nominal geometry without a calibration file (baseline runs only)",
     )
     p.add_argument(
-        "--time-scale",
-        type=float,
-        default=1.0,
-        help="machine time per wall second of a simulator (default 1)",
+        "--ready",
+        help="a running chipcell-sim's ready line (its first stdout line, saved to a file): "
+        "use its endpoints as [drivers] and its time scale",
     )
     p.add_argument("--no-api", action="store_true", help="do not serve the control API")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
@@ -307,11 +308,16 @@ def _cmd_run(args: argparse.Namespace, environ: Any) -> int:
     from controller.config import load_station_config
     from controller.job.recipe import load_job
 
-    # check both files completely before anything connects or moves
-    if not args.time_scale > 0:
-        raise UserError(f"--time-scale: must be > 0, got {args.time_scale}")
+    # check every file completely before anything connects or moves
     config = load_station_config(args.config)
     job = load_job(args.job)
+    time_scale = 1.0  # a real machine runs in real time; only a simulator says otherwise
+    if args.ready:
+        from controller.demo.ready import read_ready, sim_drivers, sim_time_scale
+
+        ready = read_ready(Path(args.ready))
+        config = dataclasses.replace(config, drivers=sim_drivers(ready))
+        time_scale = sim_time_scale(ready)
     operation = _import("controller.job.run", "chipcell run")
     start_error = getattr(operation, "JobStartError", None)
     try:
@@ -320,7 +326,7 @@ def _cmd_run(args: argparse.Namespace, environ: Any) -> int:
             job,
             resume=args.resume,
             nominal=args.nominal,
-            time_scale=args.time_scale,
+            time_scale=time_scale,
             api=not args.no_api,
             progress=not args.no_progress,
         )

@@ -3,6 +3,7 @@ run / demo / calibrate modules, and one-line user errors with exit code 2."""
 
 from __future__ import annotations
 
+import json
 import sys
 import types
 from collections.abc import Iterator
@@ -120,6 +121,26 @@ def fake_module(monkeypatch: pytest.MonkeyPatch, name: str, **attrs: Any) -> typ
     return module
 
 
+#: the ready line of `chipcell-sim --config controller/defaults/sim_fixed_ports.toml`
+READY_LINE = (
+    '{"event": "ready", "pid": 27987, "time_scale": 1.0, "seed": 0, "modbus": {"tcp": {"host": '
+    '"127.0.0.1", "port": 41502}, "rtu": {"port": "/tmp/chipcell-sim/modbus-rtu", "baudrate": 1'
+    '15200}, "devices": {"x": 1, "y": 2}}, "can": {"socketcand": {"host": "127.0.0.1", "port": '
+    '41529, "channel": "can0"}, "slcan": {"port": "/tmp/chipcell-sim/slcan"}, "bitrate": 500000'
+    ', "nodes": {"z": 3, "theta": 4}, "eds": "/work/main/drivers/protocol/cia402_axis.eds"}, "i'
+    'o": {"port": "/tmp/chipcell-sim/io", "baudrate": 115200}, "camera": {"host": "127.0.0.1", '
+    '"port": 41530}, "control": {"host": "127.0.0.1", "port": 41531}}'
+)
+
+
+def _ready() -> dict[str, Any]:
+    from drivers.canopen_axis import default_eds
+
+    ready = json.loads(READY_LINE)
+    ready["can"]["eds"] = str(default_eds())  # where this checkout keeps it
+    return ready
+
+
 def test_run_checks_both_files_then_delegates(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
@@ -133,10 +154,76 @@ def test_run_checks_both_files_then_delegates(
     station = tmp_path / "station.toml"
     station.write_text(default_station_text())
     args = ["run", "--config", str(station), "--job", str(default_job_path())]
-    assert main([*args, "--resume", "--time-scale", "10"], environ={}) == 0
+    assert main([*args, "--resume"], environ={}) == 0
     (kw,) = calls
-    assert kw["resume"] is True and kw["time_scale"] == 10.0 and kw["api"] is True
+    assert kw["resume"] is True and kw["time_scale"] == 1.0 and kw["api"] is True
     assert kw["config"].station_id == "sim-1" and kw["job"].job_id == "demo-24"
+    assert kw["config"].drivers is None  # the packaged station.toml has no [drivers]
+
+
+def test_run_ready_takes_the_simulators_endpoints_and_time_scale(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    calls: list[dict[str, Any]] = []
+    fake_module(monkeypatch, "controller.job.run",
+                run_job=lambda config, job, **kw: calls.append({"config": config, **kw}))
+    station = tmp_path / "station.toml"
+    station.write_text(default_station_text())
+    ready = _ready()
+    ready["time_scale"] = 10.0
+    (tmp_path / "ready.json").write_text(json.dumps(ready) + "\n")
+    args = ["run", "--config", str(station), "--job", str(default_job_path()),
+            "--ready", str(tmp_path / "ready.json")]
+    assert main(args, environ={}) == 0
+    (kw,) = calls
+    assert kw["time_scale"] == 10.0
+    assert kw["config"].drivers.axes["x"].modbus.port == 41502
+    assert kw["config"].drivers.can.port == 41529
+
+
+@pytest.mark.parametrize("text, why", [
+    ("", "the file is empty"), ("not json\n", "first line is not JSON"),
+    ('{"event": "log"}\n', "not the simulator's ready line"),
+])
+def test_run_ready_bad_file_is_a_user_error_naming_it(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: Any, text: str, why: str
+) -> None:
+    calls: list[Any] = []
+    fake_module(monkeypatch, "controller.job.run", run_job=lambda *a, **kw: calls.append(kw))
+    station = tmp_path / "station.toml"
+    station.write_text(default_station_text())
+    (tmp_path / "ready.json").write_text(text)
+    args = ["run", "--config", str(station), "--job", str(default_job_path()),
+            "--ready", str(tmp_path / "ready.json")]
+    assert main(args, environ={}) == 2
+    assert why in capsys.readouterr().err and calls == []
+
+
+def test_shipped_sim_station_toml_matches_the_fixed_port_simulator() -> None:
+    """controller/defaults/station_sim.toml's [drivers] is what --ready builds for a simulator
+    started with controller/defaults/sim_fixed_ports.toml."""
+    import tomllib
+
+    from controller.config import load_station_config
+    from controller.demo.ready import sim_drivers
+
+    defaults = Path(default_job_path()).parent
+    shipped = load_station_config(defaults / "station_sim.toml").drivers
+    sim_cfg = tomllib.loads((defaults / "sim_fixed_ports.toml").read_text())["endpoints"]
+    ready = _ready()
+    assert ready["modbus"]["tcp"]["port"] == sim_cfg["modbus_tcp_port"]
+    assert ready["can"]["socketcand"]["port"] == sim_cfg["socketcand_port"]
+    assert ready["camera"]["port"] == sim_cfg["camera_port"]
+    assert ready["io"]["port"] == sim_cfg["pty_dir"] + "/io"
+    built = sim_drivers(ready)
+    assert shipped is not None
+    assert shipped.axes.keys() == built.axes.keys()
+    for name in built.axes:
+        a, b = shipped.axes[name], built.axes[name]
+        assert (a.kind, a.scale, a.default_velocity, a.watchdog_s, a.modbus) == (
+            b.kind, b.scale, b.default_velocity, b.watchdog_s, b.modbus)
+    assert (shipped.can, shipped.io, shipped.cameras, shipped.safety) == (
+        built.can, built.io, built.cameras, built.safety)
 
 
 def test_run_start_error_is_a_user_error(
