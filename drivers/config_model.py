@@ -161,9 +161,11 @@ def _explain(err: Any, model: type[pydantic.BaseModel], prefix: str) -> tuple[st
     if kind == "extra_forbidden":
         known = sorted(owner.model_fields) if owner is not None else []
         return _join(prefix, parts), f"unknown key (known: {', '.join(known) or 'none'})"
-    if kind == "literal_error" and get_origin(target) is Literal:
-        choices = ", ".join(str(c) for c in get_args(target))
-        return _join(prefix, parts), f"must be one of {choices}, got {got!r}"
+    if kind == "literal_error":
+        literals = [t for t in (target, *get_args(target)) if get_origin(t) is Literal]
+        if literals:
+            choices = ", ".join(str(c) for c in get_args(literals[0]))
+            return _join(prefix, parts), f"must be one of {choices}, got {got!r}"
     return _join(prefix, parts), _MESSAGES.get(kind, _pydantic_message)(ctx, got, err)
 
 
@@ -184,7 +186,6 @@ _MESSAGES: dict[str, _Msg] = {
     "bool_type": lambda c, g, e: f"must be true or false, got {g!r}",
     "string_type": lambda c, g, e: f"must be a string, got {g!r}",
     "string_too_short": lambda c, g, e: "must not be empty",
-    "literal_error": lambda c, g, e: f"must be one of {c.get('expected')}, got {g!r}",
     "model_type": lambda c, g, e: f"must be a table, got {type(g).__name__}",
     "model_attributes_type": lambda c, g, e: f"must be a table, got {type(g).__name__}",
     "dict_type": lambda c, g, e: f"must be a table, got {type(g).__name__}",
