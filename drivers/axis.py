@@ -151,14 +151,21 @@ class Axis(ABC):
         """Wait until the last move is done: at rest, in position and within ``tolerance`` of
         its target (after a stop, or with no move yet: at rest). MotionTimeout after
         ``timeout`` s, DriveAlarm as soon as the drive reports one, MotionCancelled at the
-        next poll once ``cancel`` is set (the axis keeps moving: the canceller stops it)."""
+        next poll once ``cancel`` is set (the axis keeps moving: the canceller stops it), or
+        once another thread stopped the move being waited for (it never got there)."""
         deadline = self._clock() + timeout
         tolerance_counts = self.tolerance * self.scale
+        waited_for = self._target_counts
         while True:
             self._check_cancel(cancel, "wait in position")
             state = self._read_state()
             self._raise_if_alarm(state)
+            self._check_cancel(cancel, "wait in position")  # set while the read was out
             if self._target_counts is None:
+                if waited_for is not None:
+                    raise MotionCancelled(self.name, f"axis {self.name}: the move to "
+                                          f"{self.from_counts(waited_for):g} {self.unit} was "
+                                          "stopped while waiting for it")
                 done = not state.moving
             else:
                 done = (state.in_position and not state.moving

@@ -45,9 +45,11 @@ class Station:
 
     def __init__(self, axes: dict[str, GuardedAxis], io: IoBoard, cameras: dict[str, Camera],
                  guard: MotionGuard, closers: list[Callable[[], None]], *,
+                 keep_alives: list[KeepAlive] | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         self.axes: dict[str, Axis] = dict(axes)
+        self.keep_alives = list(keep_alives or [])  # one per Modbus link, running
         self.io = io
         self.cameras = cameras
         self.guard = guard
@@ -123,7 +125,8 @@ class Station:
         if failures or io is None:
             _close_all(closers)
             raise StationConnectError(failures)
-        return cls(guarded, io, cameras, guard, closers)
+        return cls(guarded, io, cameras, guard, closers,
+                   keep_alives=[keeper for _, keeper in links.values()])
 
     def enable_all(self) -> None:
         """Enable every axis."""
