@@ -90,6 +90,22 @@ def test_wait_in_position_raises_motion_cancelled_at_the_next_poll() -> None:
     assert axis.moving and ("stop", ()) not in axis.calls, "cancelling does not stop the axis"
 
 
+def test_a_wait_whose_move_another_thread_stopped_is_not_reported_done() -> None:
+    axis = CountingAxis("x", ManualClock())
+    axis.move_to(5.0)
+    axis.moving = True
+
+    def stop_elsewhere(polls: int) -> None:
+        if polls == 2:
+            axis.quick_stop()  # the state listener, from its own thread
+            axis.moving = False
+
+    axis.on_sleep = stop_elsewhere
+    with pytest.raises(MotionCancelled, match="stopped while waiting"):
+        axis.wait_in_position(10.0)
+    axis.wait_in_position(1.0)  # a new wait after the stop: waits for rest, as before
+
+
 def test_homing_and_wait_all_are_cancellable_and_guarded_axes_pass_it_on() -> None:
     clock = ManualClock()
     axis = CountingAxis("z", clock, homed=False)
