@@ -9,6 +9,7 @@ non-finite numbers. :func:`validate` checks a parsed TOML table against one and 
     cycle.timeouts.pick: must be > 0, got -1
     station.colour: unknown key (known: id)
 
+The first problem is the message; others are named after it (``... (and 2 more: a.b, a.c)``).
 Strict means what TOML says is what is checked: a number field takes an int or a float (not a
 bool, not a string), an integer field only an int, a flag only ``true``/``false``. Validators
 that check a rule across fields raise :class:`FieldError` naming the key at fault, relative
