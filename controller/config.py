@@ -115,7 +115,8 @@ _MISSING: Any = object()
 
 
 class TableReader:
-    """Typed reads from one TOML table; remembers what was read so :meth:`finish` can reject
+    """Typed reads from one TOML table (job.toml's reader, :mod:`controller.job.recipe`; the
+    station.toml tables are models); remembers what was read so :meth:`finish` can reject
     unknown keys. ``prefix`` is the dotted path of the table (``"cycle"``); ``error`` the
     ``ValueError`` subclass raised (message starts with the dotted key)."""
 
