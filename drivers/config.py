@@ -8,7 +8,7 @@ s, counts. Layout (all keys shown in the README)::
     [drivers.axes.<name>]      kind = "modbus" | "canopen", unit = "mm" | "deg",
                                scale (counts/unit, > 0), default_velocity (unit/s, > 0),
                                default_accel (unit/s^2, > 0), tolerance (unit, default 0.001),
-                               watchdog_s (s, >= 0, default 0.5; 0 = off): CANopen: the
+                               watchdog_s (s, 0..65.535, default 0.5; 0 = off): CANopen: the
                                heartbeat consumer time written to the drive's 0x1016:01;
                                Modbus: the AZ-style communication-timeout parameter,
       modbus:                  transport = "tcp" (host = "127.0.0.1", port) | "rtu" (device,
@@ -22,9 +22,9 @@ s, counts. Layout (all keys shown in the README)::
     [drivers.can]              interface ("socketcand" | "slcan" | "socketcan" | "virtual"),
                                channel ("can0"), host ("127.0.0.1") and port (socketcand only),
                                bitrate (10000..1000000, 500000), sync_period (s, 0.01; 0 = none),
-                               heartbeat_s (s, >= 0, default 0.1; period of the controller's own
-                               CANopen heartbeat, 0 = none), master_node_id (1..127, default 127;
-                               the node id of that heartbeat). When a CANopen axis has
+                               heartbeat_s (s, 0..65.535, default 0.1; period of the controller's
+                               own CANopen heartbeat, 0 = none), master_node_id (1..127, default
+                               127; the node id of that heartbeat). When a CANopen axis has
                                watchdog_s > 0, heartbeat_s must be > 0 and at most half of it.
     [drivers.io]               port, baudrate (115200), timeout (s, 0.2), retries (2)
     [drivers.cameras.<name>]   kind = "sim" (host, port, camera = "top" | "bottom", default the
@@ -147,7 +147,7 @@ class _AxisEntry(ConfigModel):
     default_velocity: Positive
     default_accel: Positive
     tolerance: Positive = 0.001
-    watchdog_s: Annotated[float, Field(ge=0)] = 0.5
+    watchdog_s: Annotated[float, Field(ge=0, le=65.535)] = 0.5  # 16-bit ms on the wire
 
     def _common(self, name: str, kind: str) -> dict[str, Any]:
         return dict(name=name, kind=kind, unit=self.unit, scale=self.scale,
@@ -228,7 +228,7 @@ class CanConfig(ConfigModel):
     port: Port | None = None
     bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 500_000
     sync_period: Annotated[float, Field(ge=0)] = 0.01
-    heartbeat_s: Annotated[float, Field(ge=0)] = 0.1
+    heartbeat_s: Annotated[float, Field(ge=0, le=65.535)] = 0.1
     master_node_id: Annotated[int, Field(ge=1, le=127)] = 127
 
     @model_validator(mode="before")

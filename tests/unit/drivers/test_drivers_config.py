@@ -143,6 +143,9 @@ def test_watchdog_values_are_read() -> None:
     (lambda t: t["axes"]["z"].update(watchdog_s="0.5"),
      "drivers.axes.z.watchdog_s: must be a number"),
     (lambda t: t["axes"]["z"].update(watchdog=0.5), "drivers.axes.z.watchdog: unknown key"),
+    (lambda t: t["axes"]["y"].update(watchdog_s=70.0),
+     "drivers.axes.y.watchdog_s: must be <= 65.535"),  # 16-bit ms on the wire
+    (lambda t: t["can"].update(heartbeat_s=66), "drivers.can.heartbeat_s: must be <= 65.535"),
     (lambda t: t["can"].update(heartbeat_s=-1), "drivers.can.heartbeat_s: must be >= 0"),
     (lambda t: t["can"].update(heartbeat_s=True), "drivers.can.heartbeat_s: must be a number"),
     (lambda t: t["can"].update(heartbeat=0.1), "drivers.can.heartbeat: unknown key"),
