@@ -1,6 +1,12 @@
 """Offset and deflection of a component against its reference (standard) image (paper §6).
 
-Pipeline, the same for ``image`` and ``reference``:
+Two methods. The default, ``method="register"``, registers the whole image against the
+reference (:mod:`vision.component_register`): it works for the whole component library of
+``benchmarks/corpus`` (QFP 3-12 px leads, SOIC, QFN, BGA, bare dies; either polarity). The
+paper's edge pipeline (``"zernike7"``, ``"ghosal5"``, ``"pixel"``) is kept for comparison; it
+needs a component brighter than its background with straight outline edges well over 8 px
+long (it fails on fine-pitch leads, see the corpus benchmark). The edge pipeline, the same for
+``image`` and ``reference``:
 
 1. preprocess (grey closing, Otsu, 2x2 opening) to find the component's regions; none with
    enough area and contrast -> :class:`NoComponentError`;
@@ -33,6 +39,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from vision import component_register
+from vision.component_register import NoComponentError
 from vision.errors import VisionInputError
 from vision.harris import harris_corners
 from vision.leads import label_regions
@@ -42,16 +50,14 @@ from vision.zernike import estimate_edges
 from vision.zernike_candidates import edge_pixels, gradient, noise_sigma
 from vision.zernike_corners import T_CORNER, intersection_measures
 
-PoseMethod = Literal["zernike7", "ghosal5", "pixel"]
+EdgeMethod = Literal["zernike7", "ghosal5", "pixel"]
+PoseMethod = Literal["register", "zernike7", "ghosal5", "pixel"]
+METHODS: tuple[str, ...] = ("register", "zernike7", "ghosal5", "pixel")
 MIN_AREA = 20  # px: smaller foreground regions are noise
 CORNER_RADIUS = 6.0  # px: edge points this close to a Harris corner are not used
 CLASS_TOLERANCE = np.deg2rad(20.0)
 CLUSTER_GAP = 0.8  # px between offsets of distinct parallel lines
 MIN_LINE_POINTS = 6
-
-
-class NoComponentError(VisionInputError):
-    """The image shows no component (no region with enough area and contrast)."""
 
 
 @dataclass(frozen=True)
@@ -86,7 +92,7 @@ class _LineSet:
     count: np.ndarray
 
 
-def find_outline(image: np.ndarray, method: PoseMethod = "zernike7") -> Outline:
+def find_outline(image: np.ndarray, method: EdgeMethod = "zernike7") -> Outline:
     """Sub-pixel outline points of the (brighter than background) component in ``image``."""
     grey = as_grey(image)
     binary = preprocess(grey)
@@ -247,14 +253,20 @@ def _fit_pose(
 
 
 def measure_component(
-    image: np.ndarray, reference: np.ndarray, method: PoseMethod = "zernike7"
+    image: np.ndarray, reference: np.ndarray, method: PoseMethod = "register"
 ) -> ComponentPose:
     """Offset (dx, dy) px and deflection (deg) of the component in ``image`` vs ``reference``.
 
     Both are grey images of the same size showing the same component (e.g. a die or a lead
-    package on the nozzle, seen by the up-looking camera); see the module docstring for the
-    convention. Raises :class:`ImageSizeMismatchError` for different sizes and
-    :class:`NoComponentError` when either image shows no component.
+    package on the nozzle, seen by the up-looking camera), either polarity; see the module
+    docstring for the convention. ``method``: ``"register"`` (default; whole-image
+    registration, :mod:`vision.component_register`: every lead, ball, pad and the body
+    outline count) or the paper's edge pipeline ``"zernike7"`` / ``"ghosal5"`` / ``"pixel"``
+    (bright components whose straight outline edges are >= ~8 px long).
+
+    Raises :class:`ImageSizeMismatchError` for different sizes, :class:`NoComponentError`
+    when either image shows no component (or not the reference's), and
+    :class:`vision.VisionInputError` for an unknown ``method``.
     """
     img = as_grey(image, "image")
     ref = as_grey(reference, "reference")
@@ -263,8 +275,14 @@ def measure_component(
             f"image {img.shape[1]}x{img.shape[0]} and reference {ref.shape[1]}x{ref.shape[0]} "
             "differ in size"
         )
-    ref_outline = find_outline(ref, method)
-    img_outline = find_outline(img, method)
+    if method not in METHODS:
+        raise VisionInputError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "register":
+        angle, d, _ = component_register.register(img, ref)
+        return ComponentPose(dx=float(d[0]), dy=float(d[1]), angle=angle)
+    edge_method: EdgeMethod = method
+    ref_outline = find_outline(ref, edge_method)
+    img_outline = find_outline(img, edge_method)
     lines, theta0 = _reference_lines(ref_outline)
     centre = _centre(lines, theta0)
     a0 = -_wrap_quarter(_dominant(img_outline.normals) - theta0)

@@ -1,0 +1,633 @@
+"""Benchmark over the evaluation corpus (issue 12): both renderers and the real-texture suite.
+
+Run ``python -m benchmarks.vision_corpus [--quick] [--only SECTION ...] [--out DIR]``.
+Sections: ``edges`` (zernike7 straight and curved edges, with the Cramer-Rao bound), ``bias``
+(noise-free edge bias against sub-pixel phase and blur), ``corners`` (L-corners and
+X-junctions), ``components`` (the component library and component-free frames), ``marks``
+(cross and fiducial marks at noise sigma 5), ``light`` (LI-GHT suites: clean, noisy, occluded,
+damaged, textured, and an 8-die wafer grid, with the project's own near-clean scene as the
+same-run baseline), ``texture`` (real photographs under known motions). Every figure is on the
+evaluation seeds (:data:`benchmarks.corpus.EVAL_SEEDS`). Prints the issue's target table and
+writes ``corpus.json`` into ``--out`` (default ``bench-out/vision``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+import vision
+from benchmarks import vision_scenes as own_die
+from benchmarks.corpus import EVAL_SEEDS
+from benchmarks.corpus import library as lib
+from benchmarks.corpus import scenes as cs
+from benchmarks.corpus import texture as tx
+from benchmarks.corpus.optics import Layer
+from vision.component import NoComponentError
+from vision.disc import locate_disc
+from vision.zernike_candidates import edge_pixels
+
+Result = dict[str, Any]
+
+
+def _mean(v: Sequence[float]) -> float:
+    return float(np.mean(v)) if len(v) else float("nan")
+
+
+def _max(v: Sequence[float]) -> float:
+    return float(np.max(v)) if len(v) else float("nan")
+
+
+# -- edges -----------------------------------------------------------------------------------
+
+def crb_edge(step: float, blur: float, noise: float, size: int = 7) -> float:
+    """Cramer-Rao bound on the mean |error| (px) of an edge position from a size x size window.
+
+    The pixel-integrated blurred step has the derivative ``k g(u)`` across the edge, g a
+    Gaussian of variance blur^2 + 1/12 (the pixel box); the Fisher information of the window's
+    pixels (axis-aligned edge through the centre, averaged over the phase) is
+    ``sum (k g(u_i))^2 / noise^2``; the bound on the rms is its inverse square root, on the
+    mean |error| sqrt(2 / pi) times that.
+    """
+    if noise <= 0:
+        return 0.0
+    var = blur**2 + 1.0 / 12.0
+    info = 0.0
+    phases = np.linspace(-0.5, 0.5, 21)
+    for ph in phases:
+        u = np.arange(size) - (size - 1) / 2.0 - ph
+        g = np.exp(-(u**2) / (2 * var)) / np.sqrt(2 * np.pi * var)
+        info += size * float(np.sum((step * g) ** 2)) / noise**2
+    info /= len(phases)
+    return float(np.sqrt(2.0 / np.pi) / np.sqrt(info))
+
+
+def _edge_candidates(img: np.ndarray, dist: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    px = edge_pixels(img, margin=5, relative=0.3)
+    return px[np.abs(dist(px)) < 0.8] if len(px) else px
+
+
+def edge_errors(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
+                kind: str) -> list[float]:
+    """|error| (px) of every zernike7 edge point on straight or curved edge scenes."""
+    errs: list[float] = []
+    if kind == "straight":
+        for sc in cs.straight_edges(renderer, seeds, cond):
+            n, rho = sc.truth["normal"], sc.truth["rho"]
+            px = _edge_candidates(sc.image, lambda p, n=n, rho=rho: p @ n - rho)
+            if len(px):
+                out = vision.refine_edge_points(sc.image, px, method="zernike7")
+                errs += np.abs(out @ n - rho).tolist()
+    else:
+        for sc in cs.curved_edges(renderer, seeds, cond):
+            c, r = sc.truth["centre"], sc.truth["radius"]
+            px = _edge_candidates(sc.image,
+                                  lambda p, c=c, r=r: np.hypot(*(p - c).T) - r)
+            if len(px):
+                out = vision.refine_edge_points(sc.image, px, method="zernike7")
+                errs += np.abs(np.hypot(*(out - c).T) - r).tolist()
+    return errs
+
+
+def eval_edges(seeds: Sequence[int]) -> Result:
+    rows = []
+    for renderer in cs.RENDERERS:
+        for blur in (0.7, 1.2):
+            for noise in (0.0, 1.0):
+                cond = cs.Condition(blur=blur, noise=noise)
+                for kind in ("straight", "curved"):
+                    e = edge_errors(renderer, seeds, cond, kind)
+                    rows.append({"renderer": renderer, "kind": kind, "blur": blur,
+                                 "noise": noise, "n": len(e), "mean": _mean(e), "max": _max(e),
+                                 "crb_mean": crb_edge(cs.EDGE_HIGH - cs.EDGE_LOW, blur, noise)})
+    return {"rows": rows}
+
+
+def eval_bias(quick: bool) -> Result:
+    """Noise-free signed bias of zernike7 against phase (0 ... 0.9) and blur, both renderers."""
+    rows = []
+    phases = np.linspace(0.0, 0.9, 4 if quick else 10)
+    for renderer in cs.RENDERERS:
+        for blur in (0.5, 0.8, 1.2, 1.8):
+            for angle in (0.0, 30.0):
+                biases = []
+                for ph in phases:
+                    a = np.deg2rad(angle)
+                    n = np.array([np.cos(a), np.sin(a)])
+                    size = 48
+                    c = np.array([23.0 + ph, 23.0])
+                    t = np.array([-n[1], n[0]])
+                    big = 200.0
+                    poly = np.array([c + t * big, c + t * big + n * big,
+                                     c - t * big + n * big, c - t * big])
+                    img = cs.render(renderer, (size, size), [(poly, cs.EDGE_HIGH)],
+                                    cs.EDGE_LOW, cs.Condition(blur, 0.0), np.random.default_rng(0))
+                    rho = float(n @ c)
+                    px = _edge_candidates(img, lambda p, n=n, rho=rho: p @ n - rho)
+                    px = px[(np.abs(px[:, 1] - 23) < 12)]
+                    out = vision.refine_edge_points(img, px)
+                    biases.append(float(np.mean(out @ n - rho)))
+                rows.append({"renderer": renderer, "blur": blur, "angle": angle,
+                             "phases": phases.tolist(), "bias": biases,
+                             "max_abs": float(np.max(np.abs(biases)))})
+    return {"rows": rows}
+
+
+# -- corners ---------------------------------------------------------------------------------
+
+def corner_errors(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
+                  kind: str) -> list[float]:
+    """|error| (px) of ``vision.refine_intersections`` started 0-1 px off the apex."""
+    errs = []
+    refine = getattr(vision, "refine_intersections", None)
+    if refine is None:
+        from vision.zernike_corners import refine_intersections as refine
+    for k, sc in enumerate(cs.corners(renderer, seeds, cond, kind)):
+        p = sc.truth["point"]
+        start = np.rint(p) + np.array([(k % 3) - 1, ((k // 3) % 3) - 1])
+        out = refine(sc.image, start[None, :])
+        errs.append(float(np.hypot(*(out[0] - p))))
+    return errs
+
+
+def eval_corners(seeds: Sequence[int]) -> Result:
+    rows = []
+    for renderer in cs.RENDERERS:
+        for noise in (0.0, 1.0):
+            cond = cs.Condition(blur=0.8, noise=noise)
+            for kind in ("L", "X"):
+                e = corner_errors(renderer, seeds, cond, kind)
+                rows.append({"renderer": renderer, "kind": kind, "noise": noise, "n": len(e),
+                             "mean": _mean(e), "max": _max(e)})
+    return {"rows": rows}
+
+
+# -- components ------------------------------------------------------------------------------
+
+def component_results(renderer: cs.Renderer, design: lib.Design, seeds: Sequence[int],
+                      cond: cs.Condition) -> list[dict[str, Any]]:
+    """Per image: found, offset error px, angle error deg, or the error message."""
+    ref, frames = cs.component_pairs(renderer, design, seeds, cond)
+    out = []
+    for sc in frames:
+        try:
+            pose = vision.measure_component(sc.image, ref)
+        except NoComponentError as exc:
+            out.append({"found": False, "error": str(exc)})
+            continue
+        off = float(np.hypot(pose.dx - sc.truth["dx"], pose.dy - sc.truth["dy"]))
+        ang = abs((pose.angle - sc.truth["angle"] + 45.0) % 90.0 - 45.0)
+        out.append({"found": True, "offset": off, "angle": ang})
+    return out
+
+
+def eval_components(seeds: Sequence[int]) -> Result:
+    cond = cs.Condition(blur=0.8, noise=2.0)
+    rows = []
+    for renderer in cs.RENDERERS:
+        for design in lib.components():
+            res = component_results(renderer, design, seeds, cond)
+            found = [r for r in res if r["found"]]
+            rows.append({"renderer": renderer, "design": design.name, "family": design.family,
+                         "lead_width": design.lead_width, "n": len(res), "found": len(found),
+                         "offset_mean": _mean([r["offset"] for r in found]),
+                         "angle_mean": _mean([r["angle"] for r in found]),
+                         "offset_max": _max([r["offset"] for r in found]),
+                         "angle_max": _max([r["angle"] for r in found]),
+                         "errors": sorted({r["error"] for r in res if not r["found"]})})
+        refused = 0
+        ref, _ = cs.component_pairs(renderer, lib.components()[10], seeds[:1], cond)
+        blanks = cs.blank_component_frames(renderer, seeds[:6], cond, size=ref.shape[0])
+        for sc in blanks:
+            try:
+                vision.measure_component(sc.image, ref)
+            except NoComponentError:
+                refused += 1
+        rows.append({"renderer": renderer, "design": "no component", "family": "blank",
+                     "lead_width": 0, "n": len(blanks), "refused": refused})
+    return {"rows": rows}
+
+
+# -- marks -----------------------------------------------------------------------------------
+
+def _mark_locator(design: lib.Design) -> Callable[[np.ndarray], tuple[float, float, float] | None]:
+    """The locator the library offers for a design (generic, untaught)."""
+    if design.family == "circle":
+        bright = design.tags["bright"] == "True"
+
+        def disc(img: np.ndarray) -> tuple[float, float, float] | None:
+            found = locate_disc(img if bright else 255 - img)
+            return None if found is None else (found[0], found[1], 0.0)
+        return disc
+
+    def cross(img: np.ndarray) -> tuple[float, float, float] | None:
+        m = vision.locate_cross(img)
+        return None if m is None else (m.x, m.y, m.angle)
+    return cross
+
+
+def eval_marks(seeds: Sequence[int], locator: Callable[..., Any] | None = None) -> Result:
+    cond = cs.Condition(blur=1.0, noise=5.0)
+    make = locator or _mark_locator
+    rows = []
+    for renderer in cs.RENDERERS:
+        for design in lib.marks():
+            find = make(design)
+            pos, ang, found = [], [], 0
+            frames = cs.mark_scenes(renderer, design, seeds, cond)
+            for sc in frames:
+                hit = find(sc.image)
+                if hit is None:
+                    continue
+                d = float(np.hypot(hit[0] - sc.truth["x"], hit[1] - sc.truth["y"]))
+                if d > 3.0:
+                    continue
+                found += 1
+                pos.append(d)
+                if design.family != "circle":
+                    period = design.period
+                    half = period / 2.0
+                    ang.append(abs((hit[2] - sc.truth["angle"] + half) % period - half))
+            rows.append({"renderer": renderer, "design": design.name, "n": len(frames),
+                         "found": found, "pos_mean": _mean(pos), "pos_max": _max(pos),
+                         "ang_mean": _mean(ang), "ang_max": _max(ang)})
+    return {"rows": rows}
+
+
+# -- LI-GHT ----------------------------------------------------------------------------------
+
+SHAPE = (800, 800)
+
+
+def die_design(kind: str) -> list[Layer]:
+    """The project's benchmark die (``benchmarks.vision_scenes``), or it with fine texture."""
+    layers: list[Layer] = [(p, v) for p, v in own_die.die_layers()]
+    if kind == "textured":
+        rng = np.random.default_rng(777)  # part of the design
+        for i in range(24):
+            for j in range(24):
+                if rng.random() < 0.3:
+                    x, y = -69 + 6 * i, -69 + 6 * j
+                    if abs(x) < 50 and abs(y) < 50:
+                        layers.insert(1, (lib.rect(3.6, 3.6, x, y),
+                                          float(170 + rng.uniform(-25, 25))))
+    return layers
+
+
+def light_frames(renderer: cs.Renderer, suite: str, seeds: Sequence[int]
+                 ) -> list[tuple[np.ndarray, list[tuple[float, float, float]]]]:
+    """LI-GHT frames of a suite with the true die poses."""
+    out = []
+    layers = die_design("textured" if suite == "textured" else "plain")
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        cond = {"clean": cs.Condition(0.8, 0.5), "noisy": cs.Condition(1.0, 5.0, 0.3),
+                "occluded": cs.Condition(0.8, 2.0), "damaged": cs.Condition(0.8, 2.0),
+                "textured": cs.Condition(0.8, 1.0), "grid": cs.Condition(0.8, 2.0)}[suite]
+        if suite == "grid":
+            poses = [(150.0 + 250 * i + rng.uniform(-4, 4), 150.0 + 250 * j + rng.uniform(-4, 4),
+                      float(rng.uniform(-180, 180))) for j in range(3) for i in range(3)]
+            del poses[int(rng.integers(0, 9))]
+        else:
+            poses = [(float(rng.uniform(160, 640)), float(rng.uniform(160, 640)),
+                      float(rng.uniform(-180, 180)))]
+        all_layers: list[Layer] = []
+        for x, y, a in poses:
+            all_layers += lib.place(layers, x, y, a)
+            if suite == "occluded":
+                corner = int(rng.integers(0, 4))
+                sx, sy = [(-1, -1), (1, -1), (1, 1), (-1, 1)][corner]
+                all_layers.append((lib.place_shape(lib.rect(92, 92, 45 * sx, 45 * sy), x, y, a),
+                                   70.0))
+            if suite == "damaged":  # a chipped corner and a scratch in the die's own colours
+                u, v = rng.uniform(-40, 40, 2)
+                all_layers.append((lib.place_shape(lib.rect(70, 12, u, v), x, y,
+                                                   a + float(rng.uniform(-90, 90))), 170.0))
+                cx, cy = [(-1, -1), (1, -1), (1, 1), (-1, 1)][int(rng.integers(0, 4))]
+                chip = np.array([[90 * cx, 90 * cy], [40 * cx, 90 * cy], [90 * cx, 40 * cy]])
+                all_layers.append((lib.place_shape(chip.astype(float), x, y, a),
+                                   own_die.BACKGROUND))
+        out.append((cs.render(renderer, SHAPE, all_layers, own_die.BACKGROUND, cond, rng),
+                    poses))
+    return out
+
+
+def _score_hits(truth: Sequence[tuple[float, float, float]], hits: Sequence[Any]
+                ) -> tuple[int, int, list[float], list[float]]:
+    used = [False] * len(hits)
+    pos, ang, det = [], [], 0
+    for x, y, a in truth:
+        best, best_d = -1, 5.0
+        for k, m in enumerate(hits):
+            d = float(np.hypot(m.x - x, m.y - y))
+            da = abs((m.angle - a + 180.0) % 360.0 - 180.0)
+            if not used[k] and d <= best_d and da <= 3.0:
+                best, best_d = k, d
+        if best >= 0:
+            used[best] = True
+            det += 1
+            pos.append(best_d)
+            ang.append(abs((hits[best].angle - a + 180.0) % 360.0 - 180.0))
+    return det, used.count(False), pos, ang
+
+
+def _time_find(model: Any, frames: Sequence[tuple[np.ndarray, list[Any]]], grid: bool
+               ) -> dict[str, Any]:
+    times, pos, ang, det, fp, dies = [], [], [], 0, 0, 0
+    for img, truth in frames:
+        n = len(truth) + (1 if grid else 0)
+        t0 = time.perf_counter()
+        hits = model.find(img, max_matches=n, min_score=0.5)
+        times.append((time.perf_counter() - t0) * 1e3)
+        d, f, p, a = _score_hits(truth, hits)
+        det, fp, dies = det + d, fp + f, dies + len(truth)
+        pos += p
+        ang += a
+    return {"n": len(frames), "median_ms": float(np.median(times)), "max_ms": float(np.max(times)),
+            "pos_mean": _mean(pos), "ang_mean": _mean(ang), "pos_max": _max(pos),
+            "ang_max": _max(ang), "detected": det, "dies": dies, "false_positives": fp}
+
+
+def eval_light(seeds: Sequence[int]) -> Result:
+    template = own_die.template(own_die.die_layers())
+    plain = vision.LIGHT.from_template(template)
+    tex_t = cs.render("second", (220, 220), lib.place(die_design("textured"), 109.5, 109.5, 0.0),
+                      own_die.BACKGROUND, cs.Condition(0.8, 0.0), np.random.default_rng(0))
+    textured = vision.LIGHT.from_template(tex_t)
+    baseline_rng = np.random.default_rng(7)
+    baseline = []
+    for _ in range(len(seeds)):
+        pose = (float(baseline_rng.uniform(160, 640)), float(baseline_rng.uniform(160, 640)),
+                float(baseline_rng.uniform(-180, 180)))
+        baseline.append((own_die.scene(SHAPE, [pose], own_die.die_layers(), baseline_rng,
+                                       blur=0.8, noise=1.0), [pose]))
+    plain.find(baseline[0][0])
+    rows = []
+    base = _time_find(plain, baseline, False)
+    rows.append({"renderer": "own (vision_locators scene)", "suite": "baseline near-clean",
+                 **base})
+    for renderer in cs.RENDERERS:
+        for suite in ("clean", "noisy", "occluded", "damaged", "textured", "grid"):
+            frames = light_frames(renderer, suite, seeds if suite != "grid" else seeds[:4])
+            model = textured if suite == "textured" else plain
+            r = _time_find(model, frames, suite == "grid")
+            rows.append({"renderer": renderer, "suite": suite, **r})
+            print(f"  light {renderer} {suite}: {r['median_ms']:.1f} ms", file=sys.stderr)
+    again = _time_find(plain, baseline, False)
+    rows.append({"renderer": "own (vision_locators scene)", "suite": "baseline again", **again})
+    return {"rows": rows}
+
+
+# -- real texture ----------------------------------------------------------------------------
+
+def eval_texture(seeds: Sequence[int]) -> Result:
+    rows = []
+    for name in tx.PHOTOS:
+        ref = tx.reference(name)
+        h, w = ref.shape
+        # LI-GHT: teach a 150 px crop round the centre, find it in the moved photo (rigid)
+        c = ((w - 1) / 2.0, (h - 1) / 2.0)
+        half = 75
+        x0, y0 = int(c[0]) - half + 1, int(c[1]) - half + 1
+        crop = ref[y0:y0 + 2 * half, x0:x0 + 2 * half]
+        origin = (c[0] - x0, c[1] - y0)
+        pos, ang, det, times = [], [], 0, []
+        try:
+            model = vision.LIGHT.from_template(crop, origin=origin)
+        except vision.VisionInputError:
+            model = None
+        motions = tx.motions(name, seeds, similarity=False, max_shift=20.0)
+        for k, m in enumerate(motions):
+            img = tx.warp(name, m, noise=1.0, rng=np.random.default_rng(seeds[k]))
+            truth = m.apply(np.array([c]))[0]
+            if model is None:
+                continue
+            t0 = time.perf_counter()
+            hits = model.find(img, max_matches=1)
+            times.append((time.perf_counter() - t0) * 1e3)
+            if hits and np.hypot(hits[0].x - truth[0], hits[0].y - truth[1]) < 5:
+                det += 1
+                pos.append(float(np.hypot(hits[0].x - truth[0], hits[0].y - truth[1])))
+                ang.append(abs((hits[0].angle - m.angle + 180) % 360 - 180))
+        # edges and corners: measured in the reference and in the moved photo, compared
+        # through the known motion (similarity); the error combines two measurements
+        sim_m = tx.motions(name, seeds[:4], similarity=True, max_angle=30.0)
+        e_err, c_err = [], []
+        px = edge_pixels(ref, margin=12, relative=0.35)
+        from vision.zernike_corners import intersection_measures
+        if len(px):
+            straight = np.abs(intersection_measures(ref, px).corner) < 0.05
+            px = px[straight][:400]
+        est = vision.refine_edge_points(ref, px) if len(px) else np.zeros((0, 2))
+        from vision.zernike import estimate_edges
+        normals = estimate_edges(ref, px, "zernike7").normal if len(px) else np.zeros(0)
+        corners = vision.harris_corners(ref, 0.05, border=16)[:60]
+        refine = getattr(vision, "refine_intersections", None)
+        if refine is None:
+            from vision.zernike_corners import refine_intersections as refine
+        c_ref = refine(ref, corners) if len(corners) else corners
+        for k, m in enumerate(sim_m):
+            img = tx.warp(name, m, noise=1.0, rng=np.random.default_rng(seeds[k] + 1))
+            if len(est):
+                mapped = m.apply(est)
+                a = np.deg2rad(-m.angle)  # screen CCW -> math angle in y-down axes
+                nrm = normals + a
+                ok = (mapped[:, 0] > 8) & (mapped[:, 0] < w - 9) & (mapped[:, 1] > 8) & \
+                     (mapped[:, 1] < h - 9)
+                q = vision.refine_edge_points(img, np.rint(mapped[ok]))
+                nn = np.stack([np.cos(nrm[ok]), np.sin(nrm[ok])], axis=1)
+                d = np.abs(np.einsum("ij,ij->i", q - mapped[ok], nn))
+                e_err += d[d < 1.0].tolist()
+            if len(c_ref):
+                mapped = m.apply(c_ref)
+                ok = (mapped[:, 0] > 16) & (mapped[:, 0] < w - 17) & (mapped[:, 1] > 16) & \
+                     (mapped[:, 1] < h - 17)
+                q = refine(img, np.rint(mapped[ok]))
+                d = np.hypot(*(q - mapped[ok]).T)
+                c_err += d[d < 1.5].tolist()
+        rows.append({"photo": name, "light_n": len(motions), "light_found": det,
+                     "light_pos_mean": _mean(pos), "light_ang_mean": _mean(ang),
+                     "light_median_ms": float(np.median(times)) if times else float("nan"),
+                     "edge_pair_median": float(np.median(e_err)) if e_err else float("nan"),
+                     "edge_pair_mean": _mean(e_err), "edge_n": len(e_err),
+                     "corner_pair_median": float(np.median(c_err)) if c_err else float("nan"),
+                     "corner_pair_mean": _mean(c_err), "corner_n": len(c_err)})
+    return {"rows": rows}
+
+
+# -- report ----------------------------------------------------------------------------------
+
+def _print_section(name: str, result: Result) -> None:
+    print(f"\n## {name}")
+    for r in result["rows"]:
+        parts = []
+        for k, v in r.items():
+            if k in ("phases", "errors"):
+                continue
+            if isinstance(v, float):
+                parts.append(f"{k}={v:.4g}")
+            elif isinstance(v, list):
+                parts.append(f"{k}=[{', '.join(f'{x:+.4f}' for x in v)}]")
+            else:
+                parts.append(f"{k}={v}")
+        print("  " + " ".join(parts))
+        if r.get("errors"):
+            print("     errors: " + "; ".join(r["errors"])[:200])
+
+
+def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
+    """The issue's target table: (measure, own, second, real texture, target)."""
+    out: list[tuple[str, str, str, str, str]] = []
+
+    def by(section: str, **keys: Any) -> list[dict[str, Any]]:
+        return [r for r in results.get(section, {}).get("rows", [])
+                if all(r.get(k) == v for k, v in keys.items())]
+
+    def fmt(v: float, unit: str = "", digits: int = 4) -> str:
+        return "—" if not np.isfinite(v) else f"{v:.{digits}f}{unit}"
+
+    if "edges" in results:
+        cells = []
+        for rnd in cs.RENDERERS:
+            rows = by("edges", renderer=rnd, noise=1.0)
+            cells.append("; ".join(f"{r['kind'][0]} b{r['blur']} {r['mean']:.4f} "
+                                   f"(CRB {r['crb_mean']:.4f})" for r in rows))
+        out.append(("edges zernike7 mean, noise 1 (straight s / curved c)", cells[0], cells[1],
+                    "", "<= 0.005 px, <= 3x CRB"))
+        cells = []
+        for rnd in cs.RENDERERS:
+            rows = by("edges", renderer=rnd, noise=0.0)
+            cells.append("; ".join(f"{r['kind'][0]} b{r['blur']} {r['mean']:.4f}" for r in rows))
+        out.append(("edges zernike7 mean, noise-free", cells[0], cells[1], "", "<= 0.005 px"))
+    if "bias" in results:
+        cells = [fmt(max(r["max_abs"] for r in by("bias", renderer=rnd))) for rnd in cs.RENDERERS]
+        out.append(("edge bias, max |mean| over phase x blur 0.5-1.8", *cells, "", "—"))
+    if "corners" in results:
+        cells = []
+        for rnd in cs.RENDERERS:
+            cells.append("; ".join(f"{r['kind']} n{r['noise']:g} {r['mean']:.4f}/{r['max']:.4f}"
+                                   for r in by("corners", renderer=rnd)))
+        tex = results.get("texture", {}).get("rows", [])
+        t = fmt(_mean([r["corner_pair_median"] for r in tex])) if tex else ""
+        out.append(("L-corners / X-junctions mean/max", *cells, t + " (pair median)" if t else "",
+                    "<= 0.01 px"))
+    if "components" in results:
+        cells_f, cells_o, cells_a = [], [], []
+        for rnd in cs.RENDERERS:
+            rows = [r for r in by("components", renderer=rnd) if r["family"] != "blank"]
+            n = sum(r["n"] for r in rows)
+            f = sum(r["found"] for r in rows)
+            cells_f.append(f"{100 * f / max(n, 1):.0f} % ({f}/{n})")
+            offs = [r["offset_mean"] for r in rows if r["found"]]
+            angs = [r["angle_mean"] for r in rows if r["found"]]
+            cells_o.append(fmt(_mean(offs)) + f" (worst design {fmt(_max(offs))})")
+            cells_a.append(fmt(_mean(angs)) + f" (worst design {fmt(_max(angs))})")
+            blank = by("components", renderer=rnd, family="blank")
+            if blank:
+                cells_f[-1] += f"; no-component refused {blank[0]['refused']}/{blank[0]['n']}"
+        out.append(("component library found (lead >= 3 px)", *cells_f, "", "100 %"))
+        out.append(("component deflection mean (deg)", *cells_a, "", "<= 0.02"))
+        out.append(("component offset mean (px)", *cells_o, "", "<= 0.01"))
+    if "marks" in results:
+        cf, cp = [], []
+        for rnd in cs.RENDERERS:
+            rows = by("marks", renderer=rnd)
+            n = sum(r["n"] for r in rows)
+            f = sum(r["found"] for r in rows)
+            cf.append(f"{100 * f / max(n, 1):.0f} % ({f}/{n})")
+            angs = [r["ang_mean"] for r in rows if r["found"] and np.isfinite(r["ang_mean"])]
+            cp.append(f"{fmt(_mean([r['pos_mean'] for r in rows if r['found']]))} px, "
+                      f"{fmt(_mean(angs))} deg")
+        out.append(("marks found (all designs, polarities)", *cf, "", "100 %"))
+        out.append(("marks at noise 5: centre, angle mean", *cp, "", "<= 0.02 px, 0.02 deg"))
+    if "light" in results:
+        cells_t, cells_a, cells_g = [], [], []
+        for rnd in cs.RENDERERS:
+            rows = [r for r in by("light", renderer=rnd) if r["suite"] != "grid"]
+            cells_t.append("; ".join(f"{r['suite']} {r['median_ms']:.1f}/{r['max_ms']:.1f}"
+                                     for r in rows))
+            cells_a.append("; ".join(f"{r['suite']} {r['pos_mean']:.4f}/{r['ang_mean']:.4f} "
+                                     f"{r['detected']}/{r['dies']}" for r in rows))
+            g = by("light", renderer=rnd, suite="grid")
+            cells_g.append(f"{g[0]['median_ms']:.1f} ms, {g[0]['detected']}/{g[0]['dies']}, "
+                           f"FP {g[0]['false_positives']}" if g else "")
+        tex = results.get("texture", {}).get("rows", [])
+        t_t = "; ".join(f"{r['photo']} {r['light_median_ms']:.1f}" for r in tex)
+        t_a = "; ".join(f"{r['photo']} {r['light_pos_mean']:.4f}/{r['light_ang_mean']:.4f} "
+                        f"{r['light_found']}/{r['light_n']}" for r in tex)
+        out.append(("LI-GHT one die, median/max ms", *cells_t, t_t, "<= 8 / 15 ms"))
+        out.append(("LI-GHT accuracy px/deg mean, found", *cells_a, t_a, "<= 0.01 / 0.01"))
+        out.append(("LI-GHT 8-die grid", *cells_g, "", "<= 25 ms"))
+    if "texture" in results:
+        tex = results["texture"]["rows"]
+        out.append(("real texture: edge pair |d| median", "", "",
+                    "; ".join(f"{r['photo']} {r['edge_pair_median']:.4f}" for r in tex),
+                    "same as synthetic"))
+    return out
+
+
+SECTIONS = ("edges", "bias", "corners", "components", "marks", "light", "texture")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.vision_corpus",
+                                     description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="fewer seeds per cell")
+    parser.add_argument("--only", nargs="*", choices=SECTIONS, default=list(SECTIONS))
+    parser.add_argument("--out", type=Path, default=Path("bench-out/vision"))
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    n = {"edges": 6, "bias": 0, "corners": 12, "components": 2, "marks": 3, "light": 6,
+         "texture": 4} if args.quick else {"edges": 20, "bias": 0, "corners": 40,
+                                           "components": 5, "marks": 8, "light": 15,
+                                           "texture": 8}
+    results: dict[str, Result] = {}
+    t_start = time.perf_counter()
+    for section in args.only:
+        seeds = EVAL_SEEDS[:n[section]]
+        t0 = time.perf_counter()
+        if section == "edges":
+            results[section] = eval_edges(seeds)
+        elif section == "bias":
+            results[section] = eval_bias(args.quick)
+        elif section == "corners":
+            results[section] = eval_corners(seeds)
+        elif section == "components":
+            results[section] = eval_components(seeds)
+        elif section == "marks":
+            results[section] = eval_marks(seeds)
+        elif section == "light":
+            results[section] = eval_light(seeds)
+        elif section == "texture":
+            results[section] = eval_texture(seeds)
+        print(f"  {section}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        _print_section(section, results[section])
+    print(f"\n# vision corpus (evaluation seeds), {os.cpu_count()} CPUs, load average "
+          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}, cv2 {cv2.__version__}, "
+          f"{time.perf_counter() - t_start:.0f} s")
+    table = summary(results)
+    print("| measure | own renderer | second renderer | real texture | target |")
+    print("|---|---|---|---|---|")
+    for row in table:
+        print("| " + " | ".join(row) + " |")
+    results["table"] = {"rows": [list(r) for r in table]}
+    results["machine"] = {"rows": [{"load": os.getloadavg(), "cpus": os.cpu_count(),
+                                    "median_of": statistics.__name__}]}
+    (args.out / "corpus.json").write_text(json.dumps(results, indent=1, default=float))
+    print(f"\nwrote {args.out / 'corpus.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
