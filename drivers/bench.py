@@ -10,8 +10,16 @@ Measures, on loopback, the median (and 95th percentile) of
 - a sim camera grab (trigger, render, transfer, decode) of the top and bottom cameras.
 
 Targets (issue 5): Modbus <= 1 ms, SDO <= 1 ms, camera grab <= 30 ms. ``--json`` prints one
-JSON object instead of the table. The sim is started with ``chipcell-sim`` (or
-``python -m sim.main``) as a child process and stopped with SIGTERM at the end.
+JSON object instead of the table.
+
+``--quick-stop N`` measures instead, N times per backend, how long a ``quick_stop()`` called
+while another thread waits on the moving axis (``wait_in_position``, polling) takes to put the
+stop command on the wire: Modbus TCP and RTU through a relay between driver and sim that stamps
+the STOP write as it passes (:class:`WireTap`), CANopen (socketcand hub and SLCAN) by an
+independent python-can client on the hub that stamps the quick-stop RPDO as it arrives.
+
+The sim is started with ``chipcell-sim`` (or ``python -m sim.main``) as a child process and
+stopped with SIGTERM at the end.
 """
 
 from __future__ import annotations
@@ -21,22 +29,29 @@ import contextlib
 import json
 import os
 import select
+import selectors
 import shutil
 import signal
+import socket
 import statistics
 import subprocess
 import sys
+import threading
 import time
+import tty
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import can
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.framer import FramerType
 
+from drivers.axis import Axis
 from drivers.camera import SimCamera
 from drivers.can_network import CanNetwork
 from drivers.canopen_axis import CanopenAxis
 from drivers.config import MACHINE_AXES
+from drivers.errors import DriverError
 from drivers.modbus_axis import ModbusAxis
 from drivers.modbus_link import ModbusLink
 
@@ -155,6 +170,211 @@ def bench_camera(ready: dict[str, Any], n: int) -> dict[str, Any]:
     return out
 
 
+# --- quick-stop latency ---------------------------------------------------------------------
+# FC16 to input_command (0x007C, 2 registers, 4 bytes) with STOP (bit 5) set, level 0
+STOP_PDU = bytes.fromhex("10 007C 0002 04 0000 0020")
+CW_QUICK_STOP_LE = bytes([0x0B, 0x00])  # controlword 0x000B, the first 2 bytes of RPDO1
+
+
+class WireTap:
+    """A byte relay between the driver and the sim that stamps (``time.perf_counter``) every
+    driver-to-sim chunk containing ``pattern``: TCP (:meth:`tcp`) or a pty pair (:meth:`pty`).
+    ``endpoint`` is where the driver connects instead of the sim."""
+
+    def __init__(self, pattern: bytes) -> None:
+        self.pattern = pattern
+        self.seen: list[float] = []
+        self._sel = selectors.DefaultSelector()
+        self._stop = threading.Event()
+        self._closers: list[Callable[[], None]] = []
+        self._tail = b""
+        self.endpoint: Any = None
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def tcp(cls, host: str, port: int, pattern: bytes) -> WireTap:
+        tap = cls(pattern)
+        server = socket.create_server(("127.0.0.1", 0))
+        tap._closers.append(server.close)
+        tap.endpoint = server.getsockname()
+        tap._thread = threading.Thread(target=tap._accept_tcp, args=(server, host, port),
+                                       name="wire-tap", daemon=True)
+        tap._thread.start()
+        return tap
+
+    def _accept_tcp(self, server: socket.socket, host: str, port: int) -> None:
+        server.settimeout(10.0)
+        try:
+            client, _ = server.accept()
+        except OSError:
+            return
+        upstream = socket.create_connection((host, port))
+        for sock in (client, upstream):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._closers.append(sock.close)
+        self._relay(client.fileno(), upstream.fileno())
+
+    @classmethod
+    def pty(cls, device: str, pattern: bytes) -> WireTap:
+        tap = cls(pattern)
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        upstream = os.open(device, os.O_RDWR | os.O_NOCTTY)
+        tty.setraw(upstream)
+        for fd in (master, slave, upstream):
+            tap._closers.append(lambda fd=fd: os.close(fd))  # type: ignore[misc]
+        tap.endpoint = os.ttyname(slave)
+        tap._thread = threading.Thread(target=tap._relay, args=(master, upstream),
+                                       name="wire-tap", daemon=True)
+        tap._thread.start()
+        return tap
+
+    def _relay(self, client: int, upstream: int) -> None:
+        self._sel.register(client, selectors.EVENT_READ, upstream)
+        self._sel.register(upstream, selectors.EVENT_READ, client)
+        while not self._stop.is_set():
+            for key, _ in self._sel.select(0.05):
+                try:
+                    data = os.read(key.fd, 65536)
+                except OSError:
+                    data = b""
+                if not data:
+                    return
+                if key.fd == client:
+                    window = self._tail + data
+                    if self.pattern in window:
+                        self.seen.append(time.perf_counter())
+                        window = b""
+                    self._tail = window[-len(self.pattern):]
+                os.write(key.data, data)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self._sel.close()
+        for close in reversed(self._closers):
+            with contextlib.suppress(OSError):
+                close()
+
+
+class FrameTap:
+    """An independent python-can client on the hub stamping each ``can_id`` frame whose data
+    starts with ``prefix``."""
+
+    def __init__(self, ready: dict[str, Any], can_id: int, prefix: bytes) -> None:
+        sc = ready["can"]["socketcand"]
+        self.bus = can.Bus(interface="socketcand", channel=sc["channel"], host=sc["host"],
+                           port=sc["port"], tcp_tune=True)
+        self.can_id, self.prefix = can_id, prefix
+        self.seen: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="frame-tap", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.05)
+            if msg is not None and msg.arbitration_id == self.can_id \
+                    and bytes(msg.data).startswith(self.prefix):
+                self.seen.append(time.perf_counter())
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.bus.shutdown()
+
+
+def stop_latency(axis: Axis, seen: list[float], rounds: int) -> dict[str, float]:
+    """Median, p95 and max (ms) from ``quick_stop()`` called, while a second thread polls
+    ``wait_in_position`` on the moving axis, to the stop command stamped in ``seen``."""
+    m = MACHINE_AXES[axis.name]
+    lo, hi = float(m["min"]), float(m["max"])
+    ends = (lo + 0.2 * (hi - lo), lo + 0.8 * (hi - lo))
+    axis.enable()
+    axis.home(30.0)
+    samples: list[float] = []
+    for i in range(rounds):
+        axis.move_to(ends[i % 2], velocity=(hi - lo) / 4.0)
+        waiter = threading.Thread(target=_wait_quietly, args=(axis,), name="waiter")
+        waiter.start()
+        time.sleep(0.03)  # the waiter is polling now
+        count = len(seen)
+        t0 = time.perf_counter()
+        axis.quick_stop()
+        deadline = time.monotonic() + 1.0
+        while len(seen) == count and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        waiter.join(5.0)
+        if len(seen) > count:
+            samples.append((seen[count] - t0) * 1000.0)
+        axis.wait_in_position(5.0)
+    samples.sort()
+    if not samples:
+        raise RuntimeError(f"axis {axis.name}: no stop command seen on the wire")
+    return {"median_ms": statistics.median(samples),
+            "p95_ms": samples[min(len(samples) - 1, int(0.95 * len(samples)))],
+            "max_ms": samples[-1], "n": float(len(samples)), "rounds": float(rounds)}
+
+
+def _wait_quietly(axis: Axis) -> None:
+    with contextlib.suppress(DriverError):
+        axis.wait_in_position(30.0)
+
+
+def bench_quick_stop(ready: dict[str, Any], rounds: int) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    mb = ready["modbus"]
+    m = MACHINE_AXES["x"]
+    for transport in ("tcp", "rtu"):
+        if transport == "tcp":
+            tap = WireTap.tcp(mb["tcp"]["host"], mb["tcp"]["port"], STOP_PDU)
+            link = ModbusLink.tcp(*tap.endpoint)
+        else:
+            tap = WireTap.pty(mb["rtu"]["port"], STOP_PDU)
+            link = ModbusLink.rtu(tap.endpoint, mb["rtu"]["baudrate"])
+        axis = ModbusAxis("x", link, mb["devices"]["x"], unit=m["unit"], scale=m["scale"],
+                          default_velocity=m["v"], default_accel=m["a"])
+        try:
+            out[f"modbus_{transport}"] = stop_latency(axis, tap.seen, rounds)
+        finally:
+            link.close()
+            tap.close()
+    cn = ready["can"]
+    for interface, name in (("socketcand", "z"), ("slcan", "theta")):
+        sc = cn["socketcand"]
+        net = (CanNetwork("socketcand", sc["channel"], host=sc["host"], port=sc["port"])
+               if interface == "socketcand" else CanNetwork("slcan", cn["slcan"]["port"]))
+        node = cn["nodes"][name]
+        frames = FrameTap(ready, 0x200 + node, CW_QUICK_STOP_LE)
+        m = MACHINE_AXES[name]
+        try:
+            with net.open():
+                drive = CanopenAxis(name, net, node, eds=cn["eds"], unit=m["unit"],
+                                    scale=m["scale"], default_velocity=m["v"],
+                                    default_accel=m["a"])
+                drive.connect()
+                try:
+                    out[f"canopen_{interface}"] = stop_latency(drive, frames.seen, rounds)
+                finally:
+                    drive.close()
+        finally:
+            frames.close()
+    return out
+
+
+def report_quick_stop(results: dict[str, Any]) -> str:
+    labels = {"modbus_tcp": "Modbus TCP (x), STOP write", "modbus_rtu": "Modbus RTU (x), STOP "
+              "write", "canopen_socketcand": "CANopen socketcand (z), RPDO",
+              "canopen_slcan": "CANopen SLCAN (theta), RPDO"}
+    lines = [f"{'quick_stop() -> on the wire':34s} {'median':>9s} {'p95':>9s} {'max':>9s}  n"]
+    for key, label in labels.items():
+        m = results[key]
+        lines.append(f"{label:34s} {m['median_ms']:8.3f}  {m['p95_ms']:8.3f}  "
+                     f"{m['max_ms']:8.3f}  {int(m['n'])}/{int(m['rounds'])}")
+    return "\n".join(lines)
+
+
 def run(n: int, time_scale: float) -> dict[str, Any]:
     with sim_process(time_scale) as ready:
         return {
@@ -198,7 +418,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-n", type=int, default=2000, help="round trips per measurement")
     parser.add_argument("--time-scale", type=float, default=1.0, help="sim time scale")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.add_argument("--quick-stop", type=int, default=0, metavar="N",
+                        help="measure quick_stop() -> stop command on the wire instead, N "
+                             "stops per backend")
     args = parser.parse_args(argv)
+    if args.quick_stop > 0:
+        with sim_process(args.time_scale) as ready:
+            stops = bench_quick_stop(ready, args.quick_stop)
+        print(json.dumps(stops, indent=2) if args.json else report_quick_stop(stops))
+        return 0
     results = run(args.n, args.time_scale)
     print(json.dumps(results, indent=2) if args.json else report(results))
     ok = (all(results[k]["read_status"]["median_ms"] <= TARGETS_MS["modbus"]
