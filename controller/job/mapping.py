@@ -2,13 +2,21 @@
 
 The recipe names reference dies; each has fall-backs (its inward neighbours,
 :func:`~controller.job.wafer_map.choose_references`), so a missing reference die is replaced by
-the next candidate. The map (an affine fit, :func:`~controller.job.wafer_map.fit_mapping`)
-must place every reference die it uses within ``[mapping] max_residual_mm`` of where the camera
-found it. When one does not, that die is set aside and the next candidate is located instead
-(a die found at the wrong place is outvoted by its neighbours); when the candidates run out
-the map is refused with :class:`WaferMapRefusedError`, whose message names every reference die
-tried and its residual. The job runner then holds the station: no die is picked from a map
-that does not fit.
+one of its own neighbours. The recipe's reference dies are all located first; a fall-back is
+located only in place of its own reference die (so the map spans the wafer as the recipe meant,
+not two neighbouring dies one pitch apart). The map (an affine fit,
+:func:`~controller.job.wafer_map.fit_mapping`) must place every reference die it uses within
+``[mapping] max_residual_mm`` of where the camera found it. When one does not, that die is set
+aside and the next candidate is located instead (a die found at the wrong place is outvoted by
+its neighbours); when the candidates run out the map is refused with
+:class:`WaferMapRefusedError`, whose message names every reference die tried and its residual.
+The job runner then holds the station: no die is picked from a map that does not fit.
+
+With three or more reference dies wanted, the dies used must not all lie on one line (a row or
+a column of the wafer): such a set fixes only one pitch vector, and the map would extrapolate
+the other from the first two dies found (seed 11 of the simulator: R01C00 missing left R00C00,
+R00C01, R00C07 and R00C06, a 3.8 deg error in the map and 49 dies written off as missing).
+The next candidate is then located as well.
 
 The taught model and the map are kept in the journal folder, so a resume uses the same ones.
 """
@@ -16,7 +24,7 @@ The taught model and the map are kept in the journal folder, so a resume uses th
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -138,10 +146,20 @@ class WaferMapper:
         found: dict[tuple[int, int], tuple[float, float]] = {}
         tried: dict[tuple[int, int], str] = {}  # die -> what became of it
         bias_samples: list[tuple[DieSighting, tuple[float, float, float]]] = []
-        queue = list(candidates)
+        # the recipe's reference dies first; a fall-back only stands in for its own reference
+        # die (moved to the front when that die is not found or set aside)
+        queue = [c for c in candidates if c in wafer.reference_dies]
+        queue += [c for c in candidates if c not in queue]
+
+        def stand_in(cell: tuple[int, int]) -> None:
+            for fallback in reversed(choose_references([cell], wafer.rows, wafer.cols)[1:]):
+                if fallback in queue:
+                    queue.remove(fallback)
+                    queue.insert(0, fallback)
+
         mapping: WaferMapping | None = None
         while True:
-            while len(found) < wanted and queue:
+            while queue and (len(found) < wanted or not _spans_plane(found, wanted)):
                 cell = queue.pop(0)
                 image = frames.get(cell)
                 if image is None:
@@ -150,6 +168,7 @@ class WaferMapper:
                 seen = model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius_px)
                 if seen is None:
                     tried[cell] = "not found"
+                    stand_in(cell)
                     continue
                 found[cell] = ctx.cal.top_point(seen.u, seen.v, hx, hy)
                 tried[cell] = "found"
@@ -163,15 +182,23 @@ class WaferMapper:
                 raise WaferMapRefusedError(f"{exc}; tried {_describe(wafer, tried)}") from exc
             residuals = reference_residuals(mapping, found)
             worst = max(residuals, key=lambda c: residuals[c])
-            if residuals[worst] <= limit_mm and len(found) >= min(wanted, 3):
+            enough = len(found) >= min(wanted, 3)
+            if residuals[worst] <= limit_mm and enough and _spans_plane(found, wanted):
                 break
-            if residuals[worst] <= limit_mm:
+            if residuals[worst] <= limit_mm and not enough:
                 raise WaferMapRefusedError(
                     f"wafer {wafer.wafer_id}: only {len(found)} of {wanted} reference dies "
                     f"found (tried {_describe(wafer, tried)})")
+            if residuals[worst] <= limit_mm:
+                raise WaferMapRefusedError(
+                    f"wafer {wafer.wafer_id}: the reference dies found lie on one line "
+                    f"({', '.join(wafer.die_id(*c) for c in found)}), so they fix only one "
+                    f"pitch vector of the map (tried {_describe(wafer, tried)}); check the "
+                    "recipe's reference dies, then Unhold to map again")
             if len(found) > 1 and queue:
                 tried[worst] = f"set aside, {residuals[worst] * 1000:.1f} um off the map"
                 del found[worst]
+                stand_in(worst)
                 continue
             detail = ", ".join(f"{wafer.die_id(*c)} {r * 1000:.1f} um"
                                for c, r in sorted(residuals.items()))
@@ -182,6 +209,15 @@ class WaferMapper:
                 "map again")
         model.set_bias(bias_samples)
         return mapping, {wafer.die_id(*c): round(r * 1000.0, 2) for c, r in residuals.items()}
+
+
+def _spans_plane(found: Mapping[tuple[int, int], Any], wanted: int) -> bool:
+    """Whether the (row, col) cells of ``found`` fix both pitch vectors of an affine map
+    (not all on one line); always true when fewer than three reference dies are wanted."""
+    if wanted < 3:
+        return True
+    cells = np.array(list(found), dtype=np.float64).reshape(-1, 2)
+    return len(cells) >= 3 and int(np.linalg.matrix_rank(np.c_[cells, np.ones(len(cells))])) == 3
 
 
 def _describe(wafer: Any, tried: dict[tuple[int, int], str]) -> str:
