@@ -33,7 +33,7 @@ EDS). Positions in counts (``counts_per_unit`` per mm or deg), velocities in cou
   0x603F = 0x8130 (motion log stop kind "watchdog"). A fault reset is refused until that
   producer's heartbeat has been heard again; monitoring restarts at that heartbeat. The time
   is WALL time (``wall`` clock), not machine time: the master beats on its real clock
-  whatever the sim's time scale.
+  whatever the sim's time scale. :meth:`Cia402Drive.check_watchdog` (the sim's tick) checks it.
 """
 
 from __future__ import annotations
@@ -325,12 +325,17 @@ class Cia402Drive:
                 return
             self.heartbeat_watch.kick()
 
-    def _check_heartbeat(self) -> None:
-        if not self.heartbeat_watch.expired():
-            return
-        ms = round(self.heartbeat_watch.time * 1000)
-        self.axis.raise_alarm(ALARM_COMM_TIMEOUT, "watchdog",
-                              f"heartbeat of node {self._hb_producer} missing for {ms} ms")
+    def check_watchdog(self) -> None:
+        """Trip the heartbeat consumer if its producer has been silent too long (the sim's
+        tick calls this; the FAULT and its EMCY follow at once)."""
+        with self._lock:
+            if self.heartbeat_watch.expired():
+                ms = round(self.heartbeat_watch.time * 1000)
+                self.axis.raise_alarm(ALARM_COMM_TIMEOUT, "watchdog",
+                                      f"heartbeat of node {self._hb_producer} missing for "
+                                      f"{ms} ms")
+                self._process()
+                self._flush_emcy()
 
     # --- CAN services -----------------------------------------------------------------------
     def _on_sdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -535,10 +540,8 @@ class Cia402Drive:
                                       struct.pack("<HB5s", code, register, payload))
 
     def _process(self) -> None:
-        """Apply axis events, injected alarms, the e-stop and the heartbeat watchdog; enter
-        FAULT on an alarm."""
+        """Apply axis events, injected alarms and the e-stop; enter FAULT on an alarm."""
         self.axis.update()
-        self._check_heartbeat()
         code = self.faults.take_drive_alarm(self.axis_name)
         if code is not None:
             self.axis.raise_alarm(code)

@@ -37,6 +37,9 @@ if TYPE_CHECKING:
 
 _log = logging.getLogger("chipcell.sim")
 
+STALL_S = 0.05  # wall s: a tick this late means the sim itself was stalled (CPU starved)
+STALL_GRACE_S = 0.02  # wall s after a stall before the drives' watchdogs are checked again
+
 
 class Machine:
     """Every part of the simulated machine, built from a config; ``start()`` then ``close()``."""
@@ -171,10 +174,20 @@ class Machine:
         period = self.config.sim.tick_ms / 1000.0
         drives: list[AzDrive | Cia402Drive] = [*self.modbus_drives.values(),
                                                *self.can_drives.values()]
-        next_t = time.monotonic()
+        next_t = last_tick = time.monotonic()
+        watch_from = last_tick
         while not self._ticks_stop.is_set():
             try:
+                now = time.monotonic()
+                if now - last_tick > STALL_S:
+                    # the sim was not running: frames and requests that came meanwhile are
+                    # still queued, so the watchdogs wait until they are taken
+                    watch_from = now + STALL_GRACE_S
+                last_tick = now
                 self.faults.poll()
+                if now >= watch_from:
+                    for drive in drives:
+                        drive.check_watchdog()
                 for drive in drives:
                     drive.poll()
                 self.world.tick()

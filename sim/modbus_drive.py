@@ -29,7 +29,8 @@ Behaviour (what a real AZ does, as far as the sim models it):
   than the time raises alarm 0x85 and stops at once at the axis's quick-stop deceleration
   (motion log stop kind "watchdog"); ALM-RST clears it. The time is WALL time (``wall``
   clock), not machine time: the master polls on its real clock whatever the sim's time
-  scale. :meth:`AzDrive.poll` (the sim's tick) checks it, so it trips with no request at all.
+  scale. :meth:`AzDrive.check_watchdog` (the sim's tick) checks it, so it trips with no
+  request at all.
 """
 
 from __future__ import annotations
@@ -192,6 +193,11 @@ class AzDrive:
             if estop or self._estop_seen:
                 self.axis.hold_estop(estop)
             self._estop_seen = estop
+
+    def check_watchdog(self) -> None:
+        """Alarm 0x85 if no request came within ``comm_timeout`` (the sim's tick calls this,
+        so it trips with no request at all)."""
+        with self._lock:
             if self.comm_watch.expired():
                 ms = round(self.comm_watch.time * 1000)
                 self.axis.raise_alarm(az_map.ALARM_COMM_TIMEOUT, "watchdog",

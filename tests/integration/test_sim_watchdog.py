@@ -2,7 +2,8 @@
 independent clients: python-can's socketcand client (raw SDO frames, a heartbeat producer
 on its own connection) for the CiA 402 heartbeat consumer, pymodbus for the AZ-style
 communication timeout. The sim runs at time scale 10; the watchdogs count wall time, so a
-100 ms watchdog trips after 100 ms of real silence (1 s of machine time)."""
+250 ms watchdog trips after 250 ms of real silence (2.5 s of machine time). 250 ms (not less)
+so that a client thread starved on a loaded machine does not trip it while it still beats."""
 
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ from drivers.protocol.az_map import join32, split32
 from tests.support.simproc import SimProcess
 
 TIME_SCALE = 10.0
-WATCHDOG_S = 0.1  # wall
+WATCHDOG_S = 0.25  # wall
+BEAT_S = 0.02  # wall: the master's heartbeat period
 MASTER = 0x01  # heartbeat producer node id (the controller)
 LATE_S = 0.4  # wall: the most a trip may come after the watchdog time on a loaded machine
 
@@ -114,7 +116,7 @@ class HeartbeatProducer:
     """The master's heartbeat (0x700 + MASTER, NMT state OPERATIONAL) every ``period`` s of
     wall time, on its own socketcand connection; ``last`` is the wall time of the last one."""
 
-    def __init__(self, ready: dict[str, Any], period: float = 0.02) -> None:
+    def __init__(self, ready: dict[str, Any], period: float = BEAT_S) -> None:
         ep = ready["can"]["socketcand"]
         self.bus = can.Bus(interface="socketcand", host=ep["host"], port=ep["port"],
                            channel=ep["channel"], tcp_tune=True)
@@ -170,8 +172,8 @@ def test_heartbeat_silence_faults_the_drive_with_emcy_0x8130_and_stops_it(
 
         beats.start()
         master.write(0x1016, 1, cia402.consumer_heartbeat(MASTER, round(WATCHDOG_S * 1000)), 4)
-        assert master.read(0x1016, 1) == (MASTER << 16) | 100
-        time.sleep(5 * WATCHDOG_S)  # heartbeats every 20 ms: no trip
+        assert master.read(0x1016, 1) == (MASTER << 16) | round(WATCHDOG_S * 1000)
+        time.sleep(3 * WATCHDOG_S)  # heartbeats every 20 ms: no trip
         assert master.statusword() & 0x6F == 0x27, "tripped while heartbeats came"
 
         t0 = _machine_time(sim)
@@ -199,9 +201,9 @@ def test_heartbeat_silence_faults_the_drive_with_emcy_0x8130_and_stops_it(
         assert stop["velocity"] == pytest.approx(-1.0)  # stopped mid-move
         assert rest["event"] == "rest" and -10.0 < rest["position"] < 0.0
         assert rest["t"] - stop["t"] == pytest.approx(1.0 / 4000.0, abs=1e-6)
-        # counted in wall time: the trip comes ~1 s of machine time (0.1 s wall) after
-        # the move began (the last heartbeat was just after it), not 0.1 s
-        assert stop["t"] - moves[-1]["t"] >= WATCHDOG_S * TIME_SCALE * 0.9
+        # counted in wall time: the trip comes ~2.5 s of machine time (0.25 s wall) after
+        # the last heartbeat (at most one period before the move began), not 0.25 s
+        assert stop["t"] - moves[-1]["t"] >= (WATCHDOG_S - BEAT_S) * TIME_SCALE * 0.9
 
         master.write(0x6040, 0, 0x00, 2)
         master.write(0x6040, 0, 0x80, 2)  # fault reset while still silent: refused
@@ -265,7 +267,7 @@ def test_modbus_silence_alarms_0x85_and_stops_the_axis(sim: SimProcess) -> None:
             assert time.monotonic() < deadline, "x never homed"
             time.sleep(0.01)
         _write32(client, device, M.comm_timeout, round(WATCHDOG_S * 1000))
-        assert _read32(client, device, M.comm_timeout) == 100
+        assert _read32(client, device, M.comm_timeout) == round(WATCHDOG_S * 1000)
         for _ in range(25):  # a request every 20 ms: no alarm
             assert _read32(client, device, M.present_alarm) == 0
             time.sleep(0.02)
@@ -288,7 +290,7 @@ def test_modbus_silence_alarms_0x85_and_stops_the_axis(sim: SimProcess) -> None:
         move, stop, rest = log
         assert stop["kind"] == "watchdog" and stop["velocity"] == pytest.approx(10.0)
         assert 0.0 < rest["t"] - stop["t"] <= 10.0 / 8000.0 + 1e-6  # quick-stop decel
-        # wall-time watchdog: ~1 s of machine time after the last request at 10x
+        # wall-time watchdog: ~2.5 s of machine time after the last request at 10x
         elapsed = stop["t"] - move["t"]
         assert WATCHDOG_S * TIME_SCALE * 0.9 <= elapsed <= silent_for * TIME_SCALE, elapsed
 

@@ -378,7 +378,7 @@ def test_no_monitoring_before_the_first_heartbeat(rig: Rig) -> None:
     rig.network.send_message(0x700 + MASTER, bytes([0]))  # a boot-up is not a heartbeat
     rig.wall.advance(10.0)
     time.sleep(0.02)
-    rig.drive.poll()
+    rig.drive.check_watchdog()
     assert _state(rig.sw()) == "OPERATION ENABLED"
     assert not rig.drive.heartbeat_watch.monitoring
 
@@ -389,16 +389,16 @@ def test_heartbeats_keep_the_drive_running_and_silence_faults_it(rig: Rig) -> No
     for _ in range(10):
         _beat(rig)
         rig.wall.advance(0.09)
-        rig.drive.poll()
+        rig.drive.check_watchdog()
     assert _state(rig.sw()) == "OPERATION ENABLED"
     assert rig.drive.axis.is_moving(rig.clock.now())
     rig.wall.advance(0.009)  # 99 ms since the last beat
-    rig.drive.poll()
+    rig.drive.check_watchdog()
     assert _state(rig.sw()) == "OPERATION ENABLED"
     rig.wall.advance(0.002)  # 101 ms
     t_trip = rig.clock.now()
     v = rig.drive.axis.velocity(t_trip)
-    rig.drive.poll()
+    rig.drive.check_watchdog()
     assert _state(rig.sw()) == "FAULT"
     code, register, data = struct.unpack("<HB5s", rig.wait_for(0x80 + NODE, 1)[0])
     assert (code, register, data[0]) == (0x8130, 0x01, 0x85)
@@ -417,7 +417,7 @@ def test_fault_reset_only_after_heartbeats_resume(rig: Rig) -> None:
     rig.master.sdo[0x1016][1].raw = cia402.consumer_heartbeat(MASTER, 50)
     _beat(rig)
     rig.wall.advance(0.06)
-    rig.drive.poll()
+    rig.drive.check_watchdog()
     assert _state(rig.sw()) == "FAULT"
     rig.cw(0x00)
     rig.cw(0x80)
@@ -429,7 +429,7 @@ def test_fault_reset_only_after_heartbeats_resume(rig: Rig) -> None:
     assert rig.master.sdo[0x603F].raw == 0
     assert struct.unpack("<HB5s", rig.wait_for(0x80 + NODE, 2)[1])[0] == 0  # error reset
     rig.wall.advance(0.06)  # monitoring restarted at that beat
-    rig.drive.poll()
+    rig.drive.check_watchdog()
     assert _state(rig.sw()) == "FAULT"
 
 
@@ -440,6 +440,6 @@ def test_writing_zero_switches_monitoring_off(rig: Rig) -> None:
     assert rig.drive.heartbeat_watch.monitoring
     rig.master.sdo[0x1016][1].raw = 0
     rig.wall.advance(60.0)
-    rig.drive.poll()
+    rig.drive.check_watchdog()
     assert _state(rig.sw()) == "OPERATION ENABLED"
     assert not rig.drive.heartbeat_watch.monitoring

@@ -93,7 +93,7 @@ def test_comm_timeout_register_reads_back_and_is_off_by_default() -> None:
     drive, _, wall = _drive()
     assert _read32(drive, M.comm_timeout) == 0
     wall.advance(3600.0)
-    drive.poll()
+    drive.check_watchdog()
     assert drive.axis.alarm == 0  # 0 = off
     assert _write32(drive, M.comm_timeout, 250) is None
     assert _read32(drive, M.comm_timeout) == 250
@@ -111,15 +111,15 @@ def test_silence_trips_alarm_0x85_and_stops_the_axis_at_once() -> None:
         machine.advance(0.01)
         wall.advance(0.09)
         _read32(drive, M.output_status)
-        drive.poll()
+        drive.check_watchdog()
     assert drive.axis.alarm == 0 and drive.axis.is_moving(machine.now())
     wall.advance(0.099)
-    drive.poll()  # the sim's tick: no request comes
+    drive.check_watchdog()  # the sim's tick: no request comes
     assert drive.axis.alarm == 0
     wall.advance(0.003)
     t_trip = machine.now()
     v = drive.axis.velocity(t_trip)
-    drive.poll()
+    drive.check_watchdog()
     assert drive.axis.alarm == az_map.ALARM_COMM_TIMEOUT
     stops = [e for e in drive.axis.motion_log() if e["event"] == "stop"]
     assert [(s["kind"], s["t"]) for s in stops] == [("watchdog", t_trip)]
@@ -155,15 +155,15 @@ def test_every_request_restarts_the_timer_and_zero_switches_it_off() -> None:
                     lambda: _write32(drive, M.speed, 1000)):
         wall.advance(0.045)
         request()
-        drive.poll()
+        drive.check_watchdog()
         assert drive.axis.alarm == 0
     _write32(drive, M.comm_timeout, 0)
     wall.advance(60.0)
-    drive.poll()
+    drive.check_watchdog()
     assert drive.axis.alarm == 0
     _write32(drive, M.comm_timeout, 50)  # the write itself starts the timer
     wall.advance(0.051)
-    drive.poll()
+    drive.check_watchdog()
     assert drive.axis.alarm == az_map.ALARM_COMM_TIMEOUT
 
 
@@ -175,5 +175,5 @@ def test_a_silenced_drive_hears_nothing_so_it_times_out() -> None:
     with pytest.raises(DriveSilentError):
         _read32(drive, M.output_status)  # not received: no kick
     wall.advance(0.06)
-    drive.poll()
+    drive.check_watchdog()
     assert drive.axis.alarm == az_map.ALARM_COMM_TIMEOUT
