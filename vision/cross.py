@@ -4,17 +4,23 @@ Method:
 
 1. Flatten the light: a white top-hat (bright cross) or black top-hat (dark cross) with a
    41 x 41 square removes illumination that varies slower than the bars (<= 16 px wide).
-2. Otsu threshold of the top-hat (and at least 5 noise sigmas), 3x3 opening, connected
+   ``polarity`` picks one of them or both.
+2. Otsu threshold of the top-hat (and at least 5 noise sigmas), 2x2 opening, connected
    components. Each large component gets a coarse pose: orientation (mod 90 degrees) from the
    4th-harmonic mean of its gradient directions, centre at its centroid, arm lengths and bar
-   widths from percentiles of its pixels in the rotated frame.
-3. Score = intersection-over-union of the component with the ideal cross of that coarse pose.
-   The best component with score >= ``MIN_SCORE`` is the cross; none -> no cross (None).
-4. Sub-pixel: pixel edge points around that component are refined with the improved Zernike
-   method (7x7, re-centred; it fits a local step, so it is insensitive to a light gradient)
-   and those on the four long bar edges, away from the corners, are kept. One Gauss-Newton fit
-   finds a common angle and the four edge-line offsets (the bars are perpendicular), and the
-   centre is the intersection of the two bar centre lines (midway between each bar's edges).
+   widths from percentiles of its pixels in the rotated frame; score = intersection-over-union
+   with the ideal cross of that pose. A frame, pads or text are separate components, or fail
+   the checks below.
+3. Sub-pixel: a blur-aware photometric fit of the four arms (:mod:`vision.cross_fit`: two
+   blurred strips of fitted width, a light ramp, Huber weights), so thin (3 px) and thick
+   strokes, a light gradient and clutter in the band are handled alike.
+4. Checks: the fitted contrast has the candidate's polarity and is >= 6 robust noise sigmas,
+   each of the four arms is present along its centre line (``MIN_ARM_SUPPORT``; an L, a T, a
+   bar or a square fails), the widths are plausible. The best-scoring candidate that passes is
+   the cross; none -> None.
+
+A taught mark (:class:`CrossModel`, ``CrossModel.from_template(image)``) also fixes the
+polarity, the stroke widths and arm lengths (within ``CrossModel.tolerance``).
 
 Conventions: (x, y) px with pixel (0, 0)'s centre at (0.0, 0.0), y down; ``angle`` in degrees,
 counter-clockwise on screen, of the bar directions, reported in (-45, 45] (a "+" repeats every
@@ -24,18 +30,24 @@ counter-clockwise on screen, of the bar directions, reported in (-45, 45] (a "+"
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
 
+from vision.cross_fit import CrossFit, CrossFitError, fit_cross
+from vision.errors import VisionInputError
 from vision.preprocess import as_grey, to_uint8
 from vision.zernike import estimate_edges
 from vision.zernike_candidates import edge_pixels, noise_sigma
 
 HAT_SIZE = 41  # px, > 2.5 x the widest bar
 MIN_AREA = 150  # px
-MIN_SCORE = 0.6
+MIN_SCORE = 0.45  # coarse IoU; the fit's checks do the rest
 CORNER_CLEARANCE = 5.0  # px: edge points this close (along the edge) to a bar corner are unused
+MIN_ARM_SUPPORT = 0.6  # fraction of an arm's centre line that must show the mark's contrast
+MAX_CANDIDATES = 8
+Polarity = Literal["either", "bright", "dark"]
 
 
 class CrossMarkError(ValueError):
@@ -60,6 +72,7 @@ class _Coarse:
     half_width: np.ndarray  # (2,) half widths of the u and v bars
     score: float
     mask: np.ndarray
+    bright: bool = True
 
 
 def _frames(theta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -110,25 +123,29 @@ def _coarse(hat: np.ndarray, region: np.ndarray) -> _Coarse | None:
     return _Coarse(theta, centre, half_len + 0.5, half_width, score, region)
 
 
-def _candidates(grey: np.ndarray, sigma: float) -> list[_Coarse]:
+def _candidates(grey: np.ndarray, sigma: float, polarity: Polarity = "either") -> list[_Coarse]:
     img8 = to_uint8(grey)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (HAT_SIZE, HAT_SIZE))
     found: list[_Coarse] = []
-    for op in (cv2.MORPH_TOPHAT, cv2.MORPH_BLACKHAT):
+    ops = {"either": (cv2.MORPH_TOPHAT, cv2.MORPH_BLACKHAT), "bright": (cv2.MORPH_TOPHAT,),
+           "dark": (cv2.MORPH_BLACKHAT,)}[polarity]
+    for op in ops:
         hat = cv2.morphologyEx(img8, op, kernel).astype(np.float64)
         if hat.max() <= 0:
             continue
         otsu, _ = cv2.threshold(to_uint8(hat), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
         level = max(float(otsu), 5.0 * sigma, 4.0)
         mask = cv2.morphologyEx((hat > level).astype(np.uint8), cv2.MORPH_OPEN,
-                                np.ones((3, 3), np.uint8))
+                                np.ones((2, 2), np.uint8))
         count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         for i in range(1, count):
             if stats[i, cv2.CC_STAT_AREA] < MIN_AREA:
                 continue
             coarse = _coarse(hat, (labels == i).astype(np.uint8))
             if coarse is not None and coarse.score >= MIN_SCORE:
-                found.append(coarse)
+                found.append(_Coarse(coarse.theta, coarse.centre, coarse.half_len,
+                                     coarse.half_width, coarse.score, coarse.mask,
+                                     op == cv2.MORPH_TOPHAT))
     return sorted(found, key=lambda c: -c.score)
 
 
@@ -218,20 +235,98 @@ def _wrap_quarter_deg(a: float) -> float:
     return a + 90.0 if a <= -45.0 else a
 
 
-def locate_cross(image: np.ndarray) -> CrossMark | None:
-    """Find the cross mark in a grey image; None when there is none (e.g. a blank frame).
+def _accept(fit: CrossFit, c: _Coarse) -> bool:
+    if (fit.contrast > 0) != c.bright:
+        return False
+    if abs(fit.contrast) < max(6.0 * fit.sigma, 8.0):
+        return False
+    if min(fit.arm_support) < MIN_ARM_SUPPORT:
+        return False
+    return bool(min(fit.half_width) >= 0.5 and max(fit.half_width) <= 0.3 * min(c.half_len) + 2)
 
-    Bright-on-dark and dark-on-bright crosses are both found; see the module docstring.
-    """
-    grey = as_grey(image)
+
+@dataclass(frozen=True)
+class _Found:
+    mark: CrossMark
+    fit: CrossFit
+    half_len: tuple[float, float]
+
+
+def _locate(grey: np.ndarray, polarity: Polarity, keep: object = None) -> _Found | None:
     if min(grey.shape) < 32:
         return None
     sigma = noise_sigma(grey)
-    for coarse in _candidates(grey, sigma):
+    for coarse in _candidates(grey, sigma, polarity)[:MAX_CANDIDATES]:
+        hl = (float(coarse.half_len[0]), float(coarse.half_len[1]))
         try:
-            theta, centre = _refine(grey, coarse)
-        except (CrossMarkError, np.linalg.LinAlgError):
+            fit = fit_cross(grey, coarse.centre, coarse.theta,
+                            (float(coarse.half_width[0]), float(coarse.half_width[1])), hl)
+        except (CrossFitError, np.linalg.LinAlgError):
             continue
-        angle = _wrap_quarter_deg(-float(np.degrees(theta)))
-        return CrossMark(x=float(centre[0]), y=float(centre[1]), angle=angle, score=coarse.score)
+        if not _accept(fit, coarse):
+            continue
+        if callable(keep) and not keep(fit, hl):
+            continue
+        angle = _wrap_quarter_deg(-float(np.degrees(fit.theta)))
+        mark = CrossMark(x=fit.x, y=fit.y, angle=angle, score=coarse.score)
+        return _Found(mark, fit, hl)
     return None
+
+
+def _check_polarity(polarity: object) -> Polarity:
+    if polarity not in ("either", "bright", "dark"):
+        raise VisionInputError(
+            f"polarity must be 'either', 'bright' or 'dark', got {polarity!r}")
+    return polarity  # type: ignore[return-value]
+
+
+def locate_cross(image: np.ndarray, *, polarity: Polarity = "either") -> CrossMark | None:
+    """Find the cross mark in a grey image; None when there is none (e.g. a blank frame).
+
+    ``polarity``: ``"either"`` (default; bright-on-dark and dark-on-bright crosses), or only
+    ``"bright"`` / ``"dark"`` ones. See the module docstring.
+    """
+    grey = as_grey(image)
+    found = _locate(grey, _check_polarity(polarity))
+    return None if found is None else found.mark
+
+
+class CrossModel:
+    """A taught cross mark: its polarity, stroke half widths and arm half lengths (px).
+
+    ``CrossModel.from_template(image)`` teaches it from an image of the mark (any pose);
+    :meth:`find` then accepts only crosses of that polarity whose fitted widths and arm
+    lengths are within ``tolerance`` (relative, default 0.35) of the taught ones. Without a
+    template, :func:`locate_cross` is the generic locator.
+    """
+
+    def __init__(self, polarity: Literal["bright", "dark"], half_width: tuple[float, float],
+                 half_len: tuple[float, float], tolerance: float = 0.35) -> None:
+        if not 0.0 < tolerance < 1.0:
+            raise VisionInputError(f"tolerance must be in (0, 1), got {tolerance!r}")
+        self.polarity: Literal["bright", "dark"] = polarity
+        self.half_width = (float(min(half_width)), float(max(half_width)))
+        self.half_len = (float(min(half_len)), float(max(half_len)))
+        self.tolerance = float(tolerance)
+
+    @classmethod
+    def from_template(cls, image: np.ndarray, tolerance: float = 0.35) -> CrossModel:
+        """Teach from an image showing the mark; :class:`vision.VisionInputError` if none."""
+        found = _locate(as_grey(image, "template"), "either")
+        if found is None:
+            raise VisionInputError("template shows no cross mark to teach")
+        pol: Literal["bright", "dark"] = "bright" if found.fit.contrast > 0 else "dark"
+        return cls(pol, found.fit.half_width, found.half_len, tolerance)
+
+    def _matches(self, fit: CrossFit, half_len: tuple[float, float]) -> bool:
+        t = self.tolerance
+        w = sorted(fit.half_width)
+        ln = sorted(half_len)
+        ok_w = all(abs(a - b) <= t * b + 0.5 for a, b in zip(w, self.half_width, strict=True))
+        ok_l = all(abs(a - b) <= t * b + 2.0 for a, b in zip(ln, self.half_len, strict=True))
+        return ok_w and ok_l
+
+    def find(self, image: np.ndarray) -> CrossMark | None:
+        """The taught cross in ``image``, or None."""
+        found = _locate(as_grey(image), self.polarity, self._matches)
+        return None if found is None else found.mark
