@@ -6,6 +6,7 @@ import json
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 
 from sim.config import load_config
@@ -459,3 +460,30 @@ def test_place_faults_can_be_scheduled_from_the_sim_config(tmp_path: Any) -> Non
     bad.write_text('[[faults.scheduled]]\nat = 1.0\nkind = "place_slip"\ncount = 1\n')
     with pytest.raises(SimConfigError, match=r"faults\.scheduled\[0\].*at least one"):
         load_config(bad)
+
+
+def test_the_top_camera_sees_a_slipped_die_where_it_landed() -> None:
+    def frame(slip: bool, release: bool = True) -> np.ndarray:
+        world, axes, _, faults = make_world(perfect(), seed=4)
+        die, site = _present_die(world), world.truth()["sites"][4]
+        if slip:
+            faults.apply({"kind": "place_slip", "dx": 0.05, "dy": -0.03})
+        _pick(world, axes, die)
+        _to_site(world, axes, site)
+        if release:
+            world.set_vacuum(False)
+        axes["z"].value = 0.0
+        ox, oy = world.imperfections.camera_offset  # camera axis over the site
+        axes["x"].value, axes["y"].value = site["x"] - ox, site["y"] - oy
+        image, _ = world.grab("top")
+        return image.astype(np.float64)
+
+    empty = frame(slip=False, release=False)  # the die still on the nozzle: not in view
+
+    def die_centre(image: np.ndarray) -> np.ndarray:
+        ys, xs = np.nonzero(np.abs(image - empty) > 20.0)  # same seed: same noise
+        return np.array([xs.mean(), ys.mean()])
+
+    shift = die_centre(frame(slip=True)) - die_centre(frame(slip=False))
+    # 5 um/px, image y down = machine -y: (+0.05, -0.03) mm is (+10, +6) px
+    assert shift == pytest.approx([10.0, 6.0], abs=0.5)
