@@ -4,9 +4,12 @@ After a kill (or an Abort) the journal holds at most one ``pending`` unit whose 
 be ``begun`` without an end: the action may or may not have happened. :func:`recover_unit`
 first makes the head safe (Z straight up, nothing else moves), then asks:
 
-1. Is there a die on the nozzle? (vacuum valve on and the sensor above the sealed threshold.)
-   Then it is this unit's die: an open release step is closed ``failed`` (not released, so its
-   site is free again) and the unit goes on from ``move_to_site`` (the cross is located again).
+1. Is there a die on the nozzle? (the vacuum sensor above the sealed threshold: with the valve
+   on, or with it off when the valve sticks and the die stayed on the nozzle at release; the
+   valve is then switched on again, so the die is held by command and the next release is a
+   real one.) Then it is this unit's die: an open release step is closed ``failed`` (not
+   released, so its site is free again) and the unit goes on from ``move_to_site`` (the cross
+   is located again).
 2. Otherwise, did a release begin or finish? Look at the site with the top camera: a die there
    means it was placed (the look gives its post-place offset); none means it was lost.
 3. Otherwise, did a pick begin? Look at the die's wafer position: still there -> the unit starts
@@ -79,9 +82,12 @@ def recover_unit(
     hw.raise_z()
     valve = hw.vacuum_valve()
     kpa = hw.vacuum_kpa()
-    on_nozzle = valve and kpa >= sealed_kpa
+    on_nozzle = kpa >= sealed_kpa  # a sealed nozzle holds a die, whatever the valve says
     note(f"vacuum valve {'on' if valve else 'off'}, {kpa:.1f} kPa -> "
          f"{'die on the nozzle' if on_nozzle else 'nozzle empty'}")
+    if on_nozzle and not valve:
+        hw.set_vacuum(True)
+        note("the die stayed on the nozzle with the valve off (valve stuck): vacuum on again")
 
     def close_open(status: StepStatus, why: str) -> None:
         for s in open_steps:

@@ -240,11 +240,11 @@ class UnitRunner:
         return []
 
     def die_on_nozzle(self) -> bool:
-        """Whether the vacuum holds a die (valve on and the sensor above the sealed level)."""
+        """Whether the vacuum holds a die: the sensor above the sealed level (with the valve
+        on, or off when a sticking valve kept the die on the nozzle at release)."""
         io = self.ctx.station.io
         try:
-            return bool(io.status().vacuum) and (float(io.vacuum_kpa())
-                                                 >= self.ctx.settings.vacuum_sealed_kpa)
+            return float(io.vacuum_kpa()) >= self.ctx.settings.vacuum_sealed_kpa
         except DriverError:
             return True  # cannot tell: assume it is held (never write off a held die)
 
