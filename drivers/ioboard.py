@@ -11,13 +11,13 @@ held for one try at a time.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from drivers.errors import CommunicationTimeout, IoBoardError, ProtocolError
+from drivers.modbus_link import RequestGate
 from drivers.protocol.ioboard import (
     ERR_CHECKSUM,
     ERR_MALFORMED,
@@ -72,7 +72,7 @@ class IoBoard:
         self._port = port
         self._clock = clock
         self._seq = 0
-        self._lock = threading.Lock()
+        self._gate = RequestGate(f"{name} serial port", busy_timeout=max(5.0, 4 * timeout))
         self._closed = False
 
     @classmethod
@@ -154,7 +154,7 @@ class IoBoard:
 
     def close(self) -> None:
         """Close the serial port. Safe to call twice."""
-        with self._lock:
+        with self._gate.turn(self.name):
             if not self._closed:
                 self._closed = True
                 self._port.close()
@@ -163,11 +163,12 @@ class IoBoard:
     def request(self, command: str, *args: str) -> Reply:
         """One request with retries; returns the OK reply (see module doc for the errors).
 
-        Thread-safe; the port is held for one try at a time, so another thread's request
-        waits at most for the one in flight, not for this one's retries."""
+        Thread-safe; the port is held for one try at a time and requests are served in
+        arrival order, so another thread's request waits at most for the one in flight, not
+        for this one's retries."""
         garbled: FrameError | IoBoardError | None = None
         for _ in range(self.retries + 1):
-            with self._lock:
+            with self._gate.turn(self.name):
                 if self._closed:
                     raise CommunicationTimeout(f"{self.name} is closed", self.name)
                 self._seq = (self._seq + 1) % 256

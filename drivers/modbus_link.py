@@ -17,6 +17,7 @@ import logging
 import select
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, Protocol
@@ -77,7 +78,9 @@ class RegisterLink(Protocol):
 
 
 class RequestGate:
-    """One request at a time on a link; urgent requests go before the ordinary ones waiting.
+    """One request at a time on a link (or a serial port), first come first served; urgent
+    requests (stops) go before every ordinary one waiting. A retry queues up again behind the
+    requests that arrived meanwhile, so nobody waits for another's whole retry loop.
 
     :meth:`turn` waits at most ``busy_timeout`` s (then CommunicationTimeout): the request in
     flight is bounded by its own timeout, so this only trips if a transport hangs.
@@ -88,31 +91,32 @@ class RequestGate:
         self.busy_timeout = busy_timeout
         self._cond = threading.Condition()
         self._busy = False
-        self._urgent_waiting = 0
-        self._waiting = 0
+        self._queues: tuple[deque[object], deque[object]] = (deque(), deque())  # urgent, other
 
     @property
     def waiting(self) -> int:
         """Requests waiting for the link now (diagnostics and tests)."""
-        return self._waiting
+        return len(self._queues[0]) + len(self._queues[1])
+
+    def _my_turn(self, ticket: object) -> bool:
+        if self._busy:
+            return False
+        urgent, ordinary = self._queues
+        head = urgent[0] if urgent else (ordinary[0] if ordinary else None)
+        return head is ticket
 
     @contextmanager
     def turn(self, part: str, urgent: bool = False) -> Iterator[None]:
         """Hold the link for one request (``urgent``: ahead of every ordinary waiter)."""
+        ticket = object()
+        queue = self._queues[0 if urgent else 1]
         with self._cond:
-            self._waiting += 1
-            if urgent:
-                self._urgent_waiting += 1
+            queue.append(ticket)
             try:
-                if urgent:
-                    free = self._cond.wait_for(lambda: not self._busy, self.busy_timeout)
-                else:
-                    free = self._cond.wait_for(
-                        lambda: not self._busy and not self._urgent_waiting, self.busy_timeout)
+                free = self._cond.wait_for(lambda: self._my_turn(ticket), self.busy_timeout)
             finally:
-                self._waiting -= 1
-                if urgent:
-                    self._urgent_waiting -= 1
+                queue.remove(ticket)
+                self._cond.notify_all()  # the next in line may be free now
             if not free:
                 raise CommunicationTimeout(f"drive {part}: {self.name} stayed busy for "
                                            f"{self.busy_timeout} s", part)

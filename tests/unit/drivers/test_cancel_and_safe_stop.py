@@ -28,6 +28,7 @@ from drivers.errors import (
 from drivers.ioboard import IoBoard
 from drivers.modbus_axis import ModbusAxis
 from drivers.modbus_link import KeepAlive, ModbusLink, RequestGate
+from drivers.protocol import ioboard as proto
 from drivers.safety import AxisLimits, MotionGuard
 from drivers.station import Station
 from sim.clock import ManualClock
@@ -216,6 +217,46 @@ def test_urgent_requests_enter_the_gate_before_ordinary_ones_waiting() -> None:
     for _ in range(20):  # without the priority the order is the scheduler's: it varies
         order = gate_order(gate)
         assert order[:2] == ["first", "stop"], order
+
+
+def test_a_retry_queues_behind_requests_that_arrived_meanwhile() -> None:
+    gate = RequestGate("test link")
+    order: list[str] = []
+    other = threading.Thread(target=lambda: _enter(gate, "other", order), name="other")
+    with gate.turn("a"):
+        order.append("a, try 1")
+        other.start()
+        _wait_until(lambda: gate.waiting == 1)
+    with gate.turn("a"):  # the retry, at once: the request waiting goes first
+        order.append("a, try 2")
+    other.join(2.0)
+    assert order == ["a, try 1", "other", "a, try 2"]
+
+
+def _enter(gate: RequestGate, name: str, order: list[str]) -> None:
+    with gate.turn(name):
+        order.append(name)
+
+
+def test_io_board_request_goes_between_another_threads_retries() -> None:
+    board: IoBoard
+
+    def silent_first_try(data: bytes) -> bytes:
+        pinger.start()  # another thread asks while this try is on the wire
+        _wait_until(lambda: board._gate.waiting == 1)
+        return b""  # no reply: the first request will retry
+
+    serial = ScriptedSerial([silent_first_try,
+                             lambda data: proto.Reply(2, True, {"banner": "CHIPCELL-IO 1"})
+                             .encode(),
+                             lambda data: proto.Reply(3, True, {"VAC_KPA": "55.0"}).encode()])
+    board = IoBoard(serial, retries=2)
+    banners: list[str] = []
+    pinger = threading.Thread(target=lambda: banners.append(board.ping()), name="pinger")
+    assert board.vacuum_kpa() == pytest.approx(55.0)
+    pinger.join(2.0)
+    assert banners == ["CHIPCELL-IO 1"]
+    assert [proto.decode_request(w).command for w in serial.written] == ["GET", "PING", "GET"]
 
 
 def test_a_stop_waits_for_the_request_in_flight_not_for_its_retries() -> None:
