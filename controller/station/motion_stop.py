@@ -79,14 +79,19 @@ class MotionStopper:
             self._cancel.clear()
 
     def stop_all(self, transition: Transition) -> StopRecord:
-        """Set the cancel event and quick-stop every drive (each one, whatever the others do)."""
+        """Set the cancel event and quick-stop every drive (each one, whatever the others do:
+        a drive that raises anything, a driver error or not, is recorded as a failure and the
+        next drive is still stopped)."""
         t0 = self._clock()
         self._cancel.set()
         failures = []
         for name, axis in self._axes.items():
             try:
                 axis.quick_stop()
-            except DriverError as exc:
+            except Exception as exc:  # one drive must never keep the rest moving
+                if not isinstance(exc, DriverError):
+                    log.error("quick stop of %s raised outside the driver errors", name,
+                              exc_info=exc)
                 failures.append(f"{name}: {type(exc).__name__}: {exc}")
         record = StopRecord(transition, self._clock() - t0, tuple(failures))
         self.records.append(record)
