@@ -9,6 +9,19 @@ Conventions (shared by every module here):
 
 Bad input raises :class:`vision.VisionInputError`, a ``ValueError`` subclass.
 
+Sub-pixel measurement API (issue 3, issue 12):
+
+* ``refine_edge_points(image, points, method="zernike7")``: (N, 2) pixel edge points ->
+  (N, 2) sub-pixel edge points (improved 7x7 Zernike, re-centred; or ``"ghosal5"``).
+* ``refine_intersections(image, points, *, reach=24)``: (N, 2) points within ~2 px of
+  L-corners or X-junctions -> (N, 2) sub-pixel apexes (Zernike edge lines refit
+  photometrically on every band pixel, then intersected; :mod:`vision.intersections`).
+* ``harris_corners(image, threshold=0.05)``: pixel-level corners, strongest first.
+* ``measure_component(image, reference, method="register")``: ``ComponentPose(dx, dy,
+  angle)`` of the component against its reference image.
+* ``locate_cross(image, *, polarity="either")``: ``CrossMark(x, y, angle, score)`` or None;
+  ``CrossModel.from_template(image).find(image)`` for a taught mark.
+
 Public names are loaded lazily, so importing ``vision`` stays cheap and each submodule only
 pulls in what it needs.
 """
@@ -32,7 +45,9 @@ _PUBLIC: dict[str, str] = {
     "ComponentPose": "vision.component",
     "measure_component": "vision.component",
     "CrossMark": "vision.cross",
+    "CrossModel": "vision.cross",
     "locate_cross": "vision.cross",
+    "refine_intersections": "vision.intersections",
     # calibration fitting (issue 7)
     "PixelToStage": "vision.calibration",
     "fit_pixel_to_stage": "vision.calibration",

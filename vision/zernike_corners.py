@@ -38,7 +38,7 @@ from typing import Literal
 import numpy as np
 
 from vision.errors import VisionInputError
-from vision.lines import LineFitError, fit_line, intersect
+from vision.lines import Line, LineFitError, fit_line, intersect
 from vision.preprocess import as_grey
 from vision.zernike import centred_moments, check_points, estimate_edges
 from vision.zernike_candidates import edge_pixels
@@ -120,6 +120,22 @@ def refine_intersections(
 def _corner_from_lines(
     grey: np.ndarray, corner: np.ndarray, candidates: np.ndarray, reach: float
 ) -> np.ndarray | None:
+    lines = corner_lines(grey, corner, candidates, reach)
+    if lines is None:
+        return None
+    try:
+        found = intersect(lines[0], lines[1])
+    except LineFitError:
+        return None
+    if np.hypot(*(found - corner)) > 3.0:
+        return None
+    return found
+
+
+def corner_lines(
+    grey: np.ndarray, corner: np.ndarray, candidates: np.ndarray, reach: float
+) -> tuple[Line, Line] | None:
+    """The two edge lines leaving a corner (``"lines"`` method), or None."""
     d = np.hypot(*(candidates - corner).T)
     near = candidates[(d >= 5.5) & (d <= reach)]
     if len(near) < 6:
@@ -148,13 +164,7 @@ def _corner_from_lines(
         if keep.sum() < 3:
             return None
         lines.append(fit_line(sel[keep]))
-    try:
-        found = intersect(lines[0], lines[1])
-    except LineFitError:
-        return None
-    if np.hypot(*(found - corner)) > 3.0:
-        return None
-    return found
+    return lines[0], lines[1]
 
 
 def _bilinear_window(grey: np.ndarray, centre: np.ndarray, size: int) -> np.ndarray:
