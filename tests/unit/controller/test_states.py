@@ -286,11 +286,12 @@ def test_wait_for_wakes_on_change() -> None:
 class Rig:
     """A machine, settable safety inputs, a manual clock and the interlocks under test."""
 
-    def __init__(self, state: State = S.EXECUTE, debounce: float = 0.05) -> None:
+    def __init__(self, state: State = S.EXECUTE, debounce: float = 0.05,
+                 mode: Mode = Mode.PRODUCE) -> None:
         self.now = 0.0
         self.inputs = SafetyInputs()
         self.fail: Exception | None = None
-        self.machine = StateMachine(initial=state, clock=lambda: self.now)
+        self.machine = StateMachine(initial=state, mode=mode, clock=lambda: self.now)
         self.trips: list[Trip] = []
         self.interlocks = Interlocks(
             self.machine,
@@ -444,3 +445,122 @@ def test_poller_thread_acts_and_stops() -> None:
         assert machine.wait_for(S.ABORTING, timeout=5.0) == S.ABORTING
     finally:
         interlocks.close()
+
+
+# ---- door, supply and IO-lost in every mode ----------------------------------------------------
+
+# Written out independently of the module: what a holding condition (door open, supply low,
+# inputs unreadable) does in each mode and state. Hold where the state and the mode allow it;
+# Stop in the other acting states that can move the machine; nothing in the wait states and in
+# Holding / Stopping / Aborting / Clearing (already stopping, or not moving).
+_HOLDS = {S.EXECUTE, S.UNHOLDING, S.SUSPENDING, S.SUSPENDED, S.UNSUSPENDING}
+_STOPS = {S.RESETTING, S.STARTING, S.COMPLETING}
+HOLDING_CONDITION_ACTS = {
+    Mode.PRODUCE: {**{s: C.HOLD for s in _HOLDS}, **{s: C.STOP for s in _STOPS}},
+    Mode.MAINTENANCE: {S.EXECUTE: C.HOLD, S.UNHOLDING: C.HOLD, S.RESETTING: C.STOP,
+                       S.STARTING: C.STOP},
+    Mode.MANUAL: {S.EXECUTE: C.STOP, S.RESETTING: C.STOP, S.STARTING: C.STOP},
+}
+_MODE_HAS = {
+    Mode.PRODUCE: set(State),
+    Mode.MAINTENANCE: set(State) - {S.SUSPENDING, S.SUSPENDED, S.UNSUSPENDING, S.COMPLETING,
+                                    S.COMPLETE},
+    Mode.MANUAL: set(State) - {S.HOLDING, S.HELD, S.UNHOLDING, S.SUSPENDING, S.SUSPENDED,
+                               S.UNSUSPENDING, S.COMPLETING, S.COMPLETE},
+}
+_RAISE = {
+    Condition.DOOR_OPEN: lambda rig: rig.set(door_open=True),
+    Condition.SUPPLY_LOW: lambda rig: rig.set(supply_kpa=20.0),
+    Condition.IO_LOST: lambda rig: setattr(rig, "fail", OSError("io board gone")),
+}
+
+
+def _mode_states() -> list[tuple[Mode, State]]:
+    return [(m, s) for m in Mode for s in State if s in _MODE_HAS[m]]
+
+
+@pytest.mark.parametrize("mode,state", _mode_states(),
+                         ids=lambda v: v.value if hasattr(v, "value") else str(v))
+@pytest.mark.parametrize("cond", list(_RAISE), ids=lambda c: c.value)
+def test_holding_conditions_act_in_every_mode_and_state(mode: Mode, state: State,
+                                                        cond: Condition) -> None:
+    rig = Rig(state=state, mode=mode)
+    _RAISE[cond](rig)
+    for _ in range(4):  # 4 polls, 0.1 s apart: debounced, and enough read failures
+        rig.step(0.1)
+    want = HOLDING_CONDITION_ACTS[mode].get(state)
+    if want is None:
+        assert rig.trips == [] and rig.machine.state is state
+    else:
+        assert [(t.condition, t.command, t.state) for t in rig.trips] == [(cond, want, state)]
+        assert rig.machine.state is TRANSITIONS[(state, want)]
+        assert rig.machine.mode is mode
+    rig.interlocks.close()
+
+
+def test_door_in_manual_execute_stops_at_once_after_the_debounce() -> None:
+    rig = Rig(mode=Mode.MANUAL, debounce=0.02)
+    rig.set(door_open=True)
+    assert rig.step(0.0) == [] and rig.step(0.01) == []
+    trips = rig.step(0.01)
+    assert [(t.condition, t.command) for t in trips] == [(Condition.DOOR_OPEN, C.STOP)]
+    assert rig.machine.state is S.STOPPING and trips[0].time == pytest.approx(0.02)
+    assert "door open -> Stop" in trips[0].message
+    rig.machine.complete_transition()
+    with pytest.raises(CommandRefused, match="door open"):
+        rig.machine.command(C.RESET)  # nothing moves again while the door is open
+    rig.interlocks.close()
+
+
+def test_door_in_produce_execute_holds() -> None:
+    rig = Rig(mode=Mode.PRODUCE)
+    rig.set(door_open=True)
+    rig.step(0.0)
+    trips = rig.step(0.05)
+    assert [(t.condition, t.command) for t in trips] == [(Condition.DOOR_OPEN, C.HOLD)]
+    assert rig.machine.state is S.HOLDING
+    rig.interlocks.close()
+
+
+def test_door_in_held_does_nothing_and_keeps_unhold_refused() -> None:
+    rig = Rig(state=S.HELD)
+    rig.set(door_open=True)
+    for _ in range(5):
+        assert rig.step(0.05) == []
+    assert rig.machine.state is S.HELD
+    assert Condition.DOOR_OPEN in rig.interlocks.active
+    with pytest.raises(CommandRefused, match="door open"):
+        rig.machine.command(C.UNHOLD)
+    assert rig.machine.command(C.STOP) is S.STOPPING  # stopping is never refused
+    rig.interlocks.close()
+
+
+@pytest.mark.parametrize("mode", list(Mode), ids=lambda m: m.value)
+def test_door_while_resetting_stops_in_every_mode(mode: Mode) -> None:
+    rig = Rig(state=S.RESETTING, mode=mode)
+    rig.set(door_open=True)
+    rig.step(0.0)
+    trips = rig.step(0.05)
+    assert [(t.command, t.state) for t in trips] == [(C.STOP, S.RESETTING)]
+    assert rig.machine.state is S.STOPPING
+    rig.interlocks.close()
+
+
+def test_door_open_through_stopping_and_stopped_acts_no_more_and_blocks_reset() -> None:
+    # Held -> the operator stops: Stopping is not re-commanded by the interlocks, and once
+    # Stopped nothing acts until the door closes (Reset refused)
+    rig = Rig(state=S.HELD)
+    rig.set(door_open=True)
+    rig.step(0.0)
+    rig.step(0.05)
+    rig.machine.command(C.STOP)
+    assert rig.step(0.05) == [] and rig.machine.state is S.STOPPING
+    rig.machine.complete_transition()
+    assert rig.step(0.05) == [] and rig.machine.state is S.STOPPED
+    with pytest.raises(CommandRefused, match="door open"):
+        rig.machine.command(C.RESET)
+    rig.set(door_open=False)
+    rig.step(0.0)
+    rig.step(0.06)
+    assert rig.machine.command(C.RESET) is S.RESETTING
+    rig.interlocks.close()
