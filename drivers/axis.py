@@ -87,6 +87,7 @@ class Axis(ABC):
         self._clock = clock
         self._sleep = sleep
         self._target_counts: int | None = None
+        self._stop_count = 0  # stop() / quick_stop() calls, from any thread
         self.home_settle = 0.1  # s: how long "homed, at rest" must hold if no start was seen
 
     # --- unit conversion ------------------------------------------------------------------
@@ -109,15 +110,18 @@ class Axis(ABC):
 
     def home(self, timeout: float = 30.0, cancel: threading.Event | None = None) -> None:
         """Run the drive's homing and wait until it reports homed (MotionTimeout after
-        ``timeout`` s, DriveAlarm, MotionCancelled once ``cancel`` is set)."""
+        ``timeout`` s, DriveAlarm, MotionCancelled once ``cancel`` is set or another thread
+        stopped the axis)."""
         self._target_counts = None
         self._start_homing()
+        stops = self._stop_count
         started = self._clock()
         deadline = started + timeout
         seen_start = False  # a drive may report the old HOME-END for a moment
         while True:
             self._check_cancel(cancel, "homing")
             state = self._read_state()
+            self._check_stopped(stops, "homing")
             self._raise_if_alarm(state)
             seen_start = seen_start or state.moving or not state.homed
             settled = seen_start or self._clock() - started >= self.home_settle
@@ -155,17 +159,17 @@ class Axis(ABC):
         once another thread stopped the move being waited for (it never got there)."""
         deadline = self._clock() + timeout
         tolerance_counts = self.tolerance * self.scale
+        stops = self._stop_count
         waited_for = self._target_counts
         while True:
             self._check_cancel(cancel, "wait in position")
             state = self._read_state()
             self._raise_if_alarm(state)
             self._check_cancel(cancel, "wait in position")  # set while the read was out
+            if waited_for is not None:
+                self._check_stopped(stops, f"the move to {self.from_counts(waited_for):g} "
+                                           f"{self.unit}")
             if self._target_counts is None:
-                if waited_for is not None:
-                    raise MotionCancelled(self.name, f"axis {self.name}: the move to "
-                                          f"{self.from_counts(waited_for):g} {self.unit} was "
-                                          "stopped while waiting for it")
                 done = not state.moving
             else:
                 done = (state.in_position and not state.moving
@@ -183,6 +187,7 @@ class Axis(ABC):
         """Decelerate to a stop with the configured deceleration. Callable from any thread,
         also while another thread waits on this axis."""
         self._target_counts = None
+        self._stop_count += 1
         self._stop()
 
     def quick_stop(self) -> None:
@@ -190,6 +195,7 @@ class Axis(ABC):
         waits on this axis. The drive stays energised, holding where it stopped; the next
         move starts from there."""
         self._target_counts = None
+        self._stop_count += 1
         self._quick_stop()
 
     def reset_alarm(self) -> None:
@@ -216,6 +222,11 @@ class Axis(ABC):
     def target(self) -> float | None:
         """Target of the last accepted move (unit), None after homing/stop or before any move."""
         return None if self._target_counts is None else self.from_counts(self._target_counts)
+
+    def _check_stopped(self, stops: int, what: str) -> None:
+        if self._stop_count != stops:
+            raise MotionCancelled(self.name, f"axis {self.name}: {what} was stopped while "
+                                             "waiting for it")
 
     def _check_cancel(self, cancel: threading.Event | None, what: str) -> None:
         if cancel is not None and cancel.is_set():

@@ -213,8 +213,9 @@ def test_comm_timeout_written_and_the_keep_alive_holds_an_idle_station(
     for name in ("x", "y"):
         assert axes[name]["comm_timeout_s"] == pytest.approx(0.5)
     time.sleep(3.0)  # nobody polls: only the keep-alive and the heartbeat talk to the drives
-    axes = sim_axes(sim)
-    assert {name: axes[name]["alarm"] for name in axes} == dict.fromkeys(axes, 0)
+    status = sim.control({"cmd": "status"})
+    alarms = {name: a["alarm"] for name, a in status["axes"].items()}
+    assert alarms == dict.fromkeys(alarms, 0), f"fault log: {status.get('fault_log')}"
     for keeper in station.keep_alives:
         keeper.stop()
     time.sleep(1.0)
@@ -227,6 +228,9 @@ def test_comm_timeout_written_and_the_keep_alive_holds_an_idle_station(
 
 def test_make_safe_leaves_z_at_the_height_and_the_vacuum_as_it_was(
         sim: SimProcess, station: Station) -> None:
+    for axis in station.axes.values():  # independent of what the tests before left behind
+        if axis.status.alarm_code:
+            axis.reset_alarm()
     station.enable_all()
     station.home_all(10.0)
     station.io.set_vacuum(True)

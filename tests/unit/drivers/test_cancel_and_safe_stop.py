@@ -105,6 +105,17 @@ def test_a_wait_whose_move_another_thread_stopped_is_not_reported_done() -> None
     with pytest.raises(MotionCancelled, match="stopped while waiting"):
         axis.wait_in_position(10.0)
     axis.wait_in_position(1.0)  # a new wait after the stop: waits for rest, as before
+    homing = CountingAxis("z", ManualClock(), homed=False)
+
+    def start_homing() -> None:  # a homing that the stop interrupts: never homed
+        homing.moving = True
+
+    homing._start_homing = start_homing  # type: ignore[method-assign]
+    homing.homed = False
+    homing.on_sleep = lambda polls: homing.stop() if polls == 1 else None
+    with pytest.raises(MotionCancelled, match="homing was stopped"):
+        homing.home(30.0)
+    assert homing.reads == 2
 
 
 def test_homing_and_wait_all_are_cancellable_and_guarded_axes_pass_it_on() -> None:
