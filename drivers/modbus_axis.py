@@ -98,8 +98,9 @@ class ModbusAxis(Axis):
         reg: Register = getattr(self.map, role)
         return f"{role}@0x{reg.address:04X}"
 
-    def read_roles(self, roles: Iterable[str]) -> dict[str, int]:
-        """Read registers by role, one request per contiguous run of addresses."""
+    def read_roles(self, roles: Iterable[str], *, single_try: bool = False) -> dict[str, int]:
+        """Read registers by role, one request per contiguous run of addresses
+        (``single_try``: without retries)."""
         regs = sorted(((role, getattr(self.map, role)) for role in roles),
                       key=lambda item: item[1].address)
         runs: list[list[tuple[str, Register]]] = []
@@ -113,7 +114,8 @@ class ModbusAxis(Axis):
             start = run[0][1].address
             count = run[-1][1].address + run[-1][1].words - start
             what = "+".join(self._what(role) for role, _ in run)
-            words = self.link.read_registers(self.device_id, start, count, what, self.name)
+            words = self.link.read_registers(self.device_id, start, count, what, self.name,
+                                             single_try=single_try)
             for role, reg in run:
                 part = words[reg.address - start: reg.address - start + reg.words]
                 values[role] = join32(part[0], part[1], reg.signed) if reg.words == 2 else part[0]
@@ -142,8 +144,8 @@ class ModbusAxis(Axis):
         self.read_roles(KEEP_ALIVE_ROLES)
 
     def keep_alive(self) -> None:
-        """One status read (a request that resets the drive's communication timer)."""
-        self.read_roles(KEEP_ALIVE_ROLES)
+        """One status read, one try (a request that resets the drive's communication timer)."""
+        self.read_roles(KEEP_ALIVE_ROLES, single_try=True)
 
     def _close(self) -> None:
         """Switch the drive's watchdog off again (best effort: a failure is logged)."""

@@ -70,7 +70,7 @@ class RegisterLink(Protocol):
     """
 
     def read_registers(self, device_id: int, address: int, count: int, what: str,
-                       part: str) -> list[int]: ...
+                       part: str, *, single_try: bool = False) -> list[int]: ...
 
     def write_registers(self, device_id: int, address: int, values: Sequence[int], what: str,
                         part: str, *, urgent: bool = False,
@@ -174,11 +174,12 @@ class ModbusLink:
             self._ensure_client("link")
 
     def read_registers(self, device_id: int, address: int, count: int, what: str,
-                       part: str) -> list[int]:
-        """Read ``count`` holding registers from ``address`` (function 3)."""
+                       part: str, *, single_try: bool = False) -> list[int]:
+        """Read ``count`` holding registers from ``address`` (function 3); ``single_try``:
+        no retries (a keep-alive must not hold its thread in one drive's retry loop)."""
         response = self._execute(
             lambda c: c.read_holding_registers(address, count=count, device_id=device_id),
-            device_id, what, part, expect=count)
+            device_id, what, part, expect=count, tries=1 if single_try else None)
         return list(response.registers)
 
     def write_registers(self, device_id: int, address: int, values: Sequence[int], what: str,
@@ -206,13 +207,15 @@ class ModbusLink:
     # --- internals ----------------------------------------------------------------------------
     def _execute(self, call: Callable[[Any], Any], device_id: int, what: str, part: str,
                  expect: int | None = None, urgent: bool = False,
-                 skip_if: Callable[[], bool] | None = None) -> Any:
-        """Run ``call(client)`` with retries, holding the link for one try at a time.
+                 skip_if: Callable[[], bool] | None = None, tries: int | None = None) -> Any:
+        """Run ``call(client)`` with retries (``tries`` in all, default retries + 1), holding
+        the link for one try at a time.
         ``expect``: the number of registers a read must return; another count (a late reply
         to an earlier, timed-out request, which RTU cannot tell apart by a transaction id) is
         retried like a lost reply."""
         last: Exception | None = None
-        for attempt in range(self.retries + 1):
+        tries = self.retries + 1 if tries is None else tries
+        for attempt in range(tries):
             if attempt:
                 self._sleep(self.retry_delay)
             with self._gate.turn(part, urgent):
@@ -250,7 +253,7 @@ class ModbusLink:
             raise last
         raise CommunicationTimeout(
             f"drive {part}: no valid reply to {what} on {self.name} after "
-            f"{self.retries + 1} tries ({last})", part) from last
+            f"{tries} tries ({last})", part) from last
 
     def _ensure_client(self, part: str) -> Any:
         if self._closed:
@@ -281,8 +284,9 @@ class KeepAlive:
     """Keeps the drives of one link inside their communication timeout (AZ-style watchdog).
 
     Each drive is added with the longest ``interval`` (s) it may go without a request and a
-    ``probe`` (e.g. a status read). A daemon thread runs every probe whose drive has had no
-    answered request for ``interval`` s; requests the controller makes anyway count, so a busy
+    ``probe`` (e.g. a single-try status read, so a silent drive holds the thread for one
+    timeout only). A daemon thread runs every probe whose drive has had no answered request
+    for ``interval`` s; requests the controller makes anyway count, so a busy
     link costs nothing extra. Probes are ordinary requests: a stop (urgent) goes before them.
     A failing probe is logged, not raised (the controller's own requests report the error).
     """

@@ -126,7 +126,7 @@ class RecordingLink:
         image[address], image[address + 1] = raw >> 16, raw & 0xFFFF
 
     def read_registers(self, device_id: int, address: int, count: int, what: str,
-                       part: str) -> list[int]:
+                       part: str, *, single_try: bool = False) -> list[int]:
         self.requests.append(("read", device_id, address, (count,)))
         image = self.words.get(device_id, {})
         return [image.get(address + i, 0) for i in range(count)]

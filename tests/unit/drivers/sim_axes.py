@@ -52,7 +52,11 @@ def sim_axis(ready: dict[str, Any], backend: str, name: str, **options: Any) -> 
                                timeout=options.pop("timeout", 0.25),
                                retries=options.pop("retries", 2))
             stack.callback(link.close)
-            yield ModbusAxis(name, link, ready["modbus"]["devices"][name], **common, **options)
+            drive = ModbusAxis(name, link, ready["modbus"]["devices"][name], **common,
+                               **options)
+            drive.connect()  # writes the comm_timeout when given a watchdog_s
+            stack.callback(drive.close)
+            yield drive
         else:
             net = can_network(ready, backend.split("-")[1]).open()
             stack.callback(net.close)

@@ -356,6 +356,21 @@ def test_keep_alive_probes_only_a_drive_idle_for_its_interval() -> None:
             link.close()
 
 
+def test_keep_alive_of_a_silent_drive_is_one_try_and_is_logged_not_raised() -> None:
+    with peer(lambda frame: None) as server:  # a drive that never answers
+        link = ModbusLink.tcp("127.0.0.1", server.port, timeout=0.05, retries=2)
+        axis = ModbusAxis("x", link, 1, unit="mm", scale=10000, default_velocity=50.0,
+                          default_accel=1000.0)
+        keeper = KeepAlive(link)
+        keeper.add(1, 0.5, axis.keep_alive, "x")
+        try:
+            assert keeper.run_due() == pytest.approx(0.5, abs=0.1)  # not again at once
+            assert len(server.frames) == 1, "one try: the thread is not held in retries"
+        finally:
+            keeper.stop()
+            link.close()
+
+
 # --- CANopen watchdog settings and texts -----------------------------------------------------
 def test_canopen_watchdog_settings_are_checked() -> None:
     with pytest.raises(DriverConfigError, match=r"drivers\.can\.heartbeat_s"):
