@@ -25,6 +25,10 @@ log = logging.getLogger(__name__)
 #: follow its profile, i.e. it ran into something
 FOLLOWING_ERROR_CODES = frozenset({0x10, 0x8611})
 
+#: drive alarm codes of a communication watchdog (CiA 301 heartbeat lost 0x8130, AZ RS-485
+#: communication timeout 0x85): the master fell silent; nothing is wrong with the axis itself
+WATCHDOG_ALARM_CODES = frozenset({0x8130, 0x85})
+
 #: driver exception class -> fault class, most specific first
 DRIVER_FAULTS: tuple[tuple[type[BaseException], FaultClass], ...] = (
     (MotionTimeout, FaultClass.STEP_TIMEOUT),

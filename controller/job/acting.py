@@ -1,8 +1,10 @@
 """The work of the acting states other than Execute (PackML Resetting, Stopping, Aborting, ...).
 
-- Resetting: enable every drive, home (Z first; axes already homed are only enabled; homing is
-  cancelled at once by a Stop or Abort), Z to travel height, ring lights to ``[cycle]
-  light_top`` / ``light_bottom``, blow off.
+- Resetting: reset a drive's communication-watchdog alarm (heartbeat lost, communication
+  timeout: the alarm a controller that died or stalled leaves behind; any other drive alarm
+  stays for the operator's Clear), enable every drive, home (Z first; axes already homed are
+  only enabled; homing is cancelled at once by a Stop or Abort), Z to travel height, ring
+  lights to ``[cycle] light_top`` / ``light_bottom``, blow off.
 - Stopping: the stop listener already quick-stopped every drive; Z goes up to travel height
   (straight up, when it is homed and not in alarm) so the machine stops in a known state.
 - Aborting: the stop listener quick-stopped every drive; nothing else moves (the vacuum stays as
@@ -16,6 +18,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
+from controller.cycle.faults import WATCHDOG_ALARM_CODES
 from controller.job.context import JobContext
 from drivers.errors import DriverError
 
@@ -33,6 +36,11 @@ class ActingRoutines:
         ctx = self.ctx
         axes, cancel = ctx.station.axes, ctx.motion.cancel
         for name in ("z", "theta", "x", "y"):
+            status = axes[name].status
+            if status.alarm_code in WATCHDOG_ALARM_CODES:
+                ctx.say(f"{name}: {status.alarm_text or hex(status.alarm_code)} left by an "
+                        "earlier session: alarm reset")
+                axes[name].reset_alarm()
             axes[name].enable()
         if not axes["z"].status.homed:
             axes["z"].home(cancel=cancel)
