@@ -18,6 +18,9 @@ simulator's truth file (``OUT/seedN/truth.json``):
 
 It prints one line per seed (exit code, status, placed, missing with the truth's verdict, map
 residuals) and writes ``OUT/seed_sweep.json``. Exit code 0 when no seed has a problem, 1 else.
+``--judge-only`` judges the runs already in ``OUT`` again, without running anything. With four
+corner reference dies the affine map leaves the same residual at each of them, so the worst
+reference die is then the map's rms.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 #: unit results that leave a die on the wafer (or lose it) without placing it
-_NOT_PLACED = frozenset({"skipped", "pick_failed", "dropped", "failed", "pending"})
+_NOT_PLACED = frozenset({"skipped", "pick_failed", "dropped", "failed"})
 
 
 @dataclass
@@ -104,10 +107,25 @@ def run_demo(seed: int, out: Path, dies: int, time_scale: float, timeout_s: floa
         text = exc.output.decode(errors="replace") if isinstance(exc.output, bytes) else ""
         text += f"\nseed sweep: killed after {timeout_s:g} s\n"
         (out / "demo.log").write_text(text)
+        (out / "exit_code").write_text("-9\n")
         return -9, text
     text = proc.stdout.decode(errors="replace")
     (out / "demo.log").write_text(text)
+    (out / "exit_code").write_text(f"{proc.returncode}\n")
     return proc.returncode, text
+
+
+def recorded_run(seed: int, out: Path, previous: Mapping[int, int] | None = None
+                 ) -> tuple[int, str]:
+    """(exit code, output) of a run already in ``out`` (``demo.log`` and ``exit_code``, or the
+    exit code from ``previous`` {seed: code}); FileNotFoundError when there is none."""
+    text = (out / "demo.log").read_text()
+    code_file = out / "exit_code"
+    if code_file.exists():
+        return int(code_file.read_text().strip()), text
+    if previous is not None and seed in previous:
+        return previous[seed], text
+    raise FileNotFoundError(f"{code_file}: no exit code recorded for seed {seed}")
 
 
 def _rows(path: Path, sql: str) -> list[dict[str, Any]]:
@@ -131,9 +149,10 @@ def _status(last_line: str) -> str:
 
 
 def judge_units(units: Sequence[Mapping[str, Any]], faults: Sequence[Mapping[str, Any]],
-                truth: Mapping[str, Any]) -> tuple[list[str], list[str]]:
+                truth: Mapping[str, Any], complete: bool = True) -> tuple[list[str], list[str]]:
     """(lost dies, problems) of a journal's units against the sim's truth (see the module
-    docstring); each entry names the die, its journal result and the truth's state."""
+    docstring); each entry names the die, its journal result and the truth's state. A
+    ``pending`` unit is a problem in a ``complete`` job only (a held or aborted job resumes it)."""
     dies = {d["id"]: d for d in truth.get("dies", [])}
     faulted = {str(f.get("die_id")) for f in faults if f.get("die_id")}
     lost: list[str] = []
@@ -163,6 +182,9 @@ def judge_units(units: Sequence[Mapping[str, Any]], faults: Sequence[Mapping[str
                 lost.append(said)
             elif not die["missing"]:
                 problems.append(f"{said}: recorded missing, but the truth has it")
+        elif result == "pending":
+            if complete:
+                problems.append(f"{said}: still pending in a complete job")
         elif result == "skipped_bad":
             if not die["bad"]:
                 problems.append(f"{said}: skipped as bad, but the truth calls it good")
@@ -218,7 +240,7 @@ def judge_run(seed: int, out: Path, exit_code: int, output: str) -> SeedRun:
         run.problems.append(f"no truth file {truth_path}")
         return run
     truth = json.loads(truth_path.read_text())
-    run.lost, run.problems = judge_units(units, faults, truth)
+    run.lost, run.problems = judge_units(units, faults, truth, run.status == "complete")
     truth_missing = {d["id"] for d in truth.get("dies", []) if d["missing"]}
     run.missing_truth_agrees = all(str(u["die_id"]) in truth_missing for u in units
                                    if u["result"] == "missing")
@@ -235,16 +257,27 @@ def judge_run(seed: int, out: Path, exit_code: int, output: str) -> SeedRun:
 
 
 def sweep(seeds: Sequence[int], out: Path, dies: int = 12, time_scale: float = 10.0,
-          timeout_s: float = 600.0, say: Any = print) -> list[SeedRun]:
-    """Run and judge every seed in turn; ``say(line)`` gets one table row per seed."""
+          timeout_s: float = 600.0, say: Any = print, judge_only: bool = False
+          ) -> list[SeedRun]:
+    """Run and judge every seed in turn (``judge_only``: judge the runs already in ``out``
+    again); ``say(line)`` gets one table row per seed."""
     runs = []
+    previous: dict[int, tuple[int, float]] = {}
+    if judge_only and (out / "seed_sweep.json").exists():
+        old = json.loads((out / "seed_sweep.json").read_text())
+        previous = {int(r["seed"]): (int(r["exit_code"]), float(r["wall_s"]))
+                    for r in old["runs"]}
     say(header())
     for seed in seeds:
         t0 = time.monotonic()
         folder = out / f"seed{seed}"
-        code, text = run_demo(seed, folder, dies, time_scale, timeout_s)
+        if judge_only:
+            code, text = recorded_run(seed, folder, {k: v[0] for k, v in previous.items()})
+        else:
+            code, text = run_demo(seed, folder, dies, time_scale, timeout_s)
         run = judge_run(seed, folder, code, text)
-        run.wall_s = round(time.monotonic() - t0, 1)
+        run.wall_s = (previous.get(seed, (0, 0.0))[1] if judge_only
+                      else round(time.monotonic() - t0, 1))
         runs.append(run)
         say(row(run))
     return runs
@@ -277,6 +310,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=600.0,
                    help="wall seconds per seed before the run is killed (default 600)")
     p.add_argument("--out", default="seed-sweep-out", help="output folder")
+    p.add_argument("--judge-only", action="store_true",
+                   help="do not run: judge the runs already in --out again")
     args = p.parse_args(list(argv) if argv is not None else None)
     try:
         seeds = parse_seeds(args.seeds)
@@ -289,7 +324,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    runs = sweep(seeds, out, args.dies, args.time_scale, args.timeout)
+    try:
+        runs = sweep(seeds, out, args.dies, args.time_scale, args.timeout,
+                     judge_only=args.judge_only)
+    except FileNotFoundError as exc:
+        print(f"seed sweep: --judge-only: {exc}", file=sys.stderr)
+        return 2
     bad = [r for r in runs if not r.ok]
     summary = {"seeds": seeds, "dies": args.dies, "time_scale": args.time_scale,
                "complete": sum(r.status == "complete" for r in runs),
