@@ -296,11 +296,7 @@ class CanopenAxis(Axis):
             if stops is not None and stops != self._stops:
                 raise MotionCancelled(self.name, f"axis {self.name}: move overtaken by a stop; "
                                                  f"controlword 0x{value:04X} not sent")
-            self._controlword = value
-            if 0x6040 in self.node.rpdo_pointers:
-                pdo = self._pointer(0x6040)
-                pdo.raw = value
-                self._transmit(pdo.pdo_parent)
+            if self._send_by_rpdo(value):
                 return
         self._sdo_write(0x6040, value)
 
@@ -312,7 +308,26 @@ class CanopenAxis(Axis):
             if self._homing:
                 self._homing = False
                 self._homed = False
-        self._send_controlword(value)
+            if self._send_by_rpdo(value):
+                return
+        self._sdo_write(0x6040, value)
+
+    def _check_not_overtaken(self, stops: int, what: str) -> None:
+        with self._tx_lock:
+            if stops != self._stops:
+                raise MotionCancelled(self.name, f"axis {self.name}: {what} overtaken by a "
+                                                 "stop; not started")
+
+    def _send_by_rpdo(self, value: int) -> bool:
+        """The controlword in its RPDO (False if the drive maps it into none). Under
+        ``_tx_lock``."""
+        self._controlword = value
+        if 0x6040 not in self.node.rpdo_pointers:
+            return False
+        pdo = self._pointer(0x6040)
+        pdo.raw = value
+        self._transmit(pdo.pdo_parent)
+        return True
 
     def _transmit(self, pdo_map: Any) -> None:
         try:
@@ -386,12 +401,13 @@ class CanopenAxis(Axis):
             self._state_to("SWITCH ON DISABLED")
 
     def _start_homing(self) -> None:
+        stops = self._stops  # before the lock: a stop while waiting for it voids the homing
         with self._lock:
             if self.homing_method is not None:
                 self._sdo_write(0x6098, self.homing_method)
-            stops = self._stops
             self._homed = False
             self._set_mode(MODE_HOMING)
+            self._check_not_overtaken(stops, "homing")
             self._state_to("OPERATION ENABLED")
             self._send_controlword(CW_ENABLE_OPERATION, stops)
             with self._tx_lock:
@@ -414,11 +430,12 @@ class CanopenAxis(Axis):
             self._set_mode(MODE_PROFILE_POSITION)
 
     def _start_move(self, target: int, velocity: int, accel: int) -> None:
+        stops = self._stops  # before the lock: a stop while waiting for it voids the move
         with self._lock:
-            stops = self._stops
             sw = self._statusword()
             self._raise_if_faulted()
             if sw & SW_STATE_MASK == SW_QUICK_STOP_ACTIVE and self._want_enabled:
+                self._check_not_overtaken(stops, "move")  # a stop since move_to: stay stopped
                 self._state_to("OPERATION ENABLED")  # transition 16: resume after a quick stop
                 self._controlword = CW_ENABLE_OPERATION
                 self._fresh()

@@ -5,8 +5,10 @@ target position i32 LE); EMCY becomes DriveAlarm."""
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -16,7 +18,7 @@ import pytest
 
 from drivers.can_network import CanNetwork
 from drivers.canopen_axis import CanopenAxis
-from drivers.errors import DriveAlarm
+from drivers.errors import DriveAlarm, MotionCancelled
 from sim.cia402_drive import Cia402Drive
 from sim.clock import ScaledClock
 from sim.faults import FaultBoard
@@ -130,3 +132,58 @@ def test_emcy_becomes_drive_alarm_and_reset_recovers(rig: Rig) -> None:
     rig.axis.move_to(-1.0)
     rig.axis.wait_in_position(5.0)
     assert rig.axis.position == pytest.approx(-1.0, abs=1e-3)
+
+
+def test_quick_stop_needs_no_move_lock_and_voids_a_move_waiting_for_it(rig: Rig) -> None:
+    rig.axis.enable()
+    rig.axis.home(timeout=5.0)
+    outcome: list[BaseException | None] = []
+
+    def move() -> None:
+        try:
+            rig.axis.move_to(-5.0)
+            outcome.append(None)
+        except BaseException as exc:  # handed to the assertions
+            outcome.append(exc)
+
+    held, release = threading.Event(), threading.Event()
+
+    def hold_the_move_lock() -> None:  # another move's set-point handshake, in its thread
+        with rig.axis._lock:
+            held.set()
+            release.wait(5.0)
+
+    holder = threading.Thread(target=hold_the_move_lock, name="holder")
+    mover = threading.Thread(target=move, name="mover")
+    holder.start()
+    assert held.wait(2.0)
+    try:
+        mover.start()
+        deadline = time.monotonic() + 2.0
+        while "_start_move" not in _stack_of(mover):  # the mover waits for the lock now
+            assert time.monotonic() < deadline
+            time.sleep(0.002)
+        rig.frames.clear()
+        t0 = time.monotonic()
+        rig.axis.quick_stop()
+        took = time.monotonic() - t0
+        sent = rpdo_payloads(rig.frames, at_least=1)
+        assert [int.from_bytes(p[:2], "little") for p in sent] == [0x0B]
+    finally:
+        release.set()
+    holder.join(5.0)
+    mover.join(5.0)
+    assert took < 0.1, f"quick_stop() took {took * 1000:.1f} ms with the move lock held"
+    assert isinstance(outcome[0], MotionCancelled)
+    time.sleep(0.05)
+    assert [int.from_bytes(p[:2], "little") for p in rpdo_payloads(rig.frames)] == [0x0B], \
+        "nothing of the overtaken move was sent"
+    rig.axis.move_to(-1.0)  # a move after the stop: resumes from QUICK STOP ACTIVE
+    rig.axis.wait_in_position(5.0)
+    assert rig.axis.position == pytest.approx(-1.0, abs=1e-3)
+
+
+def _stack_of(thread: threading.Thread) -> list[str]:
+    """Function names on ``thread``'s stack now (innermost last)."""
+    frame = sys._current_frames().get(thread.ident or -1)
+    return [f.name for f in traceback.extract_stack(frame)] if frame is not None else []
