@@ -33,6 +33,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 from controller.config import is_loopback
+from controller.station.access import journal_status
 from controller.station.states import Command, CommandRefused, Mode, StateMachine
 from controller.version import software_version
 
@@ -59,24 +60,6 @@ def check_bind(host: str, token: str) -> None:
         raise ApiConfigError(
             f"api.token: required when the control API binds {host!r} (not loopback)"
         )
-
-
-def journal_status(journal: Journal, n_faults: int = 5) -> dict[str, Any]:
-    """Job, counters, UPH, current unit and the last ``n_faults`` faults from ``journal``."""
-    job = journal.job
-    unit = journal.current_unit()
-    return {
-        "job": {
-            "job_id": job.job_id,
-            "status": job.status,
-            "die_count": job.die_count,
-            "station_id": job.station_id,
-        },
-        "counters": journal.counters().to_dict(),
-        "uph": round(journal.uph(), 1),
-        "current_unit": None if unit is None else unit.to_dict(),
-        "last_faults": [f.to_dict() for f in journal.faults(limit=n_faults)],
-    }
 
 
 StatusFn = Callable[[], Mapping[str, Any]]

@@ -36,6 +36,7 @@ Thread-safe (one connection behind a lock): the API thread may read while the cy
 from __future__ import annotations
 
 import json
+import logging
 import math
 import sqlite3
 import threading
@@ -68,6 +69,11 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
+
+log = logging.getLogger(__name__)
+
+#: ``listener(kind, row)``: kind "unit" | "fault" | "event"; see :meth:`Journal.add_listener`
+JournalListener = Callable[[str, Any], None]
 
 
 class JournalError(Exception):
@@ -370,6 +376,31 @@ class Journal:
         self._clock = clock
         self._lock = threading.RLock()
         self._job_id: str | None = None
+        self._listeners: list[JournalListener] = []
+
+    # ---- listeners -----------------------------------------------------------------------
+
+    def add_listener(self, listener: JournalListener) -> Callable[[], None]:
+        """Call ``listener(kind, row)`` after every committed unit change (``"unit"``, the
+        :class:`UnitRecord`), fault (``"fault"``, the :class:`FaultRecord`) and event
+        (``"event"``, the :class:`EventRecord`), in the writing thread; returns the remover.
+        A listener that raises is logged and never fails the write."""
+        with self._lock:
+            self._listeners.append(listener)
+
+        def remove() -> None:
+            with self._lock:
+                if listener in self._listeners:
+                    self._listeners.remove(listener)
+
+        return remove
+
+    def _tell(self, kind: str, row: Any) -> None:
+        for listener in list(self._listeners):
+            try:
+                listener(kind, row)
+            except Exception:
+                log.exception("journal listener failed on %s", kind)
 
     # ---- opening -------------------------------------------------------------------------
 
@@ -601,6 +632,8 @@ class Journal:
             else:
                 unit_id = int(row[0])
             self._set_unit(conn, unit_id, values, now)
+        if self._listeners:
+            self._tell("unit", self.unit(unit_id))
         return unit_id
 
     def update_unit(self, unit_id: int, **fields: Any) -> None:
@@ -610,6 +643,8 @@ class Journal:
             if conn.execute("SELECT 1 FROM units WHERE unit_id=?", (unit_id,)).fetchone() is None:
                 raise JournalMismatchError(f"unit_id {unit_id}: no such unit")
             self._set_unit(conn, unit_id, values, self._clock())
+        if self._listeners:
+            self._tell("unit", self.unit(unit_id))
 
     def _unit_values(self, fields: Mapping[str, Any]) -> dict[str, Any]:
         unknown = sorted(set(fields) - set(UNIT_FIELDS))
@@ -897,7 +932,11 @@ class Journal:
                     _dumps(data, "fault data"),
                 ),
             )
-            return int(cur.lastrowid or 0)
+            fault_id = int(cur.lastrowid or 0)
+        if self._listeners:
+            rows = self._read("SELECT * FROM faults WHERE fault_id=?", (fault_id,))
+            self._tell("fault", FaultRecord(**{**rows[0], "data": _loads(rows[0]["data"])}))
+        return fault_id
 
     def faults(self, limit: int | None = None) -> list[FaultRecord]:
         """The current job's faults, oldest first; with ``limit``, only the last ``limit``."""
@@ -911,11 +950,16 @@ class Journal:
         """Record an event (``wafer_loaded`` W1, ``strip_indexed`` S2, ``resume``, ...)."""
         job_id = self.job_id
         with self._write() as conn:
+            now = self._clock()
             cur = conn.execute(
                 "INSERT INTO events (job_id, kind, ref, time, data) VALUES (?, ?, ?, ?, ?)",
-                (job_id, kind, ref, self._clock(), _dumps(data, f"event {kind} data")),
+                (job_id, kind, ref, now, _dumps(data, f"event {kind} data")),
             )
-            return int(cur.lastrowid or 0)
+            event_id = int(cur.lastrowid or 0)
+        if self._listeners:
+            self._tell("event", EventRecord(event_id=event_id, job_id=job_id, kind=kind, ref=ref,
+                                            time=now, data=dict(data or {})))
+        return event_id
 
     def events(self, kind: str | None = None) -> list[EventRecord]:
         """The current job's events in order (only of ``kind`` if given)."""

@@ -33,6 +33,7 @@ from controller.job.result import JobResult
 from controller.job.runner import JobRunner
 from controller.job.unit_journal import JournalObserver
 from controller.journal import Journal, JournalError
+from controller.station.access import StationAccess
 from controller.station.interlocks import Interlocks
 from controller.station.motion_stop import MotionStopper, StopRecord
 from controller.station.states import StateMachine
@@ -189,6 +190,8 @@ def run_job(
             runner.faults.interlocks = interlocks
             interlocks.start(config.interlocks.poll_s)
             closers.append(interlocks.close)
+            access = StationAccess(sm, journal, interlocks)
+            closers.append(access.close)
             if api:
                 closers.extend(_start_api(config, sm, journal, interlocks, speak))
             if progress:
