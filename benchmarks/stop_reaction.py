@@ -64,7 +64,8 @@ from tests.support.simproc import SimProcess
 
 SEED = 1
 LONG_MM = 50.0  # a move longer than this is "long"
-POLL_S = 0.002  # how often the watcher polls the sim's control endpoint (wall s)
+POLL_S = 0.01  # how often the watcher polls the sim's control endpoint (wall s); faster
+# polling loads the sim (a TCP connection and a JSON reply each) and delays its drives' replies
 
 __all__ = [
     "JobThread",
@@ -211,8 +212,10 @@ class JobThread:
     still runs and the thread joined (RuntimeError if it does not end in ``join_s``)."""
 
     def __init__(self, config: StationConfig, job: Job, machine: StateMachine, *,
-                 operator_timeout_s: float = 3.0, join_s: float = 60.0) -> None:
+                 operator_timeout_s: float = 3.0, join_s: float = 60.0,
+                 nominal: bool = False) -> None:
         self.machine = machine
+        self._nominal = nominal
         self.result: JobResult | None = None
         self.error: BaseException | None = None
         self._join_s = join_s
@@ -223,7 +226,7 @@ class JobThread:
         try:
             self.result = run_job(config, job, machine=self.machine, say=lambda line: None,
                                   operator_timeout_s=operator_timeout_s, api=False,
-                                  progress=False)
+                                  progress=False, nominal=self._nominal)
         except BaseException as exc:  # reported by the caller
             self.error = exc
 
@@ -300,9 +303,11 @@ def cause_for(case: str, machine: StateMachine, wire: SimWire) -> Callable[[], f
 
 def in_process_trials(folder: Path, mode: Mode, cases: Sequence[str], trials: int,
                       poll_s: float | None, debounce_s: float | None,
-                      say: Callable[[str], None]) -> list[Reaction]:
-    """``trials`` of every case, taking turns, on one job in ``mode`` on one sim."""
-    calibration_for(SEED, folder)
+                      say: Callable[[str], None], nominal: bool = True) -> list[Reaction]:
+    """``trials`` of every case, taking turns, on one job in ``mode`` on one sim
+    (``nominal``: on design geometry, no calibration; stopping does not need one)."""
+    if not nominal:
+        calibration_for(SEED, folder)
     machine = StateMachine(mode=mode)
     out: list[Reaction] = []
     with SimProcess("--seed", str(SEED), "--time-scale", "1") as sim:
@@ -314,7 +319,8 @@ def in_process_trials(folder: Path, mode: Mode, cases: Sequence[str], trials: in
             config = dataclasses.replace(
                 config, interlocks=config.interlocks.model_copy(update=changes))
         job = job_with(40)
-        with JobThread(config, job, machine, operator_timeout_s=30.0) as run:
+        with JobThread(config, job, machine, operator_timeout_s=30.0,
+                       nominal=nominal) as run:
             machine.wait_for(State.EXECUTE, 60.0)
             since = wire.now()
             for _ in range(trials):
@@ -332,17 +338,22 @@ def in_process_trials(folder: Path, mode: Mode, cases: Sequence[str], trials: in
 
 
 def write_process_files(folder: Path, ready: Mapping[str, Any], *, dies: int = 4,
-                        xy_mm_s: float | None = None) -> tuple[Path, Path]:
+                        xy_mm_s: float | None = None, watchdog_s: float | None = None,
+                        calibrate: bool = False) -> tuple[Path, Path]:
     """station.toml ([drivers] from the sim's ready line, API on an ephemeral port, X/Y at
-    ``xy_mm_s`` if given) and job.toml for ``chipcell run``, with a calibration, in
-    ``folder``."""
+    ``xy_mm_s`` and every drive's ``watchdog_s`` if given) and job.toml for ``chipcell run``
+    in ``folder``; with ``calibrate``, a calibration file too (else run with ``--nominal``)."""
     folder.mkdir(parents=True, exist_ok=True)
-    calibration_for(SEED, folder)
+    if calibrate:
+        calibration_for(SEED, folder)
     data = station_data(ready)
     data["api"]["port"] = 0
     if xy_mm_s is not None:
         for name in ("x", "y"):
             data["drivers"]["axes"][name]["default_velocity"] = xy_mm_s
+    if watchdog_s is not None:
+        for axis in data["drivers"]["axes"].values():
+            axis["watchdog_s"] = watchdog_s
     station = folder / "station.toml"
     station.write_text(toml_text(data))
     job = folder / "job.toml"
@@ -374,10 +385,10 @@ class Output:
 
 
 @contextlib.contextmanager
-def chipcell_process(station: Path, job: Path) -> Iterator[tuple[subprocess.Popen[bytes],
-                                                                 Output]]:
+def chipcell_process(station: Path, job: Path, *extra: str
+                     ) -> Iterator[tuple[subprocess.Popen[bytes], Output]]:
     """``chipcell run`` as a subprocess; on exit it is continued, killed and reaped."""
-    proc = chipcell_run(station, job, "--no-api", "--no-progress")
+    proc = chipcell_run(station, job, "--no-api", "--no-progress", *extra)
     out = Output(proc)
     try:
         yield proc, out
@@ -413,15 +424,20 @@ def _nozzle(sim: SimProcess) -> dict[str, Any]:
 
 
 def run_process_trial(folder: Path, sig: signal.Signals, *, xy_mm_s: float = 100.0,
-                      settle_s: float = 1.5, carrying: bool = True) -> ProcessTrial:
+                      settle_s: float = 1.5, carrying: bool = True,
+                      watchdog_s: float | None = None, nominal: bool = True) -> ProcessTrial:
     """Start a sim and ``chipcell run``; send ``sig`` mid-way through a long X move (with a
     die on the nozzle if ``carrying``); read the reaction, wait ``settle_s`` wall s (the
-    watchdogs trip meanwhile) and the axes' status and logs. The process is continued,
+    watchdogs trip meanwhile) and the axes' status and logs (``watchdog_s``: every drive's,
+    default the packaged station.toml's; ``nominal``: ``chipcell run --nominal``, no
+    calibration needed). The process is continued,
     killed and reaped before this returns; so is the sim."""
     with SimProcess("--seed", str(SEED), "--time-scale", "1", truth=True) as sim:
         wire = SimWire(sim)
-        station, job = write_process_files(folder, sim.ready, xy_mm_s=xy_mm_s)
-        with chipcell_process(station, job) as (proc, out):
+        station, job = write_process_files(folder, sim.ready, xy_mm_s=xy_mm_s,
+                                           watchdog_s=watchdog_s, calibrate=not nominal)
+        with chipcell_process(station, job, *(["--nominal"] if nominal else [])) as (proc,
+                                                                                   out):
 
             def ready() -> bool:
                 if proc.poll() is not None:

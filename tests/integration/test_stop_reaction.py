@@ -2,15 +2,15 @@
 move stop the X drive within 50 ms of machine time, in Produce, Maintenance and Manual mode.
 
 Each mode runs one job (:func:`controller.job.run.run_job` in a thread, the state machine
-made in that mode) against ``chipcell-sim`` at time scale 1 (machine time = wall time). Once
-X is at speed on a move longer than 50 mm, the door is opened through the sim's control
-endpoint; the reaction is read off the sim's motion log (the door's fault entry -> the
-``stop`` event on X, and -> its ``rest``). The door is then closed and the job brought back
-to Execute (Unhold; in Manual, whose door trip is a Stop: Reset and Start), and on the next
-long X move an Abort is commanded from the test thread (the sim's clock read just before it
-is the command's time).
+made in that mode, on nominal geometry: stopping needs no calibration) against
+``chipcell-sim`` at time scale 1 (machine time = wall time). Once X is at speed on a move
+longer than 50 mm, the door is opened through the sim's control endpoint; the reaction is
+read off the sim's motion log (the door's fault entry -> the ``stop`` event on X, and -> its
+``rest``). The door is then closed and the job brought back to Execute (Unhold; in Manual,
+whose door trip is a Stop: Reset and Start), and on the next long X move an Abort is
+commanded from the test thread (the sim's clock read just before it is the command's time).
 
-The interlocks run with ``poll_s`` 0.01 s and ``debounce_s`` 0.02 s here: the packaged
+The interlocks run with ``poll_s`` 0.01 s and ``debounce_s`` 0.01 s here: the packaged
 station.toml's 0.05 s / 0.05 s put the door's stop at ~100-115 ms (poll phase + debounce +
 the IO read; ``python -m benchmarks.stop_reaction`` measures both), beyond the 50 ms budget.
 """
@@ -23,15 +23,22 @@ from pathlib import Path
 import pytest
 
 from benchmarks.stop_reaction import JobThread, Reaction, SimWire, back_to_execute, react
-from controller.station.states import Command, Mode, State, StateMachine, Transition
-from tests.integration.job_support import calibration_for, job_with, station_config
+from controller.station.states import (
+    Command,
+    CommandRefused,
+    Mode,
+    State,
+    StateMachine,
+    Transition,
+)
+from tests.integration.job_support import job_with, station_config
 from tests.support.simproc import SimProcess
 
 SEED = 1
 BUDGET_MS = 50.0  # cause -> X stop command, machine ms
 #: interlock timing that fits the budget (the packaged defaults do not: see the module doc)
 POLL_S = 0.01
-DEBOUNCE_S = 0.02
+DEBOUNCE_S = 0.01
 #: the most an X stop from 400 mm/s may take to standstill (decel 4000 mm/s^2: 100 ms)
 STANDSTILL_MS = 150.0
 
@@ -44,10 +51,20 @@ def _check(r: Reaction) -> None:
         r.describe()
 
 
+def _abort(wire: SimWire, machine: StateMachine) -> float:
+    """Abort from this thread; the sim's clock just before (the command's machine time)."""
+    t0 = wire.now()
+    machine.command(Command.ABORT, "test: abort mid-move")
+    return t0
+
+
+def _history(seen: list[Transition]) -> str:
+    return "; ".join(f"{t.target.value}" + (f" ({t.reason})" if t.reason else "") for t in seen)
+
+
 @pytest.mark.parametrize("mode", [Mode.PRODUCE, Mode.MAINTENANCE, Mode.MANUAL],
                          ids=lambda m: m.value)
 def test_door_and_abort_stop_x_within_50_ms(tmp_path: Path, mode: Mode) -> None:
-    calibration_for(SEED, tmp_path)
     machine = StateMachine(mode=mode)
     seen: list[Transition] = []
     machine.on_change(seen.append)
@@ -56,20 +73,19 @@ def test_door_and_abort_stop_x_within_50_ms(tmp_path: Path, mode: Mode) -> None:
         config = station_config(tmp_path, sim.ready)
         config = dataclasses.replace(config, interlocks=config.interlocks.model_copy(
             update={"poll_s": POLL_S, "debounce_s": DEBOUNCE_S}))
-        with JobThread(config, job_with(12), machine, operator_timeout_s=3.0) as run:
-            machine.wait_for(State.EXECUTE, 60.0)
-            executing = lambda: machine.state is State.EXECUTE and run.alive  # noqa: E731
-            door = react(wire, "door", mode.value, lambda: wire.fault("door", open=True),
-                         wire.now(), while_=executing)
-            trip = next(t for t in seen if "door open" in t.reason)
-            back_to_execute(machine, wire, "door")
-
-            def abort() -> float:
-                t0 = wire.now()
-                machine.command(Command.ABORT, "test: abort mid-move")
-                return t0
-
-            aborted = react(wire, "abort", mode.value, abort, door.cause_t, while_=executing)
+        with JobThread(config, job_with(12), machine, operator_timeout_s=3.0,
+                       nominal=True) as run:
+            try:
+                reached = machine.wait_for({State.EXECUTE, State.ABORTED}, 60.0)
+                assert reached is State.EXECUTE, "the job never reached Execute"
+                executing = lambda: machine.state is State.EXECUTE and run.alive  # noqa: E731
+                door = react(wire, "door", mode.value, lambda: wire.fault("door", open=True),
+                             wire.now(), while_=executing)
+                back_to_execute(machine, wire, "door")
+                aborted = react(wire, "abort", mode.value, lambda: _abort(wire, machine),
+                                door.cause_t, while_=executing)
+            except (AssertionError, TimeoutError, CommandRefused) as exc:
+                raise AssertionError(f"{exc}; states: {_history(seen)}") from exc
             result = run.end()
     print(door.describe())
     print(aborted.describe())
@@ -79,6 +95,8 @@ def test_door_and_abort_stop_x_within_50_ms(tmp_path: Path, mode: Mode) -> None:
     assert {t.mode for t in seen} == {mode}
     assert any(t.target is State.EXECUTE for t in seen)
     want = State.STOPPING if mode is Mode.MANUAL else State.HOLDING
-    assert (trip.source, trip.target) == (State.EXECUTE, want), trip
+    trip = next((t for t in seen if "door open" in t.reason), None)
+    assert trip is not None and (trip.source, trip.target) == (State.EXECUTE, want), \
+        _history(seen)
     _check(door)
     _check(aborted)
