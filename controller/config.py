@@ -75,7 +75,7 @@ import os
 import tomllib
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -83,6 +83,9 @@ from typing import TYPE_CHECKING, Annotated, Any
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from controller.fault_policy import FaultPolicy, FaultPolicyError
+from controller.line.mqtt_config import MqttConfig
+from controller.line.opcua_config import OpcUaConfig
+from controller.line.secs_config import SecsConfig
 from drivers.config_model import ConfigModel, FieldError, NonEmptyStr, keyed, validate
 
 if TYPE_CHECKING:
@@ -361,6 +364,9 @@ class StationConfig:
     interlocks: InterlockConfig
     api: ApiConfig
     journal_path: Path
+    opcua: OpcUaConfig = field(default_factory=OpcUaConfig)
+    secs: SecsConfig = field(default_factory=SecsConfig)
+    mqtt: MqttConfig = field(default_factory=MqttConfig)
     source: Path | None = None
 
 
@@ -419,6 +425,9 @@ class _StationToml(ConfigModel):
     interlocks: InterlockConfig = InterlockConfig()
     api: _ApiTable = _ApiTable()
     journal: _JournalTable = _JournalTable()
+    opcua: OpcUaConfig = OpcUaConfig()
+    secs: SecsConfig = SecsConfig()
+    mqtt: MqttConfig = MqttConfig()
 
 
 SectionParser = Callable[[Mapping[str, Any]], Any]
@@ -485,6 +494,9 @@ def parse_station_config(
         interlocks=t.interlocks,
         api=ApiConfig(host=t.api.host, port=t.api.port, token=t.api.token_of(env)),
         journal_path=_resolve(base, t.journal.path),
+        opcua=t.opcua,
+        secs=t.secs,
+        mqtt=t.mqtt,
         source=source,
     )
 
