@@ -212,20 +212,25 @@ def test_every_key_of_the_packaged_station_toml_is_read_and_is_the_default(
     with the value written there, and that value is the model's own default."""
     data = tomllib.loads(default_station_text())
     cfg = load_default_station_config(tmp_path)
-    assert set(data) == {"station", "geometry", "calibration", "faults", "cycle", "mapping",
-                         "interlocks", "api", "journal"}
     fresh = parse('[station]\nid = "x"\n')
-    for section in ("cycle", "mapping", "interlocks"):
+    assert {"station", "calibration", "faults", "cycle", "mapping", "interlocks", "api",
+            "journal"} <= set(data)
+    special = {"station", "geometry", "calibration", "faults", "api", "journal"}
+    for section in set(data) - special:  # sections that are models of their own
         for key, value in data[section].items():
-            if key == "timeouts":
+            if isinstance(value, dict):
                 continue
             assert getattr(getattr(cfg, section), key) == value, (section, key)
             assert getattr(getattr(fresh, section), key) == value, (section, key)
     for step, seconds in data["cycle"]["timeouts"].items():
         assert cfg.cycle.timeout(step) == seconds
+    assert cfg.geometry.to_mapping() == {**fresh.geometry.to_mapping(), **data["geometry"]}
     assert cfg.calibration.drift_tolerance_mm == data["calibration"]["drift_tolerance_mm"]
     assert fresh.calibration.drift_tolerance_mm == data["calibration"]["drift_tolerance_mm"]
-    assert cfg.api.port == data["api"]["port"] == fresh.api.port
+    assert cfg.calibration.max_age_s == data["calibration"]["max_age_h"] * 3600.0
+    assert (cfg.api.host, cfg.api.port, cfg.api.token) == (
+        data["api"]["host"], data["api"]["port"], data["api"]["token"])
+    assert (fresh.api.host, fresh.api.port) == (data["api"]["host"], data["api"]["port"])
     assert {name: cfg.faults.to_mapping()[name] for name in data["faults"]} == data["faults"]
 
 
