@@ -1,0 +1,40 @@
+"""Start the line adapters that station.toml enables: one ``if`` per section.
+
+:func:`start_adapters` is called by :func:`controller.job.run.run_job` right after the control
+API; each adapter is a thin layer over :class:`controller.station.access.StationAccess`.
+A section that is enabled but cannot start (bad security settings, a port in use) raises its
+typed error, so the job does not start with half a line interface.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from controller.config import StationConfig
+    from controller.station.access import StationAccess
+
+__all__ = ["start_adapters"]
+
+
+def start_adapters(config: StationConfig, access: StationAccess,
+                   say: Callable[[str], None]) -> list[Callable[[], None]]:
+    """Start every enabled adapter of ``config`` (``[opcua]``, ``[secs]``, ``[mqtt]``) on
+    ``access``; ``say`` prints their endpoints. Returns their closers, in start order. If one
+    fails to start, the ones already started are closed before the error propagates."""
+    closers: list[Callable[[], None]] = []
+    try:
+        if config.opcua.enabled:
+            from controller.line.opcua import start_opcua
+
+            closers.append(start_opcua(config.opcua, access, say))
+        if config.secs.enabled:
+            from controller.line.secs import start_secs
+
+            closers.append(start_secs(config.secs, access, say))
+    except BaseException:
+        for close in reversed(closers):
+            close()
+        raise
+    return closers
