@@ -109,12 +109,15 @@ class SimWire:
 
     def wait_long_move(self, axis: str, since: float, timeout: float,
                        while_: Callable[[], bool] = lambda: True,
-                       min_mm: float = LONG_MM) -> dict[str, Any]:
+                       min_mm: float = LONG_MM,
+                       check: Callable[[], None] = lambda: None) -> dict[str, Any]:
         """The first ``move`` of ``axis`` at ``t >= since`` longer than ``min_mm`` that is
         still under way (no ``stop`` / ``rest`` after it) while ``while_()`` holds; then wait
-        until the axis is at (0.95 of) the commanded speed. TimeoutError otherwise."""
+        until the axis is at (0.95 of) the commanded speed. TimeoutError otherwise;
+        ``check()`` runs at every poll and may raise to give up early."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
+            check()
             events = self.events(axis, since)
             for i, e in enumerate(events):
                 if e["event"] != "move" or e.get("detail") != "move":
@@ -439,13 +442,17 @@ def run_process_trial(folder: Path, sig: signal.Signals, *, xy_mm_s: float = 100
         with chipcell_process(station, job, *(["--nominal"] if nominal else [])) as (proc,
                                                                                    out):
 
-            def ready() -> bool:
+            def alive() -> None:
                 if proc.poll() is not None:
-                    raise RuntimeError(f"chipcell run exited ({proc.returncode}):\n{out.text}")
+                    out.join(5)
+                    raise RuntimeError(f"chipcell run exited ({proc.returncode}) before the "
+                                       f"move:\n{out.text}")
+
+            def ready() -> bool:
                 return not carrying or _nozzle(sim).get("carrying") is not None
 
             try:
-                wire.wait_long_move("x", 0.0, 90.0, ready)
+                wire.wait_long_move("x", 0.0, 90.0, ready, check=alive)
             except TimeoutError as exc:
                 raise TimeoutError(f"{exc}; chipcell run said:\n{out.text}") from exc
             before = _nozzle(sim)
