@@ -60,9 +60,14 @@ class CalibrationLike(Protocol):
 
 
 class CycleObserver(Protocol):
-    """Hooks for the journal and the live display; ``step_started`` runs before the step acts."""
+    """Hooks for the journal and the live display; ``step_started`` runs before the step acts;
+    ``frame`` hears every usable frame :meth:`CycleContext.grab` returns (``camera`` "top" or
+    "bottom"; keep it quick and do not modify ``image``); an observer without ``frame`` is
+    not told of frames."""
 
     def step_started(self, unit: UnitState, step: str) -> None: ...
+
+    def frame(self, camera: str, step: str, image: np.ndarray) -> None: ...
 
     def step_done(self, unit: UnitState, step: str, seconds: float) -> None: ...
 
@@ -71,6 +76,9 @@ class CycleObserver(Protocol):
 
 class NullObserver:
     def step_started(self, unit: UnitState, step: str) -> None:
+        pass
+
+    def frame(self, camera: str, step: str, image: np.ndarray) -> None:
         pass
 
     def step_done(self, unit: UnitState, step: str, seconds: float) -> None:
@@ -176,6 +184,9 @@ class CycleContext:
                                        {"camera": what, "step": step}))
                 continue
             if image.size and float(image.max()) > 8.0:
+                frame_hook = getattr(self.observer, "frame", None)  # optional for observers
+                if frame_hook is not None:
+                    frame_hook(what, step, image)
                 return image
             last = ValueError("black frame")
             self.incidents.append((FaultClass.CAMERA_FRAME,

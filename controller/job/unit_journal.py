@@ -54,6 +54,13 @@ class JournalObserver:
         for obs in self.also:
             obs.step_started(unit, step)
 
+    def frame(self, camera: str, step: str, image: Any) -> None:
+        """Pass a grabbed frame on to the ``also`` observers that take frames (not journaled)."""
+        for obs in self.also:
+            hook = getattr(obs, "frame", None)
+            if hook is not None:
+                hook(camera, step, image)
+
     def step_done(self, unit: UnitState, step: str, seconds: float) -> None:
         if self.open_step is not None:
             self.journal.end_step(self.open_step, StepStatus.DONE, {"seconds": seconds})
