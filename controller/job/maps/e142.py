@@ -59,6 +59,13 @@ def _child(elem: ET.Element, name: str, src: Path, where: str, required: bool = 
     return found[0] if found else None
 
 
+def _need(elem: ET.Element, name: str, src: Path, where: str) -> ET.Element:
+    found = _children(elem, name)
+    if not found:
+        raise MapError(f"{src}: {where}: no <{name}> element")
+    return found[0]
+
+
 def _int_attr(elem: ET.Element, name: str, src: Path, where: str, ge: int = 0) -> int:
     text = elem.get(name)
     try:
@@ -107,8 +114,7 @@ def _norm(code: str, bin_type: str) -> str:
 
 
 def _pick_map(root: ET.Element, src: Path, wafer_id: str | None) -> ET.Element:
-    maps_elem = _child(root, "SubstrateMaps", src, "MapData")
-    assert maps_elem is not None
+    maps_elem = _need(root, "SubstrateMaps", src, "MapData")
     maps = _children(maps_elem, "SubstrateMap")
     if not maps:
         raise MapError(f"{src}: MapData/SubstrateMaps: no <SubstrateMap> element")
@@ -224,8 +230,7 @@ def parse_e142(data: bytes, src: Path, bin_table: Mapping[str, BinClass] | None 
     layout = _layout(root, smap.get("LayoutSpecifier", ""), src)
     pitch = None
     if layout is not None:
-        dim = _child(layout, "Dimension", src, f"Layout {layout.get('LayoutId')!r}")
-        assert dim is not None
+        dim = _need(layout, "Dimension", src, f"Layout {layout.get('LayoutId')!r}")
         lw = f"Layout {layout.get('LayoutId')!r}/Dimension"
         n_cols, n_rows = _int_attr(dim, "X", src, lw, 1), _int_attr(dim, "Y", src, lw, 1)
         pitch = _pitch(layout, src)
@@ -269,15 +274,14 @@ def parse_e142(data: bytes, src: Path, bin_table: Mapping[str, BinClass] | None 
     for k, ref in enumerate(_children(ref_root, "ReferenceDevice") if ref_root is not None
                             else []):
         rw = f"{where}/Overlay/ReferenceDevices/ReferenceDevice[{k + 1}]"
-        coords = _child(ref, "Coordinates", src, rw)
-        assert coords is not None
+        coords = _need(ref, "Coordinates", src, rw)
         x, y = _int_attr(coords, "X", src, rw), _int_attr(coords, "Y", src, rw)
         if x >= n_cols or y >= n_rows:
             raise MapError(f"{src}: {rw}: ({x}, {y}) is outside the {n_cols} x {n_rows} map")
-        cell = die_map.cell(x, y)
-        if rows[cell[0]][cell[1]] is None:
+        rc = die_map.cell(x, y)
+        if rows[rc[0]][rc[1]] is None:
             raise MapError(f"{src}: {rw}: ({x}, {y}) is a cell without a die (NullBin)")
-        refs.append(cell)
+        refs.append(rc)
     lot = ""
     subs = _child(root, "Substrates", src, "MapData", required=False)
     for sub in _children(subs, "Substrate") if subs is not None else []:

@@ -1,0 +1,259 @@
+"""E142 and SINF wafer maps: round trips of maps written here, and refusals of bad ones
+(bad rows, unknown bins, the wrong size, broken XML), each naming the file and the place."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from controller.job.maps import (
+    BinClass,
+    DieMap,
+    MapError,
+    parse_bin_table,
+    read_e142,
+    read_map,
+    read_sinf,
+    write_e142,
+    write_sinf,
+)
+
+G, B, S = BinClass.GOOD, BinClass.BAD, BinClass.SKIP
+
+
+def sample_map(path: Path) -> DieMap:
+    """4 x 5 map: a corner without a die, two bad dies, one skip bin, two reference dies."""
+    bins = (
+        (None, "01", "01", "01", "01"),
+        ("01", "0B", "01", "01", "01"),
+        ("01", "01", "01", "0C", "01"),
+        ("01", "01", "FE", "01", "01"),
+    )
+    return DieMap(source=path, format="e142", wafer_id="W7", lot_id="LOT42", rows=4, cols=5,
+                  bins=bins, classes={"01": G, "0B": B, "0C": B, "FE": S},
+                  reference_dies=((1, 0), (3, 4)), pitch_mm=(1.2, 1.2),
+                  origin_location="LowerLeft", axis_direction="UpRight",
+                  descriptions={"01": "pass", "0B": "open", "0C": "short", "FE": "edge"})
+
+
+E142_HEAD = """<?xml version="1.0" encoding="UTF-8"?>
+<MapData xmlns="urn:semi-org:xsd.E142-1.V1005.SubstrateMap">
+  <Layouts>
+    <Layout LayoutId="Devices" DefaultUnits="um">
+      <Dimension X="3" Y="2"/>
+      <StepSize X="1200" Y="1300"/>
+    </Layout>
+  </Layouts>
+  <SubstrateMaps>
+    <SubstrateMap SubstrateType="Wafer" SubstrateId="W2" LayoutSpecifier="WaferLayout/Devices"
+                  OriginLocation="UpperLeft" AxisDirection="DownRight">
+      <Overlay MapName="SortGrade" MapVersion="1">
+        <ReferenceDevices>
+          <ReferenceDevice Name="A"><Coordinates X="2" Y="1"/></ReferenceDevice>
+        </ReferenceDevices>
+        <BinCodeMap BinType="{bin_type}" NullBin="{null}">
+          <BinDefinitions>
+            <BinDefinition BinCode="{good}" BinQuality="Pass" BinDescription="good"/>
+            <BinDefinition BinCode="{bad}" BinQuality="Fail" BinDescription="bad"/>
+          </BinDefinitions>
+{rows}
+        </BinCodeMap>
+      </Overlay>
+    </SubstrateMap>
+  </SubstrateMaps>
+</MapData>
+"""
+
+
+def e142_text(rows: list[str], bin_type: str = "HexaDecimal", good: str = "01",
+              bad: str = "0B", null: str = "FF") -> str:
+    body = "\n".join(f"          <BinCode>{r}</BinCode>" for r in rows)
+    return E142_HEAD.format(bin_type=bin_type, good=good, bad=bad, null=null, rows=body)
+
+
+def test_e142_round_trip_keeps_grid_bins_classes_references_and_pitch(tmp_path: Path) -> None:
+    original = sample_map(tmp_path / "W7.xml")
+    write_e142(original, tmp_path / "W7.xml")
+    back = read_map(tmp_path / "W7.xml")
+    assert back.format == "e142"
+    assert (back.wafer_id, back.lot_id, back.rows, back.cols) == ("W7", "LOT42", 4, 5)
+    assert back.bins == original.bins
+    assert dict(back.classes) == {"01": G, "0B": B, "0C": B, "FE": B}  # written Fail
+    assert back.reference_dies == original.reference_dies
+    assert back.pitch_mm == pytest.approx((1.2, 1.2))
+    assert (back.origin_location, back.axis_direction) == ("LowerLeft", "UpRight")
+    # logical coordinates: origin lower left, Y up -> listing row 3 is Y 0
+    assert back.logical(3, 0) == (0, 0) and back.cell(4, 3) == (0, 4)
+    assert back.cells(B) == {(1, 1), (2, 3), (3, 2)}
+    assert back.bin_class(0, 0) is S  # no die
+
+
+def test_e142_round_trip_with_a_bin_table_overrides_the_map_qualities(tmp_path: Path) -> None:
+    write_e142(sample_map(tmp_path / "m.xml"), tmp_path / "m.xml")
+    table = parse_bin_table({"01": "good", "0b": "bad", "0C": "bad", "FE": "skip"}, "wafer.bins")
+    back = read_e142(tmp_path / "m.xml", table)
+    assert back.cells(S) == {(0, 0), (3, 2)}
+    assert back.counts() == {"good": 16, "bad": 2, "skip": 2}
+
+
+def test_sinf_round_trip(tmp_path: Path) -> None:
+    original = sample_map(tmp_path / "W7.sinf")
+    original = DieMap(**{**original.__dict__, "origin_location": "UpperLeft",
+                         "axis_direction": "DownRight", "reference_dies": ((1, 0),)})
+    write_sinf(original, tmp_path / "W7.sinf", device="RFID-1")
+    back = read_map(tmp_path / "W7.sinf")
+    assert back.format == "sinf"
+    assert (back.wafer_id, back.lot_id, back.rows, back.cols) == ("W7", "LOT42", 4, 5)
+    assert back.bins == original.bins
+    assert back.classes["01"] is G and back.classes["0B"] is B and back.classes["FE"] is B
+    assert back.reference_dies == ((1, 0),)
+    assert back.pitch_mm == pytest.approx((1.2, 1.2))
+
+
+def test_sinf_reference_bin_uninspected_and_mil_units(tmp_path: Path) -> None:
+    path = tmp_path / "p.txt"
+    path.write_text("DEVICE:X\nLOT:L\nWAFER:W3\nFNLOC:180\nROWCT:2\nCOLCT:3\nBCEQU:01,02\n"
+                    "DUTMS:mil\nXDIES:40\nYDIES:50\nRowData:FF 01 02\nRowData:__ @@ 0B\n")
+    m = read_sinf(path)
+    assert m.reference_dies == ((0, 0),)
+    assert m.bin_class(0, 0) is S and m.bin_class(1, 1) is S and m.bin_class(1, 0) is S
+    assert m.bin_class(0, 2) is G and m.bin_class(1, 2) is B
+    assert m.pitch_mm == pytest.approx((1.016, 1.27))
+
+
+def test_e142_ascii_and_decimal_bin_types(tmp_path: Path) -> None:
+    p = tmp_path / "a.xml"
+    p.write_text(e142_text(["PPF", ".PP"], "Ascii", "P", "F", "."))
+    m = read_map(p)
+    assert m.bins == (("P", "P", "F"), (None, "P", "P"))
+    assert m.pitch_mm == pytest.approx((1.2, 1.3))
+    assert m.reference_dies == ((1, 2),)
+    p.write_text(e142_text(["1 1 7", "255, 1, 1"], "Decimal", "1", "7", "255"))
+    assert read_map(p).bins == (("1", "1", "7"), (None, "1", "1"))
+
+
+@pytest.mark.parametrize(
+    ("rows", "needle"),
+    [
+        (["010101", "01010"], "BinCode[2]: not a row of 2-digit hexadecimal"),
+        (["010101", "0101"], "BinCode[2]: 2 bins, the map has X=3"),
+        (["010101"], "1 BinCode rows, the layout has Y=2"),
+        (["010101", "01010101"], "BinCode[2]: 4 bins"),
+        (["0101ZZ", "010101"], "BinCode[1]: not a row of 2-digit hexadecimal"),
+        (["010101", "01AA01"], "BinCode[2], bin 2: unknown bin code 'AA'"),
+    ],
+)
+def test_e142_bad_rows_wrong_size_and_unknown_bins_are_refused(
+        tmp_path: Path, rows: list[str], needle: str) -> None:
+    p = tmp_path / "bad.xml"
+    p.write_text(e142_text(rows))
+    with pytest.raises(MapError) as info:
+        read_map(p)
+    assert str(info.value).startswith(str(p)), info.value
+    assert needle in str(info.value)
+
+
+def test_e142_bin_not_in_the_bin_table(tmp_path: Path) -> None:
+    p = tmp_path / "t.xml"
+    p.write_text(e142_text(["01010B", "010101"]))
+    with pytest.raises(MapError, match=r"BinCode\[1\], bin 3: bin code '0B' is not in the bin "
+                                       r"table"):
+        read_map(p, {"01": G})
+
+
+def test_broken_xml_names_line_and_column(tmp_path: Path) -> None:
+    p = tmp_path / "broken.xml"
+    p.write_text(e142_text(["010101", "010101"]).replace("</BinCodeMap>", "</BinCodeMapp>"))
+    with pytest.raises(MapError, match=r"broken.xml: line \d+, column \d+: broken XML"):
+        read_map(p)
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (("MapData", "Mapdata"), "root element is <Mapdata>"),
+        (('AxisDirection="DownRight"', 'AxisDirection="UpRight"'), "points away from the map"),
+        (('OriginLocation="UpperLeft"', 'OriginLocation="Centre"'), "OriginLocation 'Centre'"),
+        (('BinType="HexaDecimal"', 'BinType="Octal"'), "BinType 'Octal'"),
+        (('LayoutSpecifier="WaferLayout/Devices"', 'LayoutSpecifier="X/Chips"'),
+         "no Layout with LayoutId 'Chips'"),
+        (('<Coordinates X="2" Y="1"/>', '<Coordinates X="3" Y="1"/>'), "outside the 3 x 2 map"),
+        (('<Coordinates X="2" Y="1"/>', '<Coordinates X="0" Y="1"/>'), "without a die"),
+        (('BinQuality="Pass"', 'BinQuality="Maybe"'), "has no BinQuality Pass or Fail"),
+        (('DefaultUnits="um"', 'DefaultUnits="furlong"'), "DefaultUnits 'furlong'"),
+        (('<StepSize X="1200"', '<StepSize X="-3"'), "StepSize: attribute X must be > 0"),
+    ],
+)
+def test_e142_bad_elements_are_named(tmp_path: Path, change: tuple[str, str],
+                                     needle: str) -> None:
+    p = tmp_path / "e.xml"
+    text = e142_text(["010101", "FF0101"])
+    assert change[0] in text
+    p.write_text(text.replace(*change))
+    with pytest.raises(MapError) as info:
+        read_map(p)
+    assert needle in str(info.value) and str(p) in str(info.value)
+
+
+SINF_OK = "WAFER:W1\nROWCT:2\nCOLCT:3\nBCEQU:01\nRowData:01 01 01\nRowData:01 0B 01\n"
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        (SINF_OK.replace("RowData:01 0B 01", "RowData:01 0B"), "line 6: RowData has 2 bins"),
+        (SINF_OK.replace("RowData:01 0B 01\n", ""), "1 RowData lines, ROWCT is 2"),
+        (SINF_OK.replace("0B", "X!"), "line 6: bad bin code 'X!'"),
+        (SINF_OK.replace("ROWCT:2", "ROWCT:two"), "line 2: ROWCT must be an integer"),
+        (SINF_OK.replace("COLCT:3\n", ""), "no COLCT line"),
+        (SINF_OK + "LOT:late\n", "line 7: header key LOT after the RowData"),
+        (SINF_OK.replace("WAFER:W1", "WAFER W1"), "line 1: not a KEY:value line"),
+        (SINF_OK + "", None),
+        ("DIECT:5\n" + SINF_OK, "line 1: DIECT is 5, the rows hold 6 dies"),
+        ("REFPX:7\nREFPY:0\n" + SINF_OK, "reference die (7, 0) is outside"),
+    ],
+)
+def test_sinf_bad_rows_and_keys_name_the_line(tmp_path: Path, text: str,
+                                              needle: str | None) -> None:
+    p = tmp_path / "m.sinf"
+    p.write_text(text)
+    if needle is None:
+        assert read_map(p).cells(B) == {(1, 1)}
+        return
+    with pytest.raises(MapError) as info:
+        read_map(p)
+    assert str(info.value).startswith(str(p)) and needle in str(info.value), info.value
+
+
+def test_sinf_unknown_bin_with_a_bin_table(tmp_path: Path) -> None:
+    p = tmp_path / "m.sinf"
+    p.write_text(SINF_OK)
+    with pytest.raises(MapError, match=r"line 6, bin 2: bin code '0B' is not in the bin table"):
+        read_map(p, {"01": G})
+
+
+def test_neither_format_missing_file_and_bad_bin_tables(tmp_path: Path) -> None:
+    p = tmp_path / "W1.xml"
+    p.write_text("hello\n")
+    with pytest.raises(MapError, match="neither an E142 XML map nor a SINF map"):
+        read_map(p)
+    with pytest.raises(MapError, match="cannot read"):
+        read_map(tmp_path / "nope.xml")
+    with pytest.raises(MapError, match=r"wafer.bins.01: must be good, bad or skip"):
+        parse_bin_table({"01": "fine"}, "wafer.bins")
+    with pytest.raises(MapError, match="non-empty table"):
+        parse_bin_table([], "wafer.bins")
+
+
+def test_several_substrate_maps_need_the_wafer_id(tmp_path: Path) -> None:
+    text = e142_text(["010101", "010101"])
+    block = text[text.index("    <SubstrateMap "):text.index("  </SubstrateMaps>")]
+    two = text.replace(block, block + block.replace('SubstrateId="W2"', 'SubstrateId="W3"'))
+    p = tmp_path / "lot.xml"
+    p.write_text(two)
+    with pytest.raises(MapError, match=r"2 substrate maps \(W2, W3\)"):
+        read_map(p)
+    assert read_map(p, wafer_id="W3").wafer_id == "W3"
+    with pytest.raises(MapError, match="no SubstrateMap of wafer 'W9'"):
+        read_map(p, wafer_id="W9")
