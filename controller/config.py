@@ -54,8 +54,8 @@ Sections (all optional except ``[station]``; defaults shown)::
 
     [interlocks]
     supply_min_kpa = 60.0             # vacuum supply below this: Hold
-    debounce_s = 0.05                 # a condition must persist this long to act
-    poll_s = 0.05                     # interlock polling period
+    debounce_s = 0.02                 # a condition must persist this long to act
+    poll_s = 0.01                     # interlock polling period
 
     [api]
     host = "127.0.0.1"                # control API bind address
@@ -321,8 +321,8 @@ class InterlockConfig(ConfigModel):
     """Interlock thresholds (kPa) and timing (s)."""
 
     supply_min_kpa: Annotated[float, Field(ge=0, le=200)] = 60.0
-    debounce_s: Annotated[float, Field(ge=0, le=10)] = 0.05
-    poll_s: Annotated[float, Field(gt=0, le=10)] = 0.05
+    debounce_s: Annotated[float, Field(ge=0, le=10)] = 0.02
+    poll_s: Annotated[float, Field(gt=0, le=10)] = 0.01
 
 
 @dataclass(frozen=True)

@@ -102,7 +102,7 @@ class Interlocks:
         read: Callable[[], SafetyReading],
         *,
         supply_min_kpa: float = 60.0,
-        debounce_s: float = 0.05,
+        debounce_s: float = 0.02,
         max_read_failures: int = 3,
         clock: Callable[[], float] = time.monotonic,
         on_trip: Callable[[Trip], None] | None = None,
