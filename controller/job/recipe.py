@@ -22,6 +22,18 @@ Checked when loaded, before anything moves: a missing, unknown or out-of-range k
     bad = []                     # [row, col] dies known bad (e.g. prober map): never picked
     skip = []                    # [row, col] dies not to pick in this job
     order = "serpentine"         # pick order: "rows" or "serpentine"
+    # map = "W1.xml"             # or: the prober's wafer map, E142 XML or SINF (told apart by
+    #                            #   content; path relative to job.toml). It then gives rows,
+    #                            #   cols, pitch (unless the file has none: pitch_mm), the row
+    #                            #   and col directions (from its Orientation), the reference
+    #                            #   dies (when it names >= 2; else reference_dies), bad and
+    #                            #   skip dies; those keys are refused beside it, except skip
+    #                            #   (added to the map's). origin_mm is then the nominal centre
+    #                            #   of the map's logical origin die (X 0, Y 0); id defaults to
+    #                            #   the map's wafer id and must match it when given.
+    # bins = { "01" = "good", "0B" = "bad", "FF" = "skip" }   # bin table (with map): every
+    #                            #   bin code of the map, good | bad | skip; without it E142
+    #                            #   BinQuality Pass/Fail, SINF BCEQU good, FF/@@ skip, else bad
 
     [substrate]
     rows = 2                     # sites per strip: rows x cols, ids "S<strip>-<index:02>",
@@ -50,6 +62,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.config import TableReader
+from controller.job.maps import BinClass, DieMap, MapError, parse_bin_table, read_map
 
 __all__ = [
     "DieModelSpec",
@@ -71,6 +84,12 @@ DIRECTIONS: Mapping[str, tuple[float, float]] = {
     "-y": (0.0, -1.0),
 }
 _MAX_GRID = 1000
+#: machine (row_direction, col_direction) of a map drawn at E142 Orientation 0/90/180/270
+#: (deg, the map turned clockwise seen from above; at 0 its top is +y, its right +x)
+MAP_DIRECTIONS: Mapping[int, tuple[str, str]] = {
+    0: ("-y", "+x"), 90: ("-x", "-y"), 180: ("+y", "-x"), 270: ("+x", "+y")}
+#: keys a wafer map gives, refused beside ``[wafer] map``
+_MAP_KEYS = ("rows", "cols", "row_direction", "col_direction", "bad")
 _MAX_DIES = 1_000_000
 
 
@@ -113,6 +132,7 @@ class WaferMap:
     bad: frozenset[RowCol]
     skip: frozenset[RowCol]
     order: str
+    die_map: DieMap | None = None  # the prober's map the grid came from, if any
 
     def position(self, row: int, col: int) -> tuple[float, float]:
         """Nominal machine (x, y) mm of die (row, col) (before wafer mapping)."""
@@ -267,24 +287,29 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
     """Check a parsed job.toml mapping; ``base`` resolves a relative template path."""
     top = TableReader(data, "", RecipeError)
 
+    map_digest = ""
     with top.section("wafer") as w:
-        wafer_id = w.string("id", nonempty=True)
-        if any(ch.isspace() for ch in wafer_id):
-            raise RecipeError(f"wafer.id: must not contain spaces, got {wafer_id!r}")
-        rows = w.integer("rows", ge=1, le=_MAX_GRID)
-        cols = w.integer("cols", ge=1, le=_MAX_GRID)
-        pitch = w.number("pitch_mm", gt=0.0, le=100.0)
-        origin = w.pair("origin_mm")
-        row_dir, col_dir = _directions(w)
-        refs = _cells(w, "reference_dies", rows, cols, _default_refs(rows, cols))
-        if len(set(refs)) < 2 and rows * cols > 1:
-            raise RecipeError("wafer.reference_dies: need at least 2 distinct dies")
-        bad = frozenset(_cells(w, "bad", rows, cols, []))
-        skip = frozenset(_cells(w, "skip", rows, cols, []))
-        order = w.string("order", "serpentine", choices=("rows", "serpentine"))
-    wafer = WaferMap(
-        wafer_id, rows, cols, pitch, origin, row_dir, col_dir, tuple(refs), bad, skip, order
-    )
+        if w.has("map"):
+            wafer, map_digest = _wafer_from_map(w, base)
+            rows, cols, pitch = wafer.rows, wafer.cols, wafer.pitch_mm
+            bad, skip = wafer.bad, wafer.skip
+        else:
+            if w.has("bins"):
+                raise RecipeError("wafer.bins: a bin table needs a wafer map (wafer.map)")
+            wafer_id = _wafer_id(w.string("id", nonempty=True))
+            rows = w.integer("rows", ge=1, le=_MAX_GRID)
+            cols = w.integer("cols", ge=1, le=_MAX_GRID)
+            pitch = w.number("pitch_mm", gt=0.0, le=100.0)
+            origin = w.pair("origin_mm")
+            row_dir, col_dir = _directions(w)
+            refs = _cells(w, "reference_dies", rows, cols, _default_refs(rows, cols))
+            if len(set(refs)) < 2 and rows * cols > 1:
+                raise RecipeError("wafer.reference_dies: need at least 2 distinct dies")
+            bad = frozenset(_cells(w, "bad", rows, cols, []))
+            skip = frozenset(_cells(w, "skip", rows, cols, []))
+            order = w.string("order", "serpentine", choices=("rows", "serpentine"))
+            wafer = WaferMap(wafer_id, rows, cols, pitch, origin, row_dir, col_dir, tuple(refs),
+                             bad, skip, order)
 
     with top.section("substrate") as s:
         s_rows = s.integer("rows", ge=1, le=_MAX_GRID)
@@ -335,7 +360,88 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
             )
 
     top.finish()
-    return Job(job_id, die_count, wafer, substrate, die, _digest(data), source)
+    digest = _digest({**data, "_map_sha256": map_digest} if map_digest else data)
+    return Job(job_id, die_count, wafer, substrate, die, digest, source)
+
+
+def _wafer_id(wafer_id: str, where: str = "wafer.id") -> str:
+    if not wafer_id.strip() or any(ch.isspace() for ch in wafer_id):
+        raise RecipeError(f"{where}: must be non-empty without spaces, got {wafer_id!r}")
+    return wafer_id
+
+
+def _wafer_from_map(w: TableReader, base: Path) -> tuple[WaferMap, str]:
+    """``[wafer]`` with ``map``: the grid from the map file (see the module doc); returns the
+    wafer and the SHA-256 of the map file (part of the recipe digest)."""
+    for key in _MAP_KEYS:
+        if w.has(key):
+            raise RecipeError(f"{w.key(key)}: given by the wafer map (wafer.map); remove it")
+    path = w.path("map", base)
+    bins: dict[str, BinClass] | None = None
+    if w.has("bins"):
+        try:
+            bins = parse_bin_table(w.raw("bins"), w.key("bins"))
+        except MapError as exc:
+            raise RecipeError(str(exc)) from exc
+    wanted_id = w.string("id", "") or None
+    try:
+        die_map = read_map(path, bins, wafer_id=wanted_id)
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    except MapError as exc:
+        raise RecipeError(f"wafer.map: {exc}") from exc
+    except OSError as exc:
+        raise RecipeError(f"wafer.map: {path}: cannot read: {exc.strerror or exc}") from exc
+    where = f"wafer.map: {path}"
+    wafer_id = wanted_id or _wafer_id(die_map.wafer_id, f"{where}: wafer id")
+    if wanted_id is not None and die_map.wafer_id and die_map.wafer_id != wanted_id:
+        raise RecipeError(f"wafer.id: {wanted_id!r}, the map is of wafer {die_map.wafer_id!r}")
+    _wafer_id(wafer_id)
+    rows, cols = die_map.rows, die_map.cols
+    if rows > _MAX_GRID or cols > _MAX_GRID:
+        raise RecipeError(f"{where}: {rows} x {cols} dies, at most {_MAX_GRID} x {_MAX_GRID}")
+    if die_map.pitch_mm is not None:
+        px, py = die_map.pitch_mm
+        if abs(px - py) > 1e-6 * max(px, py):
+            raise RecipeError(f"{where}: die step {px:g} x {py:g} mm: only a square pitch is "
+                              "supported")
+        if w.has("pitch_mm") and abs(w.number("pitch_mm") - px) > 1e-6 * px:
+            raise RecipeError(f"wafer.pitch_mm: {w.number('pitch_mm')}, the map's die step is "
+                              f"{px:g} mm; remove the key or correct the map")
+        pitch = px
+        if not 0.0 < pitch <= 100.0:
+            raise RecipeError(f"{where}: die step {pitch:g} mm is outside (0, 100]")
+    else:
+        pitch = w.number("pitch_mm", gt=0.0, le=100.0)
+    row_dir, col_dir = MAP_DIRECTIONS[die_map.orientation_deg]
+    ox, oy = w.pair("origin_mm")
+    r0, c0 = die_map.cell(0, 0)
+    rx, ry = DIRECTIONS[row_dir]
+    cx, cy = DIRECTIONS[col_dir]
+    origin = (ox - pitch * (r0 * rx + c0 * cx), oy - pitch * (r0 * ry + c0 * cy))
+    if len(set(die_map.reference_dies)) >= 2:
+        if w.has("reference_dies"):
+            raise RecipeError("wafer.reference_dies: given by the wafer map (wafer.map), which "
+                              f"names {len(die_map.reference_dies)}; remove the key")
+        refs = list(dict.fromkeys(die_map.reference_dies))
+    elif rows * cols > 1:
+        if not w.has("reference_dies"):
+            raise RecipeError(f"wafer.reference_dies: {where} names "
+                              f"{len(die_map.reference_dies)} reference die(s); give at least "
+                              "2 here")
+        refs = _cells(w, "reference_dies", rows, cols, [])
+        if len(set(refs)) < 2:
+            raise RecipeError("wafer.reference_dies: need at least 2 distinct dies")
+    else:
+        refs = [(0, 0)]
+    for r, c in refs:
+        if die_map.bins[r][c] is None:
+            raise RecipeError(f"wafer.reference_dies: die [{r}, {c}] is a cell without a die "
+                              f"in {path}")
+    bad = die_map.cells(BinClass.BAD)
+    skip = die_map.cells(BinClass.SKIP) | frozenset(_cells(w, "skip", rows, cols, []))
+    order = w.string("order", "serpentine", choices=("rows", "serpentine"))
+    return WaferMap(wafer_id, rows, cols, pitch, origin, row_dir, col_dir, tuple(refs),
+                    bad, skip, order, die_map), digest
 
 
 def _default_refs(rows: int, cols: int) -> list[list[int]]:
