@@ -51,6 +51,8 @@ Sections (all optional except ``[station]``; defaults shown)::
                                       #   else the station holds
     max_consecutive_not_found = 3     # that many die-not-found results in a row hold the
                                       #   station: the map or the teach is suspect
+    max_map_mismatches = 5            # more dies than this that the wafer map calls good but
+                                      #   vision finds inked or missing hold the station
 
     [interlocks]
     supply_min_kpa = 60.0             # vacuum supply below this: Hold
@@ -310,11 +312,13 @@ class CycleConfig(ConfigModel):
 
 class MappingConfig(ConfigModel):
     """Wafer mapping ([mapping]): teach search radius (mm), the largest residual (mm) of the
-    reference dies against the map, and how many die-not-found in a row hold the station."""
+    reference dies against the map, how many die-not-found in a row hold the station, and how
+    many disagreements with the prober's wafer map (``[wafer] map``) are tolerated."""
 
     teach_search_radius_mm: Annotated[float, Field(gt=0, le=5)] = 0.4
     max_residual_mm: Annotated[float, Field(gt=0, le=1)] = 0.030
     max_consecutive_not_found: Annotated[int, Field(ge=1, le=1000)] = 3
+    max_map_mismatches: Annotated[int, Field(ge=0, le=1_000_000)] = 5
 
 
 class InterlockConfig(ConfigModel):
