@@ -24,11 +24,13 @@ def start_adapters(config: StationConfig, access: StationAccess,
     ``access``; ``say`` prints their endpoints. Returns their closers, in start order. If one
     fails to start, the ones already started are closed before the error propagates."""
     closers: list[Callable[[], None]] = []
+    base = config.source.parent if config.source is not None else None
     try:
         if config.opcua.enabled:
             from controller.line.opcua import start_opcua
 
-            closers.append(start_opcua(config.opcua, access, say))
+            closers.append(start_opcua(config.opcua, access, say, station_id=config.station_id,
+                                       base=base))
         if config.secs.enabled:
             from controller.line.secs import start_secs
 
