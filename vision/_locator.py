@@ -30,6 +30,11 @@ from vision import _similarity as sim
 from vision.match import Match
 
 _FORMAT = 3  # bump when the pickled model layout changes
+#: voting-level Canny thresholds, as fractions of the template's median edge strength
+EDGE_FLOOR_HIGH = 0.5
+EDGE_FLOOR_LOW = 0.3
+#: at most this many voting edge points per voting-level pixel (the strongest are kept)
+MAX_VOTING_POINTS_PER_PX = 0.05
 
 
 @dataclass(frozen=True)
@@ -225,14 +230,28 @@ class Locator:
     def _image_edges(
         self, top: np.ndarray
     ) -> tuple[edges.EdgePoints, np.ndarray, np.ndarray, np.ndarray]:
-        """Edge points, gradients and gradient magnitude of the image at the voting level."""
+        """Edge points, gradients and gradient magnitude of the image at the voting level.
+
+        The number of voting points is bounded whatever the scene: Canny's non-maximum
+        suppression, hysteresis thresholds with a contrast floor relative to the template's
+        own median edge strength (``EDGE_FLOOR_HIGH`` / ``EDGE_FLOOR_LOW`` of it, so fine
+        texture and anti-aliasing steps weaker than the die's edges do not vote however clean
+        the frame), and the noise (4 / 2 noise levels). Beyond ``MAX_VOTING_POINTS_PER_PX``
+        points per image pixel (very cluttered frames) only the strongest are kept.
+        """
         gx, gy = edges.gradient(top)
         mag = edges.magnitude(gx, gy)
         noise = edges.noise_gradient_level(mag)
         ref = self.levels[self.level].strength
-        high = max(0.25 * ref, 4.0 * noise)
-        low = max(0.1 * ref, 2.0 * noise)
+        high = max(EDGE_FLOOR_HIGH * ref, 4.0 * noise)
+        low = max(EDGE_FLOOR_LOW * ref, 2.0 * noise)
         pts = edges.edge_points(gx, gy, low, min(max(high, low), 1e9), border=2)
+        cap = int(MAX_VOTING_POINTS_PER_PX * top.size)
+        if len(pts) > cap:
+            strength = np.hypot(pts.gx, pts.gy)
+            keep = np.sort(np.argpartition(-strength, cap)[:cap])
+            pts = edges.EdgePoints(x=pts.x[keep], y=pts.y[keep], gx=pts.gx[keep],
+                                   gy=pts.gy[keep])
         return pts, gx, gy, mag
 
     def _search(
