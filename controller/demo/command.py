@@ -40,6 +40,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--recalibrate", action="store_true",
                    help="calibrate even if a valid calibration file is present")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
+    p.add_argument("--opcua", action="store_true",
+                   help="serve OPC UA PackML ([opcua], default opc.tcp://127.0.0.1:4840/chipcell/)")
+    p.add_argument("--secs", action="store_true",
+                   help="serve SECS/GEM, HSMS passive ([secs], default 127.0.0.1:5000)")
     return p
 
 
@@ -118,6 +122,12 @@ def main(argv: Sequence[str] | None = None) -> int:
              f"seed {args.seed})")
         config = load_default_station_config(out)
         config = dataclasses.replace(config, drivers=DriversConfig.for_sim(ready))
+        if args.opcua:
+            config = dataclasses.replace(config, opcua=config.opcua.model_copy(
+                update={"enabled": True}))
+        if args.secs:
+            config = dataclasses.replace(config, secs=config.secs.model_copy(
+                update={"enabled": True}))
         cal_path = config.calibration.path
         if not args.nominal:
             cal = None

@@ -194,6 +194,9 @@ def run_job(
             closers.append(access.close)
             if api:
                 closers.extend(_start_api(config, sm, journal, interlocks, speak))
+            from controller.line.adapters import start_adapters
+
+            closers.extend(start_adapters(config, access, speak))
             if progress:
                 from controller.progress import start_progress_thread
 
