@@ -15,6 +15,9 @@ in flight; Z goes up to travel height, vertically; the vacuum stays as it is). T
 
 ``[mapping] max_consecutive_not_found`` dies in a row not found hold the station
 (``wafer_map``): the map or the teach is suspect, and the rest of the wafer is not written off.
+With a prober's wafer map (``[wafer] map``), more than ``[mapping] max_map_mismatches`` dies
+the map calls good but vision finds inked or missing hold the station too
+(:class:`controller.job.maps.mismatch.MapMismatches`).
 A wait cut short by Hold, Stop, Abort or an interlock (:class:`CycleInterrupted`) is not a
 fault: the unit waits at the gate and goes on after Unhold, through recovery.
 """
@@ -29,6 +32,8 @@ from typing import Any
 from controller.cycle import CycleError, CycleInterrupted, DieTarget, UnitState
 from controller.job.context import JobContext
 from controller.job.fault_log import FaultLog
+from controller.job.maps import BinClass
+from controller.job.maps.mismatch import MapMismatches
 from controller.job.recovery import StationRecovery
 from controller.job.resume import recover_unit
 from controller.job.sites import NoSiteError, Sites
@@ -70,6 +75,9 @@ class UnitRunner:
         self.recovery = recovery
         self._clock = clock
         self.not_found: list[str] = []  # dies not found in a row (ids)
+        die_map = ctx.job.wafer.die_map
+        self.map_check = (None if die_map is None else
+                          MapMismatches(die_map, ctx.config.mapping.max_map_mismatches))
 
     # ---- the units ---------------------------------------------------------------------
     def execute_units(self) -> None:
@@ -81,6 +89,7 @@ class UnitRunner:
             unit, start = ctx.current_unit, ctx.resume_from
             ctx.resume_from = None
             self.run_unit(unit, start)
+            self.check_map(unit)
         for row, col in wafer.pick_order():
             if self.placed() >= job.die_count:
                 return
@@ -93,7 +102,10 @@ class UnitRunner:
                       "expected_x_mm": x, "expected_y_mm": y}
             if (row, col) in wafer.bad or (row, col) in wafer.skip:
                 result = UnitResult.SKIPPED_BAD if (row, col) in wafer.bad else UnitResult.SKIPPED
-                ctx.journal.record_unit(die_id, result=result, reason="recipe", **common)
+                by_map = (wafer.die_map is not None
+                          and wafer.die_map.bin_class(row, col) is not BinClass.GOOD)
+                ctx.journal.record_unit(die_id, result=result,
+                                        reason="wafer map" if by_map else "recipe", **common)
                 continue
             self.service.gate("unit")
             try:
@@ -106,11 +118,24 @@ class UnitRunner:
             unit = UnitState(DieTarget(die_id, row, col, x, y), site, unit_id=unit_id)
             ctx.current_unit = unit
             self.run_unit(unit, None)
+            self.check_map(unit)
         if self.placed() < job.die_count:
             ctx.journal.record_event("wafer_request", wafer.wafer_id,
                                      {"placed": self.placed(), "wanted": job.die_count})
             ctx.say(f"wafer {wafer.wafer_id} done with {self.placed()} of "
                     f"{job.die_count} placed: load a new wafer (wafer_request)")
+
+    def check_map(self, unit: UnitState) -> None:
+        """Hold when the wafer map and vision disagree on too many dies (module doc)."""
+        if self.map_check is None or unit.unit_id is None:
+            return
+        rec = self.ctx.journal.unit(unit.unit_id)
+        if self.map_check.observe(unit.die.die_id, unit.die.row, unit.die.col, rec.result):
+            message = self.map_check.message()
+            self.map_check.reset()
+            self.faults.record(FaultClass.WAFER_MAP, message, unit=unit, action="hold")
+            self.service.command(Command.HOLD, message)
+            self.service.gate("wafer_map")
 
     def placed(self) -> int:
         return self.ctx.journal.counters().placed
