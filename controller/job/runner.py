@@ -9,6 +9,8 @@ state service its routines:
   with the dies and their residuals named, before any pick), and the interrupted unit
   (:mod:`controller.job.resume`).
 - Execute: :class:`controller.job.units.UnitRunner`.
+- after the wafer's units and at the end of the run: its output map and traceability CSV
+  (:mod:`controller.job.exports`, into ``exports/`` beside the journal).
 - the other acting states: :mod:`controller.job.acting`.
 """
 
@@ -79,6 +81,7 @@ class JobRunner:
         try:
             self.service.serve()
         except OperatorTimeoutError as exc:
+            self.export("job end")
             aborted = exc.state is State.ABORTED
             status = "aborted" if aborted else ("held" if exc.state in (
                 State.HELD, State.SUSPENDED) else "stopped")
@@ -86,6 +89,7 @@ class JobRunner:
             reason = self.last_hold_reason()
             message = f"{exc}" + (f" (last fault: {reason})" if reason else "")
             return self.result(status, EXIT_ABORTED if aborted else EXIT_STOPPED, message)
+        self.export("job end")
         placed, wanted = self.units.placed(), ctx.job.die_count
         if placed < wanted:
             return self.result(
@@ -117,6 +121,26 @@ class JobRunner:
             self.faults.record(cls, message, action="abort")
         except JournalError as jexc:
             self.ctx.say(f"{message} (not journaled: {jexc})")
+
+    def export(self, when: str) -> None:
+        """Write the wafer's output map and traceability CSV; a failure is said and logged,
+        never fails the job (the journal keeps everything they hold)."""
+        from controller.job.exports import ExportError, calibration_id, export_wafer
+
+        ctx = self.ctx
+        try:
+            out = export_wafer(ctx.journal, ctx.job.wafer, ctx.workdir / "exports",
+                               job_id=ctx.job.job_id, station_id=ctx.config.station_id,
+                               calibration=calibration_id(ctx.cal))
+            ctx.journal.record_event("wafer_exported", ctx.job.wafer.wafer_id, {
+                "when": when, "map": str(out.map_path), "csv": str(out.csv_path),
+                "units": out.units})
+        except (ExportError, JournalError) as exc:
+            log.warning("export (%s) failed: %s", when, exc)
+            ctx.say(f"export ({when}) failed: {exc}")
+            return
+        ctx.say(f"wafer {ctx.job.wafer.wafer_id} exported ({when}): {out.map_path} "
+                f"{out.csv_path}")
 
     def finish_cycle(self) -> None:
         if self.ctx.cycle is not None:
@@ -222,6 +246,7 @@ class JobRunner:
             self.hold_until_clear()
             self.units.execute_units()
             self.finish_cycle()
+            self.export("wafer done")
             self.service.complete(State.EXECUTE)
         except CycleError as err:  # outside a unit (e.g. an index): the policy, then Execute
             self.fault_outside_unit(err)
