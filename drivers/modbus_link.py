@@ -118,7 +118,7 @@ class RequestGate:
                 queue.remove(ticket)
                 self._cond.notify_all()  # the next in line may be free now
             if not free:
-                raise CommunicationTimeout(f"drive {part}: {self.name} stayed busy for "
+                raise CommunicationTimeout(f"{part}: {self.name} stayed busy for "
                                            f"{self.busy_timeout} s", part)
             self._busy = True
         try:
