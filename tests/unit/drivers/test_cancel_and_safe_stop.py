@@ -244,6 +244,15 @@ def test_a_retry_queues_behind_requests_that_arrived_meanwhile() -> None:
     assert order == ["a, try 1", "other", "a, try 2"]
 
 
+def test_a_hung_request_in_flight_is_a_timeout_not_a_hang() -> None:
+    gate = RequestGate("test link", busy_timeout=0.01)
+    with gate.turn("x"), pytest.raises(CommunicationTimeout, match="y: test link stayed busy"):
+        _enter(gate, "y", [])  # same thread: the gate is busy whoever asks
+    assert gate.waiting == 0
+    with gate.turn("y"):  # and free again afterwards
+        pass
+
+
 def _enter(gate: RequestGate, name: str, order: list[str]) -> None:
     with gate.turn(name):
         order.append(name)
