@@ -59,11 +59,24 @@ Sections (all optional except ``[station]``; defaults shown)::
     debounce_s = 0.02                 # a condition must persist this long to act
     poll_s = 0.01                     # interlock polling period
 
-    [api]
-    host = "127.0.0.1"                # control API bind address
+    [api]                             # control API and HMI (controller.api)
+    host = "127.0.0.1"                # bind address
     port = 8765                       # 0 = ephemeral
-    token = ""                        # bearer token; required when host is not loopback
+    port_env = ""                     # name of an environment variable that, when set and
+                                      #   not empty, gives the port instead (0..65535)
+    token = ""                        # all-access bearer token: when set, every request
+                                      #   needs a token, even on loopback
     token_env = ""                    # or: name of an environment variable holding it
+    operator_token = ""               # role token: read, PackML commands, fault acknowledge
+    operator_token_env = ""           # or: its environment variable
+    engineer_token = ""               # role token: also mode changes; once set, loopback
+    engineer_token_env = ""           #   clients without a token are operators only
+                                      # off loopback some token (any of the three) is required
+    recipe_folder = ""                # folder of job.toml recipes the HMI lists ("" = none)
+    body_limit_bytes = 65536          # larger request bodies get 413
+    read_timeout_s = 5.0              # a request head / body must arrive within this, or
+                                      #   the connection is closed (head) / gets 408 (body)
+    camera_fps = 8.0                  # frame rate of the /camera/<name>.mjpg streams
 
     [journal]
     path = "journal.sqlite"           # job journal (SQLite)
@@ -331,11 +344,17 @@ class InterlockConfig(ConfigModel):
 
 @dataclass(frozen=True)
 class ApiConfig:
-    """Control API bind address and bearer token (``""``: none)."""
+    """Control API bind address, tokens (``""``: none), recipe folder and limits (bytes, s)."""
 
     host: str = "127.0.0.1"
     port: int = 8765
     token: str = ""
+    operator_token: str = ""
+    engineer_token: str = ""
+    recipe_folder: Path | None = None
+    body_limit_bytes: int = 65536
+    read_timeout_s: float = 5.0
+    camera_fps: float = 8.0
 
     @property
     def loopback(self) -> bool:
@@ -388,23 +407,56 @@ class _CalibrationTable(ConfigModel):
 class _ApiTable(ConfigModel):
     host: NonEmptyStr = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8765
+    port_env: str = ""
     token: str = ""
     token_env: str = ""
+    operator_token: str = ""
+    operator_token_env: str = ""
+    engineer_token: str = ""
+    engineer_token_env: str = ""
+    recipe_folder: str = ""
+    body_limit_bytes: Annotated[int, Field(ge=1, le=64 * 1024 * 1024)] = 65536
+    read_timeout_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+    camera_fps: Annotated[float, Field(gt=0, le=60)] = 8.0
 
     @model_validator(mode="after")
     def _token_rules(self, info: ValidationInfo) -> _ApiTable:
-        if self.token and self.token_env:
-            raise FieldError("token_env", "give either api.token or api.token_env, not both")
-        if self.token_env and not _environ(info).get(self.token_env):
-            raise FieldError("token_env", f"environment variable {self.token_env} is not set")
-        if not is_loopback(self.host) and not self.token_of(_environ(info)):
+        env = _environ(info)
+        for name in ("token", "operator_token", "engineer_token"):
+            value, var = getattr(self, name), getattr(self, f"{name}_env")
+            if value and var:
+                raise FieldError(f"{name}_env",
+                                 f"give either api.{name} or api.{name}_env, not both")
+            if var and not env.get(var):
+                raise FieldError(f"{name}_env", f"environment variable {var} is not set")
+        tokens = {self.token_of(env, n) for n in ("token", "operator_token", "engineer_token")}
+        if not is_loopback(self.host) and not any(tokens):
             raise FieldError(
-                "token", f"required when api.host ({self.host}) is not a loopback address"
+                "token", f"required when api.host ({self.host}) is not a loopback address "
+                "(api.token, api.operator_token or api.engineer_token)"
             )
+        op, eng = self.token_of(env, "operator_token"), self.token_of(env, "engineer_token")
+        if op and op == eng:
+            raise FieldError("engineer_token", "must differ from api.operator_token")
+        self.port_of(env)
         return self
 
-    def token_of(self, environ: Mapping[str, str]) -> str:
-        return environ.get(self.token_env, "") if self.token_env else self.token
+    def token_of(self, environ: Mapping[str, str], name: str = "token") -> str:
+        var = getattr(self, f"{name}_env")
+        return str(environ.get(var, "") if var else getattr(self, name))
+
+    def port_of(self, environ: Mapping[str, str]) -> int:
+        text = environ.get(self.port_env, "").strip() if self.port_env else ""
+        if not text:
+            return self.port
+        try:
+            port = int(text)
+        except ValueError:
+            port = -1
+        if not 0 <= port <= 65535:
+            raise FieldError("port_env", f"environment variable {self.port_env}={text!r} is "
+                             "not a port (0..65535)")
+        return port
 
 
 def _environ(info: ValidationInfo) -> Mapping[str, str]:
@@ -496,7 +548,13 @@ def parse_station_config(
         cycle=t.cycle,
         mapping=t.mapping,
         interlocks=t.interlocks,
-        api=ApiConfig(host=t.api.host, port=t.api.port, token=t.api.token_of(env)),
+        api=ApiConfig(
+            host=t.api.host, port=t.api.port_of(env), token=t.api.token_of(env),
+            operator_token=t.api.token_of(env, "operator_token"),
+            engineer_token=t.api.token_of(env, "engineer_token"),
+            recipe_folder=_resolve(base, t.api.recipe_folder) if t.api.recipe_folder else None,
+            body_limit_bytes=t.api.body_limit_bytes, read_timeout_s=t.api.read_timeout_s,
+            camera_fps=t.api.camera_fps),
         journal_path=_resolve(base, t.journal.path),
         opcua=t.opcua,
         secs=t.secs,
