@@ -193,7 +193,7 @@ def run_job(
             access = StationAccess(sm, journal, interlocks)
             closers.append(access.close)
             if api:
-                closers.extend(_start_api(config, sm, journal, interlocks, speak))
+                closers.extend(_start_api(config, access, ctx, speak))
             from controller.line.adapters import start_adapters
 
             closers.extend(start_adapters(config, access, speak))
@@ -221,17 +221,37 @@ def _journal_stop(journal: Journal, record: StopRecord) -> None:
         "failures": list(record.failures)})
 
 
-def _start_api(config: StationConfig, sm: StateMachine, journal: Journal,
-               interlocks: Interlocks, speak: Callable[[str], None]) -> list[Callable[[], None]]:
-    from controller.api import ControlApi
+def _start_api(config: StationConfig, access: StationAccess, ctx: JobContext,
+               speak: Callable[[str], None]) -> list[Callable[[], None]]:
+    """Serve the control API and HMI on ``access``, with camera views fed by the cycle."""
+    from controller.api import CameraFeed, ControlApi
 
-    server = ControlApi(sm, host=config.api.host, port=config.api.port,
-                        token=config.api.token, journal=journal, interlocks=interlocks)
+    geo, api = config.geometry, config.api
+    side = ctx.job.die.size_mm[0]
     try:
-        host, port = server.start()
+        w, h = geo.bottom_image_size
+        bottom_axis: tuple[float, float] | None = ctx.cal.bottom_point((w - 1) / 2.0,
+                                                                       (h - 1) / 2.0)
+    except (AttributeError, ValueError) as exc:  # a calibration without a bottom camera
+        log.info("camera views without the bottom camera's axis: %s", exc)
+        bottom_axis = None
+    feed = CameraFeed(ctx.cal, (side / geo.top_pixel_mm, side / geo.bottom_pixel_mm),
+                      bottom_axis)
+    server = ControlApi(
+        access, host=api.host, port=api.port, token=api.token,
+        operator_token=api.operator_token, engineer_token=api.engineer_token,
+        job=ctx.job, calibration=ctx.cal, camera=feed, recipe_folder=api.recipe_folder,
+        time_scale=ctx.time_scale,
+        place_tolerance=(config.cycle.place_tolerance_mm, config.cycle.place_tolerance_deg),
+        body_limit=api.body_limit_bytes, read_timeout_s=api.read_timeout_s,
+        camera_fps=api.camera_fps)
+    try:
+        server.start()
     except OSError as exc:
-        speak(f"warning: control API not started ({config.api.host}:{config.api.port}: "
+        speak(f"warning: control API not started ({api.host}:{api.port}: "
               f"{exc}); the job runs without it")
         return []
-    speak(f"control API on http://{host}:{port}")
+    ctx.observer.also.append(feed)
+    speak(f"control API on {server.url}")
+    speak(f"HMI on {server.url}/ (open it in a browser)")
     return [server.close]
