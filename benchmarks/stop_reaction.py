@@ -110,11 +110,13 @@ class SimWire:
     def wait_long_move(self, axis: str, since: float, timeout: float,
                        while_: Callable[[], bool] = lambda: True,
                        min_mm: float = LONG_MM,
-                       check: Callable[[], None] = lambda: None) -> dict[str, Any]:
-        """The first ``move`` of ``axis`` at ``t >= since`` longer than ``min_mm`` that is
-        still under way (no ``stop`` / ``rest`` after it) while ``while_()`` holds; then wait
-        until the axis is at (0.95 of) the commanded speed. TimeoutError otherwise;
-        ``check()`` runs at every poll and may raise to give up early."""
+                       check: Callable[[], None] = lambda: None,
+                       descending: bool = False) -> dict[str, Any]:
+        """The first ``move`` of ``axis`` at ``t >= since`` longer than ``min_mm`` (towards
+        lower positions only, if ``descending``) that is still under way (no ``stop`` /
+        ``rest`` after it) while ``while_()`` holds; then wait until the axis is at (0.95 of)
+        the commanded speed. TimeoutError otherwise; ``check()`` runs at every poll and may
+        raise to give up early."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             check()
@@ -122,7 +124,8 @@ class SimWire:
             for i, e in enumerate(events):
                 if e["event"] != "move" or e.get("detail") != "move":
                     continue
-                if abs(e["target"] - e["from"]) <= min_mm:
+                if abs(e["target"] - e["from"]) <= min_mm or (
+                        descending and e["target"] >= e["from"]):
                     continue
                 if any(later["event"] in ("stop", "rest") for later in events[i + 1:]):
                     since = e["t"] + 1e-9  # over already: look for the next one
@@ -342,10 +345,12 @@ def in_process_trials(folder: Path, mode: Mode, cases: Sequence[str], trials: in
 
 def write_process_files(folder: Path, ready: Mapping[str, Any], *, dies: int = 4,
                         xy_mm_s: float | None = None, watchdog_s: float | None = None,
-                        calibrate: bool = False) -> tuple[Path, Path]:
+                        calibrate: bool = False, z_mm_s: float | None = None
+                        ) -> tuple[Path, Path]:
     """station.toml ([drivers] from the sim's ready line, API on an ephemeral port, X/Y at
-    ``xy_mm_s`` and every drive's ``watchdog_s`` if given) and job.toml for ``chipcell run``
-    in ``folder``; with ``calibrate``, a calibration file too (else run with ``--nominal``)."""
+    ``xy_mm_s``, Z at ``z_mm_s`` and every drive's ``watchdog_s`` if given) and job.toml for
+    ``chipcell run`` in ``folder``; with ``calibrate``, a calibration file too (else run with
+    ``--nominal``)."""
     folder.mkdir(parents=True, exist_ok=True)
     if calibrate:
         calibration_for(SEED, folder)
@@ -354,6 +359,8 @@ def write_process_files(folder: Path, ready: Mapping[str, Any], *, dies: int = 4
     if xy_mm_s is not None:
         for name in ("x", "y"):
             data["drivers"]["axes"][name]["default_velocity"] = xy_mm_s
+    if z_mm_s is not None:
+        data["drivers"]["axes"]["z"]["default_velocity"] = z_mm_s
     if watchdog_s is not None:
         for axis in data["drivers"]["axes"].values():
             axis["watchdog_s"] = watchdog_s
@@ -428,17 +435,21 @@ def _nozzle(sim: SimProcess) -> dict[str, Any]:
 
 def run_process_trial(folder: Path, sig: signal.Signals, *, xy_mm_s: float = 100.0,
                       settle_s: float = 1.5, carrying: bool = True,
-                      watchdog_s: float | None = None, nominal: bool = True) -> ProcessTrial:
-    """Start a sim and ``chipcell run``; send ``sig`` mid-way through a long X move (with a
-    die on the nozzle if ``carrying``); read the reaction, wait ``settle_s`` wall s (the
-    watchdogs trip meanwhile) and the axes' status and logs (``watchdog_s``: every drive's,
-    default the packaged station.toml's; ``nominal``: ``chipcell run --nominal``, no
-    calibration needed). The process is continued,
-    killed and reaped before this returns; so is the sim."""
+                      watchdog_s: float | None = None, nominal: bool = True,
+                      axis: str = "x", min_mm: float = LONG_MM, descending: bool = False,
+                      z_mm_s: float | None = None) -> ProcessTrial:
+    """Start a sim and ``chipcell run``; send ``sig`` mid-way through a move of ``axis``
+    longer than ``min_mm`` (``descending``: downwards only; with a die on the nozzle if
+    ``carrying``); read the reaction of that axis, wait ``settle_s`` wall s (the watchdogs
+    trip meanwhile) and the axes' status and logs. ``watchdog_s``: every drive's (default
+    the packaged station.toml's); ``z_mm_s``: Z's speed; ``nominal``: ``chipcell run
+    --nominal``, no calibration needed. The process is continued, killed and reaped before
+    this returns; so is the sim."""
     with SimProcess("--seed", str(SEED), "--time-scale", "1", truth=True) as sim:
         wire = SimWire(sim)
         station, job = write_process_files(folder, sim.ready, xy_mm_s=xy_mm_s,
-                                           watchdog_s=watchdog_s, calibrate=not nominal)
+                                           watchdog_s=watchdog_s, calibrate=not nominal,
+                                           z_mm_s=z_mm_s)
         with chipcell_process(station, job, *(["--nominal"] if nominal else [])) as (proc,
                                                                                    out):
 
@@ -452,13 +463,14 @@ def run_process_trial(folder: Path, sig: signal.Signals, *, xy_mm_s: float = 100
                 return not carrying or _nozzle(sim).get("carrying") is not None
 
             try:
-                wire.wait_long_move("x", 0.0, 90.0, ready, check=alive)
+                wire.wait_long_move(axis, 0.0, 90.0, ready, min_mm, check=alive,
+                                    descending=descending)
             except TimeoutError as exc:
                 raise TimeoutError(f"{exc}; chipcell run said:\n{out.text}") from exc
             before = _nozzle(sim)
             t0 = wire.now()
             proc.send_signal(sig)
-            stop, rest = wire.wait_stop("x", t0, 3.0)
+            stop, rest = wire.wait_stop(axis, t0, 3.0)
             if sig is signal.SIGTERM:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=20)
