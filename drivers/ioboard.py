@@ -240,3 +240,32 @@ class IoBoard:
         if text not in ("0", "1"):
             raise ProtocolError(f"{self.name}: {name}={text!r} is not 0/1", self.name)
         return text == "1"
+
+    # --- machine temperature and wafer magazine ---------------------------------------------
+    def temperature_c(self) -> float:
+        """Machine temperature reading, degrees Celsius."""
+        return self._get_float("TEMP_C")
+
+    def load_wafer(self, slot: int) -> None:
+        """Start loading the wafer of magazine ``slot`` (1..99) onto the chuck (the one there
+        is unloaded first); :meth:`wafer_done` says when it has finished. IoBoardError E03 for
+        a slot the magazine lacks, E06 if an interlock refuses (door, e-stop, nozzle down,
+        exchange already running)."""
+        if isinstance(slot, bool) or not isinstance(slot, int) or not 1 <= slot <= 99:
+            raise ValueError(f"wafer slot must be an integer 1..99, got {slot!r}")
+        self._set("WAFER", slot)
+
+    def unload_wafer(self) -> None:
+        """Start unloading the wafer on the chuck back into the magazine."""
+        self._set("WAFER", 0)
+
+    def wafer_slot(self) -> int:
+        """The magazine slot last asked for (0 = none / unloaded)."""
+        text = self._get("WAFER")
+        if not text.isdigit():
+            raise ProtocolError(f"{self.name}: WAFER={text!r} is not a slot number", self.name)
+        return int(text)
+
+    def wafer_done(self) -> bool:
+        """True once the last wafer load or unload finished (and before any)."""
+        return self._get_flag("WAFER_DONE")

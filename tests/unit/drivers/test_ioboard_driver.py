@@ -125,3 +125,33 @@ def test_bad_arguments_are_value_errors_and_send_nothing() -> None:
     assert port.closed
     with pytest.raises(CommunicationTimeout):
         board.ping()
+
+
+def test_temperature_and_wafer_magazine_golden_bytes() -> None:
+    port = ScriptedSerial([line("1 OK TEMP_C=23.47"), line("2 OK WAFER=3"),
+                           line("3 OK WAFER_DONE=0"), line("4 OK WAFER=3"),
+                           line("5 OK WAFER=0")])
+    board = IoBoard(port)
+    assert board.temperature_c() == pytest.approx(23.47)
+    board.load_wafer(3)
+    assert board.wafer_done() is False
+    assert board.wafer_slot() == 3
+    board.unload_wafer()
+    assert port.written == [line("1 GET TEMP_C"), line("2 SET WAFER 3"),
+                            line("3 GET WAFER_DONE"), line("4 GET WAFER"),
+                            line("5 SET WAFER 0")]
+
+
+def test_wafer_slot_out_of_range_sends_nothing_and_board_refusal_is_typed() -> None:
+    port = ScriptedSerial([line("1 ERR E06 WAFER refused: nozzle down"),
+                           line("2 OK TEMP_C=warm")])
+    board = IoBoard(port)
+    for bad in (0, 100, True, 2.0):
+        with pytest.raises(ValueError, match="wafer slot"):
+            board.load_wafer(bad)  # type: ignore[arg-type]
+    assert port.written == []
+    with pytest.raises(IoBoardError) as err:
+        board.load_wafer(2)
+    assert err.value.code == "E06"
+    with pytest.raises(ProtocolError, match="TEMP_C"):
+        board.temperature_c()
