@@ -17,6 +17,10 @@ Tables (all rows carry ``job_id``):
 - ``faults``: fault class, source (axis, die, site, unit), message, action taken, time.
 - ``events``: wafer and strip events (``wafer_loaded``, ``wafer_done``, ``strip_indexed``, ...)
   and anything else worth a time line (``resume``, ``state``).
+- ``outbox``: messages for the line (MQTT fleet data, :mod:`controller.line.mqtt`) waiting
+  to be delivered, across jobs and restarts: a unique message id, topic, JSON payload,
+  created and sent times (:meth:`Journal.outbox_add`, :meth:`Journal.outbox_pending`,
+  :meth:`Journal.outbox_mark_sent`).
 
 Crash safety: every public write is one transaction committed before the method returns (WAL
 with ``synchronous=FULL`` fsyncs the log at commit), so a process killed at any instant leaves
@@ -61,6 +65,7 @@ __all__ = [
     "Journal",
     "JournalError",
     "JournalMismatchError",
+    "OutboxRecord",
     "SiteUsedError",
     "StepRecord",
     "StepStatus",
@@ -175,6 +180,15 @@ CREATE TABLE IF NOT EXISTS faults (
     time REAL NOT NULL,
     data TEXT NOT NULL DEFAULT '{{}}'
 );
+CREATE TABLE IF NOT EXISTS outbox (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    msg_id TEXT NOT NULL UNIQUE,
+    topic TEXT NOT NULL,
+    payload TEXT NOT NULL,
+    created REAL NOT NULL,
+    sent REAL
+);
+CREATE INDEX IF NOT EXISTS outbox_unsent ON outbox (sent, seq);
 CREATE TABLE IF NOT EXISTS events (
     event_id INTEGER PRIMARY KEY AUTOINCREMENT,
     job_id TEXT NOT NULL REFERENCES jobs(job_id),
@@ -293,6 +307,18 @@ class EventRecord:
     ref: str
     time: float
     data: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class OutboxRecord:
+    """A message waiting in (or delivered from) the outbox; ``sent`` None until delivered."""
+
+    seq: int
+    msg_id: str
+    topic: str
+    payload: str
+    created: float
+    sent: float | None
 
 
 @dataclass(frozen=True)
@@ -1025,3 +1051,48 @@ class Journal:
         with self._lock:
             rows = self._conn.execute("PRAGMA integrity_check").fetchall()
         return "; ".join(str(r[0]) for r in rows)
+
+    # ---- outbox (messages for the line) --------------------------------------------------
+
+    def outbox_add(self, msg_id: str, topic: str, payload: str) -> bool:
+        """Store a message to deliver, committed before returning; a ``msg_id`` already in
+        the outbox (sent or not) is left as it is. Returns whether the message is new. Needs
+        no current job."""
+        if not msg_id or not topic:
+            raise JournalMismatchError("outbox: a message needs an id and a topic")
+        with self._write() as conn:
+            cur = conn.execute(
+                "INSERT OR IGNORE INTO outbox (msg_id, topic, payload, created)"
+                " VALUES (?, ?, ?, ?)",
+                (msg_id, topic, payload, self._clock()),
+            )
+            return cur.rowcount == 1
+
+    def outbox_pending(self, limit: int = 100, after: int = 0) -> list[OutboxRecord]:
+        """Up to ``limit`` undelivered messages with ``seq > after``, oldest first."""
+        rows = self._read(
+            "SELECT * FROM outbox WHERE sent IS NULL AND seq > ? ORDER BY seq LIMIT ?",
+            (int(after), int(limit)),
+        )
+        return [OutboxRecord(**r) for r in rows]
+
+    def outbox_mark_sent(self, seqs: list[int]) -> None:
+        """Mark the messages ``seqs`` delivered (idempotent)."""
+        if not seqs:
+            return
+        with self._write() as conn:
+            now = self._clock()
+            conn.executemany(
+                "UPDATE outbox SET sent=? WHERE seq=? AND sent IS NULL", [(now, s) for s in seqs]
+            )
+
+    def outbox_counts(self) -> dict[str, int]:
+        """``{"pending": n, "sent": m}`` over the whole outbox."""
+        rows = self._read(
+            "SELECT SUM(sent IS NULL) AS pending, SUM(sent IS NOT NULL) AS sent FROM outbox"
+        )
+        return {"pending": int(rows[0]["pending"] or 0), "sent": int(rows[0]["sent"] or 0)}
+
+    def outbox_has(self, msg_id: str) -> bool:
+        """Whether ``msg_id`` is in the outbox (sent or not)."""
+        return bool(self._read("SELECT 1 FROM outbox WHERE msg_id=? LIMIT 1", (msg_id,)))
