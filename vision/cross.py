@@ -45,7 +45,7 @@ HAT_SIZE = 41  # px, > 2.5 x the widest bar
 MIN_AREA = 150  # px
 MIN_SCORE = 0.45  # coarse IoU; the fit's checks do the rest
 CORNER_CLEARANCE = 5.0  # px: edge points this close (along the edge) to a bar corner are unused
-MIN_ARM_SUPPORT = 0.6  # fraction of an arm's centre line that must show the mark's contrast
+MIN_ARM_SUPPORT = 0.4  # fraction of an arm's centre line that must show the mark's contrast
 MAX_CANDIDATES = 8
 Polarity = Literal["either", "bright", "dark"]
 
@@ -103,6 +103,13 @@ def _coarse(hat: np.ndarray, region: np.ndarray) -> _Coarse | None:
     theta = float(np.angle(np.sum(g2 * np.exp(4j * phi))) / 4.0)
     eu, ev = _frames(theta)
     centre = pts.mean(axis=0)
+    for _ in range(2):  # centre on the bars' centre lines (robust to a damaged arm)
+        u, v = (pts - centre) @ eu, (pts - centre) @ ev
+        reach = np.percentile(np.abs(np.concatenate([u, v])), 99.5)
+        on_u, on_v = np.abs(u) > 0.4 * reach, np.abs(v) > 0.4 * reach
+        if on_u.sum() < 10 or on_v.sum() < 10:
+            break
+        centre = centre + float(np.median(u[on_v])) * eu + float(np.median(v[on_u])) * ev
     u, v = (pts - centre) @ eu, (pts - centre) @ ev
     half_len = np.array([np.percentile(np.abs(u), 99.5), np.percentile(np.abs(v), 99.5)])
     if min(half_len) < 8:
@@ -277,7 +284,7 @@ def _check_polarity(polarity: object) -> Polarity:
     if polarity not in ("either", "bright", "dark"):
         raise VisionInputError(
             f"polarity must be 'either', 'bright' or 'dark', got {polarity!r}")
-    return polarity  # type: ignore[return-value]
+    return polarity
 
 
 def locate_cross(image: np.ndarray, *, polarity: Polarity = "either") -> CrossMark | None:

@@ -8,8 +8,9 @@ mark is their union ``B = P_U(v) + P_V(u) - P_U(v) P_V(u)``. The grey level is
 
 Only the four arms are fitted: pixels within ``w + 3 s + 3`` px of a bar's centre line,
 outside the central square (where the union of two blurred strips is not exactly the blurred
-union) and clear of the arm ends (not modelled). Gauss-Newton with Levenberg damping and
-Huber weights (2.5 robust sigmas), so pad edges, text or damage inside the band count little.
+union) and clear of the arm ends (not modelled). Gauss-Newton with Levenberg damping,
+Huber weights (2.5 robust sigmas) for six steps, then Tukey's biweight (4.685 sigmas), so
+pad edges, text or damage inside the band count little or not at all.
 Every stroke width is fitted, so a 3 px bar whose two edges share one 7x7 Zernike window is
 measured as well as a 10 px one.
 """
@@ -111,7 +112,7 @@ def fit_cross(
     sigma = float("inf")
     used = 0
     prev_cost = float("inf")
-    for _ in range(iterations):
+    for it in range(iterations):
         eu = np.array([np.cos(th), np.sin(th)])
         ev = np.array([-np.sin(th), np.cos(th)])
         dx, dy = px - cx, py - cy
@@ -133,7 +134,10 @@ def fit_cross(
         r = gg - model
         mad = float(np.median(np.abs(r - np.median(r))))
         sigma = max(1.4826 * mad, 1e-3)
-        wgt = np.minimum(1.0, 2.5 * sigma / np.maximum(np.abs(r), 1e-12))
+        if it < 6:  # Huber first, then Tukey's biweight: damage and clutter drop out
+            wgt = np.minimum(1.0, 2.5 * sigma / np.maximum(np.abs(r), 1e-12))
+        else:
+            wgt = np.square(np.clip(1.0 - np.square(r / (4.685 * sigma)), 0.0, None))
         cost = float(np.sum(wgt * r * r))
         # d(v)/d(cx) = -ev_x, d(u)/d(cx) = -eu_x; d(v)/d(theta) = -u, d(u)/d(theta) = v
         db_dv = gu * dpu_t
