@@ -178,41 +178,44 @@ CW_QUICK_STOP_LE = bytes([0x0B, 0x00])  # controlword 0x000B, the first 2 bytes 
 
 class WireTap:
     """A byte relay between the driver and the sim that stamps (``time.perf_counter``) every
-    driver-to-sim chunk containing ``pattern``: TCP (:meth:`tcp`) or a pty pair (:meth:`pty`).
-    ``endpoint`` is where the driver connects instead of the sim."""
+    driver-to-sim chunk containing ``pattern``: TCP (:meth:`tcp`, every connection the driver
+    opens, reconnects included) or a pty pair (:meth:`pty`). ``endpoint`` is where the driver
+    connects instead of the sim."""
 
     def __init__(self, pattern: bytes) -> None:
         self.pattern = pattern
         self.seen: list[float] = []
+        self.endpoint: Any = None
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
-        self._closers: list[Callable[[], None]] = []
+        self._peer: dict[int, int] = {}  # fd -> the fd its bytes go to
+        self._driver_side: set[int] = set()
+        self._upstream: Callable[[], int] | None = None
+        self._owned: list[Callable[[], None]] = []
         self._tail = b""
-        self.endpoint: Any = None
-        self._thread: threading.Thread | None = None
+        self._thread = threading.Thread(target=self._run, name="wire-tap", daemon=True)
 
     @classmethod
     def tcp(cls, host: str, port: int, pattern: bytes) -> WireTap:
         tap = cls(pattern)
         server = socket.create_server(("127.0.0.1", 0))
-        tap._closers.append(server.close)
+        tap._owned.append(server.close)
         tap.endpoint = server.getsockname()
-        tap._thread = threading.Thread(target=tap._accept_tcp, args=(server, host, port),
-                                       name="wire-tap", daemon=True)
+        tap._sel.register(server, selectors.EVENT_READ, "accept")
+        sockets: dict[int, socket.socket] = {}
+
+        def accept() -> None:
+            client, _ = server.accept()
+            upstream = socket.create_connection((host, port))
+            for sock in (client, upstream):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sockets[sock.fileno()] = sock
+                tap._owned.append(sock.close)
+            tap._pair(client.fileno(), upstream.fileno())
+
+        tap._accept = accept  # type: ignore[method-assign]
         tap._thread.start()
         return tap
-
-    def _accept_tcp(self, server: socket.socket, host: str, port: int) -> None:
-        server.settimeout(10.0)
-        try:
-            client, _ = server.accept()
-        except OSError:
-            return
-        upstream = socket.create_connection((host, port))
-        for sock in (client, upstream):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self._closers.append(sock.close)
-        self._relay(client.fileno(), upstream.fileno())
 
     @classmethod
     def pty(cls, device: str, pattern: bytes) -> WireTap:
@@ -222,38 +225,53 @@ class WireTap:
         upstream = os.open(device, os.O_RDWR | os.O_NOCTTY)
         tty.setraw(upstream)
         for fd in (master, slave, upstream):
-            tap._closers.append(lambda fd=fd: os.close(fd))  # type: ignore[misc]
+            tap._owned.append(lambda fd=fd: os.close(fd))  # type: ignore[misc]
         tap.endpoint = os.ttyname(slave)
-        tap._thread = threading.Thread(target=tap._relay, args=(master, upstream),
-                                       name="wire-tap", daemon=True)
+        tap._pair(master, upstream)
         tap._thread.start()
         return tap
 
-    def _relay(self, client: int, upstream: int) -> None:
-        self._sel.register(client, selectors.EVENT_READ, upstream)
-        self._sel.register(upstream, selectors.EVENT_READ, client)
+    def _accept(self) -> None:
+        raise RuntimeError("this tap accepts no connections")
+
+    def _pair(self, driver: int, upstream: int) -> None:
+        self._peer[driver], self._peer[upstream] = upstream, driver
+        self._driver_side.add(driver)
+        self._sel.register(driver, selectors.EVENT_READ, "data")
+        self._sel.register(upstream, selectors.EVENT_READ, "data")
+
+    def _run(self) -> None:
         while not self._stop.is_set():
             for key, _ in self._sel.select(0.05):
+                if key.data == "accept":
+                    self._accept()
+                    continue
                 try:
                     data = os.read(key.fd, 65536)
                 except OSError:
                     data = b""
-                if not data:
-                    return
-                if key.fd == client:
+                peer = self._peer.get(key.fd)
+                if not data or peer is None:  # one side closed: forget the pair
+                    for fd in (key.fd, peer):
+                        if fd is not None and fd in self._peer:
+                            self._sel.unregister(fd)
+                            del self._peer[fd]
+                    continue
+                if key.fd in self._driver_side:
                     window = self._tail + data
                     if self.pattern in window:
                         self.seen.append(time.perf_counter())
                         window = b""
                     self._tail = window[-len(self.pattern):]
-                os.write(key.data, data)
+                with contextlib.suppress(OSError):
+                    os.write(peer, data)
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread is not None:
+        if self._thread.is_alive():
             self._thread.join(2.0)
         self._sel.close()
-        for close in reversed(self._closers):
+        for close in reversed(self._owned):
             with contextlib.suppress(OSError):
                 close()
 
