@@ -76,6 +76,8 @@ _HOLDING = (Condition.DOOR_OPEN, Condition.SUPPLY_LOW, Condition.IO_LOST)
 #: acting states in which a holding condition stops the machine when Hold is not possible
 _STOP_INSTEAD = ACTING_STATES - {State.HOLDING, State.STOPPING, State.ABORTING, State.CLEARING}
 _MOVING = frozenset({Command.RESET, Command.START, Command.UNHOLD, Command.UNSUSPEND})
+#: while the inputs stay unreadable, one warning per this many failed reads
+LOG_EVERY = 100
 
 
 @dataclass(frozen=True)
@@ -147,14 +149,21 @@ class Interlocks:
         except Exception as exc:  # any reader failure counts; the loop must go on
             with self._lock:
                 self._failures += 1
+                failures = self._failures
                 self._last_error = f"{type(exc).__name__}: {exc}"
-                lost = self._failures >= self._max_failures
-            log.warning("interlock inputs unreadable (%d): %s", self._failures, exc)
+                lost = failures >= self._max_failures
+            # the first failure, the one that makes io_lost, then one line per LOG_EVERY
+            # (a poller at 10-50 ms would otherwise write 20-100 lines a second)
+            loud = failures in (1, self._max_failures) or failures % LOG_EVERY == 0
+            log.log(logging.WARNING if loud else logging.DEBUG,
+                    "interlock inputs unreadable (%d in a row): %s", failures, exc)
             with self._lock:
                 self._update(Condition.IO_LOST, lost, now)
         else:
             with self._lock:
-                self._failures = 0
+                failures, self._failures = self._failures, 0
+            if failures:
+                log.info("interlock inputs readable again after %d failed reads", failures)
             raw = {
                 Condition.ESTOP: bool(reading.estop),
                 Condition.DOOR_OPEN: bool(reading.door_open),

@@ -564,3 +564,21 @@ def test_door_open_through_stopping_and_stopped_acts_no_more_and_blocks_reset() 
     rig.step(0.06)
     assert rig.machine.command(C.RESET) is S.RESETTING
     rig.interlocks.close()
+
+
+def test_unreadable_inputs_warn_a_few_times_not_at_every_poll(caplog: pytest.LogCaptureFixture
+                                                              ) -> None:
+    rig = Rig()
+    rig.fail = OSError("pty gone")
+    with caplog.at_level("DEBUG", logger="controller.station.interlocks"):
+        for _ in range(250):
+            rig.step(0.01)
+        rig.fail = None
+        rig.step(0.01)
+    unreadable = [r for r in caplog.records if "in a row" in r.getMessage()]
+    warned = [r.getMessage() for r in unreadable if r.levelname == "WARNING"]
+    assert len(unreadable) == 250  # every failure is still logged, at debug level
+    assert [w.split("(")[1].split(" ")[0] for w in warned] == ["1", "3", "100", "200"]
+    assert any("readable again after 250" in r.getMessage() for r in caplog.records)
+    assert rig.machine.state is S.HOLDING  # io_lost acted meanwhile
+    rig.interlocks.close()
