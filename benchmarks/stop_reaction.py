@@ -538,6 +538,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(line, flush=True)
 
     reactions: list[Reaction] = []
+    failed: list[str] = []
     in_proc = [c for c in args.cases if c in ("abort", "door", "estop")]
     signals = [c for c in args.cases if c.startswith("sig")]
     with tempfile.TemporaryDirectory(prefix="stop-reaction-") as tmp:
@@ -549,12 +550,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in signals:
             sig = signal.Signals[name.upper()]
             for i in range(args.process_trials):
-                trial = run_process_trial(root / f"{name}-{i}", sig, xy_mm_s=args.slow_mm_s)
+                try:
+                    trial = run_process_trial(root / f"{name}-{i}", sig,
+                                              xy_mm_s=args.slow_mm_s)
+                except (TimeoutError, RuntimeError) as exc:  # the next trial may work
+                    failed.append(f"{name} trial {i + 1}: {str(exc)[-500:]}")
+                    say(failed[-1])
+                    continue
                 say(trial.reaction.describe())
                 reactions.append(trial.reaction)
     print(f"stop reaction, machine ms (sim time scale 1, seed {SEED}); interlocks poll_s "
           f"{args.poll_s or 'default'}, debounce_s {args.debounce_s or 'default'}")
     print(table(reactions))
+    for line in failed:
+        print(f"trial not measured: {line.splitlines()[0]}")
     if args.json:
         Path(args.json).write_text(json.dumps(
             [{**dataclasses.asdict(r), "stop_ms": r.stop_ms, "rest_ms": r.rest_ms}
