@@ -1,0 +1,250 @@
+"""MQTT fleet data against a real broker: Debian's ``mosquitto``, started here on a free
+loopback port as a subprocess, and an independent paho subscriber.
+
+"Exactly once" is checked after de-duplication by message id (the publisher delivers at
+least once: a message whose PUBACK was lost, or that was in flight at a restart, comes again
+with the same id). Every finished unit must arrive, each exactly once after de-duplication,
+also when the broker is killed (SIGKILL) and restarted while units are being recorded, when
+the publisher starts while the broker is away, and when the controller dies between a unit's
+journal commit and its outbox write.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import paho.mqtt.client as paho
+import pytest
+
+from controller.journal import Journal
+from controller.line.mqtt import MqttPublisher, start_mqtt
+from controller.line.mqtt_config import MqttConfig
+from controller.station.access import StationAccess
+from controller.station.states import StateMachine
+
+MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto"
+                                          if os.path.exists("/usr/sbin/mosquitto") else None)
+pytestmark = pytest.mark.skipif(MOSQUITTO is None,
+                                reason="mosquitto not installed (Debian package mosquitto)")
+PREFIX = "fleet-test"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Broker:
+    """mosquitto on 127.0.0.1:``port`` with a persistent store (so a subscription and the
+    messages queued for an offline subscriber survive a restart)."""
+
+    def __init__(self, folder: Path, port: int) -> None:
+        self.folder, self.port = folder, port
+        folder.mkdir(parents=True, exist_ok=True)
+        self.conf = folder / "mosquitto.conf"
+        self.conf.write_text(
+            f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence true\n"
+            f"persistence_location {folder}/\nautosave_interval 1\nautosave_on_changes true\n"
+            f"log_dest file {folder}/mosquitto.log\n")
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self, timeout: float = 10.0) -> None:
+        assert MOSQUITTO is not None
+        self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"mosquitto exited {self.proc.returncode}: "
+                                   f"{self.log_tail()}")
+            with contextlib.suppress(OSError), socket.create_connection(
+                    ("127.0.0.1", self.port), 0.2):
+                return
+            time.sleep(0.05)
+        raise RuntimeError(f"mosquitto not listening on {self.port}: {self.log_tail()}")
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def log_tail(self) -> str:
+        log = self.folder / "mosquitto.log"
+        return log.read_text()[-800:] if log.exists() else ""
+
+
+class Subscriber:
+    """An independent paho client with a persistent session on ``PREFIX/#`` (QoS 1)."""
+
+    def __init__(self, port: int) -> None:
+        self.messages: list[dict[str, Any]] = []
+        self.lock = threading.Lock()
+        self.client = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id="test-fleet-sub",
+                                  clean_session=False, protocol=paho.MQTTv311)
+        self.client.on_connect = self._on_connect
+        self.client.on_message = self._on_message
+        self.client.reconnect_delay_set(1, 1)
+        self.subscribed = threading.Event()
+        self.client.connect_async("127.0.0.1", port, 30)
+        self.client.loop_start()
+
+    def _on_connect(self, client: Any, userdata: Any, flags: Any, reason: Any,
+                    properties: Any) -> None:
+        client.subscribe(f"{PREFIX}/#", qos=1)
+        self.subscribed.set()
+
+    def _on_message(self, client: Any, userdata: Any, msg: Any) -> None:
+        with self.lock:
+            self.messages.append({"topic": msg.topic, **json.loads(msg.payload)})
+
+    def of_kind(self, kind: str) -> list[dict[str, Any]]:
+        with self.lock:
+            return [m for m in self.messages if m["kind"] == kind]
+
+    def wait(self, check: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not check():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+        self.client.on_connect = None
+        self.client.on_message = None
+
+
+def unit_ids(messages: list[dict[str, Any]]) -> list[int]:
+    """unit ids of the ``unit`` messages, one per distinct message id."""
+    unique = {m["id"]: m for m in messages}
+    return sorted(m["unit"]["unit_id"] for m in unique.values())
+
+
+@pytest.fixture
+def broker(tmp_path: Path) -> Iterator[Broker]:
+    b = Broker(tmp_path / "broker", free_port())
+    try:
+        yield b
+    finally:
+        b.stop()
+
+
+def mqtt_config(port: int) -> MqttConfig:
+    return MqttConfig(enabled=True, port=port, topic_prefix=PREFIX, reconnect_max_s=1.0)
+
+
+def open_journal(path: Path) -> Journal:
+    journal = Journal.open(path)
+    journal.start_job("J1", "digest", station_id="st1", die_count=100)
+    return journal
+
+
+def place(journal: Journal, n: int, start: int = 0) -> list[int]:
+    out = []
+    for i in range(start, start + n):
+        uid = journal.record_unit(f"W1-R00C{i:02d}", wafer_id="W1", wafer_row=0, wafer_col=i,
+                                  result="pending")
+        journal.update_unit(uid, site_id=f"S1-{i:02d}", result="placed")
+        out.append(uid)
+    return out
+
+
+def test_units_wait_in_the_outbox_while_the_broker_is_away_and_after_a_restart(
+        tmp_path: Path, broker: Broker) -> None:
+    journal = open_journal(tmp_path / "journal.sqlite")
+    access = StationAccess(StateMachine(), journal)
+    first = MqttPublisher(mqtt_config(broker.port), journal, "st1")
+    remove = access.subscribe(first.handle)
+    first.start()
+    placed = place(journal, 5)
+    time.sleep(0.5)
+    assert journal.outbox_counts() == {"pending": 5, "sent": 0}
+    remove()
+    first.close(flush_s=0.0)  # the controller goes away with 5 messages unsent
+    placed += place(journal, 2, start=5)  # killed between commit and outbox write: no message
+    assert journal.outbox_counts()["pending"] == 5
+    access.close()
+    journal.close()
+
+    broker.start()
+    sub = Subscriber(broker.port)
+    try:
+        assert sub.subscribed.wait(10)
+        journal = Journal.open(tmp_path / "journal.sqlite")
+        journal.resume_job("J1")
+        access = StationAccess(StateMachine(), journal)
+        lines: list[str] = []
+        close = start_mqtt(mqtt_config(broker.port), access, lines.append, "st1")
+        try:
+            assert "2 unit(s) found unsent" in lines[0], lines
+            placed += place(journal, 3, start=7)
+            sub.wait(lambda: len(set(unit_ids(sub.of_kind("unit")))) >= 10, 20,
+                     "10 units")
+        finally:
+            close()
+        assert unit_ids(sub.of_kind("unit")) == sorted(placed)
+        assert journal.outbox_counts() == {"pending": 0, "sent": 10}
+        m = sub.of_kind("unit")[0]
+        assert m["topic"] == f"{PREFIX}/st1/unit" and m["station"] == "st1" and m["job"] == "J1"
+        assert m["id"] == f"st1/J1/unit/{m['unit']['unit_id']}"
+        assert m["unit"]["result"] == "placed" and m["unit"]["site_id"].startswith("S1-")
+    finally:
+        sub.close()
+        journal.close()
+
+
+def test_every_unit_arrives_once_when_the_broker_is_killed_and_restarted(
+        tmp_path: Path, broker: Broker) -> None:
+    broker.start()
+    sub = Subscriber(broker.port)
+    journal = open_journal(tmp_path / "journal.sqlite")
+    machine = StateMachine()
+    access = StationAccess(machine, journal)
+    close = start_mqtt(mqtt_config(broker.port), access, lambda line: None, "st1")
+    placed: list[int] = []
+    try:
+        assert sub.subscribed.wait(10)
+        for i in range(60):
+            placed += place(journal, 1, start=i)
+            if i == 20:
+                sub.wait(lambda: len(sub.of_kind("unit")) >= 10, 10, "units before the kill")
+                broker.kill()
+            if i == 35:
+                broker.start()
+            time.sleep(0.02)
+        machine.command("Reset", reason="test")
+        sub.wait(lambda: len(set(unit_ids(sub.of_kind("unit")))) >= 60, 30, "60 units")
+        sub.wait(lambda: bool(sub.of_kind("state")), 10, "the state change")
+    finally:
+        close()
+        sub.close()
+        access.close()
+    received = sub.of_kind("unit")
+    assert unit_ids(received) == sorted(placed)  # each once, after de-duplication by id
+    assert len(received) >= 60
+    state = sub.of_kind("state")[0]
+    assert state["state"]["target"] == "Resetting" and state["topic"] == f"{PREFIX}/st1/state"
+    assert journal.outbox_counts()["pending"] == 0
+    journal.close()
