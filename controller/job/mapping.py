@@ -18,6 +18,12 @@ the other from the first two dies found (seed 11 of the simulator: R01C00 missin
 R00C01, R00C07 and R00C06, a 3.8 deg error in the map and 49 dies written off as missing).
 The next candidate is then located as well.
 
+The teach die must be a good one: a model taught from an inked die carries its ink dot, so no
+inked die would look inked against it (seed 20 of the simulator: R00C00 is inked, and it and
+R00C05 were placed). The ink check is therefore run the other way round against the other
+reference dies found (each as the good die, the taught die as the one checked); when most of
+them flag the taught die, the model is taught from the next candidate instead.
+
 The taught model and the map are kept in the journal folder, so a resume uses the same ones.
 """
 
@@ -31,7 +37,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from controller.die_vision import DieModel, DieSighting, TeachError, square_pose
+from controller.die_vision import DieModel, DieSighting, TeachError, square_pose, upright_crop
 from controller.job.context import JobContext
 from controller.job.wafer_map import (
     WaferMapping,
@@ -43,6 +49,9 @@ from controller.job.wafer_map import (
 from controller.journal import StepStatus
 
 __all__ = ["WaferMapRefusedError", "WaferMapper"]
+
+#: frames taken while mapping: (row, col) -> (image, head x mm, head y mm when it was taken)
+_Frames = dict[tuple[int, int], tuple[np.ndarray, float, float]]
 
 
 class WaferMapRefusedError(Exception):
@@ -117,27 +126,66 @@ class WaferMapper:
                 f"residual {mapping.residual_mm * 1000:.1f} um (worst die {worst:.1f} um)")
         return model, mapping
 
+    def _look_at(self, cell: tuple[int, int], frames: _Frames) -> tuple[np.ndarray, float, float]:
+        """The frame of ``cell`` with the head's x, y (mm) it was taken at (kept in ``frames``)."""
+        if cell not in frames:
+            image = self.look(*self.ctx.job.wafer.position(*cell), "wafer_mapping")
+            frames[cell] = (image, self.ctx.motion.position("x"), self.ctx.motion.position("y"))
+        return frames[cell]
+
     def _teach(self, cells: list[tuple[int, int]], size_px: float
-               ) -> tuple[DieModel, dict[tuple[int, int], np.ndarray]]:
+               ) -> tuple[DieModel, _Frames]:
         ctx, wafer = self.ctx, self.ctx.job.wafer
-        frames: dict[tuple[int, int], np.ndarray] = {}
+        frames: _Frames = {}
         model = self._recipe_model(size_px)
         if model is not None:
             return model, frames
         for cell in cells:
-            frames[cell] = self.look(*wafer.position(*cell), "wafer_mapping")
+            image = self._look_at(cell, frames)[0]
             try:
-                model = DieModel.teach(frames[cell], size_px)
+                model = DieModel.teach(image, size_px)
             except TeachError as exc:
                 ctx.say(f"teach at die {wafer.die_id(*cell)}: {exc}")
+                continue
+            if self._taught_from_inked(model, cell, frames):
+                ctx.say(f"teach at die {wafer.die_id(*cell)}: it has a dark blob the other "
+                        "reference dies lack (inked): teaching from the next one")
                 continue
             ctx.say(f"die model taught from {wafer.die_id(*cell)}")
             return model, frames
         raise WaferMapRefusedError("wafer mapping: no die outline found at any reference die "
                               f"({', '.join(wafer.die_id(*c) for c in cells)})")
 
+    def _taught_from_inked(self, model: DieModel, cell: tuple[int, int], frames: _Frames
+                           ) -> bool:
+        """Whether the die ``model`` was just taught from looks inked: the ink check run the
+        other way round (each other reference die as the good one, the taught die as the one
+        checked) flags it against most of the other reference dies that are found."""
+        geo = self.ctx.config.geometry
+        w, h = geo.top_image_size
+        centre = ((w - 1) / 2.0, (h - 1) / 2.0)
+        radius_px = self.ctx.config.mapping.teach_search_radius_mm / geo.top_pixel_mm
+        taught = model.locate(self._look_at(cell, frames)[0], centre, radius_px)
+        if taught is None:
+            return False
+        size = model.template.shape[0]
+        votes: list[bool] = []
+        for other in self.ctx.job.wafer.reference_dies:
+            if other == cell:
+                continue
+            image = self._look_at(other, frames)[0]
+            seen = model.locate(image, centre, radius_px)
+            if seen is None:
+                continue
+            probe = DieModel(upright_crop(image, seen.u, seen.v, seen.angle, size),
+                             model.size_px, ink_delta=model.ink_delta,
+                             ink_min_area_px=model.ink_min_area_px, matcher=model.matcher)
+            votes.append(probe.is_inked(self._look_at(cell, frames)[0], taught.u, taught.v,
+                                        taught.angle))
+        return sum(votes) * 2 > len(votes)
+
     def _map(self, model: DieModel, candidates: list[tuple[int, int]],
-             frames: dict[tuple[int, int], np.ndarray], wanted: int, size_px: float
+             frames: _Frames, wanted: int, size_px: float
              ) -> tuple[WaferMapping, dict[str, float]]:
         ctx, wafer, geo = self.ctx, self.ctx.job.wafer, self.ctx.config.geometry
         limit_mm = ctx.config.mapping.max_residual_mm
@@ -161,10 +209,7 @@ class WaferMapper:
         while True:
             while queue and (len(found) < wanted or not _spans_plane(found, wanted)):
                 cell = queue.pop(0)
-                image = frames.get(cell)
-                if image is None:
-                    image = self.look(*wafer.position(*cell), "wafer_mapping")
-                hx, hy = ctx.motion.position("x"), ctx.motion.position("y")
+                image, hx, hy = self._look_at(cell, frames)
                 seen = model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius_px)
                 if seen is None:
                     tried[cell] = "not found"
