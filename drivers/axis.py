@@ -113,8 +113,8 @@ class Axis(ABC):
         ``timeout`` s, DriveAlarm, MotionCancelled once ``cancel`` is set or another thread
         stopped the axis)."""
         self._target_counts = None
+        stops = self._stop_count  # a stop from another thread from here on ends the wait
         self._start_homing()
-        stops = self._stop_count
         started = self._clock()
         deadline = started + timeout
         seen_start = False  # a drive may report the old HOME-END for a moment
