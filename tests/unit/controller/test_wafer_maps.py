@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -18,6 +20,7 @@ from controller.job.maps import (
     write_e142,
     write_sinf,
 )
+from controller.job.recipe import Job, RecipeError, default_job_path, parse_job
 
 G, B, S = BinClass.GOOD, BinClass.BAD, BinClass.SKIP
 
@@ -257,3 +260,158 @@ def test_several_substrate_maps_need_the_wafer_id(tmp_path: Path) -> None:
     assert read_map(p, wafer_id="W3").wafer_id == "W3"
     with pytest.raises(MapError, match="no SubstrateMap of wafer 'W9'"):
         read_map(p, wafer_id="W9")
+
+
+# ---- the job's wafer from a map (recipe) --------------------------------------------------
+
+def _job_data(**wafer: Any) -> dict[str, Any]:
+    data = tomllib.loads(default_job_path().read_text("utf-8"))
+    data["job"]["die_count"] = 12
+    data["wafer"] = {"map": "W7.xml", "origin_mm": [60.0, 140.0], **wafer}
+    return data
+
+
+def _parse(tmp_path: Path, **wafer: Any) -> Job:
+    return parse_job(_job_data(**wafer), tmp_path)
+
+
+def _eight_by_eight(path: Path, bad: set[tuple[int, int]], orientation: int = 0,
+                    refs: tuple[tuple[int, int], ...] = ((0, 0), (0, 7), (7, 0))) -> DieMap:
+    bins = tuple(tuple("0B" if (r, c) in bad else "01" for c in range(8)) for r in range(8))
+    m = DieMap(source=path, format="e142", wafer_id="W7", lot_id="L", rows=8, cols=8,
+               bins=bins, classes={"01": G, "0B": B}, reference_dies=refs,
+               pitch_mm=(1.2, 1.2), origin_location="LowerLeft", axis_direction="UpRight",
+               orientation_deg=orientation)
+    write_e142(m, path)
+    return m
+
+
+def test_a_job_takes_grid_directions_references_and_bad_dies_from_the_map(
+        tmp_path: Path) -> None:
+    _eight_by_eight(tmp_path / "W7.xml", {(1, 1), (2, 3)})
+    job = _parse(tmp_path, skip=[[5, 5]])
+    w = job.wafer
+    assert (w.wafer_id, w.rows, w.cols, w.pitch_mm) == ("W7", 8, 8, 1.2)
+    assert (w.row_direction, w.col_direction) == ("-y", "+x")
+    assert w.bad == {(1, 1), (2, 3)} and w.skip == {(5, 5)}
+    assert w.reference_dies == ((0, 0), (0, 7), (7, 0))
+    # origin_mm is the logical origin die's centre: lower left = listing row 7, col 0
+    assert w.position(7, 0) == pytest.approx((60.0, 140.0))
+    assert w.position(0, 0) == pytest.approx((60.0, 140.0 + 7 * 1.2))
+    assert w.die_map is not None and w.die_map.format == "e142"
+
+
+def test_the_map_orientation_turns_the_grid_on_the_machine(tmp_path: Path) -> None:
+    _eight_by_eight(tmp_path / "W7.xml", set(), orientation=90)
+    w = _parse(tmp_path).wafer
+    assert (w.row_direction, w.col_direction) == ("-x", "-y")
+
+
+def test_the_map_file_is_part_of_the_recipe_digest(tmp_path: Path) -> None:
+    _eight_by_eight(tmp_path / "W7.xml", set())
+    first = _parse(tmp_path).digest
+    _eight_by_eight(tmp_path / "W7.xml", {(4, 4)})
+    assert _parse(tmp_path).digest != first
+
+
+@pytest.mark.parametrize(
+    ("wafer", "needle"),
+    [
+        ({"rows": 8}, "wafer.rows: given by the wafer map"),
+        ({"bad": [[0, 1]]}, "wafer.bad: given by the wafer map"),
+        ({"reference_dies": [[0, 0], [7, 7]]}, "wafer.reference_dies: given by the wafer map"),
+        ({"pitch_mm": 1.0}, "wafer.pitch_mm: 1.0, the map's die step is 1.2 mm"),
+        ({"id": "W8"}, "no SubstrateMap of wafer 'W8'"),
+        ({"bins": {"01": "good"}}, "bin code '0B' is not in the bin table"),
+        ({"bins": {"01": "great"}}, "wafer.bins.01: must be good, bad or skip"),
+        ({"map": "nope.xml"}, "wafer.map: "),
+        ({"colour": "red"}, "wafer.colour: unknown key"),
+    ],
+)
+def test_bad_map_recipes_are_refused_at_load(tmp_path: Path, wafer: dict[str, object],
+                                             needle: str) -> None:
+    _eight_by_eight(tmp_path / "W7.xml", {(3, 3)})
+    with pytest.raises(RecipeError) as info:
+        _parse(tmp_path, **wafer)
+    assert needle in str(info.value), info.value
+
+
+def test_a_broken_map_is_refused_at_load_with_the_file_and_the_reason(tmp_path: Path) -> None:
+    (tmp_path / "W7.xml").write_text(e142_text(["010101", "01010"]))
+    with pytest.raises(RecipeError) as info:
+        _parse(tmp_path)
+    text = str(info.value)
+    assert text.startswith(f"wafer.map: {tmp_path / 'W7.xml'}: ") and "BinCode[2]" in text
+    data = tomllib.loads(default_job_path().read_text("utf-8"))
+    data["wafer"]["bins"] = {"01": "good"}
+    with pytest.raises(RecipeError, match=r"wafer\.bins: a bin table needs a wafer map"):
+        parse_job(data, tmp_path)
+
+
+def test_a_map_with_too_few_reference_dies_needs_them_in_the_recipe(tmp_path: Path) -> None:
+    _eight_by_eight(tmp_path / "W7.xml", set(), refs=((0, 0),))
+    with pytest.raises(RecipeError, match="names 1 reference die"):
+        _parse(tmp_path)
+    w = _parse(tmp_path, reference_dies=[[0, 0], [7, 7]]).wafer
+    assert w.reference_dies == ((0, 0), (7, 7))
+
+
+# ---- map against vision ------------------------------------------------------------------
+
+def test_map_mismatches_count_good_dies_found_inked_or_missing(tmp_path: Path) -> None:
+    from controller.job.maps.mismatch import MapMismatches
+
+    m = _eight_by_eight(tmp_path / "W7.xml", {(0, 3)})
+    check = MapMismatches(m, limit=1)
+    assert not check.observe("a", 0, 1, "placed")
+    assert not check.observe("b", 0, 3, "skipped_bad")  # the map said bad: agreed
+    assert not check.observe("c", 0, 4, "skipped_bad")  # 1 mismatch: tolerated
+    assert not check.observe("d", 0, 5, "pick_failed")  # not a map question
+    assert check.observe("e", 0, 6, "missing")  # 2 > 1: hold
+    assert "c, e" in check.message() and "max_map_mismatches" in check.message()
+    check.reset()
+    assert not check.observe("f", 0, 7, "missing")
+
+
+# ---- exports ---------------------------------------------------------------------------
+
+def test_export_writes_the_output_map_and_one_csv_row_per_unit(tmp_path: Path) -> None:
+    import csv
+
+    from controller.job.exports import CSV_COLUMNS, export_wafer
+    from controller.journal import Journal
+
+    _eight_by_eight(tmp_path / "W7.xml", {(0, 1)})
+    wafer = _parse(tmp_path).wafer
+    with Journal.open(tmp_path / "j.sqlite") as journal:
+        journal.start_job("J", "d", station_id="st", die_count=2)
+        common = {"wafer_id": "W7"}
+        u = journal.record_unit("W7-R00C00", wafer_row=0, wafer_col=0, result="pending",
+                                **common)
+        journal.update_unit(u, pick_x_mm=60.001, pick_y_mm=148.4, pick_theta_deg=0.1,
+                            nozzle_dx_mm=0.002, nozzle_dy_mm=-0.001, nozzle_dtheta_deg=0.05,
+                            site_id="S2-03", target_x_mm=212.0, target_y_mm=116.0,
+                            target_theta_deg=0.0, post_dx_mm=0.0004, post_dy_mm=-0.0002,
+                            post_dtheta_deg=0.01, result="placed")
+        journal.record_unit("W7-R00C01", wafer_row=0, wafer_col=1, result="skipped_bad",
+                            reason="wafer map", **common)
+        journal.record_unit("W7-R00C02", wafer_row=0, wafer_col=2, result="missing", **common)
+        out = export_wafer(journal, wafer, tmp_path / "exports", job_id="J", station_id="st",
+                           calibration="st@2026-12-17T00:00:00")
+    assert out.units == 3
+    back = read_map(out.map_path)
+    assert back.bins[0][:4] == ("01", "0B", "0C", "12")
+    assert back.classes["01"] is G and back.classes["0B"] is B
+    assert (back.origin_location, back.axis_direction) == ("LowerLeft", "UpRight")
+    assert back.reference_dies == wafer.reference_dies
+    with open(out.csv_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == CSV_COLUMNS
+    first = rows[0]
+    assert (first["die_id"], first["site_id"], first["strip"]) == ("W7-R00C00", "S2-03", "2")
+    assert (first["map_x"], first["map_y"], first["map_bin"]) == ("0", "7", "01")
+    assert float(first["post_dx_um"]) == pytest.approx(0.4)
+    assert float(first["nozzle_dx_mm"]) == pytest.approx(0.002)
+    assert first["result"] == "placed" and first["calibration_id"] == "st@2026-12-17T00:00:00"
+    assert first["finished_utc"].endswith("+00:00") and first["software_version"]
+    assert rows[1]["reason"] == "wafer map" and rows[1]["map_bin"] == "0B"
