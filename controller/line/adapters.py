@@ -35,6 +35,10 @@ def start_adapters(config: StationConfig, access: StationAccess,
             from controller.line.secs import start_secs
 
             closers.append(start_secs(config.secs, access, say))
+        if config.mqtt.enabled:
+            from controller.line.mqtt import start_mqtt
+
+            closers.append(start_mqtt(config.mqtt, access, say, station_id=config.station_id))
     except BaseException:
         for close in reversed(closers):
             close()
