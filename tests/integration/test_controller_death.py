@@ -85,3 +85,21 @@ def test_a_killed_or_stalled_controller_is_stopped_by_the_drive_watchdogs(
         assert status["heartbeat_consumer"]["tripped"], (axis, status)
         assert status["alarm"] and not status["moving"], (axis, status)
     _check_die_held(trial)
+
+
+@pytest.mark.slow
+def test_sigterm_during_a_z_descent_with_a_die_stops_z_raises_it_and_keeps_the_die(
+        tmp_path: Path) -> None:
+    # Z at 10 mm/s so its descent with the die (to the bottom camera or the site) lasts long
+    # enough to be caught mid-way; the make-safe must stop it, take it up, keep the vacuum
+    trial = run_process_trial(tmp_path, signal.SIGTERM, axis="z", min_mm=0.5,
+                              descending=True, z_mm_s=10.0)
+    r = trial.reaction
+    print(r.describe())
+    assert trial.returncode == 128 + signal.SIGTERM, trial.output[-3000:]
+    assert r.stop_ms is not None, f"Z never stopped after SIGTERM:\n{trial.output[-3000:]}"
+    assert r.kind in ("stop", "quick_stop") and r.stop_ms <= WATCHDOG_MS, r.describe()
+    ups = [e for e in trial.logs["z"] if e["event"] == "move" and e["target"] > e["from"]]
+    assert ups, f"Z was not raised after the stop: {trial.logs['z']}"
+    assert trial.axes["z"]["position"] >= _z_travel() - 0.05, trial.axes["z"]
+    _check_die_held(trial)
