@@ -14,7 +14,9 @@ EDS). Positions in counts (``counts_per_unit`` per mm or deg), velocities in cou
   Bit 5 set: the new set-point replaces the running move; clear: it is buffered and starts
   when the running move ends. Targets beyond the software limits (0x607D, the soft limits
   once homed) are clamped and bit 11 (internal limit) is set. Bit 8 halts. Bit 10 = target
-  reached.
+  reached: at rest with the encoder within 0x6067 position window (counts) of the target for
+  0x6068 position window time (ms); both start at the axis config's in-position window and
+  time, and writing them changes the axis's check.
 - Homing (0x6060 = 6): the rising edge of bit 4 searches the home switch (every method does;
   position 0 there). Statusword bit 12 (attained) and bit 10 only once homing has completed;
   bit 13 on a homing error; bit 4 falling during homing interrupts it (then bit 10 alone).
@@ -155,6 +157,8 @@ class Cia402Drive:
             (0x6084, 0): round(c.max_accel / 4 * self.scale),
             (0x6085, 0): round(c.quick_stop_decel * self.scale),
             (0x6065, 0): round(c.following_window * self.scale),  # read-only: the config's
+            (0x6067, 0): round(c.in_position_window * self.scale),
+            (0x6068, 0): round(c.in_position_time * 1000.0),
             (0x6099, 1): round(c.home_speed * self.scale),
             (0x6099, 2): round(c.home_speed / 10 * self.scale),  # stored, not used
             (0x609A, 0): round(c.home_accel * self.scale),
@@ -301,6 +305,10 @@ class Cia402Drive:
                 self.network.subscribe(int(value) & 0x7FF, self._on_sync)
             if index == 0x6040:
                 self._controlword(int(value))
+            if index == 0x6067:
+                self.axis.set_in_position(window=value / self.scale)
+            if index == 0x6068:
+                self.axis.set_in_position(time_s=value / 1000.0)
             if index in cia402.RPDO_COM and subindex == 1:
                 self._store(index, subindex, int(value))
                 self._subscribe_rpdos()

@@ -1,6 +1,8 @@
 """Top-level configuration of the simulated machine (TOML), with embedded defaults.
 
-Every key is optional; unknown keys are rejected. The tables are declarative models
+Every key is optional; unknown keys are rejected. A profile (``sim/profiles/<name>.toml``,
+``chipcell-sim --profile NAME``, default ``ideal``) is the base a ``--config`` file is laid
+over. The tables are declarative models
 (:class:`drivers.config_model.ConfigModel`); errors are :class:`sim.config_errors.SimConfigError`
 whose message starts with the dotted key, e.g. ``axes.x.soft_max: must be > soft_min (1),
 got 0``. Units: mm (deg for theta), seconds, counts.
@@ -40,6 +42,14 @@ got 0``. Units: mm (deg for theta), seconds, counts.
     start = 150.0         # physical position at power-up
     following_window = 0.5
     in_position_window = 0.001
+    in_position_time = 0.0  # s the encoder must stay inside the window (0 = at once)
+
+    [physics.x]           # also y, z, theta: error models of the axis, all 0 = off
+    excitation = 0.0      # share of the acceleration exciting the structural mode (0..1)
+    frequency_hz = 40.0   # its natural frequency
+    damping_ratio = 0.05  # 0 < zeta < 1
+    following_lag_s = 0.0 # servo lag: actual trails by lag * velocity
+    backlash = 0.0        # lost motion motor -> load (mm or deg), unseen by the encoder
 
     [drives.x]            # x, y: Modbus device id; z, theta: CANopen node id
     address = 1
@@ -69,7 +79,11 @@ from drivers.config_model import ConfigModel, FieldError, keyed, validate
 from sim.config_errors import SimConfigError
 from sim.faults import FaultBoard, FaultCommandError
 from sim.motion import AxisConfig
+from sim.physics.axis import AxisPhysicsConfig
 from sim.world_config import WorldConfig
+
+PROFILES_DIR = Path(__file__).with_name("profiles")
+DEFAULT_PROFILE = "ideal"
 
 AXIS_NAMES = ("x", "y", "z", "theta")
 MODBUS_AXES = ("x", "y")
@@ -149,19 +163,20 @@ DEFAULT_AXES: dict[str, dict[str, Any]] = {
     "x": dict(unit="mm", soft_min=0.0, soft_max=300.0, hard_min=-2.0, hard_max=302.0,
               max_speed=400.0, max_accel=4000.0, quick_stop_decel=8000.0, jerk=0.0,
               home_speed=100.0, home_accel=1000.0, home_latch=0.2, start=150.0,
-              following_window=0.5, in_position_window=0.001),
+              following_window=0.5, in_position_window=0.001, in_position_time=0.0),
     "y": dict(unit="mm", soft_min=0.0, soft_max=200.0, hard_min=-2.0, hard_max=202.0,
               max_speed=400.0, max_accel=4000.0, quick_stop_decel=8000.0, jerk=0.0,
               home_speed=100.0, home_accel=1000.0, home_latch=0.2, start=100.0,
-              following_window=0.5, in_position_window=0.001),
+              following_window=0.5, in_position_window=0.001, in_position_time=0.0),
     "z": dict(unit="mm", soft_min=-10.0, soft_max=0.0, hard_min=-11.0, hard_max=0.5,
               max_speed=100.0, max_accel=2000.0, quick_stop_decel=4000.0, jerk=0.0,
               home_speed=20.0, home_accel=500.0, home_latch=0.1, start=0.0,
-              following_window=0.5, in_position_window=0.001),
+              following_window=0.5, in_position_window=0.001, in_position_time=0.0),
     "theta": dict(unit="deg", soft_min=-200.0, soft_max=200.0, hard_min=-360.0,
                   hard_max=360.0, max_speed=720.0, max_accel=7200.0,
                   quick_stop_decel=14400.0, jerk=0.0, home_speed=180.0, home_accel=3600.0,
-                  home_latch=0.1, start=0.0, following_window=1.0, in_position_window=0.001),
+                  home_latch=0.1, start=0.0, following_window=1.0, in_position_window=0.001,
+                  in_position_time=0.0),
 }
 DEFAULT_DRIVES: dict[str, dict[str, Any]] = {
     "x": {"address": 1, "counts_per_unit": 10000.0},
@@ -189,6 +204,7 @@ class _AxisTable(ConfigModel):
     start: float
     following_window: NonNegative
     in_position_window: NonNegative
+    in_position_time: Annotated[float, Field(ge=0, le=10)]
 
     @model_validator(mode="after")
     def _limits_nest(self) -> _AxisTable:
@@ -275,8 +291,18 @@ class _FaultsTable(ConfigModel):
         return items
 
 
+class _PhysicsTable(ConfigModel):
+    """``[physics.<axis>]`` error models of each axis (all off by default)."""
+
+    x: AxisPhysicsConfig = AxisPhysicsConfig()
+    y: AxisPhysicsConfig = AxisPhysicsConfig()
+    z: AxisPhysicsConfig = AxisPhysicsConfig()
+    theta: AxisPhysicsConfig = AxisPhysicsConfig()
+
+
 class _SimToml(ConfigModel):
     sim: SimSection = SimSection()
+    physics: _PhysicsTable = _PhysicsTable()
     endpoints: Endpoints = Endpoints()
     axes: _AxesTable = Field(default_factory=lambda: _AxesTable.model_validate({}))
     drives: _DrivesTable = Field(default_factory=lambda: _DrivesTable.model_validate({}))
@@ -294,18 +320,24 @@ class SimConfig:
     drives: dict[str, DriveConfig] = field(default_factory=dict)
     scheduled_faults: list[dict[str, Any]] = field(default_factory=list)
     world: WorldConfig = field(default_factory=WorldConfig.default)
+    physics: dict[str, AxisPhysicsConfig] = field(
+        default_factory=lambda: {name: AxisPhysicsConfig() for name in AXIS_NAMES})
+    profile: str = DEFAULT_PROFILE
 
     @classmethod
     def default(cls) -> SimConfig:
         return cls.from_mapping({})
 
     @classmethod
-    def from_mapping(cls, d: Mapping[str, Any]) -> SimConfig:
-        """Check and convert a parsed TOML document; raises SimConfigError."""
+    def from_mapping(cls, d: Mapping[str, Any], profile: str = DEFAULT_PROFILE) -> SimConfig:
+        """Check and convert a parsed TOML document; raises SimConfigError. ``profile`` only
+        names where the document came from (see :func:`load_config`)."""
         t = validate(_SimToml, d, error=keyed(SimConfigError))
         axes = {name: getattr(t.axes, name).build(name) for name in AXIS_NAMES}
         drives = {name: getattr(t.drives, name) for name in AXIS_NAMES}
-        return cls(t.sim, t.endpoints, axes, drives, t.faults.scheduled, t.world)
+        physics = {name: getattr(t.physics, name) for name in AXIS_NAMES}
+        return cls(t.sim, t.endpoints, axes, drives, t.faults.scheduled, t.world, physics,
+                   profile)
 
     def with_overrides(self, seed: int | None = None, time_scale: float | None = None) -> SimConfig:
         """The config with command-line overrides applied (checked)."""
@@ -319,16 +351,43 @@ class SimConfig:
         return replace(self, sim=sim)
 
 
-def load_config(path: str | Path | None) -> SimConfig:
-    """Read a TOML file (None: the embedded defaults). Raises SimConfigError."""
-    if path is None:
-        return SimConfig.default()
+def profiles() -> list[str]:
+    """Names of the packaged profiles (``sim/profiles/<name>.toml``)."""
+    return sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))
+
+
+def _read_toml(path: Path, what: str) -> dict[str, Any]:
     try:
-        text = Path(path).read_text()
+        text = path.read_text()
     except OSError as exc:
-        raise SimConfigError(f"config: cannot read {path}: {exc.strerror}") from exc
+        raise SimConfigError(f"{what}: cannot read {path}: {exc.strerror}") from exc
     try:
-        document = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise SimConfigError(f"config: {path} is not valid TOML: {exc}") from exc
-    return SimConfig.from_mapping(document)
+        raise SimConfigError(f"{what}: {path} is not valid TOML: {exc}") from exc
+
+
+def merge_tables(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``over`` laid over ``base``: tables merged key by key, anything else replaced."""
+    out: dict[str, Any] = dict(base)
+    for key, value in over.items():
+        below = out.get(key)
+        if isinstance(value, Mapping) and isinstance(below, Mapping):
+            out[key] = merge_tables(below, value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_config(path: str | Path | None, profile: str | None = None) -> SimConfig:
+    """The ``profile`` (default ``ideal``: the embedded defaults, every error model off) with
+    the TOML file at ``path`` laid over it, if given. Raises SimConfigError, for an unknown
+    profile too."""
+    name = DEFAULT_PROFILE if profile is None else profile
+    known = profiles()
+    if name not in known:
+        raise SimConfigError(f"--profile: unknown profile {name!r} (known: {', '.join(known)})")
+    document = _read_toml(PROFILES_DIR / f"{name}.toml", "profile")
+    if path is not None:
+        document = merge_tables(document, _read_toml(Path(path), "config"))
+    return SimConfig.from_mapping(document, name)

@@ -4,8 +4,10 @@ Outputs drive the world (vacuum and blow-off valves, light levels, substrate ind
 read it (nozzle vacuum, supply pressure, index done) and the fault board (e-stop, door).
 Lines end in LF (CR and CR LF are taken too). Every line gets exactly one reply: a
 malformed, garbled or over-long line gets an ``ERR`` reply, never silence, and nothing a
-client sends can stop the board. ``SET INDEX 1`` is
-refused (``E06``) while the door is open or the e-stop pressed.
+client sends can stop the board. ``SET INDEX 1`` and ``SET WAFER n`` are refused (``E06``)
+while the door is open or the e-stop pressed; ``SET WAFER n`` also while an exchange runs or
+the nozzle is below its safe height, and with ``E03`` for a slot the magazine lacks.
+``TEMP_C`` reads the machine temperature sensor (:mod:`sim.physics.thermal`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from collections.abc import Callable
 from drivers.protocol import ioboard as proto
 from sim.faults import FaultBoard
 from sim.pty_bridge import PtyEndpoint
-from sim.world import World
+from sim.world import World, WorldError, WorldInterlockError
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +132,7 @@ class IoBoardServer:
             "LIGHT_TOP": lambda v: world.set_light("top", v),
             "LIGHT_BOT": lambda v: world.set_light("bottom", v),
             "INDEX": self._set_index,
+            "WAFER": self._set_wafer,
         }
         setters[name](value)
 
@@ -141,6 +144,18 @@ class IoBoardServer:
         if self._faults.estop:
             raise proto.FrameError(proto.ERR_INTERLOCK, "INDEX refused: e-stop pressed")
         self._world.start_index()
+
+    def _set_wafer(self, value: int) -> None:
+        if self._faults.door_open:
+            raise proto.FrameError(proto.ERR_INTERLOCK, "WAFER refused: door open")
+        if self._faults.estop:
+            raise proto.FrameError(proto.ERR_INTERLOCK, "WAFER refused: e-stop pressed")
+        try:
+            self._world.start_wafer_exchange(value)
+        except WorldInterlockError as exc:
+            raise proto.FrameError(proto.ERR_INTERLOCK, str(exc)) from exc
+        except WorldError as exc:
+            raise proto.FrameError(proto.ERR_ARGUMENT, str(exc)) from exc
 
     def _read(self, name: str) -> str:
         world, faults = self._world, self._faults
@@ -155,6 +170,9 @@ class IoBoardServer:
             "ESTOP": lambda: _bit(faults.estop),
             "DOOR": lambda: _bit(faults.door_open),
             "INDEX_DONE": lambda: _bit(world.index_done),
+            "WAFER": lambda: str(world.wafer_slot),
+            "WAFER_DONE": lambda: _bit(world.wafer_done),
+            "TEMP_C": lambda: f"{world.temperature_c():.2f}",
         }
         return readers[name]()
 

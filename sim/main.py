@@ -50,7 +50,8 @@ class Machine:
         self.clock = ScaledClock(config.sim.time_scale)
         self.faults = FaultBoard(clock=self.clock.now, seed=config.sim.seed)
         self.faults.schedule(config.scheduled_faults)
-        self.axes = {name: Axis(cfg, self.clock) for name, cfg in config.axes.items()}
+        self.axes = {name: Axis(cfg, self.clock, config.physics[name])
+                     for name, cfg in config.axes.items()}
         self.stop_requested = threading.Event()
         self._closers: list[Callable[[], None]] = []
         self._tick_thread: threading.Thread | None = None
@@ -88,7 +89,7 @@ class Machine:
             return baud if e.wire_delay else None
 
         self.world = World(c.world, self.clock, self.axes, self.faults, c.sim.seed,
-                           self.truth_out)
+                           self.truth_out, axis_truth=self._axis_truth, profile=c.profile)
         self._on_close(self.world.close)
 
         self.modbus_drives = {
@@ -150,6 +151,7 @@ class Machine:
             "event": "ready",
             "pid": os.getpid(),
             "time_scale": c.sim.time_scale,
+            "profile": c.profile,
             "seed": c.sim.seed,
             "modbus": {
                 "tcp": {"host": e.host, "port": self.modbus.tcp_port},
@@ -169,6 +171,9 @@ class Machine:
             "control": {"host": e.host, "port": self.control.port},
         }
         return self.ready
+
+    def _axis_truth(self) -> dict[str, Any]:
+        return {name: axis.physics_truth() for name, axis in self.axes.items()}
 
     def _tick_loop(self) -> None:
         period = self.config.sim.tick_ms / 1000.0
@@ -236,7 +241,9 @@ class Machine:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="chipcell-sim", description=__doc__.splitlines()[0])
-    p.add_argument("--config", help="TOML config file (default: embedded defaults)")
+    p.add_argument("--config", help="TOML config file laid over the profile")
+    p.add_argument("--profile", help="error-model profile: ideal (default: every error model "
+                   "off), realistic or harsh (sim/profiles/NAME.toml)")
     p.add_argument("--seed", type=int, help="random seed (overrides sim.seed)")
     p.add_argument("--time-scale", type=float, help="machine s per real s (overrides "
                    "sim.time_scale)")
@@ -252,7 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     for noisy in ("pymodbus", "canopen", "can"):
         logging.getLogger(noisy).setLevel(max(logging.WARNING, logging.getLogger().level))
     try:
-        config = load_config(args.config).with_overrides(args.seed, args.time_scale)
+        config = load_config(args.config, args.profile).with_overrides(args.seed,
+                                                                      args.time_scale)
     except SimConfigError as exc:
         print(f"chipcell-sim: config error: {exc}", file=sys.stderr)
         return 2

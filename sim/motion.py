@@ -18,6 +18,12 @@ position and velocity at any time are evaluated in closed form (no step-by-step 
   moves only). A stop while the axis is already stopping at least as hard keeps that stop.
 - Every axis keeps a :class:`sim.motion_log.MotionLog` (moves, stops, rests, machine time):
   :meth:`Axis.motion_log`.
+- Error models (``physics``, :class:`sim.physics.axis.AxisPhysicsConfig`; none by default):
+  servo lag and structural ringing (:mod:`sim.physics.settling`) move the motor away from
+  the planned profile, and the drive's encoder sees them; backlash
+  (:mod:`sim.physics.backlash`) sits between motor and load, and only the load's position
+  (:meth:`Axis.position`, what the world sees) has it. In-position needs the encoder within
+  ``in_position_window`` of the command for the last ``in_position_time`` s.
 """
 
 from __future__ import annotations
@@ -30,6 +36,9 @@ from typing import Any, Literal
 
 from sim.clock import Clock
 from sim.motion_log import MotionLog, StopKind
+from sim.physics.axis import AxisPhysicsConfig
+from sim.physics.backlash import Backlash
+from sim.physics.settling import Settling
 
 # alarm codes (the AZ list in drivers/protocol/az_map.py; the CANopen drive maps them)
 ALARM_FOLLOWING_ERROR = 0x10
@@ -278,7 +287,8 @@ class AxisConfig:
     ``start`` is the physical position at power-up; ``home_speed``/``home_accel`` are the
     search move's rates; ``home_latch`` the extra time the final slow approach to the switch
     takes; ``following_window`` the largest command/actual difference before alarm 0x10;
-    ``in_position_window`` the IN-POS band; ``jerk`` None for trapezoids.
+    ``in_position_window`` the IN-POS band, which the encoder must stay inside for
+    ``in_position_time`` s (0 = at once); ``jerk`` None for trapezoids.
     """
 
     name: str
@@ -297,6 +307,7 @@ class AxisConfig:
     start: float = 0.0
     following_window: float = 0.5
     in_position_window: float = 0.001
+    in_position_time: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.hard_min <= self.soft_min < self.soft_max <= self.hard_max:
@@ -309,7 +320,8 @@ class AxisConfig:
             raise ValueError(f"axis {self.name}: start lies outside the hard limits")
         _check_rates(self.max_speed, self.max_accel, self.quick_stop_decel, self.jerk)
         _check_rates(self.home_speed, self.home_accel, self.home_accel)
-        for key in ("home_latch", "following_window", "in_position_window"):
+        for key in ("home_latch", "following_window", "in_position_window",
+                    "in_position_time"):
             if not getattr(self, key) >= 0.0:
                 raise ValueError(f"axis {self.name}: {key} must be >= 0")
 
@@ -356,9 +368,16 @@ class Axis:
     a machine time ``t``; commands act at the clock's current time.
     """
 
-    def __init__(self, config: AxisConfig, clock: Clock) -> None:
+    def __init__(self, config: AxisConfig, clock: Clock,
+                 physics: AxisPhysicsConfig | None = None) -> None:
         self.config = config
         self.clock = clock
+        self.physics = physics if physics is not None else AxisPhysicsConfig()
+        self._settling = Settling(self.physics) if self.physics.active else None
+        self._backlash = (Backlash(self.physics.backlash, config.start)
+                          if self.physics.backlash > 0.0 else None)
+        self._window = config.in_position_window
+        self._window_time = config.in_position_time
         self._lock = threading.RLock()
         t = clock.now()
         self._command = Profile.at_rest(config.start, t)
@@ -380,16 +399,28 @@ class Axis:
         return self.config.name
 
     def position(self, t: float) -> float:
-        """Actual physical position (units) at machine time ``t``."""
-        return self._actual.position(t)
+        """Actual physical position (units) of the load at machine time ``t``."""
+        p = self._actual.position(t)
+        if self._backlash is not None:
+            p = self._backlash.load(t, p)
+        if self._settling is not None:
+            p += self._settling.deflection(t, self._actual.velocity(t))
+        return p
+
+    def motor_position(self, t: float) -> float:
+        """Actual physical position of the motor (what the encoder sees), units."""
+        p = self._actual.position(t)
+        if self._settling is not None:
+            p += self._settling.deflection(t, self._actual.velocity(t))
+        return p
 
     def velocity(self, t: float) -> float:
-        """Actual velocity (units/s) at machine time ``t``."""
+        """Actual (planned) velocity (units/s) at machine time ``t``."""
         return self._actual.velocity(t)
 
     def drive_position(self, t: float) -> float:
-        """Actual position in the drive's coordinate (units)."""
-        return self._actual.position(t) - self._offset
+        """Actual (encoder) position in the drive's coordinate (units)."""
+        return self.motor_position(t) - self._offset
 
     def command_position(self, t: float) -> float:
         """Commanded position in the drive's coordinate (units)."""
@@ -399,11 +430,63 @@ class Axis:
         return self._actual.is_moving(t) or self._command.is_moving(t)
 
     def in_position(self, t: float) -> bool:
-        """At rest, at the commanded position within the in-position window."""
-        return not self.is_moving(t) and (
-            abs(self._command.position(t) - self._actual.position(t))
-            <= self.config.in_position_window + 1e-9
-        )
+        """At rest, the encoder within the in-position window of the command now and for
+        the last window time."""
+        if self.is_moving(t):
+            return False
+        window = self._window + 1e-9
+        if self._settling is None:
+            return abs(self._command.position(t) - self._actual.position(t)) <= window
+        if abs(self._command.position(t) - self.motor_position(t)) > window:
+            return False
+        span = self._window_time
+        at_rest_since = max(self._command.t_end, self._actual.t_end)
+        if t - span < at_rest_since - 1e-12 and span > 0:
+            return False  # not yet at rest for the whole window time
+        if self._settling.envelope(t - span) <= window:
+            return True
+        step = min(span / 16.0, self._settling.period / 10.0) if span > 0 else 1.0
+        n = min(math.ceil(span / step), 400) if span > 0 else 0
+        for k in range(n + 1):
+            s = t - span * k / n if n else t
+            if abs(self._command.position(s) - self.motor_position(s)) > window:
+                return False
+        return True
+
+    @property
+    def in_position_window(self) -> tuple[float, float]:
+        """(window, units; time, s) of the in-position check."""
+        return (self._window, self._window_time)
+
+    def set_in_position(self, window: float | None = None, time_s: float | None = None) -> None:
+        """Change the in-position window (units) and/or its time (s); both must be >= 0."""
+        with self._lock:
+            for name, value in (("window", window), ("time", time_s)):
+                if value is not None and not (value >= 0 and math.isfinite(value)):
+                    raise ValueError(f"axis {self.name}: in-position {name} must be >= 0, "
+                                     f"got {value}")
+            if window is not None:
+                self._window = window
+            if time_s is not None:
+                self._window_time = time_s
+
+    def last_peak_speed(self) -> float:
+        """Peak |speed| (units/s) of the latest planned motion (the one running or the last
+        one finished)."""
+        with self._lock:
+            speeds = [abs(v) for seg in self._actual.segments
+                      for v in (seg.v0, seg.velocity(seg.duration))]
+            return max(speeds, default=0.0)
+
+    def physics_truth(self) -> dict[str, Any]:
+        """The axis's error models, exact, for the truth file."""
+        out: dict[str, Any] = {"in_position_window": self._window,
+                               "in_position_time_s": self._window_time}
+        if self._settling is not None:
+            out["settling"] = self._settling.to_dict()
+        if self._backlash is not None:
+            out["backlash"] = self._backlash.to_dict()
+        return out
 
     @property
     def homed(self) -> bool:
@@ -614,6 +697,7 @@ class Axis:
         if not self._homing:
             self._events = [e for e in self._events if e.kind != "homed"]
         self._command, self._actual = command, actual
+        self._replan(t, p0)
         self._stopping_decel = None
         self._log.cancel_rest()
         self._log.expect_rest(max(command.t_end, actual.t_end), actual.final)
@@ -636,6 +720,7 @@ class Axis:
         p, v = self._actual.position(t), self._actual.velocity(t)
         self._actual = plan_stop(t, p, v, decel)
         self._command = self._actual
+        self._replan(t, p)
         if not moving:
             self._stopping_decel = None
             return
@@ -643,6 +728,13 @@ class Axis:
         self._log.stop(t, kind, detail, p, v)
         self._log.cancel_rest()
         self._log.expect_rest(self._actual.t_end, self._actual.final)
+
+    def _replan(self, t: float, planned_now: float) -> None:
+        """Tell the error models the axis follows a new planned profile from ``t``."""
+        if self._backlash is not None:
+            self._backlash.replan(t, planned_now, self._actual.segments)
+        if self._settling is not None:
+            self._settling.replan(t, self._actual.segments)
 
     def _raise_alarm(self, code: int, t: float, cause: StopKind = "alarm",
                      detail: str = "") -> None:

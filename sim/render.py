@@ -284,11 +284,15 @@ def finish(
     blur_sigma: float,
     motion_px: tuple[float, float],
     noise: np.ndarray | None,
+    light_map: np.ndarray | None = None,
 ) -> np.ndarray:
     """Camera output (uint8, a new array) of a reflectance image (float32, changed in place)
-    lit at ``light`` (0..1 of full), with ``noise`` (grey levels) added."""
+    lit at ``light`` (0..1 of full) times ``light_map`` (float32 (h, w) illumination fall-off,
+    if given), with ``noise`` (grey levels) added."""
     image: np.ndarray = reflectance.astype(np.float32, copy=False)
     image *= np.float32(light * gain)
+    if light_map is not None:
+        image *= light_map
     spare = _frame_buffer(image.shape, "finish")
     if blur_sigma > 0:
         cv2.GaussianBlur(image, (0, 0), dst=spare, sigmaX=blur_sigma, sigmaY=blur_sigma,

@@ -10,6 +10,7 @@ import numpy as np
 
 from sim import render, wafer
 from sim.optics import CameraModel, densify
+from sim.physics.slip import foreshorten
 from sim.render_top import EDGE_STEP_PX
 from sim.world_config import WorldConfig
 
@@ -20,10 +21,14 @@ NOZZLE_TIP_LEVEL = 235.0
 
 @dataclass(frozen=True)
 class BottomScene:
-    """Nozzle tip centre (mm) and, if a die is carried, its centre (mm) and angle (deg)."""
+    """Nozzle tip centre (mm) and, if a die is carried, its centre (mm) and angle (deg);
+    the camera's optical axis (mm; None = its configured position) and the die's tilt
+    (deg, azimuth deg in the die's own frame; None = flat)."""
 
     tip: tuple[float, float]
     die: tuple[float, float, float] | None
+    camera: tuple[float, float] | None = None
+    tilt: tuple[float, float] | None = None
 
 
 class BottomRenderer:
@@ -50,17 +55,22 @@ class BottomRenderer:
         model = self.model
         shape = (model.height, model.width)
         tip = np.asarray(scene.tip, dtype=np.float64)
+        position = self._position if scene.camera is None else np.asarray(scene.camera)
         base: list[render.Ring] = [
-            (model.to_pixel(self._body + tip - self._position), NOZZLE_BODY_LEVEL - SKY_LEVEL),
-            (model.to_pixel(self._tip + tip - self._position),
+            (model.to_pixel(self._body + tip - position), NOZZLE_BODY_LEVEL - SKY_LEVEL),
+            (model.to_pixel(self._tip + tip - position),
              NOZZLE_TIP_LEVEL - NOZZLE_BODY_LEVEL),
         ]
         masks: list[render.Ring] = []
         content: list[render.Ring] = []
         if scene.die is not None:
             x, y, angle = scene.die
-            ring = render.posed(self._die, np.array([[x, y]]), np.array([angle]))
-            px = model.to_pixel(ring - self._position)
+            outline = self._die
+            if scene.tilt is not None:
+                # the tilt is about the die's own frame: foreshorten before posing it
+                outline = foreshorten(outline, scene.tilt[0], scene.tilt[1])
+            ring = render.posed(outline, np.array([[x, y]]), np.array([angle]))
+            px = model.to_pixel(ring - position)
             masks.append((px, 1.0))
             content.append((px, wafer.BACK_LEVEL))
         return render.compose(shape, SKY_LEVEL, base, masks, content)

@@ -38,11 +38,13 @@ class Die:
     state: str = "on_wafer"  # on_wafer | on_nozzle | placed | dropped
     site: str | None = None
     rel: tuple[float, float, float] | None = None  # (dx, dy, dangle) about the theta axis
+    wafer: str = ""  # id of the wafer it was cut from
+    tilt: tuple[float, float] | None = None  # (tilt, azimuth) deg while on the nozzle
 
     def to_dict(self) -> dict[str, object]:
-        return {"id": self.id, "row": self.row, "col": self.col, "bad": self.bad,
-                "missing": self.missing, "x": self.x, "y": self.y, "angle": self.angle,
-                "state": self.state, "site": self.site}
+        return {"id": self.id, "wafer": self.wafer, "row": self.row, "col": self.col,
+                "bad": self.bad, "missing": self.missing, "x": self.x, "y": self.y,
+                "angle": self.angle, "state": self.state, "site": self.site}
 
 
 def die_id(wafer: str, row: int, col: int) -> str:
@@ -66,8 +68,14 @@ def make_dies(cfg: WaferConfig, rng: np.random.Generator) -> list[Die]:
             u_bad, u_missing = rng.random(2)
             dies.append(Die(die_id(cfg.id, row, col), row, col, bool(u_bad < cfg.bad_fraction),
                             bool(u_missing < cfg.missing_fraction), float(nx + dx),
-                            float(ny + dy), angle))
+                            float(ny + dy), angle, wafer=cfg.id))
     return dies
+
+
+def grid_centre(cfg: WaferConfig) -> tuple[float, float]:
+    """Centre (mm) of the nominal die grid."""
+    return (cfg.origin[0] + (cfg.cols - 1) * cfg.pitch / 2.0,
+            cfg.origin[1] - (cfg.rows - 1) * cfg.pitch / 2.0)
 
 
 def _square(cx: float, cy: float, side: float) -> np.ndarray:

@@ -31,8 +31,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Mapping
-from typing import Any, Protocol
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -40,11 +40,16 @@ from sim import render
 from sim.clock import Clock
 from sim.faults import FaultBoard
 from sim.imperfections import Imperfections, draw_imperfections, true_head
+from sim.magazine import ExchangeRefusedError, Magazine, WaferSlot, wafer_ids
+from sim.physics import optics
+from sim.physics.slip import DieHandling
+from sim.physics.tape import TapeStretch
+from sim.physics.thermal import Thermal
 from sim.render_bottom import BottomRenderer, BottomScene
 from sim.render_top import FaceUpDies, TopRenderer, TopScene
 from sim.substrate import Site, Strip, make_strip
 from sim.truth import TruthWriter
-from sim.wafer import Die, make_dies
+from sim.wafer import Die, grid_centre, make_dies, nominal_centre
 from sim.world_config import WorldConfig
 
 _MOTION_EPS = 1e-6  # mm or mm/s: below this an axis counts as standing still
@@ -63,11 +68,25 @@ class WorldError(ValueError):
     """A bad argument to a world method (unknown camera or light, level out of range)."""
 
 
+class WorldInterlockError(WorldError):
+    """A command the machine refuses in its present state (e.g. a wafer exchange with the
+    nozzle down)."""
+
+
+@runtime_checkable
+class PeakSpeed(Protocol):
+    """An axis that knows the peak speed of its latest motion (units/s)."""
+
+    def last_peak_speed(self) -> float: ...
+
+
 class World:
     """Wafer, substrate, nozzle and cameras with their ground truth; thread-safe."""
 
     def __init__(self, config: WorldConfig, clock: Clock, axes: Mapping[str, AxisState],
-                 faults: FaultBoard, seed: int, truth_out: str | None = None) -> None:
+                 faults: FaultBoard, seed: int, truth_out: str | None = None,
+                 axis_truth: Callable[[], dict[str, Any]] | None = None,
+                 profile: str = "") -> None:
         missing = {"x", "y", "z", "theta"} - set(axes)
         if missing:
             raise WorldError(f"axes: missing {', '.join(sorted(missing))}")
@@ -78,7 +97,14 @@ class World:
         self.seed = seed
         self.imperfections: Imperfections = draw_imperfections(config, seed)
         self._lock = threading.RLock()
-        self._dies = make_dies(config.wafer, np.random.default_rng([seed, 1]))
+        self.profile = profile
+        self._axis_truth = axis_truth
+        self.thermal = Thermal(config.thermal, np.random.default_rng([seed, 10]), clock.now())
+        self.handling = DieHandling(config.pick, config.place,
+                                    np.random.default_rng([seed, 11]))
+        self._tapes: dict[int, TapeStretch] = {}
+        self.magazine = Magazine(config.magazine, self._make_wafers(seed))
+        self._dies = [d for slot in self.magazine.slots.values() for d in slot.dies]
         self._by_id = {d.id: d for d in self._dies}
         self._strip: Strip | None = make_strip(config.substrate, 1, seed)
         self._strip_number = 1
@@ -105,6 +131,11 @@ class World:
         self._noise = {name: render.NoiseBank((c.height, c.width), c.noise_sigma,
                                               np.random.default_rng([seed, 4, i]))
                        for i, (name, c) in enumerate(cams.items())}
+        o = config.optics
+        self._light_maps = {
+            name: optics.vignette((c.height, c.width), falloff) if o.enabled else None
+            for (name, c), falloff in zip(cams.items(), (o.top_falloff, o.bottom_falloff),
+                                          strict=True)}
         self._truth = TruthWriter(truth_out) if truth_out else None
         self._truth_version = 0
         self._face_up_cache: tuple[int, FaceUpDies] | None = None
@@ -112,15 +143,49 @@ class World:
         faults.on_fault(self._on_fault)
         self._write_truth()
 
+    def _make_wafers(self, seed: int) -> list[WaferSlot]:
+        """Every wafer of the magazine with its dies (slot 1 drawn exactly as a single wafer
+        always was), tape stretch and pose on the chuck."""
+        cfg, mag = self.config.wafer, self.config.magazine
+        pose_rng = np.random.default_rng([seed, 13])
+        centre = grid_centre(cfg)
+        radius = cfg.pitch * math.hypot(cfg.rows - 1, cfg.cols - 1) / 2.0
+        slots: list[WaferSlot] = []
+        for k, wid in enumerate(wafer_ids(cfg.id, mag.wafers), start=1):
+            n = pose_rng.standard_normal(4)  # always drawn: later wafers never shift
+            slot = WaferSlot(k, wid, centre,
+                             (mag.offset_sigma * float(n[0]), mag.offset_sigma * float(n[1])),
+                             mag.rotation_sigma * float(n[2]), mag.height_sigma * float(n[3]))
+            rng = np.random.default_rng([seed, 1] if k == 1 else [seed, 1, k])
+            slot.dies = make_dies(cfg.model_copy(update={"id": wid}), rng)
+            tape = TapeStretch(self.config.tape, np.random.default_rng([seed, 12, k]), radius)
+            self._tapes[k] = tape
+            for die in slot.dies:
+                if self.config.tape.enabled:
+                    nx, ny = nominal_centre(cfg, die.row, die.col)
+                    dx, dy, da = tape.displace(nx - centre[0], ny - centre[1])
+                    die.x, die.y, die.angle = die.x + dx, die.y + dy, die.angle + da
+                die.x, die.y = slot.place(die.x, die.y)
+                if slot.rotation_deg:
+                    die.angle += slot.rotation_deg
+            slots.append(slot)
+        return slots
+
+    def _loaded_wafer(self) -> WaferSlot | None:
+        return self.magazine.slots.get(self.magazine.loaded)
+
     # --- geometry ---------------------------------------------------------------------------
     def readings(self, t: float) -> dict[str, float]:
         """Axis readings (mm, deg) at machine time ``t``."""
         return {name: float(self.axes[name].position(t)) for name in ("x", "y", "z", "theta")}
 
     def head(self, t: float) -> tuple[float, float]:
-        """True theta-axis (nozzle axis) position, mm, at ``t``."""
-        return true_head(self.imperfections, self.axes["x"].position(t),
-                         self.axes["y"].position(t))
+        """True theta-axis (nozzle axis) position, mm, at ``t`` (thermal scale included)."""
+        x, y = self.axes["x"].position(t), self.axes["y"].position(t)
+        if self.thermal.config.enabled:
+            sx, sy = self.thermal.axis_scale(t)
+            x, y = x * sx, y * sy
+        return true_head(self.imperfections, x, y)
 
     def tip(self, t: float) -> tuple[float, float]:
         """True nozzle-tip centre, mm, at ``t``."""
@@ -133,7 +198,18 @@ class World:
         """True machine position (mm) of the top camera's optical axis at ``t``."""
         hx, hy = self.head(t)
         ox, oy = self.imperfections.camera_offset
+        if self.thermal.config.enabled:
+            dx, dy = self.thermal.camera_offset(t)
+            ox, oy = ox + dx, oy + dy
         return (hx + ox, hy + oy)
+
+    def bottom_camera_position(self, t: float) -> tuple[float, float]:
+        """True position (mm) of the up-looking camera's optical axis at ``t``."""
+        px, py = self.config.bottom_camera.position
+        if self.thermal.config.enabled:
+            dx, dy = self.thermal.bottom_camera(t)
+            px, py = px + dx, py + dy
+        return (px, py)
 
     def _carried_pose(self, die: Die, t: float) -> tuple[float, float, float]:
         if die.rel is None:
@@ -211,6 +287,40 @@ class World:
         """True once the last index finished (and before any index)."""
         return self._index_done
 
+    def temperature_c(self) -> float:
+        """The machine temperature sensor's reading now, deg C."""
+        with self._lock:
+            return self.thermal.reading(self.clock.now())
+
+    def start_wafer_exchange(self, slot: int) -> None:
+        """Start bringing magazine ``slot``'s wafer onto the chuck (0: unload only).
+
+        Raises WorldError for a slot the magazine lacks; WorldInterlockError while an exchange
+        runs or the nozzle is below ``safe_z``."""
+        with self._lock:
+            now = self.clock.now()
+            if self.axes["z"].position(now) < self.config.nozzle.safe_z:
+                raise WorldInterlockError("WAFER refused: nozzle below safe z")
+            try:
+                started = self.magazine.start(slot, now)
+            except ExchangeRefusedError as exc:
+                raise WorldInterlockError(f"WAFER refused: {exc}") from exc
+            except ValueError as exc:
+                raise WorldError(str(exc)) from exc
+            if started:
+                self._event(now, "wafer", f"exchange to slot {slot} started")
+                self._write_truth()  # the wafer leaves the camera's view
+
+    @property
+    def wafer_slot(self) -> int:
+        """The magazine slot last asked for (1 at power-up)."""
+        return self.magazine.requested
+
+    @property
+    def wafer_done(self) -> bool:
+        """True once the last wafer exchange finished (and before any)."""
+        return self.magazine.done
+
     def vacuum_kpa(self) -> float:
         """Nozzle vacuum sensor reading, kPa below ambient (>= 0), with noise."""
         with self._lock:
@@ -233,6 +343,10 @@ class World:
                 return
             now = self.clock.now()
             self._check_index(now)
+            if self.magazine.advance(now):
+                self._event(now, "wafer", f"slot {self.magazine.loaded} on the chuck"
+                            if self.magazine.loaded else "chuck empty")
+                self._write_truth()
             self._update_target(now)
             if self._carried is not None and self._vacuum and self._target < \
                     self.config.vacuum.hold_kpa:
@@ -289,7 +403,7 @@ class World:
         tx, ty = self.tip(now)
         best: Die | None = None
         best_d = cfg.nozzle.capture_radius
-        for die in self._dies_near(tx, ty):
+        for die in self._dies_near(tx, ty) if self.magazine.done else []:
             if die.state != "on_wafer" or die.missing:
                 continue
             d = math.hypot(die.x - tx, die.y - ty)
@@ -306,19 +420,28 @@ class World:
         theta = self.axes["theta"].position(now)
         a = math.radians(-theta)
         dx, dy = best.x - hx, best.y - hy
+        err = self.handling.pick(best.id)
+        if err is not None:
+            dx, dy = dx + err.dx, dy + err.dy
+            best.tilt = (err.tilt_deg, err.tilt_azimuth_deg)
         best.rel = (math.cos(a) * dx - math.sin(a) * dy, math.sin(a) * dx + math.cos(a) * dy,
-                    best.angle - theta)
+                    best.angle - theta + (err.dtheta if err is not None else 0.0))
         best.state = "on_nozzle"
         self._carried = best
         self._update_target(now)
         self._write_truth()
 
     def _dies_near(self, x: float, y: float) -> list[Die]:
-        """Dies whose grid cell is within one pitch of (x, y) (dies stay near their cell)."""
+        """Dies of the wafer on the chuck whose grid cell is within one pitch of (x, y)
+        (dies stay near their cell)."""
         w = self.config.wafer
+        wafer = self._loaded_wafer()
+        if wafer is None:
+            return []
+        x, y = wafer.unplace(x, y)
         col = round((x - w.origin[0]) / w.pitch)
         row = round((w.origin[1] - y) / w.pitch)
-        return [self._dies[r * w.cols + c]
+        return [wafer.dies[r * w.cols + c]
                 for r in range(max(row - 1, 0), min(row + 2, w.rows))
                 for c in range(max(col - 1, 0), min(col + 2, w.cols))]
 
@@ -338,7 +461,14 @@ class World:
         self._stuck = False
         x, y, angle = self._carried_pose(die, now)
         die.rel = None
+        die.tilt = None
         self._carried = None
+        if at_place:
+            z_axis = self.axes["z"]
+            speed = z_axis.last_peak_speed() if isinstance(z_axis, PeakSpeed) else 0.0
+            error = self.handling.place(die.id, speed)
+            if error is not None:
+                x, y, angle = x + error[0], y + error[1], angle + error[2]
         slip = self.faults.take_place_slip() if at_place else None
         if slip is not None:
             x, y, angle = x + slip[0], y + slip[1], angle + slip[2]
@@ -423,14 +553,16 @@ class World:
         moving = any(abs(self.axes[a].velocity(t)) > _MOTION_EPS
                      for a in (("x", "y") if camera == "top" else ("x", "y", "theta"))
                      for t in (t0, t_end))
+        blur = optics.combine_blur(cam_cfg.blur_sigma, self._defocus(camera, scene, t_mid))
         with render.buffers():
             if isinstance(scene, TopScene):
                 reflectance = self._top.render(scene)
             else:
                 reflectance = self._bottom.render(scene)
-            image = render.finish(reflectance, light, cam_cfg.gain, cam_cfg.blur_sigma,
+            image = render.finish(reflectance, light, cam_cfg.gain, blur,
                                   (float(motion[0]), float(motion[1])),
-                                  noise if cam_cfg.noise_sigma > 0 else None)
+                                  noise if cam_cfg.noise_sigma > 0 else None,
+                                  self._light_maps[camera])
         meta = {"camera": camera, "seq": seq, "timestamp": t0, "exposure": exposure,
                 "moving": moving, "light": round(light * 255)}
         return image, meta
@@ -441,8 +573,11 @@ class World:
         version = self._truth_version
         if self._face_up_cache is not None and self._face_up_cache[0] == version:
             return self._face_up_cache[1]
+        on_chuck = self._loaded_wafer()
+        chuck_id = on_chuck.id if on_chuck is not None and self.magazine.done else None
         face_up = [d for d in self._dies
-                   if (d.state == "on_wafer" and not d.missing) or d.state == "dropped"
+                   if (d.state == "on_wafer" and not d.missing and d.wafer == chuck_id)
+                   or d.state == "dropped"
                    or (d.state == "placed" and self._on_present_site(d))]
         if face_up:
             dies = FaceUpDies(np.array([[d.x, d.y] for d in face_up]),
@@ -472,7 +607,39 @@ class World:
 
     def _bottom_scene(self, t: float) -> BottomScene:
         die = self._carried
-        return BottomScene(self.tip(t), self._carried_pose(die, t) if die is not None else None)
+        camera = self.bottom_camera_position(t) if self.thermal.config.enabled else None
+        return BottomScene(self.tip(t), self._carried_pose(die, t) if die is not None else None,
+                           camera, die.tilt if die is not None else None)
+
+    def _defocus(self, camera: str, scene: TopScene | BottomScene, t: float) -> float:
+        """Extra blur sigma (px) of the surface in view, out of the camera's focal plane."""
+        o = self.config.optics
+        if not o.enabled:
+            return 0.0
+        if isinstance(scene, BottomScene):
+            dz = self.axes["z"].position(t) - o.bottom_focus_z
+            extra = optics.defocus_px(o, dz)
+            if scene.tilt is not None:
+                across = self.config.wafer.die_size / 2.0 * math.sin(math.radians(scene.tilt[0]))
+                extra = optics.combine_blur(extra, optics.defocus_px(o, across))
+            return extra
+        return optics.defocus_px(o, self._surface_height(scene.centre))
+
+    def _surface_height(self, xy: tuple[float, float]) -> float:
+        """Height (mm, above the wafer plane) of the surface under the top camera at ``xy``."""
+        wafer = self._loaded_wafer()
+        w = self.config.wafer
+        if wafer is not None and self.magazine.done:
+            gx, gy = wafer.unplace(*xy)
+            if (w.origin[0] - w.pitch <= gx <= w.origin[0] + w.cols * w.pitch
+                    and w.origin[1] - w.rows * w.pitch <= gy <= w.origin[1] + w.pitch):
+                return wafer.height
+        strip = self._strip
+        if strip is not None:
+            lo, hi = strip.outline.min(axis=0), strip.outline.max(axis=0)
+            if lo[0] <= xy[0] <= hi[0] and lo[1] <= xy[1] <= hi[1]:
+                return self.config.optics.substrate_height
+        return 0.0
 
     # --- truth ----------------------------------------------------------------------------------
     def _event(self, t: float, kind: str, detail: str) -> None:
@@ -514,13 +681,30 @@ class World:
                 "top_camera_axis": list(self.top_camera_axis(now)),
                 "marks": {"fiducial": list(self.config.marks.fiducial),
                           "reticle": list(self.config.bottom_camera.position)},
-                "imperfections": self.imperfections.to_dict(),
+                "imperfections": self._imperfections_truth(now),
+                "wafer": {"loaded": self.magazine.loaded, "requested": self.magazine.requested,
+                          "exchanging": self.magazine.busy},
                 "faults": faults,
                 "events": list(self._events),
             }
 
+    def _imperfections_truth(self, now: float) -> dict[str, Any]:
+        """The fixed imperfections plus every error model's exact parameters and draws."""
+        out = self.imperfections.to_dict()
+        cfg = self.config
+        out["profile"] = self.profile
+        out["axes"] = self._axis_truth() if self._axis_truth is not None else {}
+        out["thermal"] = self.thermal.to_dict(now)
+        out.update(self.handling.to_dict())
+        out["tape"] = {"enabled": cfg.tape.enabled,
+                       "wafers": {self.magazine.slots[k].id: t.to_dict()
+                                  for k, t in self._tapes.items()}}
+        out["optics"] = optics.to_dict(cfg.optics)
+        out["magazine"] = self.magazine.to_dict()
+        return out
+
     def _events_physical(self) -> list[dict[str, Any]]:
-        return [e for e in self._events if e["kind"] != "index"]
+        return [e for e in self._events if e["kind"] not in ("index", "wafer")]
 
     def _write_truth(self) -> None:
         self._truth_version += 1  # every die state change comes through here

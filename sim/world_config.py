@@ -13,6 +13,12 @@ Imperfections (``[world.imperfections]``) each take one of:
 - ``{min = a, max = b}``: drawn uniformly by the seed.
 
 ``enabled = false`` makes the machine perfect (every imperfection 0) whatever the entries say.
+
+The time-varying and handling error models have tables of their own, each off unless
+``enabled``: ``[world.thermal]`` (:mod:`sim.physics.thermal`), ``[world.pick]`` and
+``[world.place]`` (:mod:`sim.physics.slip`), ``[world.tape]`` (:mod:`sim.physics.tape`),
+``[world.optics]`` (:mod:`sim.physics.optics`); ``[world.magazine]`` (:mod:`sim.magazine`)
+holds the wafers.
 """
 
 from __future__ import annotations
@@ -31,6 +37,11 @@ from drivers.config_model import (
     validate,
 )
 from sim.config_errors import SimConfigError
+from sim.magazine import MagazineConfig
+from sim.physics.optics import OpticsConfig
+from sim.physics.slip import PickConfig, PlaceConfig
+from sim.physics.tape import TapeConfig
+from sim.physics.thermal import ThermalConfig
 
 Point = tuple[float, float]
 Positive = Annotated[float, Field(gt=0)]
@@ -321,6 +332,12 @@ class WorldConfig(ConfigModel):
     marks: MarksConfig = MarksConfig()
     lights: LightsConfig = LightsConfig()
     imperfections: ImperfectionsConfig = ImperfectionsConfig()
+    thermal: ThermalConfig = ThermalConfig()
+    pick: PickConfig = PickConfig()
+    place: PlaceConfig = PlaceConfig()
+    tape: TapeConfig = TapeConfig()
+    optics: OpticsConfig = OpticsConfig()
+    magazine: MagazineConfig = MagazineConfig()
 
     @classmethod
     def default(cls) -> WorldConfig:

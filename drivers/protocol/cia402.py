@@ -15,6 +15,10 @@ TPDO1    0x180+n  1            0x6041 statusword (16), 0x6064 position (32)  eve
 TPDO2    0x280+n  1            0x6061 mode display (8), 0x606C velocity (32) every SYNC
 =======  =======  ===========  ===========================================  =============
 
+Target reached (statusword bit 10) in profile position: at rest with the position actual
+value within 0x6067 position window (counts) of the target for 0x6068 position window time
+(ms).
+
 PDOs run only in NMT OPERATIONAL. EMCY (0x080+n) on entering FAULT; the error code is in
 0x603F and :data:`EMCY_CODES` (0x8130 :data:`EMCY_HEARTBEAT` when a consumed heartbeat times
 out). Heartbeat: 0x1017 producer time (ms); 0x1016:01 consumer time (bits 16-23 producer node
@@ -148,6 +152,8 @@ VARIABLES: tuple[Entry, ...] = (
     Entry(0x6062, 0, "Position demand value", I32, "ro", 0, pdo=True),
     Entry(0x6064, 0, "Position actual value", I32, "ro", 0, pdo=True),
     Entry(0x6065, 0, "Following error window", U32, "ro", 5000),
+    Entry(0x6067, 0, "Position window", U32, "rw", 10),
+    Entry(0x6068, 0, "Position window time", U16, "rw", 0),
     Entry(0x606C, 0, "Velocity actual value", I32, "ro", 0, pdo=True),
     Entry(0x607A, 0, "Target position", I32, "rw", 0, pdo=True),
     Entry(0x607C, 0, "Home offset", I32, "ro", 0),

@@ -20,10 +20,13 @@ request                     reply payload
 
 Outputs (SET and GET): ``VAC`` vacuum valve 0/1, ``BLOW`` blow-off valve 0/1, ``LIGHT_TOP`` and
 ``LIGHT_BOT`` light intensity 0..255, ``INDEX`` substrate-index output 0/1 (1 starts an index;
-the board drops it when done).
+the board drops it when done), ``WAFER`` wafer magazine slot 0..99 (1..N loads that slot's
+wafer onto the chuck, unloading the one there first; 0 unloads; the value reads back the slot
+asked for, ``WAFER_DONE`` says when the exchange has finished).
 Inputs (GET only): ``VAC_KPA`` nozzle vacuum in kPa below ambient (>= 0, larger = stronger),
 ``SUPPLY_KPA`` vacuum supply in kPa below ambient, ``ESTOP`` 1 = pressed, ``DOOR`` 1 = open,
-``INDEX_DONE`` 1 = last index finished.
+``INDEX_DONE`` 1 = last index finished, ``WAFER_DONE`` 1 = last wafer exchange finished,
+``TEMP_C`` machine temperature in degrees Celsius (two decimals).
 
 Replies: ``<seq> OK [payload]`` or ``<seq> ERR <code> <text>``. When a request is too garbled to
 read its sequence number, the reply's seq is ``-``. Error codes:
@@ -34,7 +37,7 @@ E02   unknown command
 E03   bad or missing argument
 E04   line too long
 E05   malformed line (no ``*CC``, bad seq)
-E06   refused by an interlock (e.g. INDEX with the door open)
+E06   refused by an interlock (e.g. INDEX with the door open, WAFER while the nozzle is down)
 ====  ================================
 
 Example (seq 7 turns vacuum on)::
@@ -55,8 +58,10 @@ OUTPUTS: dict[str, tuple[int, int]] = {
     "LIGHT_TOP": (0, 255),
     "LIGHT_BOT": (0, 255),
     "INDEX": (0, 1),
+    "WAFER": (0, 99),
 }
-INPUTS: tuple[str, ...] = ("VAC_KPA", "SUPPLY_KPA", "ESTOP", "DOOR", "INDEX_DONE")
+INPUTS: tuple[str, ...] = ("VAC_KPA", "SUPPLY_KPA", "ESTOP", "DOOR", "INDEX_DONE", "WAFER_DONE",
+                           "TEMP_C")
 COMMANDS: tuple[str, ...] = ("PING", "SET", "GET", "STATUS")
 
 ERR_CHECKSUM = "E01"
