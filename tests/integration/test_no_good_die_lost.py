@@ -9,8 +9,9 @@ simulator's truth file by :func:`benchmarks.seed_sweep.judge_run`:
 - a run that does not complete exits non-zero and says why on its last line.
 
 The default suite runs three seeds: 11 (R01C00 is missing: the map once used four dies of row 0,
-came out 3.8 deg off with a 394.8 um residual, and wrote 49 good dies off as missing), 1 and 8
-(two dies missing each). Those must complete with 12 placed. The slow test runs seeds 1-30,
+came out 3.8 deg off with a 394.8 um residual, and wrote 49 good dies off as missing), 20 (the
+teach die R00C00 is inked: a model taught from it let R00C00 and R00C05 be placed) and 1 (two
+dies missing). Those must complete with 12 placed. The slow test runs seeds 1-30,
 where a run that cannot complete may instead stop or hold with a reason
 (``python -m benchmarks.seed_sweep --seeds 1-30`` prints the same as a table)."""
 
@@ -25,7 +26,7 @@ from benchmarks.seed_sweep import SeedRun, judge_run, run_demo
 DIES = 12
 TIME_SCALE = 10.0
 TIMEOUT_S = 300.0  # wall, per demo run (about 25-50 s here)
-FAST_SEEDS = (1, 8, 11)
+FAST_SEEDS = (1, 11, 20)
 
 
 def _demo(seed: int, tmp_path: Path) -> SeedRun:
