@@ -292,15 +292,20 @@ def build_app(backend: Backend, broker: EventBroker) -> FastAPI:
         return name
 
     @app.get("/camera/{name}.jpg", responses={**errors, 204: {"description": "no frame"}})
-    def camera_jpeg(name: str, _: Role = viewer) -> Response:
+    def camera_jpeg(name: str, request: Request, _: Role = viewer) -> Response:
         """The latest frame of a camera with its overlay (JPEG); ``X-Frame-Seq`` and
-        ``X-Grab-Time`` (wall s) say which frame it is; 204 before the first frame."""
-        snap = feed().snapshot(camera_name(name))
+        ``X-Grab-Time`` (wall s) say which frame it is; 204 before the first frame; 304
+        when ``If-None-Match`` names the view's current ``ETag``."""
+        source, cam = feed(), camera_name(name)
+        tag = f'"{source.version(cam)}"'
+        if request.headers.get("if-none-match") == tag:
+            return Response(status_code=304, headers={"ETag": tag})
+        snap = source.snapshot(cam)
         if snap is None:
             return Response(status_code=204)
         return Response(snap.jpeg, media_type="image/jpeg",
                         headers={"Cache-Control": "no-store", "X-Frame-Seq": str(snap.seq),
-                                 "X-Grab-Time": f"{snap.grab_time:.3f}",
+                                 "X-Grab-Time": f"{snap.grab_time:.3f}", "ETag": tag,
                                  "X-Step": snap.step})
 
     @app.get("/camera/{name}.mjpg", responses=errors, response_class=StreamingResponse)

@@ -120,6 +120,7 @@ class EventBroker:
                 yield sse_frame(next(self._ids), "status",
                                 {"kind": "status", "time": time.time(), "data": first})
             closed = asyncio.ensure_future(self._closed.wait())
+            getter: asyncio.Future[tuple[str, dict[str, Any]]] | None = None
             try:
                 while not self._closed.is_set():
                     getter = asyncio.ensure_future(q.get())
@@ -127,13 +128,18 @@ class EventBroker:
                                                  return_when=asyncio.FIRST_COMPLETED)
                     if getter in done:
                         kind, doc = getter.result()
+                        getter = None
                         yield sse_frame(next(self._ids), kind, doc)
+                    elif closed in done:
+                        return
                     else:
                         getter.cancel()
-                        if not done:
-                            yield b": keep-alive\n\n"
+                        getter = None
+                        yield b": keep-alive\n\n"
             finally:
                 closed.cancel()
+                if getter is not None:
+                    getter.cancel()
         finally:
             with self._lock:
                 self._queues.discard(q)

@@ -152,7 +152,7 @@ class ControlApi:
             except Exception:
                 log.exception("control API server failed")
             finally:
-                loop.close()
+                _finish(loop)
 
         self._thread = threading.Thread(target=serve, name="chipcell-api", daemon=True)
         self._thread.start()
@@ -217,6 +217,17 @@ class ControlApi:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+
+def _finish(loop: asyncio.AbstractEventLoop) -> None:
+    """Cancel what is left on ``loop`` (streams cut at shutdown), let it unwind, close it."""
+    tasks = [t for t in asyncio.all_tasks(loop) if not t.done()]
+    for task in tasks:
+        task.cancel()
+    if tasks:
+        loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
+    loop.run_until_complete(loop.shutdown_asyncgens())
+    loop.close()
 
 
 def _bind(host: str, port: int) -> socket.socket:

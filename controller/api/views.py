@@ -32,7 +32,7 @@ OEE_NOTE = ("OEE not shown: it needs planned production time and an ideal cycle 
 
 
 def production(journal: Any, time_scale: float = 1.0) -> dict[str, Any]:
-    """Counters, yield (placed / finished, %), UPH (machine time), step times p50/p95
+    """Counters, yield (placed / finished, %), UPH (per machine hour), step times p50/p95
     (machine s) over finished units."""
     counters = journal.counters()
     units = journal.units()
@@ -55,7 +55,7 @@ def production(journal: Any, time_scale: float = 1.0) -> dict[str, Any]:
     return {
         "counters": counters.to_dict(),
         "yield_pct": None if finished == 0 else 100.0 * counters.placed / finished,
-        "uph": round(journal.uph() * scale, 1),
+        "uph": round(journal.uph() / scale, 1),
         "cycle_p50_s": percentile(cycles, 50),
         "steps": steps,
         "oee": None,
