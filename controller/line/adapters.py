@@ -34,7 +34,7 @@ def start_adapters(config: StationConfig, access: StationAccess,
         if config.secs.enabled:
             from controller.line.secs import start_secs
 
-            closers.append(start_secs(config.secs, access, say))
+            closers.append(start_secs(config.secs, access, say, base=base))
         if config.mqtt.enabled:
             from controller.line.mqtt import start_mqtt
 

@@ -2,24 +2,59 @@
 
     [secs]
     enabled = false
-    host = "127.0.0.1"      # the address the equipment listens on
+    host = "127.0.0.1"      # the address the equipment listens on (HSMS passive)
     port = 5000
-    device_id = 0
+    device_id = 0           # HSMS session id (device id) the host addresses
+    mdln = "chipcell"       # MDLN in S1F2 / S1F14 (A, at most 20 characters)
+    softrev = ""            # SOFTREV (at most 20 characters); "" = the software version
+    initial_control_state = "host_offline"
+                            # GEM control state at start: "equipment_offline",
+                            #   "attempt_online", "host_offline" (the host sends S1F17) or
+                            #   "online"
+    online_substate = "remote"   # "remote" or "local": where ONLINE lands; remote commands
+                                 #   (S2F41) are refused in local
+    establish_communication_timeout_s = 10   # S1F13 retry interval (EC 1, 10..120 s)
+    reply_timeout_s = 45.0  # T3: how long the equipment waits for a reply (EC 3, 1..120 s)
+    alarms_enabled = true   # S5F1 alarm reports enabled at start (the host changes it: S5F3)
+    recipes = ""            # folder of process programs (job.toml files, PPID = file stem)
+                            #   for S7F3 / S7F5 / S7F19; "" = no process program storage
+
+HSMS has no authentication or encryption: off loopback, bind it only on the line's own
+network. The equipment accepts one host connection at a time.
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Literal
 
 from pydantic import Field
 
-from drivers.config_model import ConfigModel
+from drivers.config_model import ConfigModel, NonEmptyStr
+
+__all__ = ["SecsConfig"]
 
 
 class SecsConfig(ConfigModel):
-    """The HSMS passive endpoint and the GEM device id."""
+    """The HSMS passive endpoint, the GEM identity and behaviour; see the module doc."""
 
     enabled: bool = False
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=1, le=65535)] = 5000
     device_id: Annotated[int, Field(ge=0, le=32767)] = 0
+    mdln: Annotated[NonEmptyStr, Field(max_length=20)] = "chipcell"
+    softrev: Annotated[str, Field(max_length=20)] = ""
+    initial_control_state: Literal["equipment_offline", "attempt_online", "host_offline",
+                                   "online"] = "host_offline"
+    online_substate: Literal["remote", "local"] = "remote"
+    establish_communication_timeout_s: Annotated[int, Field(ge=10, le=120)] = 10
+    reply_timeout_s: Annotated[float, Field(ge=1.0, le=120.0)] = 45.0
+    alarms_enabled: bool = True
+    recipes: str = ""
+
+    def recipes_path(self, base: Path | None) -> Path | None:
+        """The process program folder (relative to ``base``, station.toml's folder), or None."""
+        if not self.recipes:
+            return None
+        path = Path(self.recipes)
+        return path if path.is_absolute() or base is None else base / path

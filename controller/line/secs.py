@@ -1,0 +1,429 @@
+"""SECS/GEM equipment interface (SEMI E30 over HSMS E37, secsgem) over :class:`StationAccess`.
+
+:func:`start_secs` serves ``[secs]`` (:mod:`.secs_config`): HSMS passive on ``host:port``,
+and returns the closer. :class:`SecsEquipment` is a ``secsgem`` GEM equipment handler with:
+
+- communication state (S1F13/F14, both directions) and control state (S1F15/F17 offline /
+  online; ONLINE LOCAL / REMOTE, :meth:`SecsEquipment.control_switch_online_local` /
+  ``..._remote`` for the operator), with collection events 1 (offline), 2 (local), 3 (remote);
+- S1F1/F2 (MDLN, SOFTREV), S1F3/F4 and S1F11/F12 status variables (:class:`.secs_model.SV`),
+  S2F13/F15 and S2F29 equipment constants (1 EstablishCommunicationsTimeout, 2 TimeFormat);
+- S2F41/F42 remote commands through ``StationAccess.command`` with the HCACK of
+  :func:`.secs_model.plan_command`; a refusal's reason also goes to the host's terminal
+  (S10F1);
+- S2F33/F35/F37 defined reports, links and enables, and S6F11 for the collection events of
+  :class:`.secs_model.CE` (built by :class:`.secs_model.EventMapper` from station events);
+- S5F1 alarm reports, S5F3 enable / disable, S5F5 / S5F7 lists (:mod:`.secs_alarms`);
+- S7F19 process program list, S7F3 (download to the equipment: checked by the recipe parser
+  :func:`controller.job.recipe.parse_job` before it is stored) and S7F5 (upload to the host).
+
+Threads: station events (``StationAccess.subscribe``) go into a queue; one sender thread
+turns them into S6F11 / S5F1 in event order and waits for each reply (T3). Messages from
+the host are handled in secsgem's dispatcher thread. Nothing is spooled while the host is
+away: events while not communicating or offline are dropped (GEM spooling is not offered).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import re
+import socket
+import threading
+import tomllib
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import secsgem.common
+import secsgem.gem
+import secsgem.hsms
+import secsgem.secs
+from secsgem.gem.communication_state_machine import CommunicationState
+from secsgem.gem.control_state_machine import ControlState
+from secsgem.secs import variables as sv
+
+from controller.job.recipe import RecipeError, parse_job
+from controller.line.opcua_model import STATE_NUMBERS, counts_of
+from controller.line.secs_alarms import ALARMS, ALTX_MAX, AlarmChange, AlarmTracker
+from controller.line.secs_config import SecsConfig
+from controller.line.secs_model import (
+    CE,
+    DV,
+    HCACK,
+    PP_SELECT,
+    SV,
+    EventMapper,
+    Outgoing,
+    plan_command,
+)
+from controller.station.access import StationAccess, StationEvent
+from controller.station.states import CommandRefused, State
+from controller.version import software_version
+
+__all__ = ["SecsEquipment", "SecsStartError", "start_secs", "stop_secsgem_threads"]
+
+log = logging.getLogger(__name__)
+
+_INITIAL = {"equipment_offline": "EQUIPMENT_OFFLINE", "attempt_online": "ATTEMPT_ONLINE",
+            "host_offline": "HOST_OFFLINE", "online": "ONLINE"}
+_ONLINE = (ControlState.ONLINE, ControlState.ONLINE_LOCAL, ControlState.ONLINE_REMOTE)
+_PPID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,79}")
+#: ACKC7 for a process program the parser refuses (E5: permission not granted).
+_ACKC7_REFUSED = 1
+_STOP = object()
+
+
+class SecsStartError(RuntimeError):
+    """The SECS/GEM interface did not start (the port is taken, the recipe folder is bad)."""
+
+
+def stop_secsgem_threads(handler: secsgem.secs.SecsHandler, timeout: float = 5.0) -> None:
+    """Disable ``handler`` and end every thread it started. Works around two secsgem 0.3.0
+    faults: ``disable`` of a passive (server) connection waiting for a reconnect closes the
+    listening socket under its thread, which then dies and ``disable`` waits for ever; and the
+    protocol dispatcher thread is never stopped."""
+    conn = getattr(handler.protocol, "_connection", None)
+    server = getattr(conn, "_server_thread", None)
+    if conn is not None and hasattr(conn, "_stop_server_thread"):
+        conn._enabled = False  # no new listening thread on the coming disconnect
+        if server is not None and server.is_alive():
+            conn._stop_server_thread = True  # the thread sees it within its select timeout
+            server.join(timeout)
+        conn._stop_server_thread = False
+        conn.disconnect()
+        handler.communication_state.disable()
+    else:
+        handler.disable()
+    dispatcher = getattr(handler.protocol, "_thread", None)
+    thread = getattr(dispatcher, "_dispatcher_thread", None)
+    if dispatcher is None or thread is None:
+        return
+    dispatcher._stop_dispatcher_thread = True  # no public stop in secsgem 0.3.0
+    dispatcher._dispatcher_thread_trigger.set()
+    thread.join(timeout)
+
+
+class SecsEquipment(secsgem.gem.GemEquipmentHandler):
+    """The station as GEM equipment; see the module doc. :meth:`start` / :meth:`close`."""
+
+    def __init__(self, config: SecsConfig, access: StationAccess, *,
+                 base: Path | None = None) -> None:
+        settings = secsgem.hsms.HsmsSettings(
+            address=config.host, port=config.port,
+            connect_mode=secsgem.hsms.HsmsConnectMode.PASSIVE,
+            device_type=secsgem.common.DeviceType.EQUIPMENT, session_id=config.device_id,
+            establish_communication_timeout=config.establish_communication_timeout_s,
+            t3=config.reply_timeout_s)
+        super().__init__(settings, initial_control_state=_INITIAL[config.initial_control_state],
+                         initial_online_control_state=config.online_substate.upper())
+        self.config = config
+        self.access = access
+        self.recipes = config.recipes_path(base)
+        self._mdln = config.mdln
+        self._softrev = (config.softrev or software_version())[:20]
+        self.selected_ppid = ""
+        self._mapper = EventMapper()
+        self._tracker = AlarmTracker()
+        self._outbox: queue.Queue[Any] = queue.Queue()
+        self._sender: threading.Thread | None = None
+        self._unsubscribe: Callable[[], None] | None = None
+        self._dataid = 0
+        self._define()
+
+    # ---- model ---------------------------------------------------------------------------
+    def _define(self) -> None:
+        string, u4, f4, f8 = sv.String, sv.U4, sv.F4, sv.F8
+        for svid, name, unit, vtype in (
+                (SV.PACKML_STATE, "PackMLState", "", u4),
+                (SV.PACKML_STATE_NAME, "PackMLStateName", "", string),
+                (SV.UNIT_MODE, "UnitMode", "", string),
+                (SV.PP_EXEC_NAME, "PPExecName", "", string),
+                (SV.UNITS_PLACED, "UnitsPlaced", "", u4),
+                (SV.UNITS_PROCESSED, "UnitsProcessed", "", u4),
+                (SV.UNITS_DEFECTIVE, "UnitsDefective", "", u4),
+                (SV.UPH, "UPH", "/h", f4)):
+            self.status_variables[svid] = secsgem.gem.StatusVariable(svid, name, unit, vtype)
+        self._dv_types: dict[int, type] = {}
+        for dvid, name, vtype in (
+                (DV.JOB_ID, "JobId", string), (DV.WAFER_ID, "WaferId", string),
+                (DV.UNIT_ID, "UnitId", u4), (DV.DIE_ID, "DieId", string),
+                (DV.SITE_ID, "SiteId", string), (DV.POST_DX_UM, "PostDxUm", f8),
+                (DV.POST_DY_UM, "PostDyUm", f8), (DV.POST_DTHETA_DEG, "PostDThetaDeg", f8),
+                (DV.ALID, "ALID", u4), (DV.ALTX, "ALTX", string), (DV.STATE, "State", string),
+                (DV.PREVIOUS_STATE, "PreviousState", string), (DV.PPID, "PPID", string),
+                (DV.UNITS_PLACED, "UnitsPlaced", u4), (DV.PP_CHANGE_STATUS, "PPChangeStatus",
+                                                       sv.U1)):
+            self.data_values[dvid] = secsgem.gem.DataValue(dvid, name, vtype)
+            self._dv_types[dvid] = vtype
+        events = self.collection_events
+        for ceid in (20, 21):  # secsgem's START/STOP-done events: not used here
+            events.pop(ceid, None)
+        for ce in CE.ALL:
+            events[ce.ceid] = secsgem.gem.CollectionEvent(ce.ceid, ce.name, list(ce.dvs))
+        for alarm in ALARMS:
+            entry = secsgem.gem.Alarm(alarm.alid, alarm.name, alarm.name, alarm.category,
+                                      CE.ALARM_SET, CE.ALARM_CLEARED)
+            entry.enabled = self.config.alarms_enabled
+            self.alarms[alarm.alid] = entry
+        self.remote_commands.clear()
+
+    # ---- life ----------------------------------------------------------------------------
+    def start(self) -> tuple[str, int]:
+        """Listen (HSMS passive); returns (host, port). SecsStartError if it cannot."""
+        if self.recipes is not None and not self.recipes.is_dir():
+            raise SecsStartError(f"secs.recipes: no such folder {self.recipes}")
+        probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind((self.config.host, self.config.port))
+        except OSError as exc:
+            raise SecsStartError(f"secs.port: cannot listen on {self.config.host}:"
+                                 f"{self.config.port}: {exc.strerror or exc}") from exc
+        finally:
+            probe.close()
+        self._sender = threading.Thread(target=self._send_loop, name="secs-sender",
+                                        daemon=True)
+        self._sender.start()
+        self._unsubscribe = self.access.subscribe(self._on_station_event)
+        self.enable()
+        return self.config.host, self.config.port
+
+    def close(self) -> None:
+        """Stop listening, end the connection and the threads (idempotent)."""
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
+        if self._sender is not None:
+            self._outbox.put(_STOP)
+            self._sender.join(self.config.reply_timeout_s + 5.0)
+            self._sender = None
+            stop_secsgem_threads(self)
+
+    # ---- station events -> host ----------------------------------------------------------
+    def _on_station_event(self, event: StationEvent) -> None:
+        self._outbox.put(event)
+
+    def trigger_collection_events(self, ceids: list[Any]) -> None:
+        """secsgem's own events (control state changes) go out in order with the others."""
+        if not isinstance(ceids, list):
+            ceids = [ceids]
+        for ceid in ceids:
+            value = getattr(ceid, "value", ceid)
+            self._outbox.put(Outgoing(int(value), {}))
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._outbox.get()
+            if item is _STOP:
+                return
+            try:
+                if isinstance(item, StationEvent):
+                    self._station_event(item)
+                elif isinstance(item, Outgoing):
+                    self._send_event(item)
+                elif callable(item):
+                    item()
+            except Exception:  # one bad message must not end the sender
+                log.exception("secs: sending failed")
+
+    def _station_event(self, event: StationEvent) -> None:
+        for change in self._tracker.apply(event.kind, event.data, event.time):
+            self._send_alarm(change)
+        for out in self._mapper.apply(event.kind, event.data):
+            self._send_event(out)
+
+    def _online(self) -> bool:
+        return (self._communication_state.current == CommunicationState.COMMUNICATING
+                and self._control_state.current in _ONLINE)
+
+    def _send_alarm(self, change: AlarmChange) -> None:
+        alarm = self.alarms[change.alarm.alid]
+        alarm.set = change.on
+        if change.on:
+            alarm.text = change.text[:ALTX_MAX]
+        if self._online() and alarm.enabled:
+            alcd = change.alarm.category | (0x80 if change.on else 0)
+            reply = self.send_and_waitfor_response(self.stream_function(5, 1)(
+                {"ALCD": alcd, "ALID": change.alarm.alid, "ALTX": change.text[:ALTX_MAX]}))
+            if reply is None:
+                log.warning("secs: no S5F2 for alarm %s", change.alarm.alid)
+        self._send_event(Outgoing(CE.ALARM_SET if change.on else CE.ALARM_CLEARED,
+                                  {DV.ALID: change.alarm.alid, DV.ALTX: change.text}))
+
+    def _send_event(self, out: Outgoing) -> None:
+        link = self.registered_collection_events.get(out.ceid)
+        if link is None or not link.enabled or not self._online():
+            return
+        reports = []
+        for rptid in link.reports:
+            report = self.registered_reports[rptid]
+            reports.append({"RPTID": rptid, "V": [self._value(v, out.values)
+                                                  for v in report.vars]})
+        self._dataid = (self._dataid + 1) % 2**31
+        reply = self.send_and_waitfor_response(self.stream_function(6, 11)(
+            {"DATAID": self._dataid, "CEID": out.ceid, "RPT": reports}))
+        if reply is None:
+            log.warning("secs: no S6F12 for CEID %s", out.ceid)
+
+    def _value(self, vid: Any, values: Mapping[int, Any]) -> Any:
+        if vid in values:
+            value = values[vid]
+            if value is None:
+                return sv.Array(self.settings.data_items.SV, [])
+            return self._dv_types[vid](value)
+        if vid in self.status_variables:
+            return self._get_sv_value(self.status_variables[vid])
+        return sv.Array(self.settings.data_items.SV, [])
+
+    def _terminal(self, text: str) -> None:
+        """Show ``text`` on the host's terminal (S10F1), when online."""
+        if self._online():
+            self.send_and_waitfor_response(self.stream_function(10, 1)(
+                {"TID": 0, "TEXT": text[:ALTX_MAX * 2]}))
+
+    # ---- host -> equipment ---------------------------------------------------------------
+    def on_sv_value_request(self, svid: Any, status_variable: Any) -> Any:
+        """Status variables from ``StationAccess.status()``."""
+        key = svid.get() if hasattr(svid, "get") else svid
+        status = self.access.status()
+        counts = counts_of(status)
+        state = State.parse(status["state"])
+        job = status.get("job") or {}
+        values: dict[int, Any] = {
+            SV.PACKML_STATE: STATE_NUMBERS[state],
+            SV.PACKML_STATE_NAME: state.value,
+            SV.UNIT_MODE: status["mode"],
+            SV.PP_EXEC_NAME: self.selected_ppid or str(job.get("job_id") or ""),
+            SV.UNITS_PLACED: counts.placed,
+            SV.UNITS_PROCESSED: counts.processed,
+            SV.UNITS_DEFECTIVE: counts.defective,
+            SV.UPH: float(status.get("uph") or 0.0),
+        }
+        return status_variable.value_type(values[int(key)])
+
+    def _on_s01f14(self, handler: Any, message: Any) -> Any:
+        """The host's S1F14 to our S1F13 when both asked at once: nothing to answer."""
+        del handler, message
+
+    def _on_s02f41(self, handler: Any, message: Any) -> Any:
+        del handler
+        function = self.settings.streams_functions.decode(message)
+        rcmd = str(function.RCMD.get())
+        params = {str(p["CPNAME"]): p["CPVAL"] for p in function.PARAMS.get()}
+        machine = self.access.machine
+        state, _mode = machine.snapshot()
+        remote = self._control_state.current == ControlState.ONLINE_REMOTE
+        plan = plan_command(rcmd, params, state, remote, frozenset(machine.legal_commands()))
+        hcack, reason = plan.hcack, plan.reason
+        if plan.hcack == HCACK.OK and rcmd == PP_SELECT:
+            hcack, reason = self._pp_select(str(params["PPID"]), state)
+        elif plan.command is not None:
+            try:
+                new = self.access.command(plan.command, "secs")
+                reason = f"{rcmd}: {plan.command.value} accepted, state {new.value}"
+            except CommandRefused as exc:  # an interlock guard, or the state moved on
+                hcack, reason = HCACK.CANNOT_PERFORM_NOW, str(exc)
+        log.info("secs: S2F41 %s -> HCACK %s %s", rcmd, hcack, reason)
+        if hcack != HCACK.OK and reason:
+            self._outbox.put(lambda: self._terminal(reason))
+        cpack = [{"CPNAME": "PPID", "CPACK": 2}] if (
+            rcmd == PP_SELECT and hcack == HCACK.PARAMETER_INVALID and "PPID" in params) else []
+        return self.stream_function(2, 42)({"HCACK": hcack, "PARAMS": cpack})
+
+    def _pp_select(self, ppid: str, state: State) -> tuple[int, str]:
+        try:
+            job = self._parse_recipe(ppid, self._read_recipe(ppid))
+        except (FileNotFoundError, ValueError) as exc:
+            return HCACK.PARAMETER_INVALID, f"PP-SELECT {ppid}: {exc}"
+        journal = self.access.journal
+        loaded = journal.job if journal is not None else None
+        if loaded is None or loaded.recipe_digest != job.digest:
+            current = loaded.job_id if loaded is not None else "none"
+            return HCACK.CANNOT_PERFORM_NOW, (
+                f"PP-SELECT {ppid}: the station runs job {current}; another recipe needs a new "
+                "job (chipcell run with that recipe)")
+        if state not in (State.STOPPED, State.IDLE, State.COMPLETE, State.ABORTED):
+            return HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT refused in state {state.value}"
+        self.selected_ppid = ppid
+        self._outbox.put(Outgoing(CE.PP_SELECTED, {DV.PPID: ppid}))
+        return HCACK.OK, f"PP-SELECT {ppid}: selected"
+
+    # ---- process programs ----------------------------------------------------------------
+    def _recipe_path(self, ppid: str) -> Path:
+        if self.recipes is None:
+            raise FileNotFoundError("this equipment stores no process programs (secs.recipes)")
+        if not _PPID.fullmatch(ppid):
+            raise ValueError(f"bad PPID {ppid!r}: letters, digits, '.', '_', '-' (at most 80)")
+        return self.recipes / f"{ppid}.toml"
+
+    def _read_recipe(self, ppid: str) -> str:
+        path = self._recipe_path(ppid)
+        if not path.is_file():
+            raise FileNotFoundError(f"no process program {ppid!r}")
+        return path.read_text(encoding="utf-8")
+
+    def _parse_recipe(self, ppid: str, body: str) -> Any:
+        """The checked job of a process program body; ValueError with the parser's reason."""
+        try:
+            data = tomllib.loads(body)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"process program {ppid}: not valid TOML: {exc}") from exc
+        assert self.recipes is not None
+        try:
+            return parse_job(data, self.recipes, source=self.recipes / f"{ppid}.toml")
+        except RecipeError as exc:
+            raise ValueError(f"process program {ppid}: {exc}") from exc
+
+    def _on_s07f19(self, handler: Any, message: Any) -> Any:
+        del handler, message
+        names = [] if self.recipes is None else sorted(p.stem for p in self.recipes.glob("*.toml")
+                                                       if _PPID.fullmatch(p.stem))
+        return self.stream_function(7, 20)(names)
+
+    def _on_s07f03(self, handler: Any, message: Any) -> Any:
+        del handler
+        function = self.settings.streams_functions.decode(message)
+        ppid = str(function.PPID.get())
+        raw = function.PPBODY.get()
+        try:
+            path = self._recipe_path(ppid)
+            body = bytes(raw).decode("utf-8") if isinstance(raw, bytes | bytearray) else str(raw)
+            self._parse_recipe(ppid, body)
+        except (FileNotFoundError, ValueError, UnicodeDecodeError) as exc:
+            reason = f"S7F3 {ppid}: refused: {exc}"
+            log.info("secs: %s", reason)
+            self._outbox.put(lambda: self._terminal(reason))
+            return self.stream_function(7, 4)(_ACKC7_REFUSED)
+        existed = path.exists()
+        tmp = path.with_suffix(".toml.part")
+        tmp.write_text(body, encoding="utf-8")
+        os.replace(tmp, path)
+        self._outbox.put(Outgoing(CE.PP_CHANGED, {DV.PPID: ppid,
+                                                  DV.PP_CHANGE_STATUS: 2 if existed else 1}))
+        return self.stream_function(7, 4)(0)
+
+    def _on_s07f05(self, handler: Any, message: Any) -> Any:
+        del handler
+        function = self.settings.streams_functions.decode(message)
+        ppid = str(function.get())
+        try:
+            body = self._read_recipe(ppid)
+        except (FileNotFoundError, ValueError) as exc:
+            log.info("secs: S7F5 %s: %s", ppid, exc)
+            return self.stream_function(7, 0)()
+        return self.stream_function(7, 6)({"PPID": ppid, "PPBODY": body})
+
+
+def start_secs(config: SecsConfig, access: StationAccess, say: Callable[[str], None], *,
+               base: Path | None = None) -> Callable[[], None]:
+    """Start the GEM equipment of ``config`` on ``access``; ``say`` prints the endpoint.
+    Returns the closer; SecsStartError when it cannot listen."""
+    equipment = SecsEquipment(config, access, base=base)
+    host, port = equipment.start()
+    say(f"SECS/GEM equipment (HSMS passive) on {host}:{port}, device id {config.device_id}, "
+        f"MDLN {config.mdln}")
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        say("warning: HSMS has no authentication: serve it only on the line's own network")
+    return equipment.close
