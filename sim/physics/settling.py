@@ -12,8 +12,9 @@ response
     x(t) = -excitation * da / w^2 * (1 - exp(-zeta w tau) (cos(wd tau) + zeta / sqrt(1 -
            zeta^2) sin(wd tau))),   tau = t - ti,  wd = w sqrt(1 - zeta^2)
 
-so the ringing after a move starts at about ``excitation * decel / w^2`` and decays with the
-time constant ``1 / (zeta w)``. Servo lag adds ``-following_lag_s * v(t)``. Both are seen by
+so the ringing after a move starts at up to about ``excitation * decel / w^2`` (less when
+the ring of the deceleration's start has not died away and partly cancels it) and decays with
+the time constant ``1 / (zeta w)``. Servo lag adds ``-following_lag_s * v(t)``. Both are seen by
 the drive's encoder (the drive reports in-position only once they are inside its window).
 """
 
