@@ -415,3 +415,13 @@ def test_export_writes_the_output_map_and_one_csv_row_per_unit(tmp_path: Path) -
     assert first["result"] == "placed" and first["calibration_id"] == "st@2026-12-17T00:00:00"
     assert first["finished_utc"].endswith("+00:00") and first["software_version"]
     assert rows[1]["reason"] == "wafer map" and rows[1]["map_bin"] == "0B"
+
+
+def test_an_entity_expansion_bomb_is_refused_as_broken_xml(tmp_path: Path) -> None:
+    levels = ['<!ENTITY l0 "lol">'] + [
+        f'<!ENTITY l{i} "{"".join(f"&l{i - 1};" for _ in range(10))}">' for i in range(1, 10)]
+    p = tmp_path / "bomb.xml"
+    p.write_text(f'<?xml version="1.0"?>\n<!DOCTYPE m [{"".join(levels)}]>\n'
+                 "<MapData>&l9;</MapData>\n")
+    with pytest.raises(MapError, match=r"bomb.xml: line \d+, column \d+: broken XML"):
+        read_map(p)
