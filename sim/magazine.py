@@ -136,7 +136,7 @@ class Magazine:
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.config.model_dump(), "loaded": self.loaded, "requested": self.requested,
-                "busy": self.busy, "wafers": [s.to_dict() for s in self.slots.values()],
+                "busy": self.busy, "slots": [s.to_dict() for s in self.slots.values()],
                 "exchanges": list(self.history),
                 "model": "exchange: unload_time s (if a wafer is on the chuck), then load_time "
                          "s (if a slot > 0); chuck pose = centre + R(rotation_deg) (grid - "

@@ -45,7 +45,7 @@ def _numeric_ringing(axis: Axis, t_end: float, dt: float = 2e-6) -> list[tuple[f
 
 
 def test_ringing_matches_a_numerical_solution_of_the_mode() -> None:
-    axis, clock = _axis(RING)
+    axis, _clock = _axis(RING)
     end = axis.move_to(10.0, 400.0, 4000.0, 4000.0)
     samples = _numeric_ringing(axis, end + 0.3)
     worst = max(abs(axis.position(t) - axis._actual.position(t) - x) for t, x in samples)
@@ -53,7 +53,7 @@ def test_ringing_matches_a_numerical_solution_of_the_mode() -> None:
 
 
 def test_ringing_after_a_long_move_is_about_excitation_decel_over_w2_and_decays() -> None:
-    axis, clock = _axis(RING)
+    axis, _clock = _axis(RING)
     end = axis.move_to(290.0, 400.0, 4000.0, 4000.0)  # 0.1 s of deceleration at the end
     w = 2 * math.pi * 40.0
     full = 0.12 * 4000.0 / w**2  # 7.6 um
@@ -101,7 +101,7 @@ def test_in_position_only_inside_the_window_for_the_window_time() -> None:
 
 
 def test_window_and_time_can_be_changed_and_are_checked() -> None:
-    axis, clock = _axis(RING)
+    axis, _clock = _axis(RING)
     end = axis.move_to(10.0, 400.0, 4000.0, 4000.0)
     axis.set_in_position(window=0.05, time_s=0.0)
     assert axis.in_position(end + 1e-4)  # 50 um window: in at once
@@ -113,7 +113,7 @@ def test_window_and_time_can_be_changed_and_are_checked() -> None:
 
 
 def test_following_lag_is_seen_in_the_actual_position() -> None:
-    axis, clock = _axis(AxisPhysicsConfig(following_lag_s=0.0005))
+    axis, _clock = _axis(AxisPhysicsConfig(following_lag_s=0.0005))
     end = axis.move_to(100.0, 400.0, 4000.0, 4000.0)
     mid = end / 2  # cruising at 400 mm/s
     assert axis.velocity(mid) == pytest.approx(400.0)
@@ -154,8 +154,8 @@ def test_a_move_during_ringing_rings_on_and_a_stop_rings_too() -> None:
 
 
 def test_no_physics_is_the_old_axis_exactly() -> None:
-    old, clock_a = _axis(None)
-    new, clock_b = _axis(AxisPhysicsConfig())
+    old, _clock_a = _axis(None)
+    new, _clock_b = _axis(AxisPhysicsConfig())
     for axis in (old, new):
         axis.move_to(37.5, 300.0, 3000.0, 2000.0)
     for k in range(200):
