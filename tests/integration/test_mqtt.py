@@ -12,6 +12,7 @@ journal commit and its outbox write.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -27,11 +28,14 @@ from typing import Any
 import paho.mqtt.client as paho
 import pytest
 
+from controller.job.run import run_job
 from controller.journal import Journal
 from controller.line.mqtt import MqttPublisher, start_mqtt
 from controller.line.mqtt_config import MqttConfig
 from controller.station.access import StationAccess
 from controller.station.states import StateMachine
+from tests.integration.job_support import TIME_SCALE, job_with, journal_units, station_config
+from tests.support.simproc import SimProcess
 
 MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto"
                                           if os.path.exists("/usr/sbin/mosquitto") else None)
@@ -134,6 +138,9 @@ class Subscriber:
         self.client.loop_stop()
         self.client.on_connect = None
         self.client.on_message = None
+        # paho closes its socket pair only when the client is collected: drop it here, so a
+        # failed test's traceback (which keeps this object) does not keep the sockets open
+        del self.client
 
 
 def unit_ids(messages: list[dict[str, Any]]) -> list[int]:
@@ -243,8 +250,62 @@ def test_every_unit_arrives_once_when_the_broker_is_killed_and_restarted(
         access.close()
     received = sub.of_kind("unit")
     assert unit_ids(received) == sorted(placed)  # each once, after de-duplication by id
+    print(f"broker kill: 60 units, {len(received)} unit messages received "
+          f"({len(received) - 60} duplicates dropped by id)")
     assert len(received) >= 60
     state = sub.of_kind("state")[0]
     assert state["state"]["target"] == "Resetting" and state["topic"] == f"{PREFIX}/st1/state"
     assert journal.outbox_counts()["pending"] == 0
     journal.close()
+
+
+def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
+        tmp_path: Path, broker: Broker) -> None:
+    """``chipcell run``'s job with ``[mqtt]`` on: the broker is killed after the second unit
+    and restarted 1.5 s later while the job goes on (nominal geometry, 10x)."""
+    broker.start()
+    sub = Subscriber(broker.port)
+    outage: dict[str, float] = {}
+
+    def kill_and_restart() -> None:
+        sub.wait(lambda: len(sub.of_kind("unit")) >= 2, 120, "2 units before the kill")
+        outage["killed"] = time.time()
+        broker.kill()
+        time.sleep(1.5)
+        broker.start()
+        outage["restarted"] = time.time()
+
+    killer = threading.Thread(target=kill_and_restart, name="broker-killer")
+    try:
+        assert sub.subscribed.wait(10)
+        with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
+            config = station_config(tmp_path, sim.ready)
+            config = dataclasses.replace(config, mqtt=mqtt_config(broker.port))
+            killer.start()
+            result = run_job(config, job_with(6), time_scale=float(TIME_SCALE), nominal=True,
+                             say=lambda line: None, operator_timeout_s=5.0, api=False,
+                             progress=False)
+        killer.join(30)
+        assert result.status == "complete", result.message
+        units = journal_units(config.journal_path)
+        final = sorted(u["unit_id"] for u in units if u["result"] != "pending")
+        during = [u for u in units if u["finished"]
+                  and outage["killed"] < u["finished"] < outage["restarted"]]
+        assert during, "no unit finished while the broker was away: the test proves nothing"
+        sub.wait(lambda: len(set(unit_ids(sub.of_kind("unit")))) >= len(final), 30,
+                 f"{len(final)} units")
+        received = sub.of_kind("unit")
+        assert unit_ids(received) == final  # every finished unit, once after de-duplication
+        print(f"job with a broker kill: {len(final)} units ({len(during)} finished while the "
+              f"broker was away), {len(received)} unit messages received "
+              f"({len(received) - len(final)} duplicates dropped by id)")
+        placed = {u["unit_id"] for u in units if u["result"] == "placed"}
+        assert len(placed) == 6
+        assert placed <= {m["unit"]["unit_id"] for m in received
+                          if m["unit"]["result"] == "placed"}
+        targets = [m["state"]["target"] for m in sub.of_kind("state")]
+        assert "Execute" in targets and "Complete" in targets, targets
+    finally:
+        if killer.is_alive():
+            killer.join(30)
+        sub.close()
