@@ -309,3 +309,34 @@ def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
         if killer.is_alive():
             killer.join(30)
         sub.close()
+
+
+@pytest.mark.parametrize(
+    ("table", "needle"),
+    [
+        ({"topic_prefix": "a/#"}, "mqtt.topic_prefix: must be a non-empty topic"),
+        ({"topic_prefix": "/a"}, "mqtt.topic_prefix"),
+        ({"qos": 0}, "mqtt.qos"),
+        ({"password_env": "X"}, "mqtt.username: password_env needs a username"),
+        ({"ca_file": "ca.pem"}, "mqtt.ca_file: a CA file needs tls = true"),
+        ({"colour": 1}, "mqtt.colour"),
+    ],
+)
+def test_bad_mqtt_settings_are_refused_naming_the_key(table: dict[str, Any],
+                                                      needle: str) -> None:
+    from controller.config import ConfigError, parse_station_config
+
+    with pytest.raises(ConfigError) as info:
+        parse_station_config({"station": {"id": "st1"}, "mqtt": table}, Path("."))
+    assert needle in str(info.value), info.value
+
+
+def test_a_password_variable_that_is_not_set_is_refused(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    from controller.line.mqtt import MqttStartError
+
+    monkeypatch.delenv("CHIPCELL_TEST_MQTT_PW", raising=False)
+    config = MqttConfig(enabled=True, username="u", password_env="CHIPCELL_TEST_MQTT_PW")
+    with Journal.open(tmp_path / "j.sqlite") as journal, \
+            pytest.raises(MqttStartError, match="CHIPCELL_TEST_MQTT_PW is not set"):
+        MqttPublisher(config, journal, "st1")
