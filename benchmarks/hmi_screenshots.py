@@ -113,6 +113,15 @@ class Demo:
             doc: dict[str, Any] = json.loads(resp.read())
         return doc
 
+    def diagnosis(self) -> str:
+        """The station's state and last faults (from ``/status``), or why the demo is gone."""
+        if self.proc.poll() is not None:
+            return f"demo exited {self.proc.returncode}: " + " | ".join(self.lines[-6:])
+        doc = self.status()
+        faults = [f"{f['fault_class']}: {f['message']} -> {f['action']}"
+                  for f in doc.get("last_faults") or []]
+        return f"station {doc['state']}, faults: {faults[-3:]}"
+
     def wait_state(self, states: set[str], timeout: float) -> str:
         """Poll ``/status`` until the state is one of ``states``; the last state seen."""
         end = time.monotonic() + timeout
@@ -169,8 +178,9 @@ def make_driver(width: int = 1440, height: int = 1000) -> Any:
 
 
 def wait_for(predicate: Callable[[], Any], timeout: float, what: str,
-             period: float = 0.05) -> Any:
-    """Poll ``predicate`` until it returns something truthy; TimeoutError naming ``what``."""
+             period: float = 0.05, diagnose: Callable[[], str] | None = None) -> Any:
+    """Poll ``predicate`` until it returns something truthy; TimeoutError naming ``what``
+    (and what ``diagnose`` says, e.g. the station's state and last faults)."""
     end = time.monotonic() + timeout
     last: Any = None
     while time.monotonic() < end:
@@ -181,7 +191,13 @@ def wait_for(predicate: Callable[[], Any], timeout: float, what: str,
         if last and not isinstance(last, Exception):
             return last
         time.sleep(period)
-    raise TimeoutError(f"{what}: not seen within {timeout:g} s (last: {last!r})")
+    why = ""
+    if diagnose is not None:
+        try:
+            why = "; " + diagnose()
+        except Exception as exc:
+            why = f"; no diagnosis: {exc}"
+    raise TimeoutError(f"{what}: not seen within {timeout:g} s (last: {last!r}){why}")
 
 
 def show(driver: Any, page: str) -> None:

@@ -340,7 +340,7 @@ async function loadQuality() {
   const d = r.doc, svg = $("scatter");
   svg.replaceChildren();
   const pts = d.points;
-  const lim = Math.max(d.tolerance_um || 1, ...pts.map((p) => Math.max(Math.abs(p.dx_um), Math.abs(p.dy_um)) * 1.2), 0.5);
+  const lim = Math.max(0.05, ...pts.map((p) => Math.max(Math.abs(p.dx_um), Math.abs(p.dy_um)) * 1.25));
   const sc = (v) => 180 + (v / lim) * 160;
   svg.append(svgEl("line", { x1: 20, y1: 180, x2: 340, y2: 180, stroke: "#444d58" }));
   svg.append(svgEl("line", { x1: 180, y1: 20, x2: 180, y2: 340, stroke: "#444d58" }));
@@ -348,12 +348,13 @@ async function loadQuality() {
   for (const p of pts) svg.append(svgEl("circle", { cx: sc(p.dx_um), cy: 360 - sc(p.dy_um), r: 3.5, fill: "#4aa3ff", class: "point" }));
   svg.append(svgEl("text", { x: 344, y: 176, "text-anchor": "end" }, `dx +${fmt(lim, 2)} um`));
   svg.append(svgEl("text", { x: 184, y: 30 }, `dy +${fmt(lim, 2)} um`));
-  $("scatter-info").textContent = `${pts.length} placed units` + (d.tolerance_um ? `; tolerance ${fmt(d.tolerance_um, 0)} um (dashed, when in range)` : "");
+  $("scatter-info").textContent = `${pts.length} placed units, axes ±${fmt(lim, 2)} um` + (d.tolerance_um ?
+    (d.tolerance_um <= lim ? `; tolerance ${fmt(d.tolerance_um, 1)} um dashed` : `; tolerance ${fmt(d.tolerance_um, 1)} um is outside this range`) : "");
   const box = $("xbar");
   box.replaceChildren();
   for (const ch of d.charts) {
     box.append(el("div", { class: "small" }, `${ch.axis} (${ch.unit}), subgroups of ${ch.subgroup}: centre ${fmt(ch.centre, 4)}, UCL ${fmt(ch.ucl, 4)}, LCL ${fmt(ch.lcl, 4)}`));
-    const s = svgEl("svg", { viewBox: "0 0 400 110", "data-axis": ch.axis });
+    const s = svgEl("svg", { viewBox: "0 0 400 110", preserveAspectRatio: "none", class: "xbar", "data-axis": ch.axis });
     box.append(s);
     const vals = [...ch.means, ch.ucl, ch.lcl].filter((v) => v !== null);
     if (!ch.means.length) { s.append(svgEl("text", { x: 10, y: 55 }, `needs ${ch.subgroup} placed units per point`)); continue; }

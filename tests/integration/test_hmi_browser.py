@@ -1,0 +1,81 @@
+"""The operator HMI in a real headless Chromium (Debian chromium + chromium-driver, Selenium),
+against a running ``chipcell demo --time-scale 10 --no-progress`` started as a subprocess.
+
+The page is loaded; the state shown changes to Execute; Hold is pressed in the page and the
+station holds (read through ``/status`` with urllib, not through the browser); Unhold is
+pressed; a new unit appears in the page's wafer map and a new camera frame arrives in its
+camera view. Every page is saved as a PNG in the test's tmp folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from benchmarks.hmi_screenshots import (
+    PAGES,
+    Demo,
+    browser_missing,
+    make_driver,
+    screenshot_pages,
+    show,
+    wait_for,
+)
+
+pytestmark = pytest.mark.skipif(browser_missing() is not None,
+                                reason=browser_missing() or "")
+
+
+def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
+    from selenium.webdriver.common.by import By
+
+    demo = Demo(tmp_path / "demo")
+    driver = make_driver()
+    try:
+        driver.get(demo.url + "/")
+        assert driver.title == "chipcell HMI"
+        state = lambda: driver.find_element(By.ID, "state").text  # noqa: E731
+        wait_for(lambda: state() == "Execute", 120, "Execute in the page")
+        hold = driver.find_element(By.CSS_SELECTOR, 'button[data-command="Hold"]')
+        wait_for(hold.is_enabled, 5, "Hold enabled in Execute")
+        assert not driver.find_element(By.CSS_SELECTOR,
+                                       'button[data-command="Unhold"]').is_enabled()
+        hold.click()
+        assert demo.wait_state({"Held"}, 20) == "Held"
+        wait_for(lambda: state() == "Held", 10, "Held in the page")
+        current = driver.find_element(By.CSS_SELECTOR, "#state-diagram g.current")
+        assert current.get_attribute("data-state") == "Held"
+        unhold = driver.find_element(By.CSS_SELECTOR, 'button[data-command="Unhold"]')
+        wait_for(unhold.is_enabled, 5, "Unhold enabled in Held")
+        assert not hold.is_enabled()
+
+        show(driver, "maps")
+        placed = lambda: len(driver.find_elements(  # noqa: E731
+            By.CSS_SELECTOR, '#wafer-map rect[data-state="placed"]'))
+        held_placed = wait_for(placed, 10, "the wafer map drawn")
+        assert held_placed == demo.status()["counters"]["placed"]
+        show(driver, "cameras")
+        top = driver.find_element(By.ID, "cam-top")
+        seq = lambda: int(top.get_attribute("data-seq") or 0)  # noqa: E731
+        held_seq = wait_for(seq, 10, "a top-camera frame shown")
+
+        show(driver, "station")
+        unhold.click()
+        assert demo.wait_state({"Unholding", "Execute", "Completing", "Complete"}, 20)
+        show(driver, "cameras")
+        wait_for(lambda: seq() > held_seq, 30, "a new top-camera frame after Unhold",
+                 diagnose=demo.diagnosis)
+        assert driver.execute_script("return arguments[0].naturalWidth", top) == 800
+        assert "grabbed" in driver.find_element(By.ID, "cam-top-info").text
+        show(driver, "maps")
+        wait_for(lambda: placed() > held_placed, 60, "a new placed die in the wafer map",
+                 diagnose=demo.diagnosis)
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors == [], errors
+        shots = screenshot_pages(driver, tmp_path / "pages", settle_s=0.3)
+        assert [p.stem for p in shots] == list(PAGES)
+        assert all(p.stat().st_size > 10_000 for p in shots)
+    finally:
+        driver.quit()
+        demo.stop()
