@@ -9,6 +9,11 @@ it issues Reset and Start itself once at the beginning.
 :meth:`StateService.gate` is the step boundary of the execute routine: it returns in
 Execute, completes Holding / Suspending (after ``on_pause``) and Unholding / Unsuspending,
 waits in Held / Suspended, and raises :class:`JobInterruptedError` on Stopping / Aborting.
+
+In a mode without Completing (Manual, Maintenance) Execute has no state complete: when the
+execute routine has done its work (its :meth:`StateService.complete` of Execute is refused by
+the mode) the service waits for the operator's Stop, at most ``operator_timeout_s``, instead
+of running the routine again and again.
 A routine that raises anything else is a fault: ``on_error`` records it and the state goes to
 Abort (routines of Stopping, Aborting and Clearing only report it and finish).
 """
@@ -69,6 +74,7 @@ class StateService:
         self._auto_done = False
         self.operator_timeout_s = operator_timeout_s
         self._clock = clock
+        self._execute_done = False  # Execute's work is done; the mode has no Completing
 
     def serve(self) -> State:
         """Run until Complete (returned) or a wait state nobody leaves in time
@@ -79,6 +85,17 @@ class StateService:
             state = sm.state
             if state is State.COMPLETE:
                 return state
+            if state is not State.EXECUTE:
+                self._execute_done = False
+            elif self._execute_done:
+                if waited_since is None:
+                    waited_since = self._clock()
+                    self._say(f"Execute done; mode {sm.mode.value} has no Completing: waiting "
+                              f"for Stop (up to {self.operator_timeout_s:g} s)")
+                if self._clock() - waited_since > self.operator_timeout_s:
+                    raise OperatorTimeoutError(state, "Execute done; no operator Stop")
+                self.wait_change(state, 0.2)
+                continue
             if state in (State.STOPPED, State.IDLE, State.ABORTED):
                 if self._auto_start and not self._auto_done:
                     self._auto(state)
@@ -134,9 +151,13 @@ class StateService:
         return True
 
     def complete(self, state: State) -> None:
-        """State-complete ``state`` if the machine is still in it."""
-        with contextlib.suppress(CommandRefused):
+        """State-complete ``state`` if the machine is still in it. Execute in a mode without
+        Completing stays in Execute, marked done (see the module doc)."""
+        try:
             self.sm.complete_transition(expected=state)
+        except CommandRefused:
+            if state is State.EXECUTE and self.sm.state is State.EXECUTE:
+                self._execute_done = True
 
     def wait_change(self, state: State, timeout: float) -> None:
         others = [s for s in State if s is not state]

@@ -582,3 +582,70 @@ def test_unreadable_inputs_warn_a_few_times_not_at_every_poll(caplog: pytest.Log
     assert any("readable again after 250" in r.getMessage() for r in caplog.records)
     assert rig.machine.state is S.HOLDING  # io_lost acted meanwhile
     rig.interlocks.close()
+
+
+# ---- the state service in a mode without Completing --------------------------------------------
+
+
+@pytest.mark.parametrize("mode", [Mode.MANUAL, Mode.MAINTENANCE], ids=lambda m: m.value)
+def test_execute_done_in_a_mode_without_completing_waits_for_stop_not_in_a_loop(mode: Mode
+                                                                               ) -> None:
+    from controller.station.service import OperatorTimeoutError, StateService
+
+    machine = StateMachine(initial=S.EXECUTE, mode=mode)
+    calls: list[State] = []
+    said: list[str] = []
+    now = [0.0]
+
+    def clock() -> float:  # every read a second later: the wait ends at the second look
+        now[0] += 1.0
+        return now[0]
+
+    def execute() -> None:
+        calls.append(machine.state)
+        if len(calls) > 3:  # called again and again: end it (the test fails, not hangs)
+            machine.command(C.STOP)
+            return
+        service.complete(S.EXECUTE)  # refused by the mode: the work is done
+
+    service = StateService(machine, {S.STOPPING: lambda: None}, execute, on_error=lambda s, e: None,
+                           on_pause=lambda: None, say=said.append, auto_start=False,
+                           operator_timeout_s=1.5, clock=clock)
+    with pytest.raises(OperatorTimeoutError) as info:
+        service.serve()
+    assert calls == [S.EXECUTE]  # once, not again and again
+    assert info.value.state is S.EXECUTE and machine.state is S.EXECUTE
+    assert any("has no Completing: waiting for Stop" in line for line in said)
+
+
+def test_execute_done_is_forgotten_once_the_state_moves_on() -> None:
+    from controller.station.service import OperatorTimeoutError, StateService
+
+    machine = StateMachine(initial=S.EXECUTE, mode=Mode.MAINTENANCE)
+    calls: list[State] = []
+    now = [0.0]
+
+    def clock() -> float:
+        now[0] += 1.0
+        return now[0]
+
+    def execute() -> None:
+        calls.append(machine.state)
+        if len(calls) == 1:
+            service.complete(S.EXECUTE)  # done: refused by the mode
+            machine.command(C.HOLD)  # then the operator holds
+        elif len(calls) == 2:  # Holding: the routine runs for it, as it should
+            machine.complete_transition()
+            machine.command(C.UNHOLD)
+            machine.complete_transition()
+        else:  # back in Execute: the routine runs again (not "done" any more)
+            machine.command(C.STOP)
+
+    service = StateService(machine, {S.STOPPING: lambda: None}, execute,
+                           on_error=lambda s, e: None, on_pause=lambda: None,
+                           say=lambda line: None, auto_start=False, operator_timeout_s=1.5,
+                           clock=clock)
+    with pytest.raises(OperatorTimeoutError) as info:
+        service.serve()
+    assert calls == [S.EXECUTE, S.HOLDING, S.EXECUTE]
+    assert info.value.state is S.STOPPED
