@@ -32,7 +32,7 @@ from benchmarks.corpus import EVAL_SEEDS
 from benchmarks.corpus import library as lib
 from benchmarks.corpus import scenes as cs
 from benchmarks.corpus import texture as tx
-from benchmarks.corpus.optics import Layer
+from benchmarks.corpus.optics import Disc, Layer
 from vision.component import NoComponentError
 from vision.disc import locate_disc
 from vision.zernike_candidates import edge_pixels
@@ -220,8 +220,15 @@ def eval_components(seeds: Sequence[int]) -> Result:
 
 # -- marks -----------------------------------------------------------------------------------
 
-def _mark_locator(design: lib.Design) -> Callable[[np.ndarray], tuple[float, float, float] | None]:
-    """The locator the library offers for a design (generic, untaught)."""
+def _mark_locator(design: lib.Design, renderer: cs.Renderer
+                  ) -> Callable[[np.ndarray], tuple[float, float, float] | None]:
+    """The locator the library offers for a design.
+
+    Plus marks (framed or not): the generic :func:`vision.locate_cross`; circles:
+    :func:`vision.disc.locate_disc` (on the inverted image for a dark disc); L-marks: LI-GHT
+    taught on a noise-free image of the design (the corner as origin), as a user would teach
+    a fiducial.
+    """
     if design.family == "circle":
         bright = design.tags["bright"] == "True"
 
@@ -229,6 +236,17 @@ def _mark_locator(design: lib.Design) -> Callable[[np.ndarray], tuple[float, flo
             found = locate_disc(img if bright else 255 - img)
             return None if found is None else (found[0], found[1], 0.0)
         return disc
+    if design.family == "L":
+        size = int(2 * design.extent + 20)
+        c = (size - 1) / 2.0
+        tpl = cs.render(renderer, (size, size), lib.place(design.layers, c, c, 0.0),
+                        design.background, cs.Condition(1.0, 0.0), np.random.default_rng(0))
+        model = vision.LIGHT.from_template(tpl, origin=(c, c))
+
+        def taught(img: np.ndarray) -> tuple[float, float, float] | None:
+            hits = model.find(img, max_matches=1, min_score=0.5)
+            return None if not hits else (hits[0].x, hits[0].y, hits[0].angle)
+        return taught
 
     def cross(img: np.ndarray) -> tuple[float, float, float] | None:
         m = vision.locate_cross(img)
@@ -242,7 +260,7 @@ def eval_marks(seeds: Sequence[int], locator: Callable[..., Any] | None = None) 
     rows = []
     for renderer in cs.RENDERERS:
         for design in lib.marks():
-            find = make(design)
+            find = make(design, renderer)
             pos, ang, found = [], [], 0
             frames = cs.mark_scenes(renderer, design, seeds, cond)
             for sc in frames:
@@ -271,7 +289,13 @@ SHAPE = (800, 800)
 
 def die_design(kind: str) -> list[Layer]:
     """The project's benchmark die (``benchmarks.vision_scenes``), or it with fine texture."""
-    layers: list[Layer] = [(p, v) for p, v in own_die.die_layers()]
+    layers: list[Layer] = []
+    for p, v in own_die.die_layers():
+        if len(p) > 32:  # the dot, drawn as a fine polygon there: an exact disc here
+            r = float(np.mean(np.hypot(*(p - p.mean(axis=0)).T)))
+            layers.append((Disc(float(p[:, 0].mean()), float(p[:, 1].mean()), r), v))
+        else:
+            layers.append((p, v))
     if kind == "textured":
         rng = np.random.default_rng(777)  # part of the design
         for i in range(24):
@@ -284,9 +308,10 @@ def die_design(kind: str) -> list[Layer]:
     return layers
 
 
-def light_frames(renderer: cs.Renderer, suite: str, seeds: Sequence[int]
+def light_frames(renderer: cs.Renderer, suite: str, seeds: Sequence[int],
+                 shape: tuple[int, int] = SHAPE
                  ) -> list[tuple[np.ndarray, list[tuple[float, float, float]]]]:
-    """LI-GHT frames of a suite with the true die poses."""
+    """LI-GHT frames of a suite with the true die poses (one die, or a 3x3 grid less one)."""
     out = []
     layers = die_design("textured" if suite == "textured" else "plain")
     for seed in seeds:
@@ -299,8 +324,8 @@ def light_frames(renderer: cs.Renderer, suite: str, seeds: Sequence[int]
                       float(rng.uniform(-180, 180))) for j in range(3) for i in range(3)]
             del poses[int(rng.integers(0, 9))]
         else:
-            poses = [(float(rng.uniform(160, 640)), float(rng.uniform(160, 640)),
-                      float(rng.uniform(-180, 180)))]
+            poses = [(float(rng.uniform(160, shape[1] - 160)),
+                      float(rng.uniform(160, shape[0] - 160)), float(rng.uniform(-180, 180)))]
         all_layers: list[Layer] = []
         for x, y, a in poses:
             all_layers += lib.place(layers, x, y, a)
@@ -317,7 +342,7 @@ def light_frames(renderer: cs.Renderer, suite: str, seeds: Sequence[int]
                 chip = np.array([[90 * cx, 90 * cy], [40 * cx, 90 * cy], [90 * cx, 40 * cy]])
                 all_layers.append((lib.place_shape(chip.astype(float), x, y, a),
                                    own_die.BACKGROUND))
-        out.append((cs.render(renderer, SHAPE, all_layers, own_die.BACKGROUND, cond, rng),
+        out.append((cs.render(renderer, shape, all_layers, own_die.BACKGROUND, cond, rng),
                     poses))
     return out
 
@@ -343,17 +368,20 @@ def _score_hits(truth: Sequence[tuple[float, float, float]], hits: Sequence[Any]
 
 def _time_find(model: Any, frames: Sequence[tuple[np.ndarray, list[Any]]], grid: bool
                ) -> dict[str, Any]:
-    times, pos, ang, det, fp, dies = [], [], [], 0, 0, 0
+    times, cpu, pos, ang, det, fp, dies = [], [], [], [], 0, 0, 0
     for img, truth in frames:
         n = len(truth) + (1 if grid else 0)
+        c0 = time.process_time()
         t0 = time.perf_counter()
         hits = model.find(img, max_matches=n, min_score=0.5)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
         d, f, p, a = _score_hits(truth, hits)
         det, fp, dies = det + d, fp + f, dies + len(truth)
         pos += p
         ang += a
     return {"n": len(frames), "median_ms": float(np.median(times)), "max_ms": float(np.max(times)),
+            "cpu_median_ms": float(np.median(cpu)), "cpu_max_ms": float(np.max(cpu)),
             "pos_mean": _mean(pos), "ang_mean": _mean(ang), "pos_max": _max(pos),
             "ang_max": _max(ang), "detected": det, "dies": dies, "false_positives": fp}
 
@@ -554,12 +582,14 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
         cells_t, cells_a, cells_g = [], [], []
         for rnd in cs.RENDERERS:
             rows = [r for r in by("light", renderer=rnd) if r["suite"] != "grid"]
-            cells_t.append("; ".join(f"{r['suite']} {r['median_ms']:.1f}/{r['max_ms']:.1f}"
+            cells_t.append("; ".join(f"{r['suite']} {r['median_ms']:.1f}/{r['max_ms']:.1f} "
+                                     f"(cpu {r['cpu_median_ms']:.1f}/{r['cpu_max_ms']:.1f})"
                                      for r in rows))
             cells_a.append("; ".join(f"{r['suite']} {r['pos_mean']:.4f}/{r['ang_mean']:.4f} "
                                      f"{r['detected']}/{r['dies']}" for r in rows))
             g = by("light", renderer=rnd, suite="grid")
-            cells_g.append(f"{g[0]['median_ms']:.1f} ms, {g[0]['detected']}/{g[0]['dies']}, "
+            cells_g.append(f"{g[0]['median_ms']:.1f} ms (cpu {g[0]['cpu_median_ms']:.1f}), "
+                           f"{g[0]['detected']}/{g[0]['dies']}, "
                            f"FP {g[0]['false_positives']}" if g else "")
         tex = results.get("texture", {}).get("rows", [])
         t_t = "; ".join(f"{r['photo']} {r['light_median_ms']:.1f}" for r in tex)

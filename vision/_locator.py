@@ -34,7 +34,7 @@ _FORMAT = 3  # bump when the pickled model layout changes
 EDGE_FLOOR_HIGH = 0.5
 EDGE_FLOOR_LOW = 0.3
 #: at most this many voting edge points per voting-level pixel (the strongest are kept)
-MAX_VOTING_POINTS_PER_PX = 0.05
+MAX_VOTING_POINTS_PER_PX = 0.1
 
 
 @dataclass(frozen=True)

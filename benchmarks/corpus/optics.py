@@ -113,8 +113,41 @@ def _sub_offsets() -> np.ndarray:
     return np.stack([xx.ravel(), yy.ravel()], axis=1)
 
 
+def _cells_coverage(n: np.ndarray, c: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Coverage (M,) of fine cells centred at (gx, gy) (M,) by the half-planes n . p <= c."""
+    dist = c[:, None] - (n[:, 0:1] * gx[None, :] + n[:, 1:2] * gy[None, :])  # (E, M)
+    half = 0.5 * (np.abs(n[:, 0]) + np.abs(n[:, 1]))  # reach of each edge's band, fine cells
+    band = np.abs(dist) < half[:, None]  # the edge line crosses the cell
+    cover = (dist.min(axis=0) > 0).astype(np.float64)  # cells no edge line crosses
+    cut = band.sum(axis=0)
+    one = np.flatnonzero(cut == 1)
+    if len(one):
+        k = np.argmax(band[:, one], axis=0)
+        s = dist[k, one]
+        inside_others = np.all((dist[:, one] > 0) | band[:, one], axis=0)
+        a = _cdf_square(s, np.abs(n[k, 0]), np.abs(n[k, 1]))
+        cover[one] = np.where(inside_others, a, 0.0)
+    multi = np.flatnonzero(cut >= 2)
+    if len(multi):
+        sub = _sub_offsets()
+        px = gx[multi][:, None] + sub[None, :, 0]
+        py = gy[multi][:, None] + sub[None, :, 1]
+        inside = np.ones(px.shape, bool)
+        for k in range(len(n)):
+            inside &= n[k, 0] * px + n[k, 1] * py <= c[k]
+        cover[multi] = inside.mean(axis=1)
+    return cover
+
+
+_BLOCK = 8  # fine cells per block side in the inside / outside / boundary pre-pass
+
+
 def _polygon_coverage(fine_poly: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Coverage (len(ys), len(xs)) of fine cells centred at (xs, ys) by a convex polygon."""
+    """Coverage (len(ys), len(xs)) of fine cells centred at (xs, ys) by a convex polygon.
+
+    Blocks of 8 x 8 cells wholly inside or outside every edge's half-plane are filled at
+    once; only blocks an edge line passes through are computed cell by cell.
+    """
     p0 = fine_poly
     p1 = np.roll(fine_poly, -1, axis=0)
     d = p1 - p0
@@ -125,28 +158,28 @@ def _polygon_coverage(fine_poly: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> 
     # terms with y down, i.e. the outward normal is (d_y, -d_x) / |d|
     n = np.stack([d[:, 1], -d[:, 0]], axis=1) / length[:, None]
     c = np.einsum("ij,ij->i", n, p0)
-    gx, gy = np.meshgrid(xs, ys)
-    dist = np.stack([c[k] - (n[k, 0] * gx + n[k, 1] * gy) for k in range(len(n))])  # (E, ...)
-    half = 0.5 * (np.abs(n[:, 0]) + np.abs(n[:, 1]))  # reach of each edge's band, fine cells
-    band = np.abs(dist) < half[:, None, None]  # edge line crosses the cell
-    cover = (dist.min(axis=0) > 0).astype(np.float64)  # cells no edge line crosses
-    cut = band.sum(axis=0)
-    one = np.nonzero(cut == 1)
-    if len(one[0]):
-        k = np.argmax(band[:, one[0], one[1]], axis=0)
-        s = dist[k, one[0], one[1]]
-        inside_others = np.all((dist[:, one[0], one[1]] > 0) | band[:, one[0], one[1]], axis=0)
-        a = _cdf_square(s, np.abs(n[k, 0]), np.abs(n[k, 1]))
-        cover[one] = np.where(inside_others, a, 0.0)
-    multi = np.nonzero(cut >= 2)
-    if len(multi[0]):
-        sub = _sub_offsets()
-        px = gx[multi][:, None] + sub[None, :, 0]
-        py = gy[multi][:, None] + sub[None, :, 1]
-        inside = np.ones(px.shape, bool)
-        for k in range(len(n)):
-            inside &= n[k, 0] * px + n[k, 1] * py <= c[k]
-        cover[multi] = inside.mean(axis=1)
+    ny_, nx_ = len(ys), len(xs)
+    by, bx = -(-ny_ // _BLOCK), -(-nx_ // _BLOCK)
+    cy = ys[0] + (np.arange(by) * _BLOCK + (_BLOCK - 1) / 2.0)
+    cx = xs[0] + (np.arange(bx) * _BLOCK + (_BLOCK - 1) / 2.0)
+    gx, gy = np.meshgrid(cx, cy)
+    dist = c[:, None] - (n[:, 0:1] * gx.ravel()[None, :] + n[:, 1:2] * gy.ravel()[None, :])
+    reach = 0.5 * _BLOCK * (np.abs(n[:, 0]) + np.abs(n[:, 1]))
+    inside = np.all(dist >= reach[:, None], axis=0).reshape(by, bx)
+    outside = np.any(dist <= -reach[:, None], axis=0).reshape(by, bx)
+    cover_b = np.repeat(np.repeat(inside.astype(np.float64), _BLOCK, 0), _BLOCK, 1)
+    cover = cover_b[:ny_, :nx_].copy()
+    edge_blocks = np.argwhere(~inside & ~outside)
+    if len(edge_blocks):
+        off = np.arange(_BLOCK)
+        rows = (edge_blocks[:, 0:1] * _BLOCK + off[None, :])  # (K, B)
+        cols = (edge_blocks[:, 1:2] * _BLOCK + off[None, :])
+        rr = np.repeat(rows, _BLOCK, axis=1)  # (K, B*B) row index of each cell
+        cc = np.tile(cols, (1, _BLOCK))
+        ok = (rr < ny_) & (cc < nx_)
+        rr, cc = rr[ok], cc[ok]
+        cover[rr, cc] = _cells_coverage(n, c, xs[cc].astype(np.float64),
+                                        ys[rr].astype(np.float64))
     return cover
 
 
