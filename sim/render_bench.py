@@ -1,7 +1,9 @@
-"""Render-time benchmark of the simulated cameras: ``python -m sim.render_bench [frames]``.
+"""Render-time benchmark of the simulated cameras:
+``python -m sim.render_bench [frames] [profile]``.
 
 Times ``World.grab`` (scene snapshot, exact-coverage rasterisation, light, blur, noise, uint8)
-with the default config and imperfections, in typical views, and prints the median per view
+with the profile's world (default ``ideal``: the embedded defaults; ``realistic`` adds
+defocus and vignetting) and imperfections, in typical views, and prints the median per view
 in ms (wall clock, and CPU time of this process, which a busy machine inflates less), plus
 each wall-clock median as a ratio to one 800x800 float32 Gaussian blur timed in the same
 process (a yardstick for the machine's speed).
@@ -19,9 +21,10 @@ import cv2
 import numpy as np
 
 from sim.clock import ManualClock
+from sim.config import load_config
+from sim.config_errors import SimConfigError
 from sim.faults import FaultBoard
 from sim.world import World
-from sim.world_config import WorldConfig
 
 
 class _Axis:
@@ -49,9 +52,15 @@ def _median_ms(action: Callable[[], object], frames: int,
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     frames = int(args[0]) if args else 50
+    profile = args[1] if len(args) > 1 else "ideal"
+    try:
+        config = load_config(None, profile).world
+    except SimConfigError as exc:
+        print(f"render_bench: {exc}", file=sys.stderr)
+        return 2
     clock = ManualClock()
     axes = {name: _Axis() for name in ("x", "y", "z", "theta")}
-    world = World(WorldConfig.default(), clock, axes, FaultBoard(clock=clock.now), seed=1)
+    world = World(config, clock, axes, FaultBoard(clock=clock.now), seed=1)
     blur_input = np.random.default_rng(0).random((800, 800), dtype=np.float32)
     yardstick = _median_ms(lambda: cv2.GaussianBlur(blur_input, (0, 0), 0.6), frames)
     views = {
@@ -61,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
         "top, wafer, moving 100 mm/s": ("top", 104.2, 136.0, 100.0),
         "bottom, nozzle tip (640x640)": ("bottom", 150.0, 20.0, 0.0),
     }
-    print(f"frames per view: {frames}; yardstick (800x800 GaussianBlur): {yardstick:.2f} ms")
+    print(f"profile: {profile}; frames per view: {frames}; yardstick (800x800 GaussianBlur): "
+          f"{yardstick:.2f} ms")
     for label, (camera, x, y, speed) in views.items():
         axes["x"].value, axes["y"].value, axes["x"].speed = x, y, speed
         world.grab(camera)  # warm up buffers
