@@ -20,11 +20,11 @@ the wire; state changes are queued in memory (a transition must not wait for a d
 and committed by the sender thread. The sender publishes the outbox in order with QoS 1 (or
 2) and marks a message sent only on the broker's PUBACK (PUBCOMP). While the broker is away
 messages wait in the outbox; paho reconnects (up to ``reconnect_max_s`` apart) and the sender
-goes on where it stopped. At start every finished unit of the journal's current job that has
-no message yet is added (a controller killed between the unit's commit and its outbox write
-loses nothing). The result is at-least-once delivery: after a lost PUBACK, a reconnect or a
-restart a message can arrive twice, with the same id; de-duplicated by id, every unit
-arrives exactly once.
+goes on where it stopped; at shutdown it keeps sending (and reconnecting) for up to 3 s. At
+start every finished unit of the journal's current job that has no message yet is added (a
+controller killed between the unit's commit and its outbox write loses nothing). The result
+is at-least-once delivery: after a lost PUBACK, a reconnect or a restart a message can arrive
+twice, with the same id; de-duplicated by id, every unit arrives exactly once.
 """
 
 from __future__ import annotations
@@ -281,10 +281,10 @@ class MqttPublisher:
         return self.journal.outbox_counts()["pending"]
 
     def close(self, flush_s: float = 3.0) -> None:
-        """Send what the outbox holds for up to ``flush_s`` s while connected, then stop; what
-        is left waits in the outbox for the next start."""
+        """Send what the outbox holds for up to ``flush_s`` s (reconnecting meanwhile if the
+        broker is away), then stop; what is left waits in the outbox for the next start."""
         deadline = self._clock() + flush_s
-        while self._connected.is_set() and self._clock() < deadline:
+        while self._clock() < deadline:
             try:
                 if self.pending() == 0 and self._states.empty():
                     break

@@ -34,7 +34,13 @@ from controller.line.mqtt import MqttPublisher, start_mqtt
 from controller.line.mqtt_config import MqttConfig
 from controller.station.access import StationAccess
 from controller.station.states import StateMachine
-from tests.integration.job_support import TIME_SCALE, job_with, journal_units, station_config
+from tests.integration.job_support import (
+    TIME_SCALE,
+    job_with,
+    journal_rows,
+    journal_units,
+    station_config,
+)
 from tests.support.simproc import SimProcess
 
 MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto"
@@ -261,17 +267,23 @@ def test_every_unit_arrives_once_when_the_broker_is_killed_and_restarted(
 
 def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
         tmp_path: Path, broker: Broker) -> None:
-    """``chipcell run``'s job with ``[mqtt]`` on: the broker is killed after the second unit
-    and restarted 1.5 s later while the job goes on (nominal geometry, 10x)."""
+    """``chipcell run``'s job (8 dies) with ``[mqtt]`` on: the broker is killed after the
+    second unit and restarted once two more units have finished (nominal geometry, 10x)."""
     broker.start()
     sub = Subscriber(broker.port)
     outage: dict[str, float] = {}
+    journal_path = tmp_path / "unset"
 
     def kill_and_restart() -> None:
         sub.wait(lambda: len(sub.of_kind("unit")) >= 2, 120, "2 units before the kill")
         outage["killed"] = time.time()
         broker.kill()
-        time.sleep(1.5)
+        time.sleep(0.5)
+        deadline = time.monotonic() + 20.0  # away until two more units have finished
+        while time.monotonic() < deadline and len(journal_rows(
+                journal_path, "SELECT unit_id FROM units WHERE finished > ?",
+                (outage["killed"],))) < 2:
+            time.sleep(0.1)
         broker.start()
         outage["restarted"] = time.time()
 
@@ -281,8 +293,9 @@ def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
         with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
             config = station_config(tmp_path, sim.ready)
             config = dataclasses.replace(config, mqtt=mqtt_config(broker.port))
+            journal_path = config.journal_path
             killer.start()
-            result = run_job(config, job_with(6), time_scale=float(TIME_SCALE), nominal=True,
+            result = run_job(config, job_with(8), time_scale=float(TIME_SCALE), nominal=True,
                              say=lambda line: None, operator_timeout_s=5.0, api=False,
                              progress=False)
         killer.join(30)
@@ -291,7 +304,7 @@ def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
         final = sorted(u["unit_id"] for u in units if u["result"] != "pending")
         during = [u for u in units if u["finished"]
                   and outage["killed"] < u["finished"] < outage["restarted"]]
-        assert during, "no unit finished while the broker was away: the test proves nothing"
+        assert len(during) >= 2, "units must finish while the broker is away"
         sub.wait(lambda: len(set(unit_ids(sub.of_kind("unit")))) >= len(final), 30,
                  f"{len(final)} units")
         received = sub.of_kind("unit")
@@ -300,7 +313,7 @@ def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
               f"broker was away), {len(received)} unit messages received "
               f"({len(received) - len(final)} duplicates dropped by id)")
         placed = {u["unit_id"] for u in units if u["result"] == "placed"}
-        assert len(placed) == 6
+        assert len(placed) == 8
         assert placed <= {m["unit"]["unit_id"] for m in received
                           if m["unit"]["result"] == "placed"}
         targets = [m["state"]["target"] for m in sub.of_kind("state")]
