@@ -32,6 +32,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="simulator speed-up, machine s per wall s (default 1: real time, so "
                    "UPH and the overhead ratio are meaningful; 10 for a quick run)")
     p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
+    p.add_argument("--profile", default="realistic", choices=("ideal", "realistic", "harsh"),
+                   help="simulator error profile, passed as chipcell-sim --profile "
+                   "(default realistic)")
     p.add_argument("--out", default="chipcell-demo-out", help="output folder")
     p.add_argument("--faults", default="none", choices=sorted(PROFILES),
                    help="fault-injection profile (default none)")
@@ -110,7 +113,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     truth_path = out / "truth.json"
     try:
         sim = SimSubprocess(["--seed", str(args.seed), "--time-scale", str(args.time_scale),
-                             "--truth-out", str(truth_path)], log_path=out / "sim.log")
+                             "--profile", args.profile, "--truth-out", str(truth_path)],
+                            log_path=out / "sim.log")
     except SimLaunchError as exc:
         _say(f"chipcell demo: {exc} (see {out / 'sim.log'})")
         return 2
@@ -119,7 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         ready = sim.ready
         _say(f"simulator ready (pid {ready.get('pid')}, time scale {args.time_scale:g}, "
-             f"seed {args.seed})")
+             f"seed {args.seed}, profile {args.profile})")
         config = load_default_station_config(out)
         config = dataclasses.replace(config, drivers=DriversConfig.for_sim(ready))
         if args.opcua:
@@ -170,7 +174,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         report = build_report(
             result.units, result.faults, elapsed_s=result.elapsed_s or wall,
             time_scale=args.time_scale,
-            meta={**result.meta, "seed": args.seed, "faults_profile": args.faults,
+            meta={**result.meta, "seed": args.seed, "sim_profile": args.profile,
+                  "faults_profile": args.faults,
                   "status": result.status, "dies_wanted": job.die_count},
         )
         report["truth"] = truth_errors(truth, result.units)
@@ -183,6 +188,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"y {t['dy_um']['three_sigma']:.2f} um, "
                   f"theta {t['dtheta_deg']['three_sigma']:.4f} deg; max |dx| "
                   f"{t['dx_um']['max_abs']:.2f} um, |dy| {t['dy_um']['max_abs']:.2f} um")
+        print(f"simulator profile: {args.profile}")
         print(f"report: {paths['markdown']}  {paths['json']}  {paths['plot']}")
         print(f"job {result.status}: {result.message}")
         return 0 if result.status == "complete" else 1
