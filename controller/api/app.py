@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -45,8 +45,8 @@ from controller.api.models import (
     WaferReply,
     WhoAmIReply,
 )
-from controller.station.access import StationAccess
-from controller.station.states import CommandRefused
+from controller.station.access import StationAccess, StationEvent, journal_status
+from controller.station.states import Command, CommandRefused
 from controller.version import software_version
 
 __all__ = ["Backend", "build_app", "static_dir"]
@@ -75,11 +75,64 @@ class Backend:
     place_tolerance: tuple[float, float] | None = None  # mm, deg
     camera_fps: float = 8.0
 
+    _journal_part: dict[str, Any] | None = field(default=None, init=False, repr=False)
+    _dirty: bool = field(default=True, init=False, repr=False)
+    _unsubscribe: Callable[[], None] | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.access.journal is not None:
+            self._unsubscribe = self.access.subscribe(self._on_event)
+
+    def _on_event(self, event: StationEvent) -> None:
+        if event.kind != "state":
+            self._dirty = True  # a journal write: the journal part is recomputed when asked
+
+    def close(self) -> None:
+        """Stop listening to the station (idempotent)."""
+        unsubscribe, self._unsubscribe = self._unsubscribe, None
+        if unsubscribe is not None:
+            unsubscribe()
+
+    @property
+    def status_is_cheap(self) -> bool:
+        """Whether :meth:`status` needs no journal query now (nothing written since the last)."""
+        return self.access.journal is None or not self._dirty
+
     def status(self) -> dict[str, Any]:
-        out = self.access.status()
+        """The station service's status document. The journal's part (job, counters, UPH,
+        current unit, last faults) is reused until the journal reports a write."""
+        journal = self.access.journal
+        if journal is None:
+            out = self.access.status()
+        else:
+            out = live_status(self.access)
+            part = self._journal_part
+            if self._dirty or part is None:
+                self._dirty = False  # before reading: a write meanwhile marks it again
+                try:
+                    part = journal_status(journal)
+                except Exception:  # no current job yet, or a closed journal
+                    part = {}
+                self._journal_part = part
+            out.update(part)
         if self.extra_status is not None:
             out.update(self.extra_status())
         return out
+
+
+def live_status(access: StationAccess) -> dict[str, Any]:
+    """The station's own part of the status (as :meth:`StationAccess.status` without the
+    journal): state, mode, legal and allowed commands, interlocks, software version."""
+    m = access.machine
+    state, mode = m.snapshot()
+    return {
+        "state": state.value, "mode": mode.value, "since": m.since,
+        "legal_commands": [c.value for c in m.legal_commands()],
+        "allowed_commands": [c.value for c in Command if m.can(c)],
+        "interlocks": [] if access.interlocks is None else access.interlocks.describe(),
+        "software_version": software_version(),
+        "job": None, "counters": None, "uph": None, "current_unit": None, "last_faults": [],
+    }
 
 
 def _error(status: int, error: str, **extra: Any) -> JSONResponse:
@@ -115,8 +168,8 @@ def build_app(backend: Backend, broker: EventBroker) -> FastAPI:
         client = request.client.host if request.client else None
         return roles.role_of(request.headers.get("authorization"), client)
 
-    def need(role: Role, changes: bool) -> Callable[[Request], Role]:
-        def check(request: Request) -> Role:
+    def need(role: Role, changes: bool) -> Callable[[Request], Awaitable[Role]]:
+        async def check(request: Request) -> Role:  # pure CPU: on the loop, no thread hop
             have = role_of(request)
             if changes:
                 check_same_origin(request.headers, bool(request.headers.get("authorization")))
@@ -173,9 +226,11 @@ def build_app(backend: Backend, broker: EventBroker) -> FastAPI:
 
     # ---- station -------------------------------------------------------------------------
     @app.get("/status", response_model=StatusReply, responses=errors)
-    def status(_: Role = viewer) -> dict[str, Any]:
+    async def status(_: Role = viewer) -> dict[str, Any]:
         """State, mode, legal and allowed commands, interlocks, job, counters, faults."""
-        return backend.status()
+        if backend.status_is_cheap:  # no journal query: answer on the loop
+            return backend.status()
+        return await run_in_threadpool(backend.status)
 
     @app.get("/whoami", response_model=WhoAmIReply, responses=errors)
     def whoami(role: Role = viewer) -> WhoAmIReply:

@@ -207,6 +207,7 @@ class ControlApi:
                 log.warning("control API thread did not stop within 10 s")
         if sock is not None:
             sock.close()
+        self.backend.close()
         if self._own_access:
             self.access.close()
 
