@@ -10,14 +10,14 @@ read off the sim's motion log (the door's fault entry -> the ``stop`` event on X
 whose door trip is a Stop: Reset and Start), and on the next long X move an Abort is
 commanded from the test thread (the sim's clock read just before it is the command's time).
 
-The interlocks run with ``poll_s`` 0.01 s and ``debounce_s`` 0.01 s here: the packaged
-station.toml's 0.05 s / 0.05 s put the door's stop at ~100-115 ms (poll phase + debounce +
-the IO read; ``python -m benchmarks.stop_reaction`` measures both), beyond the 50 ms budget.
+The interlocks run as the packaged station.toml says (``poll_s`` 0.01 s, ``debounce_s``
+0.02 s since 68b3e58): the reaction is at most one poll period plus the debounce plus the IO
+read and the stop command. The earlier 0.05 s / 0.05 s put the door's stop at 70-270 ms
+(``python -m benchmarks.stop_reaction --poll-s 0.05 --debounce-s 0.05`` measures it).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import pytest
@@ -36,9 +36,6 @@ from tests.support.simproc import SimProcess
 
 SEED = 1
 BUDGET_MS = 50.0  # cause -> X stop command, machine ms
-#: interlock timing that fits the budget (the packaged defaults do not: see the module doc)
-POLL_S = 0.01
-DEBOUNCE_S = 0.01
 #: the most an X stop from 400 mm/s may take to standstill (decel 4000 mm/s^2: 100 ms)
 STANDSTILL_MS = 150.0
 
@@ -70,9 +67,7 @@ def test_door_and_abort_stop_x_within_50_ms(tmp_path: Path, mode: Mode) -> None:
     machine.on_change(seen.append)
     with SimProcess("--seed", str(SEED), "--time-scale", "1") as sim:
         wire = SimWire(sim)
-        config = station_config(tmp_path, sim.ready)
-        config = dataclasses.replace(config, interlocks=config.interlocks.model_copy(
-            update={"poll_s": POLL_S, "debounce_s": DEBOUNCE_S}))
+        config = station_config(tmp_path, sim.ready)  # [interlocks] as packaged
         with JobThread(config, job_with(12), machine, operator_timeout_s=3.0,
                        nominal=True) as run:
             try:
