@@ -24,6 +24,12 @@ R00C05 were placed). The ink check is therefore run the other way round against 
 reference dies found (each as the good die, the taught die as the one checked); when most of
 them flag the taught die, the model is taught from the next candidate instead.
 
+Coarse alignment: a wafer is not always where the recipe's grid says (a magazine puts each
+wafer down with its own offset, a few tenths of a mm). The teach frame is searched whole; the
+taught die's measured position minus its nominal one is the wafer's coarse offset, and every
+reference die after it is looked at with that offset applied (the teach die too, once more,
+centred), so the reference dies fall inside ``[mapping] teach_search_radius_mm``.
+
 The taught model and the map are kept in the journal folder, so a resume uses the same ones.
 """
 
@@ -66,6 +72,8 @@ class WaferMapper:
                  ) -> None:
         self.ctx = ctx
         self.look = look
+        #: the wafer's coarse offset (measured minus nominal, mm) found at the teach die
+        self.coarse_mm: tuple[float, float] = (0.0, 0.0)
 
     def restore(self) -> tuple[DieModel, WaferMapping] | None:
         """The model and map of this job from the journal folder (a resume), if any."""
@@ -120,7 +128,8 @@ class WaferMapper:
         data = {**mapping.to_dict(), "reference_residuals_um": residuals}
         ctx.journal.end_step(step, StepStatus.DONE, data)
         ctx.journal.record_event("wafer_mapped", wafer.wafer_id,
-                                 {**data, "die_bias": list(model.bias)})
+                                 {**data, "die_bias": list(model.bias),
+                                  "coarse_offset_mm": list(self.coarse_mm)})
         worst = max(residuals.values()) if residuals else 0.0
         ctx.say(f"wafer mapped from {mapping.references} reference dies, "
                 f"residual {mapping.residual_mm * 1000:.1f} um (worst die {worst:.1f} um)")
@@ -129,7 +138,8 @@ class WaferMapper:
     def _look_at(self, cell: tuple[int, int], frames: _Frames) -> tuple[np.ndarray, float, float]:
         """The frame of ``cell`` with the head's x, y (mm) it was taken at (kept in ``frames``)."""
         if cell not in frames:
-            image = self.look(*self.ctx.job.wafer.position(*cell), "wafer_mapping")
+            x, y = self.ctx.job.wafer.position(*cell)
+            image = self.look(x + self.coarse_mm[0], y + self.coarse_mm[1], "wafer_mapping")
             frames[cell] = (image, self.ctx.motion.position("x"), self.ctx.motion.position("y"))
         return frames[cell]
 
@@ -140,13 +150,16 @@ class WaferMapper:
         model = self._recipe_model(size_px)
         if model is not None:
             return model, frames
+        self.coarse_mm = (0.0, 0.0)
         for cell in cells:
-            image = self._look_at(cell, frames)[0]
+            image, hx, hy = self._look_at(cell, frames)
             try:
                 model = DieModel.teach(image, size_px)
+                u, v, _ = square_pose(image, size_px)
             except TeachError as exc:
                 ctx.say(f"teach at die {wafer.die_id(*cell)}: {exc}")
                 continue
+            self._coarse_align(cell, u, v, hx, hy, frames)
             if self._taught_from_inked(model, cell, frames):
                 ctx.say(f"teach at die {wafer.die_id(*cell)}: it has a dark blob the other "
                         "reference dies lack (inked): teaching from the next one")
@@ -155,6 +168,19 @@ class WaferMapper:
             return model, frames
         raise WaferMapRefusedError("wafer mapping: no die outline found at any reference die "
                               f"({', '.join(wafer.die_id(*c) for c in cells)})")
+
+    def _coarse_align(self, cell: tuple[int, int], u: float, v: float, hx: float, hy: float,
+                      frames: _Frames) -> None:
+        """Take the wafer's coarse offset from the taught die seen at pixel (u, v) with the head
+        at (hx, hy); frames taken before it (at nominal positions) are dropped."""
+        ctx = self.ctx
+        mx, my = ctx.cal.top_point(u, v, hx, hy)
+        nx, ny = ctx.job.wafer.position(*cell)
+        self.coarse_mm = (mx - nx, my - ny)
+        frames.clear()
+        ctx.say(f"wafer {ctx.job.wafer.wafer_id}: coarse offset "
+                f"{self.coarse_mm[0] * 1000:+.0f}, {self.coarse_mm[1] * 1000:+.0f} um "
+                f"at die {ctx.job.wafer.die_id(*cell)}")
 
     def _taught_from_inked(self, model: DieModel, cell: tuple[int, int], frames: _Frames
                            ) -> bool:

@@ -22,6 +22,10 @@ Checked when loaded, before anything moves: a missing, unknown or out-of-range k
     bad = []                     # [row, col] dies known bad (e.g. prober map): never picked
     skip = []                    # [row, col] dies not to pick in this job
     order = "serpentine"         # pick order: "rows" or "serpentine"
+    magazine = 1                 # wafers of this grid in the magazine (1..99): when a wafer's
+    #                            #   dies run out the next slot is loaded through the IO board
+    #                            #   and mapped; wafer ids count on from id (W1, W2, ...)
+    first_slot = 1               # magazine slot of the wafer on the chuck at the start
     # map = "W1.xml"             # or: the prober's wafer map, E142 XML or SINF (told apart by
     #                            #   content; path relative to job.toml). It then gives rows,
     #                            #   cols, pitch (unless the file has none: pitch_mm), the row
@@ -53,7 +57,9 @@ Checked when loaded, before anything moves: a missing, unknown or out-of-range k
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -234,11 +240,41 @@ class Job:
 
     job_id: str
     die_count: int
-    wafer: WaferMap
+    wafer: WaferMap  # the wafer on the chuck (the first of ``wafers`` until a change)
     substrate: SubstrateLayout
     die: DieModelSpec
     digest: str
     source: Path | None = None
+    #: every wafer of the magazine, in slot order (``first_slot`` first); one without a magazine
+    wafers: tuple[WaferMap, ...] = ()
+    first_slot: int = 1
+
+    def slot_of(self, wafer_id: str) -> int:
+        """Magazine slot of wafer ``wafer_id`` (KeyError for a wafer not in the job)."""
+        for i, w in enumerate(self.wafers or (self.wafer,)):
+            if w.wafer_id == wafer_id:
+                return self.first_slot + i
+        raise KeyError(wafer_id)
+
+    def wafer_in_slot(self, slot: int) -> WaferMap | None:
+        """The wafer of magazine ``slot``, or None when the job has none there."""
+        wafers = self.wafers or (self.wafer,)
+        i = slot - self.first_slot
+        return wafers[i] if 0 <= i < len(wafers) else None
+
+    def next_wafer(self) -> WaferMap | None:
+        """The wafer after the one on the chuck, or None at the end of the magazine."""
+        return self.wafer_in_slot(self.slot_of(self.wafer.wafer_id) + 1)
+
+
+def magazine_ids(first: str, count: int) -> list[str]:
+    """Ids of ``count`` wafers: ``first``, then its trailing number counted on (W1, W2, ...),
+    or ``first-2``, ``first-3`` ... when it has none (the simulator's magazine does the same)."""
+    m = re.match(r"^(.*?)(\d+)$", first)
+    if m is None:
+        return [first] + [f"{first}-{k}" for k in range(2, count + 1)]
+    stem, number, width = m.group(1), int(m.group(2)), len(m.group(2))
+    return [f"{stem}{number + k:0{width}d}" for k in range(count)]
 
 
 def _cells(reader: TableReader, name: str, rows: int, cols: int, default: Any) -> list[RowCol]:
@@ -310,6 +346,16 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
             order = w.string("order", "serpentine", choices=("rows", "serpentine"))
             wafer = WaferMap(wafer_id, rows, cols, pitch, origin, row_dir, col_dir, tuple(refs),
                              bad, skip, order)
+        magazine = w.integer("magazine", 1, ge=1, le=99)
+        first_slot = w.integer("first_slot", 1, ge=1, le=99)
+        if first_slot + magazine - 1 > 99:
+            raise RecipeError(f"wafer.magazine: {magazine} wafers from slot {first_slot} "
+                              "go past slot 99")
+        if magazine > 1 and wafer.die_map is not None:
+            raise RecipeError("wafer.magazine: a prober map (wafer.map) describes one wafer; "
+                              "a magazine of several needs the grid keys")
+        wafers = tuple(dataclasses.replace(wafer, wafer_id=i)
+                       for i in magazine_ids(wafer.wafer_id, magazine))
 
     with top.section("substrate") as s:
         s_rows = s.integer("rows", ge=1, le=_MAX_GRID)
@@ -347,7 +393,7 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
 
     with top.section("job") as j:
         job_id = j.string("id", nonempty=True)
-        pickable = rows * cols - len(bad | skip)
+        pickable = (rows * cols - len(bad | skip)) * magazine
         die_count = j.integer("die_count", ge=1, le=_MAX_DIES)
         if die_count > substrate.site_total:
             raise RecipeError(
@@ -357,11 +403,12 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
         if die_count > pickable:
             raise RecipeError(
                 f"job.die_count: {die_count} exceeds the {pickable} dies not bad or skipped"
+                f" on {magazine} wafer(s) (wafer.magazine)"
             )
 
     top.finish()
     digest = _digest({**data, "_map_sha256": map_digest} if map_digest else data)
-    return Job(job_id, die_count, wafer, substrate, die, digest, source)
+    return Job(job_id, die_count, wafers[0], substrate, die, digest, source, wafers, first_slot)
 
 
 def _wafer_id(wafer_id: str, where: str = "wafer.id") -> str:
@@ -475,7 +522,8 @@ def default_job_path() -> Path:
 
 def load_default_job(die_count: int | None = None) -> Job:
     """The packaged example job, optionally with another ``die_count`` (checked the same way;
-    the strip count grows to hold that many dies)."""
+    the strip count grows to hold that many dies; more dies than one wafer holds take the
+    magazine of the realistic simulator profile, 4 wafers)."""
     text = (resources.files("controller.defaults") / "job.toml").read_text("utf-8")
     data = tomllib.loads(text)
     if die_count is not None:
@@ -484,4 +532,7 @@ def load_default_job(die_count: int | None = None) -> Job:
         per_strip = int(sub["rows"]) * int(sub["cols"])
         if isinstance(die_count, int) and per_strip > 0:
             sub["strips"] = max(int(sub.get("strips", 1)), -(-die_count // per_strip))
+        w = data["wafer"]
+        if isinstance(die_count, int) and die_count > int(w["rows"]) * int(w["cols"]):
+            w["magazine"] = max(int(w.get("magazine", 1)), 4)
     return parse_job(data, default_job_path().parent, source=default_job_path())
