@@ -8,9 +8,9 @@ the journal (``OUT/exports/`` for ``chipcell demo``):
   had without a die stay the null bin ``FF``; its layout, origin, axis direction, orientation
   and reference dies are the input map's (without one: the recipe's grid, origin upper left);
 - ``<job>-<wafer>.csv``: one row per unit (:data:`CSV_COLUMNS`): die id, wafer, grid cell and
-  the map's (X, Y) and bin, site and strip, pick pose, nozzle correction, target, post-place
-  offsets (um, deg), result and reason, timestamps (UTC, ISO 8601), calibration id and
-  software version.
+  its (X, Y) in the output map, the input map's bin (empty without one), site and strip, pick
+  pose, nozzle correction, target, post-place offsets (um, deg), result and reason,
+  timestamps (UTC, ISO 8601), calibration id and software version.
 
 Both are written to a temporary name and renamed, so a reader never sees half a file.
 """
@@ -169,7 +169,7 @@ def _csv_row(u: UnitRecord, grid: DieMap, job_id: str, station_id: str, calibrat
     mx, my = grid.logical(row, col) if in_grid and row is not None and col is not None \
         else ("", "")
     map_bin = (grid.bins[row][col] or "") if in_grid and row is not None and col is not None \
-        else ""
+        and grid.format != "recipe" else ""  # no input map: no input bin
     match = _SITE.fullmatch(u.site_id or "")
     return [
         u.die_id, job_id, station_id, u.wafer_id or "", "" if row is None else str(row),
