@@ -425,3 +425,27 @@ def test_an_entity_expansion_bomb_is_refused_as_broken_xml(tmp_path: Path) -> No
                  "<MapData>&l9;</MapData>\n")
     with pytest.raises(MapError, match=r"bomb.xml: line \d+, column \d+: broken XML"):
         read_map(p)
+
+
+def test_export_of_a_job_without_a_map_uses_the_recipe_grid(tmp_path: Path) -> None:
+    import csv
+
+    from controller.job.exports import export_wafer
+    from controller.journal import Journal
+
+    data = tomllib.loads(default_job_path().read_text("utf-8"))
+    wafer = parse_job(data, tmp_path).wafer
+    with Journal.open(tmp_path / "j.sqlite") as journal:
+        journal.start_job("J", "d")
+        journal.record_unit("W1-R00C01", wafer_id="W1", wafer_row=0, wafer_col=1,
+                            result="dropped")
+        out = export_wafer(journal, wafer, tmp_path / "x", job_id="J", station_id="s",
+                           calibration="nominal")
+    back = read_map(out.map_path)
+    assert (back.rows, back.cols, back.orientation_deg) == (8, 8, 0)
+    assert back.bins[0][:3] == ("12", "0E", "12")
+    assert back.pitch_mm == pytest.approx((1.2, 1.2))
+    with open(out.csv_path, newline="") as fh:
+        (row,) = list(csv.DictReader(fh))
+    assert (row["map_x"], row["map_y"], row["map_bin"], row["result"]) == ("1", "0", "",
+                                                                          "dropped")
