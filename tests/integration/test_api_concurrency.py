@@ -32,7 +32,6 @@ import pytest
 from controller.api import ControlApi
 from controller.station.states import StateMachine
 from tests.integration.job_support import (
-    calibration_for,
     chipcell_run,
     job_data,
     station_data,
@@ -69,15 +68,15 @@ def post(port: int, path: str, doc: Any, token: str = "") -> tuple[int, dict[str
 
 @pytest.fixture
 def station(tmp_path: Path) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
-    """A ``chipcell run`` of 24 dies on a sim, with role tokens; yields (API port, process)."""
+    """A ``chipcell run --nominal`` of 16 dies on a sim (no calibration needed: the API is
+    under test, not the placement), with role tokens; yields (API port, process)."""
     with SimProcess("--seed", "1", "--time-scale", "10") as sim:
-        calibration_for(1, tmp_path)
         data = station_data(sim.ready)
         data["api"].update(port=0, port_env="", operator_token=OPERATOR,
                            engineer_token=ENGINEER, read_timeout_s=30.0)
         (tmp_path / "station.toml").write_text(toml_text(data))
-        (tmp_path / "job.toml").write_text(toml_text(job_data(24)))
-        proc = chipcell_run(tmp_path / "station.toml", tmp_path / "job.toml")
+        (tmp_path / "job.toml").write_text(toml_text(job_data(16)))
+        proc = chipcell_run(tmp_path / "station.toml", tmp_path / "job.toml", "--nominal")
         try:
             yield _api_port(proc), proc
         finally:
