@@ -479,9 +479,15 @@ class Axis:
             return max(speeds, default=0.0)
 
     def physics_truth(self) -> dict[str, Any]:
-        """The axis's error models, exact, for the truth file."""
+        """The axis's error models, exact, for the truth file, with the planned, motor
+        (encoder) and load positions now (physical units); the motion log (control endpoint)
+        has every move that excited them."""
+        t = self.clock.now()
         out: dict[str, Any] = {"in_position_window": self._window,
-                               "in_position_time_s": self._window_time}
+                               "in_position_time_s": self._window_time,
+                               "now": {"t": t, "planned": self._actual.position(t),
+                                       "motor": self.motor_position(t),
+                                       "load": self.position(t)}}
         if self._settling is not None:
             out["settling"] = self._settling.to_dict()
         if self._backlash is not None:

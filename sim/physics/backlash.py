@@ -15,22 +15,25 @@ from typing import Any
 
 class Backlash:
     """Load position of one axis through its ``play`` (units), starting with load = motor at
-    ``start``. Not thread-safe by itself: the axis holds its lock around every call."""
+    ``start``. :meth:`replan` runs under the axis's lock; :meth:`load` may run on any thread
+    (it reads one consistent plan)."""
 
     def __init__(self, play: float, start: float) -> None:
         if not play >= 0.0:
             raise ValueError(f"backlash play must be >= 0, got {play}")
         self.play = play
         self.half = play / 2.0
-        self._t: list[float] = [float("-inf")]
-        self._load: list[float] = [start]  # load at the start of each piece
+        # (piece start times, load at the start of each piece), replaced as one object so a
+        # reader on another thread never sees the two lists of different plans
+        self._table: tuple[list[float], list[float]] = ([float("-inf")], [start])
 
     def load(self, t: float, motor: float) -> float:
         """Load position for motor position ``motor`` at machine time ``t``."""
         if self.half == 0.0:
             return motor
-        i = bisect.bisect_right(self._t, t) - 1
-        return min(max(self._load[i], motor - self.half), motor + self.half)
+        times, loads = self._table
+        i = bisect.bisect_right(times, t) - 1
+        return min(max(loads[i], motor - self.half), motor + self.half)
 
     def replan(self, t: float, motor_now: float, segments: list[Any]) -> None:
         """The motor follows ``segments`` (``sim.motion.Segment``) from ``t`` on, starting at
@@ -50,7 +53,7 @@ class Backlash:
             last = segments[-1]
             times.append(max(last.t0 + last.duration, t))
             loads.append(current)
-        self._t, self._load = times, loads
+        self._table = (times, loads)
 
     def to_dict(self) -> dict[str, Any]:
         return {"play": self.play,

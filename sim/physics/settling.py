@@ -60,8 +60,8 @@ class Settling:
     """The deflection of one axis from its planned motion, as a sum of step responses.
 
     Call :meth:`replan` whenever the axis gets a new profile (acceleration history before the
-    switch is kept: a move started during ringing rings on). Not thread-safe by itself: the
-    axis holds its lock around every call.
+    switch is kept: a move started during ringing rings on). :meth:`replan` runs under the
+    axis's lock; the readers may run on any thread (the step list is replaced, not edited).
     """
 
     def __init__(self, config: SettlingConfig) -> None:
@@ -88,15 +88,15 @@ class Settling:
         ``t`` on; acceleration steps planned after ``t`` by the previous profile are dropped."""
         if self.config.excitation == 0.0:
             return
-        self._steps = [s for s in self._steps if s.t <= t]
-        a = sum(s.da for s in self._steps)
+        steps = [s for s in self._steps if s.t <= t]
+        a = sum(s.da for s in steps)
         for seg in segments:
             if seg.t0 + seg.duration <= t:
                 continue
             if seg.j == 0.0:
                 start = max(seg.t0, t)
                 if seg.a0 != a:
-                    self._steps.append(_Step(start, seg.a0 - a))
+                    steps.append(_Step(start, seg.a0 - a))
                     a = seg.a0
                 continue
             for k in range(_JERK_STEPS):
@@ -104,27 +104,27 @@ class Settling:
                 ak = seg.a0 + seg.j * seg.duration * (k + 0.5) / _JERK_STEPS
                 if tk + seg.duration / _JERK_STEPS <= t:
                     continue
-                self._steps.append(_Step(max(tk, t), ak - a))
+                steps.append(_Step(max(tk, t), ak - a))
                 a = ak
         if segments:
             last = segments[-1]
             end = max(last.t0 + last.duration, t)
             if a != 0.0:
-                self._steps.append(_Step(end, -a))
-        self._prune(t)
+                steps.append(_Step(end, -a))
+        self._steps = self._pruned(steps, t)  # one assignment: readers see old or new
 
-    def _prune(self, t: float) -> None:
-        """Drop leading steps whose summed response has died away (their accelerations sum
-        to zero and the last of them is many time constants old)."""
+    def _pruned(self, steps: list[_Step], t: float) -> list[_Step]:
+        """``steps`` without the leading ones whose summed response has died away (their
+        accelerations sum to zero and the last of them is many time constants old)."""
         total, cut = 0.0, 0
-        scale = max((abs(s.da) for s in self._steps), default=0.0)
-        for i, s in enumerate(self._steps):
+        scale = max((abs(s.da) for s in steps), default=0.0)
+        for i, s in enumerate(steps):
             total += s.da
             if (t - s.t) * self._decay < _DECAYED:
                 break
             if abs(total) <= 1e-12 * max(scale, 1.0):
                 cut = i + 1
-        del self._steps[:cut]
+        return steps[cut:]
 
     def ringing(self, t: float) -> float:
         """Structural deflection at machine time ``t`` (units)."""
