@@ -41,6 +41,7 @@ Sections (all optional except ``[station]``; defaults shown)::
     max_nozzle_correction_mm = 0.15   # a larger die-on-nozzle correction is refused
     max_nozzle_correction_deg = 2.0
     index_timeout_s = 10.0            # substrate strip index
+    wafer_exchange_timeout_s = 60.0   # a magazine wafer exchange (machine s, [wafer] magazine)
     [cycle.timeouts]                  # per-step timeout, s; "default" for steps not listed
     default = 5.0
     pick = 3.0
@@ -312,6 +313,7 @@ class CycleConfig(ConfigModel):
     max_nozzle_correction_mm: Annotated[float, Field(gt=0, le=5)] = 0.15
     max_nozzle_correction_deg: Annotated[float, Field(gt=0, le=45)] = 2.0
     index_timeout_s: Seconds = 10.0
+    wafer_exchange_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 60.0
 
     @field_validator("timeouts")
     @classmethod

@@ -79,7 +79,8 @@ class WaferMapper:
         """The model and map of this job from the journal folder (a resume), if any."""
         ctx, spec = self.ctx, self.ctx.job.die
         size_px = spec.size_mm[0] / ctx.config.geometry.top_pixel_mm
-        event = ctx.journal.events("wafer_mapped")
+        event = [e for e in ctx.journal.events("wafer_mapped")
+                 if e.ref == ctx.job.wafer.wafer_id]
         if not event:
             return None
         model = self._recipe_model(size_px)

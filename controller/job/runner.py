@@ -16,6 +16,7 @@ state service its routines:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -26,7 +27,9 @@ from controller.cycle import Cycle, CycleContext, CycleError
 from controller.job.acting import ActingRoutines
 from controller.job.context import JobContext
 from controller.job.fault_log import FaultLog
+from controller.job.magazine import WaferExchangeError, chuck_wafer, exchange
 from controller.job.mapping import WaferMapper, WaferMapRefusedError
+from controller.job.recipe import WaferMap
 from controller.job.recovery import StationRecovery
 from controller.job.result import (
     EXIT_ABORTED,
@@ -73,6 +76,7 @@ class JobRunner:
         self.units = UnitRunner(ctx, self.service, self.sites, self.faults, self.recovery, clock)
         self.hold_messages: list[tuple[FaultClass, str]] = []
         self.execute_s = 0.0
+        self.load_first: WaferMap | None = None  # a magazine wafer to load before Execute
 
     # ---- the run -----------------------------------------------------------------------
     def serve(self) -> JobResult:
@@ -159,7 +163,9 @@ class JobRunner:
             if not drift.ok:
                 self.hold_messages.append((FaultClass.CALIBRATION_DRIFT, drift.message))
         self.sites.resume_index()
-        self.ensure_models()
+        self.select_wafer()
+        if self.load_first is None:
+            self.ensure_models()
         if ctx.mapping is not None:
             self.recover_interrupted()
 
@@ -243,10 +249,18 @@ class JobRunner:
         t0 = self._clock()
         try:
             self.service.gate("start")
-            self.hold_until_clear()
-            self.units.execute_units()
-            self.finish_cycle()
-            self.export("wafer done")
+            if self.load_first is not None:
+                first, self.load_first = self.load_first, None
+                self.change_wafer(first)
+            while True:
+                self.hold_until_clear()
+                exhausted = self.units.execute_units()
+                self.finish_cycle()
+                self.export("wafer done")
+                following = self.ctx.job.next_wafer() if exhausted else None
+                if following is None:
+                    break
+                self.change_wafer(following)
             self.service.complete(State.EXECUTE)
         except CycleError as err:  # outside a unit (e.g. an index): the policy, then Execute
             self.fault_outside_unit(err)
@@ -258,6 +272,72 @@ class JobRunner:
             self.service.command(Command.ABORT, f"Execute failed: {type(exc).__name__}")
         finally:
             self.execute_s += self._clock() - t0
+
+    def change_wafer(self, wafer: WaferMap) -> None:
+        """Load ``wafer`` from the magazine (:mod:`controller.job.magazine`), make it the job's
+        wafer and map it on the next :meth:`hold_until_clear`; a refused or timed-out exchange
+        holds the station (Unhold tries again)."""
+        ctx = self.ctx
+        slot = ctx.job.slot_of(wafer.wafer_id)
+        before = ctx.job.wafer.wafer_id
+        self.units.make_safe()
+        timeout = ctx.machine_s(ctx.config.cycle.wafer_exchange_timeout_s)
+        ctx.say(f"wafer change: {before} -> {wafer.wafer_id} (magazine slot {slot})")
+        while True:
+            try:
+                took = exchange(ctx.station.io, slot, timeout, self._clock, self._sleep)
+                break
+            except WaferExchangeError as exc:
+                message = f"{exc}; fix the magazine, then Unhold to try again"
+                self.faults.record(FaultClass.WAFER_MAP, message, action="hold")
+                self.service.command(Command.HOLD, message)
+                self.service.gate("wafer_change")
+        ctx.journal.record_event("wafer_loaded", wafer.wafer_id, {
+            "slot": slot, "previous": before, "exchange_s": took * ctx.time_scale})
+        self.use_wafer(wafer)
+
+    def use_wafer(self, wafer: WaferMap) -> None:
+        """Make ``wafer`` the one the job works on; its map is made (or restored) next."""
+        ctx = self.ctx
+        if ctx.job.wafer.wafer_id == wafer.wafer_id:
+            return
+        reference = ctx.cycle.cx.nozzle_reference if ctx.cycle is not None else None
+        ctx.job = dataclasses.replace(ctx.job, wafer=wafer)
+        ctx.mapping = None
+        ctx.cycle = None
+        self.units.not_found.clear()
+        self.ensure_models()
+        if ctx.cycle is not None and reference is not None:
+            ctx.cycle.cx.nozzle_reference = reference  # the same nozzle and up-looking camera
+
+    def select_wafer(self) -> None:
+        """On a start or resume with a magazine: the wafer on the chuck (read from the IO
+        board) is the job's wafer; with none of the job's there, the wafer the journal last
+        worked on is loaded."""
+        ctx = self.ctx
+        if len(ctx.job.wafers) <= 1:
+            return
+        self.load_first = None
+        timeout = ctx.machine_s(ctx.config.cycle.wafer_exchange_timeout_s)
+        try:
+            slot = chuck_wafer(ctx.station.io, timeout, self._clock, self._sleep)
+        except WaferExchangeError as exc:
+            self.hold_messages.append((FaultClass.WAFER_MAP, str(exc)))
+            return
+        on_chuck = ctx.job.wafer_in_slot(slot)
+        if on_chuck is None:
+            loaded = ctx.journal.events("wafer_loaded")
+            wanted = ctx.job.wafer
+            if loaded:
+                wanted = next((w for w in ctx.job.wafers if w.wafer_id == loaded[-1].ref),
+                              wanted)
+            self.load_first = wanted  # loaded at the start of Execute
+            return
+        if on_chuck.wafer_id != ctx.job.wafer.wafer_id:
+            ctx.say(f"wafer {on_chuck.wafer_id} is on the chuck (slot {slot}): going on with it")
+            ctx.job = dataclasses.replace(ctx.job, wafer=on_chuck)
+            ctx.mapping = None
+            ctx.cycle = None
 
     def hold_until_clear(self) -> None:
         """Hold for each pending reason (drift, a refused map) until the map is made."""

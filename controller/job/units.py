@@ -80,7 +80,9 @@ class UnitRunner:
                           MapMismatches(die_map, ctx.config.mapping.max_map_mismatches))
 
     # ---- the units ---------------------------------------------------------------------
-    def execute_units(self) -> None:
+    def execute_units(self) -> bool:
+        """Run the units of the wafer on the chuck; True when its dies ran out before the
+        job's count (a ``wafer_request``: the runner loads the next wafer of the magazine)."""
         ctx = self.ctx
         job, wafer, mapping = ctx.job, ctx.job.wafer, ctx.mapping
         if mapping is None:
@@ -92,7 +94,7 @@ class UnitRunner:
             self.check_map(unit)
         for row, col in wafer.pick_order():
             if self.placed() >= job.die_count:
-                return
+                return False
             die_id = wafer.die_id(row, col)
             rec = ctx.journal.unit_for_die(die_id)
             if rec is not None and rec.result is not UnitResult.PENDING:
@@ -113,7 +115,7 @@ class UnitRunner:
             except NoSiteError as exc:
                 ctx.journal.record_event("substrate_full", data={"message": str(exc)})
                 ctx.say(str(exc))
-                return
+                return False
             unit_id = ctx.journal.record_unit(die_id, result="pending", **common)
             unit = UnitState(DieTarget(die_id, row, col, x, y), site, unit_id=unit_id)
             ctx.current_unit = unit
@@ -124,6 +126,8 @@ class UnitRunner:
                                      {"placed": self.placed(), "wanted": job.die_count})
             ctx.say(f"wafer {wafer.wafer_id} done with {self.placed()} of "
                     f"{job.die_count} placed: load a new wafer (wafer_request)")
+            return True
+        return False
 
     def check_map(self, unit: UnitState) -> None:
         """Hold when the wafer map and vision disagree on too many dies (module doc)."""
