@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Literal
 from urllib.parse import urlsplit
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 
 from drivers.config_model import ConfigModel, FieldError, NonEmptyStr
 
@@ -94,7 +94,7 @@ class OpcUaConfig(ConfigModel):
     manufacturer: NonEmptyStr = "chipcell"
     model: NonEmptyStr = "chipcell die-attach station"
     serial_number: str = ""
-    users: tuple[OpcUaUser, ...] = ()
+    users: list[OpcUaUser] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _check(self) -> OpcUaConfig:

@@ -92,6 +92,9 @@ def stop_secsgem_threads(handler: secsgem.secs.SecsHandler, timeout: float = 5.0
             conn._stop_server_thread = True  # the thread sees it within its select timeout
             server.join(timeout)
         conn._stop_server_thread = False
+        listening = getattr(conn, "_server_sock", None)
+        if listening is not None:  # left open when the thread ends by the stop flag
+            listening.close()
         conn.disconnect()
         handler.communication_state.disable()
     else:

@@ -1,0 +1,222 @@
+"""The SECS/GEM equipment (controller/line/secs.py) judged by a secsgem host handler (HSMS
+active) against a running station (``run_job`` in a thread, ``chipcell-sim`` at 10x):
+
+- the host establishes communication (S1F13/F14), goes online (S1F17) and lands in ONLINE
+  REMOTE (collection event 3 with the control state variable);
+- it subscribes to UnitPlaced (S2F33/F35/F37) and receives one S6F11 per placed unit, with
+  the die, site and post-place offsets the journal holds for it;
+- illegal commands get their HCACK: an unknown RCMD 1, PAUSE and START in Stopped 2, STOP
+  with a parameter 3, PAUSE while Held 5; RESET, START, RESUME and STOP get HCACK 0 and
+  move the state (the stopped job goes on after RESET and START, to Complete);
+- a door opened by the sim's fault endpoint raises the interlock alarm (S5F1 with the set bit
+  and the AlarmSet event); Unhold after closing it clears it (S5F1 without the bit).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import socket
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import secsgem.common
+import secsgem.gem
+import secsgem.hsms
+
+from controller.job.run import run_job
+from controller.line.secs import stop_secsgem_threads
+from controller.line.secs_alarms import ALARMS
+from controller.line.secs_config import SecsConfig
+from controller.line.secs_model import CE, DV, SV
+from controller.station.states import State, StateMachine
+from controller.vocabulary import FaultClass
+from tests.integration.job_support import TIME_SCALE, job_with, journal_units, station_config
+from tests.support.simproc import SimProcess
+
+SEED = 1
+DIES = 6
+WAIT_S = 60.0
+CONTROL_STATE_SV = 1002  # secsgem's ControlState status variable
+INTERLOCK_ALID = next(a.alid for a in ALARMS if a.fault_class is FaultClass.INTERLOCK)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _plain(value: Any) -> Any:
+    value = value.get() if hasattr(value, "get") else value
+    if isinstance(value, bytes | bytearray):
+        return value[0] if len(value) == 1 else bytes(value)
+    if isinstance(value, list) and len(value) == 1 and isinstance(value[0], int):
+        return value[0]
+    return value
+
+
+class Host:
+    """A GEM host on ``port``: collects S6F11 reports and S5F1 alarms."""
+
+    def __init__(self, port: int) -> None:
+        settings = secsgem.hsms.HsmsSettings(
+            address="127.0.0.1", port=port, connect_mode=secsgem.hsms.HsmsConnectMode.ACTIVE,
+            device_type=secsgem.common.DeviceType.HOST)
+        self.handler = secsgem.gem.GemHostHandler(settings)
+        self.lock = threading.Lock()
+        self.events: list[tuple[int, dict[int, Any]]] = []
+        self.alarms: list[tuple[int, int, str]] = []
+        self.handler.events.collection_event_received += self._event
+        self.handler.events.alarm_received += self._alarm
+
+    def _event(self, data: dict[str, Any]) -> None:
+        values = {int(v["dvid"]): _plain(v["value"]) for v in data["values"]}
+        with self.lock:
+            self.events.append((int(_plain(data["ceid"])), values))
+
+    def _alarm(self, data: dict[str, Any]) -> None:
+        with self.lock:
+            self.alarms.append((int(_plain(data["code"])), int(_plain(data["alid"])),
+                                str(_plain(data["text"]))))
+
+    def of(self, ceid: int) -> list[dict[int, Any]]:
+        with self.lock:
+            return [v for c, v in self.events if c == ceid]
+
+    def rcmd(self, name: str, params: list[tuple[str, str]] | None = None) -> int:
+        reply = self.handler.send_remote_command(name, params or [])
+        return int(_plain(reply.HCACK))
+
+    def sv(self, svid: int) -> Any:
+        h = self.handler
+        reply = h.settings.streams_functions.decode(
+            h.send_and_waitfor_response(h.stream_function(1, 3)([svid])))
+        return _plain(reply.get()[0])
+
+
+#: what the failure message of :func:`until` shows besides the value (the station's lines)
+CONTEXT: list[str] = []
+
+
+def until(what: str, probe: Callable[[], Any], ok: Callable[[Any], bool],
+          timeout: float = WAIT_S) -> Any:
+    deadline = time.monotonic() + timeout
+    value: Any = None
+    while time.monotonic() < deadline:
+        value = probe()
+        if ok(value):
+            return value
+        time.sleep(0.1)
+    pytest.fail(f"{what}: still {value!r} after {timeout} s; station said: "
+                + " | ".join(CONTEXT[-8:]))
+
+
+def test_gem_host_drives_and_watches_a_job(tmp_path: Path) -> None:
+    port = free_port()
+    machine = StateMachine()
+    outcome: dict[str, Any] = {}
+    lines = CONTEXT
+    lines.clear()
+    with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE) as sim:
+        config = dataclasses.replace(station_config(tmp_path, sim.ready),
+                                     secs=SecsConfig(enabled=True, port=port))
+
+        def job() -> None:
+            try:
+                outcome["result"] = run_job(
+                    config, job_with(DIES), time_scale=float(TIME_SCALE), machine=machine,
+                    say=lines.append, nominal=True, auto_start=False, operator_timeout_s=20.0,
+                    api=False, progress=False)
+            except BaseException as exc:  # reported by the test
+                outcome["error"] = exc
+
+        runner = threading.Thread(target=job, name="job")
+        runner.start()
+        host: Host | None = None
+        try:
+            until("the equipment listens", lambda: [ln for ln in lines if "SECS/GEM" in ln]
+                  or outcome.get("error"), bool)
+            assert "error" not in outcome, outcome["error"]
+            host = Host(port)
+            _drive(host, sim, machine)
+        except BaseException:
+            with contextlib.suppress(ValueError):  # end the job of a failed test
+                machine.command("Abort", reason="test failed")
+            raise
+        finally:
+            if host is not None:
+                stop_secsgem_threads(host.handler)
+            runner.join(120)
+        assert not runner.is_alive(), "job thread did not end"
+    assert "error" not in outcome, outcome.get("error")
+    assert host is not None
+    placed = {u["unit_id"]: u for u in journal_units(config.journal_path)
+              if u["result"] == "placed"}
+    reports = host.of(CE.UNIT_PLACED)
+    assert sorted(r[DV.UNIT_ID] for r in reports) == sorted(placed), (reports, placed)
+    assert len(placed) >= 3
+    for r in reports:
+        unit = placed[r[DV.UNIT_ID]]
+        assert (r[DV.DIE_ID], r[DV.SITE_ID]) == (unit["die_id"], unit["site_id"])
+        if unit["post_dx_mm"] is not None:
+            assert r[DV.POST_DX_UM] == pytest.approx(unit["post_dx_mm"] * 1000.0, abs=1e-9)
+            assert r[DV.POST_DY_UM] == pytest.approx(unit["post_dy_mm"] * 1000.0, abs=1e-9)
+            assert r[DV.POST_DTHETA_DEG] == pytest.approx(unit["post_dtheta_deg"], abs=1e-12)
+
+
+def _drive(host: Host, sim: SimProcess, machine: StateMachine) -> None:
+    h = host.handler
+    h.enable()
+    assert h.waitfor_communicating(30), "no established communication (S1F13/F14)"
+    for ceid, vids in ((CE.UNIT_PLACED, [DV.UNIT_ID, DV.DIE_ID, DV.SITE_ID, DV.POST_DX_UM,
+                                         DV.POST_DY_UM, DV.POST_DTHETA_DEG]),
+                       (3, [CONTROL_STATE_SV]),  # ControlStateRemote
+                       (CE.ALARM_SET, [DV.ALID, DV.ALTX]),
+                       (CE.ALARM_CLEARED, [DV.ALID, DV.ALTX]),
+                       (CE.JOB_STARTED, [DV.JOB_ID])):
+        h.subscribe_collection_event(ceid, vids)
+    assert _plain(h.go_online()) == 0  # ONLACK accepted
+    until("ControlStateRemote event", lambda: host.of(3), bool)
+    assert host.of(3)[0][CONTROL_STATE_SV] == 5  # ONLINE REMOTE
+    are_you_there = h.settings.streams_functions.decode(h.are_you_there()).get()
+    assert are_you_there[0] == "chipcell"
+
+    assert host.sv(SV.PACKML_STATE) == 2  # Stopped
+    assert host.rcmd("FLY") == 1  # no such command
+    assert host.rcmd("PAUSE") == 2  # Hold is not legal in Stopped
+    assert host.rcmd("START") == 2  # Start needs Idle
+    assert host.rcmd("STOP", [("FAST", "1")]) == 3  # STOP takes no parameters
+    assert machine.state is State.STOPPED
+    assert host.rcmd("RESET") == 0
+    until("Idle", lambda: host.sv(SV.PACKML_STATE), lambda s: s == 4)
+    assert host.rcmd("START") == 0
+    until("JobStarted event", lambda: host.of(CE.JOB_STARTED), bool)
+    until("two units placed", lambda: len(host.of(CE.UNIT_PLACED)), lambda n: n >= 2)
+
+    sim.control({"cmd": "fault", "kind": "door", "open": True})
+    until("interlock alarm set (S5F1)", lambda: [a for a in host.alarms
+                                                 if a[1] == INTERLOCK_ALID and a[0] & 0x80], bool)
+    until("Held", lambda: host.sv(SV.PACKML_STATE), lambda s: s == 11)
+    assert host.rcmd("PAUSE") == 5  # already held
+    assert [v[DV.ALID] for v in host.of(CE.ALARM_SET)] == [INTERLOCK_ALID]
+    sim.control({"cmd": "fault", "kind": "door", "open": False})
+    until("RESUME accepted once the door is closed", lambda: host.rcmd("RESUME"),
+          lambda code: code == 0, timeout=10)
+    until("interlock alarm cleared (S5F1)", lambda: [a for a in host.alarms
+                                                     if a[1] == INTERLOCK_ALID
+                                                     and not a[0] & 0x80], bool)
+    assert [v[DV.ALID] for v in host.of(CE.ALARM_CLEARED)] == [INTERLOCK_ALID]
+    until("four units placed", lambda: len(host.of(CE.UNIT_PLACED)), lambda n: n >= 4)
+    assert host.rcmd("STOP") == 0
+    until("Stopped", lambda: host.sv(SV.PACKML_STATE), lambda s: s == 2)
+    # the job goes on after Reset and Start, to Complete (where run_job returns)
+    assert host.rcmd("RESET") == 0
+    until("Idle again", lambda: host.sv(SV.PACKML_STATE), lambda s: s == 4)
+    assert host.rcmd("START") == 0
+    until("job complete", lambda: machine.state, lambda s: s is State.COMPLETE)
+    time.sleep(0.5)  # the last reports
