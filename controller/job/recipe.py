@@ -389,6 +389,9 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
                 tr = t.integer("row", ge=0, le=rows - 1)
                 tc = t.integer("col", ge=0, le=cols - 1)
             teach = (tr, tc)
+            if wafer.die_map is not None and wafer.die_map.bins[tr][tc] is None:
+                raise RecipeError(f"die.teach: [{tr}, {tc}] is a cell without a die in the "
+                                  f"wafer map {wafer.die_map.source}")
     die = DieModelSpec(size, teach, template)
 
     with top.section("job") as j:

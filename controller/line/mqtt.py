@@ -318,6 +318,9 @@ def start_mqtt(config: MqttConfig, access: StationAccess, say: Callable[[str], N
     counts = journal.outbox_counts()
     note = f", {added} unit(s) found unsent" if added else ""
     security = "TLS" if config.tls else "no TLS"
+    if not config.tls and config.host not in ("127.0.0.1", "localhost", "::1"):
+        say(f"warning: MQTT to {config.host} without TLS: unit records and any credentials "
+            "cross the network in clear ([mqtt] tls = true)")
     say(f"MQTT to {config.host}:{config.port} ({security}), topics {publisher.base}/# "
         f"(QoS {config.qos}); outbox {counts['pending']} waiting{note}")
 

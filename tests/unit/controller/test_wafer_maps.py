@@ -449,3 +449,12 @@ def test_export_of_a_job_without_a_map_uses_the_recipe_grid(tmp_path: Path) -> N
         (row,) = list(csv.DictReader(fh))
     assert (row["map_x"], row["map_y"], row["map_bin"], row["result"]) == ("1", "0", "",
                                                                           "dropped")
+
+
+def test_the_teach_die_must_be_a_die_of_the_map(tmp_path: Path) -> None:
+    m = _eight_by_eight(tmp_path / "W7.xml", set())
+    bins = ((None, *m.bins[0][1:]), *m.bins[1:])
+    write_e142(DieMap(**{**m.__dict__, "bins": bins, "reference_dies": ((0, 7), (7, 0))}),
+               tmp_path / "W7.xml")
+    with pytest.raises(RecipeError, match=r"die\.teach: \[0, 0\] is a cell without a die"):
+        _parse(tmp_path)
