@@ -14,6 +14,7 @@ writes ``corpus.json`` into ``--out`` (default ``bench-out/vision``).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import statistics
@@ -38,6 +39,8 @@ from vision.disc import locate_disc
 from vision.zernike_candidates import edge_pixels
 
 Result = dict[str, Any]
+#: keyword arguments of refine_edge_points in the edge sections (development comparisons)
+EDGE_KW: dict[str, Any] = {}
 
 
 def _mean(v: Sequence[float]) -> float:
@@ -86,7 +89,7 @@ def edge_errors(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
             n, rho = sc.truth["normal"], sc.truth["rho"]
             px = _edge_candidates(sc.image, lambda p, n=n, rho=rho: p @ n - rho)
             if len(px):
-                out = vision.refine_edge_points(sc.image, px, method="zernike7")
+                out = vision.refine_edge_points(sc.image, px, method="zernike7", **EDGE_KW)
                 errs += np.abs(out @ n - rho).tolist()
     else:
         for sc in cs.curved_edges(renderer, seeds, cond):
@@ -94,7 +97,7 @@ def edge_errors(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
             px = _edge_candidates(sc.image,
                                   lambda p, c=c, r=r: np.hypot(*(p - c).T) - r)
             if len(px):
-                out = vision.refine_edge_points(sc.image, px, method="zernike7")
+                out = vision.refine_edge_points(sc.image, px, method="zernike7", **EDGE_KW)
                 errs += np.abs(np.hypot(*(out - c).T) - r).tolist()
     return errs
 
@@ -114,10 +117,12 @@ def eval_edges(seeds: Sequence[int]) -> Result:
 
 
 def eval_bias(quick: bool) -> Result:
-    """Noise-free signed bias of zernike7 against phase (0 ... 0.9) and blur, both renderers."""
+    """Noise-free signed bias of zernike7 against phase (0 ... 0.9) and blur, both renderers,
+    on float images and on 8-bit ones (quantisation is the same on every row of an
+    axis-aligned edge, so it does not average out there)."""
     rows = []
     phases = np.linspace(0.0, 0.9, 4 if quick else 10)
-    for renderer in cs.RENDERERS:
+    for renderer, quantise in itertools.product(cs.RENDERERS, (False, True)):
         for blur in (0.5, 0.8, 1.2, 1.8):
             for angle in (0.0, 30.0):
                 biases = []
@@ -131,13 +136,15 @@ def eval_bias(quick: bool) -> Result:
                     poly = np.array([c + t * big, c + t * big + n * big,
                                      c - t * big + n * big, c - t * big])
                     img = cs.render(renderer, (size, size), [(poly, cs.EDGE_HIGH)],
-                                    cs.EDGE_LOW, cs.Condition(blur, 0.0), np.random.default_rng(0))
+                                    cs.EDGE_LOW, cs.Condition(blur, 0.0),
+                                    np.random.default_rng(0), quantise=quantise)
                     rho = float(n @ c)
                     px = _edge_candidates(img, lambda p, n=n, rho=rho: p @ n - rho)
                     px = px[(np.abs(px[:, 1] - 23) < 12)]
-                    out = vision.refine_edge_points(img, px)
+                    out = vision.refine_edge_points(img, px, **EDGE_KW)
                     biases.append(float(np.mean(out @ n - rho)))
                 rows.append({"renderer": renderer, "blur": blur, "angle": angle,
+                             "quantised": quantise,
                              "phases": phases.tolist(), "bias": biases,
                              "max_abs": float(np.max(np.abs(biases)))})
     return {"rows": rows}
@@ -538,8 +545,11 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
             cells.append("; ".join(f"{r['kind'][0]} b{r['blur']} {r['mean']:.4f}" for r in rows))
         out.append(("edges zernike7 mean, noise-free", cells[0], cells[1], "", "<= 0.005 px"))
     if "bias" in results:
-        cells = [fmt(max(r["max_abs"] for r in by("bias", renderer=rnd))) for rnd in cs.RENDERERS]
-        out.append(("edge bias, max |mean| over phase x blur 0.5-1.8", *cells, "", "—"))
+        for q in (False, True):
+            cells = [fmt(max(r["max_abs"] for r in by("bias", renderer=rnd, quantised=q)))
+                     for rnd in cs.RENDERERS]
+            out.append((f"edge bias, max |mean| over phase x blur 0.5-1.8, "
+                        f"{'8-bit' if q else 'float'} images", *cells, "", "—"))
     if "corners" in results:
         cells = []
         for rnd in cs.RENDERERS:

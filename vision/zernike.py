@@ -233,12 +233,26 @@ def _recentre(
 
 
 def refine_edge_points(
-    image: np.ndarray, points: object, method: Method = "zernike7"
+    image: np.ndarray, points: object, method: Method = "zernike7", *, blur_model: bool = True
 ) -> np.ndarray:
     """Sub-pixel edge points (N, 2) (x, y) for pixel-level edge ``points`` (N, 2).
 
     ``method`` is ``"zernike7"`` (improved: 7x7 masks and re-centring, the default) or
     ``"ghosal5"`` (Ghosal's 5x5 masks, one evaluation). Points must lie >= 3 px (zernike7) or
     >= 2 px (ghosal5) inside the image. A window with no grey step returns its point unchanged.
+
+    ``blur_model`` (zernike7 only, default True): finish with the blur-aware local step fit of
+    :mod:`vision.edge_fit` (removes the pixel-phase bias, nearer the Cramer-Rao bound); False
+    gives the moment estimate alone.
     """
-    return estimate_edges(image, points, method).points
+    est = estimate_edges(image, points, method)
+    if method != "zernike7" or not blur_model or len(est.points) == 0:
+        return est.points
+    from vision.edge_fit import fit_edges
+
+    grey = as_grey(image)
+    moving = est.step > MIN_STEP
+    out = est.points.copy()
+    out[moving] = fit_edges(grey, est.points[moving], est.normal[moving], est.step[moving],
+                            est.background[moving])
+    return out

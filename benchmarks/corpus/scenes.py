@@ -74,8 +74,18 @@ def render(
     background: float,
     cond: Condition,
     rng: np.random.Generator,
+    quantise: bool = True,
 ) -> np.ndarray:
-    """A uint8 frame of ``layers`` on ``background`` under ``cond`` by ``renderer``."""
+    """A uint8 frame of ``layers`` on ``background`` under ``cond`` by ``renderer``.
+
+    ``quantise=False`` (noise-free conditions only) returns the float64 image before rounding,
+    to tell an estimator's bias from 8-bit quantisation.
+    """
+    if not quantise:
+        if cond.noise > 0:
+            raise ValueError("quantise=False is for noise-free conditions")
+        if renderer == "second":
+            return optics.render_fine(shape, layers, background, cond.blur)
     if renderer == "second":
         return optics.render(shape, layers, background, second_optics(cond), rng)
     if renderer != "own":
@@ -88,6 +98,8 @@ def render(
         img = img * (1.0 + cond.ramp * (np.arange(w) / max(w - 1, 1) - 0.5))[None, :]
     if cond.noise > 0:
         img = img + rng.normal(0.0, cond.noise, img.shape)
+    if not quantise:
+        return np.asarray(img, dtype=np.float64)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
