@@ -99,9 +99,9 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
+    from controller.demo.ready import sim_drivers
     from controller.job.run import run_job
     from controller.report import build_report
-    from drivers.config import DriversConfig
     from drivers.station import Station
     from tests.support.simproc import SimProcess
 
@@ -116,7 +116,7 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     with SimProcess("--config", str(sim_toml), "--seed", str(seed), "--time-scale",
                     str(time_scale), truth=True, start_timeout=60.0) as sim:
         cfg = load_default_station_config(run_dir)
-        drivers = DriversConfig.for_sim(sim.ready)
+        drivers = sim_drivers(sim.ready)
         cfg = dataclasses.replace(cfg, drivers=drivers)
         calibration_s = None
         if not nominal:

@@ -377,7 +377,7 @@ def is_loopback(host: str) -> bool:
 @dataclass(frozen=True)
 class StationConfig:
     """Everything station.toml says. ``drivers`` is ``None`` when the file has no [drivers]
-    (the caller supplies it, e.g. ``DriversConfig.for_sim(ready)``)."""
+    (the caller supplies it, e.g. ``controller.demo.ready.sim_drivers(ready)``)."""
 
     station_id: str
     drivers: DriversConfig | None

@@ -97,11 +97,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         save_calibration,
     )
     from controller.config import load_default_station_config
+    from controller.demo.ready import sim_drivers
     from controller.demo.sim_process import SimLaunchError, SimSubprocess
     from controller.job.recipe import load_default_job
     from controller.job.run import JobStartError, run_job
     from controller.report import build_report, render_summary, write_report
-    from drivers.config import DriversConfig
     from drivers.station import Station
 
     out = Path(args.out).resolve()
@@ -125,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _say(f"simulator ready (pid {ready.get('pid')}, time scale {args.time_scale:g}, "
              f"seed {args.seed}, profile {args.profile})")
         config = load_default_station_config(out)
-        config = dataclasses.replace(config, drivers=DriversConfig.for_sim(ready))
+        config = dataclasses.replace(config, drivers=sim_drivers(ready))
         if args.opcua:
             config = dataclasses.replace(config, opcua=config.opcua.model_copy(
                 update={"enabled": True}))

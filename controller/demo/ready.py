@@ -9,10 +9,12 @@ simulator's machine on those endpoints (Modbus TCP for X/Y, socketcand for Z/the
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from drivers.config import DriversConfig
+from drivers.errors import DriverConfigError
 
 
 class ReadyFileError(ValueError):
@@ -36,10 +38,73 @@ def read_ready(path: Path) -> dict[str, Any]:
     return ready
 
 
-def sim_drivers(ready: dict[str, Any], *, modbus: str = "tcp", can: str = "socketcand"
+def sim_drivers(ready: Mapping[str, Any], *, modbus: str = "tcp", can: str = "socketcand"
                 ) -> DriversConfig:
-    """The drivers config of the simulator whose ready line is ``ready``."""
-    return DriversConfig.for_sim(ready, modbus=modbus, can=can)
+    """The drivers config of the default machine served by a ``chipcell-sim`` whose ready line
+    is ``ready``; ``modbus`` "tcp" | "rtu", ``can`` "socketcand" | "slcan". Every axis gets
+    ``watchdog_s`` = :data:`SIM_WATCHDOG_S`, the CAN heartbeat :data:`SIM_HEARTBEAT_S`."""
+    return DriversConfig.from_mapping(sim_mapping(ready, modbus=modbus, can=can))
+
+
+MACHINE_AXES: dict[str, dict[str, Any]] = {
+    # unit, counts/unit, soft min, max, max velocity, max accel (machine.md defaults)
+    "x": {"unit": "mm", "scale": 10000.0, "min": 0.0, "max": 300.0, "v": 400.0, "a": 4000.0},
+    "y": {"unit": "mm", "scale": 10000.0, "min": 0.0, "max": 200.0, "v": 400.0, "a": 4000.0},
+    "z": {"unit": "mm", "scale": 10000.0, "min": -10.0, "max": 0.0, "v": 100.0, "a": 2000.0},
+    "theta": {"unit": "deg", "scale": 1000.0, "min": -200.0, "max": 200.0, "v": 720.0,
+              "a": 7200.0},
+}
+
+
+SIM_WATCHDOG_S = 0.5  # s, every axis of the sim's machine
+SIM_HEARTBEAT_S = 0.1  # s, the controller's CANopen heartbeat against the sim
+
+
+def sim_mapping(ready: Mapping[str, Any], *, modbus: str = "tcp", can: str = "socketcand"
+                ) -> dict[str, Any]:
+    """The ``[drivers]`` table (plain data) for a sim's ready line; see :func:`sim_drivers`."""
+    if modbus not in ("tcp", "rtu"):
+        raise ValueError(f"modbus must be 'tcp' or 'rtu', got {modbus!r}")
+    if can not in ("socketcand", "slcan"):
+        raise ValueError(f"can must be 'socketcand' or 'slcan', got {can!r}")
+    try:
+        mb, cn = ready["modbus"], ready["can"]
+        axes: dict[str, Any] = {}
+        for name, dev in mb["devices"].items():
+            m = MACHINE_AXES[name]
+            entry: dict[str, Any] = {"kind": "modbus", "unit": m["unit"], "scale": m["scale"],
+                                     "default_velocity": m["v"], "default_accel": m["a"],
+                                     "device_id": dev, "transport": modbus,
+                                     "watchdog_s": SIM_WATCHDOG_S}
+            if modbus == "tcp":
+                entry.update(host=mb["tcp"]["host"], port=mb["tcp"]["port"])
+            else:
+                entry.update(device=mb["rtu"]["port"], baudrate=mb["rtu"]["baudrate"])
+            axes[name] = entry
+        for name, node in cn["nodes"].items():
+            m = MACHINE_AXES[name]
+            axes[name] = {"kind": "canopen", "unit": m["unit"], "scale": m["scale"],
+                          "default_velocity": m["v"], "default_accel": m["a"],
+                          "node_id": node, "eds": cn["eds"], "watchdog_s": SIM_WATCHDOG_S}
+        if can == "socketcand":
+            can_table = {"interface": "socketcand", "host": cn["socketcand"]["host"],
+                         "port": cn["socketcand"]["port"],
+                         "channel": cn["socketcand"].get("channel", "can0"),
+                         "bitrate": cn["bitrate"], "heartbeat_s": SIM_HEARTBEAT_S}
+        else:
+            can_table = {"interface": "slcan", "channel": cn["slcan"]["port"],
+                         "bitrate": cn["bitrate"], "heartbeat_s": SIM_HEARTBEAT_S}
+        cameras = {name: {"kind": "sim", "host": ready["camera"]["host"],
+                          "port": ready["camera"]["port"], "camera": name}
+                   for name in ("top", "bottom")}
+        io = {"port": ready["io"]["port"], "baudrate": ready["io"]["baudrate"]}
+    except (KeyError, TypeError) as exc:
+        raise DriverConfigError("ready", f"sim ready line lacks {exc}") from exc
+    limits = {name: {"min": MACHINE_AXES[name]["min"], "max": MACHINE_AXES[name]["max"],
+                     "max_velocity": MACHINE_AXES[name]["v"],
+                     "max_accel": MACHINE_AXES[name]["a"]} for name in axes}
+    return {"axes": axes, "can": can_table, "io": io, "cameras": cameras,
+            "safety": {"limits": limits, "z_safe": -1.0, "xy_window": 0.05}}
 
 
 def sim_time_scale(ready: dict[str, Any]) -> float:

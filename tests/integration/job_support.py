@@ -21,8 +21,8 @@ from typing import Any
 from controller.calibration import run_calibration
 from controller.calibration_model import save_calibration
 from controller.config import StationConfig, parse_station_config, read_toml
+from controller.demo.ready import sim_drivers, sim_mapping
 from controller.job.recipe import Job, parse_job
-from drivers.config import DriversConfig, sim_mapping
 from drivers.station import Station
 from tests.support.simproc import SimProcess
 
@@ -46,7 +46,7 @@ def station_data(ready: Mapping[str, Any] | None) -> dict[str, Any]:
 def station_config(folder: Path, ready: Mapping[str, Any]) -> StationConfig:
     """Station config for a running sim; calibration and journal files under ``folder``."""
     config = parse_station_config(station_data(None), folder)
-    return dataclasses.replace(config, drivers=DriversConfig.for_sim(ready))
+    return dataclasses.replace(config, drivers=sim_drivers(ready))
 
 
 def job_with(dies: int, **changes: Any) -> Job:

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from controller.demo.ready import sim_mapping
 from controller.job.run import JobStartError, run_job
 from controller.station.states import State, StateMachine
-from drivers.config import DriversConfig, sim_mapping
+from drivers.config import DriversConfig
 from tests.integration.job_support import (
     TIME_SCALE,
     chipcell_run,

@@ -18,8 +18,8 @@ from benchmarks.calibration_truth import calibration_errors, misses
 from controller.calibration import CalibrationAbortedError, find_cross, main, run_calibration
 from controller.calibration_model import load_calibration
 from controller.config import default_station_path
+from controller.demo.ready import sim_drivers
 from controller.geometry import NominalGeometry
-from drivers.config import DriversConfig
 from drivers.station import Station
 from tests.support.simproc import SimProcess
 
@@ -49,7 +49,7 @@ def test_calibrate_recovers_the_seeded_imperfections(
 
 def test_lost_fiducial_aborts_and_nothing_moves_after(tmp_path: Path) -> None:
     with SimProcess("--seed", "5", "--time-scale", "10") as sim:
-        station = Station.connect(DriversConfig.for_sim(sim.ready))
+        station = Station.connect(sim_drivers(sim.ready))
         try:
             station.enable_all()
             station.home_all()

@@ -8,8 +8,8 @@ from typing import Any
 
 import pytest
 
+from controller.demo.ready import MACHINE_AXES
 from drivers.axis import Axis, AxisStatus, move_together, wait_all
-from drivers.config import MACHINE_AXES
 from tests.support.simproc import SimProcess
 from tests.unit.drivers.sim_axes import BACKENDS, sim_axis
 

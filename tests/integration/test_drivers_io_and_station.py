@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
+from controller.demo.ready import sim_drivers
 from drivers.axis import move_together, wait_all
-from drivers.config import DriversConfig
 from drivers.errors import InterlockViolation, IoBoardError, LimitViolation, NotHomed
 from drivers.ioboard import IoBoard
 from drivers.protocol import ioboard as proto
@@ -82,7 +82,7 @@ def sim() -> Iterator[SimProcess]:
 
 @pytest.fixture
 def station(sim: SimProcess) -> Iterator[Station]:
-    st = Station.connect(DriversConfig.for_sim(sim.ready))
+    st = Station.connect(sim_drivers(sim.ready))
     try:
         yield st
     finally:

@@ -18,9 +18,9 @@ from typing import Any
 import can
 import pytest
 
+from controller.demo.ready import MACHINE_AXES, sim_drivers
 from drivers.axis import Axis
 from drivers.canopen_axis import CanopenAxis
-from drivers.config import MACHINE_AXES, DriversConfig
 from drivers.errors import DriveAlarm, MotionCancelled
 from drivers.protocol.az_map import ALARM_COMM_TIMEOUT
 from drivers.protocol.cia402 import EMCY_HEARTBEAT
@@ -200,7 +200,7 @@ def test_a_killed_bus_faults_the_drive_without_a_polite_close(sim: SimProcess) -
 # --- Modbus comm_timeout and keep-alive, make_safe on a whole station --------------------------
 @pytest.fixture
 def station(sim: SimProcess) -> Iterator[Station]:
-    st = Station.connect(DriversConfig.for_sim(sim.ready))
+    st = Station.connect(sim_drivers(sim.ready))
     try:
         yield st
     finally:

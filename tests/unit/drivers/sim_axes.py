@@ -8,10 +8,10 @@ import contextlib
 from collections.abc import Iterator
 from typing import Any
 
+from controller.demo.ready import MACHINE_AXES
 from drivers.axis import Axis
 from drivers.can_network import CanNetwork
 from drivers.canopen_axis import CanopenAxis
-from drivers.config import MACHINE_AXES
 from drivers.modbus_axis import ModbusAxis
 from drivers.modbus_link import ModbusLink
 

@@ -11,7 +11,8 @@ from typing import Any
 import pydantic
 import pytest
 
-from drivers.config import DriversConfig, sim_mapping
+from controller.demo.ready import sim_drivers, sim_mapping
+from drivers.config import DriversConfig
 from drivers.errors import DriverConfigError, StationConnectError
 from drivers.protocol.az_map import ORIENTAL_AZ
 from drivers.station import Station
@@ -46,7 +47,7 @@ def test_sim_mapping_builds_the_default_machine() -> None:
     assert cfg.can.interface == "socketcand" and cfg.can.port == 1
     assert cfg.safety.limits["x"].maximum == 300.0 and cfg.safety.limits["z"].minimum == -10.0
     assert cfg.cameras["bottom"].camera == "bottom"
-    rtu = DriversConfig.for_sim(READY, modbus="rtu", can="slcan")
+    rtu = sim_drivers(READY, modbus="rtu", can="slcan")
     assert rtu.axes["y"].modbus is not None and rtu.axes["y"].modbus.transport == "rtu"
     assert rtu.can.interface == "slcan" and rtu.can.channel == "/nonexistent/slcan"
 
@@ -97,7 +98,7 @@ def test_station_connect_reports_every_failed_part(tmp_path: Path) -> None:
     for section in (ready["modbus"]["tcp"], ready["can"]["socketcand"], ready["camera"]):
         section["port"] = port
     ready["io"]["port"] = str(tmp_path / "no-such-tty")
-    cfg = DriversConfig.for_sim(ready)
+    cfg = sim_drivers(ready)
     for ac in cfg.axes.values():
         if ac.modbus is not None:
             object.__setattr__(ac.modbus, "timeout", 0.05)
@@ -120,9 +121,9 @@ def test_watchdog_and_heartbeat_defaults() -> None:
     assert cfg.can.heartbeat_s == 0.1 and cfg.can.master_node_id == 127
 
 
-def test_for_sim_arms_every_watchdog() -> None:
+def test_sim_drivers_arms_every_watchdog() -> None:
     for modbus, can in (("tcp", "socketcand"), ("rtu", "slcan")):
-        cfg = DriversConfig.for_sim(READY, modbus=modbus, can=can)
+        cfg = sim_drivers(READY, modbus=modbus, can=can)
         assert {a.watchdog_s for a in cfg.axes.values()} == {0.5}
         assert cfg.can.heartbeat_s == 0.1 and cfg.can.master_node_id == 127
 

@@ -6,7 +6,8 @@ import re
 import tomllib
 from pathlib import Path
 
-from drivers.config import MACHINE_AXES, DriversConfig
+from controller.demo.ready import MACHINE_AXES
+from drivers.config import DriversConfig
 
 README = Path(__file__).resolve().parents[3] / "README.md"
 

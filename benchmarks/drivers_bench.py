@@ -1,4 +1,4 @@
-"""Driver round-trip benchmark against a ``chipcell-sim`` subprocess: ``python -m drivers.bench``.
+"""Driver round-trip benchmark against a ``chipcell-sim`` subprocess: ``python -m benchmarks.drivers_bench``.
 
 Measures, on loopback, the median (and 95th percentile) of
 
@@ -46,11 +46,11 @@ import can
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.framer import FramerType
 
+from controller.demo.ready import MACHINE_AXES
 from drivers.axis import Axis
 from drivers.camera import SimCamera
 from drivers.can_network import CanNetwork
 from drivers.canopen_axis import CanopenAxis
-from drivers.config import MACHINE_AXES
 from drivers.errors import DriverError
 from drivers.modbus_axis import ModbusAxis
 from drivers.modbus_link import ModbusLink
@@ -431,7 +431,7 @@ def report(results: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m drivers.bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.drivers_bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-n", type=int, default=2000, help="round trips per measurement")
     parser.add_argument("--time-scale", type=float, default=1.0, help="sim time scale")
