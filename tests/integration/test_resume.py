@@ -104,3 +104,43 @@ def test_resume_without_a_journal_is_refused_with_no_motion(tmp_path: Path) -> N
     assert code != 0 and "resume" in out and "no job" in out, out[-2000:]
     assert {a: v["drive_position"] for a, v in before.items()} == \
         {a: v["drive_position"] for a, v in after.items()}
+
+
+#: seeds of the random kill moments (fixed, written down: never tuned on)
+RANDOM_KILL_SEEDS = (101, 202)
+THREE_STRIPS = 25  # dies: more than two strips of 12 sites
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("rng_seed", RANDOM_KILL_SEEDS)
+def test_random_kills_over_a_three_strip_job(tmp_path: Path, rng_seed: int) -> None:
+    """SIGKILL at random moments (4 kills, 0.5..6 s after each start) over a job that indexes
+    two strips; every resume goes on, and at the end every die is accounted for once in the
+    journal and the truth (no site placed twice), and nothing is left begun."""
+    import random
+
+    rng = random.Random(rng_seed)
+    with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
+        station, job = write_run_files(tmp_path, sim.ready, THREE_STRIPS, SEED)
+        journal = tmp_path / "journal.sqlite"
+        kills = 0
+        for attempt in range(4):
+            proc = chipcell_run(station, job, *(["--resume"] if attempt else []))
+            time.sleep(rng.uniform(0.5, 6.0))
+            if proc.poll() is not None:
+                code, out = _finish(proc)
+                break
+            os.kill(proc.pid, signal.SIGKILL)
+            code, out = _finish(proc)
+            assert code == -signal.SIGKILL, out[-3000:]
+            kills += 1
+        else:
+            code, out = _finish(chipcell_run(station, job, "--resume"), timeout=300)
+        assert code == 0, f"after {kills} kills the job did not complete ({code}):\n{out[-4000:]}"
+        truth = sim.truth()
+    units = journal_units(journal)
+    assert check_accounting(units, truth) == [], out[-3000:]
+    assert sum(u["result"] == "placed" for u in units) == THREE_STRIPS
+    assert not journal_rows(journal, "SELECT * FROM steps WHERE status='begun'")
+    assert truth["strip"]["current"] >= 3, truth["strip"]
