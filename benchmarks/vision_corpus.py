@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import os
 import statistics
 import sys
@@ -75,6 +76,35 @@ def crb_edge(step: float, blur: float, noise: float, size: int = 7) -> float:
     return float(np.sqrt(2.0 / np.pi) / np.sqrt(info))
 
 
+def crb_edge_unknowns(step: float, blur: float, noise: float, radius: float = 4.0) -> float:
+    """Cramer-Rao bound on the mean |error| (px) of the edge offset when offset, angle,
+    curvature, blur, background and step are all unknown (the model of
+    :mod:`vision.edge_fit`), from the pixels within ``radius`` px; averaged over the
+    sub-pixel phase and a few orientations. The bound of :func:`crb_edge` knows all but the
+    offset, so it is lower."""
+    if noise <= 0:
+        return 0.0
+    s = float(np.sqrt(blur**2 + 1.0 / 12.0))
+    r = int(np.ceil(radius))
+    ys, xs = np.mgrid[-r:r + 1, -r:r + 1]
+    keep = xs**2 + ys**2 <= radius * radius
+    xs, ys = xs[keep].astype(float), ys[keep].astype(float)
+    variances = []
+    for ang in np.deg2rad([0.0, 20.0, 45.0]):
+        for ph in np.linspace(-0.5, 0.5, 11):
+            u = (xs - ph) * np.cos(ang) + ys * np.sin(ang)
+            t = -(xs - ph) * np.sin(ang) + ys * np.cos(ang)
+            z = u / s
+            g = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+            f = 0.5 * (1 + np.vectorize(math.erf)(z / np.sqrt(2)))
+            kg = step * g / s
+            jac = np.stack([-kg, kg * t, -0.5 * kg * (t * t + s * s), -kg * z,
+                            np.ones_like(z), f], axis=1)
+            info = jac.T @ jac / noise**2
+            variances.append(float(np.linalg.inv(info)[0, 0]))
+    return float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances)))
+
+
 def _edge_candidates(img: np.ndarray, dist: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
     px = edge_pixels(img, margin=5, relative=0.3)
     return px[np.abs(dist(px)) < 0.8] if len(px) else px
@@ -112,7 +142,9 @@ def eval_edges(seeds: Sequence[int]) -> Result:
                     e = edge_errors(renderer, seeds, cond, kind)
                     rows.append({"renderer": renderer, "kind": kind, "blur": blur,
                                  "noise": noise, "n": len(e), "mean": _mean(e), "max": _max(e),
-                                 "crb_mean": crb_edge(cs.EDGE_HIGH - cs.EDGE_LOW, blur, noise)})
+                                 "crb_mean": crb_edge(cs.EDGE_HIGH - cs.EDGE_LOW, blur, noise),
+                                 "crb6_mean": crb_edge_unknowns(cs.EDGE_HIGH - cs.EDGE_LOW,
+                                                                blur, noise)})
     return {"rows": rows}
 
 
@@ -536,8 +568,10 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
         for rnd in cs.RENDERERS:
             rows = by("edges", renderer=rnd, noise=1.0)
             cells.append("; ".join(f"{r['kind'][0]} b{r['blur']} {r['mean']:.4f} "
-                                   f"(CRB {r['crb_mean']:.4f})" for r in rows))
-        out.append(("edges zernike7 mean, noise 1 (straight s / curved c)", cells[0], cells[1],
+                                   f"(CRB {r['crb_mean']:.4f} / {r['crb6_mean']:.4f})"
+                                   for r in rows))
+        out.append(("edges zernike7 mean, noise 1 (straight s / curved c); CRB known-blur 7x7 / "
+                    "6 unknowns r=4", cells[0], cells[1],
                     "", "<= 0.005 px, <= 3x CRB"))
         cells = []
         for rnd in cs.RENDERERS:
