@@ -6,11 +6,12 @@ Run::
 
 It starts ``chipcell demo --time-scale 10 --no-progress --out <tmp>`` as a subprocess (its own
 simulator; the API on an ephemeral port through ``CHIPCELL_API_PORT=0``), opens the HMI in
-Debian's ``chromium`` through ``chromedriver`` (Selenium), waits for Execute, presses Hold in
-the page, saves one PNG per page while the station is held (``station.png``, ``cameras.png``,
-``alarms.png``, ``production.png``, ``maps.png``, ``quality.png``, ``job.png``), presses
-Unhold, and stops the demo. The integration test ``tests/integration/test_hmi_browser.py``
-drives the same helpers.
+Debian's ``chromium`` through ``chromedriver`` (Selenium), waits for Execute and 13 placed
+units, presses Hold in the page, saves one PNG per page while the station is held
+(``station.png``, ``cameras.png``, ``alarms.png``, ``production.png``, ``maps.png``,
+``quality.png``, ``job.png``), presses Unhold, and stops the demo. ``--demo-out DIR`` keeps
+the demo's folder (a valid calibration there is reused). The integration test
+``tests/integration/test_hmi_browser.py`` drives the same helpers.
 """
 
 from __future__ import annotations
@@ -226,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.hmi_screenshots",
                                 description=__doc__.splitlines()[0])
     p.add_argument("--out", default="docs/hmi", help="folder for the PNGs (default docs/hmi)")
+    p.add_argument("--demo-out", default=None,
+                   help="the demo's --out folder (default: a temporary one); a valid "
+                   "calibration.json there is reused, as chipcell demo does")
     args = p.parse_args(argv)
     missing = browser_missing()
     if missing:
@@ -234,14 +238,15 @@ def main(argv: list[str] | None = None) -> int:
     from selenium.webdriver.common.by import By
 
     with tempfile.TemporaryDirectory(prefix="hmi-shots-") as tmp:
-        demo = Demo(Path(tmp))
+        demo = Demo(Path(args.demo_out or tmp))
         driver = make_driver()
         try:
             driver.get(demo.url + "/")
             wait_for(lambda: driver.find_element(By.ID, "state").text == "Execute", 90,
                      "Execute in the page")
-            wait_for(lambda: (demo.status()["counters"] or {}).get("placed", 0) >= 6, 60,
-                     "six units placed")
+            wait_for(lambda: (demo.status()["counters"] or {}).get("placed", 0) >= 13, 90,
+                     "13 units placed (a strip index, three x-bar subgroups)",
+                     diagnose=demo.diagnosis)
             driver.find_element(By.CSS_SELECTOR, 'button[data-command="Hold"]').click()
             demo.wait_state({"Held"}, 20)
             for path in screenshot_pages(driver, Path(args.out)):
