@@ -35,6 +35,9 @@ Checked when loaded, before anything moves: a missing, unknown or out-of-range k
     #                            #   (added to the map's). origin_mm is then the nominal centre
     #                            #   of the map's logical origin die (X 0, Y 0); id defaults to
     #                            #   the map's wafer id and must match it when given.
+    # maps = ["W1.xml", "W2.sinf"]   # or: one map per magazine slot from first_slot, each
+    #                            #   giving its own wafer (id and grid); wafer.magazine and
+    #                            #   wafer.id are then refused (the list sets both)
     # bins = { "01" = "good", "0B" = "bad", "FF" = "skip" }   # bin table (with map): every
     #                            #   bin code of the map, good | bad | skip; without it E142
     #                            #   BinQuality Pass/Fail, SINF BCEQU good, FF/@@ skip, else bad
@@ -324,11 +327,14 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
     top = TableReader(data, "", RecipeError)
 
     map_digest = ""
+    map_wafers: tuple[WaferMap, ...] = ()
     with top.section("wafer") as w:
-        if w.has("map"):
-            wafer, map_digest = _wafer_from_map(w, base)
-            rows, cols, pitch = wafer.rows, wafer.cols, wafer.pitch_mm
-            bad, skip = wafer.bad, wafer.skip
+        if w.has("map") and w.has("maps"):
+            raise RecipeError("wafer.maps: give either wafer.map or wafer.maps, not both")
+        if w.has("map") or w.has("maps"):
+            map_wafers, map_digest = _wafers_from_maps(w, base)
+            wafer = map_wafers[0]
+            rows, cols, pitch = wafer.rows, wafer.cols, min(m.pitch_mm for m in map_wafers)
         else:
             if w.has("bins"):
                 raise RecipeError("wafer.bins: a bin table needs a wafer map (wafer.map)")
@@ -346,16 +352,16 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
             order = w.string("order", "serpentine", choices=("rows", "serpentine"))
             wafer = WaferMap(wafer_id, rows, cols, pitch, origin, row_dir, col_dir, tuple(refs),
                              bad, skip, order)
-        magazine = w.integer("magazine", 1, ge=1, le=99)
+        magazine = len(map_wafers) if w.has("maps") else w.integer("magazine", 1, ge=1, le=99)
         first_slot = w.integer("first_slot", 1, ge=1, le=99)
         if first_slot + magazine - 1 > 99:
             raise RecipeError(f"wafer.magazine: {magazine} wafers from slot {first_slot} "
                               "go past slot 99")
-        if magazine > 1 and wafer.die_map is not None:
+        if magazine > 1 and w.has("map"):
             raise RecipeError("wafer.magazine: a prober map (wafer.map) describes one wafer; "
-                              "a magazine of several needs the grid keys")
-        wafers = tuple(dataclasses.replace(wafer, wafer_id=i)
-                       for i in magazine_ids(wafer.wafer_id, magazine))
+                              "give one map per slot (wafer.maps) or the grid keys")
+        wafers = map_wafers or tuple(dataclasses.replace(wafer, wafer_id=i)
+                                     for i in magazine_ids(wafer.wafer_id, magazine))
 
     with top.section("substrate") as s:
         s_rows = s.integer("rows", ge=1, le=_MAX_GRID)
@@ -389,14 +395,17 @@ def parse_job(data: Mapping[str, Any], base: Path, source: Path | None = None) -
                 tr = t.integer("row", ge=0, le=rows - 1)
                 tc = t.integer("col", ge=0, le=cols - 1)
             teach = (tr, tc)
-            if wafer.die_map is not None and wafer.die_map.bins[tr][tc] is None:
-                raise RecipeError(f"die.teach: [{tr}, {tc}] is a cell without a die in the "
-                                  f"wafer map {wafer.die_map.source}")
+            for m in map_wafers:
+                if m.die_map is None:
+                    continue
+                if not (tr < m.rows and tc < m.cols) or m.die_map.bins[tr][tc] is None:
+                    raise RecipeError(f"die.teach: [{tr}, {tc}] is a cell without a die in the "
+                                      f"wafer map {m.die_map.source}")
     die = DieModelSpec(size, teach, template)
 
     with top.section("job") as j:
         job_id = j.string("id", nonempty=True)
-        pickable = (rows * cols - len(bad | skip)) * magazine
+        pickable = sum(wf.rows * wf.cols - len(wf.bad | wf.skip) for wf in wafers)
         die_count = j.integer("die_count", ge=1, le=_MAX_DIES)
         if die_count > substrate.site_total:
             raise RecipeError(
@@ -420,28 +429,57 @@ def _wafer_id(wafer_id: str, where: str = "wafer.id") -> str:
     return wafer_id
 
 
-def _wafer_from_map(w: TableReader, base: Path) -> tuple[WaferMap, str]:
-    """``[wafer]`` with ``map``: the grid from the map file (see the module doc); returns the
-    wafer and the SHA-256 of the map file (part of the recipe digest)."""
+def _wafers_from_maps(w: TableReader, base: Path) -> tuple[tuple[WaferMap, ...], str]:
+    """``[wafer]`` with ``map`` (one wafer) or ``maps`` (one map per magazine slot from
+    ``first_slot``): the wafers and the SHA-256 over the map files (part of the digest)."""
     for key in _MAP_KEYS:
         if w.has(key):
             raise RecipeError(f"{w.key(key)}: given by the wafer map (wafer.map); remove it")
-    path = w.path("map", base)
     bins: dict[str, BinClass] | None = None
     if w.has("bins"):
         try:
             bins = parse_bin_table(w.raw("bins"), w.key("bins"))
         except MapError as exc:
             raise RecipeError(str(exc)) from exc
-    wanted_id = w.string("id", "") or None
+    if not w.has("maps"):
+        wanted = w.string("id", "") or None
+        wafer, digest = _wafer_from_map(w, w.path("map", base), bins, wanted, "wafer.map")
+        return (wafer,), digest
+    for key in ("id", "magazine"):
+        if w.has(key):
+            raise RecipeError(f"{w.key(key)}: given by wafer.maps (one map per magazine slot, "
+                              "each naming its wafer); remove it")
+    raw = w.raw("maps")
+    if (not isinstance(raw, list) or not raw or len(raw) > 99
+            or not all(isinstance(p, str) and p.strip() for p in raw)):
+        raise RecipeError(f"wafer.maps: must be a list of 1 to 99 map file names (one per "
+                          f"magazine slot from first_slot), got {raw!r}")
+    wafers: list[WaferMap] = []
+    digests: list[str] = []
+    for i, name in enumerate(raw):
+        p = Path(name).expanduser()
+        wafer, digest = _wafer_from_map(w, p if p.is_absolute() else base / p, bins, None,
+                                        f"wafer.maps[{i}]")
+        if any(o.wafer_id == wafer.wafer_id for o in wafers):
+            raise RecipeError(f"wafer.maps[{i}]: {p}: wafer {wafer.wafer_id!r} is already the "
+                              "wafer of an earlier map")
+        wafers.append(wafer)
+        digests.append(digest)
+    return tuple(wafers), hashlib.sha256(",".join(digests).encode()).hexdigest()
+
+
+def _wafer_from_map(w: TableReader, path: Path, bins: Mapping[str, BinClass] | None,
+                    wanted_id: str | None, key: str) -> tuple[WaferMap, str]:
+    """One wafer from the map file ``path`` (``key`` names it in errors); returns the wafer
+    and the SHA-256 of the file."""
     try:
         die_map = read_map(path, bins, wafer_id=wanted_id)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
     except MapError as exc:
-        raise RecipeError(f"wafer.map: {exc}") from exc
+        raise RecipeError(f"{key}: {exc}") from exc
     except OSError as exc:
-        raise RecipeError(f"wafer.map: {path}: cannot read: {exc.strerror or exc}") from exc
-    where = f"wafer.map: {path}"
+        raise RecipeError(f"{key}: {path}: cannot read: {exc.strerror or exc}") from exc
+    where = f"{key}: {path}"
     wafer_id = wanted_id or _wafer_id(die_map.wafer_id, f"{where}: wafer id")
     if wanted_id is not None and die_map.wafer_id and die_map.wafer_id != wanted_id:
         raise RecipeError(f"wafer.id: {wanted_id!r}, the map is of wafer {die_map.wafer_id!r}")
@@ -470,7 +508,7 @@ def _wafer_from_map(w: TableReader, base: Path) -> tuple[WaferMap, str]:
     origin = (ox - pitch * (r0 * rx + c0 * cx), oy - pitch * (r0 * ry + c0 * cy))
     if len(set(die_map.reference_dies)) >= 2:
         if w.has("reference_dies"):
-            raise RecipeError("wafer.reference_dies: given by the wafer map (wafer.map), which "
+            raise RecipeError(f"wafer.reference_dies: given by the wafer map ({where}), which "
                               f"names {len(die_map.reference_dies)}; remove the key")
         refs = list(dict.fromkeys(die_map.reference_dies))
     elif rows * cols > 1:

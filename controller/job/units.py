@@ -131,8 +131,11 @@ class UnitRunner:
 
     def check_map(self, unit: UnitState) -> None:
         """Hold when the wafer map and vision disagree on too many dies (module doc)."""
-        if self.map_check is None or unit.unit_id is None:
+        die_map = self.ctx.job.wafer.die_map
+        if die_map is None or unit.unit_id is None:
             return
+        if self.map_check is None or self.map_check.die_map is not die_map:  # a new wafer
+            self.map_check = MapMismatches(die_map, self.ctx.config.mapping.max_map_mismatches)
         rec = self.ctx.journal.unit(unit.unit_id)
         if self.map_check.observe(unit.die.die_id, unit.die.row, unit.die.col, rec.result):
             message = self.map_check.message()

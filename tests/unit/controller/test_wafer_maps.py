@@ -458,3 +458,49 @@ def test_the_teach_die_must_be_a_die_of_the_map(tmp_path: Path) -> None:
                tmp_path / "W7.xml")
     with pytest.raises(RecipeError, match=r"die\.teach: \[0, 0\] is a cell without a die"):
         _parse(tmp_path)
+
+
+# ---- one map per magazine wafer ------------------------------------------------------------
+
+def _magazine_maps(tmp_path: Path) -> None:
+    _eight_by_eight(tmp_path / "W7.xml", {(1, 1)})
+    m = _eight_by_eight(tmp_path / "W8.xml", {(2, 2), (3, 3), (4, 4)})
+    write_e142(DieMap(**{**m.__dict__, "wafer_id": "W8"}), tmp_path / "W8.xml")
+
+
+def test_maps_give_each_magazine_wafer_its_own_grid_and_bad_dies(tmp_path: Path) -> None:
+    _magazine_maps(tmp_path)
+    data = _job_data(maps=["W7.xml", "W8.xml"], first_slot=3)
+    del data["wafer"]["map"]
+    data["job"]["die_count"] = 124  # 63 + 61 good dies on the two wafers
+    data["substrate"]["strips"] = 11
+    job = parse_job(data, tmp_path)
+    assert [w.wafer_id for w in job.wafers] == ["W7", "W8"] and job.wafer.wafer_id == "W7"
+    assert job.wafers[0].bad == {(1, 1)} and job.wafers[1].bad == {(2, 2), (3, 3), (4, 4)}
+    assert job.slot_of("W8") == 4 and job.next_wafer() == job.wafers[1]
+    data["job"]["die_count"] = 125
+    with pytest.raises(RecipeError, match="exceeds the 124 dies not bad or skipped"):
+        parse_job(data, tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("wafer", "needle"),
+    [
+        ({"maps": ["W7.xml", "W8.xml"], "id": "W7"}, "wafer.id: given by wafer.maps"),
+        ({"maps": ["W7.xml", "W8.xml"], "magazine": 2}, "wafer.magazine: given by wafer.maps"),
+        ({"maps": ["W7.xml", "W7.xml"]}, "wafer 'W7' is already the wafer of an earlier map"),
+        ({"maps": []}, "wafer.maps: must be a list of 1 to 99 map file names"),
+        ({"maps": ["W7.xml", "nope.xml"]}, "wafer.maps[1]: "),
+        ({"map": "W7.xml", "maps": ["W8.xml"]}, "give either wafer.map or wafer.maps"),
+        ({"map": "W7.xml", "magazine": 2}, "a prober map (wafer.map) describes one wafer"),
+    ],
+)
+def test_bad_magazine_map_recipes_are_refused(tmp_path: Path, wafer: dict[str, Any],
+                                              needle: str) -> None:
+    _magazine_maps(tmp_path)
+    data = _job_data(**wafer)
+    if "map" not in wafer:
+        del data["wafer"]["map"]
+    with pytest.raises(RecipeError) as info:
+        parse_job(data, tmp_path)
+    assert needle in str(info.value), info.value
