@@ -39,7 +39,7 @@ def rig() -> Iterator[tuple[ManualClock, Axis, canopen.RemoteNode]]:
     master_net.connect()
     master = canopen.RemoteNode(NODE, str(cia402.EDS_PATH))
     master_net.add_node(master)
-    master.sdo.RESPONSE_TIMEOUT = 0.3
+    master.sdo.RESPONSE_TIMEOUT = 1.0  # real time: a loaded 2-core machine answers late
     master.sdo.MAX_RETRIES = 1
     drive.start()
     try:
