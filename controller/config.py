@@ -55,6 +55,38 @@ Sections (all optional except ``[station]``; defaults shown)::
     max_map_mismatches = 5            # more dies than this that the wafer map calls good but
                                       #   vision finds inked or missing hold the station
 
+    [compensation]                    # what a real die bonder compensates (issue 11)
+    settle_confirm = false            # before a locate, grab until two frames agree (the
+                                      #   stage has stopped ringing), as OpenPnP's settle
+    settle_confirm_level = 3.0        #   methods: mean |grey difference| <= this (0..255)
+    settle_confirm_max_grabs = 5      #   frames at most (the last one is used)
+    backlash = { x = "one_sided", y = "one_sided", theta = "one_sided" }
+                                      # per axis: "off" | "one_sided" (every move ends in +,
+                                      #   from backlash_overshoot below the target) |
+                                      #   "compensate" (the play measured by chipcell calibrate
+                                      #   added in the direction of motion)
+    backlash_overshoot_mm = 0.02      # one-sided approach distance (x, y)
+    backlash_overshoot_deg = 0.1      # one-sided approach angle (theta)
+    drift_every_units = 25            # drift check every N units (0 = never by count)
+    drift_every_s = 300.0             #   and every M machine s (0 = never by time)
+    drift_temperature_k = 0.5         #   and when the IO board's TEMP_C moved this much (0 =
+                                      #   not read); the fiducial (top camera) and the nozzle
+                                      #   tip (up-looking camera) are re-measured and the
+                                      #   model updated live, journaled (drift_update)
+    drift_limit_mm = 0.080            # a drift beyond this since calibration: Hold "recalibrate"
+    local_alignment = true            # refine the wafer map from the recent dies' positions
+    local_window = 8                  #   dies remembered
+    local_radius_mm = 3.0             #   only dies this near count
+    local_max_mm = 0.15               #   a residual beyond this is not learned from
+    feedback = true                   # post-place feedback: EWMA of the verify offsets,
+    feedback_alpha = 0.2              #   weight of the newest one
+    feedback_max_um = 10.0            #   bound of the x / y correction
+    feedback_max_deg = 0.1            #   bound of the theta correction
+    spc = true                        # x-bar chart per axis of the verify offsets; a Western
+    spc_subgroup = 5                  #   Electric rule broken holds the station, rule named
+    spc_baseline = 10                 #   subgroups that set sigma
+    spc_rules = [1, 2, 3, 4]          #   rules checked (1..4)
+
     [interlocks]
     supply_min_kpa = 60.0             # vacuum supply below this: Hold
     debounce_s = 0.02                 # a condition must persist this long to act
@@ -94,7 +126,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
@@ -111,6 +143,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ApiConfig",
     "CalibrationConfig",
+    "CompensationConfig",
     "ConfigError",
     "CycleConfig",
     "InterlockConfig",
@@ -325,6 +358,47 @@ class CycleConfig(ConfigModel):
         return float(self.timeouts.get(step, self.timeouts["default"]))
 
 
+BacklashMode = Literal["off", "one_sided", "compensate"]
+
+
+class CompensationConfig(ConfigModel):
+    """What the controller compensates ([compensation]); the module docstring gives units and
+    meanings. Axis names of ``backlash`` are x, y, theta."""
+
+    settle_confirm: bool = False
+    settle_confirm_level: Annotated[float, Field(gt=0, le=255)] = 3.0
+    settle_confirm_max_grabs: Annotated[int, Field(ge=2, le=50)] = 5
+    backlash: dict[str, BacklashMode] = Field(
+        default_factory=lambda: {"x": "one_sided", "y": "one_sided", "theta": "one_sided"})
+    backlash_overshoot_mm: Annotated[float, Field(gt=0, le=1)] = 0.02
+    backlash_overshoot_deg: Annotated[float, Field(gt=0, le=5)] = 0.1
+    drift_every_units: Annotated[int, Field(ge=0, le=1_000_000)] = 25
+    drift_every_s: Annotated[float, Field(ge=0, le=86_400)] = 300.0
+    drift_temperature_k: Annotated[float, Field(ge=0, le=50)] = 0.5
+    drift_limit_mm: Annotated[float, Field(gt=0, le=5)] = 0.080
+    local_alignment: bool = True
+    local_window: Annotated[int, Field(ge=1, le=1000)] = 8
+    local_radius_mm: Annotated[float, Field(gt=0, le=100)] = 3.0
+    local_max_mm: Annotated[float, Field(gt=0, le=5)] = 0.15
+    feedback: bool = True
+    feedback_alpha: Annotated[float, Field(gt=0, le=1)] = 0.2
+    feedback_max_um: Annotated[float, Field(ge=0, le=1000)] = 10.0
+    feedback_max_deg: Annotated[float, Field(ge=0, le=10)] = 0.1
+    spc: bool = True
+    spc_subgroup: Annotated[int, Field(ge=2, le=50)] = 5
+    spc_baseline: Annotated[int, Field(ge=1, le=1000)] = 10
+    spc_rules: list[Annotated[int, Field(ge=1, le=4)]] = Field(
+        default_factory=lambda: [1, 2, 3, 4])
+
+    @field_validator("backlash")
+    @classmethod
+    def _axes(cls, value: dict[str, str]) -> dict[str, str]:
+        unknown = sorted(set(value) - {"x", "y", "theta"})
+        if unknown:
+            raise ValueError(f"unknown axis {unknown[0]!r} (x, y, theta)")
+        return value
+
+
 class MappingConfig(ConfigModel):
     """Wafer mapping ([mapping]): teach search radius (mm), the largest residual (mm) of the
     reference dies against the map, how many die-not-found in a row hold the station, and how
@@ -392,6 +466,7 @@ class StationConfig:
     opcua: OpcUaConfig = field(default_factory=OpcUaConfig)
     secs: SecsConfig = field(default_factory=SecsConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
+    compensation: CompensationConfig = field(default_factory=CompensationConfig)
     source: Path | None = None
 
 
@@ -486,6 +561,7 @@ class _StationToml(ConfigModel):
     opcua: OpcUaConfig = OpcUaConfig()
     secs: SecsConfig = SecsConfig()
     mqtt: MqttConfig = MqttConfig()
+    compensation: CompensationConfig = CompensationConfig()
 
 
 SectionParser = Callable[[Mapping[str, Any]], Any]
@@ -561,6 +637,7 @@ def parse_station_config(
         opcua=t.opcua,
         secs=t.secs,
         mqtt=t.mqtt,
+        compensation=t.compensation,
         source=source,
     )
 
