@@ -55,7 +55,8 @@ def build_report(
     """Assemble the report dict.
 
     ``units``: dicts with ``die_id``, ``site_id``, ``result``, ``step_times`` ({step: wall s}),
-    optional ``motion_times`` ({step: machine s, profile-limited}) and ``post_dx_um``,
+    optional ``motion_times`` ({step: machine s, profile-limited}; ``settle:<step>`` keys: the
+    machine s the moves' in-position waits took beyond their profiles) and ``post_dx_um``,
     ``post_dy_um``, ``post_dtheta_deg``. ``faults``: dicts with at least ``fault_class``,
     ``message`` and the source keys. ``elapsed_s``: wall seconds of the Execute phase.
     """
@@ -83,8 +84,15 @@ def build_report(
         for step, vals in steps.items()
     }
     cycle_wall = [sum(float(s) for s in dict(u.get("step_times") or {}).values()) for u in placed]
-    motion = [sum(float(s) for s in dict(u.get("motion_times") or {}).values()) for u in placed
-              if u.get("motion_times")]
+    motion = [sum(float(s) for k, s in dict(u.get("motion_times") or {}).items()
+                  if not str(k).startswith("settle:")) for u in placed if u.get("motion_times")]
+    settle = [sum(float(s) for k, s in dict(u.get("motion_times") or {}).items()
+                  if str(k).startswith("settle:")) for u in placed if u.get("motion_times")]
+    settle_steps: dict[str, list[float]] = {}
+    for u in placed:
+        for k, sec in dict(u.get("motion_times") or {}).items():
+            if str(k).startswith("settle:"):
+                settle_steps.setdefault(str(k)[7:], []).append(float(sec))
     cycle_machine_p50 = _scaled(percentile(cycle_wall, 50), time_scale)
     motion_p50 = percentile(motion, 50)
     ratio = (cycle_machine_p50 / motion_p50) if cycle_machine_p50 and motion_p50 else None
@@ -124,6 +132,8 @@ def build_report(
             "cycle_p95_wall_s": percentile(cycle_wall, 95),
             "cycle_p50_machine_s": cycle_machine_p50,
             "motion_limited_p50_s": motion_p50,
+            "settle_p50_s": percentile(settle, 50),
+            "settle_p50_by_step_s": {k: percentile(v, 50) for k, v in settle_steps.items()},
             "actual_over_motion_limited": ratio,
         },
         "steps": breakdown,

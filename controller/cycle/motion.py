@@ -12,6 +12,15 @@ Execute, right after it has stopped the drives. A wait in progress then raises
 :class:`controller.cycle.model.CycleInterrupted`, and no new move starts until the event is
 cleared (on the way back to Execute). :meth:`Motion.halt` quick-stops the axes of the last move
 (the cycle calls it when a step fails while they may still be moving).
+
+Settle-aware: a wait ends when the drives report in-position inside their window (AZ IN-POS,
+CiA 402 target reached with 0x6067/0x6068), never after a fixed dwell. The time a wait took
+beyond the move's profile time (the settling the window required, plus status latency) is
+booked per label as ``settle:<label>`` (machine s, with :attr:`Motion.time_scale`).
+
+Backlash (:mod:`controller.cycle.backlash`): with a :attr:`Motion.backlash` plan a move may
+first go to a one-sided approach point (waited for inside :meth:`Motion.start`), or have the
+measured play added in its direction; :meth:`Motion.position` then reports the load position.
 """
 
 from __future__ import annotations
@@ -19,10 +28,12 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from controller.cycle.backlash import BacklashPlan
 from controller.cycle.model import CycleInterrupted
 from drivers.axis import move_together, wait_all
 from drivers.errors import DriverError, MotionCancelled
@@ -75,6 +86,10 @@ class MotionLedger:
     def book(self, label: str, seconds: float) -> None:
         self.seconds[label] = self.seconds.get(label, 0.0) + seconds
 
+    def book_settle(self, label: str, seconds: float) -> None:
+        key = f"settle:{label}"
+        self.seconds[key] = self.seconds.get(key, 0.0) + seconds
+
     def take(self) -> dict[str, float]:
         """Return the booked times and start a new ledger."""
         out, self.seconds = self.seconds, {}
@@ -95,6 +110,10 @@ class Motion:
         profiles: Mapping[str, AxisProfile],
         move_together: Callable[[Mapping[Any, float]], None] | None = None,
         wait_all: Callable[..., None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        time_scale: float = 1.0,
+        backlash: BacklashPlan | None = None,
+        approach_timeout: float = 10.0,
     ) -> None:
         self.axes = dict(axes)
         self.profiles = dict(profiles)
@@ -104,9 +123,26 @@ class Motion:
         self.cancel = threading.Event()
         self._moving: list[str] = []
         self._label = ""
+        self.clock = clock
+        self.time_scale = time_scale  # machine s per wall s (the simulator's; 1 on a machine)
+        self.backlash = backlash
+        self.approach_timeout = approach_timeout  # wall s for a one-sided approach leg
+        self._started = 0.0
+        self._profile = 0.0
 
     def position(self, name: str) -> float:
-        return self.axes[name].position
+        """Where axis ``name`` is (mm or deg): the drive's reading, corrected for the play of a
+        backlash-compensated axis."""
+        raw = self.axes[name].position
+        return raw if self.backlash is None else self.backlash.load_position(name, raw)
+
+    def _profile_time(self, moves: Mapping[str, float], start: Mapping[str, float]) -> float:
+        longest = 0.0
+        for name, target in moves.items():
+            profile = self.profiles.get(name)
+            if profile is not None:
+                longest = max(longest, profile.move_time(target - start[name]))
+        return longest
 
     def start(self, targets: Mapping[str, float], label: str) -> None:
         """Start moving every named axis to its target together (returns once accepted).
@@ -115,16 +151,22 @@ class Motion:
         if self.cancel.is_set():
             raise CycleInterrupted(label)
         moves = {n: float(t) for n, t in targets.items()}
-        profile_time = 0.0
-        for name, target in moves.items():
-            profile = self.profiles.get(name)
-            if profile is not None:
-                profile_time = max(
-                    profile_time, profile.move_time(target - self.axes[name].position)
-                )
+        here = {n: self.axes[n].position for n in moves}
+        if self.backlash is not None:
+            first, moves = self.backlash.approach(moves, here)
+            if first is not None:  # the one-sided approach leg, waited for here
+                leg = self._profile_time(first, here)
+                self._moving, self._label = list(first), label
+                self._move_together({self.axes[n]: t for n, t in first.items()})
+                self.ledger.book(label, leg)
+                self._started, self._profile = self.clock(), leg
+                self.wait(self.approach_timeout)
+                here = {n: self.axes[n].position for n in moves}
+        profile_time = self._profile_time(moves, here)
         self._moving, self._label = list(moves), label
         self._move_together({self.axes[n]: t for n, t in moves.items()})
         self.ledger.book(label, profile_time)
+        self._started, self._profile = self.clock(), profile_time
 
     def wait(self, timeout: float) -> None:
         """Wait until the axes of the last :meth:`start` are in position (``timeout`` s);
@@ -135,6 +177,8 @@ class Motion:
                 self._wait_all([self.axes[n] for n in names], timeout, cancel=self.cancel)
             except MotionCancelled as exc:
                 raise CycleInterrupted(self._label) from exc
+            took = (self.clock() - self._started) * self.time_scale
+            self.ledger.book_settle(self._label, max(0.0, took - self._profile))
         self._moving = []
 
     def move(self, targets: Mapping[str, float], label: str, timeout: float) -> None:

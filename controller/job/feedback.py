@@ -1,0 +1,200 @@
+"""Closed-loop post-place feedback: the systematic part of the verify step's offsets, corrected.
+
+The verify step measures each placed die against its site's cross with the top camera (dx, dy
+in um, dtheta in deg; :attr:`controller.cycle.model.UnitState.post_place`). What stays the same
+from die to die (a place bias growing with Z speed, the camera-to-nozzle offset drifting with
+temperature, the up-looking camera's own drift) shows as the mean of those offsets.
+:class:`PlaceFeedback` keeps an exponentially weighted moving average per axis of what each
+offset *would have been without the correction applied to that die* (the offset plus that
+correction) and returns the next correction: minus that average, each axis bounded by
+``max_um`` / ``max_deg`` (a larger estimate is clipped, never followed blindly).
+
+The same offsets feed an x̄ chart per axis (:class:`XbarChart`): subgroups of ``subgroup``
+consecutive offsets; the centre line is the target 0; sigma of a subgroup mean comes from the
+within-subgroup spread of the first ``baseline`` subgroups (s̄ / c4 / sqrt(n)). The Western
+Electric rules (Western Electric Statistical Quality Control Handbook, 1956; the four zone
+rules):
+
+1. one point beyond 3 sigma;
+2. two of three consecutive points beyond 2 sigma, on the same side;
+3. four of five consecutive points beyond 1 sigma, on the same side;
+4. eight consecutive points on the same side of the centre line.
+
+A signal (:class:`SpcSignal`) names the axis and the rule; the job runner holds the station
+with it. Units: um for x and y, deg for theta; no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+AXES: tuple[str, ...] = ("x", "y", "theta")
+
+RULES: dict[int, str] = {
+    1: "one point beyond 3 sigma",
+    2: "two of three points beyond 2 sigma on one side",
+    3: "four of five points beyond 1 sigma on one side",
+    4: "eight points in a row on one side of the centre line",
+}
+
+
+@dataclass(frozen=True)
+class SpcSignal:
+    """An out-of-control x̄ point: ``axis``, Western Electric ``rule`` (1..4), the subgroup
+    mean and the chart's sigma (um, or deg for theta)."""
+
+    axis: str
+    rule: int
+    mean: float
+    sigma: float
+    subgroup: int
+
+    def message(self) -> str:
+        unit = "deg" if self.axis == "theta" else "um"
+        return (f"SPC: post-place {self.axis} out of control, Western Electric rule "
+                f"{self.rule} ({RULES[self.rule]}): subgroup {self.subgroup} mean "
+                f"{self.mean:+.3g} {unit}, sigma of the mean {self.sigma:.3g} {unit}")
+
+
+def _c4(n: int) -> float:
+    """Bias correction of the sample standard deviation for ``n`` normal samples."""
+    return math.sqrt(2.0 / (n - 1)) * math.exp(math.lgamma(n / 2.0) - math.lgamma((n - 1) / 2.0))
+
+
+@dataclass
+class XbarChart:
+    """x̄ chart of one axis; :meth:`add` one offset, returns a signal when a point breaks a rule."""
+
+    axis: str
+    subgroup: int = 5
+    baseline: int = 5
+    rules: tuple[int, ...] = (1, 2, 3, 4)
+    means: list[float] = field(default_factory=list)
+    sigma: float | None = None
+    _current: list[float] = field(default_factory=list)
+    _spreads: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.subgroup < 2:
+            raise ValueError(f"subgroup must be >= 2, got {self.subgroup}")
+        if self.baseline < 1:
+            raise ValueError(f"baseline must be >= 1, got {self.baseline}")
+        bad = [r for r in self.rules if r not in RULES]
+        if bad:
+            raise ValueError(f"rules: {bad} are not Western Electric rules 1..4")
+
+    def add(self, value: float) -> SpcSignal | None:
+        self._current.append(float(value))
+        if len(self._current) < self.subgroup:
+            return None
+        group, self._current = self._current, []
+        n = len(group)
+        mean = sum(group) / n
+        self.means.append(mean)
+        if self.sigma is None:
+            self._spreads.append(math.sqrt(sum((v - mean) ** 2 for v in group) / (n - 1)))
+            if len(self._spreads) < self.baseline:
+                return None
+            s_bar = sum(self._spreads) / len(self._spreads)
+            self.sigma = max(s_bar / _c4(n) / math.sqrt(n), 1e-12)
+            return None
+        rule = broken_rule([m / self.sigma for m in self.means[self.baseline:]], self.rules)
+        if rule is None:
+            return None
+        return SpcSignal(self.axis, rule, mean, self.sigma, len(self.means))
+
+    def restart(self) -> None:
+        """Start the chart's run rules over (after the signal was dealt with); sigma is kept."""
+        self.means = self.means[:self.baseline]
+        self._current = []
+
+
+def broken_rule(z: Sequence[float], rules: Iterable[int] = (1, 2, 3, 4)) -> int | None:
+    """The first Western Electric rule the last point of ``z`` (points in sigma units about
+    the centre line) breaks, or None."""
+    wanted = set(rules)
+    if not z:
+        return None
+
+    def same_side(points: Sequence[float], beyond: float, need: int) -> bool:
+        return (sum(p > beyond for p in points) >= need
+                or sum(p < -beyond for p in points) >= need)
+
+    last = z[-1]
+    if 1 in wanted and abs(last) > 3.0:
+        return 1
+    if 2 in wanted and abs(last) > 2.0 and same_side(z[-3:], 2.0, 2):
+        return 2
+    if 3 in wanted and abs(last) > 1.0 and same_side(z[-5:], 1.0, 4):
+        return 3
+    if 4 in wanted and len(z) >= 8 and same_side(z[-8:], 0.0, 8):
+        return 4
+    return None
+
+
+@dataclass
+class PlaceFeedback:
+    """EWMA per axis of the uncorrected post-place offset; the bounded correction against it.
+
+    ``alpha`` (0, 1] is the EWMA weight of the newest offset; ``max_um`` / ``max_deg`` bound
+    the correction per axis. ``enabled`` False keeps the SPC charts but corrects nothing.
+    """
+
+    alpha: float = 0.2
+    max_um: float = 10.0
+    max_deg: float = 0.1
+    enabled: bool = True
+    charts: dict[str, XbarChart] = field(default_factory=dict)
+    estimate: dict[str, float] = field(default_factory=dict)
+    count: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if self.max_um < 0 or self.max_deg < 0:
+            raise ValueError("max_um and max_deg must be >= 0")
+
+    def correction(self) -> tuple[float, float, float]:
+        """Correction (dx um, dy um, dtheta deg) to add to the next place target."""
+        if not self.enabled or not self.estimate:
+            return (0.0, 0.0, 0.0)
+
+        def bound(value: float, limit: float) -> float:
+            return max(-limit, min(limit, -value))
+
+        return (bound(self.estimate["x"], self.max_um), bound(self.estimate["y"], self.max_um),
+                bound(self.estimate["theta"], self.max_deg))
+
+    def observe(self, offset: tuple[float, float, float],
+                applied: tuple[float, float, float]) -> SpcSignal | None:
+        """One verify offset (dx um, dy um, dtheta deg) of a die placed with correction
+        ``applied``; updates the estimate and the charts, returns an SPC signal if any."""
+        raw = {a: float(o) + float(c) for a, o, c in zip(AXES, offset, applied, strict=True)}
+        if not all(math.isfinite(v) for v in raw.values()):
+            raise ValueError(f"post-place offset must be finite, got {offset} / {applied}")
+        if not self.estimate:
+            self.estimate = dict(raw)
+        else:
+            for a in AXES:
+                self.estimate[a] += self.alpha * (raw[a] - self.estimate[a])
+        self.count += 1
+        signal = None
+        for a, value in zip(AXES, offset, strict=True):
+            chart = self.charts.get(a)
+            if chart is not None:
+                found = chart.add(float(value))
+                signal = signal or found
+        return signal
+
+    def to_dict(self) -> dict[str, object]:
+        return {"estimate": dict(self.estimate), "correction": list(self.correction()),
+                "count": self.count}
+
+
+def make_feedback(alpha: float, max_um: float, max_deg: float, enabled: bool, spc: bool,
+                  subgroup: int, baseline: int, rules: Sequence[int]) -> PlaceFeedback:
+    """A :class:`PlaceFeedback` with an x̄ chart per axis when ``spc`` is on."""
+    charts = ({a: XbarChart(a, subgroup, baseline, tuple(rules)) for a in AXES} if spc else {})
+    return PlaceFeedback(alpha, max_um, max_deg, enabled, charts)
