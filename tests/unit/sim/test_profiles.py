@@ -9,6 +9,7 @@ import pytest
 from sim.config import SimConfig, load_config, merge_tables, profiles
 from sim.config_errors import SimConfigError
 from sim.main import main
+from sim.physics_report import main as report_main
 
 
 def test_the_three_profiles_are_packaged_and_ideal_is_the_default() -> None:
@@ -74,3 +75,12 @@ def test_unknown_profile_is_a_config_error_and_exit_2(capsys: pytest.CaptureFixt
         load_config(None, "gentle")
     assert main(["--profile", "gentle"]) == 2
     assert "unknown profile 'gentle'" in capsys.readouterr().err
+
+
+def test_physics_report_prints_every_model_and_names_a_bad_profile(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert report_main(["realistic"]) == 0
+    out = capsys.readouterr().out
+    assert "ringing peak 5.21 um, in position 136.7 ms" in out  # x, as in the README
+    assert "first hour 27.4 um" in out and "best affine map off by up to 10.4 um" in out
+    assert report_main(["gentle"]) == 2
