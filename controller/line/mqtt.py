@@ -20,9 +20,10 @@ the wire; state changes are queued in memory (a transition must not wait for a d
 and committed by the sender thread. The sender publishes the outbox in order with QoS 1 (or
 2) and marks a message sent only on the broker's PUBACK (PUBCOMP). While the broker is away
 messages wait in the outbox; paho reconnects (up to ``reconnect_max_s`` apart) and the sender
-goes on where it stopped; at shutdown it keeps sending (and reconnecting) for up to 3 s. At
-start every finished unit of the journal's current job that has no message yet is added (a
-controller killed between the unit's commit and its outbox write loses nothing). The result
+publishes everything still unacknowledged again, then goes on; at shutdown it keeps sending
+(and reconnecting) for up to 3 s. At start every finished unit of the journal's current job
+that has no message yet is added (a controller killed between the unit's commit and its
+outbox write loses nothing). The result
 is at-least-once delivery: after a lost PUBACK, a reconnect or a restart a message can arrive
 twice, with the same id; de-duplicated by id, every unit arrives exactly once.
 """
@@ -54,7 +55,7 @@ __all__ = ["MqttPublisher", "MqttStartError", "start_mqtt", "unit_message_id"]
 log = logging.getLogger(__name__)
 
 _BATCH = 50  # messages in flight at most
-_RESEND_S = 30.0  # a message unacknowledged this long after a (re)connect is published again
+_RESEND_S = 10.0  # a message unacknowledged this long on one connection is published again
 
 
 class MqttStartError(RuntimeError):
@@ -90,6 +91,7 @@ class MqttPublisher:
         self._connected = threading.Event()
         self._connected_at = 0.0
         self._inflight: dict[int, tuple[int, float]] = {}  # mid -> (outbox seq, published)
+        self._fresh = False
         self.published = 0
         self.acknowledged = 0
         self.client = client or self._make_client()
@@ -128,6 +130,7 @@ class MqttPublisher:
             return
         log.info("mqtt: connected to %s:%s", self.config.host, self.config.port)
         self._connected_at = self._clock()
+        self._fresh = True  # the sender publishes what is unacknowledged again
         self._connected.set()
         self._wake.set()
 
@@ -239,6 +242,9 @@ class MqttPublisher:
             self.acknowledged += len(done)
 
     def _send_some(self) -> None:
+        if self._fresh:  # a new connection: whatever was unacknowledged goes out again (a
+            self._fresh = False  # clean session does not keep it; late PUBACKs of the old
+            self._inflight.clear()  # packet ids are ignored)
         now = self._clock()
         for mid, (_seq, at) in list(self._inflight.items()):
             if now - max(at, self._connected_at) > _RESEND_S:
