@@ -43,6 +43,7 @@ def _words(value: int) -> list[int]:
 
 
 def test_modbus_in_pos_only_inside_the_window(realtime: SimProcess) -> None:
+    assert realtime.ready["profile"] == "realistic"
     ep = realtime.ready["modbus"]["tcp"]
     device = realtime.ready["modbus"]["devices"]["x"]
     client = ModbusTcpClient(ep["host"], port=ep["port"], timeout=2.0, retries=0)
