@@ -435,15 +435,13 @@ class Axis:
         if self.is_moving(t):
             return False
         window = self._window + 1e-9
-        if self._settling is None:
-            return abs(self._command.position(t) - self._actual.position(t)) <= window
         if abs(self._command.position(t) - self.motor_position(t)) > window:
             return False
         span = self._window_time
         at_rest_since = max(self._command.t_end, self._actual.t_end)
-        if t - span < at_rest_since - 1e-12 and span > 0:
+        if span > 0 and t - span < at_rest_since - 1e-12:
             return False  # not yet at rest for the whole window time
-        if self._settling.envelope(t - span) <= window:
+        if self._settling is None or self._settling.envelope(t - span) <= window:
             return True
         step = min(span / 16.0, self._settling.period / 10.0) if span > 0 else 1.0
         n = min(math.ceil(span / step), 400) if span > 0 else 0

@@ -94,8 +94,8 @@ def test_in_position_only_inside_the_window_for_the_window_time() -> None:
     assert not axis.in_position(t - 2e-3)
     settle = Settling(RING).settle_time(4000.0, 0.001)  # bound for a lone deceleration
     assert 0.1 < t - end < settle + 0.010 + 0.002
-    # the same axis without error models is in position the moment the move ends
-    ideal, _ = _axis(None)
+    # the same axis without error models nor window time: in position when the move ends
+    ideal, _ = _axis(None, AxisConfig("x", start=0.0, in_position_window=0.001))
     end2 = ideal.move_to(10.0, 400.0, 4000.0, 4000.0)
     assert not ideal.in_position(end2 - 1e-4) and ideal.in_position(end2)
 
@@ -164,3 +164,10 @@ def test_no_physics_is_the_old_axis_exactly() -> None:
         assert new.drive_position(t) == old._actual.position(t)
         assert new.in_position(t) == old.in_position(t)
     assert new.last_peak_speed() == pytest.approx(300.0)
+
+
+def test_window_time_holds_in_position_back_without_error_models_too() -> None:
+    axis, _clock = _axis(None)  # CFG: 10 ms window time
+    end = axis.move_to(10.0, 400.0, 4000.0, 4000.0)
+    assert not axis.in_position(end) and not axis.in_position(end + 0.009)
+    assert axis.in_position(end + 0.010)
