@@ -12,6 +12,8 @@ Method:
    straight edge this is exact under any symmetric blur; it averages noise over the window.
 3. Geometric circle fit (:func:`vision.calibration.fit_circle`) with outlier rejection, then
    one more pass with rays from the refined centre.
+4. A blur-aware photometric fit of the whole boundary annulus (:mod:`vision.disc_fit`) from
+   that estimate; if it fails, the step-3 circle is returned.
 
 Pixel convention: pixel (0, 0)'s centre is (0.0, 0.0), x right, y down.
 """
@@ -25,6 +27,7 @@ import numpy as np
 
 from vision._inputs import grey_image
 from vision.calibration import fit_circle
+from vision.disc_fit import fit_disc
 
 #: below this contrast (grey levels) between disc and background there is no disc
 MIN_CONTRAST = 20.0
@@ -143,4 +146,7 @@ def locate_disc(
         if float(np.sqrt(np.mean(res**2))) > 1.0:
             return None
         centre, radius = np.array([cx, cy]), r
+    fitted = fit_disc(fimg, (float(centre[0]), float(centre[1])), float(radius))
+    if fitted is not None:
+        return fitted
     return float(centre[0]), float(centre[1]), float(radius)
