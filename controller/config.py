@@ -361,6 +361,10 @@ class CycleConfig(ConfigModel):
 BacklashMode = Literal["off", "one_sided", "compensate"]
 
 
+def _one_sided() -> dict[str, BacklashMode]:
+    return {"x": "one_sided", "y": "one_sided", "theta": "one_sided"}
+
+
 class CompensationConfig(ConfigModel):
     """What the controller compensates ([compensation]); the module docstring gives units and
     meanings. Axis names of ``backlash`` are x, y, theta."""
@@ -368,8 +372,7 @@ class CompensationConfig(ConfigModel):
     settle_confirm: bool = False
     settle_confirm_level: Annotated[float, Field(gt=0, le=255)] = 3.0
     settle_confirm_max_grabs: Annotated[int, Field(ge=2, le=50)] = 5
-    backlash: dict[str, BacklashMode] = Field(
-        default_factory=lambda: {"x": "one_sided", "y": "one_sided", "theta": "one_sided"})
+    backlash: dict[str, BacklashMode] = Field(default_factory=_one_sided)
     backlash_overshoot_mm: Annotated[float, Field(gt=0, le=1)] = 0.02
     backlash_overshoot_deg: Annotated[float, Field(gt=0, le=5)] = 0.1
     drift_every_units: Annotated[int, Field(ge=0, le=1_000_000)] = 25
@@ -392,7 +395,7 @@ class CompensationConfig(ConfigModel):
 
     @field_validator("backlash")
     @classmethod
-    def _axes(cls, value: dict[str, str]) -> dict[str, str]:
+    def _axes(cls, value: dict[str, BacklashMode]) -> dict[str, BacklashMode]:
         unknown = sorted(set(value) - {"x", "y", "theta"})
         if unknown:
             raise ValueError(f"unknown axis {unknown[0]!r} (x, y, theta)")

@@ -91,3 +91,22 @@ class BacklashPlan:
         if cfg is None or cfg.mode != "compensate":
             return motor
         return motor - self.direction.get(name, 0) * cfg.play / 2.0
+
+
+def plan_from_config(modes: Mapping[str, str], overshoot_mm: float, overshoot_deg: float,
+                     play: Mapping[str, float]) -> tuple[BacklashPlan | None, list[str]]:
+    """The plan of ``[compensation] backlash`` (axis -> mode) with the calibration's measured
+    ``play`` (axis -> mm or deg); also the axes set to ``compensate`` that have no measured
+    play (the caller holds: recalibrate). None when every axis is ``off``."""
+    axes: dict[str, AxisBacklash] = {}
+    missing: list[str] = []
+    for name, mode in modes.items():
+        if mode == "off":
+            continue
+        overshoot = overshoot_deg if name == "theta" else overshoot_mm
+        measured = play.get(name)
+        if mode == "compensate" and measured is None:
+            missing.append(name)
+            continue
+        axes[name] = AxisBacklash(mode, overshoot, float(measured or 0.0))
+    return (BacklashPlan(axes) if axes else None), missing

@@ -106,6 +106,8 @@ class UnitState:
     site_pose: Pose | None = None
     place_target: tuple[float, float, float] | None = None  # head x, y mm, theta deg
     post_place: tuple[float, float, float] | None = None  # dx um, dy um, dangle deg
+    #: post-place feedback correction applied to the place target (dx um, dy um, dangle deg)
+    place_correction: tuple[float, float, float] = (0.0, 0.0, 0.0)
     outcome: UnitResult | None = None
     released: bool = False  # vacuum was switched off at place height (the die left the nozzle)
     unit_id: int | None = None  # journal row
@@ -126,6 +128,7 @@ class UnitState:
             "site_pose": self.site_pose.to_dict() if self.site_pose else None,
             "place_target": list(self.place_target) if self.place_target else None,
             "post_place": list(self.post_place) if self.post_place else None,
+            "place_correction": list(self.place_correction),
             "outcome": self.outcome,
             "step_times": dict(self.step_times),
             "motion_times": dict(self.motion_times),

@@ -40,12 +40,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from controller.cycle.context import CycleContext, Deadline, vision_errors
 from controller.cycle.model import CycleError, NozzleReference, Pose, UnitState
+from controller.cycle.settle import SettleConfirm, grab_settled
 from controller.die_vision import square_pose, wrap180
 from controller.vocabulary import FaultClass, UnitResult
 
@@ -62,10 +63,29 @@ def fold90(angle: float) -> float:
     return 45.0 if a == -45.0 else a
 
 
+class PlaceFeedbackLike(Protocol):
+    """Post-place feedback (:class:`controller.job.feedback.PlaceFeedback`): the correction
+    (dx um, dy um, dtheta deg) for the next place target, and each verify offset observed."""
+
+    def correction(self) -> tuple[float, float, float]: ...
+
+    def observe(self, offset: tuple[float, float, float],
+                applied: tuple[float, float, float]) -> Any: ...
+
+
 class Step:
-    """One state of the cycle; ``run`` returns an outcome that ends the unit, or None."""
+    """One state of the cycle; ``run`` returns an outcome that ends the unit, or None.
+
+    ``confirm`` (the locate steps): camera confirmation of settling before the frame is used
+    (:mod:`controller.cycle.settle`); ``feedback`` (move_to_place, verify): post-place
+    feedback (module doc of :mod:`controller.job.feedback`)."""
 
     name = ""
+
+    def __init__(self, confirm: SettleConfirm | None = None,
+                 feedback: PlaceFeedbackLike | None = None) -> None:
+        self.confirm = confirm
+        self.feedback = feedback
 
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
         raise NotImplementedError
@@ -86,7 +106,7 @@ class LocateDie(Step):
     name = "locate_die"
 
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
-        image = cx.grab(cx.top, deadline, self.name, "top")
+        image = grab_settled(cx, self.confirm, cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
         if cx.settings.overlap:
             # the frame is in: bring the nozzle over the mapped die while it is analysed
@@ -182,7 +202,7 @@ class MeasureOnNozzle(Step):
         theta = cx.motion.position("theta")
         hx, hy = cx.calibration.head_for_tip_at(axis[0], axis[1], theta)
         cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining())
-        image = cx.grab(cx.bottom, deadline, self.name, "bottom")
+        image = grab_settled(cx, self.confirm, cx.bottom, deadline, self.name, "bottom")
         hx, hy = cx.head()
         theta = cx.motion.position("theta")
 
@@ -264,7 +284,7 @@ class LocateSite(Step):
     name = "locate_site"
 
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
-        image = cx.grab(cx.top, deadline, self.name, "top")
+        image = grab_settled(cx, self.confirm, cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
         if cx.settings.overlap and unit.nozzle_offset is not None:
             # the frame is in: bring the die over the site's nominal cross while it is analysed
@@ -318,9 +338,13 @@ class MoveToPlace(Step):
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
         site = _need(unit.site_pose, self.name, "site pose")
         ox, oy, r = _need(unit.nozzle_offset, self.name, "nozzle offset")
-        theta = wrap180(site.angle - r)
+        cx_um, cy_um, c_deg = (self.feedback.correction() if self.feedback is not None
+                               else (0.0, 0.0, 0.0))
+        unit.place_correction = (cx_um, cy_um, c_deg)
+        theta = wrap180(site.angle + c_deg - r)
         dx, dy = _rot(theta, ox, oy)
-        hx, hy = cx.calibration.head_for_tip_at(site.x - dx, site.y - dy, theta)
+        tx, ty = site.x + cx_um / 1000.0, site.y + cy_um / 1000.0
+        hx, hy = cx.calibration.head_for_tip_at(tx - dx, ty - dy, theta)
         unit.place_target = (hx, hy, theta)
         cx.motion.move({"x": hx, "y": hy, "theta": theta}, self.name, deadline.remaining())
         _held(cx, unit, self.name)
@@ -369,8 +393,9 @@ class Verify(Step):
         site = _need(unit.site_pose, self.name, "site pose")
         hx, hy = cx.calibration.head_for_camera_at(site.x, site.y)
         cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining())
-        image = cx.grab(cx.top, deadline, self.name, "top")
+        image = grab_settled(cx, self.confirm, cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
+        feedback = self.feedback
 
         def measure() -> None:
             h, w = image.shape[:2]
@@ -386,6 +411,8 @@ class Verify(Step):
             angle = cx.calibration.top_angle(seen.angle)
             dx, dy, da = (x - site.x) * 1000.0, (y - site.y) * 1000.0, wrap180(angle - site.angle)
             unit.post_place = (dx, dy, da)
+            if feedback is not None:
+                feedback.observe((dx, dy, da), unit.place_correction)
             cx.observer.unit_verified(unit)
             tol_um = cx.settings.place_tolerance_mm * 1000.0
             tol_deg = cx.settings.place_tolerance_deg
@@ -410,5 +437,16 @@ DEFAULT_STEPS: tuple[Step, ...] = (
     MoveToDie(), LocateDie(), MoveToPick(), Pick(), MeasureOnNozzle(), MoveToSite(),
     LocateSite(), MoveToPlace(), Place(), Verify(),
 )
+
+
+def build_steps(confirm: SettleConfirm | None = None,
+                feedback: PlaceFeedbackLike | None = None) -> tuple[Step, ...]:
+    """The cycle's steps with settle confirmation on the grabbing steps and post-place
+    feedback on move_to_place and verify (either may be None: off)."""
+    return (
+        MoveToDie(), LocateDie(confirm), MoveToPick(), Pick(), MeasureOnNozzle(confirm),
+        MoveToSite(), LocateSite(confirm), MoveToPlace(feedback=feedback), Place(),
+        Verify(confirm, feedback),
+    )
 
 

@@ -16,6 +16,8 @@ from controller.config import StationConfig
 from controller.cycle import Cycle, CycleSettings, UnitState
 from controller.cycle.motion import AxisProfile, Motion
 from controller.die_vision import DieModel
+from controller.job.feedback import PlaceFeedback
+from controller.job.local_alignment import LocalAlignment
 from controller.job.recipe import Job
 from controller.job.unit_journal import JournalObserver
 from controller.job.wafer_map import WaferMapping
@@ -48,6 +50,9 @@ class JobContext:
     resume_from: str | None = None
     unit_extras: dict[str, dict[str, Any]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    #: compensations (built by the job runner from [compensation]; None: off)
+    feedback: PlaceFeedback | None = None
+    local: LocalAlignment | None = None
 
     @property
     def workdir(self) -> Path:

@@ -5,9 +5,11 @@ in um, dtheta in deg; :attr:`controller.cycle.model.UnitState.post_place`). What
 from die to die (a place bias growing with Z speed, the camera-to-nozzle offset drifting with
 temperature, the up-looking camera's own drift) shows as the mean of those offsets.
 :class:`PlaceFeedback` keeps an exponentially weighted moving average per axis of what each
-offset *would have been without the correction applied to that die* (the offset plus that
+offset *would have been without the correction applied to that die* (the offset minus that
 correction) and returns the next correction: minus that average, each axis bounded by
-``max_um`` / ``max_deg`` (a larger estimate is clipped, never followed blindly).
+``max_um`` / ``max_deg`` (a larger estimate is clipped, never followed blindly). The
+correction is added to the place target, so a die lands at target + correction + bias and
+its offset minus the correction it got is the bias.
 
 The same offsets feed an x̄ chart per axis (:class:`XbarChart`): subgroups of ``subgroup``
 consecutive offsets; the centre line is the target 0; sigma of a subgroup mean comes from the
@@ -149,6 +151,8 @@ class PlaceFeedback:
     charts: dict[str, XbarChart] = field(default_factory=dict)
     estimate: dict[str, float] = field(default_factory=dict)
     count: int = 0
+    #: SPC signals not yet dealt with (the job runner takes them with :meth:`take_signals`)
+    signals: list[SpcSignal] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -171,7 +175,8 @@ class PlaceFeedback:
                 applied: tuple[float, float, float]) -> SpcSignal | None:
         """One verify offset (dx um, dy um, dtheta deg) of a die placed with correction
         ``applied``; updates the estimate and the charts, returns an SPC signal if any."""
-        raw = {a: float(o) + float(c) for a, o, c in zip(AXES, offset, applied, strict=True)}
+        # the die landed at target + applied + bias: the bias is the offset minus the correction
+        raw = {a: float(o) - float(c) for a, o, c in zip(AXES, offset, applied, strict=True)}
         if not all(math.isfinite(v) for v in raw.values()):
             raise ValueError(f"post-place offset must be finite, got {offset} / {applied}")
         if not self.estimate:
@@ -186,7 +191,17 @@ class PlaceFeedback:
             if chart is not None:
                 found = chart.add(float(value))
                 signal = signal or found
+        if signal is not None:
+            self.signals.append(signal)
         return signal
+
+    def take_signals(self) -> list[SpcSignal]:
+        """The signals since the last call; the charts' run rules start over after one."""
+        out, self.signals = self.signals, []
+        if out:
+            for chart in self.charts.values():
+                chart.restart()
+        return out
 
     def to_dict(self) -> dict[str, object]:
         return {"estimate": dict(self.estimate), "correction": list(self.correction()),

@@ -24,9 +24,14 @@ from collections.abc import Callable
 import numpy as np
 
 from controller.cycle import Cycle, CycleContext, CycleError
+from controller.cycle.backlash import plan_from_config
+from controller.cycle.settle import SettleConfirm
+from controller.cycle.steps import build_steps
 from controller.job.acting import ActingRoutines
 from controller.job.context import JobContext
 from controller.job.fault_log import FaultLog
+from controller.job.feedback import make_feedback
+from controller.job.local_alignment import LocalAlignment
 from controller.job.magazine import WaferExchangeError, chuck_wafer, exchange
 from controller.job.mapping import WaferMapper, WaferMapRefusedError
 from controller.job.recipe import WaferMap
@@ -77,6 +82,32 @@ class JobRunner:
         self.hold_messages: list[tuple[FaultClass, str]] = []
         self.execute_s = 0.0
         self.load_first: WaferMap | None = None  # a magazine wafer to load before Execute
+        self.setup_compensation()
+
+    def setup_compensation(self) -> None:
+        """Backlash plan, settle confirmation, post-place feedback and local alignment from
+        ``[compensation]``; a ``compensate`` axis without a measured play holds at the start."""
+        ctx, comp = self.ctx, self.ctx.config.compensation
+        ctx.motion.time_scale = ctx.time_scale
+        ctx.motion.clock = self._clock
+        details = getattr(ctx.cal, "details", None) or {}
+        play = {str(k): float(v) for k, v in dict(details.get("backlash") or {}).items()}
+        plan, missing = plan_from_config(comp.backlash, comp.backlash_overshoot_mm,
+                                         comp.backlash_overshoot_deg, play)
+        ctx.motion.backlash = plan
+        if missing:
+            self.hold_messages.append((FaultClass.CALIBRATION_DRIFT, (
+                f"compensation.backlash: {', '.join(missing)} set to \"compensate\" but the "
+                "calibration has no measured backlash; recalibrate (chipcell calibrate) or "
+                "use \"one_sided\"")))
+        self.confirm = (SettleConfirm(comp.settle_confirm_level, comp.settle_confirm_max_grabs)
+                        if comp.settle_confirm else None)
+        if ctx.settings.verify_place and (comp.feedback or comp.spc):
+            ctx.feedback = make_feedback(comp.feedback_alpha, comp.feedback_max_um,
+                                         comp.feedback_max_deg, comp.feedback, comp.spc,
+                                         comp.spc_subgroup, comp.spc_baseline, comp.spc_rules)
+        ctx.local = LocalAlignment(comp.local_window, comp.local_radius_mm, comp.local_max_mm,
+                                   enabled=comp.local_alignment)
 
     # ---- the run -----------------------------------------------------------------------
     def serve(self) -> JobResult:
@@ -180,8 +211,8 @@ class JobRunner:
             except WaferMapRefusedError as exc:
                 self.hold_messages.append((FaultClass.WAFER_MAP, str(exc)))
                 return
-        ctx.cycle = Cycle(self.cycle_context(), gate=self.service.gate,
-                          on_deferred_fault=self.units.on_deferred_fault)
+        ctx.cycle = Cycle(self.cycle_context(), build_steps(self.confirm, ctx.feedback),
+                          gate=self.service.gate, on_deferred_fault=self.units.on_deferred_fault)
 
     def cycle_context(self) -> CycleContext:
         from vision import locate_cross
@@ -306,6 +337,8 @@ class JobRunner:
         ctx.mapping = None
         ctx.cycle = None
         self.units.not_found.clear()
+        if ctx.local is not None:
+            ctx.local.reset()
         self.ensure_models()
         if ctx.cycle is not None and reference is not None:
             ctx.cycle.cx.nozzle_reference = reference  # the same nozzle and up-looking camera

@@ -91,7 +91,9 @@ class UnitRunner:
             unit, start = ctx.current_unit, ctx.resume_from
             ctx.resume_from = None
             self.run_unit(unit, start)
+            self.learn_position(unit)
             self.check_map(unit)
+            self.check_spc(unit)
         for row, col in wafer.pick_order():
             if self.placed() >= job.die_count:
                 return False
@@ -100,6 +102,8 @@ class UnitRunner:
             if rec is not None and rec.result is not UnitResult.PENDING:
                 continue
             x, y = mapping.position(row, col)
+            if ctx.local is not None:  # local alignment: the recent dies' residuals
+                x, y = ctx.local.refine((x, y))
             common = {"wafer_id": wafer.wafer_id, "wafer_row": row, "wafer_col": col,
                       "expected_x_mm": x, "expected_y_mm": y}
             if (row, col) in wafer.bad or (row, col) in wafer.skip:
@@ -120,7 +124,9 @@ class UnitRunner:
             unit = UnitState(DieTarget(die_id, row, col, x, y), site, unit_id=unit_id)
             ctx.current_unit = unit
             self.run_unit(unit, None)
+            self.learn_position(unit)
             self.check_map(unit)
+            self.check_spc(unit)
         if self.placed() < job.die_count:
             ctx.journal.record_event("wafer_request", wafer.wafer_id,
                                      {"placed": self.placed(), "wanted": job.die_count})
@@ -128,6 +134,32 @@ class UnitRunner:
                     f"{job.die_count} placed: load a new wafer (wafer_request)")
             return True
         return False
+
+    def learn_position(self, unit: UnitState) -> None:
+        """Local alignment learns where the unit's die was found against the wafer map."""
+        ctx = self.ctx
+        if ctx.local is None or ctx.mapping is None or unit.die_pose is None:
+            return
+        mapped = ctx.mapping.position(unit.die.row, unit.die.col)
+        ctx.local.observe(mapped, (unit.die_pose.x, unit.die_pose.y))
+
+    def check_spc(self, unit: UnitState) -> None:
+        """Hold with the rule named when the post-place x-bar chart signals (the feedback
+        module doc); Unhold goes on with the chart's run rules started over."""
+        feedback = self.ctx.feedback
+        if feedback is None:
+            return
+        signals = feedback.take_signals()
+        if not signals:
+            return
+        message = signals[0].message()
+        self.ctx.journal.record_event("spc_signal", unit.die.die_id, {
+            "axis": signals[0].axis, "rule": signals[0].rule, "mean": signals[0].mean,
+            "sigma": signals[0].sigma, "subgroup": signals[0].subgroup,
+            "feedback": feedback.to_dict()})
+        self.faults.record(FaultClass.PLACE_VERIFY, message, unit=unit, action="hold")
+        self.service.command(Command.HOLD, message)
+        self.service.gate("spc")
 
     def check_map(self, unit: UnitState) -> None:
         """Hold when the wafer map and vision disagree on too many dies (module doc)."""
