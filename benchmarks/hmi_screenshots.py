@@ -230,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demo-out", default=None,
                    help="the demo's --out folder (default: a temporary one); a valid "
                    "calibration.json there is reused, as chipcell demo does")
+    p.add_argument("--profile", default="ideal", choices=("ideal", "realistic", "harsh"),
+                   help="the demo's simulator profile (default ideal)")
     args = p.parse_args(argv)
     missing = browser_missing()
     if missing:
@@ -238,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     from selenium.webdriver.common.by import By
 
     with tempfile.TemporaryDirectory(prefix="hmi-shots-") as tmp:
-        demo = Demo(Path(args.demo_out or tmp))
+        demo = Demo(Path(args.demo_out or tmp), "--profile", args.profile)
         driver = make_driver()
         try:
             driver.get(demo.url + "/")

@@ -1,5 +1,6 @@
 """The operator HMI in a real headless Chromium (Debian chromium + chromium-driver, Selenium),
-against a running ``chipcell demo --time-scale 10 --no-progress`` started as a subprocess.
+against a running ``chipcell demo --time-scale 10 --no-progress --profile ideal`` started as
+a subprocess (the ideal simulator: no error model holds the station by itself).
 
 The page is loaded; the state shown changes to Execute; Hold is pressed in the page and the
 station holds (read through ``/status`` with urllib, not through the browser); Unhold is
@@ -30,7 +31,7 @@ pytestmark = pytest.mark.skipif(browser_missing() is not None,
 def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
     from selenium.webdriver.common.by import By
 
-    demo = Demo(tmp_path / "demo")
+    demo = Demo(tmp_path / "demo", "--profile", "ideal")  # the HMI is under test, not accuracy
     driver = make_driver()
     try:
         driver.get(demo.url + "/")

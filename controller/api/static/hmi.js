@@ -201,7 +201,12 @@ async function streamEvents() {
 }
 function onEvent(kind, doc) {
   if (kind === "status") renderStatus(doc.data);
-  else if (kind === "state") loadStatus();
+  else if (kind === "state") {  // show the new state at once, then read the rest
+    const st = $("state");
+    st.textContent = doc.data.target;
+    st.className = "pill s-" + doc.data.target;
+    loadStatus();
+  }
   else if (kind === "counters" && status) { status.counters = doc.data; renderStatus(status); soon(); }
   else if (kind === "unit" || kind === "fault" || kind === "event") { soon(); if (kind === "fault") loadStatus(); }
 }
