@@ -63,7 +63,7 @@ from typing import Any
 
 from asyncua import Server, ua
 from asyncua.common.node import Node
-from asyncua.common.structures104 import new_struct, new_struct_field
+from asyncua.common.structures104 import load_custom_struct, new_struct, new_struct_field
 from asyncua.crypto.permission_rules import PermissionRuleset, User, UserRole
 
 from controller.line.opcua_config import OpcUaConfig, OpcUaConfigError, endpoint_host_port
@@ -469,9 +469,7 @@ class OpcUaServer:
         for name, fields in defs.items():
             node, _encodings = await new_struct(server, ns, name, fields)
             self._struct_ids[name] = node.nodeid
-        classes = await server.load_data_type_definitions()
-        for name in defs:
-            self._structs[name] = classes[name]
+            self._structs[name] = await load_custom_struct(node)  # only ours: cheap
 
     # ---- methods -------------------------------------------------------------------------
     def _method(self, command: Command) -> Callable[..., Any]:

@@ -119,6 +119,8 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
             device_type=secsgem.common.DeviceType.EQUIPMENT, session_id=config.device_id,
             establish_communication_timeout=config.establish_communication_timeout_s,
             t3=config.reply_timeout_s)
+        # before the base class: its control state model may report an event at once
+        self._outbox: queue.Queue[Any] = queue.Queue()
         super().__init__(settings, initial_control_state=_INITIAL[config.initial_control_state],
                          initial_online_control_state=config.online_substate.upper())
         self.config = config
@@ -129,7 +131,6 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         self.selected_ppid = ""
         self._mapper = EventMapper()
         self._tracker = AlarmTracker()
-        self._outbox: queue.Queue[Any] = queue.Queue()
         self._sender: threading.Thread | None = None
         self._unsubscribe: Callable[[], None] | None = None
         self._dataid = 0
@@ -200,9 +201,9 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
             self._unsubscribe = None
         if self._sender is not None:
             self._outbox.put(_STOP)
+            stop_secsgem_threads(self)  # what is still queued is dropped: not communicating
             self._sender.join(self.config.reply_timeout_s + 5.0)
             self._sender = None
-            stop_secsgem_threads(self)
 
     # ---- station events -> host ----------------------------------------------------------
     def _on_station_event(self, event: StationEvent) -> None:

@@ -14,7 +14,7 @@
     online_substate = "remote"   # "remote" or "local": where ONLINE lands; remote commands
                                  #   (S2F41) are refused in local
     establish_communication_timeout_s = 10   # S1F13 retry interval (EC 1, 10..120 s)
-    reply_timeout_s = 45.0  # T3: how long the equipment waits for a reply (EC 3, 1..120 s)
+    reply_timeout_s = 45.0  # T3: how long the equipment waits for a host reply (1..120 s)
     alarms_enabled = true   # S5F1 alarm reports enabled at start (the host changes it: S5F3)
     recipes = ""            # folder of process programs (job.toml files, PPID = file stem)
                             #   for S7F3 / S7F5 / S7F19; "" = no process program storage

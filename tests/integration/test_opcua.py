@@ -27,6 +27,7 @@ from typing import Any
 import pytest
 from asyncua import Client, ua
 from asyncua.common.node import Node
+from asyncua.common.structures104 import load_custom_struct
 from asyncua.crypto import security_policies
 from asyncua.crypto.cert_gen import setup_self_signed_certificate
 from cryptography.x509.oid import ExtendedKeyUsageOID
@@ -89,10 +90,12 @@ class PackML:
 
     async def find(self, structures: bool = True) -> None:
         c = self.client
-        if structures:  # the PackML count and alarm structures
-            await c.load_data_type_definitions()
         p = await c.get_namespace_index(NS_PACKML)
         self.p = p
+        if structures:  # decode the PackML count and alarm structures (just those two)
+            for name in ("PackMLCountDataType", "PackMLAlarmDataType"):
+                await load_custom_struct(await c.nodes.base_structure_type.get_child(
+                    [f"{p}:{name}"]))
         folder = await c.nodes.objects.get_child([f"{p}:PackMLObjects"])
         (self.root,) = await folder.get_children()
         self.status = await self.root.get_child([f"{p}:Status"])
