@@ -53,6 +53,8 @@ class JobContext:
     #: compensations (built by the job runner from [compensation]; None: off)
     feedback: PlaceFeedback | None = None
     local: LocalAlignment | None = None
+    #: called between units (the job runner's drift check); None: nothing
+    between_units: Callable[[], None] | None = None
 
     @property
     def workdir(self) -> Path:

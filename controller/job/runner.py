@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable
 
@@ -29,6 +30,12 @@ from controller.cycle.settle import SettleConfirm
 from controller.cycle.steps import build_steps
 from controller.job.acting import ActingRoutines
 from controller.job.context import JobContext
+from controller.job.drift import (
+    DriftCheckError,
+    DriftCorrectedCalibration,
+    DriftMonitor,
+    measure_drift,
+)
 from controller.job.fault_log import FaultLog
 from controller.job.feedback import make_feedback
 from controller.job.local_alignment import LocalAlignment
@@ -108,6 +115,76 @@ class JobRunner:
                                          comp.spc_subgroup, comp.spc_baseline, comp.spc_rules)
         ctx.local = LocalAlignment(comp.local_window, comp.local_radius_mm, comp.local_max_mm,
                                    enabled=comp.local_alignment)
+        self.drift: DriftMonitor | None = None
+        if not ctx.cal.nominal and (comp.drift_every_units or comp.drift_every_s
+                                    or comp.drift_temperature_k):
+            ctx.cal = DriftCorrectedCalibration(ctx.cal)
+            self.drift = DriftMonitor(comp.drift_every_units, comp.drift_every_s,
+                                      comp.drift_temperature_k, self._clock, ctx.time_scale)
+            ctx.between_units = self.drift_check
+
+    def drift_check(self) -> None:
+        """A drift check when one is due (:mod:`controller.job.drift`): the shifts applied
+        live and journaled; beyond ``[compensation] drift_limit_mm``, or a mark not found,
+        Hold with "recalibrate" (Unhold checks again)."""
+        from controller.calibration import find_cross, tip_finder
+
+        ctx, monitor, cal = self.ctx, self.drift, self.ctx.cal
+        if monitor is None or not isinstance(cal, DriftCorrectedCalibration):
+            return
+        temperature = self.read_temperature()
+        while True:
+            reason = monitor.due(self.units.placed(), temperature)
+            if reason is None:
+                return
+            t0 = self._clock()
+            w, h = ctx.config.geometry.bottom_image_size
+            centre = ((w - 1) / 2.0, (h - 1) / 2.0)
+            bottom = ctx.station.cameras.get("bottom")
+            try:
+                found = measure_drift(
+                    ctx.motion, ctx.station.cameras["top"], bottom, cal,
+                    centre if bottom is not None else None, find_cross,
+                    tip_finder(ctx.config.geometry) if bottom is not None else None,
+                    ctx.settings.timeout("move_to_die"), ctx.settings.grab_timeout)
+            except DriftCheckError as exc:
+                message = f"{exc}; recalibrate (chipcell calibrate), then Unhold"
+            else:
+                monitor.checked(self.units.placed(), temperature)
+                top, bottom_mm = found.top, found.bottom or cal.bottom_mm
+                total = max(math.hypot(*top), math.hypot(*bottom_mm))
+                limit = ctx.config.compensation.drift_limit_mm
+                data = {"reason": reason, "top_mm": list(top), "bottom_mm": list(bottom_mm),
+                        "previous_top_mm": list(cal.top_mm),
+                        "previous_bottom_mm": list(cal.bottom_mm), "temperature_c": temperature,
+                        "seconds": (self._clock() - t0) * ctx.time_scale,
+                        "applied": total <= limit}
+                ctx.journal.record_event("drift_update", data=data)
+                if total <= limit:
+                    cal.top_mm, cal.bottom_mm = top, bottom_mm
+                    return
+                message = (f"drift check: {total * 1000:.1f} um since calibration (top camera "
+                           f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
+                           f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
+                           f"the {limit * 1000:g} um limit: recalibrate (chipcell calibrate)")
+            self.faults.record(FaultClass.CALIBRATION_DRIFT, message, action="hold")
+            self.service.command(Command.HOLD, message)
+            self.service.gate("drift_check")
+            monitor.time_at_check = None  # check again after Unhold
+            temperature = self.read_temperature()
+
+    def read_temperature(self) -> float | None:
+        """The IO board's TEMP_C, or None when it has none or cannot be read."""
+        if not self.ctx.config.compensation.drift_temperature_k:
+            return None
+        reader = getattr(self.ctx.station.io, "temperature_c", None)
+        if reader is None:
+            return None
+        try:
+            return float(reader())
+        except DriverError as exc:
+            log.info("temperature not read: %s", exc)
+            return None
 
     # ---- the run -----------------------------------------------------------------------
     def serve(self) -> JobResult:

@@ -114,6 +114,8 @@ class UnitRunner:
                                         reason="wafer map" if by_map else "recipe", **common)
                 continue
             self.service.gate("unit")
+            if ctx.between_units is not None:
+                ctx.between_units()  # e.g. a drift check (Z up, no die on the nozzle)
             try:
                 site = self.sites.next_site()
             except NoSiteError as exc:
