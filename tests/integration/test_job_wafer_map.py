@@ -16,10 +16,14 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from controller.config import MappingConfig
+import pytest
+
+from controller.config import MappingConfig, StationConfig
+from controller.demo.ready import sim_mapping
 from controller.job.maps import BinClass, DieMap, read_map, write_e142, write_sinf
 from controller.job.recipe import parse_job
 from controller.job.run import run_job
+from drivers.config import DriversConfig
 from tests.integration.job_support import (
     TIME_SCALE,
     check_accounting,
@@ -35,6 +39,17 @@ ROWS = COLS = 8
 PITCH = 1.2
 ORIGIN = (60.0, 140.0)  # nominal centre of die (row 0, col 0): rows go -y, cols go +x
 ELECTRICAL_FAILS = {(0, 4), (1, 5)}  # good to vision, bad on the map; the job reaches both
+
+
+def sim_config(folder: Path, ready: dict[str, Any]) -> StationConfig:
+    """The station config for a running sim with the drives' communication watchdogs at 2 s
+    (not 0.5 s): these tests are about maps and messages, and a loaded 2-core machine stalls
+    the sim's replies long enough to trip the shorter watchdog now and then."""
+    data = sim_mapping(ready)
+    for axis in data["axes"].values():
+        axis["watchdog_s"] = 2.0
+    return dataclasses.replace(station_config(folder, ready),
+                               drivers=DriversConfig.from_mapping(data))
 
 
 def prober_map(path: Path, bad: set[tuple[int, int]], origin: str, axes: str) -> DieMap:
@@ -67,7 +82,7 @@ def test_a_map_driven_job_skips_exactly_the_maps_bad_dies(tmp_path: Path) -> Non
                    tmp_path / "W1.xml")
         job = map_job(tmp_path, "W1.xml", 8, (ORIGIN[0], ORIGIN[1] - (ROWS - 1) * PITCH))
         assert job.wafer.bad == map_bad and job.wafer.origin_mm == ORIGIN
-        config = station_config(tmp_path, sim.ready)
+        config = sim_config(tmp_path, sim.ready)
         result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
                          operator_timeout_s=5.0, api=False, progress=False,
                          nominal=True)
@@ -124,7 +139,7 @@ def test_a_map_that_vision_contradicts_holds_the_station(tmp_path: Path) -> None
         job = map_job(tmp_path, "W1.sinf", 12, ORIGIN,
                       reference_dies=[[0, 0], [0, 7], [7, 0], [7, 7]])
         assert not job.wafer.bad
-        config = station_config(tmp_path, sim.ready)
+        config = sim_config(tmp_path, sim.ready)
         config = dataclasses.replace(config, mapping=MappingConfig(
             **{**config.mapping.model_dump(), "max_map_mismatches": 0}))
         result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
@@ -137,3 +152,49 @@ def test_a_map_that_vision_contradicts_holds_the_station(tmp_path: Path) -> None
     assert "max_map_mismatches" in faults[0]["message"]
     units = journal_units(config.journal_path)
     assert [u["result"] for u in units if u["die_id"] == faults[0]["die_id"]] == ["skipped_bad"]
+
+
+def _usable(truth: dict[str, Any], wafer: str) -> list[tuple[int, int]]:
+    """Cells of ``wafer`` neither inked nor missing in the sim, in serpentine order."""
+    fine = {(d["row"], d["col"]) for d in truth["dies"]
+            if d.get("wafer", "W1") == wafer and not d["bad"] and not d["missing"]}
+    order = [(r, c) for r in range(ROWS)
+             for c in (range(COLS) if r % 2 == 0 else reversed(range(COLS)))]
+    return [cell for cell in order if cell in fine]
+
+
+@pytest.mark.slow
+def test_a_magazine_job_takes_each_wafers_own_map(tmp_path: Path) -> None:
+    """Two wafers in the sim's magazine, one E142 map each (``[wafer] maps``): each map
+    leaves 3 good dies; a 5-die job places W1's 3, loads W2 and places 2 of its 3."""
+    conf = tmp_path / "sim.toml"
+    conf.write_text("[world.magazine]\nwafers = 2\nload_time = 1.0\nunload_time = 1.0\n")
+    with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, "--config", str(conf),
+                    truth=True) as sim:
+        before = sim.truth()
+        good = {w: set(_usable(before, w)[1:4]) for w in ("W1", "W2")}  # (0, 0) is taught
+        for w in ("W1", "W2"):
+            m = prober_map(tmp_path / f"{w}.xml", set(), "UpperLeft", "DownRight")
+            bins = tuple(tuple("01" if (r, c) in good[w] else "0B" for c in range(COLS))
+                         for r in range(ROWS))
+            write_e142(dataclasses.replace(m, wafer_id=w, bins=bins), tmp_path / f"{w}.xml")
+        data = job_data(5)
+        data["wafer"] = {"maps": ["W1.xml", "W2.xml"], "origin_mm": list(ORIGIN)}
+        job = parse_job(data, tmp_path, source=tmp_path / "job.toml")
+        assert [w.wafer_id for w in job.wafers] == ["W1", "W2"]
+        config = sim_config(tmp_path, sim.ready)
+        result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
+                         operator_timeout_s=5.0, api=False, progress=False, nominal=True)
+        truth = sim.truth()
+    assert result.status == "complete", result.message
+    units = journal_units(config.journal_path)
+    placed = {(u["wafer_id"], u["wafer_row"], u["wafer_col"]) for u in units
+              if u["result"] == "placed"}
+    assert {(w, r, c) for w, r, c in placed if w == "W1"} == {("W1", *c) for c in good["W1"]}
+    assert len([p for p in placed if p[0] == "W2"]) == 2
+    assert all((r, c) in good[w] for w, r, c in placed)
+    moved = {(d["wafer"], d["row"], d["col"]) for d in truth["dies"] if d["state"] != "on_wafer"}
+    assert moved == placed  # no die a map called bad left its wafer
+    for w in ("W1", "W2"):
+        out = read_map(tmp_path / "exports" / f"{job.job_id}-{w}.xml")
+        assert sum(code == "01" for row in out.bins for code in row) == (3 if w == "W1" else 2)

@@ -28,12 +28,15 @@ from typing import Any
 import paho.mqtt.client as paho
 import pytest
 
+from controller.config import StationConfig
+from controller.demo.ready import sim_mapping
 from controller.job.run import run_job
 from controller.journal import Journal
 from controller.line.mqtt import MqttPublisher, start_mqtt
 from controller.line.mqtt_config import MqttConfig
 from controller.station.access import StationAccess
 from controller.station.states import StateMachine
+from drivers.config import DriversConfig
 from tests.integration.job_support import (
     TIME_SCALE,
     job_with,
@@ -147,6 +150,17 @@ class Subscriber:
         # paho closes its socket pair only when the client is collected: drop it here, so a
         # failed test's traceback (which keeps this object) does not keep the sockets open
         del self.client
+
+
+def sim_config(folder: Path, ready: dict[str, Any]) -> StationConfig:
+    """The station config for a running sim with the drives' communication watchdogs at 2 s
+    (not 0.5 s): these tests are about maps and messages, and a loaded 2-core machine stalls
+    the sim's replies long enough to trip the shorter watchdog now and then."""
+    data = sim_mapping(ready)
+    for axis in data["axes"].values():
+        axis["watchdog_s"] = 2.0
+    return dataclasses.replace(station_config(folder, ready),
+                               drivers=DriversConfig.from_mapping(data))
 
 
 def unit_ids(messages: list[dict[str, Any]]) -> list[int]:
@@ -291,7 +305,7 @@ def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
     try:
         assert sub.subscribed.wait(10)
         with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
-            config = station_config(tmp_path, sim.ready)
+            config = sim_config(tmp_path, sim.ready)
             config = dataclasses.replace(config, mqtt=mqtt_config(broker.port))
             journal_path = config.journal_path
             killer.start()
