@@ -89,14 +89,14 @@ class DieMap:
     rows: int
     cols: int
     bins: tuple[tuple[str | None, ...], ...]
-    classes: Mapping[str, BinClass]
+    classes: Mapping[str, BinClass] = field(hash=False)
     reference_dies: tuple[RowCol, ...] = ()
     pitch_mm: tuple[float, float] | None = None
     origin_location: str = "UpperLeft"
     axis_direction: str = "DownRight"
     orientation_deg: int = 0
     null_bin: str = "FF"
-    descriptions: Mapping[str, str] = field(default_factory=dict)
+    descriptions: Mapping[str, str] = field(default_factory=dict, hash=False)
 
     def bin_class(self, row: int, col: int) -> BinClass:
         """The class of cell (row, col); a cell without a die is ``skip``."""

@@ -504,3 +504,9 @@ def test_bad_magazine_map_recipes_are_refused(tmp_path: Path, wafer: dict[str, A
     with pytest.raises(RecipeError) as info:
         parse_job(data, tmp_path)
     assert needle in str(info.value), info.value
+
+
+def test_a_wafer_from_a_map_is_hashable_like_any_other(tmp_path: Path) -> None:
+    _eight_by_eight(tmp_path / "W7.xml", {(1, 1)})
+    wafer = _parse(tmp_path).wafer
+    assert {wafer: 1}[wafer] == 1  # frozen dataclasses get used as keys
