@@ -80,7 +80,7 @@ Sections (all optional except ``[station]``; defaults shown)::
     local_max_mm = 0.15               #   a residual beyond this is not learned from
     feedback = true                   # post-place feedback: EWMA of the verify offsets,
     feedback_alpha = 0.2              #   weight of the newest one
-    feedback_max_um = 10.0            #   bound of the x / y correction
+    feedback_max_um = 15.0            #   bound of the x / y correction
     feedback_max_deg = 0.1            #   bound of the theta correction
     spc = true                        # x-bar chart per axis of the verify offsets; a Western
     spc_subgroup = 5                  #   Electric rule broken holds the station, rule named
@@ -385,8 +385,8 @@ class CompensationConfig(ConfigModel):
     local_max_mm: Annotated[float, Field(gt=0, le=5)] = 0.15
     feedback: bool = True
     feedback_alpha: Annotated[float, Field(gt=0, le=1)] = 0.2
-    feedback_max_um: Annotated[float, Field(ge=0, le=1000)] = 10.0
-    feedback_max_deg: Annotated[float, Field(ge=0, le=10)] = 0.1
+    feedback_max_um: Annotated[float, Field(ge=0, le=1000)] = 15.0
+    feedback_max_deg: Annotated[float, Field(ge=0, le=10)] = 0.3
     spc: bool = True
     spc_subgroup: Annotated[int, Field(ge=2, le=50)] = 5
     spc_baseline: Annotated[int, Field(ge=1, le=1000)] = 10

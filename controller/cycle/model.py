@@ -175,7 +175,21 @@ class NozzleReference:
     u: float
     v: float
     angle: float
-    #: pick estimate minus up-looking reading for the reference die (nozzle frame mm, deg)
+    #: pick estimate minus up-looking reading (nozzle frame mm, deg): the mean over the first
+    #: ``BIAS_DIES`` dies measured (one die's top-camera reading alone carried its own angle
+    #: error, and its pick slip, into every later die: the theta bias of issue 11)
     bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    samples: list[tuple[float, float, float]] = field(default_factory=list)
+
+    BIAS_DIES = 10
+
+    def learn(self, sample: tuple[float, float, float]) -> None:
+        """Add one die's pick-minus-reading sample while fewer than ``BIAS_DIES`` are in."""
+        if len(self.samples) >= self.BIAS_DIES:
+            return
+        self.samples.append(sample)
+        n = float(len(self.samples))
+        self.bias = (sum(s[0] for s in self.samples) / n, sum(s[1] for s in self.samples) / n,
+                     sum(s[2] for s in self.samples) / n)
 
 
