@@ -1093,6 +1093,14 @@ class Journal:
         )
         return {"pending": int(rows[0]["pending"] or 0), "sent": int(rows[0]["sent"] or 0)}
 
+    def outbox_prune(self, older_than_s: float) -> int:
+        """Delete delivered messages sent more than ``older_than_s`` s ago (undelivered ones
+        always stay); returns how many went."""
+        with self._write() as conn:
+            cur = conn.execute("DELETE FROM outbox WHERE sent IS NOT NULL AND sent < ?",
+                               (self._clock() - float(older_than_s),))
+            return int(cur.rowcount)
+
     def outbox_has(self, msg_id: str) -> bool:
         """Whether ``msg_id`` is in the outbox (sent or not)."""
         return bool(self._read("SELECT 1 FROM outbox WHERE msg_id=? LIMIT 1", (msg_id,)))

@@ -25,7 +25,8 @@ publishes everything still unacknowledged again, then goes on; at shutdown it ke
 that has no message yet is added (a controller killed between the unit's commit and its
 outbox write loses nothing). The result
 is at-least-once delivery: after a lost PUBACK, a reconnect or a restart a message can arrive
-twice, with the same id; de-duplicated by id, every unit arrives exactly once.
+twice, with the same id; de-duplicated by id, every unit arrives exactly once. Delivered
+messages stay in the outbox for a week (:data:`OUTBOX_KEEP_S`), then go at the next start.
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ __all__ = ["MqttPublisher", "MqttStartError", "start_mqtt", "unit_message_id"]
 log = logging.getLogger(__name__)
 
 _BATCH = 50  # messages in flight at most
+#: delivered messages are kept this long in the outbox (s), then pruned at the next start
+OUTBOX_KEEP_S = 7 * 24 * 3600.0
 _RESEND_S = 10.0  # a message unacknowledged this long on one connection is published again
 
 
@@ -318,6 +321,7 @@ def start_mqtt(config: MqttConfig, access: StationAccess, say: Callable[[str], N
     if journal is None:
         raise MqttStartError("mqtt: the publisher needs the job journal (its outbox)")
     publisher = MqttPublisher(config, journal, station_id)
+    journal.outbox_prune(OUTBOX_KEEP_S)
     added = publisher.add_missing_units()
     unsubscribe = access.subscribe(publisher.handle)
     publisher.start()

@@ -233,6 +233,10 @@ def test_units_wait_in_the_outbox_while_the_broker_is_away_and_after_a_restart(
             close()
         assert unit_ids(sub.of_kind("unit")) == sorted(placed)
         assert journal.outbox_counts() == {"pending": 0, "sent": 10}
+        assert journal.outbox_prune(3600.0) == 0  # delivered just now: kept
+        journal.outbox_add("st1/J1/unit/999", f"{PREFIX}/st1/unit", "{}")  # never delivered
+        assert journal.outbox_prune(0.0) == 10
+        assert journal.outbox_counts() == {"pending": 1, "sent": 0}
         m = sub.of_kind("unit")[0]
         assert m["topic"] == f"{PREFIX}/st1/unit" and m["station"] == "st1" and m["job"] == "J1"
         assert m["id"] == f"st1/J1/unit/{m['unit']['unit_id']}"
