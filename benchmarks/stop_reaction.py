@@ -21,7 +21,8 @@ Cases (each against a fresh ``chipcell-sim`` at time scale 1, so machine time = 
 - ``sigkill``, ``sigstop``: a ``chipcell run`` subprocess killed / stopped mid-move (X
   commanded at ``--slow-mm-s`` so the move outlasts the watchdog); the drives' communication
   watchdogs stop them: the figure is the signal -> X ``stop`` (kind ``watchdog``). The
-  watchdog is 0.5 s (``[drivers.axes.*] watchdog_s``).
+  watchdog is 0.5 s for these trials (``[drivers.axes.*] watchdog_s``, a real station's
+  default; the simulator's own station config uses 1.0 s).
 - ``sigterm``: likewise with SIGTERM; the controller's own make-safe quick-stops the drives.
 
 Per case: ``stop`` = cause -> the ``stop`` event on X, ``rest`` = cause -> X at standstill
@@ -552,7 +553,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for i in range(args.process_trials):
                 try:
                     trial = run_process_trial(root / f"{name}-{i}", sig,
-                                              xy_mm_s=args.slow_mm_s)
+                                              xy_mm_s=args.slow_mm_s, watchdog_s=0.5)
                 except (TimeoutError, RuntimeError) as exc:  # the next trial may work
                     failed.append(f"{name} trial {i + 1}: {str(exc)[-500:]}")
                     say(failed[-1])

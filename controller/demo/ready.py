@@ -56,7 +56,10 @@ MACHINE_AXES: dict[str, dict[str, Any]] = {
 }
 
 
-SIM_WATCHDOG_S = 0.5  # s, every axis of the sim's machine
+#: s, every axis of the sim's machine: twice a real station's default (0.5 s), as a simulator
+#: shares its machine with the controller and the test tools, and a starved 2-core machine
+#: tripped 0.5 s now and then with nothing wrong
+SIM_WATCHDOG_S = 1.0
 SIM_HEARTBEAT_S = 0.1  # s, the controller's CANopen heartbeat against the sim
 
 

@@ -27,7 +27,7 @@ from controller.config import load_station_config
 from drivers.protocol.az_map import ALARM_COMM_TIMEOUT
 from tests.integration.job_support import DEFAULT_STATION
 
-WATCHDOG_MS = 500.0  # [drivers.axes.*] watchdog_s of the packaged station.toml
+WATCHDOG_MS = 500.0  # [drivers.axes.*] watchdog_s these trials run with (a real station's default)
 MARGIN_MS = 250.0  # the signal's delivery and a loaded 2-core machine
 XY_MM_S = 100.0
 
@@ -49,7 +49,8 @@ def _check_die_held(trial: ProcessTrial) -> None:
 
 def test_sigterm_mid_move_the_controller_stops_the_drives_raises_z_and_keeps_the_die(
         tmp_path: Path) -> None:
-    trial = run_process_trial(tmp_path, signal.SIGTERM, xy_mm_s=XY_MM_S)
+    trial = run_process_trial(tmp_path, signal.SIGTERM, xy_mm_s=XY_MM_S,
+                              watchdog_s=WATCHDOG_MS / 1000.0)
     r = trial.reaction
     print(r.describe())
     assert trial.returncode == 128 + signal.SIGTERM, trial.output[-3000:]
@@ -68,7 +69,7 @@ def test_sigterm_mid_move_the_controller_stops_the_drives_raises_z_and_keeps_the
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["sigkill", "sigstop"])
 def test_a_killed_or_stalled_controller_is_stopped_by_the_drive_watchdogs(
         tmp_path: Path, sig: signal.Signals) -> None:
-    trial = run_process_trial(tmp_path, sig, xy_mm_s=XY_MM_S)
+    trial = run_process_trial(tmp_path, sig, xy_mm_s=XY_MM_S, watchdog_s=WATCHDOG_MS / 1000.0)
     r = trial.reaction
     print(r.describe())
     if sig is signal.SIGSTOP:

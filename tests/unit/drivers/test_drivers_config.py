@@ -11,7 +11,7 @@ from typing import Any
 import pydantic
 import pytest
 
-from controller.demo.ready import sim_drivers, sim_mapping
+from controller.demo.ready import SIM_WATCHDOG_S, sim_drivers, sim_mapping
 from drivers.config import DriversConfig
 from drivers.errors import DriverConfigError, StationConnectError
 from drivers.protocol.az_map import ORIENTAL_AZ
@@ -124,7 +124,7 @@ def test_watchdog_and_heartbeat_defaults() -> None:
 def test_sim_drivers_arms_every_watchdog() -> None:
     for modbus, can in (("tcp", "socketcand"), ("rtu", "slcan")):
         cfg = sim_drivers(READY, modbus=modbus, can=can)
-        assert {a.watchdog_s for a in cfg.axes.values()} == {0.5}
+        assert {a.watchdog_s for a in cfg.axes.values()} == {SIM_WATCHDOG_S} == {1.0}
         assert cfg.can.heartbeat_s == 0.1 and cfg.can.master_node_id == 127
 
 
