@@ -244,7 +244,12 @@ async function pollCamera(name) {
 }
 function startCameras() {
   for (const name of ["top", "bottom"]) {
-    const tick = async () => { await pollCamera(name); setTimeout(tick, 125); };
+    // 8 refreshes a second while the Cameras page is shown, one a second otherwise
+    const tick = async () => {
+      await pollCamera(name);
+      const shown = $("page-cameras").classList.contains("active") && !document.hidden;
+      setTimeout(tick, shown ? 125 : 1000);
+    };
     tick();
   }
 }
