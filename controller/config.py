@@ -81,7 +81,7 @@ Sections (all optional except ``[station]``; defaults shown)::
     feedback = true                   # post-place feedback: EWMA of the verify offsets,
     feedback_alpha = 0.2              #   weight of the newest one
     feedback_max_um = 15.0            #   bound of the x / y correction
-    feedback_max_deg = 0.1            #   bound of the theta correction
+    feedback_max_deg = 0.3            #   bound of the theta correction
     spc = true                        # x-bar chart per axis of the verify offsets; a Western
     spc_subgroup = 5                  #   Electric rule broken holds the station, rule named
     spc_baseline = 10                 #   subgroups that set sigma

@@ -175,21 +175,22 @@ class NozzleReference:
     u: float
     v: float
     angle: float
-    #: pick estimate minus up-looking reading (nozzle frame mm, deg): the mean over the first
-    #: ``BIAS_DIES`` dies measured (one die's top-camera reading alone carried its own angle
-    #: error, and its pick slip, into every later die: the theta bias of issue 11)
+    #: correction added to the up-looking reading (nozzle frame mm, deg). x, y stay 0: that
+    #: camera's readings are absolute, tied to the top camera by the calibration's reticle, and
+    #: see the die's shift at pick. Theta is anchored to the top camera's pick estimates: the
+    #: mean of (estimate - reading) over the dies measured *before* this one, up to
+    #: ``BIAS_DIES`` (anchoring on the first die alone carried its own angle error and pick
+    #: slip into every later die: the theta bias of issue 11; the first die uses the reading)
     bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    samples: list[tuple[float, float, float]] = field(default_factory=list)
+    samples: list[float] = field(default_factory=list)
 
     BIAS_DIES = 10
 
-    def learn(self, sample: tuple[float, float, float]) -> None:
-        """Add one die's pick-minus-reading sample while fewer than ``BIAS_DIES`` are in."""
+    def learn(self, theta_sample: float) -> None:
+        """Add one die's theta estimate-minus-reading (deg) while fewer than ``BIAS_DIES``."""
         if len(self.samples) >= self.BIAS_DIES:
             return
-        self.samples.append(sample)
-        n = float(len(self.samples))
-        self.bias = (sum(s[0] for s in self.samples) / n, sum(s[1] for s in self.samples) / n,
-                     sum(s[2] for s in self.samples) / n)
+        self.samples.append(theta_sample)
+        self.bias = (0.0, 0.0, sum(self.samples) / len(self.samples))
 
 

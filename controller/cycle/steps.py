@@ -221,16 +221,14 @@ class MeasureOnNozzle(Step):
             # the outline is 4-fold symmetric: the relative angle nearest the pick estimate
             pick = unit.nozzle_offset if unit.nozzle_offset is not None else (ox, oy, 0.0)
             r = pick[2] + fold90(angle - theta - pick[2])
-            sample = (pick[0] - ox, pick[1] - oy, wrap180(pick[2] - r))
             if ref is None:
-                # the first die teaches the reference; the pick estimates (top camera) of the
-                # first dies anchor the up-looking camera's readings (their mean: one die's
-                # own angle error and pick slip would bias every later die)
+                # the first die teaches the reference image (NozzleReference: how its theta
+                # reading is anchored to the top camera's pick estimates)
                 ref = NozzleReference(image, u, v, img_angle)
                 cx.nozzle_reference = ref
+            bias = ref.bias  # from the dies before this one
             if unit.nozzle_offset is not None:
-                ref.learn(sample)
-            bias = ref.bias
+                ref.learn(wrap180(pick[2] - r))
             measured = (ox + bias[0], oy + bias[1], wrap180(r + bias[2]))
             _check_correction(cx, unit, pick, measured)
             unit.nozzle_offset = measured
