@@ -52,6 +52,7 @@ import asyncio
 import contextlib
 import hmac
 import logging
+import socket
 import threading
 import time
 from collections import deque
@@ -94,9 +95,10 @@ NS_MACHINERY = "http://opcfoundation.org/UA/Machinery/"
 REFRESH_S = 1.0
 #: Alarms kept in Admin/AlarmHistory.
 ALARM_HISTORY = 32
-#: How long start() waits for the server to listen, and close() for it to stop (s).
+#: How long start() waits for the server to listen, and close() for it to stop (s):
+#: building the standard address space takes 2-15 s on a loaded 2-core machine.
 START_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 15.0
+STOP_TIMEOUT_S = 60.0
 
 _READ_REQUESTS = frozenset(ua.NodeId(ua.Int32(i)) for i in (
     ua.ObjectIds.CreateSessionRequest_Encoding_DefaultBinary,
@@ -194,6 +196,8 @@ class OpcUaServer:
         self._queue: asyncio.Queue[StationEvent] | None = None
         self._stop: asyncio.Event | None = None
         self._ready = threading.Event()
+        self._closing = threading.Event()
+        self._announce: Callable[[str], None] | None = None
         self._error: BaseException | None = None
         self._unsubscribe: Callable[[], None] | None = None
         self._nodes: dict[str, Node] = {}
@@ -228,13 +232,29 @@ class OpcUaServer:
                                        f"{cfg.resolve_path(value, self._base)}")
         return cfg.passwords(self._environ)
 
-    def start(self) -> str:
-        """Start serving; returns the endpoint URL. OpcUaConfigError for a config that may
-        not be served, OpcUaStartError when the server cannot listen."""
+    def start(self, wait: bool = True, announce: Callable[[str], None] | None = None) -> str:
+        """Start serving; returns the endpoint URL. The config check and a test bind of the
+        endpoint's port are done at once: OpcUaConfigError for a config that may not be
+        served, OpcUaStartError when the port is taken. With ``wait`` (default) it returns
+        once the server listens (OpcUaStartError if it cannot); without, at once, and
+        ``announce`` gets the line saying that it listens, or why it could not start."""
         passwords = self.check()
+        host, port = endpoint_host_port(self.config.endpoint)
+        probe = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+        try:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind((host, port))
+        except OSError as exc:
+            raise OpcUaStartError(f"opcua.endpoint: cannot listen on {host}:{port}: "
+                                  f"{exc.strerror or exc}") from exc
+        finally:
+            probe.close()
+        self._announce = announce
         self._thread = threading.Thread(target=self._run, args=(passwords,),
                                         name="opcua-server", daemon=True)
         self._thread.start()
+        if not wait:
+            return self.config.endpoint
         if not self._ready.wait(START_TIMEOUT_S):
             self.close()
             raise OpcUaStartError(f"opcua: server not listening after {START_TIMEOUT_S} s")
@@ -246,7 +266,8 @@ class OpcUaServer:
         return self.config.endpoint
 
     def close(self) -> None:
-        """Stop the server and its thread (idempotent)."""
+        """Stop the server and its thread (idempotent); also while it is still starting."""
+        self._closing.set()
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
@@ -265,9 +286,12 @@ class OpcUaServer:
         self._loop = loop
         try:
             loop.run_until_complete(self._main(passwords))
-        except BaseException as exc:  # reported to start(); logged if after it
+        except BaseException as exc:  # reported to start() or announced; logged after
             if not self._ready.is_set():
                 self._error = exc
+                if self._announce is not None:
+                    self._announce(f"OPC UA server not started: cannot serve "
+                                   f"{self.config.endpoint}: {type(exc).__name__}: {exc}")
             else:
                 log.exception("opcua: server loop failed")
         finally:
@@ -281,6 +305,8 @@ class OpcUaServer:
         self._queue = asyncio.Queue()
         self._stop = asyncio.Event()
         server = await self._build(passwords)
+        if self._closing.is_set():
+            return
         await server.start()
         try:
             loop = asyncio.get_running_loop()
@@ -290,17 +316,27 @@ class OpcUaServer:
                 with contextlib.suppress(RuntimeError):  # the loop has closed meanwhile
                     loop.call_soon_threadsafe(queue.put_nowait, event)
 
-            self._unsubscribe = self.access.subscribe(hand_over)
+            if not self._closing.is_set():
+                self._unsubscribe = self.access.subscribe(hand_over)
             await self._refresh([])
             self._ready.set()
+            if self._announce is not None:
+                self._announce(self.ready_line())
             await self._serve()
         finally:
             await server.stop()
 
+    def ready_line(self) -> str:
+        """"OPC UA PackML server on URL (security)"."""
+        cfg = self.config
+        security = (["no security"] if cfg.loopback else []) + (
+            ["Basic256Sha256 Sign&Encrypt"] if cfg.certificate else [])
+        return f"OPC UA PackML server on {cfg.endpoint} ({' + '.join(security)})"
+
     async def _serve(self) -> None:
         assert self._queue is not None and self._stop is not None
         queue, stop = self._queue, self._stop
-        while not stop.is_set():
+        while not (stop.is_set() or self._closing.is_set()):
             events: list[StationEvent] = []
             getter = asyncio.ensure_future(queue.get())
             stopper = asyncio.ensure_future(stop.wait())
@@ -572,12 +608,10 @@ class OpcUaServer:
 
 def start_opcua(config: OpcUaConfig, access: StationAccess, say: Callable[[str], None], *,
                 station_id: str = "", base: Path | None = None) -> Callable[[], None]:
-    """Start the OPC UA server of ``config`` on ``access``; ``say`` prints the endpoint.
-    Returns the closer. Raises OpcUaConfigError / OpcUaStartError when it cannot serve."""
+    """Start the OPC UA server of ``config`` on ``access`` and return its closer, without
+    waiting for it: building the address space takes seconds, and the job need not wait.
+    The config check and the port are checked at once (OpcUaConfigError, OpcUaStartError);
+    ``say`` gets "OPC UA PackML server on URL (...)" once it listens, or why it failed."""
     server = OpcUaServer(config, access, station_id=station_id, base=base)
-    url = server.start()
-    security = "no security + " if config.loopback else ""
-    if config.certificate:
-        security += "Basic256Sha256 Sign&Encrypt"
-    say(f"OPC UA PackML server on {url} ({security.rstrip(' +')})")
+    server.start(wait=False, announce=say)
     return server.close
