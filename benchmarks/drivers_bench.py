@@ -1,4 +1,4 @@
-"""Driver round-trip benchmark against a ``chipcell-sim`` subprocess: ``python -m benchmarks.drivers_bench``.
+"""Driver round trips against a ``chipcell-sim`` subprocess: ``python -m benchmarks.drivers_bench``.
 
 Measures, on loopback, the median (and 95th percentile) of
 
