@@ -141,10 +141,12 @@ class StepTime(BaseModel):
 
 
 class ProductionReply(BaseModel):
-    """``GET /production``: counters, yield (placed / finished), UPH, cycle time per step.
+    """``GET /production``: counters, yield (placed / finished), UPH per machine hour, cycle
+    time per step in machine s (wall s times ``time_scale``, the simulator's speed-up).
     ``oee`` is ``null`` with the reason in ``oee_note`` when the data do not allow it."""
 
     counters: dict[str, int] | None
+    time_scale: float
     yield_pct: float | None
     uph: float | None
     cycle_p50_s: float | None

@@ -54,6 +54,7 @@ def production(journal: Any, time_scale: float = 1.0) -> dict[str, Any]:
     finished = counters.finished
     return {
         "counters": counters.to_dict(),
+        "time_scale": scale,
         "yield_pct": None if finished == 0 else 100.0 * counters.placed / finished,
         "uph": round(journal.uph() / scale, 1),
         "cycle_p50_s": percentile(cycles, 50),

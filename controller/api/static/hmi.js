@@ -138,7 +138,7 @@ function renderStatus(doc) {
     lamp.title = on ? doc.interlocks.find((t) => t.toLowerCase().startsWith(key)) : label + ": ok";
   }
   const job = doc.job, c = doc.counters;
-  $("job-line").textContent = job ? `${job.job_id} · ${c ? c.finished : 0}/${job.die_count} units · ${fmt(doc.uph, 0)} UPH` : "no job";
+  $("job-line").textContent = job ? `${job.job_id} · ${c ? c.finished : 0}/${job.die_count} units · ${fmt(doc.uph, 0)} UPH (wall clock)` : "no job";
   const u = doc.current_unit;
   $("current-unit").textContent = u ? `unit ${u.unit_id}: die ${u.die_id} → site ${u.site_id || "–"} (${u.result})` : "no unit";
   const n = (doc.last_faults || []).length;
@@ -307,7 +307,8 @@ async function loadProduction() {
   for (const h of ["step", "n", "p50 s", "p95 s"]) head.append(el("th", {}, h));
   t.append(head);
   for (const s of d.steps) { const tr = el("tr"); for (const v of [s.step, s.n, fmt(s.p50_s, 4), fmt(s.p95_s, 4)]) tr.append(el("td", {}, String(v))); t.append(tr); }
-  $("oee").textContent = d.oee === null ? d.oee_note : `OEE ${fmt(d.oee * 100, 1)} %`;
+  $("oee").textContent = (d.time_scale !== 1 ? `Simulator time scale ${d.time_scale}: machine times are wall times × ${d.time_scale} (software latency too). ` : "") +
+    (d.oee === null ? d.oee_note : `OEE ${fmt(d.oee * 100, 1)} %`);
 }
 
 // ---- wafer and substrate -------------------------------------------------------------------

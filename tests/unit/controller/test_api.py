@@ -411,3 +411,16 @@ def test_camera_endpoints(machine: StateMachine) -> None:
                     break
         assert data.startswith(b"--frame\r\nContent-Type: image/jpeg")
         assert client.get("/vision").json()["cameras"]["top"]["seq"] == 1
+
+
+def test_production_yield_and_oee_note(tmp_path: Path) -> None:
+    from controller.api.views import production
+
+    with Journal.open(tmp_path / "j.sqlite") as journal:
+        journal.start_job("J", "d", die_count=4)
+        for i, result in enumerate(("placed", "placed", "placed", "missing")):
+            journal.record_unit(f"W1-R00C0{i}", result=result)
+        doc = production(journal, time_scale=10.0)
+    assert doc["counters"]["placed"] == 3 and doc["yield_pct"] == pytest.approx(75.0)
+    assert doc["time_scale"] == 10.0
+    assert doc["oee"] is None and "planned production time" in doc["oee_note"]
