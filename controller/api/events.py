@@ -76,8 +76,8 @@ class EventBroker:
     # ---- station thread ------------------------------------------------------------------
     def _on_event(self, event: StationEvent) -> None:
         loop = self._loop
-        if loop is None or loop.is_closed():
-            return
+        if loop is None or loop.is_closed() or not self.clients:
+            return  # nobody listens: no work in the station's thread
         docs = [(event.kind, {"kind": event.kind, "time": event.time, "data": event.data})]
         if event.kind == "unit" and self.counters is not None:
             try:
