@@ -18,7 +18,12 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    optical axis, so its machine position is the bottom camera's centre pixel mapped by step 3.
    The top camera then locates the reticle (twice, re-centred), which fixes the camera offset,
    and with it the fiducial's machine position.
-5. **Gantry non-squareness.** It is observable only as the shear of the camera fits (moves are
+5. **Backlash (lost motion) of x and y.** With the fiducial at the image centre, each axis
+   approaches the same position from above and from below (``backlash_travel_mm``), ``repeats``
+   times; the fiducial is seen shifted by the play between the two (the load lags the motor by
+   half the play in the direction of travel). Kept in the file's ``details["backlash"]`` (mm)
+   for ``[compensation] backlash = "compensate"``.
+6. **Gantry non-squareness.** It is observable only as the shear of the camera fits (moves are
    in skewed axis coordinates, pixel rows and columns are taken as perpendicular), so it cannot
    be told apart from a sensor shear without an external square artifact. Both cameras give an
    estimate; their mean is reported. Because every position is measured and commanded in the
@@ -85,6 +90,8 @@ class CalibrationPlan:
     grab_timeout_s: float = 3.0
     xy_velocity: float | None = None  # None: the axes' defaults
     window_px: int = 320  # search window around the predicted mark position, px
+    backlash_travel_mm: float = 0.2  # approach distance of the backlash measurement
+    backlash_repeats: int = 3  # approaches from each side, per axis
 
     def check(self) -> None:
         """Raise CalibrationError naming the field that is out of range."""
@@ -96,6 +103,12 @@ class CalibrationPlan:
                 raise CalibrationError(f"plan.{name} must be in 0.1..0.95, got {value}")
         if self.theta_steps < 4:
             raise CalibrationError(f"plan.theta_steps must be >= 4, got {self.theta_steps}")
+        if not 0.01 <= self.backlash_travel_mm <= 5.0:
+            raise CalibrationError("plan.backlash_travel_mm must be in 0.01..5, got "
+                                   f"{self.backlash_travel_mm}")
+        if not 1 <= self.backlash_repeats <= 20:
+            raise CalibrationError(
+                f"plan.backlash_repeats must be in 1..20, got {self.backlash_repeats}")
         if self.radial_terms not in (0, 1, 2):
             raise CalibrationError(f"plan.radial_terms must be 0, 1 or 2, got {self.radial_terms}")
 
@@ -222,6 +235,28 @@ class _Routine:
                  f"max {fit.max_mm * 1e3:.3f} um")
         return fit, uv, hd, -fit.offset
 
+    def backlash(self, top_fit: PixelToStage) -> dict[str, float]:
+        """Play of x and y (mm): the fiducial seen after approaching one position from above
+        and from below (step 5 of the module doc)."""
+        centre = -top_fit.apply(self.top_centre)[0]  # head with the fiducial on the centre
+        play: dict[str, float] = {}
+        for index, name in enumerate(("x", "y")):
+            seen: dict[int, list[float]] = {1: [], -1: []}
+            for _ in range(self.plan.backlash_repeats):
+                for side in (1, -1):
+                    away = centre.copy()
+                    away[index] += side * self.plan.backlash_travel_mm
+                    what = f"backlash of {name}: fiducial approached from {'+-'[side < 0]}"
+                    self.move_xy(away, what)
+                    self.move_xy(centre, what)
+                    uv = self.look("top", self.cross, what, self.top_centre)
+                    # head + fit(uv) is 0 where the readings are the load's position
+                    seen[side].append(float(self.head()[index] + top_fit.apply(uv)[0][index]))
+            value = float(np.mean(seen[-1]) - np.mean(seen[1]))
+            play[name] = max(0.0, value)
+        self.log(f"backlash: x {play['x'] * 1e3:.2f} um, y {play['y'] * 1e3:.2f} um")
+        return play
+
     def bottom_grid(self) -> tuple[PixelToStage, np.ndarray, np.ndarray]:
         """Nozzle-tip grid at theta 0: (pixel -> head fit, uv, heads)."""
         self.st.io.set_light("bottom", self.plan.light_bottom)
@@ -308,6 +343,7 @@ class _Routine:
         self.log("calibration: z to travel height")
         self.z_safe_travel()
         top_fit, top_uv, top_heads, fid_minus_cam = self.top_grid()
+        play = self.backlash(top_fit)
         bottom_fit, bottom_uv, bottom_heads = self.bottom_grid()
         theta = self.theta_turn(bottom_fit)
         runout = theta["runout"]
@@ -343,6 +379,7 @@ class _Routine:
             "gantry_skew_estimates_deg": {"top_camera": skew_top, "bottom_camera": skew_bottom},
             "runout_radius_um": float(np.linalg.norm(runout) * 1e3),
             "runout_phase_deg": math.degrees(math.atan2(runout[1], runout[0])),
+            "backlash": play,
         }
         return StationCalibration(
             version=CALIBRATION_VERSION, station_id=station_id, created=utc_now_iso(),

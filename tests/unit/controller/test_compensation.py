@@ -446,3 +446,42 @@ def test_exchange_refused_or_too_slow_is_a_wafer_exchange_error() -> None:
     assert isinstance(exc.value.__cause__, IoBoardError)
     with pytest.raises(WaferExchangeError, match="not finished after"):
         exchange(io, 3, 10.0, clock, clock.sleep, poll_s=0.5)
+
+
+# --- backlash measured by the calibration -------------------------------------------------
+def test_calibration_measures_the_play_of_x_and_y() -> None:
+    from controller.calibration import run_calibration
+    from controller.geometry import NominalGeometry
+    from tests.unit.controller.test_calibration_routine import FakeStation
+
+    play = {"x": 0.004, "y": 0.0025}
+
+    class PlayAxis:
+        """The load of an axis with ``p`` of play: half of it behind the motor's last
+        direction of travel (told by every move the controller commands)."""
+
+        def __init__(self, axis: Any, p: float) -> None:
+            self.axis, self.p, self.dir = axis, p, 0
+            command = axis.move_to
+
+            def move_to(position: float, velocity: float | None = None,
+                        accel: float | None = None) -> None:
+                if position != self.axis.pos:
+                    self.dir = 1 if position > self.axis.pos else -1
+                command(position, velocity, accel)
+
+            axis.move_to = move_to
+
+        def position(self, t: float) -> float:
+            return float(self.axis.pos - self.dir * self.p / 2.0)
+
+        def velocity(self, t: float) -> float:
+            return 0.0
+
+    station = FakeStation(seed=11)
+    for name, p in play.items():
+        station.world.axes[name] = PlayAxis(station.axes[name], p)
+    cal = run_calibration(station, NominalGeometry(), lambda line: None, station_id="sim-1")
+    measured = cal.details["backlash"]
+    assert measured["x"] == pytest.approx(play["x"], abs=0.0006)
+    assert measured["y"] == pytest.approx(play["y"], abs=0.0006)
