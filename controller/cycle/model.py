@@ -175,22 +175,13 @@ class NozzleReference:
     u: float
     v: float
     angle: float
-    #: correction added to the up-looking reading (nozzle frame mm, deg). x, y stay 0: that
-    #: camera's readings are absolute, tied to the top camera by the calibration's reticle, and
-    #: see the die's shift at pick. Theta is anchored to the top camera's pick estimates: the
-    #: mean of (estimate - reading) over the dies measured *before* this one, up to
-    #: ``BIAS_DIES`` (anchoring on the first die alone carried its own angle error and pick
-    #: slip into every later die: the theta bias of issue 11; the first die uses the reading)
+    #: correction added to the up-looking reading (nozzle frame mm, deg); (0, 0, 0): that
+    #: camera's readings are absolute (tied to the top camera by the calibration's reticle,
+    #: its angle by the tip grid) and see the die's shift and turn at pick. Anchoring them
+    #: to the top camera's pick estimate of the first die carried that die's own angle error
+    #: and pick slip into every later die (the theta bias of issue 11); what systematic part
+    #: is left is measured at verify and corrected by the post-place feedback
+    #: (:mod:`controller.job.feedback`)
     bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    samples: list[float] = field(default_factory=list)
-
-    BIAS_DIES = 10
-
-    def learn(self, theta_sample: float) -> None:
-        """Add one die's theta estimate-minus-reading (deg) while fewer than ``BIAS_DIES``."""
-        if len(self.samples) >= self.BIAS_DIES:
-            return
-        self.samples.append(theta_sample)
-        self.bias = (0.0, 0.0, sum(self.samples) / len(self.samples))
 
 

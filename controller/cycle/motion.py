@@ -16,7 +16,8 @@ cleared (on the way back to Execute). :meth:`Motion.halt` quick-stops the axes o
 Settle-aware: a wait ends when the drives report in-position inside their window (AZ IN-POS,
 CiA 402 target reached with 0x6067/0x6068), never after a fixed dwell. The time a wait took
 beyond the move's profile time (the settling the window required, plus status latency) is
-booked per label as ``settle:<label>`` (machine s, with :attr:`Motion.time_scale`).
+booked per label as ``settle:<label>`` (machine s, with :attr:`Motion.time_scale`): the time
+from the later of the profile's end and the start of the wait until the wait ended.
 
 Backlash (:mod:`controller.cycle.backlash`): with a :attr:`Motion.backlash` plan a move may
 first go to a one-sided approach point (waited for inside :meth:`Motion.start`), or have the
@@ -173,12 +174,16 @@ class Motion:
         CycleInterrupted as soon as :attr:`cancel` is set."""
         names = self._moving
         if names:
+            waited = self.clock()
             try:
                 self._wait_all([self.axes[n] for n in names], timeout, cancel=self.cancel)
             except MotionCancelled as exc:
                 raise CycleInterrupted(self._label) from exc
-            took = (self.clock() - self._started) * self.time_scale
-            self.ledger.book_settle(self._label, max(0.0, took - self._profile))
+            # only the part of the wait after the profile's end counts (vision work done while
+            # the axes moved is not settling)
+            profile_end = self._started + self._profile / self.time_scale
+            settle = (self.clock() - max(waited, profile_end)) * self.time_scale
+            self.ledger.book_settle(self._label, max(0.0, settle))
         self._moving = []
 
     def move(self, targets: Mapping[str, float], label: str, timeout: float) -> None:

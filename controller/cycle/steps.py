@@ -190,7 +190,8 @@ class MeasureOnNozzle(Step):
 
     The first die measured teaches the reference (its outline, :func:`square_pose`, gives the
     absolute pose in the reference image); later dies are measured against that reference with
-    ``measure_component`` (offset of the die centre and deflection, px and deg).
+    ``measure_component`` (offset of the die centre and deflection, px and deg). The readings
+    are absolute (see :class:`NozzleReference`).
     """
 
     name = "measure_on_nozzle"
@@ -222,13 +223,11 @@ class MeasureOnNozzle(Step):
             pick = unit.nozzle_offset if unit.nozzle_offset is not None else (ox, oy, 0.0)
             r = pick[2] + fold90(angle - theta - pick[2])
             if ref is None:
-                # the first die teaches the reference image (NozzleReference: how its theta
-                # reading is anchored to the top camera's pick estimates)
+                # the first die teaches the reference image; its readings are absolute
+                # (NozzleReference.bias says why they are not anchored to the pick estimate)
                 ref = NozzleReference(image, u, v, img_angle)
                 cx.nozzle_reference = ref
-            bias = ref.bias  # from the dies before this one
-            if unit.nozzle_offset is not None:
-                ref.learn(wrap180(pick[2] - r))
+            bias = ref.bias
             measured = (ox + bias[0], oy + bias[1], wrap180(r + bias[2]))
             _check_correction(cx, unit, pick, measured)
             unit.nozzle_offset = measured
