@@ -1,23 +1,33 @@
-"""End-to-end benchmark: calibrate, run a demo-like job on chipcell-sim, judge it by the truth.
+"""End-to-end benchmark: calibrate, run a multi-wafer job on chipcell-sim, judge it by the truth.
 
 Run::
 
-    python -m benchmarks.e2e --out bench-out   # seeds 1 2, 99 dies each, calibrated + nominal
+    python -m benchmarks.e2e --out bench-out                  # quick: realistic, 40 units, 2 wafers
+    python -m benchmarks.e2e --ablation --out bench-abl        # + each compensation off in turn
+    python -m benchmarks.e2e --profiles ideal realistic harsh  # one row per simulator profile
+    python -m benchmarks.e2e --long --ablation --profiles ideal realistic harsh
+                                                               # the README run: 500 units,
+                                                               # 4 wafers, >= 2 h machine time
 
-For each run (``calibrated``: ``chipcell calibrate``'s routine then the job; ``nominal``: the
-same job with design values instead of a calibration) it starts a fresh simulator (same seed,
-so the same machine), runs the job through :func:`controller.job.run.run_job`, and reports:
+Each row starts a fresh simulator (``chipcell-sim --profile P``, same seed: the same machine),
+calibrates it (``chipcell calibrate``'s routine), runs the job through
+:func:`controller.job.run.run_job` across the magazine's wafers, and reports:
 
 - from the sim's truth file: the placement error of every placed die (die centre - cross
-  centre, um; die angle - cross angle, deg) with mean, sigma, 3 sigma and Cpk against
-  +-15 um and +-0.5 deg;
+  centre, um; die angle - cross angle, deg) with mean, sigma, |mean| + 3 sigma and Cpk
+  against +-15 um and +-0.5 deg (targets: |mean| + 3 sigma <= 5 um and <= 0.05 deg);
 - from the journal: the controller's own post-place measurement of the same units, and its
   difference from the truth per unit;
 - UPH (machine time), the cycle-time breakdown per step (machine s), the motion-limited cycle
-  time (controller/motion.py's ledger: the trapezoid move times the profiles allow plus the
-  pick/place dwell, plus one exposure per frame) and the ratio actual / motion-limited.
+  time (controller/cycle/motion.py's ledger: the trapezoid move times the configured drives'
+  profiles allow, plus one exposure per frame), the measured settle time (the in-position
+  waits beyond the profiles) and the ratio actual / motion-limited;
+- with ``--ablation``: the same realistic run with each compensation switched off in turn
+  (backlash, drift, local alignment, feedback) and with camera settle confirmation switched
+  on (the drives' in-position wait itself cannot be switched off: it is the drivers' wait).
 
-Output: ``<out>/e2e.json`` and PNG plots (``error_scatter.png``, ``error_hist.png``).
+``--nominal`` adds a run with design values instead of a calibration. Output:
+``<out>/e2e.json`` and PNG plots (``error_scatter.png``, ``error_hist.png``).
 """
 
 from __future__ import annotations
@@ -75,26 +85,41 @@ def truth_errors(truth: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def sim_config_text(rows: int, cols: int) -> str:
-    """Sim TOML: a wafer big enough for the job and one large strip (else: defaults)."""
+def sim_config_text(rows: int, cols: int, wafers: int) -> str:
+    """Sim TOML laid over the profile: wafers big enough for the job, a magazine of
+    ``wafers``, large strips (else: the profile's values)."""
     return (f"[world.wafer]\nrows = {rows}\ncols = {cols}\n\n[world.substrate]\n"
-            f"rows = {STRIP_ROWS}\ncols = {STRIP_COLS}\npitch = {STRIP_PITCH}\n")
+            f"rows = {STRIP_ROWS}\ncols = {STRIP_COLS}\npitch = {STRIP_PITCH}\n\n"
+            f"[world.magazine]\nwafers = {wafers}\n")
 
 
-def job_for(units: int, rows: int, cols: int, job_id: str) -> Any:
-    """The packaged demo job, scaled to ``units`` dies on a rows x cols wafer."""
+def job_for(units: int, rows: int, cols: int, wafers: int, job_id: str) -> Any:
+    """The packaged demo job, scaled to ``units`` dies on a magazine of rows x cols wafers."""
     from controller.job.recipe import default_job_path, parse_job
 
     data = tomllib.loads(default_job_path().read_text(encoding="utf-8"))
     data["job"].update(id=job_id, die_count=units)
-    data["wafer"].update(rows=rows, cols=cols, reference_dies=[
+    data["wafer"].update(rows=rows, cols=cols, magazine=wafers, reference_dies=[
         [0, 0], [0, cols - 1], [rows - 1, 0], [rows - 1, cols - 1]])
-    data["substrate"].update(rows=STRIP_ROWS, cols=STRIP_COLS, pitch_mm=STRIP_PITCH, strips=1)
+    data["substrate"].update(rows=STRIP_ROWS, cols=STRIP_COLS, pitch_mm=STRIP_PITCH,
+                             strips=max(1, math.ceil(units / (STRIP_ROWS * STRIP_COLS))))
     return parse_job(data, default_job_path().parent)
 
 
+#: ablation rows: [compensation] keys changed from the defaults
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "all on": {},
+    "backlash off": {"backlash": {"x": "off", "y": "off", "theta": "off"}},
+    "drift off": {"drift_every_units": 0, "drift_every_s": 0.0, "drift_temperature_k": 0.0},
+    "local alignment off": {"local_alignment": False},
+    "feedback off": {"feedback": False},
+    "settle confirmation on": {"settle_confirm": True},
+}
+
+
 def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float,
-             out: Path) -> dict[str, Any]:
+             out: Path, profile: str = "realistic", wafers: int = 2,
+             compensation: dict[str, Any] | None = None) -> dict[str, Any]:
     """One sim, (calibration), one job; the per-unit data and the report."""
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
@@ -109,15 +134,16 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     run_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("journal.sqlite", "journal.sqlite-wal", "journal.sqlite-shm"):
         (run_dir / stale).unlink(missing_ok=True)
-    side = math.ceil(math.sqrt(units / 0.85)) + 1
+    side = math.ceil(math.sqrt(units / wafers / 0.85)) + 1
     sim_toml = run_dir / "sim.toml"
-    sim_toml.write_text(sim_config_text(side, side))
+    sim_toml.write_text(sim_config_text(side, side, wafers))
     notes: list[str] = []
-    with SimProcess("--config", str(sim_toml), "--seed", str(seed), "--time-scale",
-                    str(time_scale), truth=True, start_timeout=60.0) as sim:
+    with SimProcess("--config", str(sim_toml), "--profile", profile, "--seed", str(seed),
+                    "--time-scale", str(time_scale), truth=True, start_timeout=60.0) as sim:
         cfg = load_default_station_config(run_dir)
         drivers = sim_drivers(sim.ready)
-        cfg = dataclasses.replace(cfg, drivers=drivers)
+        cfg = dataclasses.replace(cfg, drivers=drivers, compensation=cfg.compensation.model_copy(
+            update=dict(compensation or {})))
         calibration_s = None
         if not nominal:
             started = time.perf_counter()
@@ -131,7 +157,7 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                 station.close()
             save_calibration(cal, cfg.calibration.path)
             calibration_s = time.perf_counter() - started
-        job = job_for(units, side, side, f"e2e-{label}")
+        job = job_for(units, side, side, wafers, f"e2e-{label}")
         result = run_job(cfg, job, nominal=nominal, time_scale=time_scale, say=notes.append)
         truth = sim.truth()
     (run_dir / "truth.json").write_text(json.dumps(truth))
@@ -153,7 +179,10 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         "theta_deg": stats([p["journal_dtheta_deg"] - p["dtheta_deg"] for p in with_journal
                             if p["journal_dtheta_deg"] is not None], SPEC_DEG),
     }
-    return {"label": label, "nominal": nominal, "status": result.status,
+    wafers_used = sorted({str(u.get("wafer_id")) for u in result.units
+                          if u.get("result") == "placed"})
+    return {"label": label, "nominal": nominal, "status": result.status, "profile": profile,
+            "compensation": dict(compensation or {}), "wafers_used": wafers_used,
             "message": result.message, "calibration_wall_s": calibration_s,
             "placed": len(per_unit), "accuracy_vs_truth": accuracy(per_unit),
             "journal_minus_truth": journal_vs_truth, "throughput": throughput(report, result),
@@ -169,14 +198,17 @@ def throughput(report: dict[str, Any], result: Any) -> dict[str, Any]:
               for u in placed]
     limited = []
     for u in placed:
-        motion = dict(u.get("motion_times") or {})
-        motion.pop("wafer_mapping", None)  # once per job, not part of a unit's cycle
+        motion = {k: v for k, v in dict(u.get("motion_times") or {}).items()
+                  if not str(k).startswith("settle:")}
+        motion.pop("wafer_mapping", None)  # once per wafer, not part of a unit's cycle
+        motion.pop("drift_check", None)  # every N units, not part of a unit's cycle
         frames = sum(n for step, n in FRAMES_PER_UNIT.items()
                      if step in dict(u.get("step_times") or {}))
         limited.append(sum(float(v) for v in motion.values()) + frames * EXPOSURE_S)
     a50 = float(np.median(actual)) if actual else None
     m50 = float(np.median(limited)) if limited else None
     return {"uph_machine": report["time"]["uph_machine"],
+            "settle_p50_machine_s": report["time"].get("settle_p50_s"),
             "elapsed_machine_s": report["time"]["elapsed_machine_s"],
             "cycle_p50_machine_s": a50, "motion_limited_p50_s": m50,
             "actual_over_motion_limited": (a50 / m50) if a50 and m50 else None,
@@ -195,7 +227,8 @@ def plot(runs: list[dict[str, Any]], out: Path) -> list[Path]:
     for run in runs:
         dx = [p["dx_um"] for p in run["units"]]
         dy = [p["dy_um"] for p in run["units"]]
-        ax.scatter(dx, dy, s=10, label=f"{run['label']} (n={len(dx)})", alpha=0.7)
+        ax.scatter(dx, dy, s=10, label=f"{run.get('row', run['label'])} (n={len(dx)})",
+                   alpha=0.7)
     ax.add_patch(plt.Rectangle((-SPEC_UM, -SPEC_UM), 2 * SPEC_UM, 2 * SPEC_UM, fill=False,
                                ls="--", color="grey", label="+-15 um"))
     ax.set_xlabel("x error (um)")
@@ -215,7 +248,7 @@ def plot(runs: list[dict[str, Any]], out: Path) -> list[Path]:
         edges = np.linspace(min(values), max(values), 41) if values else 10
         for run in runs:
             ax.hist([p[key] for p in run["units"]], bins=edges, alpha=0.6,
-                    label=run["label"])
+                    label=run.get("row", run["label"]))
         ax.set_xlabel(f"{key.split('_')[0][1:]} error ({unit})")
         ax.legend(fontsize=8)
     axes[0].set_ylabel("units")
@@ -233,75 +266,90 @@ def accuracy(units: list[dict[str, Any]]) -> dict[str, Any]:
             "theta_deg": stats([p["dtheta_deg"] for p in units], SPEC_DEG)}
 
 
+def plan_rows(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The runs to make: one per profile (all compensations on), the ablation rows on
+    realistic, and the nominal run."""
+    rows = [{"label": f"{p}", "profile": p, "nominal": False, "compensation": {}}
+            for p in args.profiles]
+    if args.ablation:
+        rows += [{"label": f"realistic, {name}", "profile": "realistic", "nominal": False,
+                  "compensation": change} for name, change in ABLATIONS.items() if change]
+    if args.nominal:
+        rows.append({"label": "realistic, nominal geometry", "profile": "realistic",
+                     "nominal": True, "compensation": {}})
+    return rows
+
+
+def _check(acc: dict[str, Any], key: str) -> float | None:
+    a = acc[key]
+    return None if a["mean"] is None else abs(a["mean"]) + a["three_sigma"]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="chipcell end-to-end benchmark")
-    parser.add_argument("--units", type=int, default=STRIP_ROWS * STRIP_COLS,
-                        help=f"dies per job (<= {STRIP_ROWS * STRIP_COLS}, one strip)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2],
-                        help="one machine (sim seed) per job; units add up over seeds")
-    parser.add_argument("--time-scale", type=float, default=1.0,
-                        help="sim time scale; the overhead ratio means something only at 1")
+    parser.add_argument("--units", type=int, default=None,
+                        help="dies per job (default 40; 500 with --long)")
+    parser.add_argument("--wafers", type=int, default=None,
+                        help="wafers in the magazine (default 2; 4 with --long)")
+    parser.add_argument("--long", action="store_true",
+                        help="the README run: 500 units over 4 wafers (>= 2 h machine time)")
+    parser.add_argument("--profiles", nargs="+", default=["realistic"],
+                        choices=("ideal", "realistic", "harsh"), help="one row per profile")
+    parser.add_argument("--ablation", action="store_true",
+                        help="also the realistic run with each compensation off in turn")
+    parser.add_argument("--nominal", action="store_true",
+                        help="also a run with design values instead of a calibration")
+    parser.add_argument("--seed", type=int, default=1, help="the machine (sim seed)")
+    parser.add_argument("--time-scale", type=float, default=10.0,
+                        help="sim time scale (default 10; the cycle-time ratio means something "
+                        "only at 1, software latency is multiplied by it)")
     parser.add_argument("--out", default="bench-e2e")
-    parser.add_argument("--no-nominal", action="store_true", help="skip the nominal runs")
     args = parser.parse_args(argv)
-    if not 1 <= args.units <= STRIP_ROWS * STRIP_COLS:
-        parser.error(f"--units must be 1..{STRIP_ROWS * STRIP_COLS}")
+    units = args.units or (500 if args.long else 40)
+    wafers = args.wafers or (4 if args.long else 2)
+    if not 1 <= wafers <= 99:
+        parser.error("--wafers must be 1..99")
+    if units < 1:
+        parser.error("--units must be >= 1")
+    if not args.time_scale > 0:
+        parser.error("--time-scale must be > 0")
     # SIGTERM ends the run through the context managers (the sims are stopped)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    plan = [("calibrated", False)] + ([] if args.no_nominal else [("nominal", True)])
     runs: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []
-    for seed in args.seeds:
-        for label, nominal in plan:
-            print(f"e2e: {label} run, {args.units} units, seed {seed}", file=sys.stderr)
-            try:
-                run = run_once(f"{label}-seed{seed}", nominal, args.units, seed,
-                               args.time_scale, out)
-            except Exception as exc:  # one failed run must not lose the others
-                print(f"e2e: {label} seed {seed} failed: {exc!r}", file=sys.stderr)
-                failed.append({"kind": label, "seed": seed, "error": repr(exc)})
-                continue
-            run.update(kind=label, seed=seed)
-            runs.append(run)
-    combined: list[dict[str, Any]] = []
-    for label, _ in plan:
-        mine = [r for r in runs if r["kind"] == label]
-        if not mine:
+    for row in plan_rows(args):
+        print(f"e2e: {row['label']}: {units} units, {wafers} wafers, seed {args.seed}",
+              file=sys.stderr)
+        slug = row["label"].replace(", ", "-").replace(" ", "_")
+        try:
+            run = run_once(slug, row["nominal"], units, args.seed, args.time_scale, out,
+                           row["profile"], wafers, row["compensation"])
+        except Exception as exc:  # one failed run must not lose the others
+            print(f"e2e: {row['label']} failed: {exc!r}", file=sys.stderr)
+            failed.append({"label": row["label"], "error": repr(exc)})
             continue
-        units = [u for r in mine for u in r["units"]]
-        combined.append({"label": label, "units": units, "placed": len(units),
-                         "accuracy_vs_truth": accuracy(units),
-                         "uph_machine_mean": float(np.mean([r["throughput"]["uph_machine"]
-                                                            for r in mine])),
-                         "ratio_mean": float(np.mean([r["throughput"]
-                                                      ["actual_over_motion_limited"]
-                                                      for r in mine]))})
-    plots = plot(combined, out)
-    summary = {"units_per_job": args.units, "seeds": args.seeds, "time_scale": args.time_scale,
+        run["row"] = row["label"]
+        runs.append(run)
+    plots = plot(runs, out) if runs else []
+    summary = {"units_per_job": units, "wafers": wafers, "seed": args.seed,
+               "time_scale": args.time_scale,
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
-               "combined": [{k: v for k, v in c.items() if k != "units"} for c in combined],
+               "target": {"xy_um": 5.0, "theta_deg": 0.05},
                "runs": runs, "failed_runs": failed, "plots": [str(p) for p in plots]}
     (out / "e2e.json").write_text(json.dumps(summary, indent=1, default=str))
+    print("| row | status | placed | wafers | machine h | x |mean|+3s um | y |mean|+3s um | "
+          "theta |mean|+3s deg | UPH | cycle p50 s | motion-limited s | settle p50 s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for run in runs:
         acc, tp = run["accuracy_vs_truth"], run["throughput"]
-        print(f"{run['label']}: {run['status']}, placed {run['placed']}; 3sigma x "
-              f"{_f(acc['x_um']['three_sigma'])} um, y {_f(acc['y_um']['three_sigma'])} um, "
-              f"theta {_f(acc['theta_deg']['three_sigma'], '.4f')} deg; mean x "
-              f"{_f(acc['x_um']['mean'])} y {_f(acc['y_um']['mean'])} um theta "
-              f"{_f(acc['theta_deg']['mean'], '.4f')} deg; UPH {_f(tp['uph_machine'], '.0f')}; "
-              f"cycle {_f(tp['cycle_p50_machine_s'])} s vs motion-limited "
-              f"{_f(tp['motion_limited_p50_s'])} s (ratio "
-              f"{_f(tp['actual_over_motion_limited'])})")
-    for c in combined:
-        acc = c["accuracy_vs_truth"]
-        print(f"ALL {c['label']}: n={c['placed']}; x mean {_f(acc['x_um']['mean'])} 3s "
-              f"{_f(acc['x_um']['three_sigma'])} Cpk {_f(acc['x_um']['cpk'])}; y mean "
-              f"{_f(acc['y_um']['mean'])} 3s {_f(acc['y_um']['three_sigma'])} Cpk "
-              f"{_f(acc['y_um']['cpk'])}; theta mean {_f(acc['theta_deg']['mean'], '.4f')} 3s "
-              f"{_f(acc['theta_deg']['three_sigma'], '.4f')} Cpk {_f(acc['theta_deg']['cpk'])}; "
-              f"UPH {_f(c['uph_machine_mean'], '.0f')}; ratio {_f(c['ratio_mean'])}")
+        print(f"| {run['row']} | {run['status']} | {run['placed']} | "
+              f"{len(run['wafers_used'])} | {_f(tp['elapsed_machine_s'] / 3600.0)} | "
+              f"{_f(_check(acc, 'x_um'))} | {_f(_check(acc, 'y_um'))} | "
+              f"{_f(_check(acc, 'theta_deg'), '.4f')} | {_f(tp['uph_machine'], '.0f')} | "
+              f"{_f(tp['cycle_p50_machine_s'])} | {_f(tp['motion_limited_p50_s'])} | "
+              f"{_f(tp['settle_p50_machine_s'])} |")
     print(f"written: {out / 'e2e.json'}, {', '.join(str(p) for p in plots)}")
     return 1 if failed else 0
 
