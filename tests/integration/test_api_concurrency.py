@@ -199,7 +199,8 @@ def test_status_and_hold_stay_fast_with_50_idle_connections_and_bad_input_is_ref
             break
         assert doc["state"] not in ("Aborted", "Stopped"), doc["last_faults"]
         time.sleep(0.1)
-    assert doc["counters"]["placed"] > placed, "no unit placed after Unhold"
+    assert doc["counters"]["placed"] > placed, (
+        f"no unit placed after Unhold: {doc['state']}, faults {doc['last_faults']}")
 
 
 def test_idle_and_trickling_connections_are_closed_after_the_read_timeout() -> None:
