@@ -16,13 +16,14 @@ drive inside it. :meth:`ModbusAxis.close` switches the watchdog off again (0).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 
 from drivers.axis import Axis, DriveState
-from drivers.errors import DriverConfigError, DriverError
+from drivers.errors import DriveAlarm, DriverConfigError, DriverError, ModbusExceptionError
 from drivers.modbus_link import RegisterLink
 from drivers.protocol.az_map import (
     INPUT_ALM_RST,
@@ -194,11 +195,30 @@ class ModbusAxis(Axis):
                 words.extend(split32(values[role], reg.signed) if reg.words == 2
                              else [values[role] & 0xFFFF])
             what = f"direct data {self._what(roles[0])}..{self._what(roles[-1])}"
-            self.link.write_registers(self.device_id, regs[0].address, words, what, self.name,
-                                      skip_if=overtaken)
+            with self._alarm_behind_refusal():
+                self.link.write_registers(self.device_id, regs[0].address, words, what,
+                                          self.name, skip_if=overtaken)
         else:
-            for role in [r for r in roles if r != "trigger"] + ["trigger"]:
-                self.write_role(role, values[role], skip_if=overtaken)
+            with self._alarm_behind_refusal():
+                for role in [r for r in roles if r != "trigger"] + ["trigger"]:
+                    self.write_role(role, values[role], skip_if=overtaken)
+
+    @contextlib.contextmanager
+    def _alarm_behind_refusal(self) -> Iterator[None]:
+        """A drive in alarm refuses a start with exception 4: raise its DriveAlarm, naming the
+        alarm (e.g. 0x85 communication timeout), instead of the bare exception."""
+        try:
+            yield
+        except ModbusExceptionError as exc:
+            if exc.code != 4:
+                raise
+            try:
+                state = self._read_state()
+            except DriverError:
+                raise exc from None
+            if state.alarm_code:
+                raise DriveAlarm(self.name, state.alarm_code, state.alarm_text) from exc
+            raise
 
     def _stop(self) -> None:
         self._stops += 1  # before sending: a move still waiting for the link is not sent

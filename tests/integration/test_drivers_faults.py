@@ -82,6 +82,24 @@ def test_drive_alarm_mid_move_raises_drive_alarm_then_recovers(
         assert axis.position == pytest.approx(back, abs=1e-3)
 
 
+@pytest.mark.parametrize("backend", ["modbus-tcp", "modbus-rtu"])
+def test_a_start_refused_by_a_drive_in_alarm_names_the_alarm(sim: SimProcess,
+                                                             backend: str) -> None:
+    """An AZ drive in alarm answers a start with exception 4; the driver says which alarm."""
+    with sim_axis(sim.ready, backend, "x") as axis:
+        ready_axis(axis)
+        fault(sim, kind="drive_alarm", axis="x", code=ALARM_POSITION_DEVIATION)
+        with pytest.raises(DriveAlarm) as info:
+            axis.move_to(20.0)
+        assert info.value.code == ALARM_POSITION_DEVIATION
+        assert isinstance(info.value.__cause__, ModbusExceptionError)
+        assert info.value.__cause__.code == 4
+        axis.reset_alarm()
+        axis.enable()
+        axis.move_to(20.0)
+        axis.wait_in_position(5.0)
+
+
 SILENT_CASES = [("modbus-tcp", "x"), ("modbus-rtu", "y"), ("canopen-socketcand", "z"),
                 ("canopen-slcan", "theta")]
 
