@@ -74,7 +74,8 @@ class UnitRunner:
         self.faults = faults
         self.recovery = recovery
         self._clock = clock
-        self.not_found: list[str] = []  # dies not found in a row (ids)
+        self.not_found: list[UnitState] = []  # dies not found in a row
+        self.reopened = False  # dies of a not-found streak were set back to pending
         die_map = ctx.job.wafer.die_map
         self.map_check = (None if die_map is None else
                           MapMismatches(die_map, ctx.config.mapping.max_map_mismatches))
@@ -129,6 +130,9 @@ class UnitRunner:
             self.learn_position(unit)
             self.check_map(unit)
             self.check_spc(unit)
+        if self.reopened and self.placed() < job.die_count:
+            self.reopened = False  # the streak's dies again, after the operator's Unhold
+            return self.execute_units()
         if self.placed() < job.die_count:
             ctx.journal.record_event("wafer_request", wafer.wafer_id,
                                      {"placed": self.placed(), "wanted": job.die_count})
@@ -265,16 +269,24 @@ class UnitRunner:
             self.service.command(command, f"{cls}: {err}")
 
     def count_not_found(self, unit: UnitState) -> bool:
-        """One more die not found in a row; True (after holding) when that makes too many."""
-        self.not_found.append(unit.die.die_id)
+        """One more die not found in a row; True (after holding) when that makes too many.
+
+        The hold sets the streak's earlier dies back to pending, so after Unhold every die of
+        the streak is looked for again (none is written off on a suspect map or teach)."""
+        self.not_found.append(unit)
         limit = self.ctx.config.mapping.max_consecutive_not_found
         if len(self.not_found) < limit:
             return False
-        dies = ", ".join(self.not_found)
-        self.not_found.clear()
+        streak, self.not_found = self.not_found, []
+        dies = ", ".join(u.die.die_id for u in streak)
         message = (f"{limit} dies in a row not found ({dies}): the wafer map or the die teach "
-                   "is suspect; check them, then Unhold (the last die is looked for again)")
+                   "is suspect; check them, then Unhold (these dies are looked for again)")
         self.faults.record(FaultClass.WAFER_MAP, message, unit=unit, action="hold")
+        for earlier in streak[:-1]:
+            if earlier.unit_id is not None:
+                self.ctx.journal.update_unit(earlier.unit_id, result=UnitResult.PENDING,
+                                             reason="looked for again after the not-found hold")
+                self.reopened = True
         self.service.command(Command.HOLD, message)
         self.service.gate("locate_die")
         return True
