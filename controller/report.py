@@ -6,7 +6,9 @@ controller; with a simulator running K times faster than real time (``time_scale
 seconds are wall seconds x K, and UPH is given per machine hour as well.
 
 Outputs (:func:`write_report`): ``report.json`` (everything), ``report.md`` (the human report)
-and ``post_place.png`` (scatter of post-place offsets in um, with the die angle error).
+``post_place.png`` (scatter of post-place offsets in um, with the die angle error) and
+``spc_xbar.png`` (x-bar charts of the post-place offsets per axis, the 1/2/3 sigma zones and
+the Western Electric signals, as the station's SPC: :mod:`controller.job.feedback`).
 """
 
 from __future__ import annotations
@@ -214,7 +216,9 @@ def render_markdown(report: Mapping[str, Any]) -> str:
             s = truth[axis]
             lines.append(f"| {axis} | {_fmt(s['mean'])} | {_fmt(s['std'])} | "
                          f"{_fmt(s['three_sigma'])} | {_fmt(s['max_abs'])} |")
-    lines += ["", "![post-place offsets](post_place.png)", "", "## Faults", ""]
+    lines += ["", "![post-place offsets](post_place.png)", "",
+              "![post-place x-bar charts, Western Electric signals marked](spc_xbar.png)", "",
+              "## Faults", ""]
     f = report["faults"]
     if not f["list"]:
         lines.append("none")
@@ -276,15 +280,69 @@ def plot_post_place(report: Mapping[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def xbar_series(values: Sequence[float], subgroup: int = 5, baseline: int = 10
+                ) -> dict[str, Any]:
+    """x-bar chart data of post-place offsets in placement order: subgroup means, sigma of a
+    mean (from the first ``baseline`` subgroups, as the station's SPC) and the points that
+    break a Western Electric rule ({index: rule})."""
+    from controller.job.feedback import XbarChart
+
+    chart = XbarChart("x", subgroup=subgroup, baseline=baseline)
+    signals: dict[int, int] = {}
+    for v in values:
+        found = chart.add(float(v))
+        if found is not None:
+            signals[len(chart.means) - 1] = found.rule
+    return {"means": list(chart.means), "sigma": chart.sigma, "signals": signals,
+            "baseline": baseline, "subgroup": subgroup}
+
+
+def plot_xbar(report: Mapping[str, Any], path: Path, subgroup: int = 5, baseline: int = 10
+              ) -> None:
+    """x-bar charts (x, y um; theta deg) of the post-place offsets with the 1, 2, 3 sigma
+    zones about the target 0 and the Western Electric signals marked with their rule."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = report["post_place"]["points"]
+    fig, axes = plt.subplots(3, 1, figsize=(8.0, 7.5), dpi=100, sharex=True)
+    for ax, key, unit in zip(axes, ("dx_um", "dy_um", "dtheta_deg"), ("um", "um", "deg"),
+                             strict=True):
+        data = xbar_series([q[key] for q in pts], subgroup, baseline)
+        means, sigma = data["means"], data["sigma"]
+        ax.plot(range(len(means)), means, "o-", ms=3, lw=1, color="C0")
+        if sigma:
+            for k, style in ((1, ":"), (2, "--"), (3, "-")):
+                ax.axhline(k * sigma, color="grey", ls=style, lw=0.8)
+                ax.axhline(-k * sigma, color="grey", ls=style, lw=0.8)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.axvspan(-0.5, min(baseline, len(means)) - 0.5, color="0.92")
+        for i, rule in data["signals"].items():
+            ax.plot([i], [means[i]], "rs", ms=6)
+            ax.annotate(f"WE{rule}", (i, means[i]), textcoords="offset points", xytext=(4, 4),
+                        fontsize=7, color="r")
+        ax.set_ylabel(f"{key.split('_')[0][1:]} mean ({unit})")
+    axes[0].set_title(f"post-place x-bar charts (subgroups of {subgroup}; shaded: the "
+                      f"{baseline} subgroups that set sigma)")
+    axes[-1].set_xlabel("subgroup")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def write_report(report: Mapping[str, Any], out_dir: str | Path) -> dict[str, Path]:
-    """Write report.json, report.md and post_place.png into ``out_dir``; return their paths."""
+    """Write report.json, report.md, post_place.png and spc_xbar.png (the post-place x-bar
+    charts) into ``out_dir``; return their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "report.json", "markdown": out / "report.md",
-             "plot": out / "post_place.png"}
+             "plot": out / "post_place.png", "xbar": out / "spc_xbar.png"}
     tmp = paths["json"].with_suffix(".json.tmp")
     tmp.write_text(json.dumps(report, indent=2, default=str))
     tmp.replace(paths["json"])
     paths["markdown"].write_text(render_markdown(report))
     plot_post_place(report, paths["plot"])
+    plot_xbar(report, paths["xbar"])
     return paths
