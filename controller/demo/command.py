@@ -62,7 +62,8 @@ def truth_errors(truth: dict[str, Any], units: Sequence[dict[str, Any]]) -> dict
         if die is None or site is None:
             continue
         da = (die["angle"] - site["angle"] + 45.0) % 90.0 - 45.0
-        rows.append({"die_id": u["die_id"], "site_id": site["id"],
+        rows.append({"die_id": u["die_id"], "wafer_id": u.get("wafer_id"),
+                     "site_id": site["id"],
                      "dx_um": (die["x"] - site["x"]) * 1000.0,
                      "dy_um": (die["y"] - site["y"]) * 1000.0, "dtheta_deg": da})
     out: dict[str, Any] = {"n": len(rows), "units": rows}
@@ -72,6 +73,7 @@ def truth_errors(truth: dict[str, Any], units: Sequence[dict[str, Any]]) -> dict
             mean = sum(vals) / len(vals)
             std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1))
             out[key] = {"mean": mean, "std": std, "three_sigma": 3 * std,
+                        "abs_mean_plus_3sigma": abs(mean) + 3 * std,
                         "max_abs": max(abs(v) for v in vals)}
     return out
 
@@ -184,6 +186,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(render_summary(report))
         t = report["truth"]
         if t.get("dx_um"):
+            check = {k: t[k]["abs_mean_plus_3sigma"] for k in ("dx_um", "dy_um", "dtheta_deg")}
+            wafers = sorted({str(u.get("wafer_id")) for u in result.units
+                             if u.get("result") == "placed"})
+            print(f"placement vs truth (sim, {t['n']} placed on {len(wafers)} wafer(s) "
+                  f"{', '.join(wafers)}): |mean| + 3 sigma x {check['dx_um']:.2f} um, "
+                  f"y {check['dy_um']:.2f} um, theta {check['dtheta_deg']:.4f} deg")
             print(f"truth (sim): 3 sigma x {t['dx_um']['three_sigma']:.2f} um, "
                   f"y {t['dy_um']['three_sigma']:.2f} um, "
                   f"theta {t['dtheta_deg']['three_sigma']:.4f} deg; max |dx| "
