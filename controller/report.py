@@ -209,13 +209,14 @@ def render_markdown(report: Mapping[str, Any]) -> str:
             "",
             f"## Placement against the simulator's truth (n = {truth['n']})",
             "",
-            "| axis | mean | std | 3 sigma | max abs |",
-            "|---|---|---|---|---|",
+            "| axis | mean | std | 3 sigma | abs(mean) + 3 sigma | max abs |",
+            "|---|---|---|---|---|---|",
         ]
         for axis in ("dx_um", "dy_um", "dtheta_deg"):
             s = truth[axis]
+            check = abs(float(s["mean"])) + float(s["three_sigma"])
             lines.append(f"| {axis} | {_fmt(s['mean'])} | {_fmt(s['std'])} | "
-                         f"{_fmt(s['three_sigma'])} | {_fmt(s['max_abs'])} |")
+                         f"{_fmt(s['three_sigma'])} | {_fmt(check)} | {_fmt(s['max_abs'])} |")
     lines += ["", "![post-place offsets](post_place.png)", "",
               "![post-place x-bar charts, Western Electric signals marked](spc_xbar.png)", "",
               "## Faults", ""]
