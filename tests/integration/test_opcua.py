@@ -10,6 +10,8 @@
   its write and its method call are refused with BadUserAccessDenied; the configured operator
   login may call Reset; a wrong password is refused. The config check refuses a non-loopback
   endpoint without certificate or users.
+- On loopback with ``anonymous_commands_on_loopback = false``: anonymous and viewer sessions
+  read but their calls are refused; the operator login calls Reset.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from controller.station.access import StationAccess
 from controller.station.states import State, StateMachine
 from tests.integration.job_support import (
     TIME_SCALE,
+    calibration_for,
     job_with,
     journal_units,
     station_config,
@@ -124,6 +127,7 @@ async def browse_names(node: Node) -> set[str]:
 
 
 def test_packml_server_on_a_running_job(tmp_path: Path) -> None:
+    calibration_for(SEED, tmp_path)
     port = free_port()
     url = f"opc.tcp://127.0.0.1:{port}/chipcell/"
     machine = StateMachine()
@@ -136,7 +140,7 @@ def test_packml_server_on_a_running_job(tmp_path: Path) -> None:
         def job() -> None:
             try:
                 outcome["result"] = run_job(config, job_with(DIES), time_scale=float(TIME_SCALE),
-                                            machine=machine, say=lines.append, nominal=True,
+                                            machine=machine, say=lines.append,
                                             operator_timeout_s=30.0, api=False, progress=False)
             except BaseException as exc:  # reported by the test
                 outcome["error"] = exc
@@ -346,3 +350,45 @@ async def _secured(url: str, folder: Path, machine: StateMachine) -> None:
         await until("state Resetting", pk.state, lambda s: s == 15)
     finally:
         await operator.disconnect()
+
+
+def test_loopback_roles_without_anonymous_commands() -> None:
+    url = f"opc.tcp://127.0.0.1:{free_port()}/chipcell/"
+    config = OpcUaConfig(
+        enabled=True, endpoint=url, anonymous_commands_on_loopback=False,
+        users=[OpcUaUser(name="op", password_env="T_OP", role="operator"),
+               OpcUaUser(name="view", password_env="T_VIEW", role="viewer")])
+    machine = StateMachine()
+    access = StationAccess(machine)
+    server = OpcUaServer(config, access, station_id="roles-1",
+                         environ={"T_OP": "op-pw", "T_VIEW": "view-pw"})
+    server.start()
+    try:
+        asyncio.run(_roles(url, machine))
+    finally:
+        server.close()
+        access.close()
+
+
+async def _roles(url: str, machine: StateMachine) -> None:
+    for user, password, allowed in ((None, None, False), ("view", "view-pw", False),
+                                    ("op", "op-pw", True)):
+        client = Client(url, timeout=30)
+        if user is not None:
+            client.set_user(user)
+            client.set_password(password or "")
+        await client.connect()
+        try:
+            pk = PackML(client)
+            await pk.find(structures=False)
+            assert await pk.state() in (2, 15)  # readable by everyone
+            if allowed:
+                await pk.execute.call_method(f"{pk.p}:Reset")
+                assert machine.state is State.RESETTING
+            else:
+                with pytest.raises(ua.UaStatusCodeError) as call:
+                    await pk.execute.call_method(f"{pk.p}:Reset")
+                assert call.value.code == ua.StatusCodes.BadUserAccessDenied, user
+                assert machine.state is State.STOPPED
+        finally:
+            await client.disconnect()
