@@ -15,8 +15,8 @@ Gauss-Newton steps. The blur is fitted, so the model holds whatever the optics; 
 is symmetric about the edge, so a PSF applied before sampling gives no phase-dependent bias
 (an image blurred after sampling is not symmetric about the edge: a few hundredths of a pixel
 remain on axis-aligned edges there). The point returned is ``p + l n``. A fit that
-does not converge to a plausible edge (|l| > 1 px, non-positive step, blur outside 0.3-4 px)
-leaves the Zernike point unchanged.
+does not converge to a plausible edge (|l| > 1 px, non-positive step, blur outside 0.3-4 px,
+a residual well above the noise) leaves the Zernike point unchanged.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from vision.cross_fit import _cdf, _phi
 
 RADIUS = 4.0  # px
 STEPS = 6
+MAX_RESIDUAL = 2.0  # noise sigmas
 
 
 @functools.lru_cache(maxsize=4)
@@ -40,9 +41,13 @@ def _offsets(radius: float) -> np.ndarray:
 
 
 def fit_edges(grey: np.ndarray, points: np.ndarray, normals: np.ndarray, step: np.ndarray,
-              background: np.ndarray, radius: float = RADIUS) -> np.ndarray:
+              background: np.ndarray, radius: float = RADIUS,
+              noise: float | None = None) -> np.ndarray:
     """Refined edge points (N, 2) from Zernike ``points`` (N, 2), ``normals`` (N,) rad,
-    ``step`` and ``background`` (N,) grey levels; see the module docstring."""
+    ``step`` and ``background`` (N,) grey levels; see the module docstring. With ``noise``
+    (grey levels rms), a fit whose residual exceeds ``MAX_RESIDUAL`` noise sigmas plus 2 %
+    of its step (the window is not a blurred step: a thin line, texture, a corner) keeps the
+    Zernike point."""
     n_pts = len(points)
     if n_pts == 0:
         return points.copy()
@@ -96,6 +101,14 @@ def fit_edges(grey: np.ndarray, points: np.ndarray, normals: np.ndarray, step: n
         k += delta[:, 5]
     ok = (np.abs(ell) <= 1.0) & (k > 0) & (s > 0.3) & (s < 4.0) & np.isfinite(ell)
     ok &= np.abs(curv) < 0.5
+    if noise is not None:  # the window must look like a blurred step: residual ~ noise
+        c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        u = dx * c + dy * sn
+        t = -dx * sn + dy * c
+        z = (u - ell[:, None] - 0.5 * curv[:, None] * (t * t + s[:, None] ** 2)) / s[:, None]
+        res = (vals - (b[:, None] + k[:, None] * _cdf(z))) * wgt
+        rms = np.sqrt((res * res).sum(axis=1) / np.maximum(wgt.sum(axis=1), 1.0))
+        ok &= rms <= MAX_RESIDUAL * max(float(noise), 0.5) + 0.02 * np.abs(k)
     out = points.copy()
     n_vec = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     out[ok] = points[ok] + ell[ok, None] * n_vec[ok]

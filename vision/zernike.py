@@ -253,6 +253,8 @@ def refine_edge_points(
     grey = as_grey(image)
     moving = est.step > MIN_STEP
     out = est.points.copy()
+    from vision.zernike_candidates import noise_sigma
+
     out[moving] = fit_edges(grey, est.points[moving], est.normal[moving], est.step[moving],
-                            est.background[moving])
+                            est.background[moving], noise=noise_sigma(grey))
     return out
