@@ -11,8 +11,9 @@ Bad input raises :class:`vision.VisionInputError`, a ``ValueError`` subclass.
 
 Sub-pixel measurement API (issue 3, issue 12):
 
-* ``refine_edge_points(image, points, method="zernike7")``: (N, 2) pixel edge points ->
-  (N, 2) sub-pixel edge points (improved 7x7 Zernike, re-centred; or ``"ghosal5"``).
+* ``refine_edge_points(image, points, method="zernike7", *, blur_model=True)``: (N, 2) pixel
+  edge points -> (N, 2) sub-pixel edge points (improved 7x7 Zernike, re-centred, then a
+  blur-aware local step fit, :mod:`vision.edge_fit`; or ``"ghosal5"``).
 * ``refine_intersections(image, points, *, reach=24)``: (N, 2) points within ~2 px of
   L-corners or X-junctions -> (N, 2) sub-pixel apexes (Zernike edge lines refit
   photometrically on every band pixel, then intersected; :mod:`vision.intersections`).
@@ -21,6 +22,8 @@ Sub-pixel measurement API (issue 3, issue 12):
   angle)`` of the component against its reference image.
 * ``locate_cross(image, *, polarity="either")``: ``CrossMark(x, y, angle, score)`` or None;
   ``CrossModel.from_template(image).find(image)`` for a taught mark.
+* ``LIGHT.from_template(template).find(image, max_matches=n)``: chip (or any taught mark)
+  poses; one edge extraction and one voting pass serve all ``n`` instances.
 
 Public names are loaded lazily, so importing ``vision`` stays cheap and each submodule only
 pulls in what it needs.
