@@ -31,6 +31,7 @@ import queue
 import re
 import socket
 import threading
+import time
 import tomllib
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -79,33 +80,47 @@ class SecsStartError(RuntimeError):
     """The SECS/GEM interface did not start (the port is taken, the recipe folder is bad)."""
 
 
-def stop_secsgem_threads(handler: secsgem.secs.SecsHandler, timeout: float = 5.0) -> None:
-    """Disable ``handler`` and end every thread it started. Works around two secsgem 0.3.0
-    faults: ``disable`` of a passive (server) connection waiting for a reconnect closes the
-    listening socket under its thread, which then dies and ``disable`` waits for ever; and the
-    protocol dispatcher thread is never stopped."""
-    conn = getattr(handler.protocol, "_connection", None)
-    server = getattr(conn, "_server_thread", None)
-    if conn is not None and hasattr(conn, "_stop_server_thread"):
-        conn._enabled = False  # no new listening thread on the coming disconnect
-        if server is not None and server.is_alive():
-            conn._stop_server_thread = True  # the thread sees it within its select timeout
-            server.join(timeout)
-        conn._stop_server_thread = False
-        listening = getattr(conn, "_server_sock", None)
-        if listening is not None:  # left open when the thread ends by the stop flag
-            listening.close()
-        conn.disconnect()
-        handler.communication_state.disable()
-    else:
-        handler.disable()
-    dispatcher = getattr(handler.protocol, "_thread", None)
+def _end_dispatcher(protocol: Any, timeout: float) -> None:
+    """End the protocol's dispatcher thread (secsgem 0.3.0 stops only its receiver, and
+    starts a new pair on every connection)."""
+    dispatcher = getattr(protocol, "_thread", None)
     thread = getattr(dispatcher, "_dispatcher_thread", None)
-    if dispatcher is None or thread is None:
+    if dispatcher is None or thread is None or thread is threading.current_thread():
         return
     dispatcher._stop_dispatcher_thread = True  # no public stop in secsgem 0.3.0
     dispatcher._dispatcher_thread_trigger.set()
     thread.join(timeout)
+
+
+def stop_secsgem_threads(handler: secsgem.secs.SecsHandler, timeout: float = 5.0) -> None:
+    """Disable ``handler`` and end every thread it started. Works around secsgem 0.3.0
+    faults: ``disable`` of a passive (server) connection waiting for a reconnect closes the
+    listening socket under its thread, which then dies and ``disable`` waits for ever; a
+    host leaving starts a new listening thread that may race the disable; and the protocol
+    dispatcher thread is never stopped."""
+    conn = getattr(handler.protocol, "_connection", None)
+    if conn is not None and hasattr(conn, "_stop_server_thread"):
+        conn._enabled = False  # no new listening thread on the coming disconnect
+        deadline = time.monotonic() + timeout
+        quiet = 0
+        while quiet < 2 and time.monotonic() < deadline:  # twice no thread, 0.1 s apart
+            server = getattr(conn, "_server_thread", None)
+            if server is not None and server.is_alive():
+                quiet = 0
+                conn._stop_server_thread = True  # seen within the thread's select timeout
+                server.join(max(0.0, deadline - time.monotonic()))
+                conn._stop_server_thread = False
+                listening = getattr(conn, "_server_sock", None)
+                if listening is not None:  # left open when the thread ends by the flag
+                    listening.close()
+            else:
+                quiet += 1
+                time.sleep(0.1)
+        conn.disconnect()
+        handler.communication_state.disable()
+    else:
+        handler.disable()
+    _end_dispatcher(handler.protocol, timeout)
 
 
 class SecsEquipment(secsgem.gem.GemEquipmentHandler):
@@ -135,6 +150,9 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         self._unsubscribe: Callable[[], None] | None = None
         self._dataid = 0
         self._define()
+        # secsgem 0.3.0 never calls on_connection_closed: without this, the communication
+        # state stays COMMUNICATING after a host leaves and the next host cannot select
+        self.protocol.events.disconnected += self._on_hsms_disconnected
 
     # ---- model ---------------------------------------------------------------------------
     def _define(self) -> None:
@@ -206,6 +224,16 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
             self._sender = None
 
     # ---- station events -> host ----------------------------------------------------------
+    def _on_hsms_disconnected(self, _data: Any) -> None:
+        """The host left: communication state NOT COMMUNICATING, control state host offline
+        (the next host establishes communication and goes online again)."""
+        _end_dispatcher(self.protocol, 5.0)
+        try:
+            self.on_connection_closed(None)
+        except Exception:  # a state model already where it should be
+            log.debug("secs: connection closed in %s / %s", self._communication_state.current,
+                      self._control_state.current, exc_info=True)
+
     def _on_station_event(self, event: StationEvent) -> None:
         self._outbox.put(event)
 

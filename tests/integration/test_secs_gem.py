@@ -421,3 +421,25 @@ def test_local_control_refuses_remote_commands(tmp_path: Path) -> None:
         stop_secsgem_threads(client.h)
         equipment.close()
         access.close()
+
+
+def test_a_second_host_after_the_first_left() -> None:
+    port = free_port()
+    access = StationAccess(StateMachine())
+    equipment = SecsEquipment(SecsConfig(enabled=True, port=port), access)
+    equipment.start()
+    try:
+        for _ in range(2):
+            client = TerminalHost(port)
+            client.h.enable()
+            try:
+                assert client.h.waitfor_communicating(20)
+                assert client.h.go_online() == 0  # host offline again after a host left
+                assert client.ask(1, 3, [SV.PACKML_STATE]).get() == [2]
+            finally:
+                stop_secsgem_threads(client.h)
+            seen("the equipment notices the host left",
+                 lambda: equipment.communication_state.current.name == "NOT_COMMUNICATING")
+    finally:
+        equipment.close()
+        access.close()
