@@ -5,8 +5,7 @@ so are two dies the prober failed electrically (good-looking to vision). The job
 exactly the map's bad dies it comes to (never picking one), place the rest, and export the
 output map and the traceability CSV. A map that calls every die good, against a wafer with
 inked dies, holds the station once vision disagrees more often than allowed. The jobs run on
-nominal geometry (no calibration: the map logic does not need the sub-um chain, and a
-calibration under load trips the drive watchdogs).
+the seed's calibration (made once per session; nominal geometry trips place_verify).
 """
 
 from __future__ import annotations
@@ -26,6 +25,7 @@ from controller.job.run import run_job
 from drivers.config import DriversConfig
 from tests.integration.job_support import (
     TIME_SCALE,
+    calibration_for,
     check_accounting,
     job_data,
     journal_rows,
@@ -71,6 +71,7 @@ def map_job(folder: Path, map_name: str, dies: int, origin_mm: tuple[float, floa
 
 
 def test_a_map_driven_job_skips_exactly_the_maps_bad_dies(tmp_path: Path) -> None:
+    calibration_for(SEED, tmp_path)
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
         before = sim.truth()
         inked = {(d["row"], d["col"]) for d in before["dies"] if d["bad"]}
@@ -84,8 +85,7 @@ def test_a_map_driven_job_skips_exactly_the_maps_bad_dies(tmp_path: Path) -> Non
         assert job.wafer.bad == map_bad and job.wafer.origin_mm == ORIGIN
         config = sim_config(tmp_path, sim.ready)
         result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
-                         operator_timeout_s=5.0, api=False, progress=False,
-                         nominal=True)
+                         operator_timeout_s=5.0, api=False, progress=False)
         truth = sim.truth()
     assert result.status == "complete", result.message
     units = journal_units(config.journal_path)
@@ -120,7 +120,7 @@ def test_a_map_driven_job_skips_exactly_the_maps_bad_dies(tmp_path: Path) -> Non
     for row in rows:
         r, c = int(row["wafer_row"]), int(row["wafer_col"])
         assert (int(row["map_x"]), int(row["map_y"])) == (c, ROWS - 1 - r)
-        assert row["calibration_id"] == "nominal"
+        assert row["calibration_id"].startswith(config.station_id + "@")
         assert row["software_version"] and row["started_utc"].endswith("+00:00")
         if row["result"] == "placed":
             assert row["site_id"] and row["strip"] == row["site_id"][1]
@@ -131,6 +131,7 @@ def test_a_map_driven_job_skips_exactly_the_maps_bad_dies(tmp_path: Path) -> Non
 
 def test_a_map_that_vision_contradicts_holds_the_station(tmp_path: Path) -> None:
     """A SINF map calling every die good; the wafer has inked dies where the job starts."""
+    calibration_for(SEED, tmp_path)
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
         inked = {d["id"] for d in sim.truth()["dies"] if d["bad"]}
         write_sinf(prober_map(tmp_path / "W1.sinf", set(), "UpperLeft", "DownRight"),
@@ -143,8 +144,7 @@ def test_a_map_that_vision_contradicts_holds_the_station(tmp_path: Path) -> None
         config = dataclasses.replace(config, mapping=MappingConfig(
             **{**config.mapping.model_dump(), "max_map_mismatches": 0}))
         result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
-                         operator_timeout_s=2.0, api=False, progress=False,
-                         nominal=True)
+                         operator_timeout_s=2.0, api=False, progress=False)
     assert result.status == "held", result.message
     faults = [f for f in result.faults if f["fault_class"] == "wafer_map"]
     assert len(faults) == 1 and faults[0]["action"] == "hold"
@@ -167,6 +167,7 @@ def _usable(truth: dict[str, Any], wafer: str) -> list[tuple[int, int]]:
 def test_a_magazine_job_takes_each_wafers_own_map(tmp_path: Path) -> None:
     """Two wafers in the sim's magazine, one E142 map each (``[wafer] maps``): each map
     leaves 3 good dies; a 5-die job places W1's 3, loads W2 and places 2 of its 3."""
+    calibration_for(SEED, tmp_path)
     conf = tmp_path / "sim.toml"
     conf.write_text("[world.magazine]\nwafers = 2\nload_time = 1.0\nunload_time = 1.0\n")
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, "--config", str(conf),
@@ -184,7 +185,7 @@ def test_a_magazine_job_takes_each_wafers_own_map(tmp_path: Path) -> None:
         assert [w.wafer_id for w in job.wafers] == ["W1", "W2"]
         config = sim_config(tmp_path, sim.ready)
         result = run_job(config, job, time_scale=float(TIME_SCALE), say=lambda line: None,
-                         operator_timeout_s=5.0, api=False, progress=False, nominal=True)
+                         operator_timeout_s=5.0, api=False, progress=False)
         truth = sim.truth()
     assert result.status == "complete", result.message
     units = journal_units(config.journal_path)

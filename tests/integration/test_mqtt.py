@@ -6,7 +6,9 @@ least once: a message whose PUBACK was lost, or that was in flight at a restart,
 with the same id). Every finished unit must arrive, each exactly once after de-duplication,
 also when the broker is killed (SIGKILL) and restarted while units are being recorded, when
 the publisher starts while the broker is away, and when the controller dies between a unit's
-journal commit and its outbox write.
+journal commit and its outbox write. The chipcell job version (calibration, sim, 8 dies:
+45-65 s on this loaded machine) is marked slow; the broker kills in the default suite run
+against the publisher and journal alone.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from controller.station.states import StateMachine
 from drivers.config import DriversConfig
 from tests.integration.job_support import (
     TIME_SCALE,
+    calibration_for,
     job_with,
     journal_rows,
     journal_units,
@@ -60,8 +63,9 @@ def free_port() -> int:
 
 
 class Broker:
-    """mosquitto on 127.0.0.1:``port`` with a persistent store (so a subscription and the
-    messages queued for an offline subscriber survive a restart)."""
+    """mosquitto on 127.0.0.1:``port`` with a persistent store saved every second (so the
+    test subscriber's session, subscribed more than a second before a kill, survives it and
+    the broker queues what arrives before the subscriber is back)."""
 
     def __init__(self, folder: Path, port: int) -> None:
         self.folder, self.port = folder, port
@@ -69,7 +73,7 @@ class Broker:
         self.conf = folder / "mosquitto.conf"
         self.conf.write_text(
             f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence true\n"
-            f"persistence_location {folder}/\nautosave_interval 1\nautosave_on_changes true\n"
+            f"persistence_location {folder}/\nautosave_interval 1\n"
             f"log_dest file {folder}/mosquitto.log\n")
         self.proc: subprocess.Popen[bytes] | None = None
 
@@ -119,13 +123,20 @@ class Subscriber:
         self.client.on_message = self._on_message
         self.client.reconnect_delay_set(1, 1)
         self.subscribed = threading.Event()
+        self.subscribed_at = 0.0
         self.client.connect_async("127.0.0.1", port, 30)
         self.client.loop_start()
 
     def _on_connect(self, client: Any, userdata: Any, flags: Any, reason: Any,
                     properties: Any) -> None:
         client.subscribe(f"{PREFIX}/#", qos=1)
+        if not self.subscribed.is_set():
+            self.subscribed_at = time.monotonic()
         self.subscribed.set()
+
+    def persisted(self) -> None:
+        """Wait until the broker has saved this session (it saves every second)."""
+        time.sleep(max(0.0, self.subscribed_at + 2.0 - time.monotonic()))
 
     def _on_message(self, client: Any, userdata: Any, msg: Any) -> None:
         with self.lock:
@@ -261,6 +272,7 @@ def test_every_unit_arrives_once_when_the_broker_is_killed_and_restarted(
             placed += place(journal, 1, start=i)
             if i == 20:
                 sub.wait(lambda: len(sub.of_kind("unit")) >= 10, 10, "units before the kill")
+                sub.persisted()
                 broker.kill()
             if i == 35:
                 broker.start()
@@ -283,10 +295,12 @@ def test_every_unit_arrives_once_when_the_broker_is_killed_and_restarted(
     journal.close()
 
 
+@pytest.mark.slow
 def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
         tmp_path: Path, broker: Broker) -> None:
     """``chipcell run``'s job (8 dies) with ``[mqtt]`` on: the broker is killed after the
-    second unit and restarted once two more units have finished (nominal geometry, 10x)."""
+    second unit and restarted once two more units have finished (seed 1's calibration, 10x)."""
+    calibration_for(1, tmp_path)
     broker.start()
     sub = Subscriber(broker.port)
     outage: dict[str, float] = {}
@@ -294,6 +308,7 @@ def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
 
     def kill_and_restart() -> None:
         sub.wait(lambda: len(sub.of_kind("unit")) >= 2, 120, "2 units before the kill")
+        sub.persisted()
         outage["killed"] = time.time()
         broker.kill()
         time.sleep(0.5)
@@ -313,7 +328,7 @@ def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
             config = dataclasses.replace(config, mqtt=mqtt_config(broker.port))
             journal_path = config.journal_path
             killer.start()
-            result = run_job(config, job_with(8), time_scale=float(TIME_SCALE), nominal=True,
+            result = run_job(config, job_with(8), time_scale=float(TIME_SCALE),
                              say=lambda line: None, operator_timeout_s=5.0, api=False,
                              progress=False)
         killer.join(30)
