@@ -226,11 +226,14 @@ def build_app(backend: Backend, broker: EventBroker) -> FastAPI:
 
     # ---- station -------------------------------------------------------------------------
     @app.get("/status", response_model=StatusReply, responses=errors)
-    async def status(_: Role = viewer) -> dict[str, Any]:
+    async def status(_: Role = viewer) -> Response:
         """State, mode, legal and allowed commands, interlocks, job, counters, faults."""
         if backend.status_is_cheap:  # no journal query: answer on the loop
-            return backend.status()
-        return await run_in_threadpool(backend.status)
+            doc = backend.status()
+        else:
+            doc = await run_in_threadpool(backend.status)
+        # the document is built by the station service: sent as is (the model documents it)
+        return JSONResponse(doc)
 
     @app.get("/whoami", response_model=WhoAmIReply, responses=errors)
     def whoami(role: Role = viewer) -> WhoAmIReply:

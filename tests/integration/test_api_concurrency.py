@@ -1,7 +1,8 @@
 """The control API of a running ``chipcell run`` (subprocess, against ``chipcell-sim``) under
 idle connections and bad input.
 
-- With 50 idle TCP connections open, ``GET /status`` (a new connection each) has p99 <= 50 ms
+- With 50 idle TCP connections open, ``GET /status`` (1000 requests, a new connection each)
+  has p99 <= 50 ms
   and a Hold posted meanwhile is accepted within 50 ms; the idle connections are still open
   afterwards (served concurrently, not cut to make room).
 - Bad input gets its documented status and changes nothing: malformed JSON, wrong types and
@@ -32,6 +33,7 @@ import pytest
 from controller.api import ControlApi
 from controller.station.states import StateMachine
 from tests.integration.job_support import (
+    calibration_for,
     chipcell_run,
     job_data,
     station_data,
@@ -68,15 +70,16 @@ def post(port: int, path: str, doc: Any, token: str = "") -> tuple[int, dict[str
 
 @pytest.fixture
 def station(tmp_path: Path) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
-    """A ``chipcell run --nominal`` of 16 dies on a sim (no calibration needed: the API is
+    """A calibrated ``chipcell run`` of 16 dies on an ideal sim (no error model: the API is
     under test, not the placement), with role tokens; yields (API port, process)."""
-    with SimProcess("--seed", "1", "--time-scale", "10") as sim:
+    with SimProcess("--seed", "1", "--time-scale", "10", "--profile", "ideal") as sim:
+        calibration_for(1, tmp_path)
         data = station_data(sim.ready)
         data["api"].update(port=0, port_env="", operator_token=OPERATOR,
                            engineer_token=ENGINEER, read_timeout_s=30.0)
         (tmp_path / "station.toml").write_text(toml_text(data))
         (tmp_path / "job.toml").write_text(toml_text(job_data(16)))
-        proc = chipcell_run(tmp_path / "station.toml", tmp_path / "job.toml", "--nominal")
+        proc = chipcell_run(tmp_path / "station.toml", tmp_path / "job.toml")
         try:
             yield _api_port(proc), proc
         finally:
@@ -128,15 +131,18 @@ def still_open(sock: socket.socket) -> bool:
         return False
 
 
+@pytest.mark.slow  # a calibrated job on a sim: about 45 s on a loaded machine
 def test_status_and_hold_stay_fast_with_50_idle_connections_and_bad_input_is_refused(
         station: tuple[int, subprocess.Popen[bytes]]) -> None:
     port, proc = station
     wait_state(port, {"Execute"}, 90)
     idle = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(50)]
     try:
-        times = [request(port, "GET", "/status")[2] for _ in range(200)]
+        times = [request(port, "GET", "/status")[2] for _ in range(1000)]
         code, doc, hold_s = post(port, "/command", {"command": "hold"})  # loopback: operator
-        assert (code, doc.get("ok")) == (200, True), doc
+        assert (code, doc.get("ok")) == (200, True), (
+            doc, [(f["fault_class"], f["message"]) for f in
+                  request(port, "GET", "/status")[1]["last_faults"]])
         p50, p99 = np.percentile(times, 50) * 1000, np.percentile(times, 99) * 1000
         print(f"GET /status with 50 idle connections: p50 {p50:.1f} ms, p99 {p99:.1f} ms, "
               f"max {max(times) * 1000:.1f} ms; Hold accepted in {hold_s * 1000:.1f} ms")
