@@ -196,7 +196,10 @@ def run_job(
                 closers.extend(_start_api(config, access, ctx, speak))
             from controller.line.adapters import start_adapters
 
-            closers.extend(start_adapters(config, access, speak))
+            try:
+                closers.extend(start_adapters(config, access, speak))
+            except (ValueError, RuntimeError) as exc:  # a line adapter that cannot serve
+                raise JobStartError(f"line adapters: {exc}") from exc
             if progress:
                 from controller.progress import start_progress_thread
 
