@@ -78,7 +78,8 @@ Sections (all optional except ``[station]``; defaults shown)::
     local_window = 8                  #   dies remembered
     local_radius_mm = 3.0             #   only dies this near count
     local_max_mm = 0.15               #   a residual beyond this is not learned from
-    feedback = true                   # post-place feedback: EWMA of the verify offsets,
+    feedback = true                   # post-place feedback (needs verify_place): EWMA of the
+                                      #   verify offsets, bounded, added to the place target,
     feedback_alpha = 0.2              #   weight of the newest one
     feedback_max_um = 15.0            #   bound of the x / y correction
     feedback_max_deg = 0.3            #   bound of the theta correction
