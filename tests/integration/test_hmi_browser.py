@@ -1,6 +1,7 @@
 """The operator HMI in a real headless Chromium (Debian chromium + chromium-driver, Selenium),
 against a running ``chipcell demo --time-scale 10 --no-progress --profile ideal`` started as
-a subprocess (the ideal simulator: no error model holds the station by itself).
+a subprocess (the ideal simulator: no error model holds the station by itself), in a folder
+holding the test session's seed-1 calibration (the demo reuses a valid one, as it documents).
 
 The page is loaded; the state shown changes to Execute; Hold is pressed in the page and the
 station holds (read through ``/status`` with urllib, not through the browser); Unhold is
@@ -23,6 +24,7 @@ from benchmarks.hmi_screenshots import (
     show,
     wait_for,
 )
+from tests.integration.job_support import calibration_for
 
 pytestmark = pytest.mark.skipif(browser_missing() is not None,
                                 reason=browser_missing() or "")
@@ -31,6 +33,7 @@ pytestmark = pytest.mark.skipif(browser_missing() is not None,
 def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
     from selenium.webdriver.common.by import By
 
+    calibration_for(1, tmp_path / "demo")  # the session's seed-1 calibration: the demo reuses it
     demo = Demo(tmp_path / "demo", "--profile", "ideal")  # the HMI is under test, not accuracy
     driver = make_driver()
     try:
