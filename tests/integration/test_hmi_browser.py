@@ -6,11 +6,14 @@ holding the test session's seed-1 calibration (the demo reuses a valid one, as i
 The page is loaded; the state shown changes to Execute; Hold is pressed in the page and the
 station holds (read through ``/status`` with urllib, not through the browser); Unhold is
 pressed; a new unit appears in the page's wafer map and a new camera frame arrives in its
-camera view. Every page is saved as a PNG in the test's tmp folder.
+camera view, which the page refreshes at least 5 times a second. Every page is saved as a
+PNG in the test's tmp folder.
 """
 
 from __future__ import annotations
 
+import re
+import time
 from pathlib import Path
 
 import pytest
@@ -71,7 +74,14 @@ def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
         wait_for(lambda: seq() > held_seq, 30, "a new top-camera frame after Unhold",
                  diagnose=demo.diagnosis)
         assert driver.execute_script("return arguments[0].naturalWidth", top) == 800
-        assert "grabbed" in driver.find_element(By.ID, "cam-top-info").text
+        info = driver.find_element(By.ID, "cam-top-info")
+        assert "grabbed" in info.text
+        time.sleep(2.5)  # the page counts the view's refreshes over the last 2 s
+        found = re.search(r"view refreshed ([\d.]+)/s", info.text)
+        assert found, info.text
+        rate = float(found.group(1))
+        print(f"top view refreshed {rate:.1f}/s in the page")
+        assert rate >= 5.0, info.text
         show(driver, "maps")
         wait_for(lambda: placed() > held_placed, 60, "a new placed die in the wafer map",
                  diagnose=demo.diagnosis)
