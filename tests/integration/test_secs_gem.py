@@ -63,6 +63,9 @@ from tests.support.simproc import SimProcess
 REPO = Path(__file__).resolve().parents[2]
 JOB_TEXT = (REPO / "controller" / "defaults" / "job.toml").read_text(encoding="utf-8")
 SEED = 1
+#: reply timeout of both sides: secsgem drops an S1F13 that arrives before its own select is
+#: processed, and retries after T3 + the comm delay (10 s), so keep T3 short here
+T3_S = 5.0
 DIES = 6
 WAIT_S = 60.0
 CONTROL_STATE_SV = 1002  # secsgem's ControlState status variable
@@ -90,7 +93,7 @@ class Host:
     def __init__(self, port: int) -> None:
         settings = secsgem.hsms.HsmsSettings(
             address="127.0.0.1", port=port, connect_mode=secsgem.hsms.HsmsConnectMode.ACTIVE,
-            device_type=secsgem.common.DeviceType.HOST)
+            device_type=secsgem.common.DeviceType.HOST, t3=T3_S)
         self.handler = secsgem.gem.GemHostHandler(settings)
         self.lock = threading.Lock()
         self.events: list[tuple[int, dict[int, Any]]] = []
@@ -149,7 +152,7 @@ def test_gem_host_drives_and_watches_a_job(tmp_path: Path) -> None:
     lines.clear()
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE) as sim:
         config = dataclasses.replace(station_config(tmp_path, sim.ready),
-                                     secs=SecsConfig(enabled=True, port=port))
+                                     secs=SecsConfig(enabled=True, port=port, reply_timeout_s=T3_S))
 
         def job() -> None:
             try:
@@ -197,7 +200,7 @@ def test_gem_host_drives_and_watches_a_job(tmp_path: Path) -> None:
 def _drive(host: Host, sim: SimProcess, machine: StateMachine) -> None:
     h = host.handler
     h.enable()
-    assert h.waitfor_communicating(30), "no established communication (S1F13/F14)"
+    assert h.waitfor_communicating(40), "no established communication (S1F13/F14)"
     for ceid, vids in ((CE.UNIT_PLACED, [DV.UNIT_ID, DV.DIE_ID, DV.SITE_ID, DV.POST_DX_UM,
                                          DV.POST_DY_UM, DV.POST_DTHETA_DEG]),
                        (3, [CONTROL_STATE_SV]),  # ControlStateRemote
@@ -267,7 +270,7 @@ class TerminalHost:
     def __init__(self, port: int) -> None:
         settings = secsgem.hsms.HsmsSettings(
             address="127.0.0.1", port=port, connect_mode=secsgem.hsms.HsmsConnectMode.ACTIVE,
-            device_type=secsgem.common.DeviceType.HOST)
+            device_type=secsgem.common.DeviceType.HOST, t3=T3_S)
         self.h = secsgem.gem.GemHostHandler(settings)
         self.terminal: list[str] = []
         self.events: list[tuple[int, list[Any]]] = []
@@ -300,13 +303,13 @@ def host(tmp_path: Path) -> Any:
     (recipes / "demo-24.toml").write_text(JOB_TEXT, encoding="utf-8")
     port = free_port()
     access = StationAccess(StateMachine())
-    equipment = SecsEquipment(SecsConfig(enabled=True, port=port, recipes=str(recipes)),
-                              access)
+    equipment = SecsEquipment(SecsConfig(enabled=True, port=port, recipes=str(recipes),
+                                         reply_timeout_s=T3_S), access)
     equipment.start()
     client = TerminalHost(port)
     client.h.enable()
     try:
-        assert client.h.waitfor_communicating(20)
+        assert client.h.waitfor_communicating(40)
         assert client.h.go_online() == 0
         yield client, recipes
     finally:
@@ -378,7 +381,7 @@ def test_a_taken_port_is_a_clear_error(tmp_path: Path) -> None:
         taken.listen(1)
         port = taken.getsockname()[1]
         access = StationAccess(StateMachine())
-        equipment = SecsEquipment(SecsConfig(enabled=True, port=port), access)
+        equipment = SecsEquipment(SecsConfig(enabled=True, port=port, reply_timeout_s=T3_S), access)
         with pytest.raises(SecsStartError, match=rf"^secs\.port: cannot listen on 127\.0\.0\.1:"
                                                  rf"{port}"):
             equipment.start()
@@ -394,12 +397,13 @@ def test_local_control_refuses_remote_commands(tmp_path: Path) -> None:
     machine = StateMachine()
     access = StationAccess(machine)
     equipment = SecsEquipment(SecsConfig(enabled=True, port=port, online_substate="local",
+                                         reply_timeout_s=T3_S,
                                          initial_control_state="host_offline"), access)
     equipment.start()
     client = TerminalHost(port)
     client.h.enable()
     try:
-        assert client.h.waitfor_communicating(20)
+        assert client.h.waitfor_communicating(40)
         client.h.subscribe_collection_event(2, [1002])  # ControlStateLocal
         client.h.subscribe_collection_event(3, [1002])  # ControlStateRemote
         reset = client.h.send_remote_command("RESET", [])
@@ -426,14 +430,14 @@ def test_local_control_refuses_remote_commands(tmp_path: Path) -> None:
 def test_a_second_host_after_the_first_left() -> None:
     port = free_port()
     access = StationAccess(StateMachine())
-    equipment = SecsEquipment(SecsConfig(enabled=True, port=port), access)
+    equipment = SecsEquipment(SecsConfig(enabled=True, port=port, reply_timeout_s=T3_S), access)
     equipment.start()
     try:
         for _ in range(2):
             client = TerminalHost(port)
             client.h.enable()
             try:
-                assert client.h.waitfor_communicating(20)
+                assert client.h.waitfor_communicating(40)
                 assert client.h.go_online() == 0  # host offline again after a host left
                 assert client.ask(1, 3, [SV.PACKML_STATE]).get() == [2]
             finally:
