@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import getpass
 import json
 import os
 import shutil
@@ -71,7 +72,10 @@ class Broker:
         self.folder, self.port = folder, port
         folder.mkdir(parents=True, exist_ok=True)
         self.conf = folder / "mosquitto.conf"
+        # run as this user (as root mosquitto would drop to user "mosquitto", which cannot
+        # write its store or log in the test's private folder: no persistence at all)
         self.conf.write_text(
+            f"user {getpass.getuser()}\n"
             f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence true\n"
             f"persistence_location {folder}/\nautosave_interval 1\n"
             f"log_dest file {folder}/mosquitto.log\n")
