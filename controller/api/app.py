@@ -74,6 +74,7 @@ class Backend:
     time_scale: float = 1.0
     place_tolerance: tuple[float, float] | None = None  # mm, deg
     camera_fps: float = 8.0
+    bind_host: str | None = None
 
     _journal_part: dict[str, Any] | None = field(default=None, init=False, repr=False)
     _dirty: bool = field(default=True, init=False, repr=False)
@@ -172,7 +173,8 @@ def build_app(backend: Backend, broker: EventBroker) -> FastAPI:
         async def check(request: Request) -> Role:  # pure CPU: on the loop, no thread hop
             have = role_of(request)
             if changes:
-                check_same_origin(request.headers, bool(request.headers.get("authorization")))
+                check_same_origin(request.headers, bool(request.headers.get("authorization")),
+                                  backend.bind_host)
             if have < role:
                 if not request.headers.get("authorization"):
                     raise AccessDenied(401, f"this request needs the {role.label} role: send "

@@ -11,7 +11,8 @@ acknowledge) < ``engineer`` (also mode changes). A request's role:
 
 Same origin: a state-changing request without a bearer token must not come from another
 site's page. It is refused (403) when its ``Sec-Fetch-Site`` is neither ``same-origin`` nor
-``none``, or when its ``Origin`` is not this server's own (``http://<Host>``). Non-browser
+``none``, when its ``Origin`` is not this server's own (``http://<Host>``), or when its
+``Host`` names neither a loopback address nor the bind address (a DNS-rebinding page). Non-browser
 clients (the CLI, curl) send neither header and pass. A bearer token is never sent by a
 browser on its own (it lives in the HMI's ``sessionStorage``), so a request carrying one is
 not a cross-site forgery.
@@ -86,10 +87,23 @@ class TokenRoles:
         return Role.OPERATOR if self.engineer_token else Role.ENGINEER
 
 
-def check_same_origin(headers: Mapping[str, str], has_token: bool) -> None:
-    """Refuse (403) a token-less state-changing request from another site's page."""
+def _host_name(host: str) -> str:
+    """The name part of a ``Host`` header (``[::1]:8765`` -> ``::1``)."""
+    if host.startswith("["):
+        return host[1:].split("]", 1)[0]
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def check_same_origin(headers: Mapping[str, str], has_token: bool,
+                      bind_host: str | None = None) -> None:
+    """Refuse (403) a token-less state-changing request from another site's page, or one
+    whose ``Host`` is neither a loopback name nor ``bind_host`` (a DNS-rebinding page)."""
     if has_token:
         return
+    host_name = _host_name(headers.get("host", ""))
+    if host_name and not is_loopback(host_name) and host_name != bind_host:
+        raise AccessDenied(403, f"request for host {host_name!r} refused: not this server's "
+                           "address (send the bearer token)")
     site = headers.get("sec-fetch-site")
     if site is not None and site not in ("same-origin", "none"):
         raise AccessDenied(403, f"cross-site request refused (Sec-Fetch-Site: {site}); "

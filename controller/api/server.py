@@ -113,7 +113,7 @@ class ControlApi:
         self.backend = Backend(
             access=station, roles=roles, extra_status=extra, job=job, calibration=calibration,
             camera=camera, recipe_folder=recipe_folder, time_scale=time_scale,
-            place_tolerance=place_tolerance, camera_fps=camera_fps)
+            place_tolerance=place_tolerance, camera_fps=camera_fps, bind_host=host)
         self._host, self._port = host, port
         self._body_limit, self._read_timeout = int(body_limit), float(read_timeout_s)
         self._broker: EventBroker | None = None

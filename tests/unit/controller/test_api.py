@@ -248,8 +248,13 @@ def test_same_origin_rule() -> None:
                        "sec-fetch-site": "same-origin"}, has_token=False)
     check_same_origin({"origin": "http://evil.example", "host": "127.0.0.1:8765"},
                       has_token=True)  # a bearer token is never sent by a page on its own
+    check_same_origin({"host": "[::1]:8765"}, has_token=False)
+    check_same_origin({"host": "station.local:8765"}, has_token=False, bind_host="station.local")
     for headers in ({"origin": "http://evil.example", "host": "127.0.0.1:8765"},
-                    {"sec-fetch-site": "cross-site"}, {"sec-fetch-site": "same-site"}):
+                    {"sec-fetch-site": "cross-site"}, {"sec-fetch-site": "same-site"},
+                    # DNS rebinding: a page of evil.example resolved to 127.0.0.1
+                    {"origin": "http://evil.example:8765", "host": "evil.example:8765",
+                     "sec-fetch-site": "same-origin"}):
         with pytest.raises(AccessDenied) as info:
             check_same_origin(headers, has_token=False)
         assert info.value.status == 403
