@@ -6,9 +6,8 @@ least once: a message whose PUBACK was lost, or that was in flight at a restart,
 with the same id). Every finished unit must arrive, each exactly once after de-duplication,
 also when the broker is killed (SIGKILL) and restarted while units are being recorded, when
 the publisher starts while the broker is away, and when the controller dies between a unit's
-journal commit and its outbox write. The chipcell job version (calibration, sim, 8 dies:
-45-65 s on this loaded machine) is marked slow; the broker kills in the default suite run
-against the publisher and journal alone.
+journal commit and its outbox write. The whole file takes 24-40 s here (load 11-14), most
+of it the chipcell job against the sim (seed 1's calibration is shared with other tests).
 """
 
 from __future__ import annotations
@@ -299,7 +298,6 @@ def test_every_unit_arrives_once_when_the_broker_is_killed_and_restarted(
     journal.close()
 
 
-@pytest.mark.slow
 def test_a_job_publishes_every_unit_once_across_a_broker_kill_mid_job(
         tmp_path: Path, broker: Broker) -> None:
     """``chipcell run``'s job (8 dies) with ``[mqtt]`` on: the broker is killed after the
