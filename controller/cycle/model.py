@@ -181,7 +181,8 @@ class NozzleReference:
     #: to the top camera's pick estimate of the first die carried that die's own angle error
     #: and pick slip into every later die (the theta bias of issue 11); what systematic part
     #: is left is measured at verify and corrected by the post-place feedback
-    #: (:mod:`controller.job.feedback`)
+    #: (:mod:`controller.job.feedback`). On nominal geometry (no calibration ties the cameras)
+    #: the first die's pick estimate minus its reading.
     bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 

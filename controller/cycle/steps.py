@@ -224,8 +224,13 @@ class MeasureOnNozzle(Step):
             r = pick[2] + fold90(angle - theta - pick[2])
             if ref is None:
                 # the first die teaches the reference image; its readings are absolute
-                # (NozzleReference.bias says why they are not anchored to the pick estimate)
-                ref = NozzleReference(image, u, v, img_angle)
+                # (NozzleReference.bias says why they are not anchored to the pick estimate),
+                # except on nominal geometry, where nothing ties the two cameras together:
+                # there the first die's pick estimate anchors them (the earlier behaviour)
+                anchor = (0.0, 0.0, 0.0)
+                if getattr(cx.calibration, "nominal", False):
+                    anchor = (pick[0] - ox, pick[1] - oy, pick[2] - r)
+                ref = NozzleReference(image, u, v, img_angle, anchor)
                 cx.nozzle_reference = ref
             bias = ref.bias
             measured = (ox + bias[0], oy + bias[1], wrap180(r + bias[2]))
