@@ -60,12 +60,15 @@ def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
         show(driver, "maps")
         placed = lambda: len(driver.find_elements(  # noqa: E731
             By.CSS_SELECTOR, '#wafer-map rect[data-state="placed"]'))
-        held_placed = wait_for(placed, 10, "the wafer map drawn")
+        wait_for(lambda: driver.find_elements(By.CSS_SELECTOR, "#wafer-map rect"), 10,
+                 "the wafer map drawn")
+        held_placed = placed()  # may be 0: Hold came before the first unit
         assert held_placed == demo.status()["counters"]["placed"]
         show(driver, "cameras")
         top = driver.find_element(By.ID, "cam-top")
         seq = lambda: int(top.get_attribute("data-seq") or 0)  # noqa: E731
-        held_seq = wait_for(seq, 10, "a top-camera frame shown")
+        time.sleep(0.5)  # a few refreshes of the view
+        held_seq = seq()  # may be 0: Hold came before the cycle's first grab
 
         show(driver, "station")
         unhold.click()
