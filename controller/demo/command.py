@@ -47,6 +47,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="serve OPC UA PackML ([opcua], default opc.tcp://127.0.0.1:4840/chipcell/)")
     p.add_argument("--secs", action="store_true",
                    help="serve SECS/GEM, HSMS passive ([secs], default 127.0.0.1:5000)")
+    p.add_argument("--mqtt", action="store_true",
+                   help="publish units, faults and states to the MQTT broker of [mqtt] "
+                   "(default 127.0.0.1:1883, topics chipcell/<station>/...); start the broker "
+                   "first, e.g. mosquitto -p 1883")
     return p
 
 
@@ -134,6 +138,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.secs:
             config = dataclasses.replace(config, secs=config.secs.model_copy(
                 update={"enabled": True}))
+        if args.mqtt:
+            config = dataclasses.replace(config, mqtt=config.mqtt.model_copy(
+                update={"enabled": True}))
+            _say(f"MQTT: mqtt://{config.mqtt.host}:{config.mqtt.port} topics "
+                 f"{config.mqtt.topic_prefix}/{config.station_id}/unit|unit_update|fault|state")
         cal_path = config.calibration.path
         if not args.nominal:
             cal = None
