@@ -31,7 +31,7 @@ import secsgem.common
 import secsgem.gem
 import secsgem.hsms
 
-from controller.line.secs import stop_secsgem_threads
+from controller.line.secs import stop_secsgem_threads, tcp_nodelay
 from controller.line.secs_model import CE, DV, SV
 
 _DV_NAMES = {v: k.lower() for k, v in vars(DV).items() if isinstance(v, int)}
@@ -72,6 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     host = secsgem.gem.GemHostHandler(settings)
     host.events.collection_event_received += _print_event
     host.events.alarm_received += _print_alarm
+    host.protocol.events.connected += lambda _data: tcp_nodelay(host)  # no Nagle delays
     host.enable()
     try:
         if not host.waitfor_communicating(20):

@@ -25,6 +25,7 @@ away: events while not communicating or offline are dropped (GEM spooling is not
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -63,7 +64,8 @@ from controller.station.access import StationAccess, StationEvent
 from controller.station.states import CommandRefused, State
 from controller.version import software_version
 
-__all__ = ["SecsEquipment", "SecsStartError", "start_secs", "stop_secsgem_threads"]
+__all__ = ["SecsEquipment", "SecsStartError", "start_secs", "stop_secsgem_threads",
+           "tcp_nodelay"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +80,17 @@ _STOP = object()
 
 class SecsStartError(RuntimeError):
     """The SECS/GEM interface did not start (the port is taken, the recipe folder is bad)."""
+
+
+def tcp_nodelay(handler: secsgem.secs.SecsHandler) -> None:
+    """TCP_NODELAY on ``handler``'s connected socket. secsgem leaves Nagle on, so a small
+    message written while the last one is unacknowledged waits for the peer's delayed ACK:
+    S2F41 -> S2F42 took ~48 ms instead of ~4.5 ms here. Set on both sides (the equipment
+    does it on every connection; a host should call it from its ``connected`` event)."""
+    sock = getattr(getattr(handler.protocol, "_connection", None), "_sock", None)
+    if isinstance(sock, socket.socket):
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
 def _end_dispatcher(protocol: Any, timeout: float) -> None:
@@ -153,6 +166,7 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         # secsgem 0.3.0 never calls on_connection_closed: without this, the communication
         # state stays COMMUNICATING after a host leaves and the next host cannot select
         self.protocol.events.disconnected += self._on_hsms_disconnected
+        self.protocol.events.connected += self._on_hsms_connected
 
     # ---- model ---------------------------------------------------------------------------
     def _define(self) -> None:
@@ -224,6 +238,9 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
             self._sender = None
 
     # ---- station events -> host ----------------------------------------------------------
+    def _on_hsms_connected(self, _data: Any) -> None:
+        tcp_nodelay(self)
+
     def _on_hsms_disconnected(self, _data: Any) -> None:
         """The host left: communication state NOT COMMUNICATING, control state host offline
         (the next host establishes communication and goes online again)."""

@@ -44,7 +44,12 @@ import secsgem.hsms
 import secsgem.secs
 
 from controller.job.run import run_job
-from controller.line.secs import SecsEquipment, SecsStartError, stop_secsgem_threads
+from controller.line.secs import (
+    SecsEquipment,
+    SecsStartError,
+    stop_secsgem_threads,
+    tcp_nodelay,
+)
 from controller.line.secs_alarms import ALARMS
 from controller.line.secs_config import SecsConfig
 from controller.line.secs_model import CE, DV, SV
@@ -100,6 +105,7 @@ class Host:
         self.alarms: list[tuple[int, int, str]] = []
         self.handler.events.collection_event_received += self._event
         self.handler.events.alarm_received += self._alarm
+        self.handler.protocol.events.connected += lambda _d: tcp_nodelay(self.handler)
 
     def _event(self, data: dict[str, Any]) -> None:
         values = {int(v["dvid"]): _plain(v["value"]) for v in data["values"]}
@@ -277,6 +283,7 @@ class TerminalHost:
         self.lock = threading.Lock()
         self.h.register_stream_function(10, 1, self._s10f01)
         self.h.events.collection_event_received += self._event
+        self.h.protocol.events.connected += lambda _d: tcp_nodelay(self.h)
 
     def _s10f01(self, handler: Any, message: Any) -> Any:
         text = self.h.settings.streams_functions.decode(message).TEXT.get()
