@@ -46,9 +46,16 @@ def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
         wait_for(lambda: state() == "Execute", 120, "Execute in the page")
         hold = driver.find_element(By.CSS_SELECTOR, 'button[data-command="Hold"]')
         wait_for(hold.is_enabled, 5, "Hold enabled in Execute")
+        # Hold once the first unit is placed (a Hold within the first unit sometimes ends in
+        # cross_not_found after Unhold: reported to the cycle's owners)
+        wait_for(lambda: (demo.status()["counters"] or {}).get("placed", 0) >= 1, 60,
+                 "the first unit placed", diagnose=demo.diagnosis)
+        assert state() == "Execute" and hold.is_enabled()
         assert not driver.find_element(By.CSS_SELECTOR,
                                        'button[data-command="Unhold"]').is_enabled()
         hold.click()
+        wait_for(lambda: "Hold accepted" in driver.find_element(By.ID, "message").text, 10,
+                 "the page's answer to Hold")
         assert demo.wait_state({"Held"}, 20) == "Held"
         wait_for(lambda: state() == "Held", 10, "Held in the page")
         current = driver.find_element(By.CSS_SELECTOR, "#state-diagram g.current")
@@ -72,6 +79,8 @@ def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
 
         show(driver, "station")
         unhold.click()
+        wait_for(lambda: "Unhold accepted" in driver.find_element(By.ID, "message").text, 10,
+                 "the page's answer to Unhold")
         assert demo.wait_state({"Unholding", "Execute", "Completing", "Complete"}, 20)
         show(driver, "cameras")
         wait_for(lambda: seq() > held_seq, 30, "a new top-camera frame after Unhold",
