@@ -8,7 +8,7 @@ in station.toml), then::
     python -m benchmarks.secs_host --command PP-SELECT:demo-24 --watch 0
     python -m benchmarks.secs_host --programs            # S7F19 list
     python -m benchmarks.secs_host --upload demo-12 job.toml   # S7F3, checked by the station
-    python -m benchmarks.secs_host --rtt 500 --watch 0   # S1F3 round trip median, ms
+    python -m benchmarks.secs_host --rtt 500 --watch 0   # S1F3 / S2F41 round trips, ms
 
 It establishes communication (S1F13/F14), goes online (S1F17), links reports to every
 collection event of the station (S2F33/F35/F37), prints the status variables (S1F3), sends
@@ -58,7 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--upload", nargs=2, metavar=("PPID", "FILE"),
                    help="send FILE as process program PPID (S7F3)")
     p.add_argument("--rtt", type=int, default=0, metavar="N",
-                   help="measure N S1F3 round trips and print the median and p95 (ms)")
+                   help="measure N S1F3 and N S2F41 (unknown RCMD) round trips: median, p95 (ms)")
     p.add_argument("--watch", type=float, default=30.0,
                    help="seconds to print events and alarms (default 30; 0 = do not wait)")
     return p
@@ -122,6 +122,14 @@ def _round_trips(host: secsgem.gem.GemHostHandler, n: int) -> None:
     times.sort()
     print(f"S1F3 round trip over {n}: median {statistics.median(times):.2f} ms, "
           f"p95 {times[int(0.95 * (n - 1))]:.2f} ms")
+    times = []
+    for _ in range(n):  # an RCMD the equipment does not know: HCACK 1, nothing moves
+        t0 = time.perf_counter()
+        host.send_remote_command("NO-SUCH-COMMAND", [])
+        times.append((time.perf_counter() - t0) * 1000.0)
+    times.sort()
+    print(f"S2F41 (unknown RCMD, HCACK 1) round trip over {n}: median "
+          f"{statistics.median(times):.2f} ms, p95 {times[int(0.95 * (n - 1))]:.2f} ms")
 
 
 def _print_event(data: dict[str, Any]) -> None:
