@@ -13,9 +13,10 @@ its offset minus the correction it got is the bias.
 
 The same offsets feed an x̄ chart per axis (:class:`XbarChart`): subgroups of ``subgroup``
 consecutive offsets; the centre line is the target 0; sigma of a subgroup mean comes from the
-within-subgroup spread of the first ``baseline`` subgroups (s̄ / c4 / sqrt(n)). The Western
-Electric rules (Western Electric Statistical Quality Control Handbook, 1956; the four zone
-rules):
+first ``baseline`` subgroups: the larger of the within-subgroup estimate (s̄ / c4 / sqrt(n))
+and the spread of those subgroups' means (a slowly wandering mean would otherwise signal).
+The Western Electric rules (Western Electric Statistical Quality Control Handbook, 1956;
+the four zone rules):
 
 1. one point beyond 3 sigma;
 2. two of three consecutive points beyond 2 sigma, on the same side;
@@ -100,7 +101,14 @@ class XbarChart:
             if len(self._spreads) < self.baseline:
                 return None
             s_bar = sum(self._spreads) / len(self._spreads)
-            self.sigma = max(s_bar / _c4(n) / math.sqrt(n), 1e-12)
+            within = s_bar / _c4(n) / math.sqrt(n)
+            m = sum(self.means) / len(self.means)
+            between = (math.sqrt(sum((v - m) ** 2 for v in self.means) / (len(self.means) - 1))
+                       if len(self.means) > 1 else 0.0)
+            # the larger: a process whose mean wanders slowly (drift the feedback follows)
+            # has subgroup means spread wider than the within-subgroup spread says, and
+            # would otherwise signal on that wander alone
+            self.sigma = max(within, between, 1e-12)
             return None
         rule = broken_rule([m / self.sigma for m in self.means[self.baseline:]], self.rules)
         if rule is None:

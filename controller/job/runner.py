@@ -416,6 +416,9 @@ class JobRunner:
         self.units.not_found.clear()
         if ctx.local is not None:
             ctx.local.reset()
+        if ctx.feedback is not None:  # a new wafer: the SPC run rules start over
+            for chart in ctx.feedback.charts.values():
+                chart.restart()
         self.ensure_models()
         if ctx.cycle is not None and reference is not None:
             ctx.cycle.cx.nozzle_reference = reference  # the same nozzle and up-looking camera
