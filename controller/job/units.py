@@ -52,11 +52,13 @@ SKIP_RESULT: dict[FaultClass, UnitResult] = {
     FaultClass.DIE_NOT_FOUND: UnitResult.MISSING,
 }
 #: where a unit starts again after a retried fault or an interruption in a step (the physical
-#: pick and place steps are never replayed blindly: they go through recovery)
+#: pick and place steps are never replayed blindly: they go through recovery). A locate starts
+#: again from the move before it: with overlap the head has already left the spot the frame
+#: was grabbed at (or was stopped half-way there by a Hold)
 RETRY_FROM: dict[str, str] = {
-    "move_to_die": "move_to_die", "locate_die": "locate_die", "move_to_pick": "move_to_die",
+    "move_to_die": "move_to_die", "locate_die": "move_to_die", "move_to_pick": "move_to_die",
     "measure_on_nozzle": "measure_on_nozzle", "move_to_site": "move_to_site",
-    "locate_site": "locate_site", "verify": "verify",
+    "locate_site": "move_to_site", "verify": "verify",
 }
 _RECOVER_STEPS = frozenset({"pick", "place", "move_to_place"})
 _COMMANDS = {"hold": Command.HOLD, "stop": Command.STOP, "abort": Command.ABORT}
