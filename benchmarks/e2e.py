@@ -134,7 +134,8 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     run_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("journal.sqlite", "journal.sqlite-wal", "journal.sqlite-shm"):
         (run_dir / stale).unlink(missing_ok=True)
-    side = math.ceil(math.sqrt(units / wafers / 0.85)) + 1
+    # each wafer holds about its share of the job (85 % good dies), so the job uses them all
+    side = max(3, math.ceil(math.sqrt(units / wafers / 0.85)))
     sim_toml = run_dir / "sim.toml"
     sim_toml.write_text(sim_config_text(side, side, wafers))
     notes: list[str] = []
