@@ -18,7 +18,7 @@ from typing import Any
 import can
 import pytest
 
-from controller.demo.ready import MACHINE_AXES, sim_drivers
+from controller.demo.ready import MACHINE_AXES, SIM_WATCHDOG_S, sim_drivers
 from drivers.axis import Axis
 from drivers.canopen_axis import CanopenAxis
 from drivers.errors import DriveAlarm, MotionCancelled
@@ -211,14 +211,14 @@ def test_comm_timeout_written_and_the_keep_alive_holds_an_idle_station(
         sim: SimProcess, station: Station) -> None:
     axes = sim_axes(sim)
     for name in ("x", "y"):
-        assert axes[name]["comm_timeout_s"] == pytest.approx(0.5)
+        assert axes[name]["comm_timeout_s"] == pytest.approx(SIM_WATCHDOG_S)
     time.sleep(3.0)  # nobody polls: only the keep-alive and the heartbeat talk to the drives
     status = sim.control({"cmd": "status"})
     alarms = {name: a["alarm"] for name, a in status["axes"].items()}
     assert alarms == dict.fromkeys(alarms, 0), f"fault log: {status.get('fault_log')}"
     for keeper in station.keep_alives:
         keeper.stop()
-    time.sleep(1.0)
+    time.sleep(2 * SIM_WATCHDOG_S)
     status = station.axes["x"].status
     assert status.alarm_code == ALARM_COMM_TIMEOUT
     assert status.alarm_text == "RS-485 communication timeout"

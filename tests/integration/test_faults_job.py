@@ -67,7 +67,7 @@ def test_a_die_missing_at_pick_is_retried_then_recorded_missing(tmp_path: Path) 
     assert result.status == "complete"
     gone = next(u for u in units if u["die_id"] == units[1]["die_id"])
     assert gone["result"] == "missing"
-    vac = [f for f in result.faults if f["fault_class"] == "no_vacuum"]
+    vac = [f for f in result.faults if f["fault_class"] == "vacuum_not_reached"]
     assert vac and vac[0]["die_id"] == gone["die_id"] and vac[0]["action"] == "retry 1/2"
     assert sum(u["result"] == "placed" for u in units) == 4
 
@@ -102,7 +102,7 @@ def test_lost_camera_frames_beyond_the_driver_retries_are_retried_by_policy(tmp_
     trig = Trigger("locate_die", 2, (("fault", {"kind": "camera_missing", "camera": "top",
                                                 "count": 4}),))
     result, units, _, _ = run_with_faults(tmp_path, [trig])
-    cam = [f for f in result.faults if f["fault_class"] == "camera_frame_loss"]
+    cam = [f for f in result.faults if f["fault_class"] == "camera_frame"]
     # 4 lost frames: 3 grabs of the first try (then the policy's retry 1/3), 1 of the retry
     assert [f["action"] for f in cam if f["action"] != "retried in the step"] == ["retry 1/3"]
     assert sum(f["action"] == "retried in the step" for f in cam) == 4
