@@ -416,12 +416,15 @@ class Verify(Step):
             angle = cx.calibration.top_angle(seen.angle)
             dx, dy, da = (x - site.x) * 1000.0, (y - site.y) * 1000.0, wrap180(angle - site.angle)
             unit.post_place = (dx, dy, da)
-            if feedback is not None:
-                feedback.observe((dx, dy, da), unit.place_correction)
-            cx.observer.unit_verified(unit)
             tol_um = cx.settings.place_tolerance_mm * 1000.0
             tol_deg = cx.settings.place_tolerance_deg
-            if math.hypot(dx, dy) > tol_um or abs(da) > tol_deg:
+            outside = math.hypot(dx, dy) > tol_um or abs(da) > tol_deg
+            if feedback is not None and not outside:
+                # an out-of-tolerance die (a slip, a knock) is a fault, not a trend: it must
+                # not pull the correction of the dies after it
+                feedback.observe((dx, dy, da), unit.place_correction)
+            cx.observer.unit_verified(unit)
+            if outside:
                 raise CycleError(
                     FaultClass.PLACE_VERIFY,
                     f"die {unit.die.die_id} at site {unit.site.site_id} off by dx {dx:.1f} um, "
