@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import threading
 import time
@@ -50,6 +51,7 @@ def no_leaks() -> Iterator[None]:
     children_before = _children()
     yield
     deadline = time.monotonic() + 2.0
+    gc.collect()  # an unreferenced socket object is closed by the collector: not a leak
     while True:
         threads = {t for t in threading.enumerate() if t not in threads_before and t.is_alive()}
         sockets = _open_sockets() - sockets_before
