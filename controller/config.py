@@ -118,7 +118,6 @@ Sections (all optional except ``[station]``; defaults shown)::
 
 from __future__ import annotations
 
-import ipaddress
 import math
 import os
 import tomllib
@@ -135,6 +134,7 @@ from controller.fault_policy import FaultPolicy, FaultPolicyError
 from controller.line.mqtt_config import MqttConfig
 from controller.line.opcua_config import OpcUaConfig
 from controller.line.secs_config import SecsConfig
+from controller.netaddr import is_loopback
 from drivers.config_model import ConfigModel, FieldError, NonEmptyStr, keyed, validate
 
 if TYPE_CHECKING:
@@ -441,15 +441,6 @@ class ApiConfig:
         """Whether ``host`` is a loopback address (then no token is required)."""
         return is_loopback(self.host)
 
-
-def is_loopback(host: str) -> bool:
-    """True for ``localhost`` and loopback IPv4/IPv6 literals."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 @dataclass(frozen=True)

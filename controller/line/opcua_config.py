@@ -28,7 +28,6 @@ variable that holds it, checked when the server starts.
 
 from __future__ import annotations
 
-import ipaddress
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -37,10 +36,10 @@ from urllib.parse import urlsplit
 
 from pydantic import Field, model_validator
 
+from controller.netaddr import is_loopback
 from drivers.config_model import ConfigModel, FieldError, NonEmptyStr
 
-__all__ = ["OpcUaConfig", "OpcUaConfigError", "OpcUaUser", "endpoint_host_port",
-           "is_loopback_host"]
+__all__ = ["OpcUaConfig", "OpcUaConfigError", "OpcUaUser", "endpoint_host_port"]
 
 
 class OpcUaConfigError(ValueError):
@@ -55,15 +54,6 @@ class OpcUaUser(ConfigModel):
     password_env: NonEmptyStr
     role: Literal["operator", "viewer"] = "operator"
 
-
-def is_loopback_host(host: str) -> bool:
-    """True for ``localhost`` and loopback IPv4/IPv6 literals."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def endpoint_host_port(url: str) -> tuple[str, int]:
@@ -109,7 +99,7 @@ class OpcUaConfig(ConfigModel):
         if bool(self.certificate) != bool(self.private_key):
             missing = "private_key" if self.certificate else "certificate"
             raise FieldError(missing, "certificate and private_key go together")
-        if self.enabled and not is_loopback_host(host):
+        if self.enabled and not is_loopback(host):
             for key in ("certificate", "private_key"):
                 if not getattr(self, key):
                     raise FieldError(key, f"required when the endpoint ({host}) is not loopback "
@@ -122,7 +112,7 @@ class OpcUaConfig(ConfigModel):
     @property
     def loopback(self) -> bool:
         """Whether the endpoint's host is a loopback address."""
-        return is_loopback_host(endpoint_host_port(self.endpoint)[0])
+        return is_loopback(endpoint_host_port(self.endpoint)[0])
 
     def resolve_path(self, value: str, base: Path | None) -> Path:
         """``value`` as a path, relative ones under ``base`` (station.toml's folder)."""
