@@ -67,23 +67,28 @@ def job_data(dies: int, **changes: Any) -> dict[str, Any]:
     return data
 
 
+def calibrate_to(ready: Mapping[str, Any], path: Path) -> None:
+    """Home and calibrate the simulator of ``ready`` and save the calibration at ``path``."""
+    config = station_config(path.parent, ready)
+    assert config.drivers is not None
+    station = Station.connect(config.drivers)
+    try:
+        for name in ("z", "theta", "x", "y"):
+            station.axes[name].enable()
+            station.axes[name].home()
+        cal = run_calibration(station, config.geometry, lambda line: None,
+                              station_id=config.station_id)
+    finally:
+        station.close()
+    save_calibration(cal, path)
+
+
 def calibration_for(seed: int, folder: Path) -> Path:
     """Copy a calibration for sim seed ``seed`` (made once per session) into ``folder``."""
     cached = _CAL_DIR / f"seed{seed}.json"
     if not cached.exists():
         with SimProcess("--seed", str(seed), "--time-scale", TIME_SCALE) as sim:
-            config = station_config(_CAL_DIR, sim.ready)
-            assert config.drivers is not None
-            station = Station.connect(config.drivers)
-            try:
-                for name in ("z", "theta", "x", "y"):
-                    station.axes[name].enable()
-                    station.axes[name].home()
-                cal = run_calibration(station, config.geometry, lambda line: None,
-                                      station_id=config.station_id)
-            finally:
-                station.close()
-            save_calibration(cal, cached)
+            calibrate_to(sim.ready, cached)
     folder.mkdir(parents=True, exist_ok=True)
     target = folder / "calibration.json"
     shutil.copy(cached, target)

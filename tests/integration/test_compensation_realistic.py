@@ -20,13 +20,12 @@ from typing import Any
 
 import pytest
 
-from controller.calibration import run_calibration
-from controller.calibration_model import load_calibration, save_calibration
+from controller.calibration_model import load_calibration
 from controller.job.recipe import parse_job
 from controller.job.run import run_job
-from drivers.station import Station
 from tests.integration.job_support import (
     DEFAULT_JOB,
+    calibrate_to,
     check_accounting,
     chipcell_run,
     job_data,
@@ -52,18 +51,8 @@ def _sim(*extra: str) -> SimProcess:
 def _calibration(folder: Path, ready: dict[str, Any]) -> Path:
     """A realistic-profile calibration of the seed's machine (made once), copied to folder."""
     if not _CAL.exists():
-        config = station_config(_CAL.parent, ready)
-        assert config.drivers is not None
-        station = Station.connect(config.drivers)
-        try:
-            for name in ("z", "theta", "x", "y"):
-                station.axes[name].enable()
-                station.axes[name].home()
-            cal = run_calibration(station, config.geometry, lambda line: None,
-                                  station_id=config.station_id)
-        finally:
-            station.close()
-        save_calibration(cal, _CAL)
+        _CAL.parent.mkdir(parents=True, exist_ok=True)
+        calibrate_to(ready, _CAL)
     folder.mkdir(parents=True, exist_ok=True)
     shutil.copy(_CAL, folder / "calibration.json")
     return folder / "calibration.json"
