@@ -1,6 +1,7 @@
 """Helpers for the job integration tests: a calibration per sim seed (made once per test
-session, then reused), a station config for a running sim, jobs in-process or as a
-``chipcell run`` subprocess, and checks of the journal against the sim's truth file."""
+session, then reused), a station config for a running sim, jobs in-process (also with faults
+injected at chosen steps) or as a ``chipcell run`` subprocess, and checks of the journal
+against the sim's truth file."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from controller.calibration import run_calibration
 from controller.calibration_model import save_calibration
@@ -25,6 +26,11 @@ from controller.demo.ready import sim_drivers, sim_mapping
 from controller.job.recipe import Job, parse_job
 from drivers.station import Station
 from tests.support.simproc import SimProcess
+
+if TYPE_CHECKING:
+    from controller.demo.fault_profiles import Trigger
+    from controller.job.result import JobResult
+    from controller.station.states import State
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_STATION = REPO / "controller" / "defaults" / "station.toml"
@@ -221,3 +227,53 @@ def placement_errors(truth: Mapping[str, Any]) -> list[tuple[str, float, float]]
 
 def journal_units(path: Path) -> list[dict[str, Any]]:
     return [dict(r) for r in journal_rows(path, "SELECT * FROM units ORDER BY unit_id")]
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultRun:
+    """A job run with faults injected: its result, the journal's units, the sim's truth, the
+    PackML states it went through, and what the injector fired (step, n, die)."""
+
+    result: JobResult
+    units: list[dict[str, Any]]
+    truth: dict[str, Any]
+    states: list[State]
+    fired: list[tuple[Any, ...]]
+
+
+def run_with_faults(folder: Path, triggers: Sequence[Trigger], dies: int = 4,
+                    seed: int = 1) -> FaultRun:
+    """Run a ``dies``-die job on a fresh sim (``seed``, 10x) with ``triggers`` fired through
+    the sim's control endpoint; asserts the injector raised nothing and fired, and that the
+    journal and the truth agree on every die (:func:`check_accounting`)."""
+    from controller.demo.fault_profiles import FaultInjector, SimControl
+    from controller.job.run import run_job
+    from controller.station.states import StateMachine, Transition
+
+    calibration_for(seed, folder)
+    machine = StateMachine()
+    states: list[State] = []
+
+    def remember(t: Transition) -> None:
+        states.append(t.target)
+
+    machine.on_change(remember)
+    with SimProcess("--seed", str(seed), "--time-scale", TIME_SCALE, truth=True) as sim:
+        ep = sim.ready["control"]
+        control = SimControl(ep["host"], int(ep["port"]))
+        injector = FaultInjector(list(triggers), control.send, machine)
+        try:
+            config = station_config(folder, sim.ready)
+            result = run_job(config, job_with(dies), time_scale=float(TIME_SCALE),
+                             machine=machine, observers=[injector], say=lambda line: None,
+                             operator_timeout_s=10.0, api=False, progress=False)
+        finally:
+            injector.close()
+            control.close()
+        truth = sim.truth()
+    assert injector.errors == []
+    assert injector.fired, "the fault was never injected"
+    units = journal_units(config.journal_path)
+    problems = check_accounting(units, truth)
+    assert problems == [], "\n".join(problems + [str(f) for f in result.faults])
+    return FaultRun(result, units, truth, states, list(injector.fired))

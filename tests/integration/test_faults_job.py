@@ -8,51 +8,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from controller.demo.fault_profiles import FaultInjector, SimControl, Trigger, profile
+from controller.demo.fault_profiles import Trigger, profile
 from controller.job.result import JobResult
-from controller.job.run import run_job
-from controller.station.states import State, StateMachine, Transition
-from tests.integration.job_support import (
-    TIME_SCALE,
-    calibration_for,
-    check_accounting,
-    job_with,
-    journal_units,
-    station_config,
-)
-from tests.support.simproc import SimProcess
+from controller.station.states import State
+from tests.integration import job_support
 
 SEED = 1
 
 
 def run_with_faults(tmp_path: Path, triggers: Sequence[Trigger], dies: int = 4
                     ) -> tuple[JobResult, list[dict[str, Any]], dict[str, Any], list[State]]:
-    calibration_for(SEED, tmp_path)
-    machine = StateMachine()
-    states: list[State] = []
-
-    def remember(t: Transition) -> None:
-        states.append(t.target)
-
-    machine.on_change(remember)
-    with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
-        ep = sim.ready["control"]
-        control = SimControl(ep["host"], int(ep["port"]))
-        injector = FaultInjector(triggers, control.send, machine)
-        try:
-            config = station_config(tmp_path, sim.ready)
-            result = run_job(config, job_with(dies), time_scale=float(TIME_SCALE),
-                             machine=machine, observers=[injector], say=lambda line: None,
-                             operator_timeout_s=10.0, api=False, progress=False)
-        finally:
-            injector.close()
-            control.close()
-        truth = sim.truth()
-    assert injector.errors == []
-    assert injector.fired, "the fault was never injected"
-    units = journal_units(config.journal_path)
-    assert check_accounting(units, truth) == []
-    return result, units, truth, states
+    run = job_support.run_with_faults(tmp_path, triggers, dies, seed=SEED)
+    return run.result, run.units, run.truth, run.states
 
 
 def in_order(states: list[State], wanted: list[State]) -> bool:

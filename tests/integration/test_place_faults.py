@@ -18,19 +18,10 @@ import math
 from pathlib import Path
 from typing import Any
 
-from controller.demo.fault_profiles import FaultInjector, SimControl, Trigger
+from controller.demo.fault_profiles import Trigger
 from controller.job.result import JobResult
-from controller.job.run import run_job
-from controller.station.states import State, StateMachine, Transition
-from tests.integration.job_support import (
-    TIME_SCALE,
-    calibration_for,
-    check_accounting,
-    job_with,
-    journal_units,
-    station_config,
-)
-from tests.support.simproc import SimProcess
+from controller.station.states import State
+from tests.integration.job_support import run_with_faults
 
 SEED = 1
 DIES = 4
@@ -49,33 +40,9 @@ def _unhold_after(fault: dict[str, Any]) -> Trigger:
 def _run(tmp_path: Path, trigger: Trigger
          ) -> tuple[JobResult, list[dict[str, Any]], dict[str, Any], list[State], str]:
     """The job with ``trigger``; (result, journal units, truth, states, die it fired on)."""
-    calibration_for(SEED, tmp_path)
-    machine = StateMachine()
-    states: list[State] = []
-
-    def remember(t: Transition) -> None:
-        states.append(t.target)
-
-    machine.on_change(remember)
-    with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
-        ep = sim.ready["control"]
-        control = SimControl(ep["host"], int(ep["port"]))
-        injector = FaultInjector([trigger], control.send, machine)
-        try:
-            config = station_config(tmp_path, sim.ready)
-            result = run_job(config, job_with(DIES), time_scale=float(TIME_SCALE),
-                             machine=machine, observers=[injector], say=lambda line: None,
-                             operator_timeout_s=10.0, api=False, progress=False)
-        finally:
-            injector.close()
-            control.close()
-        truth = sim.truth()
-    assert injector.errors == []
-    assert len(injector.fired) == 1, injector.fired
-    units = journal_units(config.journal_path)
-    problems = check_accounting(units, truth)
-    assert problems == [], "\n".join(problems + [str(f) for f in result.faults])
-    return result, units, truth, states, injector.fired[0][2]
+    run = run_with_faults(tmp_path, [trigger], DIES, seed=SEED)
+    assert len(run.fired) == 1, run.fired
+    return run.result, run.units, run.truth, run.states, run.fired[0][2]
 
 
 def _held_then_resumed(states: list[State]) -> bool:
