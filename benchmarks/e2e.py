@@ -5,9 +5,8 @@ Run::
     python -m benchmarks.e2e --out bench-out                  # quick: realistic, 40 units, 2 wafers
     python -m benchmarks.e2e --ablation --out bench-abl        # + each compensation off in turn
     python -m benchmarks.e2e --profiles ideal realistic harsh  # one row per simulator profile
-    python -m benchmarks.e2e --long --ablation --profiles ideal realistic harsh
-                                                               # the README run: 500 units,
-                                                               # 4 wafers, >= 2 h machine time
+    python -m benchmarks.e2e --long --out bench-long           # the long run: 500 units, 4 wafers,
+                                                               # a line pattern of supply waits
 
 Each row starts a fresh simulator (``chipcell-sim --profile P``, same seed: the same machine),
 calibrates it (``chipcell calibrate``'s routine), runs the job through
@@ -18,13 +17,47 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   against +-15 um and +-0.5 deg (targets: |mean| + 3 sigma <= 5 um and <= 0.05 deg);
 - from the journal: the controller's own post-place measurement of the same units, and its
   difference from the truth per unit;
-- UPH (machine time), the cycle-time breakdown per step (machine s), the motion-limited cycle
-  time (controller/cycle/motion.py's ledger: the trapezoid move times the configured drives'
-  profiles allow, plus one exposure per frame), the measured settle time (the in-position
-  waits beyond the profiles) and the ratio actual / motion-limited;
+- UPH (machine time, the report's: placed units per machine hour of the Execute phase), the
+  machine hours the run covered (wall time of the job x time scale: Execute, holds, supply
+  waits, wafer exchanges, drift checks);
+- the **physics-limited cycle** and the ratio actual / physics-limited. Counted per placed
+  unit, from the configured drives only (never from the sim's mechanics):
+
+  * per move (``moves:<step>:<axes>`` in the unit's motion ledger, one per move the cycle
+    started, one-sided backlash approach legs included): the trapezoid time of the slowest
+    axis of the move at the velocity and acceleration the controller commands (station.toml's
+    drive profiles capped by the safety limits: :func:`controller.job.context.axis_profiles`;
+    the drives here plan trapezoids, no jerk limit), booked by
+    :class:`controller.cycle.motion.Motion`;
+  * plus, per move, the settle time the in-position window implies: the longest configured
+    in-position time of the moved axes (the time the encoder must stay inside the window
+    before the drive reports IN-POS / target reached; the drives' ``[axes.<axis>]
+    in_position_time`` of the simulator profile, the parameter the CiA 402 drives expose as
+    0x6068; 0 when unset). Ringing of the structure beyond that is not counted: it is the
+    machine's mechanics, not a configured figure, and shows up as "settle beyond window";
+  * plus one exposure per frame the cycle needs (``EXPOSURE_S`` per grabbing step);
+  * not counted: vacuum build-up, the blow-off pulse, wafer mapping, drift checks, wafer
+    exchanges, strip indexing (not part of a unit's moves).
+
+  The step breakdown splits each step's actual machine time into profile, window time,
+  measured settle beyond the window (in-position waits past the profile's end minus the
+  window time: ringing plus status polling) and the rest (software and I/O), with the cycle
+  thread's CPU time per step (``cpu:<step>``, wall CPU s, independent of load and time scale).
+  The ratio means something only at ``--time-scale 1``: at K every ms of software is K ms of
+  machine time;
 - with ``--ablation``: the same realistic run with each compensation switched off in turn
   (backlash, drift, local alignment, feedback) and with camera settle confirmation switched
-  on (the drives' in-position wait itself cannot be switched off: it is the drivers' wait).
+  on, which stands in for the settle row: the drives' in-position wait cannot be switched off
+  (it is the drivers' wait), so the row shows what confirming settling by camera costs and
+  gives on top of it.
+
+The long run (``--long``): 500 units over 4 wafers at time scale 10 with a line pattern: after
+every 50 placed units the station waits ``--idle-s`` machine seconds (default 900) for
+substrate supply, as an operator Hold and Unhold through the state machine (the Hold starts
+after the unit's verify, while nothing moves). The machine's thermal drift goes on in machine
+time during the waits (the simulator's warm-up and ambient swing), so the drift check's time
+trigger is due after each wait. 500 units at ~2.5 s machine cycles alone are ~21 min; the
+waits make it > 2 h of machine time honestly, as a line with supply gaps runs.
 
 ``--nominal`` adds a run with design values instead of a calibration. Output:
 ``<out>/e2e.json`` and PNG plots (``error_scatter.png``, ``error_hist.png``).
@@ -38,6 +71,7 @@ import json
 import math
 import signal
 import sys
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -52,6 +86,114 @@ SPEC_DEG = 0.5
 STRIP_ROWS, STRIP_COLS, STRIP_PITCH = 9, 11, 3.5
 EXPOSURE_S = 0.002  # sim default exposure (machine s)
 FRAMES_PER_UNIT = {"locate_die": 1, "measure_on_nozzle": 1, "locate_site": 1, "verify": 1}
+#: motion-ledger labels that are not part of a unit's cycle (once per wafer / every N units)
+NOT_CYCLE = ("wafer_mapping", "drift_check")
+
+
+class BenchmarkConfigError(ValueError):
+    """A benchmark input (a profile's drive table, an option) is not usable; says which."""
+
+
+def drive_in_position(profile: str, text: str | None = None) -> dict[str, float]:
+    """Configured in-position time per axis (machine s) of the simulator profile ``profile``:
+    ``[axes.<axis>] in_position_time`` (0 when the profile leaves it unset). ``text``: the
+    profile's TOML (default: read from the installed ``sim/profiles``)."""
+    if text is None:
+        from importlib.resources import files
+
+        text = files("sim").joinpath("profiles", f"{profile}.toml").read_text(encoding="utf-8")
+    axes = tomllib.loads(text).get("axes", {})
+    out: dict[str, float] = {}
+    for name in ("x", "y", "z", "theta"):
+        value = dict(axes.get(name, {})).get("in_position_time", 0.0)
+        if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+            raise BenchmarkConfigError(
+                f"profile {profile}: axes.{name}.in_position_time must be a number >= 0 (s), "
+                f"got {value!r}")
+        out[name] = float(value)
+    return out
+
+
+def physics_limited(motion_times: dict[str, float], steps: set[str],
+                    in_position_s: dict[str, float]) -> dict[str, float]:
+    """The physics-limited time of one unit (machine s, module doc): ``profile`` (trapezoid
+    times of its moves), ``window`` (per move the longest in-position time of its axes),
+    ``exposure`` (one per grabbing step in ``steps``) and their ``total``."""
+    profile = window = 0.0
+    for key, value in motion_times.items():
+        parts = str(key).split(":")
+        if len(parts) == 1 and key not in NOT_CYCLE:
+            profile += float(value)
+        elif parts[0] == "moves" and len(parts) == 3 and parts[1] not in NOT_CYCLE:
+            axes = [a for a in parts[2].split("+") if a]
+            unknown = [a for a in axes if a not in in_position_s]
+            if unknown:
+                raise BenchmarkConfigError(f"motion ledger {key!r}: no in-position time for "
+                                           f"axis {', '.join(unknown)}")
+            window += float(value) * max((in_position_s[a] for a in axes), default=0.0)
+    exposure = sum(n for step, n in FRAMES_PER_UNIT.items() if step in steps) * EXPOSURE_S
+    return {"profile": profile, "window": window, "exposure": exposure,
+            "total": profile + window + exposure}
+
+
+class SupplyWaits:
+    """A line pattern: after every ``every`` placed units (counted at verify), an operator
+    Hold of ``idle_s`` machine seconds (a wait for substrate supply), then Unhold. Passed to
+    ``run_job`` as an observer; ``machine`` is the job's state machine. Every wait has a
+    timeout; a Hold or Unhold the state machine refuses is recorded in :attr:`errors`."""
+
+    def __init__(self, machine: Any, every: int, idle_s: float, time_scale: float,
+                 last: int, timeout_s: float = 60.0) -> None:
+        if every < 1 or not idle_s > 0 or not time_scale > 0:
+            raise BenchmarkConfigError(f"supply waits need every >= 1, idle_s > 0 and a time "
+                                       f"scale > 0, got {every}, {idle_s}, {time_scale}")
+        self.machine, self.every, self.idle_s = machine, every, idle_s
+        self.time_scale, self.timeout_s = time_scale, timeout_s
+        self.last = last  # no wait after the job's last unit
+        self.placed = 0
+        self.waits: list[float] = []  # machine s each wait lasted (Held entered -> Unhold)
+        self.errors: list[str] = []
+        self._threads: list[threading.Thread] = []
+
+    def step_started(self, unit: Any, step: str) -> None:
+        pass
+
+    def unit_verified(self, unit: Any) -> None:
+        pass
+
+    def step_done(self, unit: Any, step: str, seconds: float) -> None:
+        if step != "verify":
+            return
+        self.placed += 1
+        if self.placed % self.every or self.placed >= self.last:
+            return
+        from controller.station.states import Command
+
+        try:
+            self.machine.command(Command.HOLD, "line: waiting for substrate supply")
+        except Exception as exc:  # a Hold refused (e.g. already holding): no wait
+            self.errors.append(f"hold after {self.placed} units: {exc}")
+            return
+        thread = threading.Thread(target=self._unhold_later, daemon=True,
+                                  name=f"supply-wait-{self.placed}")
+        self._threads.append(thread)
+        thread.start()
+
+    def _unhold_later(self) -> None:
+        from controller.station.states import Command, State
+
+        try:
+            self.machine.wait_for(State.HELD, self.timeout_s)
+            t0 = time.monotonic()
+            time.sleep(self.idle_s / self.time_scale)
+            self.machine.command(Command.UNHOLD, "line: substrate supply back")
+            self.waits.append((time.monotonic() - t0) * self.time_scale)
+        except Exception as exc:
+            self.errors.append(f"supply wait after {self.placed} units: {exc!r}")
+
+    def join(self, timeout_s: float) -> None:
+        for thread in self._threads:
+            thread.join(timeout_s)
 
 
 def stats(values: list[float], spec: float) -> dict[str, float | int | None]:
@@ -119,14 +261,17 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 
 def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float,
              out: Path, profile: str = "realistic", wafers: int = 2,
-             compensation: dict[str, Any] | None = None) -> dict[str, Any]:
-    """One sim, (calibration), one job; the per-unit data and the report."""
+             compensation: dict[str, Any] | None = None, idle_every: int = 0,
+             idle_s: float = 0.0) -> dict[str, Any]:
+    """One sim, (calibration), one job (with supply waits every ``idle_every`` units of
+    ``idle_s`` machine s when both are set); the per-unit data and the report."""
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
     from controller.demo.ready import sim_drivers
     from controller.job.run import run_job
     from controller.report import build_report
+    from controller.station.states import StateMachine
     from drivers.station import Station
     from tests.support.simproc import SimProcess
 
@@ -159,7 +304,18 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
             save_calibration(cal, cfg.calibration.path)
             calibration_s = time.perf_counter() - started
         job = job_for(units, side, side, wafers, f"e2e-{label}")
-        result = run_job(cfg, job, nominal=nominal, time_scale=time_scale, say=notes.append)
+        machine = StateMachine()
+        waits = (SupplyWaits(machine, idle_every, idle_s, time_scale, units)
+                 if idle_every and idle_s else None)
+        # a fault Hold ends the row after a minute of wall time (nobody is there to Unhold)
+        operator_timeout = 60.0 + (idle_s / time_scale if waits else 0.0)
+        job_started = time.perf_counter()
+        result = run_job(cfg, job, nominal=nominal, time_scale=time_scale, say=notes.append,
+                         machine=machine, observers=[waits] if waits else [],
+                         operator_timeout_s=operator_timeout, api=False)
+        covered_machine_s = (time.perf_counter() - job_started) * time_scale
+        if waits is not None:
+            waits.join(5.0)
         truth = sim.truth()
     (run_dir / "truth.json").write_text(json.dumps(truth))
     report = build_report(result.units, result.faults, elapsed_s=result.elapsed_s,
@@ -186,34 +342,77 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
             "compensation": dict(compensation or {}), "wafers_used": wafers_used,
             "message": result.message, "calibration_wall_s": calibration_s,
             "placed": len(per_unit), "accuracy_vs_truth": accuracy(per_unit),
-            "journal_minus_truth": journal_vs_truth, "throughput": throughput(report, result),
+            "journal_minus_truth": journal_vs_truth,
+            "throughput": throughput(report, result, drive_in_position(profile)),
+            "covered_machine_h": covered_machine_s / 3600.0,
+            "supply_waits": None if waits is None else {
+                "every_units": idle_every, "idle_machine_s": idle_s, "waits": len(waits.waits),
+                "waited_machine_s": sum(waits.waits), "errors": waits.errors},
+            "drift_checks": _drift_checks(result.events),
+            "faults": [{k: f.get(k) for k in ("fault_class", "message", "action")}
+                       for f in result.faults],
             "report": {k: report[k] for k in ("counts", "time", "steps", "faults")},
             "units": per_unit, "log_tail": notes[-20:]}
 
 
-def throughput(report: dict[str, Any], result: Any) -> dict[str, Any]:
-    """UPH, cycle time, motion-limited time (ledger + exposures) and their ratio."""
+def _drift_checks(events: list[dict[str, Any]]) -> dict[str, Any]:
+    """The drift checks of a job (``drift_update`` events): how many, why, the largest shift
+    (um) and whether all were applied."""
+    checks = [e.get("data") or {} for e in events if e.get("kind") == "drift_update"]
+    reasons: dict[str, int] = {}
+    for c in checks:
+        reasons[str(c.get("reason"))] = reasons.get(str(c.get("reason")), 0) + 1
+    top = [math.hypot(*c["top_mm"]) * 1e3 for c in checks if c.get("top_mm")]
+    return {"n": len(checks), "reasons": reasons, "max_top_um": max(top) if top else None,
+            "all_applied": all(bool(c.get("applied")) for c in checks)}
+
+
+def _p50(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
+
+
+def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, float]
+               ) -> dict[str, Any]:
+    """UPH, cycle time, physics-limited cycle (module doc) and their ratio, with the per-step
+    split of the actual time (machine s, p50 over placed units)."""
     placed = [u for u in result.units if u.get("result") == "placed"]
     ts = report["time"]["time_scale"]
-    actual = [sum(float(s) for s in dict(u.get("step_times") or {}).values()) * ts
-              for u in placed]
-    limited = []
+    actual, limited = [], []
+    parts: dict[str, list[float]] = {"profile": [], "window": [], "exposure": []}
+    split: dict[str, dict[str, list[float]]] = {}
     for u in placed:
-        motion = {k: v for k, v in dict(u.get("motion_times") or {}).items()
-                  if not str(k).startswith("settle:")}
-        motion.pop("wafer_mapping", None)  # once per wafer, not part of a unit's cycle
-        motion.pop("drift_check", None)  # every N units, not part of a unit's cycle
-        frames = sum(n for step, n in FRAMES_PER_UNIT.items()
-                     if step in dict(u.get("step_times") or {}))
-        limited.append(sum(float(v) for v in motion.values()) + frames * EXPOSURE_S)
-    a50 = float(np.median(actual)) if actual else None
-    m50 = float(np.median(limited)) if limited else None
+        steps = {str(k): float(v) for k, v in dict(u.get("step_times") or {}).items()}
+        motion = {str(k): float(v) for k, v in dict(u.get("motion_times") or {}).items()}
+        actual.append(sum(steps.values()) * ts)
+        phys = physics_limited(motion, set(steps), in_position_s)
+        limited.append(phys["total"])
+        for key in parts:
+            parts[key].append(phys[key])
+        for step, wall in steps.items():
+            one = physics_limited({k: v for k, v in motion.items()
+                                   if k == step or k.startswith(f"moves:{step}:")},
+                                  {step}, in_position_s)
+            settle = motion.get(f"settle:{step}", 0.0)
+            row = split.setdefault(step, {k: [] for k in (
+                "actual", "profile", "window", "settle_beyond_window", "rest", "cpu_wall_s")})
+            row["actual"].append(wall * ts)
+            row["profile"].append(one["profile"])
+            row["window"].append(one["window"])
+            row["settle_beyond_window"].append(max(0.0, settle - one["window"]))
+            row["rest"].append(wall * ts - one["profile"] - max(settle, one["window"])
+                               - one["exposure"])
+            row["cpu_wall_s"].append(motion.get(f"cpu:{step}", 0.0))
+    a50, m50 = _p50(actual), _p50(limited)
     return {"uph_machine": report["time"]["uph_machine"],
             "settle_p50_machine_s": report["time"].get("settle_p50_s"),
             "elapsed_machine_s": report["time"]["elapsed_machine_s"],
-            "cycle_p50_machine_s": a50, "motion_limited_p50_s": m50,
-            "actual_over_motion_limited": (a50 / m50) if a50 and m50 else None,
-            "steps_p50_machine_s": {k: v["p50_machine_s"] for k, v in report["steps"].items()}}
+            "cycle_p50_machine_s": a50, "physics_limited_p50_s": m50,
+            "physics_limited_parts_p50_s": {k: _p50(v) for k, v in parts.items()},
+            "uph_physics_limited": 3600.0 / m50 if m50 else None,
+            "actual_over_physics_limited": (a50 / m50) if a50 and m50 else None,
+            "in_position_time_s": dict(in_position_s),
+            "steps_p50_machine_s": {step: {k: _p50(v) for k, v in row.items()}
+                                    for step, row in split.items()}}
 
 
 def plot(runs: list[dict[str, Any]], out: Path) -> list[Path]:
@@ -293,7 +492,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wafers", type=int, default=None,
                         help="wafers in the magazine (default 2; 4 with --long)")
     parser.add_argument("--long", action="store_true",
-                        help="the README run: 500 units over 4 wafers (>= 2 h machine time)")
+                        help="the long run: 500 units over 4 wafers with a supply wait of "
+                        "--idle-s every 50 units (>= 2 h machine time)")
+    parser.add_argument("--idle-every", type=int, default=None,
+                        help="a supply wait (operator Hold) after every N placed units "
+                        "(default 0 = none; 50 with --long)")
+    parser.add_argument("--idle-s", type=float, default=900.0,
+                        help="machine seconds of each supply wait (default 900)")
     parser.add_argument("--profiles", nargs="+", default=["realistic"],
                         choices=("ideal", "realistic", "harsh"), help="one row per profile")
     parser.add_argument("--ablation", action="store_true",
@@ -314,6 +519,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--units must be >= 1")
     if not args.time_scale > 0:
         parser.error("--time-scale must be > 0")
+    idle_every = args.idle_every if args.idle_every is not None else (50 if args.long else 0)
+    if idle_every < 0 or not args.idle_s > 0:
+        parser.error("--idle-every must be >= 0 and --idle-s > 0")
     # SIGTERM ends the run through the context managers (the sims are stopped)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out = Path(args.out)
@@ -326,7 +534,8 @@ def main(argv: list[str] | None = None) -> int:
         slug = row["label"].replace(", ", "-").replace(" ", "_")
         try:
             run = run_once(slug, row["nominal"], units, args.seed, args.time_scale, out,
-                           row["profile"], wafers, row["compensation"])
+                           row["profile"], wafers, row["compensation"], idle_every,
+                           args.idle_s)
         except Exception as exc:  # one failed run must not lose the others
             print(f"e2e: {row['label']} failed: {exc!r}", file=sys.stderr)
             failed.append({"label": row["label"], "error": repr(exc)})
@@ -336,23 +545,42 @@ def main(argv: list[str] | None = None) -> int:
     plots = plot(runs, out) if runs else []
     summary = {"units_per_job": units, "wafers": wafers, "seed": args.seed,
                "time_scale": args.time_scale,
+               "supply_waits": {"every_units": idle_every, "idle_machine_s": args.idle_s},
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
                "target": {"xy_um": 5.0, "theta_deg": 0.05},
                "runs": runs, "failed_runs": failed, "plots": [str(p) for p in plots]}
     (out / "e2e.json").write_text(json.dumps(summary, indent=1, default=str))
-    print("| row | status | placed | wafers | machine h | x |mean|+3s um | y |mean|+3s um | "
-          "theta |mean|+3s deg | UPH | cycle p50 s | motion-limited s | settle p50 s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print_tables(runs)
+    print(f"written: {out / 'e2e.json'}, {', '.join(str(p) for p in plots)}")
+    return 1 if failed else 0
+
+
+def print_tables(runs: list[dict[str, Any]]) -> None:
+    """The summary table (one row per run) and the step split of each run, as Markdown."""
+    print("| row | status | placed | wafers | machine h (Execute / covered) | drift checks | "
+          "x |mean|+3s um | y |mean|+3s um | theta |mean|+3s deg | UPH | cycle p50 s | "
+          "physics-limited s | ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for run in runs:
         acc, tp = run["accuracy_vs_truth"], run["throughput"]
         print(f"| {run['row']} | {run['status']} | {run['placed']} | "
-              f"{len(run['wafers_used'])} | {_f(tp['elapsed_machine_s'] / 3600.0)} | "
+              f"{len(run['wafers_used'])} | {_f(tp['elapsed_machine_s'] / 3600.0)} / "
+              f"{_f(run['covered_machine_h'])} | {run['drift_checks']['n']} | "
               f"{_f(_check(acc, 'x_um'))} | {_f(_check(acc, 'y_um'))} | "
               f"{_f(_check(acc, 'theta_deg'), '.4f')} | {_f(tp['uph_machine'], '.0f')} | "
-              f"{_f(tp['cycle_p50_machine_s'])} | {_f(tp['motion_limited_p50_s'])} | "
-              f"{_f(tp['settle_p50_machine_s'])} |")
-    print(f"written: {out / 'e2e.json'}, {', '.join(str(p) for p in plots)}")
-    return 1 if failed else 0
+              f"{_f(tp['cycle_p50_machine_s'], '.3f')} | "
+              f"{_f(tp['physics_limited_p50_s'], '.3f')} | "
+              f"{_f(tp['actual_over_physics_limited'], '.3f')} |")
+    for run in runs:
+        tp = run["throughput"]
+        print(f"\n{run['row']}: step p50, machine s (cpu: the cycle thread's CPU s, wall)")
+        print("| step | actual | profile | in-position window | settle beyond window | "
+              "rest (software, I/O) | cpu |")
+        print("|---|---|---|---|---|---|---|")
+        for step, row in tp["steps_p50_machine_s"].items():
+            print(f"| {step} | {_f(row['actual'], '.3f')} | {_f(row['profile'], '.3f')} | "
+                  f"{_f(row['window'], '.3f')} | {_f(row['settle_beyond_window'], '.3f')} | "
+                  f"{_f(row['rest'], '.3f')} | {_f(row['cpu_wall_s'], '.3f')} |")
 
 
 def _f(value: Any, spec: str = ".2f") -> str:

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from controller.cycle.motion import profile_seconds
+
 RESULTS = ("placed", "skipped_bad", "missing", "skipped", "pick_failed", "dropped", "failed",
            "pending")
 
@@ -58,7 +60,8 @@ def build_report(
 
     ``units``: dicts with ``die_id``, ``site_id``, ``result``, ``step_times`` ({step: wall s}),
     optional ``motion_times`` ({step: machine s, profile-limited}; ``settle:<step>`` keys: the
-    machine s the moves' in-position waits took beyond their profiles) and ``post_dx_um``,
+    machine s the moves' in-position waits took beyond their profiles; ``moves:`` and ``cpu:``
+    keys: move counts and the cycle thread's CPU s, not summed as motion) and ``post_dx_um``,
     ``post_dy_um``, ``post_dtheta_deg``. ``faults``: dicts with at least ``fault_class``,
     ``message`` and the source keys. ``elapsed_s``: wall seconds of the Execute phase.
     """
@@ -86,8 +89,8 @@ def build_report(
         for step, vals in steps.items()
     }
     cycle_wall = [sum(float(s) for s in dict(u.get("step_times") or {}).values()) for u in placed]
-    motion = [sum(float(s) for k, s in dict(u.get("motion_times") or {}).items()
-                  if not str(k).startswith("settle:")) for u in placed if u.get("motion_times")]
+    motion = [profile_seconds(dict(u.get("motion_times") or {})) for u in placed
+              if u.get("motion_times")]
     settle = [sum(float(s) for k, s in dict(u.get("motion_times") or {}).items()
                   if str(k).startswith("settle:")) for u in placed if u.get("motion_times")]
     settle_steps: dict[str, list[float]] = {}

@@ -19,6 +19,11 @@ beyond the move's profile time (the settling the window required, plus status la
 booked per label as ``settle:<label>`` (machine s, with :attr:`Motion.time_scale`): the time
 from the later of the profile's end and the start of the wait until the wait ended.
 
+Each move also books a count under ``moves:<label>:<axes>`` (``<axes>`` the moved axes joined
+by ``+``, e.g. ``moves:move_to_site:theta+x+y``), so a benchmark can add per move the drives'
+configured in-position time to the profile time (the physics-limited cycle,
+:mod:`benchmarks.e2e`). Keys with a ``:`` are not profile seconds (:func:`profile_seconds`).
+
 Backlash (:mod:`controller.cycle.backlash`): with a :attr:`Motion.backlash` plan a move may
 first go to a one-sided approach point (waited for inside :meth:`Motion.start`), or have the
 measured play added in its direction; :meth:`Motion.position` then reports the load position.
@@ -86,6 +91,11 @@ class MotionLedger:
 
     def book(self, label: str, seconds: float) -> None:
         self.seconds[label] = self.seconds.get(label, 0.0) + seconds
+
+    def book_move(self, label: str, axes: Iterable[str]) -> None:
+        """Count one move of ``axes`` under ``moves:<label>:<axes sorted, joined by +>``."""
+        key = f"moves:{label}:{'+'.join(sorted(axes))}"
+        self.seconds[key] = self.seconds.get(key, 0.0) + 1.0
 
     def book_settle(self, label: str, seconds: float) -> None:
         key = f"settle:{label}"
@@ -160,6 +170,7 @@ class Motion:
                 self._moving, self._label = list(first), label
                 self._move_together({self.axes[n]: t for n, t in first.items()})
                 self.ledger.book(label, leg)
+                self.ledger.book_move(label, first)
                 self._started, self._profile = self.clock(), leg
                 self.wait(self.approach_timeout)
                 here = {n: self.axes[n].position for n in moves}
@@ -167,6 +178,7 @@ class Motion:
         self._moving, self._label = list(moves), label
         self._move_together({self.axes[n]: t for n, t in moves.items()})
         self.ledger.book(label, profile_time)
+        self.ledger.book_move(label, moves)
         self._started, self._profile = self.clock(), profile_time
 
     def wait(self, timeout: float) -> None:
@@ -203,6 +215,12 @@ class Motion:
                 log.warning("halt %s: %s", name, exc)
                 failed.append(f"{name}: {type(exc).__name__}: {exc}")
         return failed
+
+
+def profile_seconds(motion_times: Mapping[str, float]) -> float:
+    """Sum of the profile times in a unit's motion ledger (machine s): the keys without a
+    ``:`` (``settle:``, ``moves:``, ``cpu:`` keys are other quantities)."""
+    return sum(float(v) for k, v in motion_times.items() if ":" not in str(k))
 
 
 def _move_together(targets: Mapping[Any, float]) -> None:

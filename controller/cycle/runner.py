@@ -5,10 +5,16 @@ A step that fails leaves no axis moving: the cycle quick-stops the axes of the m
 :class:`CycleError` with its class, see :func:`controller.cycle.faults.classify`). A wait cut
 short because the state left Execute raises :class:`CycleInterrupted` (the drives were already
 stopped by the station's stop listener).
+
+Besides ``step_times`` (wall s per step, the context's clock) each unit's ``motion_times`` gets
+``cpu:<step>``: the CPU seconds the cycle's own thread spent in the step (``cpu_clock``,
+default :func:`time.thread_time`; wall-independent, so it shows the software's cost per step
+even on a loaded machine or a scaled simulator).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 
 from controller.cycle.context import CycleContext, Deadline
@@ -34,11 +40,13 @@ class Cycle:
         steps: Sequence[Step] = DEFAULT_STEPS,
         gate: Callable[[str], None] | None = None,
         on_deferred_fault: DeferredFaultHandler | None = None,
+        cpu_clock: Callable[[], float] = time.thread_time,
     ) -> None:
         self.cx = context
         self.steps = list(steps)
         self._gate = gate or (lambda step: None)
         self._on_deferred = on_deferred_fault or _raise_deferred
+        self._cpu = cpu_clock
 
     def step_names(self) -> list[str]:
         return [s.name for s in self.steps]
@@ -55,7 +63,7 @@ class Cycle:
         for step in self.steps[first:]:
             self._gate(step.name)
             cx.observer.step_started(unit, step.name)
-            t0 = cx.clock()
+            t0, c0 = cx.clock(), self._cpu()
             deadline = Deadline(cx.clock, cx.settings.timeout(step.name), step.name)
             try:
                 ended = step.run(cx, unit, deadline)
@@ -65,7 +73,9 @@ class Cycle:
                 cx.motion.halt()
                 raise classify(exc, step.name, unit) from exc
             finally:
-                for label, sec in cx.motion.ledger.take().items():
+                booked = cx.motion.ledger.take()
+                booked[f"cpu:{step.name}"] = self._cpu() - c0
+                for label, sec in booked.items():
                     unit.motion_times[label] = unit.motion_times.get(label, 0.0) + sec
             unit.step_times[step.name] = cx.clock() - t0
             self._report_deferred(unit)

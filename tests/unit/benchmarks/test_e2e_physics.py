@@ -1,0 +1,55 @@
+"""benchmarks.e2e's physics-limited cycle: profile + per-move in-position time + exposures."""
+
+from __future__ import annotations
+
+import pytest
+
+from benchmarks.e2e import (
+    EXPOSURE_S,
+    BenchmarkConfigError,
+    drive_in_position,
+    physics_limited,
+)
+
+PROFILE = """
+[axes.x]
+in_position_time = 0.010
+[axes.y]
+in_position_time = 0.020
+[axes.theta]
+in_position_time = 0.005
+"""
+
+
+def test_in_position_times_from_the_profile_table_unset_is_zero() -> None:
+    got = drive_in_position("p", PROFILE)
+    assert got == {"x": 0.010, "y": 0.020, "z": 0.0, "theta": 0.005}
+
+
+def test_a_bad_in_position_time_is_refused_naming_the_key() -> None:
+    with pytest.raises(BenchmarkConfigError, match=r"axes\.y\.in_position_time"):
+        drive_in_position("p", "[axes.y]\nin_position_time = -1\n")
+
+
+def test_the_packaged_profiles_parse() -> None:
+    assert drive_in_position("ideal")["x"] == 0.0
+    assert drive_in_position("realistic")["x"] > 0.0
+
+
+def test_each_move_adds_its_slowest_axis_window_and_frames_their_exposure() -> None:
+    ip = drive_in_position("p", PROFILE)
+    motion = {"move_to_die": 0.30, "moves:move_to_die:x+y": 2.0,
+              "move_to_site": 0.40, "moves:move_to_site:theta+x": 1.0,
+              "settle:move_to_die": 0.5, "cpu:move_to_die": 0.2,
+              # once per wafer / every N units: not part of the cycle
+              "wafer_mapping": 9.0, "moves:wafer_mapping:x+y": 4.0}
+    got = physics_limited(motion, {"move_to_die", "locate_die", "verify"}, ip)
+    assert got["profile"] == pytest.approx(0.70)
+    assert got["window"] == pytest.approx(2 * 0.020 + 0.010)
+    assert got["exposure"] == pytest.approx(2 * EXPOSURE_S)
+    assert got["total"] == pytest.approx(0.70 + 0.05 + 2 * EXPOSURE_S)
+
+
+def test_a_move_of_an_axis_without_a_time_is_refused() -> None:
+    with pytest.raises(BenchmarkConfigError, match="axis w"):
+        physics_limited({"moves:pick:w": 1.0}, set(), {"x": 0.0})
