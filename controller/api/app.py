@@ -28,6 +28,7 @@ from controller.api import views
 from controller.api.auth import AccessDenied, Role, TokenRoles, check_same_origin
 from controller.api.camera import CAMERAS, CameraFeed
 from controller.api.events import EventBroker
+from controller.api.job_routes import add_job_routes
 from controller.api.models import (
     AckReply,
     CalibrationReply,
@@ -75,6 +76,7 @@ class Backend:
     place_tolerance: tuple[float, float] | None = None  # mm, deg
     camera_fps: float = 8.0
     bind_host: str | None = None
+    jobs: Any | None = None  # the job supervisor: recipe select / start, calibration runs
 
     _journal_part: dict[str, Any] | None = field(default=None, init=False, repr=False)
     _dirty: bool = field(default=True, init=False, repr=False)
@@ -87,6 +89,10 @@ class Backend:
     def _on_event(self, event: StationEvent) -> None:
         if event.kind != "state":
             self._dirty = True  # a journal write: the journal part is recomputed when asked
+
+    def mark_dirty(self) -> None:
+        """Recompute the journal's part of the status on the next request."""
+        self._dirty = True
 
     def close(self) -> None:
         """Stop listening to the station (idempotent)."""
@@ -325,14 +331,19 @@ def build_app(backend: Backend, broker: EventBroker) -> FastAPI:
 
     @app.get("/calibration", response_model=CalibrationReply, responses=errors)
     def calibration(_: Role = viewer) -> dict[str, Any]:
-        """Calibration age, residuals and the last drift check."""
-        return views.calibration(backend.calibration, access.journal)
+        """Calibration age, residuals, the last drift check and the last calibration run."""
+        doc = views.calibration(backend.calibration, access.journal)
+        if backend.jobs is not None:
+            doc["run"] = backend.jobs.describe()["calibration_run"]
+        return doc
 
     @app.get("/recipes", response_model=RecipesReply, responses=errors)
     def recipes(_: Role = viewer) -> dict[str, Any]:
         """The recipe folder's job files and the job running now."""
         current = None if backend.job is None else backend.job.job_id
         return views.recipes(backend.recipe_folder, current)
+
+    add_job_routes(app, backend, viewer=viewer, engineer=engineer, errors=errors)
 
     # ---- cameras -------------------------------------------------------------------------
     def feed() -> CameraFeed:

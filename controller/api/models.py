@@ -13,17 +13,22 @@ from pydantic import BaseModel, ConfigDict, Field
 __all__ = [
     "AckReply",
     "CalibrationReply",
+    "CalibrationRunReply",
     "CommandReply",
     "CommandRequest",
     "ErrorReply",
     "FaultItem",
     "FaultsReply",
+    "JobInfoReply",
+    "JobReply",
     "ModeReply",
     "ModeRequest",
     "ProductionReply",
     "QualityReply",
     "RecipeItem",
     "RecipesReply",
+    "SelectRequest",
+    "StartRequest",
     "StatusReply",
     "StepTime",
     "VisionReply",
@@ -205,6 +210,7 @@ class CalibrationReply(BaseModel):
     nominal: bool
     residuals: dict[str, float]
     last_drift_check: dict[str, Any] | None
+    run: dict[str, Any] | None = None  # the last calibration run (on a station that serves)
 
 
 class RecipeItem(BaseModel):
@@ -223,3 +229,48 @@ class RecipesReply(BaseModel):
     folder: str | None
     current_job: str | None
     recipes: list[RecipeItem]
+
+
+class SelectRequest(_Request):
+    """``POST /job/select``: a recipe file of the recipe folder (as ``GET /recipes`` names
+    it, e.g. ``"demo-24.toml"``)."""
+
+    recipe: str = Field(max_length=200)
+
+
+class StartRequest(_Request):
+    """``POST /job/start``: run the loaded job, or first select ``recipe``."""
+
+    recipe: str | None = Field(default=None, max_length=200)
+
+
+class JobReply(BaseModel):
+    """A select / start accepted: the job loaded and the state now."""
+
+    ok: bool = True
+    job_id: str | None
+    state: str
+
+
+class CalibrationRunReply(BaseModel):
+    """``POST /calibration/run`` accepted (202): the run goes on in the station; ``GET
+    /calibration`` shows its progress (``run``) and, once done, its result."""
+
+    ok: bool = True
+    running: bool
+    state: str
+
+
+class JobInfoReply(BaseModel):
+    """``GET /job``: the loaded job (the selected recipe), the last job's result, the
+    calibration run, and whether a select is allowed now (``why_not`` when not)."""
+
+    selectable: bool
+    loaded: dict[str, Any] | None
+    start_pending: bool
+    last_result: dict[str, Any] | None
+    load_error: str | None
+    can_select: bool
+    why_not: str | None
+    select_states: list[str]
+    calibration_run: dict[str, Any]

@@ -67,8 +67,9 @@ class ControlApi:
     ``token`` is the all-access token; ``operator_token`` / ``engineer_token`` the role
     tokens (:mod:`controller.api.auth`). ``extra_status`` keys are merged into ``/status``
     last. ``job``, ``calibration``, ``camera``, ``recipe_folder``, ``time_scale`` and
-    ``place_tolerance`` (mm, deg) feed the HMI's views. ``body_limit`` bytes,
-    ``read_timeout_s`` s.
+    ``place_tolerance`` (mm, deg) feed the HMI's views (:meth:`show_job` points them at a
+    new job). ``jobs``: the station's job supervisor (recipe select / start, calibration
+    runs: :mod:`controller.api.job_routes`). ``body_limit`` bytes, ``read_timeout_s`` s.
     """
 
     def __init__(
@@ -92,6 +93,7 @@ class ControlApi:
         body_limit: int = 64 * 1024,
         read_timeout_s: float = 5.0,
         camera_fps: float = 8.0,
+        jobs: Any | None = None,
     ) -> None:
         roles = TokenRoles(token, operator_token, engineer_token)
         check_bind(host, roles)
@@ -113,7 +115,7 @@ class ControlApi:
         self.backend = Backend(
             access=station, roles=roles, extra_status=extra, job=job, calibration=calibration,
             camera=camera, recipe_folder=recipe_folder, time_scale=time_scale,
-            place_tolerance=place_tolerance, camera_fps=camera_fps, bind_host=host)
+            place_tolerance=place_tolerance, camera_fps=camera_fps, bind_host=host, jobs=jobs)
         self._host, self._port = host, port
         self._body_limit, self._read_timeout = int(body_limit), float(read_timeout_s)
         self._broker: EventBroker | None = None
@@ -121,6 +123,16 @@ class ControlApi:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._bound: tuple[str, int] | None = None
+
+    def show_job(self, job: Any, calibration: Any, camera: CameraFeed | None) -> None:
+        """Serve the views of ``job`` (a new job loaded on the station)."""
+        b = self.backend
+        b.job, b.calibration, b.camera = job, calibration, camera
+        b.mark_dirty()
+
+    def show_calibration(self, calibration: Any) -> None:
+        """Show ``calibration`` (a new one saved while no job is loaded)."""
+        self.backend.calibration = calibration
 
     # ---- lifecycle -----------------------------------------------------------------------
     def start(self, timeout: float = 10.0) -> tuple[str, int]:

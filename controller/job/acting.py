@@ -17,72 +17,83 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from typing import Any
 
+from controller.config import CycleConfig
 from controller.cycle.faults import WATCHDOG_ALARM_CODES
-from controller.job.context import JobContext
+from controller.cycle.motion import Motion
 from drivers.errors import DriverError
 
 log = logging.getLogger(__name__)
 
 
 class ActingRoutines:
-    """The acting-state routines of ``ctx``'s station; ``finish_cycle()`` runs deferred work."""
+    """The acting-state routines of a connected ``station`` (Z travel height ``z_travel`` mm,
+    ring lights from ``cycle``). ``finish_cycle()`` runs a job's deferred work and
+    ``finish_job()`` closes it in the journal (both nothing when no job is loaded: Stopping,
+    Aborting and Clearing need no job)."""
 
-    def __init__(self, ctx: JobContext, finish_cycle: Callable[[], None]) -> None:
-        self.ctx = ctx
+    def __init__(self, station: Any, motion: Motion, cycle: CycleConfig, z_travel: float,
+                 say: Callable[[str], None], finish_cycle: Callable[[], None] = lambda: None,
+                 finish_job: Callable[[], None] = lambda: None) -> None:
+        self.station = station
+        self.motion = motion
+        self.cycle = cycle
+        self.z_travel = z_travel
+        self.say = say
         self._finish_cycle = finish_cycle
+        self._finish_job = finish_job
 
     def reset(self) -> None:
-        ctx = self.ctx
-        axes, cancel = ctx.station.axes, ctx.motion.cancel
+        axes, cancel = self.station.axes, self.motion.cancel
         for name in ("z", "theta", "x", "y"):
             status = axes[name].status
             if status.alarm_code in WATCHDOG_ALARM_CODES:
-                ctx.say(f"{name}: {status.alarm_text or hex(status.alarm_code)} left by an "
-                        "earlier session: alarm reset")
+                self.say(f"{name}: {status.alarm_text or hex(status.alarm_code)} left by an "
+                         "earlier session: alarm reset")
                 axes[name].reset_alarm()
             axes[name].enable()
         if not axes["z"].status.homed:
             axes["z"].home(cancel=cancel)
         else:
-            ctx.motion.move({"z": ctx.settings.z_travel}, "reset", 10.0)
+            self.motion.move({"z": self.z_travel}, "reset", 10.0)
         for name in ("theta", "x", "y"):
             if not axes[name].status.homed:
                 axes[name].home(cancel=cancel)
-        io, cyc = ctx.station.io, ctx.config.cycle
+        io, cyc = self.station.io, self.cycle
         io.set_light("top", cyc.light_top)
         io.set_light("bottom", cyc.light_bottom)
         io.set_blow(False)
 
     def complete(self) -> None:
         self._finish_cycle()
-        self.ctx.journal.finish_job("complete")
+        self._finish_job()
 
     def stop(self) -> None:
         for line in self._each_axis("stop"):
-            self.ctx.say(line)
-        z = self.ctx.station.axes["z"]
+            self.say(line)
+        z = self.station.axes["z"]
         try:
             status = z.status
             if status.homed and not status.alarm_code and \
-                    status.position < self.ctx.settings.z_travel - 0.05:
-                z.move_to(self.ctx.settings.z_travel)
+                    status.position < self.z_travel - 0.05:
+                z.move_to(self.z_travel)
                 z.wait_in_position(10.0)
         except DriverError as exc:
-            self.ctx.say(f"stopping: Z not raised ({type(exc).__name__}: {exc})")
+            self.say(f"stopping: Z not raised ({type(exc).__name__}: {exc})")
 
     def abort(self) -> None:
         for line in self._each_axis("quick_stop"):
-            self.ctx.say(line)
+            self.say(line)
 
     def clear(self) -> None:
         for line in self._each_axis("reset_alarm"):
-            self.ctx.say(line)
+            self.say(line)
 
     def _each_axis(self, what: str) -> list[str]:
         """Call ``what`` on every axis, each one whatever the others do; the failures."""
         failed = []
-        for axis in self.ctx.station.axes.values():
+        for axis in self.station.axes.values():
             try:
                 getattr(axis, what)()
             except DriverError as exc:

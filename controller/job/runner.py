@@ -63,18 +63,32 @@ from drivers.errors import DriverError
 log = logging.getLogger(__name__)
 
 
+class JobReplacedError(Exception):
+    """Raised in a wait state (Stopped, Idle, Aborted) by a supervised service when another
+    job was selected: the job ends there (journaled stopped / aborted) for the next one."""
+
+    def __init__(self, state: State, reason: str) -> None:
+        super().__init__(reason)
+        self.state = state
+
+
 class JobRunner:
-    """Serves ``ctx``'s job; see the module doc. ``clock``/``sleep`` are wall time."""
+    """Serves ``ctx``'s job; see the module doc. ``clock``/``sleep`` are wall time;
+    ``service_factory`` makes the state service (a supervisor's may end the job in a wait
+    state by raising :class:`JobReplacedError`)."""
 
     def __init__(self, ctx: JobContext, *, auto_start: bool, operator_timeout_s: float,
                  clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep,
+                 service_factory: Callable[..., StateService] = StateService) -> None:
         self.ctx = ctx
         self._clock = clock
         self._sleep = sleep
         self.faults = FaultLog(ctx.journal, ctx.station.axes, ctx.say)
-        self.acting = ActingRoutines(ctx, self.finish_cycle)
-        self.service = StateService(
+        self.acting = ActingRoutines(
+            ctx.station, ctx.motion, ctx.config.cycle, ctx.settings.z_travel, ctx.say,
+            self.finish_cycle, lambda: ctx.journal.finish_job("complete"))
+        self.service = service_factory(
             ctx.sm,
             {State.RESETTING: self.acting.reset, State.STARTING: self.start,
              State.COMPLETING: self.acting.complete, State.STOPPING: self.acting.stop,
@@ -192,6 +206,12 @@ class JobRunner:
         ctx = self.ctx
         try:
             self.service.serve()
+        except JobReplacedError as exc:
+            self.export("job end")
+            aborted = exc.state is State.ABORTED
+            ctx.journal.finish_job("aborted" if aborted else "stopped", {"reason": str(exc)})
+            return self.result("aborted" if aborted else "stopped",
+                               EXIT_ABORTED if aborted else EXIT_STOPPED, str(exc))
         except OperatorTimeoutError as exc:
             self.export("job end")
             aborted = exc.state is State.ABORTED

@@ -1,7 +1,7 @@
 """Start the line adapters that station.toml enables: one ``if`` per section.
 
-:func:`start_adapters` is called by :func:`controller.job.run.run_job` right after the control
-API; each adapter is a thin layer over :class:`controller.station.access.StationAccess`.
+:func:`start_adapters` is called by :class:`controller.job.session.StationSession` right after
+the control API; each adapter is a thin layer over :class:`controller.station.access.StationAccess`.
 A section that is enabled but cannot start (bad security settings, a port in use) raises its
 typed error, so the job does not start with half a line interface.
 """
@@ -9,7 +9,7 @@ typed error, so the job does not start with half a line interface.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from controller.config import StationConfig
@@ -19,10 +19,12 @@ __all__ = ["start_adapters"]
 
 
 def start_adapters(config: StationConfig, access: StationAccess,
-                   say: Callable[[str], None]) -> list[Callable[[], None]]:
+                   say: Callable[[str], None], *, jobs: Any = None) -> list[Callable[[], None]]:
     """Start every enabled adapter of ``config`` (``[opcua]``, ``[secs]``, ``[mqtt]``) on
-    ``access``; ``say`` prints their endpoints. Returns their closers, in start order. If one
-    fails to start, the ones already started are closed before the error propagates."""
+    ``access``; ``say`` prints their endpoints; ``jobs`` (the station's
+    :class:`controller.job.supervisor.JobSupervisor`) lets SECS/GEM PP-SELECT load a recipe.
+    Returns their closers, in start order. If one fails to start, the ones already started
+    are closed before the error propagates."""
     closers: list[Callable[[], None]] = []
     base = config.source.parent if config.source is not None else None
     try:
@@ -34,7 +36,7 @@ def start_adapters(config: StationConfig, access: StationAccess,
         if config.secs.enabled:
             from controller.line.secs import start_secs
 
-            closers.append(start_secs(config.secs, access, say, base=base))
+            closers.append(start_secs(config.secs, access, say, base=base, jobs=jobs))
         if config.mqtt.enabled:
             from controller.line.mqtt import start_mqtt
 

@@ -14,6 +14,9 @@ and returns the closer. :class:`SecsEquipment` is a ``secsgem`` GEM equipment ha
 - S2F33/F35/F37 defined reports, links and enables, and S6F11 for the collection events of
   :class:`.secs_model.CE` (built by :class:`.secs_model.EventMapper` from station events);
 - S5F1 alarm reports, S5F3 enable / disable, S5F5 / S5F7 lists (:mod:`.secs_alarms`);
+- PP-SELECT (S2F41, PPID = a recipe of ``[secs] recipes``): with the station's job supervisor
+  the recipe becomes the next job (HCACK 0; 2 with the reason when the state does not allow
+  it; 3 for an unknown or invalid PPID), and START runs it;
 - S7F19 process program list, S7F3 (download to the equipment: checked by the recipe parser
   :func:`controller.job.recipe.parse_job` before it is stored) and S7F5 (upload to the host).
 
@@ -140,7 +143,7 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
     """The station as GEM equipment; see the module doc. :meth:`start` / :meth:`close`."""
 
     def __init__(self, config: SecsConfig, access: StationAccess, *,
-                 base: Path | None = None) -> None:
+                 base: Path | None = None, jobs: Any = None) -> None:
         settings = secsgem.hsms.HsmsSettings(
             address=config.host, port=config.port,
             connect_mode=secsgem.hsms.HsmsConnectMode.PASSIVE,
@@ -153,6 +156,7 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
                          initial_online_control_state=config.online_substate.upper())
         self.config = config
         self.access = access
+        self.jobs = jobs  # the station's JobSupervisor: PP-SELECT loads the recipe
         self.recipes = config.recipes_path(base)
         self._mdln = config.mdln
         self._softrev = (config.softrev or software_version())[:20]
@@ -278,6 +282,9 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
                 log.exception("secs: sending failed")
 
     def _station_event(self, event: StationEvent) -> None:
+        if event.kind == "event" and event.data.get("kind") == "job_loaded":
+            recipe = str((event.data.get("data") or {}).get("recipe") or "")
+            self.selected_ppid = Path(recipe).stem if recipe else ""
         for change in self._tracker.apply(event.kind, event.data, event.time):
             self._send_alarm(change)
         for out in self._mapper.apply(event.kind, event.data):
@@ -382,22 +389,30 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         return self.stream_function(2, 42)({"HCACK": hcack, "PARAMS": cpack})
 
     def _pp_select(self, ppid: str, state: State) -> tuple[int, str]:
+        """PP-SELECT: with a job supervisor, load the recipe as the next job (its state rules
+        decide: HCACK 2 with the reason); without one, only the loaded job's recipe."""
         try:
             job = self._parse_recipe(ppid, self._read_recipe(ppid))
         except (FileNotFoundError, ValueError) as exc:
             return HCACK.PARAMETER_INVALID, f"PP-SELECT {ppid}: {exc}"
-        journal = self.access.journal
-        loaded = journal.job if journal is not None else None
-        if loaded is None or loaded.recipe_digest != job.digest:
-            current = loaded.job_id if loaded is not None else "none"
-            return HCACK.CANNOT_PERFORM_NOW, (
-                f"PP-SELECT {ppid}: the station runs job {current}; another recipe needs a new "
-                "job (chipcell run with that recipe)")
-        if state not in (State.STOPPED, State.IDLE, State.COMPLETE, State.ABORTED):
-            return HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT refused in state {state.value}"
+        if self.jobs is not None:
+            try:
+                self.jobs.select(job, f"{ppid}.toml", f"secs PP-SELECT {ppid}")
+            except CommandRefused as exc:
+                return HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT {ppid}: {exc}"
+        else:
+            journal = self.access.journal
+            loaded = journal.job if journal is not None else None
+            if loaded is None or loaded.recipe_digest != job.digest:
+                current = loaded.job_id if loaded is not None else "none"
+                return HCACK.CANNOT_PERFORM_NOW, (
+                    f"PP-SELECT {ppid}: the station runs job {current}; another recipe needs "
+                    "a new job (chipcell serve selects recipes; chipcell run runs one)")
+            if state not in (State.STOPPED, State.IDLE, State.COMPLETE, State.ABORTED):
+                return HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT refused in state {state.value}"
         self.selected_ppid = ppid
         self._outbox.put(Outgoing(CE.PP_SELECTED, {DV.PPID: ppid}))
-        return HCACK.OK, f"PP-SELECT {ppid}: selected"
+        return HCACK.OK, f"PP-SELECT {ppid}: selected (job {job.job_id})"
 
     # ---- process programs ----------------------------------------------------------------
     def _recipe_path(self, ppid: str) -> Path:
@@ -466,10 +481,11 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
 
 
 def start_secs(config: SecsConfig, access: StationAccess, say: Callable[[str], None], *,
-               base: Path | None = None) -> Callable[[], None]:
-    """Start the GEM equipment of ``config`` on ``access``; ``say`` prints the endpoint.
-    Returns the closer; SecsStartError when it cannot listen."""
-    equipment = SecsEquipment(config, access, base=base)
+               base: Path | None = None, jobs: Any = None) -> Callable[[], None]:
+    """Start the GEM equipment of ``config`` on ``access`` (``jobs``: the job supervisor
+    PP-SELECT loads recipes through); ``say`` prints the endpoint. Returns the closer;
+    SecsStartError when it cannot listen."""
+    equipment = SecsEquipment(config, access, base=base, jobs=jobs)
     host, port = equipment.start()
     say(f"SECS/GEM equipment (HSMS passive) on {host}:{port}, device id {config.device_id}, "
         f"MDLN {config.mdln}")

@@ -13,9 +13,10 @@ RESUME     Unhold (Held) / Unsuspend         0; 2 not now; 5 already executing
 ABORT      Abort                             0; 2 not now; 5 already Aborting/Aborted
 RESET      Reset                             0; 2 not now
 CLEAR      Clear                             0; 2 not now
-PP-SELECT  (PPID = recipe name) select       0 selected; 3 PPID missing / unknown / invalid;
-                                             2 another recipe than the loaded job's, or not
-                                             in a state that allows it
+PP-SELECT  (PPID = recipe name) select       0 selected as the next job; 3 PPID missing /
+                                             unknown / invalid; 2 not in a state that allows
+                                             it (Stopped, Idle, Complete, Aborted), with the
+                                             reason
 =========  ================================  ==================================================
 
 Any RCMD not listed: HCACK 1. A parameter a command does not take: HCACK 3. Every command
@@ -210,7 +211,9 @@ class EventMapper:
     """Station events -> collection events.
 
     - PackMLStateChanged on every state transition (not on mode changes);
-    - JobStarted on Starting -> Execute; JobComplete on entering Complete;
+    - JobStarted on Starting -> Execute; JobComplete on entering Complete; both name the job
+      of the journal's last ``job_loaded`` event (a station runs job after job: the wafer
+      and the placed count start over with each);
     - WaferLoaded on the journal's ``wafer_mapped`` event (the wafer is on the chuck and
       mapped); WaferDone on ``wafer_request`` (the wafer has no dies left for the job) or,
       for the wafer in work, when the job completes;
@@ -273,6 +276,11 @@ class EventMapper:
 
     def _event(self, data: Mapping[str, Any]) -> list[Outgoing]:
         kind, ref = str(data.get("kind", "")), str(data.get("ref", ""))
+        if kind == "job_loaded" and ref:
+            self.job_id, self.wafer_id, self.placed = ref, "", 0
+            self._waiting.clear()
+            self._done_wafers.clear()
+            return []
         if data.get("job_id"):
             self.job_id = str(data["job_id"])
         if kind == "wafer_mapped" and ref:
