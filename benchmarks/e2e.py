@@ -35,9 +35,11 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
     in_position_time`` of the simulator profile, the parameter the CiA 402 drives expose as
     0x6068; 0 when unset). Ringing of the structure beyond that is not counted: it is the
     machine's mechanics, not a configured figure, and shows up as "settle beyond window";
-  * plus one exposure per frame the cycle needs (``EXPOSURE_S`` per grabbing step);
-  * not counted: vacuum build-up, the blow-off pulse, wafer mapping, drift checks, wafer
-    exchanges, strip indexing (not part of a unit's moves).
+  * plus one exposure per frame the cycle needs (``EXPOSURE_S`` per grabbing step) and the
+    configured blow-off pulse of the place step (``[cycle] blow_off_s``);
+  * not counted: vacuum build-up (the controller polls the sensor; the time it takes is the
+    pneumatics', not configured), wafer mapping, drift checks, wafer exchanges, strip
+    indexing (not part of a unit's moves).
 
   The step breakdown splits each step's actual machine time into profile, window time,
   measured settle beyond the window (in-position waits past the profile's end minus the
@@ -115,10 +117,13 @@ def drive_in_position(profile: str, text: str | None = None) -> dict[str, float]
 
 
 def physics_limited(motion_times: dict[str, float], steps: set[str],
-                    in_position_s: dict[str, float]) -> dict[str, float]:
+                    in_position_s: dict[str, float], dwells: dict[str, float] | None = None
+                    ) -> dict[str, float]:
     """The physics-limited time of one unit (machine s, module doc): ``profile`` (trapezoid
     times of its moves), ``window`` (per move the longest in-position time of its axes),
-    ``exposure`` (one per grabbing step in ``steps``) and their ``total``."""
+    ``exposure`` (one per grabbing step in ``steps``), ``dwell`` (the configured dwells of the
+    steps in ``steps``: ``dwells`` step -> machine s, e.g. the place step's blow-off pulse) and
+    their ``total``."""
     profile = window = 0.0
     for key, value in motion_times.items():
         parts = str(key).split(":")
@@ -132,8 +137,9 @@ def physics_limited(motion_times: dict[str, float], steps: set[str],
                                            f"axis {', '.join(unknown)}")
             window += float(value) * max((in_position_s[a] for a in axes), default=0.0)
     exposure = sum(n for step, n in FRAMES_PER_UNIT.items() if step in steps) * EXPOSURE_S
-    return {"profile": profile, "window": window, "exposure": exposure,
-            "total": profile + window + exposure}
+    dwell = sum(float(v) for step, v in (dwells or {}).items() if step in steps)
+    return {"profile": profile, "window": window, "exposure": exposure, "dwell": dwell,
+            "total": profile + window + exposure + dwell}
 
 
 class SupplyWaits:
@@ -343,7 +349,8 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
             "message": result.message, "calibration_wall_s": calibration_s,
             "placed": len(per_unit), "accuracy_vs_truth": accuracy(per_unit),
             "journal_minus_truth": journal_vs_truth,
-            "throughput": throughput(report, result, drive_in_position(profile)),
+            "throughput": throughput(report, result, drive_in_position(profile),
+                                     {"place": cfg.cycle.blow_off_s}),
             "covered_machine_h": covered_machine_s / 3600.0,
             "supply_waits": None if waits is None else {
                 "every_units": idle_every, "idle_machine_s": idle_s, "waits": len(waits.waits),
@@ -371,36 +378,38 @@ def _p50(values: list[float]) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, float]
-               ) -> dict[str, Any]:
+def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, float],
+               dwells: dict[str, float] | None = None) -> dict[str, Any]:
     """UPH, cycle time, physics-limited cycle (module doc) and their ratio, with the per-step
     split of the actual time (machine s, p50 over placed units)."""
     placed = [u for u in result.units if u.get("result") == "placed"]
     ts = report["time"]["time_scale"]
     actual, limited = [], []
-    parts: dict[str, list[float]] = {"profile": [], "window": [], "exposure": []}
+    parts: dict[str, list[float]] = {"profile": [], "window": [], "exposure": [], "dwell": []}
     split: dict[str, dict[str, list[float]]] = {}
     for u in placed:
         steps = {str(k): float(v) for k, v in dict(u.get("step_times") or {}).items()}
         motion = {str(k): float(v) for k, v in dict(u.get("motion_times") or {}).items()}
         actual.append(sum(steps.values()) * ts)
-        phys = physics_limited(motion, set(steps), in_position_s)
+        phys = physics_limited(motion, set(steps), in_position_s, dwells)
         limited.append(phys["total"])
         for key in parts:
             parts[key].append(phys[key])
         for step, wall in steps.items():
             one = physics_limited({k: v for k, v in motion.items()
                                    if k == step or k.startswith(f"moves:{step}:")},
-                                  {step}, in_position_s)
+                                  {step}, in_position_s, dwells)
             settle = motion.get(f"settle:{step}", 0.0)
             row = split.setdefault(step, {k: [] for k in (
-                "actual", "profile", "window", "settle_beyond_window", "rest", "cpu_wall_s")})
+                "actual", "profile", "window", "dwell", "settle_beyond_window", "rest",
+                "cpu_wall_s")})
             row["actual"].append(wall * ts)
             row["profile"].append(one["profile"])
             row["window"].append(one["window"])
+            row["dwell"].append(one["dwell"] + one["exposure"])
             row["settle_beyond_window"].append(max(0.0, settle - one["window"]))
             row["rest"].append(wall * ts - one["profile"] - max(settle, one["window"])
-                               - one["exposure"])
+                               - one["exposure"] - one["dwell"])
             row["cpu_wall_s"].append(motion.get(f"cpu:{step}", 0.0))
     a50, m50 = _p50(actual), _p50(limited)
     return {"uph_machine": report["time"]["uph_machine"],
@@ -574,12 +583,13 @@ def print_tables(runs: list[dict[str, Any]]) -> None:
     for run in runs:
         tp = run["throughput"]
         print(f"\n{run['row']}: step p50, machine s (cpu: the cycle thread's CPU s, wall)")
-        print("| step | actual | profile | in-position window | settle beyond window | "
-              "rest (software, I/O) | cpu |")
-        print("|---|---|---|---|---|---|---|")
+        print("| step | actual | profile | in-position window | exposure, dwell | "
+              "settle beyond window | rest (software, I/O) | cpu |")
+        print("|---|---|---|---|---|---|---|---|")
         for step, row in tp["steps_p50_machine_s"].items():
             print(f"| {step} | {_f(row['actual'], '.3f')} | {_f(row['profile'], '.3f')} | "
-                  f"{_f(row['window'], '.3f')} | {_f(row['settle_beyond_window'], '.3f')} | "
+                  f"{_f(row['window'], '.3f')} | {_f(row['dwell'], '.3f')} | "
+                  f"{_f(row['settle_beyond_window'], '.3f')} | "
                   f"{_f(row['rest'], '.3f')} | {_f(row['cpu_wall_s'], '.3f')} |")
 
 

@@ -5,11 +5,18 @@ Vision work that can run while the axes move is *deferred* (:meth:`CycleContext.
 by :meth:`CycleContext.flush_pending` during the next move; a deferred job that fails never
 raises in the middle of that move: its fault is kept (:attr:`CycleContext.deferred_faults`)
 for the cycle to report once the move is over.
+
+With :attr:`CycleContext.background` set (the cycle runner sets it) the flushed jobs run on a
+worker thread while the step waits for its move, so the step takes the longer of the two
+instead of their sum; :meth:`CycleContext.join_pending` (the runner calls it when each step
+ends, with the step's remaining time) waits for them, so every result is in before the next
+step reads it. Without it (steps run on their own, as in unit tests) they run inline.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -97,6 +104,10 @@ class Deadline:
         self._step = step
         self._seconds = seconds
 
+    def left(self) -> float:
+        """Seconds left (0 once used up; never raises)."""
+        return max(0.0, self._end - self._clock())
+
     def remaining(self) -> float:
         left = self._end - self._clock()
         if left <= 0:
@@ -149,15 +160,43 @@ class CycleContext:
     #: faults the steps absorbed themselves (e.g. a lost frame grabbed again):
     #: (fault class, message, source); the job runner journals and clears them
     incidents: list[tuple[FaultClass, str, dict[str, Any]]] = field(default_factory=list)
+    #: run flushed deferred work on a worker thread (module doc); False: inline
+    background: bool = False
+    _worker: threading.Thread | None = field(default=None, repr=False)
 
     def defer(self, unit: UnitState, step: str, job: Callable[[], None]) -> None:
         """Run ``job`` (vision work of ``unit``'s ``step``) during the next move."""
         self.pending.append((unit, step, job))
 
     def flush_pending(self) -> None:
-        """Run deferred vision work (called while the axes move); failures are kept, not
-        raised, in :attr:`deferred_faults`."""
+        """Run deferred vision work (called while the axes move): inline, or started on a
+        worker thread with :attr:`background`; failures are kept, not raised, in
+        :attr:`deferred_faults`. Work still running from an earlier flush is waited for
+        first."""
+        self.join_pending(None)
         work, self.pending = self.pending, []
+        if not work:
+            return
+        if not self.background:
+            self._run_deferred(work)
+            return
+        self._worker = threading.Thread(target=self._run_deferred, args=(work,), daemon=True,
+                                        name="cycle-deferred-vision")
+        self._worker.start()
+
+    def join_pending(self, timeout: float | None, step: str = "") -> None:
+        """Wait up to ``timeout`` s (None: as long as it takes) for deferred work started by
+        :meth:`flush_pending`; StepTimeoutError naming ``step`` if it is still running."""
+        worker = self._worker
+        if worker is None:
+            return
+        worker.join(timeout)
+        if worker.is_alive():
+            raise StepTimeoutError(f"step {step}: the deferred vision work started during its "
+                                   f"move still runs after {timeout:g} s")
+        self._worker = None
+
+    def _run_deferred(self, work: list[tuple[UnitState, str, Callable[[], None]]]) -> None:
         for unit, step, job in work:
             try:
                 with vision_errors(step, f"deferred {step} of {unit.die.die_id}",

@@ -10,17 +10,24 @@ Besides ``step_times`` (wall s per step, the context's clock) each unit's ``moti
 ``cpu:<step>``: the CPU seconds the cycle's own thread spent in the step (``cpu_clock``,
 default :func:`time.thread_time`; wall-independent, so it shows the software's cost per step
 even on a loaded machine or a scaled simulator).
+
+Deferred vision (:meth:`controller.cycle.context.CycleContext.defer`) runs on a worker thread
+during the move of the step that flushes it (``background_vision``, default on) and is waited
+for when that step ends.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 
 from controller.cycle.context import CycleContext, Deadline
 from controller.cycle.faults import classify
-from controller.cycle.model import CycleError, UnitState
+from controller.cycle.model import CycleError, StepTimeoutError, UnitState
 from controller.cycle.steps import DEFAULT_STEPS, Step
+
+log = logging.getLogger(__name__)
 
 #: called with (unit, fault) for a deferred job of another unit than the one running
 DeferredFaultHandler = Callable[[UnitState, CycleError], None]
@@ -41,8 +48,10 @@ class Cycle:
         gate: Callable[[str], None] | None = None,
         on_deferred_fault: DeferredFaultHandler | None = None,
         cpu_clock: Callable[[], float] = time.thread_time,
+        background_vision: bool = True,
     ) -> None:
         self.cx = context
+        context.background = background_vision
         self.steps = list(steps)
         self._gate = gate or (lambda step: None)
         self._on_deferred = on_deferred_fault or _raise_deferred
@@ -67,10 +76,16 @@ class Cycle:
             deadline = Deadline(cx.clock, cx.settings.timeout(step.name), step.name)
             try:
                 ended = step.run(cx, unit, deadline)
+                # vision started during the step's move is done before the next step reads it
+                cx.join_pending(deadline.left(), step.name)
                 deadline.remaining()  # a step that overran its timeout fails even if it got there
             except Exception as exc:
                 unit.step_times[step.name] = cx.clock() - t0
                 cx.motion.halt()
+                try:  # nothing may still write to the unit while the fault is handled
+                    cx.join_pending(cx.settings.timeout(step.name), step.name)
+                except StepTimeoutError as late:
+                    log.error("%s", late)
                 raise classify(exc, step.name, unit) from exc
             finally:
                 booked = cx.motion.ledger.take()
@@ -88,6 +103,7 @@ class Cycle:
     def finish(self) -> None:
         """Run any deferred vision work (end of job, or before a hold) and report its faults."""
         self.cx.flush_pending()
+        self.cx.join_pending(None)
         self._report_deferred(None)
 
     def _report_deferred(self, running: UnitState | None) -> None:

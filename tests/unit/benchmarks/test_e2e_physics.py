@@ -43,11 +43,13 @@ def test_each_move_adds_its_slowest_axis_window_and_frames_their_exposure() -> N
               "settle:move_to_die": 0.5, "cpu:move_to_die": 0.2,
               # once per wafer / every N units: not part of the cycle
               "wafer_mapping": 9.0, "moves:wafer_mapping:x+y": 4.0}
-    got = physics_limited(motion, {"move_to_die", "locate_die", "verify"}, ip)
+    got = physics_limited(motion, {"move_to_die", "locate_die", "verify"}, ip,
+                          {"place": 0.05, "verify": 0.01})
     assert got["profile"] == pytest.approx(0.70)
     assert got["window"] == pytest.approx(2 * 0.020 + 0.010)
     assert got["exposure"] == pytest.approx(2 * EXPOSURE_S)
-    assert got["total"] == pytest.approx(0.70 + 0.05 + 2 * EXPOSURE_S)
+    assert got["dwell"] == pytest.approx(0.01)  # only the steps the unit ran
+    assert got["total"] == pytest.approx(0.70 + 0.05 + 2 * EXPOSURE_S + 0.01)
 
 
 def test_a_move_of_an_axis_without_a_time_is_refused() -> None:
