@@ -12,6 +12,10 @@ Run things::
 
     chipcell run --config station.toml --job job.toml [--resume] [--nominal]
                  [--ready READY.json] [--no-api] [--no-progress]    # controller.job.run
+    chipcell serve --config station.toml [--recipes DIR] [--job job.toml] [--nominal]
+                 [--ready READY.json] [--no-progress]   # the long-running station: job
+                                                        # after job, selected in the HMI / API
+                                                        # or by SECS PP-SELECT
     chipcell demo [demo options]                                   # controller.demo.command
     chipcell calibrate --config station.toml [options]             # controller.calibration
     chipcell version
@@ -177,8 +181,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-api", action="store_true", help="do not serve the control API")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
 
+    p = sub.add_parser(
+        "serve",
+        help="serve the station in station.toml job after job (recipes selected and started "
+        "in the HMI / API, engineer role, or by SECS/GEM PP-SELECT and START)",
+    )
+    p.add_argument("--config", required=True, help="station.toml")
+    p.add_argument(
+        "--recipes",
+        help="folder of job.toml recipes to select from (sets [api] recipe_folder, and "
+        "[secs] recipes unless station.toml sets it)",
+    )
+    p.add_argument("--job", help="a job.toml to load at once (started with --start)")
+    p.add_argument("--start", action="store_true", help="start the --job at once")
+    p.add_argument(
+        "--nominal",
+        action="store_true",
+        help="run on nominal geometry without a calibration file (baseline runs only)",
+    )
+    p.add_argument(
+        "--ready",
+        help="a running chipcell-sim's ready line (saved to a file): use its endpoints as "
+        "[drivers] and its time scale",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no live progress line")
+
     sub.add_parser(
-        "demo", help="run the simulator demo (options: chipcell demo --help)", add_help=False
+        "demo", help="run the simulator demo (options: chipcell demo --help; --serve keeps "
+        "the station up for the next recipe)", add_help=False
     )
     sub.add_parser(
         "calibrate",
@@ -340,6 +370,37 @@ def _cmd_run(args: argparse.Namespace, environ: Any) -> int:
     return _exit_code(result)
 
 
+def _cmd_serve(args: argparse.Namespace, environ: Any) -> int:
+    from controller.config import load_station_config
+    from controller.job.recipe import load_job
+
+    config = load_station_config(args.config)
+    if args.recipes:
+        from controller.config import with_recipe_folder
+
+        try:
+            config = with_recipe_folder(config, args.recipes)
+        except ValueError as exc:
+            raise UserError(f"--recipes: {exc}") from exc
+    if args.start and not args.job:
+        raise UserError("--start: needs --job")
+    first = load_job(args.job) if args.job else None
+    time_scale = 1.0
+    if args.ready:
+        from controller.demo.ready import read_ready, sim_drivers, sim_time_scale
+
+        ready = read_ready(Path(args.ready))
+        config = dataclasses.replace(config, drivers=sim_drivers(ready))
+        time_scale = sim_time_scale(ready)
+    operation = _import("controller.job.run", "chipcell serve")
+    try:
+        operation.serve_station(config, first=first, start=args.start, nominal=args.nominal,
+                                time_scale=time_scale, progress=not args.no_progress)
+    except operation.JobStartError as exc:
+        raise UserError(str(exc)) from exc
+    return 0
+
+
 def _cmd_delegate(module: str, what: str, argv: Sequence[str]) -> int:
     target = _import(module, what)
     return _exit_code(target.main(list(argv)))
@@ -382,6 +443,7 @@ def main(argv: Sequence[str] | None = None, environ: Any = None) -> int:
         "status": _cmd_status,
         "mode": _cmd_mode,
         "run": _cmd_run,
+        "serve": _cmd_serve,
         **{name: _cmd_control for name in CONTROL_COMMANDS},
     }
     return _run_guarded(partial(handlers[args.cmd], args, env), debug)

@@ -118,6 +118,7 @@ Sections (all optional except ``[station]``; defaults shown)::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import tomllib
@@ -156,6 +157,7 @@ __all__ = [
     "load_default_station_config",
     "load_station_config",
     "parse_station_config",
+    "with_recipe_folder",
 ]
 
 
@@ -714,3 +716,18 @@ def load_default_station_config(
         geometry_parser=geometry_parser,
         source=default_station_path(),
     )
+
+
+def with_recipe_folder(config: StationConfig, folder: str | Path) -> StationConfig:
+    """``config`` with ``folder`` as the HMI's recipe folder (``[api] recipe_folder``) and as
+    SECS/GEM's process program folder unless ``[secs] recipes`` is set; ConfigError when
+    ``folder`` is not a folder."""
+    path = Path(folder).resolve()
+    if not path.is_dir():
+        raise ConfigError(f"recipes: no such folder {folder}")
+    config = dataclasses.replace(config, api=dataclasses.replace(config.api,
+                                                                 recipe_folder=path))
+    if not config.secs.recipes:
+        config = dataclasses.replace(config, secs=config.secs.model_copy(
+            update={"recipes": str(path)}))
+    return config

@@ -47,6 +47,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="serve OPC UA PackML ([opcua], default opc.tcp://127.0.0.1:4840/chipcell/)")
     p.add_argument("--secs", action="store_true",
                    help="serve SECS/GEM, HSMS passive ([secs], default 127.0.0.1:5000)")
+    p.add_argument("--serve", action="store_true",
+                   help="after the demo job, keep the station up (HMI, API, line adapters) "
+                   "for the next recipe, selected and started in the HMI's Job page (or by "
+                   "SECS PP-SELECT and START), until Ctrl-C or SIGTERM")
+    p.add_argument("--recipes", default=None,
+                   help="with --serve: the folder of job.toml recipes to offer (default: the "
+                   "packaged controller/defaults/recipes, made for after --dies 4)")
     p.add_argument("--mqtt", action="store_true",
                    help="publish units, faults and states to the MQTT broker of [mqtt] "
                    "(default 127.0.0.1:1883, topics chipcell/<station>/...); start the broker "
@@ -82,6 +89,13 @@ def truth_errors(truth: dict[str, Any], units: Sequence[dict[str, Any]]) -> dict
     return out
 
 
+def default_recipes() -> Path:
+    """The packaged recipes folder (``controller/defaults/recipes``)."""
+    from importlib import resources
+
+    return Path(str(resources.files("controller.defaults") / "recipes"))
+
+
 def _say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
@@ -106,10 +120,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     from controller.demo.ready import sim_drivers
     from controller.demo.sim_process import SimLaunchError, SimSubprocess
     from controller.job.recipe import load_default_job
-    from controller.job.run import JobStartError, run_job
+    from controller.job.run import JobStartError, run_job, serve_station
     from controller.report import build_report, render_summary, write_report
     from drivers.station import Station
 
+    if args.recipes and not args.serve:
+        _say("chipcell demo: --recipes needs --serve")
+        return 2
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     triggers = profile(args.faults)
@@ -171,6 +188,68 @@ def main(argv: Sequence[str] | None = None) -> int:
         control = SimControl(control_ep["host"], int(control_ep["port"]))
         injector = FaultInjector(triggers, control.send, log=_say)
         t0 = time.monotonic()
+
+        def finish(result: Any) -> int:
+            """Report the demo job; its exit code."""
+            wall = time.monotonic() - t0
+            assert injector is not None
+            injector.close()
+            truth = json.loads(truth_path.read_text()) if truth_path.exists() else {}
+            report = build_report(
+                result.units, result.faults, elapsed_s=result.elapsed_s or wall,
+                time_scale=args.time_scale,
+                meta={**result.meta, "seed": args.seed, "sim_profile": args.profile,
+                      "faults_profile": args.faults,
+                      "status": result.status, "dies_wanted": job.die_count},
+            )
+            report["truth"] = truth_errors(truth, result.units)
+            report["events"] = result.events
+            paths = write_report(report, out)
+            print(render_summary(report))
+            t = report["truth"]
+            if t.get("dx_um"):
+                check = {k: t[k]["abs_mean_plus_3sigma"]
+                         for k in ("dx_um", "dy_um", "dtheta_deg")}
+                wafers = sorted({str(u.get("wafer_id")) for u in result.units
+                                 if u.get("result") == "placed"})
+                print(f"placement vs truth (sim, {t['n']} placed on {len(wafers)} wafer(s) "
+                      f"{', '.join(wafers)}): |mean| + 3 sigma x {check['dx_um']:.2f} um, "
+                      f"y {check['dy_um']:.2f} um, theta {check['dtheta_deg']:.4f} deg")
+                print(f"truth (sim): 3 sigma x {t['dx_um']['three_sigma']:.2f} um, "
+                      f"y {t['dy_um']['three_sigma']:.2f} um, "
+                      f"theta {t['dtheta_deg']['three_sigma']:.4f} deg; max |dx| "
+                      f"{t['dx_um']['max_abs']:.2f} um, |dy| {t['dy_um']['max_abs']:.2f} um")
+            print(f"simulator profile: {args.profile}")
+            print(f"report: {paths['markdown']}  {paths['json']}  {paths['plot']}")
+            print(f"job {result.status}: {result.message}", flush=True)
+            return 0 if result.status == "complete" else 1
+
+        if args.serve:
+            from controller.config import with_recipe_folder
+
+            folder = Path(args.recipes) if args.recipes else default_recipes()
+            try:
+                config = with_recipe_folder(config, folder)
+            except ValueError as exc:
+                _say(f"chipcell demo: {exc}")
+                return 2
+            codes: list[int] = []
+
+            def on_result(done: Any, result: Any) -> None:
+                if not codes and done.job_id == job.job_id:
+                    codes.append(finish(result))
+                    _say(f"station up for the next recipe ({folder}): select and start one "
+                         "in the HMI's Job page; Ctrl-C ends")
+
+            try:
+                serve_station(config, first=job, start=True, nominal=args.nominal,
+                              time_scale=args.time_scale, observers=[injector],
+                              on_ready=lambda sup: injector.attach(sup.sm),
+                              progress=not args.no_progress, say=_say, on_result=on_result)
+            except JobStartError as exc:
+                _say(f"chipcell demo: {exc}")
+                return 2
+            return codes[0] if codes else 1
         try:
             result = run_job(config, job, nominal=args.nominal, time_scale=args.time_scale,
                              observers=[injector], on_ready=injector.attach,
@@ -179,36 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except JobStartError as exc:
             _say(f"chipcell demo: {exc}")
             return 2
-        wall = time.monotonic() - t0
-        injector.close()
-        truth = json.loads(truth_path.read_text()) if truth_path.exists() else {}
-        report = build_report(
-            result.units, result.faults, elapsed_s=result.elapsed_s or wall,
-            time_scale=args.time_scale,
-            meta={**result.meta, "seed": args.seed, "sim_profile": args.profile,
-                  "faults_profile": args.faults,
-                  "status": result.status, "dies_wanted": job.die_count},
-        )
-        report["truth"] = truth_errors(truth, result.units)
-        report["events"] = result.events
-        paths = write_report(report, out)
-        print(render_summary(report))
-        t = report["truth"]
-        if t.get("dx_um"):
-            check = {k: t[k]["abs_mean_plus_3sigma"] for k in ("dx_um", "dy_um", "dtheta_deg")}
-            wafers = sorted({str(u.get("wafer_id")) for u in result.units
-                             if u.get("result") == "placed"})
-            print(f"placement vs truth (sim, {t['n']} placed on {len(wafers)} wafer(s) "
-                  f"{', '.join(wafers)}): |mean| + 3 sigma x {check['dx_um']:.2f} um, "
-                  f"y {check['dy_um']:.2f} um, theta {check['dtheta_deg']:.4f} deg")
-            print(f"truth (sim): 3 sigma x {t['dx_um']['three_sigma']:.2f} um, "
-                  f"y {t['dy_um']['three_sigma']:.2f} um, "
-                  f"theta {t['dtheta_deg']['three_sigma']:.4f} deg; max |dx| "
-                  f"{t['dx_um']['max_abs']:.2f} um, |dy| {t['dy_um']['max_abs']:.2f} um")
-        print(f"simulator profile: {args.profile}")
-        print(f"report: {paths['markdown']}  {paths['json']}  {paths['plot']}")
-        print(f"job {result.status}: {result.message}")
-        return 0 if result.status == "complete" else 1
+        return finish(result)
     finally:
         if injector is not None:
             injector.close()

@@ -16,7 +16,8 @@ and returns the closer. :class:`SecsEquipment` is a ``secsgem`` GEM equipment ha
 - S5F1 alarm reports, S5F3 enable / disable, S5F5 / S5F7 lists (:mod:`.secs_alarms`);
 - PP-SELECT (S2F41, PPID = a recipe of ``[secs] recipes``): with the station's job supervisor
   the recipe becomes the next job (HCACK 0; 2 with the reason when the state does not allow
-  it; 3 for an unknown or invalid PPID), and START runs it;
+  it; 3 for an unknown or invalid PPID), and START runs it (in Stopped or Complete: Reset,
+  then Start once Idle);
 - S7F19 process program list, S7F3 (download to the equipment: checked by the recipe parser
   :func:`controller.job.recipe.parse_job` before it is stored) and S7F5 (upload to the host).
 
@@ -373,7 +374,14 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         remote = self._control_state.current == ControlState.ONLINE_REMOTE
         plan = plan_command(rcmd, params, state, remote, frozenset(machine.legal_commands()))
         hcack, reason = plan.hcack, plan.reason
-        if plan.hcack == HCACK.OK and rcmd == PP_SELECT:
+        if rcmd == "START" and remote and not params and self.jobs is not None \
+                and self.jobs.selectable and state in (State.STOPPED, State.COMPLETE):
+            try:  # the selected job: Reset, then Start once Idle
+                new = self.jobs.start("secs")
+                hcack, reason = HCACK.OK, f"START: job started, state {new.value}"
+            except CommandRefused as exc:
+                hcack, reason = HCACK.CANNOT_PERFORM_NOW, f"START: {exc}"
+        elif plan.hcack == HCACK.OK and rcmd == PP_SELECT:
             hcack, reason = self._pp_select(str(params["PPID"]), state)
         elif plan.command is not None:
             try:

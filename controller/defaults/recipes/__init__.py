@@ -1,0 +1,1 @@
+"""Packaged recipes offered by ``chipcell demo --serve`` (package data)."""
