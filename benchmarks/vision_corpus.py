@@ -14,6 +14,7 @@ writes ``corpus.json`` into ``--out`` (default ``bench-out/vision``).
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import math
@@ -30,7 +31,7 @@ import numpy as np
 
 import vision
 from benchmarks import vision_scenes as own_die
-from benchmarks.corpus import EVAL_SEEDS
+from benchmarks.corpus import DEV_SEEDS, EVAL_SEEDS
 from benchmarks.corpus import library as lib
 from benchmarks.corpus import scenes as cs
 from benchmarks.corpus import texture as tx
@@ -105,46 +106,123 @@ def crb_edge_unknowns(step: float, blur: float, noise: float, radius: float = 4.
     return float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances)))
 
 
+def crb_edge_contour(step: float, blur: float, noise: float, points: np.ndarray,
+                     normals: np.ndarray, curvature: float, shape: tuple[int, int],
+                     half_length: float = 24.0, half_width: float = 5.0, gap: int = 3) -> float:
+    """Cramer-Rao bound on the mean |error| (px) of the contour-support estimate
+    (:mod:`vision.edge_contour`) at true edge ``points`` (N, 2) with unit ``normals`` (N, 2)
+    to the bright side, on an arc of ``curvature`` (1/px, positive bending towards the bright
+    side): six unknowns (offset, angle, curvature, blur, background, step) from the pixels
+    within ``half_width`` of the edge and ``half_length`` along it, and ``gap`` px or more
+    inside the ``shape`` image, as the estimator's last stage selects them. The bound on
+    each point's variance is averaged over the points."""
+    if noise <= 0 or len(points) == 0:
+        return 0.0
+    s = float(np.sqrt(blur**2 + 1.0 / 12.0))
+    r = int(np.ceil(half_length + half_width))
+    ys, xs = np.mgrid[-r:r + 1, -r:r + 1]
+    h, w = shape
+    variances = []
+    for p, n in zip(points, normals, strict=True):
+        qx = np.floor(p[0] + 0.5) + xs.ravel()
+        qy = np.floor(p[1] + 0.5) + ys.ravel()
+        inside = (qx >= gap) & (qx < w - gap) & (qy >= gap) & (qy < h - gap)
+        u = (qx - p[0]) * n[0] + (qy - p[1]) * n[1]
+        t = -(qx - p[0]) * n[1] + (qy - p[1]) * n[0]
+        c = curvature
+        if abs(c) > 1e-9:  # exact distance to the circle and arc length
+            dist = 1.0 / c - np.hypot(1.0 / c - u, t)
+            arc = np.arctan2(c * t, 1.0 - c * u) / c
+        else:
+            dist, arc = u, t
+        keep = inside & (np.abs(dist) <= half_width) & (np.abs(arc) <= half_length)
+        d, a = dist[keep], arc[keep]
+        z = (d - 0.5 * c * s * s) / s
+        g = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+        f = 0.5 * (1 + np.vectorize(math.erf)(z / np.sqrt(2)))
+        kg = step * g / s
+        # derivatives of the grey level; the angle and curvature terms to first order in c
+        jac = np.stack([-kg, kg * a, -0.5 * kg * (a * a + s * s), -kg * (z + c * s),
+                        np.ones_like(z), f], axis=1)
+        info = jac.T @ jac / noise**2
+        variances.append(float(np.linalg.inv(info)[0, 0]))
+    return float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances)))
+
+
 def _edge_candidates(img: np.ndarray, dist: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
     px = edge_pixels(img, margin=5, relative=0.3)
     return px[np.abs(dist(px)) < 0.8] if len(px) else px
 
 
+def _line_distance(p: np.ndarray, n: np.ndarray, rho: float) -> np.ndarray:
+    return p @ n - rho
+
+
+def _circle_distance(p: np.ndarray, c: np.ndarray, r: float) -> np.ndarray:
+    return np.hypot(*(p - c).T) - r
+
+
 def edge_errors(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
-                kind: str) -> list[float]:
+                kind: str, **kw: Any) -> list[float]:
     """|error| (px) of every zernike7 edge point on straight or curved edge scenes."""
+    return edge_errors_and_bound(renderer, seeds, cond, kind, **kw)[0]
+
+
+def edge_errors_and_bound(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
+                          kind: str, bound: bool = False, **kw: Any
+                          ) -> tuple[list[float], float]:
+    """(|error| px of every zernike7 edge point, the contour-support Cramer-Rao bound on the
+    mean |error| for those points, :func:`crb_edge_contour`; 0 unless ``bound``). ``kw`` go
+    to ``refine_edge_points`` (after :data:`EDGE_KW`)."""
     errs: list[float] = []
-    if kind == "straight":
-        for sc in cs.straight_edges(renderer, seeds, cond):
+    variances: list[float] = []
+    step = cs.EDGE_HIGH - cs.EDGE_LOW
+    args = {**EDGE_KW, **kw}
+    scenes = (cs.straight_edges(renderer, seeds, cond) if kind == "straight"
+              else cs.curved_edges(renderer, seeds, cond))
+    for sc in scenes:
+        dist: Callable[[np.ndarray], np.ndarray]
+        if kind == "straight":
             n, rho = sc.truth["normal"], sc.truth["rho"]
-            px = _edge_candidates(sc.image, lambda p, n=n, rho=rho: p @ n - rho)
-            if len(px):
-                out = vision.refine_edge_points(sc.image, px, method="zernike7", **EDGE_KW)
-                errs += np.abs(out @ n - rho).tolist()
-    else:
-        for sc in cs.curved_edges(renderer, seeds, cond):
+            dist = functools.partial(_line_distance, n=n, rho=rho)
+        else:
             c, r = sc.truth["centre"], sc.truth["radius"]
-            px = _edge_candidates(sc.image,
-                                  lambda p, c=c, r=r: np.hypot(*(p - c).T) - r)
-            if len(px):
-                out = vision.refine_edge_points(sc.image, px, method="zernike7", **EDGE_KW)
-                errs += np.abs(np.hypot(*(out - c).T) - r).tolist()
-    return errs
+            dist = functools.partial(_circle_distance, c=c, r=r)
+        px = _edge_candidates(sc.image, dist)
+        if not len(px):
+            continue
+        out = vision.refine_edge_points(sc.image, px, method="zernike7", **args)
+        errs += np.abs(dist(out)).tolist()
+        if bound and cond.noise > 0:
+            sub = px[:: max(1, len(px) // 12)]
+            if kind == "straight":
+                feet, normals, curv = sub - dist(sub)[:, None] * n, np.tile(n, (len(sub), 1)), 0.0
+            else:
+                radial = (sub - c) / np.hypot(*(sub - c).T)[:, None]
+                feet, normals, curv = c + r * radial, -radial, 1.0 / r
+            b = crb_edge_contour(step, cond.blur, cond.noise, feet, normals, curv,
+                                 sc.image.shape)
+            variances.append((b / np.sqrt(2.0 / np.pi)) ** 2)
+    crb = float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances))) if variances else 0.0
+    return errs, crb
 
 
 def eval_edges(seeds: Sequence[int]) -> Result:
     rows = []
+    step = cs.EDGE_HIGH - cs.EDGE_LOW
     for renderer in cs.RENDERERS:
         for blur in (0.7, 1.2):
             for noise in (0.0, 1.0):
                 cond = cs.Condition(blur=blur, noise=noise)
                 for kind in ("straight", "curved"):
-                    e = edge_errors(renderer, seeds, cond, kind)
+                    e, crb_c = edge_errors_and_bound(renderer, seeds, cond, kind, bound=True)
+                    p = edge_errors(renderer, seeds, cond, kind, support="point")
                     rows.append({"renderer": renderer, "kind": kind, "blur": blur,
                                  "noise": noise, "n": len(e), "mean": _mean(e), "max": _max(e),
-                                 "crb_mean": crb_edge(cs.EDGE_HIGH - cs.EDGE_LOW, blur, noise),
-                                 "crb6_mean": crb_edge_unknowns(cs.EDGE_HIGH - cs.EDGE_LOW,
-                                                                blur, noise)})
+                                 "point_mean": _mean(p),
+                                 "crb_mean": crb_edge(step, blur, noise),
+                                 "crb6_mean": crb_edge_unknowns(step, blur, noise),
+                                 "crb_contour_mean": crb_c})
     return {"rows": rows}
 
 
@@ -568,15 +646,17 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
         for rnd in cs.RENDERERS:
             rows = by("edges", renderer=rnd, noise=1.0)
             cells.append("; ".join(f"{r['kind'][0]} b{r['blur']} {r['mean']:.4f} "
-                                   f"(CRB {r['crb_mean']:.4f} / {r['crb6_mean']:.4f})"
+                                   f"(CRB {r['crb_contour_mean']:.4f}; point "
+                                   f"{r['point_mean']:.4f}, CRB {r['crb6_mean']:.4f})"
                                    for r in rows))
-        out.append(("edges zernike7 mean, noise 1 (straight s / curved c); CRB known-blur 7x7 / "
-                    "6 unknowns r=4", cells[0], cells[1],
-                    "", "<= 0.005 px, <= 3x CRB"))
+        out.append(("edges zernike7 mean, noise 1 (straight s / curved c), contour support "
+                    "(its CRB, 6 unknowns); point support (its CRB, 6 unknowns, r = 4)",
+                    cells[0], cells[1], "", "<= 0.005 px, <= 3x CRB"))
         cells = []
         for rnd in cs.RENDERERS:
             rows = by("edges", renderer=rnd, noise=0.0)
-            cells.append("; ".join(f"{r['kind'][0]} b{r['blur']} {r['mean']:.4f}" for r in rows))
+            cells.append("; ".join(f"{r['kind'][0]} b{r['blur']} {r['mean']:.4f} (point "
+                                   f"{r['point_mean']:.4f})" for r in rows))
         out.append(("edges zernike7 mean, noise-free", cells[0], cells[1], "", "<= 0.005 px"))
     if "bias" in results:
         for q in (False, True):
@@ -658,6 +738,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer seeds per cell")
+    parser.add_argument("--dev", action="store_true",
+                        help="development seeds (DEV_SEEDS) instead of the evaluation seeds")
     parser.add_argument("--only", nargs="*", choices=SECTIONS, default=list(SECTIONS))
     parser.add_argument("--out", type=Path, default=Path("bench-out/vision"))
     args = parser.parse_args(argv)
@@ -669,7 +751,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results: dict[str, Result] = {}
     t_start = time.perf_counter()
     for section in args.only:
-        seeds = EVAL_SEEDS[:n[section]]
+        seeds = (DEV_SEEDS if args.dev else EVAL_SEEDS)[:n[section]]
         t0 = time.perf_counter()
         if section == "edges":
             results[section] = eval_edges(seeds)
@@ -687,7 +769,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             results[section] = eval_texture(seeds)
         print(f"  {section}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         _print_section(section, results[section])
-    print(f"\n# vision corpus (evaluation seeds), {os.cpu_count()} CPUs, load average "
+    which = "development" if args.dev else "evaluation"
+    print(f"\n# vision corpus ({which} seeds), {os.cpu_count()} CPUs, load average "
           f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}, cv2 {cv2.__version__}, "
           f"{time.perf_counter() - t_start:.0f} s")
     table = summary(results)

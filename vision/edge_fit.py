@@ -22,6 +22,7 @@ a residual well above the noise) leaves the Zernike point unchanged.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,6 +41,22 @@ def _offsets(radius: float) -> np.ndarray:
     return np.stack([xs[keep], ys[keep]], axis=1).astype(np.int64)
 
 
+@dataclass(frozen=True)
+class EdgeFit:
+    """Per-point results (N,) of :func:`fit_edge_states`: ``points`` (N, 2) px (the Zernike
+    point where ``ok`` is False), normal angle ``phi`` rad, curvature ``curv`` 1/px (positive
+    when the edge bends towards the bright side), blur ``s`` px, background ``b`` and step
+    ``k`` grey levels, ``ok`` the fit was accepted."""
+
+    points: np.ndarray
+    phi: np.ndarray
+    curv: np.ndarray
+    s: np.ndarray
+    b: np.ndarray
+    k: np.ndarray
+    ok: np.ndarray
+
+
 def fit_edges(grey: np.ndarray, points: np.ndarray, normals: np.ndarray, step: np.ndarray,
               background: np.ndarray, radius: float = RADIUS,
               noise: float | None = None) -> np.ndarray:
@@ -48,9 +65,17 @@ def fit_edges(grey: np.ndarray, points: np.ndarray, normals: np.ndarray, step: n
     (grey levels rms), a fit whose residual exceeds ``MAX_RESIDUAL`` noise sigmas plus 2 %
     of its step (the window is not a blurred step: a thin line, texture, a corner) keeps the
     Zernike point."""
+    return fit_edge_states(grey, points, normals, step, background, radius, noise).points
+
+
+def fit_edge_states(grey: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                    step: np.ndarray, background: np.ndarray, radius: float = RADIUS,
+                    noise: float | None = None) -> EdgeFit:
+    """As :func:`fit_edges`, with every fitted parameter (:class:`EdgeFit`)."""
     n_pts = len(points)
     if n_pts == 0:
-        return points.copy()
+        z0 = np.zeros(0)
+        return EdgeFit(points.copy(), z0, z0, z0, z0, z0, np.zeros(0, bool))
     off = _offsets(radius)
     h, w = grey.shape
     base = np.floor(points + 0.5).astype(np.int64)
@@ -112,4 +137,4 @@ def fit_edges(grey: np.ndarray, points: np.ndarray, normals: np.ndarray, step: n
     out = points.copy()
     n_vec = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     out[ok] = points[ok] + ell[ok, None] * n_vec[ok]
-    return out
+    return EdgeFit(out, phi, curv, s, b, k, ok)

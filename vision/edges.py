@@ -129,7 +129,7 @@ def edge_points(
         mask[:, :border] = 0
         mask[:, -border:] = 0
     found = cv2.findNonZero(mask)  # (N, 1, 2) x, y in row-major order; None if empty
-    xy = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2)
+    xy = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
     xs, ys = xy[:, 0], xy[:, 1]
     return EdgePoints(
         x=xs.astype(np.float64),

@@ -141,7 +141,7 @@ def centred_moments(
     image: np.ndarray, centres: np.ndarray, size: int, kernels: tuple[str, ...]
 ) -> dict[str, np.ndarray]:
     """Unnormalised moments (N,) per kernel of ``size`` windows on integer ``centres``."""
-    block = windows(image, centres, size).reshape(len(centres), -1)
+    block = windows(image, centres, size).reshape(len(centres), size * size)
     table = masks(size)
     stacked = np.stack([table[name].ravel() for name in kernels], axis=1)  # (size^2, K)
     values = block @ stacked
@@ -232,8 +232,12 @@ def _recentre(
     return est, phi, k, h
 
 
+Support = Literal["contour", "point"]
+
+
 def refine_edge_points(
-    image: np.ndarray, points: object, method: Method = "zernike7", *, blur_model: bool = True
+    image: np.ndarray, points: object, method: Method = "zernike7", *, blur_model: bool = True,
+    support: Support = "contour",
 ) -> np.ndarray:
     """Sub-pixel edge points (N, 2) (x, y) for pixel-level edge ``points`` (N, 2).
 
@@ -244,17 +248,26 @@ def refine_edge_points(
     ``blur_model`` (zernike7 only, default True): finish with the blur-aware local step fit of
     :mod:`vision.edge_fit` (removes the pixel-phase bias, nearer the Cramer-Rao bound); False
     gives the moment estimate alone.
+
+    ``support`` (with ``blur_model``): ``"contour"`` (default) fits each point's edge on a band
+    along its own contour, up to 14 px either side, cut where the edge ends or bends into a
+    corner (:mod:`vision.edge_contour`): the point's estimate uses its neighbours' pixels, about
+    1.5-2x less noise error. ``"point"`` uses only the pixels within 4 px of the point.
     """
+    if support not in ("contour", "point"):
+        raise UnknownMethodError(f"support must be 'contour' or 'point', got {support!r}")
     est = estimate_edges(image, points, method)
     if method != "zernike7" or not blur_model or len(est.points) == 0:
         return est.points
-    from vision.edge_fit import fit_edges
+    from vision.edge_contour import contour_fit
+    from vision.edge_fit import fit_edge_states
+    from vision.zernike_candidates import noise_sigma
 
     grey = as_grey(image)
     moving = est.step > MIN_STEP
     out = est.points.copy()
-    from vision.zernike_candidates import noise_sigma
-
-    out[moving] = fit_edges(grey, est.points[moving], est.normal[moving], est.step[moving],
-                            est.background[moving], noise=noise_sigma(grey))
+    noise = noise_sigma(grey)
+    seed = fit_edge_states(grey, est.points[moving], est.normal[moving], est.step[moving],
+                           est.background[moving], noise=noise)
+    out[moving] = seed.points if support == "point" else contour_fit(grey, seed, noise)
     return out

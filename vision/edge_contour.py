@@ -1,0 +1,201 @@
+"""Edge points from a support along the contour: a blurred circular-arc step fitted to a band.
+
+The single-point fit (:mod:`vision.edge_fit`) uses the pixels within 4 px of the point: about
+8 px of edge. Its noise error is close to the Cramer-Rao bound of that support, and the bound
+itself is about 0.007-0.011 px at noise sigma 1 on a 120 grey step (blur 0.7-1.2 px). A
+point's estimate may use more data along the edge: the pixels of the same contour on either
+side, as sub-pixel contour methods do. Here each point's local curve is fitted to the band
+
+    |d(q)| <= HALF_WIDTH,   |arc(q)| <= T
+
+(``d`` the signed distance of pixel ``q`` to the current arc, ``arc`` its arc length from the
+point) with the model ``I(q) = b + k Phi((d(q) - c s^2 / 2) / s)``, where the edge is a circular
+arc of curvature ``c`` through ``p + l n`` (exact distance to a circle, so a 12 px disc is
+followed over +-70 degrees; c = 0 is a straight line), ``s`` the blur, ``b`` and ``k`` the
+background and step; the ``c s^2 / 2`` term is the blurred contour's shift as in
+:mod:`vision.edge_fit`. The unknowns are the same six (offset, angle, curvature, blur,
+background, step). The support grows in stages (``STAGES``: T = 8, then 14 px), each seeded by
+the one before and laid along the arc it found.
+
+The same contour only: after each stage the band is cut, on either side, at the first arc
+position (1 px bins) whose pixels do not fit the step (mean squared residual above
+(3 noise)^2 + (5 % of the step)^2: the edge ended, bent into a corner, or met another
+structure), and refitted on what is left. A stage that fails (too little support, a fit
+moving more than 1 px from the single-point estimate, a residual above that of a blurred step)
+keeps the previous stage's point, so the single-point estimate is the fallback.
+
+The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
+:func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
+the measured mean is within 1.2x of it (``python -m benchmarks.vision_corpus --only edges``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from vision.cross_fit import _cdf, _phi
+from vision.edge_fit import MAX_RESIDUAL, EdgeFit
+
+HALF_WIDTH = 5.0  # px across the edge
+STAGES = (8.0, 14.0, 24.0)  # px half lengths along the edge
+STEPS = 5  # Gauss-Newton steps per fit
+CHUNK = 256  # points per vectorised block
+BIN_RESIDUAL = 3.0  # noise sigmas: an arc bin whose pixels fit worse ends the contour
+BIN_STEP = 0.05  # ... plus this fraction of the step
+MIN_PIXELS = 24
+EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad them there)
+
+
+@functools.lru_cache(maxsize=4)
+def _box(half: int) -> np.ndarray:
+    ys, xs = np.mgrid[-half:half + 1, -half:half + 1]
+    return np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int64)
+
+
+def _arc_geometry(dx: np.ndarray, dy: np.ndarray, ell: np.ndarray, phi: np.ndarray,
+                  curv: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Signed distance ``d`` (to the bright side), arc length, and dd/dl, dd/dphi, dd/dc."""
+    c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    u = dx * c + dy * sn
+    t = -dx * sn + dy * c
+    cv = curv[:, None]
+    w = u - ell[:, None]
+    m = w * w + t * t
+    root = np.sqrt(np.maximum((1.0 - cv * w) ** 2 + (cv * t) ** 2, 1e-12))
+    d = (2.0 * w - cv * m) / (1.0 + root)
+    dd_dl = -(1.0 - cv * w) / root
+    dd_dphi = t * (1.0 + cv * ell[:, None]) / root
+    dr_dc = (-w + cv * m) / root
+    dd_dc = (-m * (1.0 + root) - (2.0 * w - cv * m) * dr_dc) / (1.0 + root) ** 2
+    small = np.abs(cv) < 1e-9
+    arc = np.where(small, t, np.arctan2(cv * t, 1.0 - cv * w) / np.where(small, 1.0, cv))
+    return d, arc, dd_dl, dd_dphi, dd_dc
+
+
+def _fit_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray,
+               state: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Gauss-Newton on (l, phi, c, s, b, k) over the weighted pixels (fixed support)."""
+    ell, phi, curv, s, b, k = (a.copy() for a in state)
+    for _ in range(STEPS):
+        d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
+        sv, cv = s[:, None], curv[:, None]
+        z = (d - 0.5 * cv * sv * sv) / sv
+        f = _cdf(z)
+        kg = k[:, None] * _phi(z) / sv
+        r = (vals - (b[:, None] + k[:, None] * f)) * wgt
+        jac = np.stack([kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
+                        np.ones_like(z), f], axis=2) * wgt[:, :, None]
+        a = np.matmul(jac.transpose(0, 2, 1), jac)
+        rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
+        a += np.eye(6)[None] * (1e-6 * np.trace(a, axis1=1, axis2=2)[:, None, None] + 1e-12)
+        delta = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]
+        ell += np.clip(delta[:, 0], -0.5, 0.5)
+        phi += np.clip(delta[:, 1], -0.1, 0.1)
+        curv += np.clip(delta[:, 2], -0.05, 0.05)
+        s = np.clip(s + np.clip(delta[:, 3], -0.3, 0.3), 0.25, 5.0)
+        b += delta[:, 4]
+        k += delta[:, 5]
+    return ell, phi, curv, s, b, k
+
+
+def _residuals(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+               state: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    ell, phi, curv, s, b, k = state
+    d, arc, *_ = _arc_geometry(dx, dy, ell, phi, curv)
+    sv = s[:, None]
+    z = (d - 0.5 * curv[:, None] * sv * sv) / sv
+    return vals - (b[:, None] + k[:, None] * _cdf(z)), arc
+
+
+def _select(dx: np.ndarray, dy: np.ndarray, valid: np.ndarray, state: tuple[np.ndarray, ...],
+            lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Support mask (n, m): pixels within HALF_WIDTH of the arc, arc length in [lo, hi]."""
+    d, arc, *_ = _arc_geometry(dx, dy, state[0], state[1], state[2])
+    return valid & (np.abs(d) <= HALF_WIDTH) & (arc >= lo[:, None]) & (arc <= hi[:, None])
+
+
+def _compact(keep: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The kept columns of each (n, m) array first, cut to the largest count; and the mask."""
+    width = max(int(keep.sum(axis=1).max()), 1)
+    order = np.argsort(~keep, axis=1, kind="stable")[:, :width]
+    return (np.take_along_axis(keep, order, axis=1),
+            *(np.take_along_axis(a, order, axis=1) for a in arrays))
+
+
+def _trim(res: np.ndarray, arc: np.ndarray, wgt: np.ndarray, half: float, k: np.ndarray,
+          noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc interval [lo, hi] (n,) round 0 over which every 1 px bin fits the step."""
+    n_bins = int(2 * half) + 1
+    idx = np.clip(np.floor(arc + half + 0.5).astype(np.int64), 0, n_bins - 1)
+    flat = (np.arange(len(res))[:, None] * n_bins + idx).ravel()
+    size = len(res) * n_bins
+    sq = np.bincount(flat, (res * res * wgt).ravel(), size).reshape(len(res), n_bins)
+    cnt = np.bincount(flat, wgt.ravel(), size).reshape(len(res), n_bins)
+    limit = (BIN_RESIDUAL * max(noise, 0.5)) ** 2 + (BIN_STEP * k[:, None]) ** 2
+    bad = (cnt > 0) & (sq > limit * cnt)
+    centre = n_bins // 2
+    pos = np.arange(n_bins)
+    big = n_bins + 1
+    right = np.where(bad & (pos >= centre), pos, big).min(axis=1)
+    left = np.where(bad & (pos <= centre), pos, -1).max(axis=1)
+    hi = np.minimum(right - centre - 0.5, half)
+    lo = np.maximum(left - centre + 0.5, -half)
+    return lo, hi
+
+
+def contour_fit(grey: np.ndarray, seed: EdgeFit, noise: float,
+                stages: tuple[float, ...] = STAGES) -> np.ndarray:
+    """Edge points (N, 2) refined on a band along each point's contour; see the module doc.
+
+    ``seed`` is the single-point fit (:func:`vision.edge_fit.fit_edge_states`); points whose
+    seed fit failed, or whose every stage fails, keep the seed's point. ``noise`` is the image
+    noise sigma (grey levels).
+    """
+    out = seed.points.copy()
+    todo = np.flatnonzero(seed.ok)
+    for start in range(0, len(todo), CHUNK):
+        sel = todo[start:start + CHUNK]
+        out[sel] = _contour_block(grey, seed, sel, noise, stages)
+    return out
+
+
+def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: float,
+                   stages: tuple[float, ...]) -> np.ndarray:
+    p = seed.points[sel]
+    n = len(sel)
+    state: tuple[np.ndarray, ...] = (np.zeros(n), seed.phi[sel].copy(), seed.curv[sel].copy(),
+                                     seed.s[sel].copy(), seed.b[sel].copy(), seed.k[sel].copy())
+    best = p.copy()
+    alive = np.ones(n, bool)
+    h, w = grey.shape
+    limit_rms = MAX_RESIDUAL * max(noise, 0.5)
+    for half in stages:
+        box = _box(int(np.ceil(half + HALF_WIDTH)))
+        base = np.floor(p + 0.5).astype(np.int64)
+        qx = base[:, 0:1] + box[None, :, 0]
+        qy = base[:, 1:2] + box[None, :, 1]
+        valid = (qx >= EDGE_GAP) & (qx < w - EDGE_GAP) & (qy >= EDGE_GAP) & (qy < h - EDGE_GAP)
+        vals = grey[np.clip(qy, 0, h - 1), np.clip(qx, 0, w - 1)]
+        dx, dy = qx - p[:, 0:1], qy - p[:, 1:2]
+        lo, hi = np.full(n, -half), np.full(n, half)
+        keep, vals_c, dx_c, dy_c = _compact(_select(dx, dy, valid, state, lo, hi), vals, dx, dy)
+        wgt = keep.astype(np.float64)
+        fitted = _fit_block(vals_c, dx_c, dy_c, wgt, state)
+        res, arc = _residuals(vals_c, dx_c, dy_c, fitted)
+        lo, hi = _trim(res, arc, wgt, half, fitted[5], noise)
+        wgt = _select(dx_c, dy_c, keep, fitted, lo, hi).astype(np.float64)
+        fitted = _fit_block(vals_c, dx_c, dy_c, wgt, fitted)
+        res, _ = _residuals(vals_c, dx_c, dy_c, fitted)
+        count = wgt.sum(axis=1)
+        rms = np.sqrt((res * res * wgt).sum(axis=1) / np.maximum(count, 1.0))
+        ell, phi, curv, s, _b, k = fitted
+        ok = alive & (count >= MIN_PIXELS) & (np.abs(ell) <= 1.0) & (k > 0)
+        ok &= (s > 0.3) & (s < 4.0) & (np.abs(curv) < 0.5) & np.isfinite(ell)
+        ok &= rms <= limit_rms + 0.02 * np.abs(k)
+        nvec = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+        best = np.where(ok[:, None], p + ell[:, None] * nvec, best)
+        state = tuple(np.where(ok, new, old) for new, old in zip(fitted, state, strict=True))
+        alive = ok
+    return best
