@@ -187,6 +187,9 @@ class HostMapLink:
         if isinstance(reply, MapTransferError):
             raise reply
         header = reply.header
+        if header.stream == 9:  # secsgem answers an unknown message with S9Fx in reply
+            _system, reason = _s9_reason(handler, reply)
+            raise MapTransferError(mid, step, reason, int(header.function))
         if header.stream == 12 and header.function == 0:
             raise MapTransferError(mid, step, "the host aborted the transaction (S12F0)")
         if (header.stream, header.function) != (12, _REPLY[function]):
@@ -218,15 +221,18 @@ class HostMapLink:
             log.warning("secs: %s, with no map transfer running", reason)
 
     def _on_s9(self, handler: Any, message: Any) -> None:
-        function = int(message.header.function)
-        head = _plain(handler.settings.streams_functions.decode(message))
-        head = bytes(head) if isinstance(head, bytes | bytearray) else b""
-        if len(head) != 10:
-            log.warning("secs: S9F%d without a 10-byte message header", function)
-            return
-        system = int.from_bytes(head[6:10], "big")
-        stream, sent = head[2] & 0x7F, head[3]
-        reason = (f"the host answered S9F{function} ({S9.get(function, 'error')}) to "
-                  f"S{stream}F{sent}")
-        if not self._fail_pending(system, reason, function):
+        system, reason = _s9_reason(handler, message)
+        if system is None or not self._fail_pending(system, reason,
+                                                    int(message.header.function)):
             log.warning("secs: %s (not a map transfer of this link)", reason)
+
+
+def _s9_reason(handler: Any, message: Any) -> tuple[int | None, str]:
+    """(system bytes of the message an S9Fx is about, the reason) from its MHEAD."""
+    function = int(message.header.function)
+    head = _plain(handler.settings.streams_functions.decode(message))
+    if not isinstance(head, bytes | bytearray) or len(head) != 10:
+        return None, f"the host sent S9F{function} ({S9.get(function, 'error')})"
+    stream, sent = head[2] & 0x7F, head[3]
+    return (int.from_bytes(head[6:10], "big"),
+            f"the host answered S9F{function} ({S9.get(function, 'error')}) to S{stream}F{sent}")
