@@ -268,9 +268,12 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float,
              out: Path, profile: str = "realistic", wafers: int = 2,
              compensation: dict[str, Any] | None = None, idle_every: int = 0,
-             idle_s: float = 0.0) -> dict[str, Any]:
+             idle_s: float = 0.0, warmup_s: float = 0.0, demo_job: bool = False
+             ) -> dict[str, Any]:
     """One sim, (calibration), one job (with supply waits every ``idle_every`` units of
-    ``idle_s`` machine s when both are set); the per-unit data and the report."""
+    ``idle_s`` machine s when both are set; ``warmup_s`` machine s of idling after homing,
+    before the calibration; ``demo_job``: the packaged job of ``chipcell demo`` for ``units``
+    dies on the profile's own wafers and strips); the per-unit data and the report."""
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
@@ -289,8 +292,9 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     side = max(3, math.ceil(math.sqrt(units / wafers / 0.85)))
     sim_toml = run_dir / "sim.toml"
     sim_toml.write_text(sim_config_text(side, side, wafers))
+    sim_args = [] if demo_job else ["--config", str(sim_toml)]
     notes: list[str] = []
-    with SimProcess("--config", str(sim_toml), "--profile", profile, "--seed", str(seed),
+    with SimProcess(*sim_args, "--profile", profile, "--seed", str(seed),
                     "--time-scale", str(time_scale), truth=True, start_timeout=60.0) as sim:
         cfg = load_default_station_config(run_dir)
         drivers = sim_drivers(sim.ready)
@@ -303,13 +307,21 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
             try:
                 station.enable_all()
                 station.home_all()
+                if warmup_s > 0:  # the machine warms up (time-based in the sim), then calibrates
+                    notes.append(f"warm-up: {warmup_s:g} machine s before calibrating")
+                    time.sleep(warmup_s / time_scale)
                 cal = run_calibration(station, cfg.geometry, notes.append,
                                       station_id=cfg.station_id)
             finally:
                 station.close()
             save_calibration(cal, cfg.calibration.path)
             calibration_s = time.perf_counter() - started
-        job = job_for(units, side, side, wafers, f"e2e-{label}")
+        if demo_job:
+            from controller.job.recipe import load_default_job
+
+            job = load_default_job(units)
+        else:
+            job = job_for(units, side, side, wafers, f"e2e-{label}")
         machine = StateMachine()
         waits = (SupplyWaits(machine, idle_every, idle_s, time_scale, units)
                  if idle_every and idle_s else None)
@@ -506,6 +518,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--idle-every", type=int, default=None,
                         help="a supply wait (operator Hold) after every N placed units "
                         "(default 0 = none; 50 with --long)")
+    parser.add_argument("--demo-job", action="store_true",
+                        help="run chipcell demo's packaged job (--units dies, default 24) on "
+                        "the profile's own wafers and strips instead of the benchmark's")
+    parser.add_argument("--warmup-s", type=float, default=0.0,
+                        help="machine seconds the homed station idles before it is calibrated "
+                        "(a warm-up; default 0: calibrated cold)")
     parser.add_argument("--idle-s", type=float, default=900.0,
                         help="machine seconds of each supply wait (default 900)")
     parser.add_argument("--profiles", nargs="+", default=["realistic"],
@@ -520,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
                         "only at 1, software latency is multiplied by it)")
     parser.add_argument("--out", default="bench-e2e")
     args = parser.parse_args(argv)
-    units = args.units or (500 if args.long else 40)
+    units = args.units or (500 if args.long else 24 if args.demo_job else 40)
     wafers = args.wafers or (4 if args.long else 2)
     if not 1 <= wafers <= 99:
         parser.error("--wafers must be 1..99")
@@ -531,6 +549,8 @@ def main(argv: list[str] | None = None) -> int:
     idle_every = args.idle_every if args.idle_every is not None else (50 if args.long else 0)
     if idle_every < 0 or not args.idle_s > 0:
         parser.error("--idle-every must be >= 0 and --idle-s > 0")
+    if args.warmup_s < 0:
+        parser.error("--warmup-s must be >= 0")
     # SIGTERM ends the run through the context managers (the sims are stopped)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out = Path(args.out)
@@ -544,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             run = run_once(slug, row["nominal"], units, args.seed, args.time_scale, out,
                            row["profile"], wafers, row["compensation"], idle_every,
-                           args.idle_s)
+                           args.idle_s, args.warmup_s, args.demo_job)
         except Exception as exc:  # one failed run must not lose the others
             print(f"e2e: {row['label']} failed: {exc!r}", file=sys.stderr)
             failed.append({"label": row["label"], "error": repr(exc)})
@@ -555,6 +575,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"units_per_job": units, "wafers": wafers, "seed": args.seed,
                "time_scale": args.time_scale,
                "supply_waits": {"every_units": idle_every, "idle_machine_s": args.idle_s},
+               "warmup_machine_s": args.warmup_s,
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
                "target": {"xy_um": 5.0, "theta_deg": 0.05},
                "runs": runs, "failed_runs": failed, "plots": [str(p) for p in plots]}

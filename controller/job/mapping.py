@@ -25,10 +25,19 @@ reference dies found (each as the good die, the taught die as the one checked); 
 them flag the taught die, the model is taught from the next candidate instead.
 
 Coarse alignment: a wafer is not always where the recipe's grid says (a magazine puts each
-wafer down with its own offset, a few tenths of a mm). The teach frame is searched whole; the
-taught die's measured position minus its nominal one is the wafer's coarse offset, and every
-reference die after it is looked at with that offset applied (the teach die too, once more,
-centred), so the reference dies fall inside ``[mapping] teach_search_radius_mm``.
+wafer down with its own offset, up to about a die pitch, and turned by a degree or two). The
+teach frame is searched whole (:func:`teach_outline`): every square outline of the die's size
+lying wholly inside the frame is a die of the grid, and the one taken for the teach cell is the
+one nearest the frame centre whose choice puts no other outline of the frame outside the
+wafer's rows and columns (an edge or corner cell has no die beyond it: with an offset beyond
+half a pitch the die nearest the centre may be its inner neighbour, which this tells apart).
+The taught die's measured position minus its nominal one is the wafer's coarse offset. Every
+die after it is looked at where the dies found so far predict it (:func:`predict_position`:
+the offset from one die, a similarity fit, i.e. offset, rotation and scale, from two or more),
+so a turned wafer is followed as its dies are found. A reference die not found where predicted
+is looked for once more after a stepping-stone die half-way towards it from the nearest die
+found (its position corrects the rotation over the shorter distance), so the reference dies
+fall inside ``[mapping] teach_search_radius_mm``.
 
 The taught model and the map are kept in the journal folder, so a resume uses the same ones.
 """
@@ -36,6 +45,7 @@ The taught model and the map are kept in the journal folder, so a resume uses th
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -54,7 +64,7 @@ from controller.job.wafer_map import (
 )
 from controller.journal import StepStatus
 
-__all__ = ["WaferMapRefusedError", "WaferMapper"]
+__all__ = ["WaferMapRefusedError", "WaferMapper", "predict_position", "teach_outline"]
 
 #: frames taken while mapping: (row, col) -> (image, head x mm, head y mm when it was taken)
 _Frames = dict[tuple[int, int], tuple[np.ndarray, float, float]]
@@ -74,6 +84,8 @@ class WaferMapper:
         self.look = look
         #: the wafer's coarse offset (measured minus nominal, mm) found at the teach die
         self.coarse_mm: tuple[float, float] = (0.0, 0.0)
+        #: dies found while mapping: (row, col) -> measured machine x, y (mm)
+        self.anchors: dict[tuple[int, int], tuple[float, float]] = {}
 
     def restore(self) -> tuple[DieModel, WaferMapping] | None:
         """The model and map of this job from the journal folder (a resume), if any."""
@@ -137,12 +149,55 @@ class WaferMapper:
         return model, mapping
 
     def _look_at(self, cell: tuple[int, int], frames: _Frames) -> tuple[np.ndarray, float, float]:
-        """The frame of ``cell`` with the head's x, y (mm) it was taken at (kept in ``frames``)."""
+        """The frame of ``cell`` with the head's x, y (mm) it was taken at (kept in ``frames``),
+        taken where the dies found so far predict the die."""
         if cell not in frames:
-            x, y = self.ctx.job.wafer.position(*cell)
-            image = self.look(x + self.coarse_mm[0], y + self.coarse_mm[1], "wafer_mapping")
+            if self.anchors:
+                x, y = predict_position(self.ctx.job.wafer.position, self.anchors, cell)
+            else:
+                x, y = self.ctx.job.wafer.position(*cell)
+                x, y = x + self.coarse_mm[0], y + self.coarse_mm[1]
+            image = self.look(x, y, "wafer_mapping")
             frames[cell] = (image, self.ctx.motion.position("x"), self.ctx.motion.position("y"))
         return frames[cell]
+
+    def _locate(self, model: DieModel, cell: tuple[int, int], frames: _Frames,
+                radius_px: float) -> tuple[DieSighting, tuple[float, float]] | None:
+        """Look for ``cell``'s die where it is predicted; found: the sighting and its machine
+        x, y (mm), kept as an anchor of the prediction."""
+        geo = self.ctx.config.geometry
+        w, h = geo.top_image_size
+        image, hx, hy = self._look_at(cell, frames)
+        seen = model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius_px)
+        if seen is None:
+            return None
+        xy = self.ctx.cal.top_point(seen.u, seen.v, hx, hy)
+        self.anchors[cell] = xy
+        return seen, xy
+
+    def _locate_stepping(self, model: DieModel, cell: tuple[int, int], frames: _Frames,
+                         radius_px: float) -> tuple[DieSighting, tuple[float, float]] | None:
+        """:meth:`_locate`; when not found there, once more after a stepping-stone die
+        half-way from the nearest die found (which corrects the predicted rotation)."""
+        got = self._locate(model, cell, frames, radius_px)
+        if got is not None or not self.anchors:
+            return got
+        near = min(self.anchors, key=lambda a: (a[0] - cell[0]) ** 2 + (a[1] - cell[1]) ** 2)
+        stone = ((near[0] + cell[0]) // 2, (near[1] + cell[1]) // 2)
+        if stone in (near, cell) or stone in self.anchors:
+            return None
+        before = predict_position(self.ctx.job.wafer.position, self.anchors, cell)
+        if self._locate(model, stone, frames, radius_px) is None:
+            return None
+        after = predict_position(self.ctx.job.wafer.position, self.anchors, cell)
+        if math.hypot(after[0] - before[0], after[1] - before[1]) < 1e-4:
+            return None  # the stepping stone changed nothing: looking again would not help
+        self.ctx.say(f"wafer {self.ctx.job.wafer.wafer_id}: die {self.ctx.job.wafer.die_id(*cell)} "
+                     f"not where predicted; looked again after die "
+                     f"{self.ctx.job.wafer.die_id(*stone)} ({(after[0] - before[0]) * 1000:+.0f}, "
+                     f"{(after[1] - before[1]) * 1000:+.0f} um)")
+        del frames[cell]
+        return self._locate(model, cell, frames, radius_px)
 
     def _teach(self, cells: list[tuple[int, int]], size_px: float
                ) -> tuple[DieModel, _Frames]:
@@ -152,11 +207,14 @@ class WaferMapper:
         if model is not None:
             return model, frames
         self.coarse_mm = (0.0, 0.0)
+        self.anchors = {}
         for cell in cells:
             image, hx, hy = self._look_at(cell, frames)
             try:
-                model = DieModel.teach(image, size_px)
-                u, v, _ = square_pose(image, size_px)
+                near = teach_outline(image, size_px, cell, self._grid_of(hx, hy, cell),
+                                     wafer.rows, wafer.cols)
+                model = DieModel.teach(image, size_px, near)
+                u, v, _ = square_pose(image, size_px, near)
             except TeachError as exc:
                 ctx.say(f"teach at die {wafer.die_id(*cell)}: {exc}")
                 continue
@@ -170,6 +228,23 @@ class WaferMapper:
         raise WaferMapRefusedError("wafer mapping: no die outline found at any reference die "
                               f"({', '.join(wafer.die_id(*c) for c in cells)})")
 
+    def _grid_of(self, hx: float, hy: float, cell: tuple[int, int]
+                 ) -> Callable[[float, float], tuple[float, float]]:
+        """Pixel (u, v) of a frame taken with the head at (hx, hy) -> its (row, col) offset
+        from ``cell``'s nominal position, in pitches of the recipe's grid."""
+        wafer = self.ctx.job.wafer
+        origin = np.array(wafer.position(*cell))
+        basis = np.column_stack([np.array(wafer.position(cell[0] + 1, cell[1])) - origin,
+                                 np.array(wafer.position(cell[0], cell[1] + 1)) - origin])
+        inverse = np.linalg.inv(basis)
+
+        def grid(u: float, v: float) -> tuple[float, float]:
+            d = np.array(self.ctx.cal.top_point(u, v, hx, hy)) - origin
+            dr, dc = inverse @ d
+            return float(dr), float(dc)
+
+        return grid
+
     def _coarse_align(self, cell: tuple[int, int], u: float, v: float, hx: float, hy: float,
                       frames: _Frames) -> None:
         """Take the wafer's coarse offset from the taught die seen at pixel (u, v) with the head
@@ -178,6 +253,7 @@ class WaferMapper:
         mx, my = ctx.cal.top_point(u, v, hx, hy)
         nx, ny = ctx.job.wafer.position(*cell)
         self.coarse_mm = (mx - nx, my - ny)
+        self.anchors = {cell: (mx, my)}
         frames.clear()
         ctx.say(f"wafer {ctx.job.wafer.wafer_id}: coarse offset "
                 f"{self.coarse_mm[0] * 1000:+.0f}, {self.coarse_mm[1] * 1000:+.0f} um "
@@ -216,7 +292,6 @@ class WaferMapper:
              ) -> tuple[WaferMapping, dict[str, float]]:
         ctx, wafer, geo = self.ctx, self.ctx.job.wafer, self.ctx.config.geometry
         limit_mm = ctx.config.mapping.max_residual_mm
-        w, h = geo.top_image_size
         radius_px = ctx.config.mapping.teach_search_radius_mm / geo.top_pixel_mm
         found: dict[tuple[int, int], tuple[float, float]] = {}
         tried: dict[tuple[int, int], str] = {}  # die -> what became of it
@@ -236,13 +311,13 @@ class WaferMapper:
         while True:
             while queue and (len(found) < wanted or not _spans_plane(found, wanted)):
                 cell = queue.pop(0)
-                image, hx, hy = self._look_at(cell, frames)
-                seen = model.locate(image, ((w - 1) / 2.0, (h - 1) / 2.0), radius_px)
-                if seen is None:
+                got = self._locate_stepping(model, cell, frames, radius_px)
+                if got is None:
                     tried[cell] = "not found"
                     stand_in(cell)
                     continue
-                found[cell] = ctx.cal.top_point(seen.u, seen.v, hx, hy)
+                seen, found[cell] = got
+                image = self._look_at(cell, frames)[0]
                 tried[cell] = "found"
                 if not seen.inked:
                     with contextlib.suppress(TeachError):
@@ -270,6 +345,7 @@ class WaferMapper:
             if len(found) > 1 and queue:
                 tried[worst] = f"set aside, {residuals[worst] * 1000:.1f} um off the map"
                 del found[worst]
+                self.anchors.pop(worst, None)
                 stand_in(worst)
                 continue
             detail = ", ".join(f"{wafer.die_id(*c)} {r * 1000:.1f} um"
@@ -294,3 +370,84 @@ def _spans_plane(found: Mapping[tuple[int, int], Any], wanted: int) -> bool:
 
 def _describe(wafer: Any, tried: dict[tuple[int, int], str]) -> str:
     return ", ".join(f"{wafer.die_id(*c)} {what}" for c, what in tried.items()) or "none"
+
+
+def predict_position(position: Callable[[int, int], tuple[float, float]],
+                     anchors: Mapping[tuple[int, int], tuple[float, float]],
+                     cell: tuple[int, int]) -> tuple[float, float]:
+    """Machine x, y (mm) of ``cell`` predicted from the dies found (``anchors``: cell ->
+    measured x, y) and the recipe's grid ``position(row, col)``: one die gives the offset, two
+    or more a least-squares similarity (offset, rotation, scale) of nominal onto measured."""
+    if not anchors:
+        raise ValueError("predict_position needs at least one die found")
+    cells = list(anchors)
+    nominal = np.array([complex(*position(*c)) for c in cells])
+    measured = np.array([complex(*anchors[c]) for c in cells])
+    target = complex(*position(*cell))
+    if len(cells) == 1:
+        z = target + (measured[0] - nominal[0])
+    else:
+        n0, m0 = nominal.mean(), measured.mean()
+        dn, dm = nominal - n0, measured - m0
+        a = complex(np.vdot(dn, dm) / np.vdot(dn, dn))  # sum(conj(dn) dm) / sum(|dn|^2)
+        z = m0 + a * (target - n0)
+    return float(z.real), float(z.imag)
+
+
+def _outlines(image: np.ndarray, size_px: float) -> list[tuple[float, float]]:
+    """Centroids (u, v) px of the square outlines of about ``size_px`` (area within -44 % /
+    +56 %, as :func:`square_pose`) lying wholly inside the frame, either polarity."""
+    img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    h, w = img.shape
+    blurred = cv2.GaussianBlur(img, (5, 5), 1.0)
+    _, binary = cv2.threshold(blurred, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    want = size_px * size_px
+    out: list[tuple[float, float]] = []
+    for mask in (binary, 255 - binary):
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for contour in contours:
+            area = cv2.contourArea(contour)
+            x, y, bw, bh = cv2.boundingRect(contour)
+            if not 0.56 * want <= area <= 1.56 * want:
+                continue
+            if x <= 1 or y <= 1 or x + bw >= w - 1 or y + bh >= h - 1:
+                continue  # cut by the frame's edge: its centroid is not the die's
+            m = cv2.moments(contour)
+            out.append((m["m10"] / m["m00"], m["m01"] / m["m00"]))
+    return out
+
+
+def teach_outline(image: np.ndarray, size_px: float, cell: tuple[int, int],
+                  grid: Callable[[float, float], tuple[float, float]],
+                  rows: int | None = None, cols: int | None = None) -> tuple[float, float]:
+    """Pixel (u, v) of the outline to teach ``cell``'s die from, the frame searched whole.
+
+    ``grid(u, v)``: a pixel's (row, col) offset from the cell's nominal position in pitches.
+    Taking outline *i* for the cell implies every other outline *j* sits at the cell plus the
+    rounded grid difference of j and i; a choice that puts one outside rows x cols (when
+    given; ``grid``'s wafer otherwise unbounded) is wrong: the die nearest the frame centre may
+    be the inner neighbour of an edge cell when the wafer lies more than half a pitch off.
+    The nearest consistent outline is returned; TeachError when there is none."""
+    h, w = image.shape[:2]
+    centre = ((w - 1) / 2.0, (h - 1) / 2.0)
+    found = _outlines(image, size_px)
+    if not found:
+        raise TeachError(f"no square die outline of about {size_px:.0f} px wholly inside the "
+                         "frame")
+    at = [grid(u, v) for u, v in found]
+    order = sorted(range(len(found)), key=lambda i: math.hypot(found[i][0] - centre[0],
+                                                               found[i][1] - centre[1]))
+    for i in order:
+        consistent = True
+        for j in range(len(found)):
+            r = cell[0] + round(at[j][0] - at[i][0])
+            c = cell[1] + round(at[j][1] - at[i][1])
+            if r < 0 or c < 0 or (rows is not None and r >= rows) or (
+                    cols is not None and c >= cols):
+                consistent = False
+                break
+        if consistent:
+            return found[i]
+    raise TeachError(f"{len(found)} die outlines in the frame, none of them can be die "
+                     f"R{cell[0]:02d}C{cell[1]:02d} (each puts another die off the wafer)")
