@@ -30,6 +30,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from secsgem.secs import variables as sv
+
 from controller.job.maps.model import (
     AXIS_DIRECTIONS,
     ORIGIN_LOCATIONS,
@@ -146,10 +148,10 @@ def _encode_bins(die_map: DieMap, mid: str, message: str) -> tuple[list[int] | s
             raise S12DataError(mid, message, "NULBC", "every printable character is a bin code")
         nul = ascii_free[0]
         return "".join(nul if c is None else c for row in die_map.bins for c in row), nul
-    bad = sorted(c for c in codes if not (_HEX2.fullmatch(c.upper()) or len(c) == 1))[:1]
-    raise S12DataError(mid, message, "BINLT", f"bin code {(bad or sorted(codes))[0]!r} fits "
-                       "neither U1 (every code two hex digits) nor ASCII (every code one "
-                       "character)")
+    odd = sorted(c for c in codes if not (_HEX2.fullmatch(c.upper()) or len(c) == 1))
+    what = (f"bin code {odd[0]!r} is neither two hex digits (U1) nor one character (ASCII)"
+            if odd else "the bin codes mix two hex digits and single characters")
+    raise S12DataError(mid, message, "BINLT", what)
 
 
 def _listing_praxi(origin: str) -> int:
@@ -159,8 +161,6 @@ def _listing_praxi(origin: str) -> int:
 
 def setup_send(die_map: DieMap, mid: str) -> dict[str, Any]:
     """The S12F1 items of ``die_map`` sent as MID ``mid`` (die pitch in mm as F8)."""
-    from secsgem.secs import variables as sv
-
     check_mid(mid)
     origin = _origin(die_map, mid, "S12F1")
     _binlt, nulbc = _encode_bins(die_map, mid, "S12F1")

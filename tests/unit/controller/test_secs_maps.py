@@ -226,8 +226,12 @@ def test_datlc_is_the_items_position() -> None:
 
 def test_maps_that_cannot_be_sent() -> None:
     wide = make_map(bins=(("0100", "01"),), classes={"0100": GOOD, "01": GOOD})
-    with pytest.raises(S12DataError, match=r"S12F1 \(MID 'W7'\): BINLT: bin code '0100'"):
+    with pytest.raises(S12DataError,
+                       match=r"S12F1 \(MID 'W7'\): BINLT: bin code '0100' is neither"):
         setup_send(wide, "W7")
+    mixed = make_map(bins=(("1", "01"),), classes={"1": GOOD, "01": GOOD})
+    with pytest.raises(S12DataError, match="BINLT: the bin codes mix two hex digits"):
+        map_data_send(mixed, "W7")
     skewed = DieMap(**{**make_map().__dict__, "axis_direction": "UpRight"})
     with pytest.raises(S12DataError, match=r"S12F9 .*ORLOC: axis direction UpRight"):
         map_data_send(skewed, "W7")
