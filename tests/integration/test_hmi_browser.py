@@ -1,13 +1,16 @@
 """The operator HMI in a real headless Chromium (Debian chromium + chromium-driver, Selenium),
-against a running ``chipcell demo --time-scale 10 --no-progress --profile ideal`` started as
-a subprocess (the ideal simulator: no error model holds the station by itself), in a folder
-holding the test session's seed-1 calibration (the demo reuses a valid one, as it documents).
+against a running ``chipcell demo --time-scale 10 --no-progress --profile ideal --dies 4
+--serve`` started as a subprocess (the ideal simulator: no error model holds the station by
+itself), in a folder holding the test session's seed-1 calibration (the demo reuses a valid
+one, as it documents).
 
 The page is loaded; the state shown changes to Execute; Hold is pressed in the page and the
 station holds (read through ``/status`` with urllib, not through the browser); Unhold is
 pressed; a new unit appears in the page's wafer map and a new camera frame arrives in its
 camera view, which the page refreshes at least 5 times a second. Every page is saved as a
-PNG in the test's tmp folder.
+PNG in the test's tmp folder. Once the demo job is complete the station stays up
+(``--serve``): the packaged recipe ``after-demo-4.toml`` is started from the page's Job tab
+and runs to Complete (seen through ``/status`` and in the page).
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
     from selenium.webdriver.common.by import By
 
     calibration_for(1, tmp_path / "demo")  # the session's seed-1 calibration: the demo reuses it
-    demo = Demo(tmp_path / "demo", "--profile", "ideal")  # the HMI is under test, not accuracy
+    demo = Demo(tmp_path / "demo", "--profile", "ideal", "--dies", "4",  # the HMI is under
+                "--serve")                                              # test, not accuracy
     driver = make_driver()
     try:
         driver.get(demo.url + "/")
@@ -102,6 +106,26 @@ def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
         shots = screenshot_pages(driver, tmp_path / "pages", settle_s=0.3)
         assert [p.stem for p in shots] == list(PAGES)
         assert all(p.stat().st_size > 10_000 for p in shots)
+
+        # the station stays up after the demo job: the next recipe is started in the page
+        job = lambda: demo.status()["job"] or {}  # noqa: E731
+        wait_for(lambda: demo.status()["state"] == "Complete" and job().get("status")
+                 == "complete", 120, "the demo job complete", diagnose=demo.diagnosis)
+        show(driver, "job")
+        start = driver.find_element(By.CSS_SELECTOR, 'button[data-start="after-demo-4.toml"]')
+        wait_for(start.is_enabled, 10, "Start of the recipe enabled in Complete")
+        start.click()
+        wait_for(lambda: "start after-demo-4.toml accepted" in
+                 driver.find_element(By.ID, "message").text, 20, "the page's answer to Start")
+        wait_for(lambda: job().get("job_id") == "after-demo-4"
+                 and job().get("status") == "complete" and demo.status()["state"] ==
+                 "Complete", 180, "the recipe's job complete", diagnose=demo.diagnosis)
+        assert job()["die_count"] == 4 and demo.status()["counters"]["placed"] == 4
+        info = driver.find_element(By.ID, "job-info")
+        wait_for(lambda: info.get_attribute("data-job") == "after-demo-4"
+                 and info.get_attribute("data-status") == "complete", 10,
+                 "the page shows the recipe's job complete")
+        driver.save_screenshot(str(tmp_path / "pages" / "job-second.png"))
     finally:
         driver.quit()
         demo.stop()

@@ -206,6 +206,7 @@ function onEvent(kind, doc) {
     st.textContent = doc.data.target;
     st.className = "pill s-" + doc.data.target;
     loadStatus();
+    soon();
   }
   else if (kind === "counters" && status) { status.counters = doc.data; renderStatus(status); soon(); }
   else if (kind === "unit" || kind === "fault" || kind === "event") { soon(); if (kind === "fault") loadStatus(); }
@@ -385,23 +386,57 @@ function dl(pairs) {
   for (const [k, v] of pairs) d.append(el("dt", {}, k), el("dd", {}, String(v ?? "–")));
   return d;
 }
+async function jobAction(path, body, what) {
+  const r = await post(path, body);
+  if (r.status === 200 || r.status === 202) say(`${what} accepted: ${r.doc.job_id || ""} state ${r.doc.state}`, true);
+  else say(`${what} refused: ${r.doc ? r.doc.error : r.status}`);
+  loadJob();
+}
 async function loadJob() {
-  const [st, rc, cal] = await Promise.all([api("/status"), api("/recipes"), api("/calibration")]);
+  const [st, rc, cal, jb] = await Promise.all([api("/status"), api("/recipes"), api("/calibration"), api("/job")]);
+  const sup = jb.status === 200 ? jb.doc : null;
   if (st.status === 200) {
     renderStatus(st.doc);
     const j = st.doc.job, c = st.doc.counters || {};
-    $("job-info").replaceChildren(dl(j ? [["job", j.job_id], ["status", j.status], ["station", j.station_id],
-      ["dies", j.die_count], ["finished", c.finished], ["placed", c.placed]] : [["job", "none"]]));
+    const pairs = j ? [["job", j.job_id], ["status", j.status], ["station", j.station_id],
+      ["dies", j.die_count], ["finished", c.finished], ["placed", c.placed]] : [["job", "none"]];
+    if (sup) {
+      pairs.push(["selected recipe", sup.loaded ? `${sup.loaded.recipe || "–"} (job ${sup.loaded.job_id})` : "none"]);
+      if (sup.last_result) pairs.push(["last job", `${sup.last_result.job_id}: ${sup.last_result.status} (${sup.last_result.message})`]);
+      if (sup.load_error) pairs.push(["not loaded", sup.load_error]);
+    }
+    $("job-info").replaceChildren(dl(pairs));
+    $("job-info").dataset.job = j ? j.job_id : "";
+    $("job-info").dataset.status = j ? j.status : "";
     $("progress").style.width = j && j.die_count ? `${Math.min(100, 100 * (c.placed || 0) / j.die_count)}%` : "0";
   }
+  const canSelect = !!(sup && sup.selectable && sup.can_select);
+  $("job-start").disabled = !(sup && sup.loaded);
+  $("job-why").textContent = !sup ? "this server runs no job supervisor (chipcell serve selects recipes)" : (sup.why_not || "");
   if (rc.status === 200) {
     const t = $("recipes");
     t.replaceChildren();
     const head = el("tr");
-    for (const h of ["file", "job id", "dies", ""]) head.append(el("th", {}, h));
+    for (const h of ["file", "job id", "dies", "", ""]) head.append(el("th", {}, h));
     t.append(head);
-    if (!rc.doc.recipes.length) { const tr = el("tr"); tr.append(el("td", { colspan: 4 }, rc.doc.folder ? `no job files in ${rc.doc.folder}` : "no recipe folder configured")); t.append(tr); }
-    for (const x of rc.doc.recipes) { const tr = el("tr"); for (const v of [x.name, x.job_id || "–", x.die_count ?? "–", x.error || (x.current ? "running" : "")]) tr.append(el("td", {}, String(v))); t.append(tr); }
+    if (!rc.doc.recipes.length) { const tr = el("tr"); tr.append(el("td", { colspan: 5 }, rc.doc.folder ? `no job files in ${rc.doc.folder}` : "no recipe folder configured")); t.append(tr); }
+    for (const x of rc.doc.recipes) {
+      const tr = el("tr", { "data-recipe": x.name });
+      const loaded = sup && sup.loaded && sup.loaded.recipe === x.name;
+      for (const v of [x.name, x.job_id || "–", x.die_count ?? "–", x.error || (loaded ? "selected" : x.current ? "current" : "")]) tr.append(el("td", {}, String(v)));
+      const td = el("td");
+      if (!x.error && sup) {
+        const sel = el("button", { "data-select": x.name }, "Select");
+        sel.disabled = !canSelect;
+        sel.onclick = () => jobAction("/job/select", { recipe: x.name }, `select ${x.name}`);
+        const run = el("button", { "data-start": x.name }, "Start");
+        run.disabled = !canSelect;
+        run.onclick = () => jobAction("/job/start", { recipe: x.name }, `start ${x.name}`);
+        td.append(sel, run);
+      }
+      tr.append(td);
+      t.append(tr);
+    }
   }
   if (cal.status === 200) {
     const c = cal.doc, dc = c.last_drift_check;
@@ -410,6 +445,11 @@ async function loadJob() {
     for (const [k, v] of Object.entries(c.residuals)) pairs.push([k, fmt(v, 4)]);
     pairs.push(["last drift check", dc ? `${clock(dc.time)}: ${dc.ok ? "ok" : "out of tolerance"} ${dc.error_mm !== undefined && dc.error_mm !== null ? fmt(dc.error_mm * 1000, 2) + " um" : ""}` : "none in this job"]);
     $("calibration").replaceChildren(dl(pairs));
+    const run = c.run;
+    $("calibrate").disabled = !sup || (run && run.running);
+    $("calibration-run").textContent = !run || run.started === undefined ? "" : run.running ?
+      `calibrating since ${clock(run.started)}: ${(run.lines || []).slice(-1)[0] || "…"}` :
+      `last run ${clock(run.finished)}: ${run.message}`;
   }
 }
 
@@ -431,6 +471,8 @@ function init() {
   const lamps = $("lamps");
   for (const [key, label] of LAMPS) { const l = el("span", { class: "lamp", "data-lamp": key }); l.append(el("i"), document.createTextNode(label)); lamps.append(l); }
   $("mode-set").onclick = setMode;
+  $("job-start").onclick = () => jobAction("/job/start", {}, "start");
+  $("calibrate").onclick = () => jobAction("/calibration/run", {}, "calibration");
   $("token").value = "";
   $("token-form").onsubmit = (ev) => { ev.preventDefault(); sessionStorage.setItem("chipcell-token", $("token").value.trim()); $("token").value = ""; loadRole(); loadStatus(); };
   $("token-clear").onclick = () => { sessionStorage.removeItem("chipcell-token"); loadRole(); };
@@ -438,7 +480,7 @@ function init() {
   showTab();
   loadRole();
   loadStatus();
-  setInterval(loadStatus, 2000);
+  setInterval(() => { loadStatus(); if ((location.hash || "#station") === "#job") loadJob(); }, 2000);
   streamEvents();
   startCameras();
 }
