@@ -122,7 +122,7 @@ def _refine_square(
         mean = e.mean(axis=0)
         _, _, vt = np.linalg.svd(e - mean)
         d = vt[0] if float(vt[0] @ tangent) >= 0 else -vt[0]
-        lines.append((mean, d))
+        lines.append(_fit_edge(img, mean, d, 0.7 * half))
     # angle: each side's direction, folded mod 90 (x4 circular mean)
     s4 = c4 = 0.0
     for _, d in lines:
@@ -137,6 +137,84 @@ def _refine_square(
     t12 = np.linalg.solve(a_mat, mid2[0] - mid1[0])
     u, v = mid1[0] + t12[0] * mid1[1]
     return float(u), float(v), angle
+
+
+def _fit_edge(
+    img: np.ndarray, point: np.ndarray, direction: np.ndarray, half_len: float,
+    reach: float = 3.0, passes: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A straight edge through ``point`` along ``direction`` refined by area integration.
+
+    Each pixel row (columns for an edge nearer the horizontal) crossing the edge within
+    ``half_len`` px of ``point`` is integrated over a window of +-``reach`` px centred on the
+    current line: with the two grey levels known (the plateaus just beyond the window,
+    fitted linearly along the edge), the normalised area on the first side is the distance from
+    the window's start to the edge. That is exact for any symmetric or asymmetric blur that
+    keeps the light (optics, motion, the pixel box), so the edge is not pulled towards pixel
+    centres by an amount depending on its sub-pixel phase. Such a pull (a level crossing on
+    interpolated samples, or a blurred-step model fitted to pixels) barely changes along a
+    side a few tenths of a degree off the pixel axes, so it turns the side: 0.05-0.1 deg on a
+    180 px die (the theta error of issue 11). A line is fitted to the row positions, the
+    windows re-centred on it, ``passes`` times. Returns (point on the line, unit direction);
+    the start if too few rows are usable.
+    """
+    t0 = direction / float(np.hypot(*direction))
+    if abs(t0[0]) > abs(t0[1]):  # nearer the horizontal: the same on the transposed image
+        p, d = _fit_edge(img.T, point[::-1].copy(), t0[::-1].copy(), half_len, reach, passes)
+        return p[::-1].copy(), d[::-1].copy()
+    h, w = img.shape
+    slope = t0[0] / t0[1]  # x = x_c + slope * (y - y_c)
+    xc, yc = float(point[0]), float(point[1])
+    span = half_len * abs(t0[1])
+    rows = np.arange(max(math.ceil(yc - span), 0), min(math.floor(yc + span), h - 1) + 1)
+    if len(rows) < 8:
+        return point, t0
+    plateau = 5.0
+    for _ in range(passes):
+        xe = xc + slope * (rows - yc)
+        lo = xe - reach  # window start on each row
+        first = np.floor(lo - plateau + 0.5).astype(np.int64)
+        count = int(2 * (reach + plateau)) + 3
+        cols = first[:, None] + np.arange(count)[None, :]
+        if cols.min() < 0 or cols.max() >= w:
+            return point, t0
+        vals = img[rows[:, None], cols].astype(np.float64)
+        # each pixel's overlap with the window [lo, lo + 2 reach], and with the plateaus
+        left = np.clip(cols - 0.5, lo[:, None], (lo + 2 * reach)[:, None])
+        right = np.clip(cols + 0.5, lo[:, None], (lo + 2 * reach)[:, None])
+        inside = right - left
+        before = np.clip(np.minimum(cols + 0.5, lo[:, None]) - np.maximum(
+            cols - 0.5, (lo - plateau)[:, None]), 0.0, 1.0) >= 1.0
+        after = np.clip(np.minimum(cols + 0.5, (lo + 2 * reach + plateau)[:, None])
+                        - np.maximum(cols - 0.5, (lo + 2 * reach)[:, None]), 0.0, 1.0) >= 1.0
+        a = _level_along(rows, vals, before)
+        b = _level_along(rows, vals, after)
+        contrast = a - b
+        if np.any(np.abs(contrast) < 1e-6):
+            return point, t0
+        area = np.sum(inside * (vals - b[:, None]), axis=1) / contrast
+        x = lo + area
+        keep = np.ones(len(rows), dtype=bool)
+        for _ in range(3):  # least squares, then without rows far off the line (clutter)
+            k = np.polyfit(rows[keep] - yc, x[keep], 1)
+            res = x - np.polyval(k, rows - yc)
+            scale = max(1.4826 * float(np.median(np.abs(res[keep]))), 1e-3)
+            keep = np.abs(res) <= 3.0 * scale
+            if int(keep.sum()) < 8:
+                return point, t0
+        slope, xc = float(k[0]), float(k[1])
+    d = np.array([slope, 1.0]) / math.hypot(slope, 1.0)
+    if float(d @ t0) < 0:
+        d = -d
+    return np.array([xc, yc]), d
+
+
+def _level_along(rows: np.ndarray, vals: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Grey level per row: a line along the rows fitted to the ``mask``ed plateau pixels."""
+    r = np.broadcast_to(rows[:, None], vals.shape)[mask].astype(np.float64)
+    v = vals[mask]
+    k = np.polyfit(r - rows.mean(), v, 1) if len(v) >= 4 else np.array([0.0, float(v.mean())])
+    return np.polyval(k, rows - rows.mean())
 
 
 def _wrap45(angle: float) -> float:
