@@ -384,3 +384,61 @@ def test_progress_snapshot_from_api_status() -> None:
     )
     assert (snap.done, snap.total, snap.placed, snap.unit) == (5, 24, 4, "W1-R00C05")
     assert snap.last_fault == "die_not_found W1-R00C04 (skip_unit)"
+
+
+def test_serve_takes_recipes_job_start_nominal_and_ready(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    calls: list[dict[str, Any]] = []
+
+    class StartError(RuntimeError):
+        pass
+
+    fake_module(monkeypatch, "controller.job.run", JobStartError=StartError,
+                serve_station=lambda config, **kw: calls.append({"config": config, **kw}))
+    station = tmp_path / "station.toml"
+    station.write_text(default_station_text())
+    recipes = tmp_path / "recipes"
+    recipes.mkdir()
+    ready = _ready()
+    ready["time_scale"] = 10.0
+    (tmp_path / "ready.json").write_text(json.dumps(ready) + "\n")
+    args = ["serve", "--config", str(station)]
+    assert main(args, environ={}) == 0
+    assert calls[-1]["first"] is None and calls[-1]["start"] is False
+    assert calls[-1]["config"].api.recipe_folder is None and calls[-1]["time_scale"] == 1.0
+    assert main([*args, "--recipes", str(recipes), "--job", str(default_job_path()),
+                 "--start", "--nominal", "--no-progress", "--ready",
+                 str(tmp_path / "ready.json")], environ={}) == 0
+    kw = calls[-1]
+    assert kw["config"].api.recipe_folder == recipes.resolve()
+    assert kw["config"].secs.recipes == str(recipes.resolve())  # unset in station.toml
+    assert kw["first"].job_id == "demo-24" and kw["start"] is True and kw["nominal"] is True
+    assert kw["progress"] is False and kw["time_scale"] == 10.0
+    assert kw["config"].drivers is not None
+
+
+def test_serve_refuses_bad_options_before_anything_starts(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    calls: list[Any] = []
+
+    class StartError(RuntimeError):
+        pass
+
+    def serve_station(config: Any, **kw: Any) -> None:
+        calls.append(kw)
+        raise StartError("station not connected; unreachable parts: x")
+
+    fake_module(monkeypatch, "controller.job.run", JobStartError=StartError,
+                serve_station=serve_station)
+    station = tmp_path / "station.toml"
+    station.write_text(default_station_text())
+    args = ["serve", "--config", str(station)]
+    assert main([*args, "--recipes", str(tmp_path / "nowhere")], environ={}) == 2
+    assert "--recipes: recipes: no such folder" in capsys.readouterr().err
+    assert main([*args, "--start"], environ={}) == 2
+    assert "--start: needs --job" in capsys.readouterr().err
+    assert calls == []
+    assert main(args, environ={}) == 2
+    assert "station not connected" in capsys.readouterr().err
