@@ -11,6 +11,9 @@ Endpoints (JSON; errors are ``{"ok": false, "error": "..."}``; the schema is at
 - ``GET /events``: Server-Sent Events (:mod:`controller.api.events`);
 - ``GET /faults``, ``POST /faults/{id}/ack`` (operator); ``GET /production``, ``/quality``,
   ``/wafer``, ``/calibration``, ``/recipes``, ``/vision``, ``/whoami``;
+- ``GET /job``, ``POST /job/select`` ``{"recipe": "x.toml"}``, ``POST /job/start`` and
+  ``POST /calibration/run`` (engineer) on a station that runs job after job
+  (:mod:`controller.api.job_routes`; 409 with the reason when the state does not allow it);
 - ``GET /camera/{top|bottom}.jpg`` and ``.mjpg``: the latest frame with the vision overlay;
 - ``GET /``: the HMI (packaged HTML/CSS/JS, no CDN).
 
