@@ -11,12 +11,14 @@ Bad input raises :class:`vision.VisionInputError`, a ``ValueError`` subclass.
 
 Sub-pixel measurement API (issue 3, issue 12):
 
-* ``refine_edge_points(image, points, method="zernike7", *, blur_model=True)``: (N, 2) pixel
-  edge points -> (N, 2) sub-pixel edge points (improved 7x7 Zernike, re-centred, then a
-  blur-aware local step fit, :mod:`vision.edge_fit`; or ``"ghosal5"``).
-* ``refine_intersections(image, points, *, reach=24)``: (N, 2) points within ~2 px of
-  L-corners or X-junctions -> (N, 2) sub-pixel apexes (Zernike edge lines refit
-  photometrically on every band pixel, then intersected; :mod:`vision.intersections`).
+* ``refine_edge_points(image, points, method="zernike7", *, blur_model=True,
+  support="contour")``: (N, 2) pixel edge points -> (N, 2) sub-pixel edge points (improved
+  7x7 Zernike, re-centred, then a blur-aware step fit: on a band up to 24 px along the
+  point's own contour, :mod:`vision.edge_contour`, or with ``support="point"`` on the pixels
+  within 4 px, :mod:`vision.edge_fit`; or ``"ghosal5"``).
+* ``refine_intersections(image, points, *, reach=40)``: (N, 2) points within ~2 px of
+  L-corners or X-junctions -> (N, 2) sub-pixel apexes (both edge lines fitted at once as a
+  blurred wedge over the arms' visible length; :mod:`vision.intersections`).
 * ``harris_corners(image, threshold=0.05)``: pixel-level corners, strongest first.
 * ``measure_component(image, reference, method="register")``: ``ComponentPose(dx, dy,
   angle)`` of the component against its reference image.

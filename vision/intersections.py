@@ -1,98 +1,90 @@
 """Sub-pixel L-corners and X-junctions: the public ``vision.refine_intersections``.
 
 1. Start: the line method of :mod:`vision.zernike_corners` (improved-Zernike edge points on
-   the two edges leaving the corner, ``MIN_DIST`` ... ``reach`` px from it, two orientation
-   groups, one least-squares line each).
-2. Each line is then refit photometrically on every pixel of its band (within
-   ``BAND`` px of the line, ``MIN_DIST`` ... ``reach`` px from the apex along it, and more than
-   ``BAND`` px from the other line): a blurred step ``b + k Phi((n . p - rho) / s)`` with its
-   own blur ``s``, by Gauss-Newton on (angle, rho, s, b, k). Using all band pixels instead
-   of one 7 x 7 window per edge point brings the line's noise error close to its Cramer-Rao
-   bound, and the blurred step model has no phase-dependent pixel bias.
-3. The apex is the intersection of the two refined lines. For an X-junction each line runs on
-   both sides of the apex and both halves are used.
+   the two edges leaving the corner, 5.5 ... 24 px from it, two orientation groups, one
+   least-squares line each; with 12 or 8 px when other edges come nearer and the lines do not
+   meet within ``MAX_MOVE`` px of the point).
+2. The quadrants round that apex tell an L-corner (one odd quadrant, brighter or darker than
+   the other three) from an X-junction (opposite quadrants alike), and orient both normals.
+3. Both lines are then fitted at once, photometrically, to every pixel within 4 px of either
+   line and ``reach`` px of the apex (:mod:`vision.corner_fit`): the exact blurred wedge
+   (a bivariate normal probability, any angle), seven unknowns. Each arm is used over its
+   whole visible length, up to ``reach``, and cut where it ends or meets another structure;
+   the pixels round the apex are used too. The apex is the intersection of the fitted lines.
 
-A point whose refinement fails (no two edge directions, parallel lines, a fit moving more than
-``MAX_MOVE`` px) is returned unchanged.
+A point whose refinement fails (no two edge directions, parallel lines, a start more than
+``MAX_MOVE`` px away) is returned unchanged; if only the photometric fit fails, or it moves
+the apex more than 1 px, the start apex is returned.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from vision.cross_fit import _cdf, _phi
+from vision.corner_fit import fit_corner
 from vision.errors import VisionInputError
 from vision.lines import Line, LineFitError, intersect
 from vision.preprocess import as_grey
 from vision.zernike import check_points
-from vision.zernike_candidates import edge_pixels
+from vision.zernike_candidates import edge_pixels, noise_sigma
 from vision.zernike_corners import corner_lines
 
-MIN_DIST = 5.5  # px from the apex: nearer, the two edges share the blur
-BAND = 3.5  # px half width of a line's band
 MAX_MOVE = 3.0  # px
-DEFAULT_REACH = 24.0  # px
+DEFAULT_REACH = 40.0  # px
+SEED_REACHES = (24.0, 12.0, 8.0)  # px: the Zernike lines that start the fit, tried in turn
 
 
-def _refit_line(grey: np.ndarray, line: Line, other: Line, apex: np.ndarray, reach: float
-                ) -> Line | None:
+def _oriented(grey: np.ndarray, lines: tuple[Line, Line], apex: np.ndarray, reach: float
+              ) -> tuple[tuple[float, float], tuple[float, float], bool] | None:
+    """Normal angles and offsets with the normals into the odd (L) or the (+, +) (X)
+    quadrant, and whether the four quadrants look like an X-junction; None if flat."""
     h, w = grey.shape
-    r = int(np.ceil(reach + BAND))
+    r = int(np.ceil(min(reach, 10.0)))
     x0, x1 = max(int(apex[0]) - r, 0), min(int(apex[0]) + r + 1, w)
     y0, y1 = max(int(apex[1]) - r, 0), min(int(apex[1]) + r + 1, h)
     ys, xs = np.mgrid[y0:y1, x0:x1]
-    px, py = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
     vals = grey[y0:y1, x0:x1].ravel()
-    t_dir = line.direction
-    along = (px - apex[0]) * t_dir[0] + (py - apex[1]) * t_dir[1]
-    d_other = np.abs(px * other.normal[0] + py * other.normal[1] - other.rho)
-    near = np.abs(along) <= reach
-    near &= np.hypot(px - apex[0], py - apex[1]) >= MIN_DIST
-    near &= d_other > BAND + 1.0
-    ang = float(np.arctan2(line.normal[1], line.normal[0]))
-    rho = float(line.rho)
-    d = px * np.cos(ang) + py * np.sin(ang) - rho
-    sel = near & (np.abs(d) < BAND)
-    if sel.sum() < 20:
+    u = [xs.ravel() * ln.normal[0] + ys.ravel() * ln.normal[1] - ln.rho for ln in lines]
+    med = {}
+    for s1 in (1, -1):
+        for s2 in (1, -1):
+            sel = (s1 * u[0] > 2.5) & (s2 * u[1] > 2.5)
+            if sel.sum() < 3:
+                return None
+            med[s1, s2] = float(np.median(vals[sel]))
+    contrast = abs(med[1, 1] + med[-1, -1] - med[1, -1] - med[-1, 1]) / 2.0
+    if contrast <= 1e-6:
         return None
-    px, py, vals = px[sel], py[sel], vals[sel]
-    d = d[sel]
-    hi, lo = vals[d > 1.5], vals[d < -1.5]
-    if len(hi) < 3 or len(lo) < 3:
-        return None
-    b, k, s = float(np.median(lo)), float(np.median(hi) - np.median(lo)), 1.0
-    mx, my = float(apex[0]), float(apex[1])
-    for _ in range(12):
-        c, sn = np.cos(ang), np.sin(ang)
-        d = px * c + py * sn - rho
-        z = d / s
-        f = _cdf(z)
-        g = _phi(z)
-        r_ = vals - (b + k * f)
-        jac = np.column_stack([
-            k * g / s * ((px - mx) * -sn + (py - my) * c),  # angle about the apex
-            -k * g / s,                                       # rho
-            -k * g * z / s,                                   # s
-            np.ones_like(d),
-            f,
-        ])
-        a = jac.T @ jac
+    cross = abs(med[1, 1] - med[-1, -1]) + abs(med[1, -1] - med[-1, 1]) < 0.5 * contrast
+    if cross:
+        odd = (1, 1) if med[1, 1] > med[1, -1] else (1, -1)
+    else:
+        def oddness(q: tuple[int, int]) -> float:
+            return abs(med[q] - np.median([v for k, v in med.items() if k != q]))
+        odd = max(med, key=oddness)
+    angles, rhos = [], []
+    for ln, sign in zip(lines, odd, strict=True):
+        nrm = ln.normal * sign
+        angles.append(float(np.arctan2(nrm[1], nrm[0])))
+        rhos.append(float(ln.rho * sign))
+    return (angles[0], angles[1]), (rhos[0], rhos[1]), cross
+
+
+def _seed_lines(grey: np.ndarray, p: np.ndarray, candidates: np.ndarray, reach: float
+                ) -> tuple[tuple[Line, Line], np.ndarray] | None:
+    """The Zernike edge lines of the corner near ``p`` and their intersection, from the
+    longest seed reach whose lines meet within ``MAX_MOVE`` px of ``p``; None if none do."""
+    for seed_reach in SEED_REACHES:  # shorter when other edges come near
+        lines = corner_lines(grey, p, candidates, min(reach, seed_reach))
+        if lines is None:
+            continue
         try:
-            step = np.linalg.solve(a + 1e-9 * np.diag(np.diag(a) + 1e-12), jac.T @ r_)
-        except np.linalg.LinAlgError:
-            return None
-        # rotating about the apex: rho changes with the angle
-        new_ang = ang + float(np.clip(step[0], -0.05, 0.05))
-        rho_apex = mx * np.cos(ang) + my * np.sin(ang) - rho  # apex's distance to the line
-        rho = mx * np.cos(new_ang) + my * np.sin(new_ang) - rho_apex + float(
-            np.clip(step[1], -0.5, 0.5))
-        ang = new_ang
-        s = float(np.clip(s + step[2], 0.3, 5.0))
-        b, k = b + float(step[3]), k + float(step[4])
-        if abs(step[0]) < 1e-7 and abs(step[1]) < 1e-6:
-            break
-    normal = np.array([np.cos(ang), np.sin(ang)])
-    return Line(normal=normal, rho=float(rho), centroid=apex.copy(), rms=0.0, count=len(vals))
+            apex = intersect(*lines)
+        except LineFitError:
+            continue
+        if np.hypot(*(apex - p)) <= MAX_MOVE:
+            return lines, apex
+    return None
 
 
 def refine_intersections(
@@ -101,11 +93,12 @@ def refine_intersections(
     """Sub-pixel L-corners / X-junctions (N, 2) (x, y) px near pixel-level ``points`` (N, 2).
 
     ``points`` come from a corner detector (e.g. :func:`vision.harris_corners`) or a coarse
-    locator, within ~2 px of the apex. ``reach`` (px, 8 ... 60, default 24) is how far along
-    each edge the lines are fitted: as long as the edges run straight and no other edge comes
-    within ``BAND`` px of them. See the module docstring; a point that cannot be refined is
-    returned unchanged. Raises :class:`vision.VisionInputError` for a bad image, points
-    outside the image or nearer than 3 px to the border, or a bad ``reach``.
+    locator, within ~2 px of the apex. ``reach`` (px, 8 ... 60, default 40) is the longest
+    stretch of each arm, from the apex, that the fit uses; an arm that ends sooner (its edge
+    stops, bends or meets another structure) is cut there. See the module docstring; a point
+    that cannot be refined is returned unchanged. Raises :class:`vision.VisionInputError` for
+    a bad image, points outside the image or nearer than 3 px to the border, or a bad
+    ``reach``.
     """
     grey = as_grey(image)
     if not (isinstance(reach, int | float) and 8.0 <= float(reach) <= 60.0):
@@ -115,25 +108,17 @@ def refine_intersections(
     candidates = edge_pixels(grey, margin=4)
     if len(candidates) == 0:
         return out
+    noise = noise_sigma(grey)
     for i, p in enumerate(pts):
-        lines = corner_lines(grey, p, candidates, float(reach))
-        if lines is None:
+        seed = _seed_lines(grey, p, candidates, float(reach))
+        if seed is None:
             continue
-        try:
-            apex = intersect(*lines)
-        except LineFitError:
+        lines, apex = seed
+        out[i] = apex
+        start = _oriented(grey, lines, apex, float(reach))
+        if start is None:
             continue
-        if np.hypot(*(apex - p)) > MAX_MOVE:
-            continue
-        a = _refit_line(grey, lines[0], lines[1], apex, float(reach))
-        b = _refit_line(grey, lines[1], lines[0], apex, float(reach))
-        if a is None or b is None:
-            out[i] = apex
-            continue
-        try:
-            found = intersect(a, b)
-        except LineFitError:
-            out[i] = apex
-            continue
-        out[i] = found if np.hypot(*(found - apex)) <= 1.0 else apex
+        fit = fit_corner(grey, start[0], start[1], start[2], float(reach), noise)
+        if fit is not None and np.hypot(*(fit.apex - apex)) <= 1.0:
+            out[i] = fit.apex
     return out

@@ -1,0 +1,232 @@
+"""Photometric fit of an L-corner or X-junction: both edge lines at once, over their arms.
+
+Two lines ``u_i(q) = n_i . q - rho_i`` (i = 1, 2; normals pointing into the bright side) meet
+at the apex. With a Gaussian blur ``s`` (PSF and pixel together) the grey level is
+
+    L-corner:    I = b + k Phi2(u1 / s, u2 / s; n1 . n2)
+    X-junction:  I = b + k (Phi2(u1 / s, u2 / s; n1 . n2) + Phi2(-u1 / s, -u2 / s; n1 . n2))
+
+with Phi2 the bivariate normal distribution function: the exact blurred wedge at any angle
+(for perpendicular edges Phi2 is the product Phi(u1 / s) Phi(u2 / s)). Seven unknowns
+(two angles, two offsets, blur, background, step) are fitted by Gauss-Newton to every pixel
+within ``BAND`` px of either line and ``reach`` px of the apex: each arm over its visible
+length, the pixels round the apex included. Where an arm ends before ``reach`` (the edge
+stops, bends, or meets another structure) its band is cut at the first 1 px bin along the arm
+whose pixels do not fit (mean squared residual above (3 noise)^2 + (5 % of the step)^2), and
+the fit is repeated on what is left.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vision.cross_fit import _cdf, _phi
+
+BAND = 4.0  # px either side of a line
+STEPS = 10
+BIN_RESIDUAL = 3.0  # noise sigmas
+BIN_STEP = 0.05  # fraction of the step
+MIN_PIXELS = 40
+GAP = 3  # px: pixels this near the image border are left out
+START_RADIUS = 8.0  # px round the apex: the starting background and step come from here
+
+
+@dataclass(frozen=True)
+class CornerFit:
+    """Fitted lines (normal angles rad, offsets px), apex (2,) px, residual rms, pixels."""
+
+    angles: tuple[float, float]
+    rhos: tuple[float, float]
+    apex: np.ndarray
+    rms: float
+    count: int
+
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
+
+
+def bivariate_cdf(h: np.ndarray, k: np.ndarray, rho: float) -> np.ndarray:
+    """P(Y1 <= h, Y2 <= k) for standard normals of correlation ``rho`` (|rho| < 0.95):
+    Phi(h) Phi(k) + (1 / 2 pi) int_0^asin(rho) exp(-(h^2 + k^2 - 2 h k sin t) / (2 cos^2 t)) dt,
+    by 16-point Gauss-Legendre quadrature."""
+    base = _cdf(h) * _cdf(k)
+    if abs(rho) < 1e-12:
+        return base
+    top = float(np.arcsin(rho))
+    t = 0.5 * top * (_GL_X + 1.0)
+    st, c2 = np.sin(t), np.cos(t) ** 2
+    hh, kk = h[..., None], k[..., None]
+    f = np.exp(-(hh * hh + kk * kk - 2.0 * hh * kk * st) / (2.0 * c2))
+    return base + (0.5 * top / (2.0 * np.pi)) * (f @ _GL_W)
+
+
+def _bvn_terms(h: np.ndarray, k: np.ndarray, rho: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Phi2(h, k; rho) and its derivatives by h, k and rho."""
+    q = np.sqrt(1.0 - rho * rho)
+    val = bivariate_cdf(h, k, rho)
+    dh = _phi(h) * _cdf((k - rho * h) / q)
+    dk = _phi(k) * _cdf((h - rho * k) / q)
+    drho = np.exp(-(h * h - 2 * rho * h * k + k * k) / (2 * q * q)) / (2 * np.pi * q)
+    return val, dh, dk, drho
+
+
+def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Model grey levels and the Jacobian (m, 7) for parameters p = (a1, r1, a2, r2, s, b, k).
+
+    The bright wedge {u1 >= 0, u2 >= 0} blurred by a Gaussian of sigma s is the bivariate
+    normal probability Phi2(u1 / s, u2 / s; n1 . n2); an X-junction adds the opposite wedge,
+    Phi2(-u1 / s, -u2 / s; n1 . n2)."""
+    a1, r1, a2, r2, s, b, k = p
+    rho = float(np.clip(np.cos(a1 - a2), -0.95, 0.95))
+    u1 = px * np.cos(a1) + py * np.sin(a1) - r1
+    u2 = px * np.cos(a2) + py * np.sin(a2) - r2
+    z1, z2 = u1 / s, u2 / s
+    shape, d1, d2, dr = _bvn_terms(z1, z2, rho)
+    if cross:
+        opp, e1, e2, er = _bvn_terms(-z1, -z2, rho)
+        shape, d1, d2, dr = shape + opp, d1 - e1, d2 - e2, dr + er
+    drho_da1 = -np.sin(a1 - a2)
+    du1_da = -px * np.sin(a1) + py * np.cos(a1)
+    du2_da = -px * np.sin(a2) + py * np.cos(a2)
+    jac = np.stack([
+        k * (d1 * du1_da / s + dr * drho_da1), -k * d1 / s,
+        k * (d2 * du2_da / s - dr * drho_da1), -k * d2 / s,
+        -k * (d1 * z1 + d2 * z2) / s,
+        np.ones_like(px), shape,
+    ], axis=1)
+    return b + k * shape, jac
+
+
+def _band(px: np.ndarray, py: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Pixels within BAND of either line."""
+    u1 = px * np.cos(p[0]) + py * np.sin(p[0]) - p[1]
+    u2 = px * np.cos(p[2]) + py * np.sin(p[2]) - p[3]
+    return np.minimum(np.abs(u1), np.abs(u2)) <= BAND
+
+
+def _arms(px: np.ndarray, py: np.ndarray, p: np.ndarray, apex: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel: which line's band it is nearest (0/1), and its signed position along it."""
+    a1, r1, a2, r2 = p[:4]
+    u1 = px * np.cos(a1) + py * np.sin(a1) - r1
+    u2 = px * np.cos(a2) + py * np.sin(a2) - r2
+    which = (np.abs(u2) < np.abs(u1)).astype(np.int64)
+    a = np.where(which == 0, a1, a2)
+    along = -(px - apex[0]) * np.sin(a) + (py - apex[1]) * np.cos(a)
+    return which, along
+
+
+def _apex(p: np.ndarray) -> np.ndarray | None:
+    m = np.array([[np.cos(p[0]), np.sin(p[0])], [np.cos(p[2]), np.sin(p[2])]])
+    if abs(np.linalg.det(m)) < 0.2:  # lines within ~12 degrees of parallel
+        return None
+    return np.linalg.solve(m, np.array([p[1], p[3]]))
+
+
+def _gauss_newton(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
+                  cross: bool) -> np.ndarray | None:
+    p = p.copy()
+    for _ in range(STEPS):
+        model, jac = _model(px, py, p, cross)
+        a = jac.T @ jac
+        a += np.eye(7) * (1e-9 * np.trace(a) + 1e-12)
+        try:
+            delta = np.linalg.solve(a, jac.T @ (vals - model))
+        except np.linalg.LinAlgError:
+            return None
+        delta[[0, 2]] = np.clip(delta[[0, 2]], -0.05, 0.05)
+        delta[[1, 3]] = np.clip(delta[[1, 3]], -0.5, 0.5)
+        p += delta
+        p[4] = float(np.clip(p[4], 0.3, 5.0))
+        if np.all(np.abs(delta[:4]) < 1e-7):
+            break
+    return p
+
+
+def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float, float],
+               cross: bool, reach: float, noise: float) -> CornerFit | None:
+    """Fit the corner model starting from two lines (normal angles rad, offsets px, normals
+    into the bright side); None when the fit fails or the lines come out near parallel."""
+    p = np.array([angles[0], rhos[0], angles[1], rhos[1], 1.0, 0.0, 0.0])
+    apex = _apex(p)
+    if apex is None:
+        return None
+    h, w = grey.shape
+    r = int(np.ceil(reach + BAND))
+    x0, x1 = max(int(apex[0]) - r, GAP), min(int(apex[0]) + r + 1, w - GAP)
+    y0, y1 = max(int(apex[1]) - r, GAP), min(int(apex[1]) + r + 1, h - GAP)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    # coordinates about the start apex keep the angle and offset well conditioned
+    px_all = xs.ravel() - apex[0]
+    py_all = ys.ravel() - apex[1]
+    vals_all = grey[y0:y1, x0:x1].ravel().astype(np.float64)
+    p[1] -= np.cos(p[0]) * apex[0] + np.sin(p[0]) * apex[1]
+    p[3] -= np.cos(p[2]) * apex[0] + np.sin(p[2]) * apex[1]
+    origin = apex.copy()
+    u1 = px_all * np.cos(p[0]) + py_all * np.sin(p[0]) - p[1]
+    u2 = px_all * np.cos(p[2]) + py_all * np.sin(p[2]) - p[3]
+    close = np.hypot(px_all, py_all) <= START_RADIUS
+    inner = close & (u1 > 2.0) & (u2 > 2.0)
+    outer = close & (u1 > 2.0 if cross else u1 < -2.0) & (u2 < -2.0)  # a dark quadrant
+    if inner.sum() < 3 or outer.sum() < 3:
+        return None
+    p[5] = float(np.median(vals_all[outer]))
+    p[6] = float(np.median(vals_all[inner])) - p[5]
+    lo, hi = np.full(2, -reach), np.full(2, reach)
+    which, along = _arms(px_all, py_all, p, np.zeros(2))
+    near = _band(px_all, py_all, p) & (along >= lo[which]) & (along <= hi[which])
+    model, _ = _model(px_all[near], py_all[near], p, cross)
+    lo, hi = _trim(vals_all[near] - model, which[near], along[near], reach, abs(p[6]), noise)
+    for _round in range(2):
+        local = _apex(p)
+        which, along = _arms(px_all, py_all, p, np.zeros(2) if local is None else local)
+        near = _band(px_all, py_all, p) & (along >= lo[which]) & (along <= hi[which])
+        if near.sum() < MIN_PIXELS:
+            return None
+        fitted = _gauss_newton(px_all[near], py_all[near], vals_all[near], p, cross)
+        if fitted is None or _apex(fitted) is None:
+            return None
+        p = fitted
+        model, _ = _model(px_all[near], py_all[near], p, cross)
+        res = vals_all[near] - model
+        if _round == 0:
+            lo2, hi2 = _trim(res, which[near], along[near], reach, abs(p[6]), noise)
+            lo, hi = np.maximum(lo, lo2), np.minimum(hi, hi2)
+    apex_local = _apex(p)
+    if apex_local is None:
+        return None
+    rms = float(np.sqrt(np.mean(res * res)))
+    rho1 = p[1] + np.cos(p[0]) * origin[0] + np.sin(p[0]) * origin[1]
+    rho2 = p[3] + np.cos(p[2]) * origin[0] + np.sin(p[2]) * origin[1]
+    return CornerFit((float(p[0]), float(p[2])), (float(rho1), float(rho2)),
+                     apex_local + origin, rms, int(near.sum()))
+
+
+def _trim(res: np.ndarray, which: np.ndarray, along: np.ndarray, reach: float, k: float,
+          noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per line, the interval along it round the apex over which every 1 px bin fits."""
+    limit = (BIN_RESIDUAL * max(noise, 0.5)) ** 2 + (BIN_STEP * k) ** 2
+    lo, hi = np.full(2, -reach), np.full(2, reach)
+    n_bins = int(2 * reach) + 1
+    for line in (0, 1):
+        sel = which == line
+        idx = np.clip(np.floor(along[sel] + reach + 0.5).astype(np.int64), 0, n_bins - 1)
+        sq = np.bincount(idx, res[sel] ** 2, n_bins)
+        cnt = np.bincount(idx, None, n_bins)
+        bad = (cnt > 0) & (sq > limit * cnt)
+        centre = n_bins // 2
+        pos = np.arange(n_bins)
+        # the apex region is where the two bands overlap: only cut beyond BAND from it
+        right = pos[bad & (pos > centre + BAND)]
+        left = pos[bad & (pos < centre - BAND)]
+        if len(right):
+            hi[line] = right.min() - centre - 0.5
+        if len(left):
+            lo[line] = left.max() - centre + 0.5
+    return lo, hi
