@@ -46,7 +46,8 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   window time: ringing plus status polling) and the rest (software and I/O), with the cycle
   thread's CPU time per step (``cpu:<step>``, wall CPU s, independent of load and time scale).
   The ratio means something only at ``--time-scale 1``: at K every ms of software is K ms of
-  machine time;
+  machine time. A second ratio puts the measured in-position waits (ringing included) in
+  place of the window times: actual / that is the share of software and I/O alone;
 - with ``--ablation``: the same realistic run with each compensation switched off in turn
   (backlash, drift, local alignment, feedback) and with camera settle confirmation switched
   on, which stands in for the settle row: the drives' in-position wait cannot be switched off
@@ -345,7 +346,9 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         u = journal.get(die_id, {})
         per_unit.append({"die_id": die_id, **e,
                          "journal_dx_um": u.get("post_dx_um"), "journal_dy_um": u.get("post_dy_um"),
-                         "journal_dtheta_deg": u.get("post_dtheta_deg")})
+                         "journal_dtheta_deg": u.get("post_dtheta_deg"),
+                         "wafer_id": u.get("wafer_id"), "step_times": u.get("step_times"),
+                         "motion_times": u.get("motion_times")})
     with_journal = [p for p in per_unit if p["journal_dx_um"] is not None]
     journal_vs_truth = {
         "n": len(with_journal),
@@ -380,10 +383,20 @@ def _drift_checks(events: list[dict[str, Any]]) -> dict[str, Any]:
     checks = [e.get("data") or {} for e in events if e.get("kind") == "drift_update"]
     reasons: dict[str, int] = {}
     for c in checks:
-        reasons[str(c.get("reason"))] = reasons.get(str(c.get("reason")), 0) + 1
+        kind = _reason_kind(str(c.get("reason")))
+        reasons[kind] = reasons.get(kind, 0) + 1
     top = [math.hypot(*c["top_mm"]) * 1e3 for c in checks if c.get("top_mm")]
     return {"n": len(checks), "reasons": reasons, "max_top_um": max(top) if top else None,
             "all_applied": all(bool(c.get("applied")) for c in checks)}
+
+
+def _reason_kind(reason: str) -> str:
+    """The trigger of a drift check from its journaled reason (controller.job.drift)."""
+    for kind, marker in (("first", "first check"), ("units", "units since"),
+                         ("time", " s since"), ("temperature", "temperature ")):
+        if marker in reason:
+            return kind
+    return reason
 
 
 def _p50(values: list[float]) -> float | None:
@@ -396,7 +409,7 @@ def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, flo
     split of the actual time (machine s, p50 over placed units)."""
     placed = [u for u in result.units if u.get("result") == "placed"]
     ts = report["time"]["time_scale"]
-    actual, limited = [], []
+    actual, limited, with_settle = [], [], []
     parts: dict[str, list[float]] = {"profile": [], "window": [], "exposure": [], "dwell": []}
     split: dict[str, dict[str, list[float]]] = {}
     for u in placed:
@@ -405,6 +418,11 @@ def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, flo
         actual.append(sum(steps.values()) * ts)
         phys = physics_limited(motion, set(steps), in_position_s, dwells)
         limited.append(phys["total"])
+        # the measured in-position waits in place of the configured window times: what is
+        # left above this is software and I/O alone
+        settled = sum(max(v, 0.0) for k, v in motion.items() if k.startswith("settle:")
+                      and k.split(":", 1)[1] not in NOT_CYCLE)
+        with_settle.append(phys["total"] - phys["window"] + max(settled, phys["window"]))
         for key in parts:
             parts[key].append(phys[key])
         for step, wall in steps.items():
@@ -423,7 +441,7 @@ def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, flo
             row["rest"].append(wall * ts - one["profile"] - max(settle, one["window"])
                                - one["exposure"] - one["dwell"])
             row["cpu_wall_s"].append(motion.get(f"cpu:{step}", 0.0))
-    a50, m50 = _p50(actual), _p50(limited)
+    a50, m50, s50 = _p50(actual), _p50(limited), _p50(with_settle)
     return {"uph_machine": report["time"]["uph_machine"],
             "settle_p50_machine_s": report["time"].get("settle_p50_s"),
             "elapsed_machine_s": report["time"]["elapsed_machine_s"],
@@ -431,6 +449,8 @@ def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, flo
             "physics_limited_parts_p50_s": {k: _p50(v) for k, v in parts.items()},
             "uph_physics_limited": 3600.0 / m50 if m50 else None,
             "actual_over_physics_limited": (a50 / m50) if a50 and m50 else None,
+            "with_measured_settle_p50_s": s50,
+            "actual_over_with_measured_settle": (a50 / s50) if a50 and s50 else None,
             "in_position_time_s": dict(in_position_s),
             "steps_p50_machine_s": {step: {k: _p50(v) for k, v in row.items()}
                                     for step, row in split.items()}}
@@ -589,8 +609,8 @@ def print_tables(runs: list[dict[str, Any]]) -> None:
     """The summary table (one row per run) and the step split of each run, as Markdown."""
     print("| row | status | placed | wafers | machine h (Execute / covered) | drift checks | "
           "x |mean|+3s um | y |mean|+3s um | theta |mean|+3s deg | UPH | cycle p50 s | "
-          "physics-limited s | ratio |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "physics-limited s | ratio | with measured settle s | ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for run in runs:
         acc, tp = run["accuracy_vs_truth"], run["throughput"]
         print(f"| {run['row']} | {run['status']} | {run['placed']} | "
@@ -600,7 +620,9 @@ def print_tables(runs: list[dict[str, Any]]) -> None:
               f"{_f(_check(acc, 'theta_deg'), '.4f')} | {_f(tp['uph_machine'], '.0f')} | "
               f"{_f(tp['cycle_p50_machine_s'], '.3f')} | "
               f"{_f(tp['physics_limited_p50_s'], '.3f')} | "
-              f"{_f(tp['actual_over_physics_limited'], '.3f')} |")
+              f"{_f(tp['actual_over_physics_limited'], '.3f')} | "
+              f"{_f(tp['with_measured_settle_p50_s'], '.3f')} | "
+              f"{_f(tp['actual_over_with_measured_settle'], '.3f')} |")
     for run in runs:
         tp = run["throughput"]
         print(f"\n{run['row']}: step p50, machine s (cpu: the cycle thread's CPU s, wall)")
