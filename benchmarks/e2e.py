@@ -269,12 +269,14 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float,
              out: Path, profile: str = "realistic", wafers: int = 2,
              compensation: dict[str, Any] | None = None, idle_every: int = 0,
-             idle_s: float = 0.0, warmup_s: float = 0.0, demo_job: bool = False
-             ) -> dict[str, Any]:
+             idle_s: float = 0.0, warmup_s: float = 0.0, demo_job: bool = False,
+             start_drift_mm: float | None = None) -> dict[str, Any]:
     """One sim, (calibration), one job (with supply waits every ``idle_every`` units of
     ``idle_s`` machine s when both are set; ``warmup_s`` machine s of idling after homing,
     before the calibration; ``demo_job``: the packaged job of ``chipcell demo`` for ``units``
-    dies on the profile's own wafers and strips); the per-unit data and the report."""
+    dies on the profile's own wafers and strips; ``start_drift_mm``: ``[calibration]
+    drift_tolerance_mm`` of the check at Starting, default station.toml's); the per-unit data
+    and the report."""
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
@@ -301,6 +303,9 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         drivers = sim_drivers(sim.ready)
         cfg = dataclasses.replace(cfg, drivers=drivers, compensation=cfg.compensation.model_copy(
             update=dict(compensation or {})))
+        if start_drift_mm is not None:
+            cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(
+                cfg.calibration, drift_tolerance_mm=start_drift_mm))
         calibration_s = None
         if not nominal:
             started = time.perf_counter()
@@ -544,6 +549,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup-s", type=float, default=0.0,
                         help="machine seconds the homed station idles before it is calibrated "
                         "(a warm-up; default 0: calibrated cold)")
+    parser.add_argument("--start-drift-mm", type=float, default=None,
+                        help="tolerance (mm) of the fiducial check at Starting (default "
+                        "station.toml's 0.010; the drift checks then correct what it let pass)")
     parser.add_argument("--idle-s", type=float, default=900.0,
                         help="machine seconds of each supply wait (default 900)")
     parser.add_argument("--profiles", nargs="+", default=["realistic"],
@@ -571,6 +579,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--idle-every must be >= 0 and --idle-s > 0")
     if args.warmup_s < 0:
         parser.error("--warmup-s must be >= 0")
+    if args.start_drift_mm is not None and not 0 < args.start_drift_mm <= 1:
+        parser.error("--start-drift-mm must be in (0, 1] mm")
     # SIGTERM ends the run through the context managers (the sims are stopped)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out = Path(args.out)
@@ -584,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             run = run_once(slug, row["nominal"], units, args.seed, args.time_scale, out,
                            row["profile"], wafers, row["compensation"], idle_every,
-                           args.idle_s, args.warmup_s, args.demo_job)
+                           args.idle_s, args.warmup_s, args.demo_job, args.start_drift_mm)
         except Exception as exc:  # one failed run must not lose the others
             print(f"e2e: {row['label']} failed: {exc!r}", file=sys.stderr)
             failed.append({"label": row["label"], "error": repr(exc)})
@@ -595,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"units_per_job": units, "wafers": wafers, "seed": args.seed,
                "time_scale": args.time_scale,
                "supply_waits": {"every_units": idle_every, "idle_machine_s": args.idle_s},
-               "warmup_machine_s": args.warmup_s,
+               "warmup_machine_s": args.warmup_s, "start_drift_mm": args.start_drift_mm,
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
                "target": {"xy_um": 5.0, "theta_deg": 0.05},
                "runs": runs, "failed_runs": failed, "plots": [str(p) for p in plots]}
