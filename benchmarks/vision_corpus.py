@@ -108,14 +108,18 @@ def crb_edge_unknowns(step: float, blur: float, noise: float, radius: float = 4.
 
 def crb_edge_contour(step: float, blur: float, noise: float, points: np.ndarray,
                      normals: np.ndarray, curvature: float, shape: tuple[int, int],
-                     half_length: float = 24.0, half_width: float = 5.0, gap: int = 3) -> float:
+                     half_length: float = 24.0, half_width: float = 5.0, gap: int = 3,
+                     noise_at: Callable[[np.ndarray], np.ndarray] | None = None,
+                     low: float = cs.EDGE_LOW) -> float:
     """Cramer-Rao bound on the mean |error| (px) of the contour-support estimate
     (:mod:`vision.edge_contour`) at true edge ``points`` (N, 2) with unit ``normals`` (N, 2)
     to the bright side, on an arc of ``curvature`` (1/px, positive bending towards the bright
     side): six unknowns (offset, angle, curvature, blur, background, step) from the pixels
     within ``half_width`` of the edge and ``half_length`` along it, and ``gap`` px or more
     inside the ``shape`` image, as the estimator's last stage selects them. The bound on
-    each point's variance is averaged over the points."""
+    each point's variance is averaged over the points. ``noise_at`` (grey level -> noise rms)
+    replaces the constant ``noise`` where the noise depends on the signal (the second
+    renderer's shot noise and PRNU; ``low`` is then the dark side's grey level)."""
     if noise <= 0 or len(points) == 0:
         return 0.0
     s = float(np.sqrt(blur**2 + 1.0 / 12.0))
@@ -144,9 +148,21 @@ def crb_edge_contour(step: float, blur: float, noise: float, points: np.ndarray,
         # derivatives of the grey level; the angle and curvature terms to first order in c
         jac = np.stack([-kg, kg * a, -0.5 * kg * (a * a + s * s), -kg * (z + c * s),
                         np.ones_like(z), f], axis=1)
-        info = jac.T @ jac / noise**2
+        sd = np.full(len(z), noise) if noise_at is None else noise_at(low + step * f)
+        info = (jac / sd[:, None] ** 2).T @ jac
         variances.append(float(np.linalg.inv(info)[0, 0]))
     return float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances)))
+
+
+def second_noise(cond: cs.Condition) -> Callable[[np.ndarray], np.ndarray]:
+    """Noise rms (grey levels) against the mean grey level on the second renderer: shot and
+    read noise, and the PRNU pattern, which a single frame cannot tell from noise."""
+    optics = cs.second_optics(cond)
+
+    def noise_at(grey: np.ndarray) -> np.ndarray:
+        shot = 0.0 if optics.full_well <= 0 else grey * 255.0 / optics.full_well
+        return np.sqrt(shot + optics.read_noise**2 + (optics.prnu * grey) ** 2)
+    return noise_at
 
 
 def _edge_candidates(img: np.ndarray, dist: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
@@ -201,7 +217,8 @@ def edge_errors_and_bound(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.
                 radial = (sub - c) / np.hypot(*(sub - c).T)[:, None]
                 feet, normals, curv = c + r * radial, -radial, 1.0 / r
             b = crb_edge_contour(step, cond.blur, cond.noise, feet, normals, curv,
-                                 sc.image.shape)
+                                 sc.image.shape,
+                                 noise_at=second_noise(cond) if renderer == "second" else None)
             variances.append((b / np.sqrt(2.0 / np.pi)) ** 2)
     crb = float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances))) if variances else 0.0
     return errs, crb

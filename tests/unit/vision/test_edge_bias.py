@@ -34,10 +34,32 @@ def test_axis_aligned_edge_has_no_phase_bias(blur: float) -> None:
     assert worst <= 0.004, worst  # the moments alone: 0.04 px at blur 1.8
 
 
-def test_noisy_edges_near_the_cramer_rao_bound() -> None:
+def test_noisy_edges_near_the_cramer_rao_bound_single_point() -> None:
     cond = cs.Condition(blur=0.7, noise=1.0)
     for kind in ("straight", "curved"):
-        e = vc.edge_errors("second", DEV_SEEDS[:6], cond, kind)
+        e = vc.edge_errors("second", DEV_SEEDS[:6], cond, kind, support="point")
         bound = vc.crb_edge_unknowns(cs.EDGE_HIGH - cs.EDGE_LOW, 0.7, 1.0)
         assert np.mean(e) <= 1.5 * bound, (kind, np.mean(e), bound)
         assert np.mean(e) <= 3.0 * vc.crb_edge(cs.EDGE_HIGH - cs.EDGE_LOW, 0.7, 1.0)
+
+
+@pytest.mark.parametrize(("renderer", "blur", "limit"),
+                         [("second", 0.7, 0.0045), ("second", 1.2, 0.0065), ("own", 1.2, 0.006)])
+def test_contour_support_halves_the_noise_error(renderer: cs.Renderer, blur: float,
+                                                limit: float) -> None:
+    # noise sigma 1 on a 120 grey step: the 4 px single-point fit gives 0.008 (blur 0.7) and
+    # 0.012-0.014 px (blur 1.2); the band along the contour 0.003-0.006, within 1.5x the
+    # Cramer-Rao bound of that support (with the second renderer's signal-dependent noise)
+    cond = cs.Condition(blur=blur, noise=1.0)
+    for kind in ("straight", "curved"):
+        e, bound = vc.edge_errors_and_bound(renderer, DEV_SEEDS[:8], cond, kind, bound=True)
+        assert np.mean(e) <= limit, (kind, np.mean(e))
+        assert np.mean(e) <= 1.5 * bound, (kind, np.mean(e), bound)
+
+
+def test_contour_support_keeps_noise_free_edges() -> None:
+    # noise-free: 0.0007-0.0025 px with the contour support (0.0020-0.0048 with the point one)
+    for renderer in cs.RENDERERS:
+        for kind in ("straight", "curved"):
+            e = vc.edge_errors(renderer, DEV_SEEDS[:6], cs.Condition(1.2, 0.0), kind)
+            assert np.mean(e) <= 0.003, (renderer, kind, np.mean(e))
