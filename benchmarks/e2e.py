@@ -62,6 +62,15 @@ time during the waits (the simulator's warm-up and ambient swing), so the drift 
 trigger is due after each wait. 500 units at ~2.5 s machine cycles alone are ~21 min; the
 waits make it > 2 h of machine time honestly, as a line with supply gaps runs.
 
+Nobody is there to Unhold a fault Hold: by default it ends the row after 60 s (status
+"held"); ``--acknowledge N`` Unholds up to N fault Holds 1 s after they happen (an operator who
+acknowledges and goes on; each one's reason is in ``fault_holds_acknowledged``).
+``--start-drift-mm`` sets the tolerance of the fiducial check at Starting (station.toml:
+10 um; a machine calibrated cold drifts past it while it is calibrated, the more so at a
+time scale where the calibration's software time is machine time too; the drift checks, the
+first one before the first unit, correct what it lets pass). ``--warmup-s`` idles the homed
+station before calibrating.
+
 ``--nominal`` adds a run with design values instead of a calibration. Output:
 ``<out>/e2e.json`` and PNG plots (``error_scatter.png``, ``error_hist.png``).
 """
@@ -157,6 +166,7 @@ class SupplyWaits:
         self.machine, self.every, self.idle_s = machine, every, idle_s
         self.time_scale, self.timeout_s = time_scale, timeout_s
         self.last = last  # no wait after the job's last unit
+        self.active = False  # a supply wait's Hold is under way
         self.placed = 0
         self.waits: list[float] = []  # machine s each wait lasted (Held entered -> Unhold)
         self.errors: list[str] = []
@@ -176,9 +186,11 @@ class SupplyWaits:
             return
         from controller.station.states import Command
 
+        self.active = True
         try:
             self.machine.command(Command.HOLD, "line: waiting for substrate supply")
         except Exception as exc:  # a Hold refused (e.g. already holding): no wait
+            self.active = False
             self.errors.append(f"hold after {self.placed} units: {exc}")
             return
         thread = threading.Thread(target=self._unhold_later, daemon=True,
@@ -197,10 +209,53 @@ class SupplyWaits:
             self.waits.append((time.monotonic() - t0) * self.time_scale)
         except Exception as exc:
             self.errors.append(f"supply wait after {self.placed} units: {exc!r}")
+        finally:
+            self.active = False
 
     def join(self, timeout_s: float) -> None:
         for thread in self._threads:
             thread.join(timeout_s)
+
+
+class FaultAcknowledger:
+    """An operator who acknowledges fault Holds: each Held that is not a supply wait is
+    Unheld after ``after_s`` wall seconds, at most ``limit`` times (then the job's operator
+    timeout ends the row). Each acknowledged Hold's reason is kept in :attr:`acknowledged`."""
+
+    def __init__(self, machine: Any, limit: int, supply: SupplyWaits | None,
+                 after_s: float = 1.0) -> None:
+        self.machine, self.limit, self.supply, self.after_s = machine, limit, supply, after_s
+        self.acknowledged: list[str] = []
+        self.errors: list[str] = []
+        self._reason = ""
+        self._lock = threading.Lock()
+        self._remove = machine.on_change(self._changed)
+
+    def _changed(self, transition: Any) -> None:
+        from controller.station.states import State
+
+        if transition.target == State.HOLDING:
+            self._reason = str(transition.reason)
+        if transition.target != State.HELD or (self.supply is not None and self.supply.active):
+            return
+        with self._lock:
+            if len(self.acknowledged) >= self.limit:
+                return
+            self.acknowledged.append(self._reason)
+        threading.Thread(target=self._unhold, daemon=True, name="fault-ack").start()
+
+    def _unhold(self) -> None:
+        from controller.station.states import Command, State
+
+        time.sleep(self.after_s)
+        try:
+            if self.machine.state == State.HELD:
+                self.machine.command(Command.UNHOLD, "benchmark operator: fault acknowledged")
+        except Exception as exc:
+            self.errors.append(repr(exc))
+
+    def close(self) -> None:
+        self._remove()
 
 
 def stats(values: list[float], spec: float) -> dict[str, float | int | None]:
@@ -270,13 +325,13 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
              out: Path, profile: str = "realistic", wafers: int = 2,
              compensation: dict[str, Any] | None = None, idle_every: int = 0,
              idle_s: float = 0.0, warmup_s: float = 0.0, demo_job: bool = False,
-             start_drift_mm: float | None = None) -> dict[str, Any]:
+             start_drift_mm: float | None = None, acknowledge: int = 0) -> dict[str, Any]:
     """One sim, (calibration), one job (with supply waits every ``idle_every`` units of
     ``idle_s`` machine s when both are set; ``warmup_s`` machine s of idling after homing,
     before the calibration; ``demo_job``: the packaged job of ``chipcell demo`` for ``units``
     dies on the profile's own wafers and strips; ``start_drift_mm``: ``[calibration]
-    drift_tolerance_mm`` of the check at Starting, default station.toml's); the per-unit data
-    and the report."""
+    drift_tolerance_mm`` of the check at Starting, default station.toml's; ``acknowledge``:
+    fault Holds a :class:`FaultAcknowledger` Unholds); the per-unit data and the report."""
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
@@ -331,7 +386,8 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         machine = StateMachine()
         waits = (SupplyWaits(machine, idle_every, idle_s, time_scale, units)
                  if idle_every and idle_s else None)
-        # a fault Hold ends the row after a minute of wall time (nobody is there to Unhold)
+        ack = FaultAcknowledger(machine, acknowledge, waits) if acknowledge > 0 else None
+        # a fault Hold nobody acknowledges ends the row after a minute of wall time
         operator_timeout = 60.0 + (idle_s / time_scale if waits else 0.0)
         job_started = time.perf_counter()
         result = run_job(cfg, job, nominal=nominal, time_scale=time_scale, say=notes.append,
@@ -340,6 +396,8 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         covered_machine_s = (time.perf_counter() - job_started) * time_scale
         if waits is not None:
             waits.join(5.0)
+        if ack is not None:
+            ack.close()
         truth = sim.truth()
     (run_dir / "truth.json").write_text(json.dumps(truth))
     report = build_report(result.units, result.faults, elapsed_s=result.elapsed_s,
@@ -376,6 +434,7 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                 "every_units": idle_every, "idle_machine_s": idle_s, "waits": len(waits.waits),
                 "waited_machine_s": sum(waits.waits), "errors": waits.errors},
             "drift_checks": _drift_checks(result.events),
+            "fault_holds_acknowledged": None if ack is None else ack.acknowledged,
             "faults": [{k: f.get(k) for k in ("fault_class", "message", "action")}
                        for f in result.faults],
             "report": {k: report[k] for k in ("counts", "time", "steps", "faults")},
@@ -552,6 +611,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-drift-mm", type=float, default=None,
                         help="tolerance (mm) of the fiducial check at Starting (default "
                         "station.toml's 0.010; the drift checks then correct what it let pass)")
+    parser.add_argument("--acknowledge", type=int, default=0,
+                        help="fault Holds a benchmark operator Unholds after 1 s (default 0: "
+                        "the first fault Hold ends the row after 60 s)")
     parser.add_argument("--idle-s", type=float, default=900.0,
                         help="machine seconds of each supply wait (default 900)")
     parser.add_argument("--profiles", nargs="+", default=["realistic"],
@@ -579,6 +641,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--idle-every must be >= 0 and --idle-s > 0")
     if args.warmup_s < 0:
         parser.error("--warmup-s must be >= 0")
+    if args.acknowledge < 0:
+        parser.error("--acknowledge must be >= 0")
     if args.start_drift_mm is not None and not 0 < args.start_drift_mm <= 1:
         parser.error("--start-drift-mm must be in (0, 1] mm")
     # SIGTERM ends the run through the context managers (the sims are stopped)
@@ -594,7 +658,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             run = run_once(slug, row["nominal"], units, args.seed, args.time_scale, out,
                            row["profile"], wafers, row["compensation"], idle_every,
-                           args.idle_s, args.warmup_s, args.demo_job, args.start_drift_mm)
+                           args.idle_s, args.warmup_s, args.demo_job, args.start_drift_mm,
+                           args.acknowledge)
         except Exception as exc:  # one failed run must not lose the others
             print(f"e2e: {row['label']} failed: {exc!r}", file=sys.stderr)
             failed.append({"label": row["label"], "error": repr(exc)})
@@ -606,6 +671,7 @@ def main(argv: list[str] | None = None) -> int:
                "time_scale": args.time_scale,
                "supply_waits": {"every_units": idle_every, "idle_machine_s": args.idle_s},
                "warmup_machine_s": args.warmup_s, "start_drift_mm": args.start_drift_mm,
+               "acknowledge_fault_holds": args.acknowledge,
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
                "target": {"xy_um": 5.0, "theta_deg": 0.05},
                "runs": runs, "failed_runs": failed, "plots": [str(p) for p in plots]}
@@ -623,7 +689,9 @@ def print_tables(runs: list[dict[str, Any]]) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for run in runs:
         acc, tp = run["accuracy_vs_truth"], run["throughput"]
-        print(f"| {run['row']} | {run['status']} | {run['placed']} | "
+        acked = run.get("fault_holds_acknowledged")
+        status = f"{run['status']}" + (f" ({len(acked)} holds acknowledged)" if acked else "")
+        print(f"| {run['row']} | {status} | {run['placed']} | "
               f"{len(run['wafers_used'])} | {_f(tp['elapsed_machine_s'] / 3600.0)} / "
               f"{_f(run['covered_machine_h'])} | {run['drift_checks']['n']} | "
               f"{_f(_check(acc, 'x_um'))} | {_f(_check(acc, 'y_um'))} | "

@@ -22,8 +22,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 def test_a_short_long_run_crosses_wafers_waits_for_supply_and_checks_drift(
         tmp_path: Path) -> None:
     code = e2e.main(["--profiles", "realistic", "--units", "30", "--wafers", "3",
-                     "--idle-every", "10", "--idle-s", "600", "--time-scale", "20",
-                     "--out", str(tmp_path)])
+                     "--idle-every", "10", "--idle-s", "450", "--time-scale", "10",
+                     "--start-drift-mm", "0.03", "--out", str(tmp_path)])
     summary = json.loads((tmp_path / "e2e.json").read_text())
     assert code == 0, summary["failed_runs"]
     run = summary["runs"][0]
@@ -31,7 +31,7 @@ def test_a_short_long_run_crosses_wafers_waits_for_supply_and_checks_drift(
     assert len(run["wafers_used"]) == 3
     waits = run["supply_waits"]
     assert waits["waits"] == 2 and waits["errors"] == []  # after 10 and 20 units, not after 30
-    assert waits["waited_machine_s"] >= 2 * 600 * 0.95
+    assert waits["waited_machine_s"] >= 2 * 450 * 0.95
     # the covered machine time holds the waits on top of the Execute phase
     assert run["covered_machine_h"] * 3600 > waits["waited_machine_s"] + 30 * 2.0
     # 300 machine s between drift checks (station.toml): each wait makes one due by time
