@@ -210,10 +210,21 @@ def _fit_edge(
 
 
 def _level_along(rows: np.ndarray, vals: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Grey level per row: a line along the rows fitted to the ``mask``ed plateau pixels."""
-    r = np.broadcast_to(rows[:, None], vals.shape)[mask].astype(np.float64)
+    """Grey level per row: a line along the rows fitted to the ``mask``ed plateau pixels,
+    refitted without those far off it (where something else lies beyond the edge, e.g. the
+    rim of the nozzle body behind a die picked off centre)."""
+    r = np.broadcast_to(rows[:, None], vals.shape)[mask].astype(np.float64) - rows.mean()
     v = vals[mask]
-    k = np.polyfit(r - rows.mean(), v, 1) if len(v) >= 4 else np.array([0.0, float(v.mean())])
+    if len(v) < 4:
+        return np.full(len(rows), float(v.mean()) if len(v) else 0.0)
+    keep = np.ones(len(v), dtype=bool)
+    for _ in range(3):
+        k = np.polyfit(r[keep], v[keep], 1)
+        res = v - np.polyval(k, r)
+        scale = max(1.4826 * float(np.median(np.abs(res[keep]))), 0.5)
+        keep = np.abs(res) <= 3.5 * scale
+        if int(keep.sum()) < 4:
+            break
     return np.polyval(k, rows - rows.mean())
 
 

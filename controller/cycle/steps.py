@@ -10,7 +10,7 @@ locate_die          grab, LI-GHT locate, ink check -> pose, or "skipped_bad"; no
                     is a ``die_not_found`` fault (the policy retries before "missing")
 move_to_pick        nozzle tip over the die centre, theta set to the die angle (X, Y, theta)
 pick                descend, vacuum on, verify vacuum, rise, verify the die is held
-measure_on_nozzle   optional: die over the up-looking camera, ``measure_component``, correct;
+measure_on_nozzle   optional: die over the up-looking camera, its outline measured, correct;
                     a correction beyond the configured bound is refused (``die_on_nozzle``)
 move_to_site        top camera over the site (theta pre-turned), check the die is still held
 locate_site         grab, ``locate_cross`` -> site pose
@@ -39,6 +39,7 @@ vacuum poll and the blow-off pulse; every wait has a timeout.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -47,7 +48,7 @@ import numpy as np
 from controller.cycle.context import CycleContext, Deadline, vision_errors
 from controller.cycle.model import CycleError, NozzleReference, Pose, UnitState
 from controller.cycle.settle import SettleConfirm, grab_settled
-from controller.die_vision import square_pose, wrap180
+from controller.die_vision import TeachError, square_pose, wrap180
 from controller.vocabulary import FaultClass, UnitResult
 
 
@@ -188,10 +189,14 @@ class Pick(Step):
 class MeasureOnNozzle(Step):
     """Die over the up-looking camera; its pose on the nozzle replaces the pick estimate.
 
-    The first die measured teaches the reference (its outline, :func:`square_pose`, gives the
-    absolute pose in the reference image); later dies are measured against that reference with
-    ``measure_component`` (offset of the die centre and deflection, px and deg). The readings
-    are absolute (see :class:`NozzleReference`).
+    Every die is measured by its outline (:func:`square_pose`: absolute centre and angle in the
+    image). The first die measured also keeps its image as the reference; a die whose outline
+    is not found is measured against it with ``measure_component`` (offset of the die centre
+    and deflection, px and deg). Registering the whole image against the reference was the
+    default before: the nozzle body seen around the die does not move with the die, so a die
+    picked off centre read rms 0.0046 deg off, the outline 0.0035 deg (issue 11; sim frames,
+    tests/unit/controller/test_theta_nozzle_pose.py). The readings are absolute (see
+    :class:`NozzleReference`).
     """
 
     name = "measure_on_nozzle"
@@ -209,12 +214,7 @@ class MeasureOnNozzle(Step):
 
         def analyse() -> None:
             ref = cx.nozzle_reference
-            if ref is None:
-                u, v, img_angle = square_pose(image, cx.settings.bottom_die_px)
-            else:
-                found = measure(image, ref.image)
-                u, v = ref.u + float(found.dx), ref.v + float(found.dy)
-                img_angle = ref.angle + float(found.angle)
+            u, v, img_angle = nozzle_image_pose(image, cx.settings.bottom_die_px, ref, measure)
             x, y = cx.calibration.bottom_point(u, v)
             angle = cx.calibration.bottom_angle(img_angle)
             tx, ty = cx.calibration.tip_position(hx, hy, theta)
@@ -241,6 +241,25 @@ class MeasureOnNozzle(Step):
         # analysed while the gantry moves on to the site (move_to_site flushes it)
         cx.defer(unit, self.name, analyse)
         return None
+
+
+def nozzle_image_pose(image: np.ndarray, die_px: float, ref: NozzleReference | None,
+                      measure: Callable[[np.ndarray, np.ndarray], Any]
+                      ) -> tuple[float, float, float]:
+    """Pixel pose (u, v px, image angle deg) of the die on the nozzle in an up-looking frame.
+
+    By the die's outline (:func:`square_pose`, ``die_px`` its side); only if no outline is
+    found, by ``measure`` (``measure_component``) against the reference image. The outline
+    alone: the nozzle body seen around the die does not move with a die picked off centre,
+    which pulls a registration of the whole image (rms 0.0046 against 0.0035 deg, issue 11).
+    """
+    try:
+        return square_pose(image, die_px)
+    except TeachError:
+        if ref is None:
+            raise
+    found = measure(image, ref.image)
+    return ref.u + float(found.dx), ref.v + float(found.dy), ref.angle + float(found.angle)
 
 
 def _check_correction(cx: CycleContext, unit: UnitState, pick: tuple[float, float, float],
