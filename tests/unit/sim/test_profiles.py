@@ -45,6 +45,14 @@ def test_harsh_is_harder_than_realistic() -> None:
     assert h.world.tape.rotation_max == 2.0  # the issue's +-2 deg
 
 
+def test_realistic_random_place_slip_fits_inside_a_5_um_3_sigma_machine() -> None:
+    # a machine specified at <= 5 um @ 3 sigma cannot slip 2 um sigma at place (6 um alone):
+    # realistic keeps its irreducible slip inside that budget, harsh keeps the larger one
+    r, h = load_config(None, "realistic"), load_config(None, "harsh")
+    assert 3.0 * r.world.place.shift_sigma * 1000.0 <= 2.5
+    assert h.world.place.shift_sigma > 2.0 * r.world.place.shift_sigma
+
+
 def test_a_config_file_lays_over_the_profile(tmp_path) -> None:  # type: ignore[no-untyped-def]
     path = tmp_path / "over.toml"
     path.write_text("[physics.x]\nbacklash = 0.01\n[world.magazine]\nwafers = 2\n")
