@@ -17,6 +17,9 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   against +-15 um and +-0.5 deg (targets: |mean| + 3 sigma <= 5 um and <= 0.05 deg);
 - from the journal: the controller's own post-place measurement of the same units, and its
   difference from the truth per unit;
+- the cycle time: p50 over placed units of the machine time from a unit's first step to the
+  next unit's (when that one is placed too; from the journal, its writes between the steps
+  included), and the p50 of the units' step-time sums beside it;
 - UPH (machine time, the report's: placed units per machine hour of the Execute phase), the
   machine hours the run covered (wall time of the job x time scale: Execute, holds, supply
   waits, wafer exchanges, drift checks);
@@ -79,6 +82,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import math
 import signal
@@ -428,7 +432,8 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
             "placed": len(per_unit), "accuracy_vs_truth": accuracy(per_unit),
             "journal_minus_truth": journal_vs_truth,
             "throughput": throughput(report, result, drive_in_position(profile),
-                                     {"place": cfg.cycle.blow_off_s}),
+                                     {"place": cfg.cycle.blow_off_s},
+                                     unit_to_unit(run_dir / "journal.sqlite", time_scale)),
             "covered_machine_h": covered_machine_s / 3600.0,
             "supply_waits": None if waits is None else {
                 "every_units": idle_every, "idle_machine_s": idle_s, "waits": len(waits.waits),
@@ -454,6 +459,26 @@ def _drift_checks(events: list[dict[str, Any]]) -> dict[str, Any]:
             "all_applied": all(bool(c.get("applied")) for c in checks)}
 
 
+def unit_to_unit(journal: Path, time_scale: float) -> dict[str, float]:
+    """Machine s from the first step of each placed unit to the first step of the next unit,
+    when that one was placed too (journal wall clock x ``time_scale``): the cycle as the line
+    sees it, the journal's writes between steps included; die id -> s."""
+    import sqlite3
+
+    conn = sqlite3.connect(f"file:{journal}?mode=ro", uri=True)
+    try:
+        rows = conn.execute(
+            "SELECT u.die_id, u.result, MIN(s.begun) FROM steps s JOIN units u "
+            "ON u.unit_id = s.unit_id GROUP BY s.unit_id ORDER BY MIN(s.begun)").fetchall()
+    finally:
+        conn.close()
+    out: dict[str, float] = {}
+    for (die, result, begun), (_, nxt, nxt_begun) in itertools.pairwise(rows):
+        if result == "placed" and nxt == "placed":
+            out[str(die)] = (float(nxt_begun) - float(begun)) * time_scale
+    return out
+
+
 def _reason_kind(reason: str) -> str:
     """The trigger of a drift check from its journaled reason (controller.job.drift)."""
     for kind, marker in (("first", "first check"), ("units", "units since"),
@@ -468,9 +493,12 @@ def _p50(values: list[float]) -> float | None:
 
 
 def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, float],
-               dwells: dict[str, float] | None = None) -> dict[str, Any]:
+               dwells: dict[str, float] | None = None,
+               cycles: dict[str, float] | None = None) -> dict[str, Any]:
     """UPH, cycle time, physics-limited cycle (module doc) and their ratio, with the per-step
-    split of the actual time (machine s, p50 over placed units)."""
+    split of the actual time (machine s, p50 over placed units). ``cycles``: die id -> unit to
+    unit machine s (:func:`unit_to_unit`); the cycle time then is their p50, else the p50 of
+    the units' step-time sums."""
     placed = [u for u in result.units if u.get("result") == "placed"]
     ts = report["time"]["time_scale"]
     actual, limited, with_settle = [], [], []
@@ -505,11 +533,14 @@ def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, flo
             row["rest"].append(wall * ts - one["profile"] - max(settle, one["window"])
                                - one["exposure"] - one["dwell"])
             row["cpu_wall_s"].append(motion.get(f"cpu:{step}", 0.0))
-    a50, m50, s50 = _p50(actual), _p50(limited), _p50(with_settle)
+    steps50 = _p50(actual)
+    a50 = _p50(list((cycles or {}).values())) or steps50
+    m50, s50 = _p50(limited), _p50(with_settle)
     return {"uph_machine": report["time"]["uph_machine"],
             "settle_p50_machine_s": report["time"].get("settle_p50_s"),
             "elapsed_machine_s": report["time"]["elapsed_machine_s"],
-            "cycle_p50_machine_s": a50, "physics_limited_p50_s": m50,
+            "cycle_p50_machine_s": a50, "step_sum_p50_machine_s": steps50,
+            "physics_limited_p50_s": m50,
             "physics_limited_parts_p50_s": {k: _p50(v) for k, v in parts.items()},
             "uph_physics_limited": 3600.0 / m50 if m50 else None,
             "actual_over_physics_limited": (a50 / m50) if a50 and m50 else None,

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sqlite3
+from pathlib import Path
+
 import pytest
 
 from benchmarks.e2e import (
@@ -9,6 +12,7 @@ from benchmarks.e2e import (
     BenchmarkConfigError,
     drive_in_position,
     physics_limited,
+    unit_to_unit,
 )
 
 PROFILE = """
@@ -55,3 +59,21 @@ def test_each_move_adds_its_slowest_axis_window_and_frames_their_exposure() -> N
 def test_a_move_of_an_axis_without_a_time_is_refused() -> None:
     with pytest.raises(BenchmarkConfigError, match="axis w"):
         physics_limited({"moves:pick:w": 1.0}, set(), {"x": 0.0})
+
+
+def test_unit_to_unit_cycles_only_between_two_placed_units(tmp_path: Path) -> None:
+    db = tmp_path / "journal.sqlite"
+    conn = sqlite3.connect(db)
+    conn.execute("CREATE TABLE units (unit_id INTEGER, die_id TEXT, result TEXT)")
+    conn.execute("CREATE TABLE steps (unit_id INTEGER, begun REAL)")
+    units = [(1, "A", "placed"), (2, "B", "placed"), (3, "C", "missing"), (4, "D", "placed"),
+             (5, "E", "placed")]
+    conn.executemany("INSERT INTO units VALUES (?, ?, ?)", units)
+    begun = {1: 100.0, 2: 102.5, 3: 105.0, 4: 105.5, 5: 108.1}
+    for uid, t in begun.items():
+        conn.executemany("INSERT INTO steps VALUES (?, ?)", [(uid, t + 0.4), (uid, t)])
+    conn.commit()
+    conn.close()
+    got = unit_to_unit(db, 10.0)
+    # B -> C (missing) and C -> D are not cycles of two placed units; E has no next
+    assert got == pytest.approx({"A": 25.0, "D": 26.0})
