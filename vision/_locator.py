@@ -6,7 +6,8 @@
    conventional GHT's 3-D accumulator) -> candidate poses, best first.
 3. Refine each candidate with the paper's eq. (9) 3x3x3 quadratic fit of the similarity at
    the voting level, then with the photometric Gauss-Newton alignment at each finer level
-   down to level 0 (``vision._refine``).
+   down to level 0 (``vision._refine``, ``vision._align``), all candidates of a round at
+   once (``vision._poses``).
 4. Score at level 0 with the normalised gradient-direction similarity; drop hits below
    ``min_score``; suppress hits closer than half the template's smaller side to a better
    one; return the best ``max_matches``.
@@ -19,12 +20,13 @@ from __future__ import annotations
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, NamedTuple, Self
+from typing import Any, ClassVar, Self
 
 import cv2
 import numpy as np
 
 from vision import _inputs, _pyramid, edges
+from vision import _poses as poses
 from vision import _refine as refine
 from vision import _similarity as sim
 from vision.match import Match
@@ -81,16 +83,6 @@ def level_model(template_f: np.ndarray, origin: tuple[float, float], level: int)
     radius = float(np.abs(rel).max()) if len(pts) else 0.0
     return LevelModel(level=level, origin=o, points=pts, rel=rel, unit=pts.unit,
                       strength=strength, radius=radius, edge_mask=mask, gx=gx, gy=gy)
-
-
-class _Aligned(NamedTuple):
-    """Result of one alignment: level-0 pose, RMS residual, photometric parameters, and the
-    largest plausible residual given the image noise (level 0 only, else inf)."""
-
-    pose: np.ndarray
-    residual: float
-    photo: np.ndarray
-    limit: float
 
 
 @dataclass(frozen=True)
@@ -276,19 +268,23 @@ class Locator:
             cands += self._vote(top, (-gx, -gy), flipped, angle_range, n_cand)
             cands.sort(key=lambda c: -c.votes)
         angle_step = float(np.rad2deg(1.0 / max(_rms(lm.rel), 1.0)))
-        # eq. (9) at the voting level for every (position, rotation peak) option
+        # eq. (9) at the voting level for every (position, rotation peak) option that is not
+        # clearly worse than its candidate's best: all candidates in one batch
+        starts = [np.array(c.poses, dtype=np.float64).reshape(-1, 3) for c in cands]
+        if not starts:
+            return []
+        quick = sim.scores(field, lm.rel, lm.unit, np.concatenate(starts), self.ignore_polarity)
+        owner = np.repeat(np.arange(len(cands)), [len(s) for s in starts])
+        best = np.zeros(len(cands))
+        np.maximum.at(best, owner, quick)
+        fit = np.flatnonzero(quick >= 0.8 * best[owner])
+        poses, values = refine.eq9_refine(field, lm.rel, lm.unit, np.concatenate(starts)[fit],
+                                          angle_step, self.ignore_polarity)
         coarse: list[tuple[float, np.ndarray, list[float], float]] = []
-        for cand in cands:
-            starts = np.array(cand.poses, dtype=np.float64).reshape(-1, 3)
-            quick = sim.scores(field, lm.rel, lm.unit, starts, self.ignore_polarity)
-            options = []
-            for start, q in zip(starts, quick, strict=True):
-                if q < 0.8 * quick.max():
-                    continue  # a clearly worse rotation peak: not worth the 3x3x3 fit
-                pose, value = refine.eq9_refine(field, lm.rel, lm.unit, start,
-                                                angle_step, self.ignore_polarity)
-                options.append((value, pose))
-            options.sort(key=lambda t: -t[0])
+        for c, cand in enumerate(cands):
+            mine = np.flatnonzero(owner[fit] == c)
+            options = sorted(zip(values[mine].tolist(), poses[mine], strict=True),
+                             key=lambda t: -t[0])
             value, pose = options[0]
             if value < 0.6 * min_score:
                 continue
@@ -296,22 +292,60 @@ class Locator:
             alternatives = [float(p[2] - pose[2]) for v, p in options[1:] if v >= 0.85 * value]
             coarse.append((value, pose, alternatives, cand.votes))
         coarse.sort(key=lambda t: -t[0])
+        return self._select(pyr, coarse, max_matches, min_score, angle_range, angle_step)
+
+    def _select(
+        self,
+        pyr: list[np.ndarray],
+        coarse: list[tuple[float, np.ndarray, list[float], float]],
+        max_matches: int,
+        min_score: float,
+        angle_range: tuple[float, float] | None,
+        angle_step: float,
+    ) -> list[Match]:
+        """Refine the coarse candidates (best first) into at most ``max_matches`` hits.
+
+        Candidates are refined in rounds, each round all at once (``vision._poses``): as
+        many as hits are still missing, none within half the template's smaller side of a
+        hit or of an earlier candidate of the round. Once ``max_matches`` hits are found,
+        candidates clearly weaker (< 0.85) than every hit are not refined.
+        """
+        L = self.level
         hits: list[Match] = []
         accepted_coarse: list[float] = []
         sep = 0.5 * min(self.template_shape)
-        for value, pose, alternatives, votes in coarse:
-            if len(hits) >= max_matches and value < 0.85 * min(accepted_coarse):
-                break  # the rest are clearly weaker than every hit found so far
-            full = np.array([pose[0] * 2.0 ** L, pose[1] * 2.0 ** L, pose[2]])
-            if any(np.hypot(full[0] - m.x, full[1] - m.y) < sep for m in hits):
-                continue
-            m = self._refine(pyr, full, alternatives, votes)
-            if m is None or m.score < min_score:
-                continue
-            if angle_range is not None and not _angle_in(m.angle, angle_range, angle_step):
-                continue
-            hits.append(m)
-            accepted_coarse.append(value)
+        todo = [(value, np.array([pose[0] * 2.0 ** L, pose[1] * 2.0 ** L, pose[2]]), alt, votes)
+                for value, pose, alt, votes in coarse]
+        while todo:
+            batch: list[tuple[float, np.ndarray, list[float], float]] = []
+            later = []
+            capacity = max(max_matches - len(hits), 1)
+            for i, item in enumerate(todo):
+                value, full = item[0], item[1]
+                if len(hits) >= max_matches and value < 0.85 * min(accepted_coarse):
+                    # the rest are clearly weaker than every hit so far (unless this
+                    # round's hits lower that bar: then decide them after it)
+                    later += todo[i:] if batch else []
+                    break
+                if any(np.hypot(full[0] - m.x, full[1] - m.y) < sep for m in hits):
+                    continue
+                if len(batch) >= capacity or any(
+                        np.hypot(full[0] - b[1][0], full[1] - b[1][1]) < sep for b in batch):
+                    later.append(item)  # decided after this round's hits are known
+                    continue
+                batch.append(item)
+            if not batch:
+                break
+            refined = poses.refine_poses(self, pyr, np.array([b[1] for b in batch]),
+                                         [b[2] for b in batch], [b[3] for b in batch])
+            for (value, *_), m in zip(batch, refined, strict=True):
+                if m.score < min_score:
+                    continue
+                if angle_range is not None and not _angle_in(m.angle, angle_range, angle_step):
+                    continue
+                hits.append(m)
+                accepted_coarse.append(value)
+            todo = later
         hits.sort(key=lambda m: -m.score)
         kept: list[Match] = []
         for m in hits:
@@ -320,127 +354,6 @@ class Locator:
             if len(kept) == max_matches:
                 break
         return kept
-
-    def _refine(
-        self, pyr: list[np.ndarray], pose0: np.ndarray, alternatives: list[float], votes: float
-    ) -> Match | None:
-        """Align from the voting level's pose down to level 0; score at level 0.
-
-        ``alternatives``: rotation offsets (deg) of other strong rotation peaks; each is tried
-        about the refined reference point at level 0 and wins if it scores higher.
-        """
-        L = self.level
-        pose = pose0.copy()
-        residual = float("nan")
-        limit = float("inf")
-        photo: np.ndarray | None = None
-        for lv in range(max(L - 1, 0), -1, -1):
-            aligned = self._align(pyr[lv], lv, pose, photo)
-            if aligned is not None:
-                pose, residual, photo, limit = aligned
-        if not residual <= limit:
-            # a false minimum (seen with occlusion when the start was > 1 px off): restart
-            # from 1 px steps around the estimate, keep the best fit
-            for dx, dy in ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)):
-                retry = self._align(pyr[0], 0, pose + np.array([dx, dy, 0.0]))
-                if retry is not None and retry.residual < residual:
-                    pose, residual, photo = retry.pose, retry.residual, retry.photo
-        score = self._score0(pyr[0], pose)
-        if alternatives:
-            ref0 = self.ref_rel * 2.0 ** L
-            p_ref = pose[0] + 1j * pose[1] + ref0 * sim.rotor(pose[2])
-            for offset in alternatives:
-                a = pose[2] + offset
-                c = p_ref - ref0 * sim.rotor(a)
-                alt = self._align(pyr[0], 0, np.array([c.real, c.imag, a]), photo)
-                if alt is None:
-                    continue
-                alt_score = self._score0(pyr[0], alt.pose)
-                if alt_score > score:
-                    pose, residual, photo = alt.pose, alt.residual, alt.photo
-                    score = alt_score
-        return Match(x=float(pose[0]), y=float(pose[1]), angle=float(sim.wrap_deg(pose[2])),
-                     score=score, votes=float(votes), residual=residual, level=L)
-
-    def _align(
-        self,
-        image: np.ndarray,
-        lv: int,
-        pose: np.ndarray,
-        photometric: np.ndarray | None = None,
-    ) -> _Aligned | None:
-        """Photometric alignment at level ``lv`` of a level-0 pose; None if it fails.
-
-        At level 0 the result also carries the largest plausible RMS residual: four times
-        the noise of the smoothed window (from the median absolute 4-neighbour Laplacian,
-        whose variance is 20 sigma^2 for white noise), at least 3 grey levels.
-        """
-        s = 2.0 ** -lv
-        local, x0, y0 = _window(image, pose[0] * s, pose[1] * s, self.levels[lv].radius + 8.0)
-        if local is None:
-            return None
-        start = np.array([pose[0] * s - x0, pose[1] * s - y0, pose[2]])
-        clipped = refine.clipped_mask(local)
-        limit = float("inf")
-        if lv == 0:
-            local = refine.presmooth(local, self.align_smoothing)
-            lap = cv2.Laplacian(local[::2, ::2], cv2.CV_32F, ksize=1)
-            noise = 1.4826 * refine.median_abs(lap, max_count=4000) / np.sqrt(20.0)
-            limit = max(4.0 * noise, 3.0)
-            res = refine.align(local, self.align_models[0], start, max_iterations=10,
-                               tolerance=4e-3, photometric=photometric, clipped=clipped)
-        else:  # two steps: level 0 converges from there as fast as after a third
-            res = refine.align(local, self.align_models[lv], start, max_iterations=2,
-                               tolerance=2e-2, photometric=photometric, clipped=clipped,
-                               exact=False)
-        if not np.all(np.isfinite(res.pose)):
-            return None
-        if np.hypot(res.pose[0] - start[0], res.pose[1] - start[1]) > 3.0:
-            return None  # diverged: keep the previous estimate
-        out = np.array([(res.pose[0] + x0) / s, (res.pose[1] + y0) / s, res.pose[2]])
-        photo = res.photometric.copy()
-        photo[4] = 0.0  # the blur term is level-specific
-        return _Aligned(out, res.residual, photo, limit)
-
-    def _score0(self, image: np.ndarray, pose: np.ndarray) -> float:
-        """Normalised gradient-direction similarity at level 0.
-
-        The image gradient at each posed model point is the paper's 5-tap mask applied to
-        bilinear samples at +-1 and +-2 px along x and y (one ``cv2.remap`` of those eight
-        offsets on a crop around the model's points, instead of filtering a whole window).
-        """
-        lm = self.levels[0]
-        pts = sim.posed_points(lm.rel, pose[None, :])[0]
-        px, py = pts.real, pts.imag
-        h, w = image.shape
-        # crop covering every sample (+-2 px and the bilinear neighbour); replicated borders
-        # agree with the full image's because the crop only ends where the image does
-        x0 = min(max(int(np.floor(px.min())) - 3, 0), w - 1)
-        y0 = min(max(int(np.floor(py.min())) - 3, 0), h - 1)
-        x1 = max(min(int(np.ceil(px.max())) + 4, w), x0 + 1)
-        y1 = max(min(int(np.ceil(py.max())) + 4, h), y0 + 1)
-        src = np.ascontiguousarray(image[y0:y1, x0:x1], dtype=np.float32)
-        mx = ((px - x0)[None, :] + _TAP_DX).astype(np.float32)
-        my = ((py - y0)[None, :] + _TAP_DY).astype(np.float32)
-        v = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        gx = _TAP_WEIGHTS @ v[:4].astype(np.float64)
-        gy = _TAP_WEIGHTS @ v[4:].astype(np.float64)
-        inside = (px >= 2) & (px <= w - 3) & (py >= 2) & (py <= h - 3)
-        mag = np.hypot(gx, gy)
-        ok = inside & (mag >= 0.1 * lm.strength)
-        m = lm.unit * sim.rotor(pose[2])
-        cos = np.where(ok, (m.real * gx + m.imag * gy) / np.maximum(mag, 1e-9), 0.0)
-        total = float(cos.mean())
-        if self.ignore_polarity:
-            total = abs(total)
-        return min(max(total, 0.0), 1.0)
-
-
-# sample offsets of :meth:`Locator._score0`: rows 0-3 along x, rows 4-7 along y, at -2, -1,
-# 1, 2 px, and the 5-tap mask's weights for them
-_TAP_DX = np.array([-2.0, -1.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0])[:, None]
-_TAP_DY = np.array([0.0, 0.0, 0.0, 0.0, -2.0, -1.0, 1.0, 2.0])[:, None]
-_TAP_WEIGHTS = edges.GRADIENT_MASK[[0, 1, 3, 4]].astype(np.float64)
 
 
 def _angle_in(angle: float, angle_range: tuple[float, float], tol: float) -> bool:
@@ -451,21 +364,6 @@ def _angle_in(angle: float, angle_range: tuple[float, float], tol: float) -> boo
 
 def _rms(rel: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.abs(rel) ** 2))) if rel.size else 0.0
-
-
-def _window(
-    image: np.ndarray, x: float, y: float, radius: float
-) -> tuple[np.ndarray | None, int, int]:
-    """Float32 crop of ``image`` covering a disc (x, y, radius), clipped; with its offset."""
-    h, w = image.shape
-    x0 = max(int(np.floor(x - radius)), 0)
-    y0 = max(int(np.floor(y - radius)), 0)
-    x1 = min(int(np.ceil(x + radius)) + 1, w)
-    y1 = min(int(np.ceil(y + radius)) + 1, h)
-    if x1 - x0 < 8 or y1 - y0 < 8:
-        return None, x0, y0
-    crop = image[y0:y1, x0:x1]
-    return np.ascontiguousarray(crop, dtype=np.float32), x0, y0
 
 
 def peaks_2d(acc: np.ndarray, radius: int, count: int, floor: float) -> list[tuple[int, int]]:

@@ -14,18 +14,18 @@ does not have (documented here as our extension): a Gauss-Newton least-squares a
 the template's edge-band pixels to the image, with a photometric model (gain linear in the
 template coordinates, plus offset) so gain changes and linear illumination ramps are absorbed,
 and Tukey re-weighting (after a least-median-of-squares photometric start) so occluded
-pixels lose their pull. The image is sampled with Lanczos-4
-interpolation at the posed template pixels; the geometric Jacobian uses the template's
+pixels lose their pull. The image is sampled with Catmull-Rom bicubic interpolation at the
+posed template pixels; the geometric Jacobian uses the template's
 gradient rotated into the image (an ESM-style constant-Jacobian approximation), which changes
 only the convergence path, not the least-squares optimum. A template-Laplacian column absorbs
 a blur difference between template and image, and pixels next to clipped (0/255) pixels are
-left out.
+left out. This module holds the alignment model, the sampling and the robust weights; the
+iteration itself, for several poses at once, is :func:`vision._align.align`.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass
 
 import cv2
@@ -48,11 +48,13 @@ def _design(z: np.ndarray) -> np.ndarray:
 _PINV = np.linalg.pinv(_design(_GRID))  # (10, 27): least-squares solution operator
 
 
-def quadratic_peak(values: np.ndarray) -> tuple[np.ndarray, float]:
-    """Peak (3,) in grid steps and its fitted value from 27 similarities on ``_GRID``.
+def quadratic_peak(values: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """Peak (3,) in grid steps, its fitted value and whether the quadric gave it, from 27
+    similarities on ``_GRID``.
 
-    Falls back to the best grid cell when the fitted quadric is not concave or its
-    stationary point lies outside the neighbourhood (|step| > 1 in any coordinate).
+    Falls back to the best grid cell (third value False) when the fitted quadric is not
+    concave or its stationary point lies outside the neighbourhood (|step| > 1 in any
+    coordinate).
     """
     a = _PINV @ values
     grad = a[1:4]
@@ -62,26 +64,46 @@ def quadratic_peak(values: np.ndarray) -> tuple[np.ndarray, float]:
     solved, z = (False, None) if float(eig.max()) >= -1e-9 else cv2.solve(hess, -grad[:, None])
     if not solved or z is None or float(np.abs(z).max()) > 1.0:
         best = int(np.argmax(values))
-        return _GRID[best].copy(), float(values[best])
+        return _GRID[best].copy(), float(values[best]), False
     z = z.reshape(-1)
     value = float(a[0] + grad @ z + 0.5 * z @ hess @ z)
-    return z, value
+    return z, value, True
 
 
 def eq9_refine(
     field: sim.DirectionField,
     rel: np.ndarray,
     unit: np.ndarray,
-    pose: np.ndarray,
+    poses: np.ndarray,
     angle_step: float,
     ignore_polarity: bool,
-) -> tuple[np.ndarray, float]:
-    """Pose (3,) refined by the eq. (9) fit on a (1 px, 1 px, ``angle_step`` deg) grid."""
+    climbs: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (P, 3) refined by the eq. (9) fit on a (1 px, 1 px, ``angle_step`` deg) grid,
+    and their fitted similarities (P,); one ``sim.scores`` call per round for all poses.
+
+    A pose whose fit fell back to a neighbouring grid cell (the similarity is not
+    quadratic over +-1 px when the pose is a cell or more off) is refitted about that
+    cell, up to ``climbs`` fits in all, so it climbs to the peak instead of stopping a
+    step short of it.
+    """
     steps = np.array([1.0, 1.0, angle_step])
-    poses = pose[None, :] + _GRID * steps
-    values = sim.scores(field, rel, unit, poses, ignore_polarity)
-    z, value = quadratic_peak(values)
-    return pose + z * steps, value
+    pose = np.array(poses, dtype=np.float64).reshape(-1, 3)
+    value = np.zeros(len(pose))
+    todo = np.arange(len(pose))
+    for _ in range(max(int(climbs), 1)):
+        grid = (pose[todo][:, None, :] + _GRID[None] * steps).reshape(-1, 3)
+        values = sim.scores(field, rel, unit, grid, ignore_polarity).reshape(len(todo), -1)
+        again = []
+        for k, row in zip(todo.tolist(), values, strict=True):
+            z, value[k], fitted = quadratic_peak(row)
+            pose[k] += z * steps
+            if not fitted and np.any(z != 0.0):
+                again.append(k)
+        if not again:
+            break
+        todo = np.array(again)
+    return pose, value
 
 
 @dataclass(frozen=True)
@@ -144,18 +166,6 @@ class AlignModel:
         )
 
 
-@dataclass(frozen=True)
-class AlignResult:
-    """Outcome of :func:`align`: pose (3,), RMS residual (grey levels), iterations run,
-    photometric parameters (g0, g1, g2, e, b) (reusable as the start at another level)."""
-
-    pose: np.ndarray
-    residual: float
-    iterations: int
-    converged: bool
-    photometric: np.ndarray
-
-
 def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bicubic (Catmull-Rom, a = -0.5) samples of ``image`` at points (N,), float64.
 
@@ -164,10 +174,10 @@ def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     samples share one sub-pixel phase (a die at 0 or 90 degrees). Catmull-Rom reproduces
     quadratics exactly. Points are clamped to the image.
     """
-    return _catmull_rom(image, np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64)]))
+    return sample_points(image, np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64)]))
 
 
-def _catmull_rom(image: np.ndarray, q: np.ndarray) -> np.ndarray:
+def sample_points(image: np.ndarray, q: np.ndarray) -> np.ndarray:
     """:func:`catmull_rom` at points ``q`` (2, N) = (x, y): one (16, N) gather of the 4x4
     neighbourhoods, then the separable weights by ``einsum``."""
     h, w = image.shape
@@ -243,14 +253,14 @@ def median_abs(values: np.ndarray, max_count: int = 800) -> float:
     return _median(np.abs(flat[:: max(flat.size // max_count, 1)]), max_count)
 
 
-def _tukey(residual: np.ndarray, sigma: float) -> np.ndarray:
+def tukey(residual: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
     """Tukey biweight weights for residuals, tuning constant 4.685 sigma."""
     t = np.minimum(np.abs(residual) * (1.0 / (4.685 * sigma + 1e-9)), 1.0)
     t *= t
     return np.square(1.0 - t)
 
 
-def _huber(residual: np.ndarray, sigma: float) -> np.ndarray:
+def huber(residual: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
     """Huber weights for residuals, k = 2 sigma (convex: one minimum, bounded bias)."""
     k = 2.0 * sigma + 1e-9
     return np.minimum(1.0, k / np.maximum(np.abs(residual), 1e-12))
@@ -279,7 +289,7 @@ def _lmeds_pairs(n: int, count: int = 40) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
-def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) -> np.ndarray:
+def robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) -> np.ndarray:
     """Photometric parameters, robust to occlusion.
 
     Least median of squares over 40 random pixel pairs gives a gain and offset that ignore up
@@ -307,7 +317,7 @@ def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) -
         photo[0], photo[3] = gain[best], offset[best]
     for _ in range(rounds):
         r = sample - photo @ cols
-        w = _tukey(r, 1.4826 * _median(np.abs(r)))
+        w = tukey(r, 1.4826 * _median(np.abs(r)))
         cw = cols * w
         x = _solve(cw @ cols.T, cw @ sample)
         if x is None:
@@ -316,99 +326,7 @@ def _robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) -
     return photo
 
 
-def align(
-    image: np.ndarray,
-    model: AlignModel,
-    pose: np.ndarray,
-    max_iterations: int = 10,
-    tolerance: float = 1e-3,
-    photometric: np.ndarray | None = None,
-    huber_iterations: int = 0,
-    clipped: np.ndarray | None = None,
-    exact: bool = True,
-) -> AlignResult:
-    """Gauss-Newton alignment of ``model`` to a float32 ``image`` from ``pose`` (x, y, deg).
-
-    Minimises sum_k w_k (I(c + R(a) r_k) - (g0 + g1 u_k + g2 v_k) T_k - e - b L_k)^2 over
-    the pose (c, a) and the photometric parameters (g0, g1, g2, e, b) (see
-    :class:`AlignModel`), with Huber weights (k = 2 sigma) for the first ``huber_iterations``
-    iterations (convex: a start a pixel or two off cannot fall into a false minimum) and
-    Tukey biweights (c = 4.685 sigma) after, so occluded pixels drop out; sigma = 1.4826
-    median |r|, re-estimated every iteration. The photometric start is
-    ``photometric`` or a robust fit at the starting pose. Image pixels within 2 px of a
-    clipped (0 or 255) pixel (``clipped``: mask from :func:`clipped_mask` of the raw image,
-    nonzero = leave out) are left out: saturation is not in the model. Stops (converged)
-    when the pose step moves the model by less than ``tolerance`` px, from the second
-    iteration on. ``exact``: sample with :func:`catmull_rom` (else ``cv2.remap``, faster but
-    biased by up to ~0.05 px; used on the intermediate pyramid levels).
-    """
-    p = np.asarray(pose, dtype=np.float64).copy()
-    n = model.rel.shape[1]
-    h, w = image.shape
-    lo = np.array([[2.0], [2.0]])
-    hi = np.array([[w - 3.0], [h - 3.0]])
-    photo = None if photometric is None else np.asarray(photometric, dtype=np.float64).copy()
-    J = np.empty((8, n))  # Jacobian, one row per parameter: x, y, angle, photometric (5)
-    np.negative(model.cols, out=J[3:])
-    residual = float("nan")
-    converged = False
-    it = 0
-    for it in range(1, max_iterations + 1):
-        a = math.radians(float(p[2]))
-        c, s = math.cos(a), math.sin(a)
-        rot = np.array([[c, s], [-s, c]])
-        o = rot @ model.rel  # rotated offsets (2, N)
-        q = o + p[:2, None]
-        qmin, qmax = q.min(axis=1), q.max(axis=1)
-        inside = bool(qmin[0] >= 2.0 and qmin[1] >= 2.0 and qmax[0] <= w - 3.0
-                      and qmax[1] <= h - 3.0)
-        ok = np.ones(n, bool) if inside else ((q >= lo) & (q <= hi)).all(axis=0)
-        if exact:
-            sample = _catmull_rom(image, q)
-        else:  # cv2.remap: faster, up to ~0.05 px phase bias (fine on coarse levels)
-            q32 = q.astype(np.float32)
-            sample = cv2.remap(image, q32[0:1], q32[1:2], cv2.INTER_CUBIC,
-                               borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
-        if clipped is not None:
-            ok &= _nearest(clipped, q[0], q[1]) == 0
-        all_ok = inside and clipped is None
-        n_ok = n if all_ok else int(np.count_nonzero(ok))
-        if n_ok < 20:
-            break
-        all_ok = n_ok == n
-        if photo is None:
-            photo = _robust_photometric(model.cols if all_ok else model.cols[:, ok],
-                                        sample if all_ok else sample[ok])
-        r = sample - photo @ model.cols
-        if not all_ok:
-            r[~ok] = 0.0
-        gain = photo[:3] @ model.basis
-        # image gradient predicted from the template's, rotated into the image
-        np.multiply(rot @ model.grad, gain, out=J[:2])
-        J[2] = (J[0] * o[1] - J[1] * o[0]) * (np.pi / 180.0)  # dq/da = (oy, -ox)
-        sigma = 1.4826 * _median(np.abs(r if all_ok else r[ok]))
-        wts = _huber(r, sigma) if it <= huber_iterations else _tukey(r, sigma)
-        if not all_ok:
-            wts[~ok] = 0.0
-        wr = wts * r
-        delta = _solve((J * wts) @ J.T, J @ wr)
-        if delta is None:
-            break
-        delta = -delta
-        p += delta[:3]
-        photo = photo + delta[3:]
-        residual = math.sqrt(float(wr @ r) / max(float(wts.sum()), 1.0))
-        step_px = math.hypot(delta[0], delta[1]) + abs(math.radians(delta[2])) * model.radius
-        if step_px < tolerance and it > huber_iterations + 1:
-            converged = True
-            break
-    if photo is None:
-        photo = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
-    return AlignResult(pose=p, residual=residual, iterations=it, converged=converged,
-                       photometric=photo)
-
-
-def _nearest(mask: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def nearest(mask: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Nearest-pixel samples of a uint8 mask at points (N,); 1 outside."""
     mx = x.astype(np.float32).reshape(1, -1)
     my = y.astype(np.float32).reshape(1, -1)

@@ -122,20 +122,24 @@ class LIGHT(Locator):
             rot = np.rad2deg(self.r_theta_slot[slot] - pts.theta[src])
             ok = _in_range(rot, angle_range, 3.0)
             src, slot = src[ok], slot[ok]
+        # votes land within max_d of their image point, so an accumulator padded by that
+        # much on every side holds them all: no bounds test; the pad is cut off after
+        pad = int(np.ceil(self.max_d)) + 1
+        wp = w + 2 * pad
         vote = pts.pos[src] + pts.unit[src] * self.r_w_slot[slot]
-        vx = np.rint(vote.real).astype(np.int64)
-        vy = np.rint(vote.imag).astype(np.int64)
-        ok = (vx >= 0) & (vx < w) & (vy >= 0) & (vy < h)
-        cells = np.bincount(vy[ok] * w + vx[ok], minlength=h * w).astype(np.float32)
-        acc = cv2.filter2D(cells.reshape(h, w), cv2.CV_32F, FUZZY_KERNEL,
-                           borderType=cv2.BORDER_CONSTANT)
+        cell = (vote.imag + (pad + 0.5)).astype(np.int64) * wp
+        cell += (vote.real + (pad + 0.5)).astype(np.int64)
+        cells = np.bincount(cell, minlength=(h + 2 * pad) * wp).astype(np.float32)
+        inner = np.ascontiguousarray(cells.reshape(h + 2 * pad, wp)[pad:pad + h, pad:pad + w])
+        acc = cv2.filter2D(inner, cv2.CV_32F, FUZZY_KERNEL, borderType=cv2.BORDER_CONSTANT)
         th, tw = self.levels[self.level].edge_mask.shape
         radius = max(int(0.4 * min(th, tw)), 2)
         peak_max = float(acc.max())
         found = peaks_2d(acc, radius, n_candidates, 0.35 * peak_max)
+        rows = pts.y if bool(np.all(pts.y[1:] >= pts.y[:-1])) else None
         out = []
         for x, y in found:
-            angles = self._rotation(pts, float(x), float(y), angle_range)
+            angles = self._rotation(pts, float(x), float(y), angle_range, rows)
             if not angles:
                 continue
             rho = np.exp(-1j * np.deg2rad(np.array(angles)))
@@ -151,22 +155,28 @@ class LIGHT(Locator):
         x: float,
         y: float,
         angle_range: tuple[float, float] | None,
+        rows: np.ndarray | None = None,
         d_tol: float = 1.5,
     ) -> list[float]:
         """B5-B6: rotation accumulator (1 degree bins) at reference position (x, y).
 
         Each vote is ``theta_n - theta_i`` (eq. 8), the model's minus the image point's
-        gradient direction.
+        gradient direction. ``rows``: the points' y when they are sorted by it (row-major
+        edge points), so only the band of rows within reach of (x, y) is looked at.
         """
-        to_ref = complex(x, y) - pts.pos
+        reach = self.max_d + d_tol
+        lo, hi = 0, len(pts)
+        if rows is not None:
+            lo, hi = (int(i) for i in np.searchsorted(rows, (y - reach, y + reach + 1e-9)))
+        to_ref = complex(x, y) - pts.pos[lo:hi]
         d = np.abs(to_ref)
-        near = np.flatnonzero(d <= self.max_d + d_tol)
+        near = np.flatnonzero(d <= reach) + lo
         if len(near) == 0:
             return []
-        phi = np.angle(to_ref[near] * np.conj(pts.unit[near]))
+        phi = np.angle(to_ref[near - lo] * np.conj(pts.unit[near]))
         q, slot = self.a_table.expand_slots(tables.angle_bins(phi, self.phi_bins))
         src = near[q]
-        ok = np.abs(self.a_d_slot[slot] - d[src]) <= d_tol
+        ok = np.abs(self.a_d_slot[slot] - d[src - lo]) <= d_tol
         rot = np.rad2deg(self.a_theta_slot[slot[ok]] - pts.theta[src[ok]])
         if angle_range is not None:
             rot = rot[_in_range(rot, angle_range, 1.0)]

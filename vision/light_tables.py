@@ -120,7 +120,9 @@ class BinnedTable:
     def build(cls, key: np.ndarray, n_bins: int, tolerance: float) -> BinnedTable:
         """Table over ``key`` (rad) with +-``tolerance`` rad replicated into neighbour bins."""
         width = 2.0 * np.pi / n_bins
-        spread = int(np.ceil(tolerance / width))
+        # (a tolerance of exactly one bin, 3 deg in 2 pi / 120, divides to 1.0000000000000002:
+        # without the margin it spread over two neighbours a side, +-6 deg instead of +-3)
+        spread = int(np.ceil(tolerance / width - 1e-9))
         ids = []
         bins = []
         for k in range(-spread, spread + 1):
