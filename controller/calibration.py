@@ -23,7 +23,14 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    times; the fiducial is seen shifted by the play between the two (the load lags the motor by
    half the play in the direction of travel). Kept in the file's ``details["backlash"]`` (mm)
    for ``[compensation] backlash = "compensate"``.
-6. **Gantry non-squareness.** It is observable only as the shear of the camera fits (moves are
+6. **Backlash of theta** (only with a die to borrow, ``theta_die``: a spare or inked die, at
+   machine x, y mm). An empty nozzle cannot show it: the tip is round, and its few um of
+   run-out move it only nanometres per hundredth of a degree. The routine locates the die
+   with the top camera (its outline), picks it, holds it over the up-looking camera and
+   turns theta to the same angle from below and from above (``theta_backlash_travel_deg``,
+   ``repeats`` times); the die's outline angle differs by the play. The die is put back
+   where it was picked. Kept as ``details["backlash"]["theta"]`` (deg).
+7. **Gantry non-squareness.** It is observable only as the shear of the camera fits (moves are
    in skewed axis coordinates, pixel rows and columns are taken as perpendicular), so it cannot
    be told apart from a sensor shear without an external square artifact. Both cameras give an
    estimate; their mean is reported. Because every position is measured and commanded in the
@@ -92,6 +99,11 @@ class CalibrationPlan:
     window_px: int = 320  # search window around the predicted mark position, px
     backlash_travel_mm: float = 0.2  # approach distance of the backlash measurement
     backlash_repeats: int = 3  # approaches from each side, per axis
+    #: machine (x, y) mm of a die the theta backlash step may borrow (None: no such step)
+    theta_die: tuple[float, float] | None = None
+    theta_die_mm: float = 0.9  # its side, mm
+    theta_backlash_travel_deg: float = 0.5  # approach angle of the theta backlash measurement
+    vacuum_sealed_kpa: float = 40.0  # a held die reads above this
 
     def check(self) -> None:
         """Raise CalibrationError naming the field that is out of range."""
@@ -109,6 +121,12 @@ class CalibrationPlan:
         if not 1 <= self.backlash_repeats <= 20:
             raise CalibrationError(
                 f"plan.backlash_repeats must be in 1..20, got {self.backlash_repeats}")
+        if not 0.05 <= self.theta_backlash_travel_deg <= 10.0:
+            raise CalibrationError("plan.theta_backlash_travel_deg must be in 0.05..10, got "
+                                   f"{self.theta_backlash_travel_deg}")
+        if not 0.1 <= self.theta_die_mm <= 20.0:
+            raise CalibrationError(f"plan.theta_die_mm must be in 0.1..20, got "
+                                   f"{self.theta_die_mm}")
         if self.radial_terms not in (0, 1, 2):
             raise CalibrationError(f"plan.radial_terms must be 0, 1 or 2, got {self.radial_terms}")
 
@@ -132,6 +150,29 @@ def tip_finder(nominal: NominalGeometry) -> MarkFinder:
         return None if found is None else (found[0], found[1])
 
     return find
+
+
+def theta_play(turn: Callable[[float], None], read_angle: Callable[[], float], centre: float,
+               travel: float, repeats: int) -> float:
+    """Lost motion of theta (deg, >= 0) seen through ``read_angle`` (deg, of something the
+    nozzle turns: a die on it, seen by the up-looking camera).
+
+    ``turn(angle)`` moves theta and waits. Theta goes to ``centre`` from ``centre - travel``
+    (the last motion +: the load lags by half the play) and from ``centre + travel`` (ahead by
+    half), ``repeats`` times each; the play is the mean reading from above minus the mean from
+    below. Only differences of readings count, so ``read_angle`` needs no absolute zero.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    if not travel > 0:
+        raise ValueError(f"travel must be > 0 deg, got {travel}")
+    seen: dict[int, list[float]] = {1: [], -1: []}
+    for _ in range(repeats):
+        for side in (-1, 1):
+            turn(centre + side * travel)
+            turn(centre)
+            seen[side].append(read_angle())
+    return max(0.0, float(np.mean(seen[1]) - np.mean(seen[-1])))
 
 
 class _Routine:
@@ -331,6 +372,89 @@ class _Routine:
         shift = float(np.linalg.norm(seen[1][1] - seen[0][1]))
         return {"offset": seen[1][1], "uv": seen[1][0], "recentre_shift_mm": shift}
 
+    def theta_backlash(self, cal: StationCalibration) -> float:
+        """Play of theta (deg) with a borrowed die (step 6 of the module doc); the die is put
+        back where it was picked."""
+        from controller.die_vision import TeachError, square_pose
+
+        die_xy = self.plan.theta_die
+        if die_xy is None:
+            raise CalibrationError("theta backlash: no plan.theta_die to borrow")
+        io = self.st.io
+        self.st.io.set_light("top", self.plan.light_top)
+        self.move_theta(0.0)
+        self.move_xy(cal.head_for_camera_at(*die_xy), "theta backlash: top camera over the die")
+        image = self.st.cameras["top"].grab(timeout=self.plan.grab_timeout_s).image
+        side_top = self.plan.theta_die_mm / self.g.top_pixel_mm
+        side_bottom = self.plan.theta_die_mm / self.g.bottom_pixel_mm
+        try:
+            u, v, _ = square_pose(image, side_top)
+        except TeachError as exc:
+            raise CalibrationAbortedError(
+                f"theta backlash: no die of {self.plan.theta_die_mm:g} mm at x={die_xy[0]:.3f}, "
+                f"y={die_xy[1]:.3f} mm ({exc}); calibration aborted, nothing moved after "
+                "this point") from exc
+        head = self.head()
+        x, y = cal.top_point(u, v, float(head[0]), float(head[1]))
+        pick_head = cal.head_for_tip_at(x, y, 0.0)
+        self.move_xy(pick_head, "theta backlash: nozzle over the die")
+        self._z_to(self.g.z_pick)
+        io.set_vacuum(True)
+        held = self._wait_vacuum()
+        self.z_safe_travel()
+        if not held:
+            io.set_vacuum(False)
+            raise CalibrationAbortedError(
+                f"theta backlash: the die at x={x:.3f}, y={y:.3f} mm was not picked (vacuum "
+                f"below {self.plan.vacuum_sealed_kpa:g} kPa); calibration aborted")
+        try:
+            self.st.io.set_light("bottom", self.plan.light_bottom)
+            cam_xy = cal.reticle if cal.reticle is not None else self.g.bottom_camera_xy
+            self.move_xy(cal.head_for_tip_at(cam_xy[0], cam_xy[1], 0.0),
+                         "theta backlash: die over the up-looking camera")
+
+            first: list[float] = []
+
+            def read_angle() -> float:
+                """The die outline's machine angle (deg), unwrapped near the first reading."""
+                frame = self.st.cameras["bottom"].grab(timeout=self.plan.grab_timeout_s)
+                try:
+                    angle = cal.bottom_angle(square_pose(frame.image, side_bottom)[2])
+                except TeachError as exc:
+                    raise CalibrationAbortedError(
+                        f"theta backlash: die outline not seen on the nozzle ({exc})") from exc
+                if not first:
+                    first.append(angle)
+                return first[0] + ((angle - first[0] + 45.0) % 90.0 - 45.0)
+
+            play = theta_play(self.move_theta, read_angle, 0.0,
+                              self.plan.theta_backlash_travel_deg, self.plan.backlash_repeats)
+        finally:
+            self.move_theta(-self.plan.theta_backlash_travel_deg)
+            self.move_theta(0.0)
+            self.move_xy(pick_head, "theta backlash: the die back where it was")
+            self._z_to(self.g.z_pick)
+            io.set_vacuum(False)
+            self.z_safe_travel()
+        self.log(f"backlash: theta {play:.4f} deg (die at {x:.3f}, {y:.3f} mm, put back)")
+        return play
+
+    def _z_to(self, height: float) -> None:
+        z = self.axis("z")
+        move_together({z: float(height)})
+        wait_all([z], self.plan.move_timeout_s)
+
+    def _wait_vacuum(self) -> bool:
+        """Poll the nozzle vacuum until it reads sealed (True) or a second passes (False)."""
+        import time
+
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            if float(self.st.io.vacuum_kpa()) >= self.plan.vacuum_sealed_kpa:
+                return True
+            time.sleep(0.005)
+        return False
+
     def fit(self, uv: np.ndarray, xy: np.ndarray, centre: np.ndarray,
             norm: float) -> PixelToStage:
         terms = self.plan.radial_terms
@@ -365,6 +489,13 @@ class _Routine:
             "reticle_recentre_um": ret["recentre_shift_mm"] * 1e3,
             "skew_disagreement_deg": abs(skew_top - skew_bottom),
         }
+        if self.plan.theta_die is not None:
+            play["theta"] = self.theta_backlash(StationCalibration(
+                version=CALIBRATION_VERSION, station_id=station_id, created=utc_now_iso(),
+                software_version=software_version(), residuals={},
+                fiducial=(float(fiducial[0]), float(fiducial[1])), top=top, bottom=bottom,
+                runout=(float(runout[0]), float(runout[1])),
+                reticle=(float(reticle_xy[0]), float(reticle_xy[1]))))
         cx, cy, radius, circle_rms = theta["circle"]
         details = {
             "plan": asdict(self.plan),
@@ -471,8 +602,24 @@ def _parser() -> argparse.ArgumentParser:
                    "when station.toml has none")
     p.add_argument("--grid", type=int, default=CalibrationPlan.grid, help="grid size n (n x n)")
     p.add_argument("--theta-steps", type=int, default=CalibrationPlan.theta_steps)
+    p.add_argument("--theta-die", metavar="X,Y", help="machine position (mm) of a spare or "
+                   "inked die the routine may pick to measure theta's backlash (it is put back)")
     p.add_argument("--no-home", action="store_true", help="axes are already homed")
     return p
+
+
+def _xy(text: str) -> tuple[float, float]:
+    """``"X,Y"`` (mm) as a pair; ValueError naming --theta-die if it is not two numbers."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        x, y = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"--theta-die must be X,Y in mm, got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"--theta-die must be finite, got {text!r}")
+    return x, y
 
 
 def _home(station: Any, log: Log) -> None:
@@ -497,7 +644,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(line, file=sys.stderr, flush=True)
 
     try:
-        plan = CalibrationPlan(grid=args.grid, theta_steps=args.theta_steps)
+        plan = CalibrationPlan(grid=args.grid, theta_steps=args.theta_steps,
+                               theta_die=_xy(args.theta_die) if args.theta_die else None)
         plan.check()
         config = load_station_config(args.config)
         drivers = config.drivers
