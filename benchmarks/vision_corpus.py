@@ -552,6 +552,62 @@ def eval_light(seeds: Sequence[int]) -> Result:
 
 # -- real texture ----------------------------------------------------------------------------
 
+def texture_edge_pairs(name: str, seeds: Sequence[int], source: str = "upsampled",
+                       support: str = "contour", noise: float = 1.0) -> list[float]:
+    """|d| (px) between an edge point refined in the unmoved photo A, mapped through the
+    exact motion, and the same edge refined in the moved photo B, along the edge normal.
+
+    Like with like: A and B go through the same pipeline (``source`` "upsampled": the bicubic
+    4x scene of :func:`texture.warp`; "native": the photo itself as the 4x scene,
+    :func:`texture.warp_native`), each with its own noise ``noise``, so a pair combines two
+    equal measurements (divide by sqrt 2 for one). Only genuine step edges are compared: a
+    point is kept when the blurred-step fit in A (:func:`vision.edge_fit.fit_edge_states`)
+    finds a step >= 40 grey levels, blur 0.3-2 px, |curvature| <= 0.05 / px and a residual
+    <= 2 noise + 4 % of the step (lines, ramps and texture fail this)."""
+    from vision.edge_fit import fit_edge_states
+    from vision.zernike import estimate_edges
+
+    if source == "native":
+        h, w = tx.native_shape(name)
+        moves = tx.native_motions(name, seeds)
+    else:
+        h, w = tx.photo(name).shape
+        moves = tx.motions(name, seeds, similarity=True, max_angle=30.0)
+
+    def image(m: tx.Motion, seed: int) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        if source == "native":
+            return tx.warp_native(name, m, noise=noise, rng=rng)
+        return tx.warp(name, m, noise=noise, rng=rng)
+
+    errs: list[float] = []
+    for k, m in enumerate(moves):
+        a = image(tx.Motion(0.0, 1.0, (0.0, 0.0), m.centre), seeds[k] + 2)
+        px = edge_pixels(a, margin=12, relative=0.15)
+        if not len(px):
+            continue
+        est = estimate_edges(a, px, "zernike7")
+        fit = fit_edge_states(a.astype(np.float64), est.points, est.normal, est.step,
+                              est.background)
+        keep = (fit.k >= 40) & (fit.s > 0.3) & (fit.s < 2.0) & (np.abs(fit.curv) <= 0.05)
+        keep &= fit.rms <= 2.0 * noise + 0.04 * fit.k
+        if not keep.any():
+            continue
+        ref = vision.refine_edge_points(a, px[keep], support=support)  # type: ignore[arg-type]
+        mapped = m.apply(ref)
+        nrm = fit.phi[keep] + np.deg2rad(-m.angle)  # screen CCW -> y-down math angle
+        ok = (mapped[:, 0] > 8) & (mapped[:, 0] < w - 9) & (mapped[:, 1] > 8) & \
+             (mapped[:, 1] < h - 9)
+        if not ok.any():
+            continue
+        b = image(m, seeds[k] + 1)
+        q = vision.refine_edge_points(b, np.rint(mapped[ok]), support=support)  # type: ignore[arg-type]
+        nn = np.stack([np.cos(nrm[ok]), np.sin(nrm[ok])], axis=1)
+        d = np.abs(np.einsum("ij,ij->i", q - mapped[ok], nn))
+        errs += d[d < 1.0].tolist()
+    return errs
+
+
 def eval_texture(seeds: Sequence[int]) -> Result:
     rows = []
     for name in tx.PHOTOS:
@@ -617,7 +673,15 @@ def eval_texture(seeds: Sequence[int]) -> Result:
                 q = refine(img, np.rint(mapped[ok]))
                 d = np.hypot(*(q - mapped[ok]).T)
                 c_err += d[d < 1.5].tolist()
-        rows.append({"photo": name, "light_n": len(motions), "light_found": det,
+        steps = {}
+        for source in ("upsampled", "native"):
+            for support in ("contour", "point"):
+                e = texture_edge_pairs(name, seeds, source, support)
+                steps[f"step_{source}_{support}_n"] = len(e)
+                steps[f"step_{source}_{support}_median"] = (float(np.median(e)) if e
+                                                           else float("nan"))
+                steps[f"step_{source}_{support}_single"] = _mean(e) / np.sqrt(2.0)
+        rows.append({"photo": name, **steps, "light_n": len(motions), "light_found": det,
                      "light_pos_mean": _mean(pos), "light_ang_mean": _mean(ang),
                      "light_median_ms": float(np.median(times)) if times else float("nan"),
                      "edge_pair_median": float(np.median(e_err)) if e_err else float("nan"),
@@ -741,9 +805,19 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
         out.append(("LI-GHT 8-die grid", *cells_g, "", "<= 25 ms"))
     if "texture" in results:
         tex = results["texture"]["rows"]
-        out.append(("real texture: edge pair |d| median", "", "",
+        out.append(("real texture: edge pair |d| median (all straight-ish edge pixels, the "
+                    "old measure)", "", "",
                     "; ".join(f"{r['photo']} {r['edge_pair_median']:.4f}" for r in tex),
                     "same as synthetic"))
+        for source in ("upsampled", "native"):
+            for support in ("contour", "point"):
+                key = f"step_{source}_{support}"
+                out.append((f"real texture, genuine step edges, {source} source, {support} "
+                            "support: one measurement (pair mean / sqrt 2), pair median, n",
+                            "", "", "; ".join(
+                                f"{r['photo']} {fmt(r[key + '_single'])} / "
+                                f"{fmt(r[key + '_median'])} n{r[key + '_n']}" for r in tex),
+                            "<= 0.005 px"))
     return out
 
 

@@ -14,19 +14,21 @@ arc of curvature ``c`` through ``p + l n`` (exact distance to a circle, so a 12 
 followed over +-70 degrees; c = 0 is a straight line), ``s`` the blur, ``b`` and ``k`` the
 background and step; the ``c s^2 / 2`` term is the blurred contour's shift as in
 :mod:`vision.edge_fit`. The unknowns are the same six (offset, angle, curvature, blur,
-background, step). The support grows in stages (``STAGES``: T = 8, then 14 px), each seeded by
-the one before and laid along the arc it found.
+background, step). The support grows in stages (``STAGES``: T = 8, 14, then 24 px), each
+seeded by the one before and laid along the arc it found; pixels within ``EDGE_GAP`` px of the
+image border are left out (filters pad the image there).
 
 The same contour only: after each stage the band is cut, on either side, at the first arc
 position (1 px bins) whose pixels do not fit the step (mean squared residual above
 (3 noise)^2 + (5 % of the step)^2: the edge ended, bent into a corner, or met another
-structure), and refitted on what is left. A stage that fails (too little support, a fit
+structure), backed off by ``BACKOFF`` px (the blurred end of the edge), and refitted on what
+is left. A stage that fails (too little support, a fit
 moving more than 1 px from the single-point estimate, a residual above that of a blurred step)
 keeps the previous stage's point, so the single-point estimate is the fallback.
 
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
-the measured mean is within 1.2x of it (``python -m benchmarks.vision_corpus --only edges``).
+the measured mean is 1.1-1.25x of it (``python -m benchmarks.vision_corpus --only edges``).
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ CHUNK = 256  # points per vectorised block
 BIN_RESIDUAL = 3.0  # noise sigmas: an arc bin whose pixels fit worse ends the contour
 BIN_STEP = 0.05  # ... plus this fraction of the step
 MIN_PIXELS = 24
+BACKOFF = 3.0  # px: the band ends this far before the first bin that does not fit
 EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad them there)
 
 
@@ -140,8 +143,9 @@ def _trim(res: np.ndarray, arc: np.ndarray, wgt: np.ndarray, half: float, k: np.
     big = n_bins + 1
     right = np.where(bad & (pos >= centre), pos, big).min(axis=1)
     left = np.where(bad & (pos <= centre), pos, -1).max(axis=1)
-    hi = np.minimum(right - centre - 0.5, half)
-    lo = np.maximum(left - centre + 0.5, -half)
+    # the bins just before a bad one hold the blurred end of the edge: back off from it
+    hi = np.minimum(right - centre - 0.5 - BACKOFF, half)
+    lo = np.maximum(left - centre + 0.5 + BACKOFF, -half)
     return lo, hi
 
 

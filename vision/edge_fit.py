@@ -46,7 +46,7 @@ class EdgeFit:
     """Per-point results (N,) of :func:`fit_edge_states`: ``points`` (N, 2) px (the Zernike
     point where ``ok`` is False), normal angle ``phi`` rad, curvature ``curv`` 1/px (positive
     when the edge bends towards the bright side), blur ``s`` px, background ``b`` and step
-    ``k`` grey levels, ``ok`` the fit was accepted."""
+    ``k`` grey levels, ``ok`` the fit was accepted, ``rms`` its residual (grey levels)."""
 
     points: np.ndarray
     phi: np.ndarray
@@ -55,6 +55,7 @@ class EdgeFit:
     b: np.ndarray
     k: np.ndarray
     ok: np.ndarray
+    rms: np.ndarray
 
 
 def fit_edges(grey: np.ndarray, points: np.ndarray, normals: np.ndarray, step: np.ndarray,
@@ -75,7 +76,7 @@ def fit_edge_states(grey: np.ndarray, points: np.ndarray, normals: np.ndarray,
     n_pts = len(points)
     if n_pts == 0:
         z0 = np.zeros(0)
-        return EdgeFit(points.copy(), z0, z0, z0, z0, z0, np.zeros(0, bool))
+        return EdgeFit(points.copy(), z0, z0, z0, z0, z0, np.zeros(0, bool), z0)
     off = _offsets(radius)
     h, w = grey.shape
     base = np.floor(points + 0.5).astype(np.int64)
@@ -126,15 +127,15 @@ def fit_edge_states(grey: np.ndarray, points: np.ndarray, normals: np.ndarray,
         k += delta[:, 5]
     ok = (np.abs(ell) <= 1.0) & (k > 0) & (s > 0.3) & (s < 4.0) & np.isfinite(ell)
     ok &= np.abs(curv) < 0.5
+    c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    u = dx * c + dy * sn
+    t = -dx * sn + dy * c
+    z = (u - ell[:, None] - 0.5 * curv[:, None] * (t * t + s[:, None] ** 2)) / s[:, None]
+    res = (vals - (b[:, None] + k[:, None] * _cdf(z))) * wgt
+    rms = np.sqrt((res * res).sum(axis=1) / np.maximum(wgt.sum(axis=1), 1.0))
     if noise is not None:  # the window must look like a blurred step: residual ~ noise
-        c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
-        u = dx * c + dy * sn
-        t = -dx * sn + dy * c
-        z = (u - ell[:, None] - 0.5 * curv[:, None] * (t * t + s[:, None] ** 2)) / s[:, None]
-        res = (vals - (b[:, None] + k[:, None] * _cdf(z))) * wgt
-        rms = np.sqrt((res * res).sum(axis=1) / np.maximum(wgt.sum(axis=1), 1.0))
         ok &= rms <= MAX_RESIDUAL * max(float(noise), 0.5) + 0.02 * np.abs(k)
     out = points.copy()
     n_vec = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     out[ok] = points[ok] + ell[ok, None] * n_vec[ok]
-    return EdgeFit(out, phi, curv, s, b, k, ok)
+    return EdgeFit(out, phi, curv, s, b, k, ok, rms)

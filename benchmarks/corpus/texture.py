@@ -87,6 +87,55 @@ def warp(name: str, motion: Motion, noise: float = 0.0,
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
+def native_shape(name: str, factor: int = UP) -> tuple[int, int]:
+    """Output shape of :func:`warp_native`: the photo's shape divided by ``factor``."""
+    h, w = photo(name).shape
+    return h // factor, w // factor
+
+
+def warp_native(name: str, motion: Motion, noise: float = 0.0,
+                rng: np.random.Generator | None = None, factor: int = UP) -> np.ndarray:
+    """The photo itself as the high-resolution scene: moved by ``motion`` (given in output
+    pixels) at the photo's own resolution (Lanczos), then area-downsampled ``factor`` x; uint8.
+
+    Unlike :func:`warp`, whose scene is a bicubic 4x upsampling (it holds only the photo's
+    own detail: its 1 px staircases and grain, which the unmoved reference keeps on the pixel
+    grid and a moved copy resamples), every output pixel here integrates ``factor`` x
+    ``factor`` real photo pixels, moved or not, so an edge is sampled alike in both.
+    """
+    img = photo(name).astype(np.float32)
+    oh, ow = native_shape(name, factor)
+    img = img[:oh * factor, :ow * factor]
+    m = motion.matrix()
+    s = np.array([[factor, 0.0, (factor - 1) / 2.0], [0.0, factor, (factor - 1) / 2.0],
+                  [0.0, 0.0, 1.0]])
+    big = s @ np.vstack([m, [0.0, 0.0, 1.0]]) @ np.linalg.inv(s)
+    moved = cv2.warpAffine(img, big[:2], (ow * factor, oh * factor), flags=cv2.INTER_LANCZOS4,
+                           borderMode=cv2.BORDER_REFLECT)
+    out = cv2.resize(moved, (ow, oh), interpolation=cv2.INTER_AREA).astype(np.float64)
+    if noise > 0:
+        out = out + (rng or np.random.default_rng(0)).normal(0.0, noise, out.shape)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def native_motions(name: str, seeds: Sequence[int], similarity: bool = True,
+                   max_angle: float = 30.0, max_shift: float = 3.0,
+                   factor: int = UP) -> list[Motion]:
+    """As :func:`motions`, about the centre of the :func:`warp_native` output."""
+    h, w = native_shape(name, factor)
+    out = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        out.append(Motion(
+            angle=float(rng.uniform(-max_angle, max_angle)),
+            scale=float(rng.uniform(0.97, 1.03)) if similarity else 1.0,
+            shift=(float(rng.uniform(-max_shift, max_shift)),
+                   float(rng.uniform(-max_shift, max_shift))),
+            centre=((w - 1) / 2.0, (h - 1) / 2.0),
+        ))
+    return out
+
+
 def reference(name: str) -> np.ndarray:
     """The photo through the same pipeline with the identity motion (same resampling)."""
     h, w = photo(name).shape

@@ -1,0 +1,53 @@
+"""The contour support of refine_edge_points: the band stops where the edge does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import vision
+from benchmarks.corpus import DEV_SEEDS
+from benchmarks.corpus import library as lib
+from benchmarks.corpus import scenes as cs
+from vision.zernike import UnknownMethodError
+from vision.zernike_candidates import edge_pixels
+
+
+def _segment_distance(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    out = []
+    for i in range(len(poly)):
+        a, b = poly[i], poly[(i + 1) % len(poly)]
+        t = np.clip(((points - a) @ (b - a)) / ((b - a) @ (b - a)), 0.0, 1.0)
+        out.append(np.hypot(*(points - (a + t[:, None] * (b - a))).T))
+    return np.min(out, axis=0)
+
+
+def _near_corner_errors(support: str) -> np.ndarray:
+    errs = []
+    for seed in DEV_SEEDS[:6]:
+        rng = np.random.default_rng(seed)
+        c = 40.0 + rng.uniform(-1.0, 1.0, 2)
+        poly = lib.place_shape(lib.rect(36.0, 30.0), c[0], c[1], float(rng.uniform(-45, 45)))
+        assert isinstance(poly, np.ndarray)
+        img = cs.render("second", (80, 80), [(poly, 180.0)], 60.0, cs.Condition(1.0, 0.0), rng)
+        px = edge_pixels(img, margin=5, relative=0.3)
+        to_vertex = np.min([np.hypot(*(px - v).T) for v in poly], axis=0)
+        sel = (_segment_distance(px, poly) < 1.0) & (to_vertex >= 6.0) & (to_vertex < 16.0)
+        out = vision.refine_edge_points(img, px[sel], support=support)  # type: ignore[arg-type]
+        errs.append(_segment_distance(out, poly))
+    return np.concatenate(errs)
+
+
+def test_edge_points_near_a_corner_do_not_take_in_the_other_edge() -> None:
+    # 6-16 px from a rectangle's corner the band along the edge is cut before the corner's
+    # blurred end (without the back-off: 0.005 mean, 0.047 max); the 4 px fit: 0.003
+    contour = _near_corner_errors("contour")
+    point = _near_corner_errors("point")
+    assert contour.mean() <= 0.004 and contour.max() <= 0.02, (contour.mean(), contour.max())
+    assert contour.mean() <= point.mean() * 1.1
+
+
+def test_bad_support_is_refused() -> None:
+    img = np.zeros((20, 20), np.uint8)
+    with pytest.raises(UnknownMethodError, match="support"):
+        vision.refine_edge_points(img, [[10.0, 10.0]], support="line")  # type: ignore[arg-type]
