@@ -211,13 +211,14 @@ class MeasureOnNozzle(Step):
         image = grab_settled(cx, self.confirm, cx.bottom, deadline, self.name, "bottom")
         hx, hy = cx.head()
         theta = cx.motion.position("theta")
+        cal = _model_now(cx)  # the model of the frame's time (see Verify)
 
         def analyse() -> None:
             ref = cx.nozzle_reference
             u, v, img_angle = nozzle_image_pose(image, cx.settings.bottom_die_px, ref, measure)
-            x, y = cx.calibration.bottom_point(u, v)
-            angle = cx.calibration.bottom_angle(img_angle)
-            tx, ty = cx.calibration.tip_position(hx, hy, theta)
+            x, y = cal.bottom_point(u, v)
+            angle = cal.bottom_angle(img_angle)
+            tx, ty = cal.tip_position(hx, hy, theta)
             ox, oy = _rot(-theta, x - tx, y - ty)
             # the outline is 4-fold symmetric: the relative angle nearest the pick estimate
             pick = unit.nozzle_offset if unit.nozzle_offset is not None else (ox, oy, 0.0)
@@ -420,6 +421,10 @@ class Verify(Step):
         image = grab_settled(cx, self.confirm, cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
         feedback = self.feedback
+        # the model the site was measured with: a drift check may update cx.calibration
+        # before this deferred locate runs, and the die would be measured with the new camera
+        # offset against a cross measured with the old one (3 um off on realistic, issue 11)
+        cal = _model_now(cx)
 
         def measure() -> None:
             h, w = image.shape[:2]
@@ -431,8 +436,8 @@ class Verify(Step):
                 raise CycleError(FaultClass.PLACE_VERIFY,
                                  f"no die found at site {unit.site.site_id} after placing "
                                  f"{unit.die.die_id}", self.name, source)
-            x, y = cx.calibration.top_point(seen.u, seen.v, hx, hy)
-            angle = cx.calibration.top_angle(seen.angle)
+            x, y = cal.top_point(seen.u, seen.v, hx, hy)
+            angle = cal.top_angle(seen.angle)
             dx, dy, da = (x - site.x) * 1000.0, (y - site.y) * 1000.0, wrap180(angle - site.angle)
             unit.post_place = (dx, dy, da)
             tol_um = cx.settings.place_tolerance_mm * 1000.0
@@ -452,6 +457,13 @@ class Verify(Step):
 
         cx.defer(unit, self.name, measure)
         return UnitResult.PLACED
+
+
+def _model_now(cx: CycleContext) -> Any:
+    """The calibration as it is now, kept for a deferred analysis: a live drift-corrected
+    model (:meth:`controller.job.drift.DriftCorrectedCalibration.snapshot`) is copied."""
+    snapshot = getattr(cx.calibration, "snapshot", None)
+    return snapshot() if callable(snapshot) else cx.calibration
 
 
 def _need(value: Any, step: str, what: str) -> Any:

@@ -50,6 +50,13 @@ class DriftCorrectedCalibration:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.base, name)
 
+    def snapshot(self) -> DriftCorrectedCalibration:
+        """A copy with today's shifts that later drift updates leave alone (for a frame
+        analysed after a drift check may have run)."""
+        copy = DriftCorrectedCalibration(self.base)
+        copy.top_mm, copy.bottom_mm = self.top_mm, self.bottom_mm
+        return copy
+
     @property
     def camera_offset(self) -> tuple[float, float]:
         ox, oy = self.base.camera_offset

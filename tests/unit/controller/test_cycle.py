@@ -212,3 +212,24 @@ def test_the_nozzle_starts_towards_the_die_while_its_frame_is_analysed() -> None
     grab = max(i for i, e in enumerate(world2.events[:first_locate]) if e == "grab")
     assert not any(e.startswith("move") for e in world2.events[grab:first_locate])
     assert world2.dies["W1-R00C00"].state == "placed"
+
+
+def test_deferred_verify_uses_the_model_its_site_was_measured_with() -> None:
+    # a drift check between units updates the live calibration before the deferred verify
+    # locate runs: the die must be measured with the camera offset the cross was measured
+    # with, else the update shows as a post-place offset (3 um on realistic, issue 11)
+    from controller.job.drift import DriftCorrectedCalibration
+
+    world = standard_world()
+    cx = make_context(world)
+    live = DriftCorrectedCalibration(cx.calibration)
+    cx.calibration = live
+    cycle = Cycle(cx)
+    d, c = world.dies["W1-R00C00"].pose, world.crosses["S1-00"]
+    unit = unit_for("W1-R00C00", "S1-00", (d.x, d.y), (c.x, c.y))
+    cycle.run_unit(unit)
+    assert unit.post_place is None  # deferred
+    live.top_mm = (0.003, 0.0015)  # the drift update
+    cycle.finish()
+    assert unit.post_place is not None
+    assert abs(unit.post_place[0]) < 0.1 and abs(unit.post_place[1]) < 0.1, unit.post_place
