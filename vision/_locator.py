@@ -279,7 +279,8 @@ class Locator:
         np.maximum.at(best, owner, quick)
         fit = np.flatnonzero(quick >= 0.8 * best[owner])
         poses, values = refine.eq9_refine(field, lm.rel, lm.unit, np.concatenate(starts)[fit],
-                                          angle_step, self.ignore_polarity)
+                                          angle_step, self.ignore_polarity,
+                                          climb_above=0.5 * min_score)
         coarse: list[tuple[float, np.ndarray, list[float], float]] = []
         for c, cand in enumerate(cands):
             mine = np.flatnonzero(owner[fit] == c)

@@ -78,6 +78,7 @@ def eq9_refine(
     angle_step: float,
     ignore_polarity: bool,
     climbs: int = 3,
+    climb_above: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Poses (P, 3) refined by the eq. (9) fit on a (1 px, 1 px, ``angle_step`` deg) grid,
     and their fitted similarities (P,); one ``sim.scores`` call per round for all poses.
@@ -85,7 +86,8 @@ def eq9_refine(
     A pose whose fit fell back to a neighbouring grid cell (the similarity is not
     quadratic over +-1 px when the pose is a cell or more off) is refitted about that
     cell, up to ``climbs`` fits in all, so it climbs to the peak instead of stopping a
-    step short of it.
+    step short of it. Poses whose fitted similarity is below ``climb_above`` (they will be
+    dropped anyway) do not climb.
     """
     steps = np.array([1.0, 1.0, angle_step])
     pose = np.array(poses, dtype=np.float64).reshape(-1, 3)
@@ -98,7 +100,7 @@ def eq9_refine(
         for k, row in zip(todo.tolist(), values, strict=True):
             z, value[k], fitted = quadratic_peak(row)
             pose[k] += z * steps
-            if not fitted and np.any(z != 0.0):
+            if not fitted and np.any(z != 0.0) and value[k] >= climb_above:
                 again.append(k)
         if not again:
             break

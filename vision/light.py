@@ -136,10 +136,8 @@ class LIGHT(Locator):
         radius = max(int(0.4 * min(th, tw)), 2)
         peak_max = float(acc.max())
         found = peaks_2d(acc, radius, n_candidates, 0.35 * peak_max)
-        rows = pts.y if bool(np.all(pts.y[1:] >= pts.y[:-1])) else None
         out = []
-        for x, y in found:
-            angles = self._rotation(pts, float(x), float(y), angle_range, rows)
+        for (x, y), angles in zip(found, self._rotations(pts, found, angle_range), strict=True):
             if not angles:
                 continue
             rho = np.exp(-1j * np.deg2rad(np.array(angles)))
@@ -149,42 +147,50 @@ class LIGHT(Locator):
             out.append(Candidate(poses=poses, votes=float(acc[y, x])))
         return out
 
-    def _rotation(
+    def _rotations(
         self,
         pts: edges.EdgePoints,
-        x: float,
-        y: float,
+        peaks: list[tuple[int, int]],
         angle_range: tuple[float, float] | None,
-        rows: np.ndarray | None = None,
         d_tol: float = 1.5,
-    ) -> list[float]:
-        """B5-B6: rotation accumulator (1 degree bins) at reference position (x, y).
+    ) -> list[list[float]]:
+        """B5-B6: rotation peaks (deg) of a 1-degree rotation accumulator at each reference
+        position (x, y) of ``peaks``, all positions in one pass.
 
         Each vote is ``theta_n - theta_i`` (eq. 8), the model's minus the image point's
-        gradient direction. ``rows``: the points' y when they are sorted by it (row-major
-        edge points), so only the band of rows within reach of (x, y) is looked at.
+        gradient direction, from the image points within the model's reach of the position.
+        When the points are in row-major order (sorted by y, as Canny's are), only the band
+        of rows within reach of each position is looked at.
         """
+        if not peaks or len(pts) == 0:
+            return [[] for _ in peaks]
+        px = np.array([p[0] for p in peaks], dtype=np.float64)
+        py = np.array([p[1] for p in peaks], dtype=np.float64)
         reach = self.max_d + d_tol
-        lo, hi = 0, len(pts)
-        if rows is not None:
-            lo, hi = (int(i) for i in np.searchsorted(rows, (y - reach, y + reach + 1e-9)))
-        to_ref = complex(x, y) - pts.pos[lo:hi]
+        if bool(np.all(pts.y[1:] >= pts.y[:-1])):
+            lo = np.searchsorted(pts.y, py - reach)
+            hi = np.searchsorted(pts.y, py + reach, side="right")
+        else:
+            lo, hi = np.zeros(len(peaks), np.int64), np.full(len(peaks), len(pts))
+        count = hi - lo
+        owner = np.repeat(np.arange(len(peaks)), count)
+        src = np.arange(int(count.sum())) + np.repeat(lo - (np.cumsum(count) - count), count)
+        to_ref = (px[owner] + 1j * py[owner]) - pts.pos[src]
         d = np.abs(to_ref)
-        near = np.flatnonzero(d <= reach) + lo
-        if len(near) == 0:
-            return []
-        phi = np.angle(to_ref[near - lo] * np.conj(pts.unit[near]))
+        near = d <= reach
+        owner, src, to_ref, d = owner[near], src[near], to_ref[near], d[near]
+        phi = np.angle(to_ref * np.conj(pts.unit[src]))
         q, slot = self.a_table.expand_slots(tables.angle_bins(phi, self.phi_bins))
-        src = near[q]
-        ok = np.abs(self.a_d_slot[slot] - d[src - lo]) <= d_tol
-        rot = np.rad2deg(self.a_theta_slot[slot[ok]] - pts.theta[src[ok]])
+        ok = np.abs(self.a_d_slot[slot] - d[q]) <= d_tol
+        q, slot = q[ok], slot[ok]
+        rot = np.rad2deg(self.a_theta_slot[slot] - pts.theta[src[q]])
+        who = owner[q]
         if angle_range is not None:
-            rot = rot[_in_range(rot, angle_range, 1.0)]
-        if len(rot) == 0:
-            return []
-        hist = np.bincount(np.floor(np.mod(rot, 360.0)).astype(np.int64) % 360,
-                           minlength=360).astype(np.float64)
-        return rotation_peaks(hist)
+            inside = _in_range(rot, angle_range, 1.0)
+            rot, who = rot[inside], who[inside]
+        cell = who * 360 + np.floor(np.mod(rot, 360.0)).astype(np.int64) % 360
+        hist = np.bincount(cell, minlength=360 * len(peaks)).astype(np.float64)
+        return [rotation_peaks(row) if row.any() else [] for row in hist.reshape(-1, 360)]
 
 
 _PEAK_SMOOTHING = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
