@@ -608,6 +608,57 @@ def texture_edge_pairs(name: str, seeds: Sequence[int], source: str = "upsampled
     return errs
 
 
+def texture_corner_pairs(name: str, seeds: Sequence[int], source: str = "upsampled",
+                         noise: float = 1.0) -> tuple[list[float], int]:
+    """(|d| px between an L-corner / X-junction refined in A and mapped through the motion,
+    and the same corner refined in B; the number of Harris corners tried), as
+    :func:`texture_edge_pairs`. Only genuine corners are compared: the wedge fit in A
+    (:func:`vision.intersections.fit_intersections`) has a step >= 40 grey levels, blur
+    0.3-2 px and a residual <= 2 noise + 4 % of the step."""
+    from vision.intersections import fit_intersections
+
+    if source == "native":
+        h, w = tx.native_shape(name)
+        moves = tx.native_motions(name, seeds)
+    else:
+        h, w = tx.photo(name).shape
+        moves = tx.motions(name, seeds, similarity=True, max_angle=30.0)
+
+    def image(m: tx.Motion, seed: int) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        if source == "native":
+            return tx.warp_native(name, m, noise=noise, rng=rng)
+        return tx.warp(name, m, noise=noise, rng=rng)
+
+    errs: list[float] = []
+    tried = 0
+    for k, m in enumerate(moves):
+        a = image(tx.Motion(0.0, 1.0, (0.0, 0.0), m.centre), seeds[k] + 2)
+        corners = vision.harris_corners(a, 0.05, border=16)[:60]
+        tried += len(corners)
+        if not len(corners):
+            continue
+        apexes = []
+        for found in fit_intersections(a, corners):
+            if found is None or found[1] is None:
+                continue
+            fit = found[1]
+            if abs(fit.step) >= 40 and 0.3 < fit.blur < 2.0 and \
+                    fit.rms <= 2.0 * noise + 0.04 * abs(fit.step):
+                apexes.append(found[0])
+        if not apexes:
+            continue
+        mapped = m.apply(np.array(apexes))
+        ok = (mapped[:, 0] > 16) & (mapped[:, 0] < w - 17) & (mapped[:, 1] > 16) & \
+             (mapped[:, 1] < h - 17)
+        if not ok.any():
+            continue
+        q = vision.refine_intersections(image(m, seeds[k] + 1), np.rint(mapped[ok]))
+        d = np.hypot(*(q - mapped[ok]).T)
+        errs += d[d < 1.5].tolist()
+    return errs, tried
+
+
 def eval_texture(seeds: Sequence[int]) -> Result:
     rows = []
     for name in tx.PHOTOS:
@@ -681,6 +732,12 @@ def eval_texture(seeds: Sequence[int]) -> Result:
                 steps[f"step_{source}_{support}_median"] = (float(np.median(e)) if e
                                                            else float("nan"))
                 steps[f"step_{source}_{support}_single"] = _mean(e) / np.sqrt(2.0)
+        for source in ("upsampled", "native"):
+            e, tried = texture_corner_pairs(name, seeds, source)
+            steps[f"corner_{source}_n"] = len(e)
+            steps[f"corner_{source}_tried"] = tried
+            steps[f"corner_{source}_median"] = float(np.median(e)) if e else float("nan")
+            steps[f"corner_{source}_single"] = _mean(e) / np.sqrt(2.0)
         rows.append({"photo": name, **steps, "light_n": len(motions), "light_found": det,
                      "light_pos_mean": _mean(pos), "light_ang_mean": _mean(ang),
                      "light_median_ms": float(np.median(times)) if times else float("nan"),
@@ -818,6 +875,14 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
                                 f"{r['photo']} {fmt(r[key + '_single'])} / "
                                 f"{fmt(r[key + '_median'])} n{r[key + '_n']}" for r in tex),
                             "<= 0.005 px"))
+        for source in ("upsampled", "native"):
+            key = f"corner_{source}"
+            out.append((f"real texture, genuine L-corners / X-junctions (wedge fit), {source} "
+                        "source: one measurement (pair mean / sqrt 2), pair median, n of "
+                        "Harris corners tried", "", "", "; ".join(
+                            f"{r['photo']} {fmt(r[key + '_single'])} / "
+                            f"{fmt(r[key + '_median'])} n{r[key + '_n']}/{r[key + '_tried']}"
+                            for r in tex), "<= 0.01 px"))
     return out
 
 

@@ -35,13 +35,18 @@ START_RADIUS = 8.0  # px round the apex: the starting background and step come f
 
 @dataclass(frozen=True)
 class CornerFit:
-    """Fitted lines (normal angles rad, offsets px), apex (2,) px, residual rms, pixels."""
+    """Fitted lines (normal angles rad, offsets px), apex (2,) px, residual rms (grey
+    levels), pixels used, blur (px), step (grey levels, negative for a dark wedge), and
+    whether the X-junction model was fitted."""
 
     angles: tuple[float, float]
     rhos: tuple[float, float]
     apex: np.ndarray
     rms: float
     count: int
+    blur: float = 0.0
+    step: float = 0.0
+    cross: bool = False
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
@@ -205,7 +210,8 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
     rho1 = p[1] + np.cos(p[0]) * origin[0] + np.sin(p[0]) * origin[1]
     rho2 = p[3] + np.cos(p[2]) * origin[0] + np.sin(p[2]) * origin[1]
     return CornerFit((float(p[0]), float(p[2])), (float(rho1), float(rho2)),
-                     apex_local + origin, rms, int(near.sum()))
+                     apex_local + origin, rms, int(near.sum()), float(p[4]), float(p[6]),
+                     cross)
 
 
 def _trim(res: np.ndarray, which: np.ndarray, along: np.ndarray, reach: float, k: float,

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vision.corner_fit import fit_corner
+from vision.corner_fit import CornerFit, fit_corner
 from vision.errors import VisionInputError
 from vision.lines import Line, LineFitError, intersect
 from vision.preprocess import as_grey
@@ -100,11 +100,26 @@ def refine_intersections(
     a bad image, points outside the image or nearer than 3 px to the border, or a bad
     ``reach``.
     """
+    pts = np.asarray(points, dtype=np.float64)
+    fits = fit_intersections(image, points, reach=reach)
+    out = check_points(pts, as_grey(image).shape, 3).copy()
+    for i, found in enumerate(fits):
+        if found is not None:
+            out[i] = found[0]
+    return out
+
+
+def fit_intersections(
+    image: np.ndarray, points: object, *, reach: float = DEFAULT_REACH
+) -> list[tuple[np.ndarray, CornerFit | None] | None]:
+    """Per point of :func:`refine_intersections`: None (not refined), or (apex (2,) px, the
+    wedge fit that gave it, or None when only the Zernike lines did). The fit's residual,
+    blur and step tell a genuine blurred L-corner or X-junction from texture."""
     grey = as_grey(image)
     if not (isinstance(reach, int | float) and 8.0 <= float(reach) <= 60.0):
         raise VisionInputError(f"reach must be a number in [8, 60] px, got {reach!r}")
     pts = check_points(points, grey.shape, 3)
-    out = pts.copy()
+    out: list[tuple[np.ndarray, CornerFit | None] | None] = [None] * len(pts)
     candidates = edge_pixels(grey, margin=4)
     if len(candidates) == 0:
         return out
@@ -114,11 +129,11 @@ def refine_intersections(
         if seed is None:
             continue
         lines, apex = seed
-        out[i] = apex
+        out[i] = (apex, None)
         start = _oriented(grey, lines, apex, float(reach))
         if start is None:
             continue
         fit = fit_corner(grey, start[0], start[1], start[2], float(reach), noise)
         if fit is not None and np.hypot(*(fit.apex - apex)) <= 1.0:
-            out[i] = fit.apex
+            out[i] = (fit.apex, fit)
     return out
