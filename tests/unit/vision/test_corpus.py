@@ -86,3 +86,16 @@ def test_library_covers_the_issue() -> None:
     marks = lib.marks()
     assert {d.family for d in marks} == {"plus", "L", "circle"}
     assert {d.tags["framed"] for d in marks} == {"True", "False"}
+
+
+def test_native_texture_motion_has_exact_truth() -> None:
+    # the photo itself as the 4x scene: unmoved, each output pixel is the mean of 4 x 4
+    # photo pixels; an integer output shift moves the output exactly
+    h, w = tx.native_shape("camera")
+    centre = ((w - 1) / 2, (h - 1) / 2)
+    ref = tx.warp_native("camera", tx.Motion(0.0, 1.0, (0.0, 0.0), centre))
+    photo = tx.photo("camera")[:h * tx.UP, :w * tx.UP].astype(np.float64)
+    binned = photo.reshape(h, tx.UP, w, tx.UP).mean(axis=(1, 3))
+    assert np.abs(ref.astype(np.float64) - binned).max() <= 0.5 + 1e-9
+    moved = tx.warp_native("camera", tx.Motion(0.0, 1.0, (2.0, -1.0), centre))
+    assert np.array_equal(moved[5:-5, 7:-5], ref[6:-4, 5:-7])
