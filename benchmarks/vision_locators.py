@@ -15,6 +15,13 @@ A hit counts as a detection of a die when it lies within 5 px and 3 degrees of i
 reports whole pixels and whole degrees); a hit that detects no die is a false positive.
 Guil is slow (seconds per frame), so it runs on the first ``--guil-frames`` frames of each
 scenario only; its rows say how many.
+
+``--speed`` runs only the speed study instead: the cost per die with 1, 2, 4 and 8 dies on
+the wafer grid, then every LI-GHT suite of the evaluation corpus (``benchmarks.corpus``, both
+renderers, evaluation seeds), each frame ``--repeats`` times with a fixed baseline (Canny and
+two Sobel filters of the same frame) timed after every find, so the figures can be judged on a
+busy machine; ``--quiet-load L`` first waits until the load average is at most L. Writes
+``speed.json``.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -274,6 +282,152 @@ def _format(rows: Sequence[dict[str, float | int | str]]) -> str:
     return "\n".join(lines)
 
 
+# -- speed study: time per suite against a fixed baseline, and the cost per die -------------
+
+SPEED_SUITES = ("clean", "noisy", "occluded", "damaged", "textured", "grid")
+
+
+def baseline_work(image: np.ndarray) -> None:
+    """The fixed reference work timed beside every find: ``cv2.Canny`` and two ``cv2.Sobel``
+    of the same frame (its time tracks how busy the machine is)."""
+    cv2.Canny(image, 50, 150)
+    cv2.Sobel(image, cv2.CV_16S, 1, 0)
+    cv2.Sobel(image, cv2.CV_16S, 0, 1)
+
+
+def _clock(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[Any, float, float]:
+    """(result, wall ms, CPU ms) of one call of ``fn``."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    result = fn(*args, **kwargs)
+    return result, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+
+
+def time_frames(model: LIGHT, frames: Sequence[Frame], repeats: int) -> dict[str, Any]:
+    """Wall and CPU ms per frame, ``repeats`` times each, every find followed by the baseline.
+
+    ``*_first``: the first pass (one find per frame, as a user sees it); ``*_min``: per frame
+    the least of the repeats (the cost with the least interference from other work);
+    ``ratio_*``: per frame, least find CPU time over least baseline CPU time. Detection and
+    errors are scored on the first pass.
+    """
+    row = Row(method="LIGHT", scenario="", frames=len(frames))
+    first, least, base, ratio = [], [], [], []
+    load0 = os.getloadavg()[0]
+    for frame in frames:
+        n = len(frame.truth) + (1 if len(frame.truth) > 1 else 0)
+        runs, refs = [], []
+        for r in range(repeats):
+            hits, wall, cpu = _clock(model.find, frame.image, max_matches=n)
+            runs.append((wall, cpu))
+            refs.append(_clock(baseline_work, frame.image)[1:])
+            if r == 0:
+                _score_frame(row, frame.truth, [(m.x, m.y, m.angle) for m in hits])
+        first.append(runs[0])
+        least.append((min(w for w, _ in runs), min(c for _, c in runs)))
+        base.append((min(w for w, _ in refs), min(c for _, c in refs)))
+        ratio.append(least[-1][1] / max(base[-1][1], 1e-6))
+    f, m, b = np.array(first), np.array(least), np.array(base)
+    out: dict[str, Any] = {"frames": len(frames), "load_before": load0,
+                           "load_after": os.getloadavg()[0]}
+    for name, arr in (("first", f), ("min", m)):
+        out |= {f"wall_median_{name}": float(np.median(arr[:, 0])),
+                f"wall_max_{name}": float(arr[:, 0].max()),
+                f"cpu_median_{name}": float(np.median(arr[:, 1])),
+                f"cpu_max_{name}": float(arr[:, 1].max())}
+    s = row.summary()
+    out |= {"baseline_cpu_median": float(np.median(b[:, 1])),
+            "baseline_wall_median": float(np.median(b[:, 0])),
+            "ratio_median": float(np.median(ratio)), "ratio_max": float(np.max(ratio)),
+            "detected": row.detected, "dies": row.dies, "false_positives": row.false_positives,
+            "pos_mean_px": float(s["pos_mean_px"]), "ang_mean_deg": float(s["ang_mean_deg"])}
+    return out
+
+
+def grid_frames(dies: int, count: int, seed: int = 3) -> list[Frame]:
+    """Own-renderer frames with ``dies`` dies on random cells of the 3x3 wafer grid."""
+    rng = np.random.default_rng(seed + dies)
+    cells = [(150.0 + 250 * i, 150.0 + 250 * j) for j in range(3) for i in range(3)]
+    out = []
+    for _ in range(count):
+        poses = [(cells[c][0] + rng.uniform(-4, 4), cells[c][1] + rng.uniform(-4, 4),
+                  float(rng.uniform(-180, 180))) for c in rng.permutation(9)[:dies]]
+        out.append(Frame(scenes.scene(SHAPE, poses, scenes.die_layers(), rng, blur=0.8,
+                                      noise=2.0), poses))
+    return out
+
+
+def wait_for_quiet(limit: float, max_wait: float, poll: float = 15.0) -> float:
+    """Wait until the 1-minute load average is at most ``limit`` or ``max_wait`` s passed;
+    returns the load average seen last."""
+    deadline = time.monotonic() + max_wait
+    load = os.getloadavg()[0]
+    while load > limit and time.monotonic() < deadline:
+        time.sleep(min(poll, max(deadline - time.monotonic(), 0.0)))
+        load = os.getloadavg()[0]
+    return load
+
+
+def speed(out: Path, repeats: int, per_suite: int) -> dict[str, object]:
+    """Cost per die for 1, 2, 4, 8 dies, then every corpus suite on both renderers
+    (evaluation seeds), each against the baseline in the same run; prints the tables."""
+    from benchmarks import vision_corpus as vc  # the corpus (and its renderers) only here
+    from benchmarks.corpus import EVAL_SEEDS
+    from benchmarks.corpus import scenes as cs
+
+    template = scenes.template(scenes.die_layers())
+    plain = LIGHT.from_template(template)
+    textured = _textured_model(vc, cs)
+    plain.find(grid_frames(1, 1)[0].image)
+    scaling = []
+    print(f"\ncost per die (own renderer, 3x3 grid cells, min of {repeats} per frame):")
+    print("  dies  cpu ms/frame  cpu ms/die  wall ms/frame  x baseline  found  load")
+    for k in (1, 2, 4, 8):
+        r = time_frames(plain, grid_frames(k, 4), repeats)
+        r["dies_per_frame"] = k
+        scaling.append(r)
+        print(f"  {k:4d}  {r['cpu_median_min']:12.1f}  {r['cpu_median_min'] / k:10.2f}  "
+              f"{r['wall_median_min']:13.1f}  {r['ratio_median']:10.1f}  "
+              f"{r['detected']}/{r['dies']}  {r['load_after']:.1f}", flush=True)
+    suites = []
+    print("\nLI-GHT per suite (evaluation seeds): ms median/max, first pass and least of "
+          f"{repeats}; x baseline (CPU, median/max)")
+    print("  renderer suite      wall first   cpu first    wall least   cpu least    "
+          "x base      found  err px/deg     load")
+    for renderer in cs.RENDERERS:
+        for suite in SPEED_SUITES:
+            n = per_suite if suite != "grid" else max(per_suite // 4, 2)
+            frames = [Frame(img, truth) for img, truth in
+                      vc.light_frames(renderer, suite, EVAL_SEEDS[:n])]
+            model = textured if suite == "textured" else plain
+            r = time_frames(model, frames, repeats)
+            r |= {"renderer": renderer, "suite": suite}
+            suites.append(r)
+            print(f"  {renderer:8s} {suite:9s}"
+                  f"  {r['wall_median_first']:5.1f}/{r['wall_max_first']:5.1f}"
+                  f"  {r['cpu_median_first']:5.1f}/{r['cpu_max_first']:5.1f}"
+                  f"  {r['wall_median_min']:5.1f}/{r['wall_max_min']:5.1f}"
+                  f"  {r['cpu_median_min']:5.1f}/{r['cpu_max_min']:5.1f}"
+                  f"  {r['ratio_median']:4.1f}/{r['ratio_max']:4.1f}"
+                  f"  {r['detected']}/{r['dies']} fp {r['false_positives']}"
+                  f"  {r['pos_mean_px']:.4f}/{r['ang_mean_deg']:.4f}"
+                  f"  {r['load_before']:.1f}-{r['load_after']:.1f}", flush=True)
+    result: dict[str, object] = {"scaling": scaling, "suites": suites, "repeats": repeats,
+                                 "cpus": os.cpu_count(), "cv2": cv2.__version__}
+    (out / "speed.json").write_text(json.dumps(result, indent=1))
+    print(f"\nwrote {out / 'speed.json'}")
+    return result
+
+
+def _textured_model(vc: Any, cs: Any) -> LIGHT:
+    """LI-GHT taught on the corpus's textured die (as ``benchmarks.vision_corpus`` does)."""
+    from benchmarks.corpus import library as lib
+
+    tpl = cs.render("second", (220, 220), lib.place(vc.die_design("textured"), 109.5, 109.5,
+                                                     0.0),
+                    scenes.BACKGROUND, cs.Condition(0.8, 0.0), np.random.default_rng(0))
+    return LIGHT.from_template(tpl)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vision_locators",
                                      description=__doc__,
@@ -283,10 +437,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--guil-frames", type=int, default=3,
                         help="frames per scenario for Guil (0 = skip Guil)")
     parser.add_argument("--fig7-frames", type=int, default=5)
+    parser.add_argument("--speed", action="store_true",
+                        help="run only the speed study (cost per die, every corpus suite, "
+                             "against a Canny + Sobel baseline) and write speed.json")
+    parser.add_argument("--repeats", type=int, default=5, help="--speed: finds per frame")
+    parser.add_argument("--per-suite", type=int, default=15,
+                        help="--speed: frames per corpus suite (the grid gets a quarter)")
+    parser.add_argument("--quiet-load", type=float, default=None,
+                        help="--speed: first wait until the 1-minute load average is at "
+                             "most this (up to --max-wait s)")
+    parser.add_argument("--max-wait", type=float, default=600.0)
     args = parser.parse_args(argv)
     if args.frames < 1 or args.guil_frames < 0 or args.fig7_frames < 1:
         parser.error("--frames and --fig7-frames must be >= 1, --guil-frames >= 0")
+    if args.repeats < 1 or args.per_suite < 1 or args.max_wait < 0:
+        parser.error("--repeats and --per-suite must be >= 1, --max-wait >= 0")
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.speed:
+        if args.quiet_load is not None:
+            print(f"load average {wait_for_quiet(args.quiet_load, args.max_wait):.2f} "
+                  f"(waited for <= {args.quiet_load})")
+        speed(args.out, args.repeats, args.per_suite)
+        return 0
 
     template = scenes.template(scenes.die_layers())
     t0 = time.perf_counter()
