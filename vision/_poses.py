@@ -162,10 +162,12 @@ def align_level(
             crop = refine.presmooth(crop, loc.align_smoothing)
             res = _align.align(crop, loc.align_models[0], start, max_iterations=10,
                                tolerance=4e-3, photometric=photo[group], clipped=clipped)
+            # noise from every second pixel's Laplacian, one filter for the whole crop
+            lap = cv2.Laplacian(np.ascontiguousarray(crop[::2, ::2]), cv2.CV_32F, ksize=1)
             for k in group:
-                bx0, by0, bx1, by1 = boxes[k] - np.array([x0, y0, x0, y0])
-                lap = cv2.Laplacian(crop[by0:by1:2, bx0:bx1:2], cv2.CV_32F, ksize=1)
-                noise = 1.4826 * refine.median_abs(lap, max_count=4000) / np.sqrt(20.0)
+                bx0, by0, bx1, by1 = (boxes[k] - np.array([x0, y0, x0, y0]) + 1) // 2
+                noise = (1.4826 * refine.median_abs(lap[by0:by1, bx0:bx1], max_count=4000)
+                         / np.sqrt(20.0))
                 out.limit[k] = max(4.0 * noise, 3.0)
         else:
             res = _align.align(crop, loc.align_models[lv], start, max_iterations=2,
