@@ -224,7 +224,8 @@ class Locator:
     ) -> tuple[edges.EdgePoints, np.ndarray, np.ndarray, np.ndarray]:
         """Edge points, gradients and gradient magnitude of the image at the voting level.
 
-        The number of voting points is bounded whatever the scene: Canny's non-maximum
+        The points are in row-major order (as ``cv2.findNonZero`` lists them; the cap keeps
+        it). The number of voting points is bounded whatever the scene: Canny's non-maximum
         suppression, hysteresis thresholds with a contrast floor relative to the template's
         own median edge strength (``EDGE_FLOOR_HIGH`` / ``EDGE_FLOOR_LOW`` of it, so fine
         texture and anti-aliasing steps weaker than the die's edges do not vote however clean
@@ -278,13 +279,13 @@ class Locator:
         best = np.zeros(len(cands))
         np.maximum.at(best, owner, quick)
         fit = np.flatnonzero(quick >= 0.8 * best[owner])
-        poses, values = refine.eq9_refine(field, lm.rel, lm.unit, np.concatenate(starts)[fit],
-                                          angle_step, self.ignore_polarity,
-                                          climb_above=0.5 * min_score)
+        fitted, values = refine.eq9_refine(field, lm.rel, lm.unit, np.concatenate(starts)[fit],
+                                           angle_step, self.ignore_polarity,
+                                           climb_above=0.5 * min_score)
         coarse: list[tuple[float, np.ndarray, list[float], float]] = []
         for c, cand in enumerate(cands):
             mine = np.flatnonzero(owner[fit] == c)
-            options = sorted(zip(values[mine].tolist(), poses[mine], strict=True),
+            options = sorted(zip(values[mine].tolist(), fitted[mine], strict=True),
                              key=lambda t: -t[0])
             value, pose = options[0]
             if value < 0.6 * min_score:
