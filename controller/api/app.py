@@ -28,6 +28,7 @@ from controller.api import views
 from controller.api.auth import AccessDenied, Role, TokenRoles, check_same_origin
 from controller.api.camera import CAMERAS, CameraFeed
 from controller.api.events import EventBroker
+from controller.api.gem_routes import add_gem_routes
 from controller.api.job_routes import add_job_routes
 from controller.api.models import (
     AckReply,
@@ -77,6 +78,7 @@ class Backend:
     camera_fps: float = 8.0
     bind_host: str | None = None
     jobs: Any | None = None  # the job supervisor: recipe select / start, calibration runs
+    line: dict[str, Any] = field(default_factory=dict)  # line adapters ("secs": GEM switch)
 
     _journal_part: dict[str, Any] | None = field(default=None, init=False, repr=False)
     _dirty: bool = field(default=True, init=False, repr=False)
@@ -344,6 +346,7 @@ def build_app(backend: Backend, broker: EventBroker) -> FastAPI:
         return views.recipes(backend.recipe_folder, current)
 
     add_job_routes(app, backend, viewer=viewer, engineer=engineer, errors=errors)
+    add_gem_routes(app, backend, viewer=viewer, operator=operator, errors=errors)
 
     # ---- cameras -------------------------------------------------------------------------
     def feed() -> CameraFeed:

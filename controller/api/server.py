@@ -69,7 +69,9 @@ class ControlApi:
     last. ``job``, ``calibration``, ``camera``, ``recipe_folder``, ``time_scale`` and
     ``place_tolerance`` (mm, deg) feed the HMI's views (:meth:`show_job` points them at a
     new job). ``jobs``: the station's job supervisor (recipe select / start, calibration
-    runs: :mod:`controller.api.job_routes`). ``body_limit`` bytes, ``read_timeout_s`` s.
+    runs: :mod:`controller.api.job_routes`); ``line``: the line adapters it reaches (filled
+    as they start; ``"secs"``: the GEM control switch, :mod:`controller.api.gem_routes`).
+    ``body_limit`` bytes, ``read_timeout_s`` s.
     """
 
     def __init__(
@@ -94,6 +96,7 @@ class ControlApi:
         read_timeout_s: float = 5.0,
         camera_fps: float = 8.0,
         jobs: Any | None = None,
+        line: dict[str, Any] | None = None,
     ) -> None:
         roles = TokenRoles(token, operator_token, engineer_token)
         check_bind(host, roles)
@@ -115,7 +118,8 @@ class ControlApi:
         self.backend = Backend(
             access=station, roles=roles, extra_status=extra, job=job, calibration=calibration,
             camera=camera, recipe_folder=recipe_folder, time_scale=time_scale,
-            place_tolerance=place_tolerance, camera_fps=camera_fps, bind_host=host, jobs=jobs)
+            place_tolerance=place_tolerance, camera_fps=camera_fps, bind_host=host, jobs=jobs,
+            line=line if line is not None else {})
         self._host, self._port = host, port
         self._body_limit, self._read_timeout = int(body_limit), float(read_timeout_s)
         self._broker: EventBroker | None = None

@@ -133,6 +133,7 @@ class StationSession:
         self.access: StationAccess | None = None
         self.api: ControlApi | None = None
         self.on_trip: Callable[[Trip], None] = lambda trip: self.say(trip.message)
+        self.line: dict[str, Any] = {}  # line adapters the API reaches ("secs")
         self._closed = False
 
     def open_journal(self) -> Journal:
@@ -167,7 +168,8 @@ class StationSession:
         from controller.line.adapters import start_adapters
 
         try:
-            self._closers.extend(start_adapters(config, access, self.say, jobs=jobs))
+            self._closers.extend(start_adapters(config, access, self.say, jobs=jobs,
+                                                 handles=self.line))
         except (ValueError, RuntimeError) as exc:  # a line adapter that cannot serve
             raise JobStartError(f"line adapters: {exc}") from exc
         if progress:
@@ -186,7 +188,7 @@ class StationSession:
             recipe_folder=api.recipe_folder, time_scale=self.time_scale,
             place_tolerance=(cyc.place_tolerance_mm, cyc.place_tolerance_deg),
             body_limit=api.body_limit_bytes, read_timeout_s=api.read_timeout_s,
-            camera_fps=api.camera_fps, jobs=jobs)
+            camera_fps=api.camera_fps, jobs=jobs, line=self.line)
         try:
             server.start()
         except OSError as exc:

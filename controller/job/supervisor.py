@@ -317,6 +317,9 @@ class JobSupervisor:
         return result
 
     def _replacement(self) -> str | None:
+        """Why a job waiting in a wait state ends there: another job, or the station closes."""
+        if self._closing.is_set():
+            return "the station closes"
         pending = self._pending
         if pending is None:
             return None

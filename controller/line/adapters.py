@@ -19,10 +19,12 @@ __all__ = ["start_adapters"]
 
 
 def start_adapters(config: StationConfig, access: StationAccess,
-                   say: Callable[[str], None], *, jobs: Any = None) -> list[Callable[[], None]]:
+                   say: Callable[[str], None], *, jobs: Any = None,
+                   handles: dict[str, Any] | None = None) -> list[Callable[[], None]]:
     """Start every enabled adapter of ``config`` (``[opcua]``, ``[secs]``, ``[mqtt]``) on
     ``access``; ``say`` prints their endpoints; ``jobs`` (the station's
-    :class:`controller.job.supervisor.JobSupervisor`) lets SECS/GEM PP-SELECT load a recipe.
+    :class:`controller.job.supervisor.JobSupervisor`) lets SECS/GEM PP-SELECT load a recipe;
+    ``handles`` gets the adapters the API reaches (``"secs"``: the GEM equipment).
     Returns their closers, in start order. If one fails to start, the ones already started
     are closed before the error propagates."""
     closers: list[Callable[[], None]] = []
@@ -36,7 +38,8 @@ def start_adapters(config: StationConfig, access: StationAccess,
         if config.secs.enabled:
             from controller.line.secs import start_secs
 
-            closers.append(start_secs(config.secs, access, say, base=base, jobs=jobs))
+            closers.append(start_secs(config.secs, access, say, base=base, jobs=jobs,
+                                      handles=handles))
         if config.mqtt.enabled:
             from controller.line.mqtt import start_mqtt
 

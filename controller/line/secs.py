@@ -4,8 +4,9 @@
 and returns the closer. :class:`SecsEquipment` is a ``secsgem`` GEM equipment handler with:
 
 - communication state (S1F13/F14, both directions) and control state (S1F15/F17 offline /
-  online; ONLINE LOCAL / REMOTE, :meth:`SecsEquipment.control_switch_online_local` /
-  ``..._remote`` for the operator), with collection events 1 (offline), 2 (local), 3 (remote);
+  online; ONLINE LOCAL / REMOTE, :meth:`SecsEquipment.switch_control` for the operator, also
+  from the HMI through ``POST /gem/control``), with collection events 1 (offline), 2 (local),
+  3 (remote);
 - S1F1/F2 (MDLN, SOFTREV), S1F3/F4 and S1F11/F12 status variables (:class:`.secs_model.SV`),
   S2F13/F15 and S2F29 equipment constants (1 EstablishCommunicationsTimeout, 2 TimeFormat);
 - S2F41/F42 remote commands through ``StationAccess.command`` with the HCACK of
@@ -172,6 +173,32 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         # state stays COMMUNICATING after a host leaves and the next host cannot select
         self.protocol.events.disconnected += self._on_hsms_disconnected
         self.protocol.events.connected += self._on_hsms_connected
+
+    # ---- the operator's control switch (E30: at the equipment) ----------------------------
+    def gem_status(self) -> dict[str, str]:
+        """The communication and control states by name (e.g. ``ONLINE_REMOTE``)."""
+        return {"communication": self._communication_state.current.name,
+                "control": self._control_state.current.name}
+
+    def switch_control(self, mode: str) -> str:
+        """The operator's ONLINE LOCAL / REMOTE switch (``mode`` "local" | "remote"); the
+        control state after it. :class:`CommandRefused` naming the state when the equipment
+        is not ONLINE (the host goes online first, S1F17); ValueError for another mode."""
+        want = {"local": ControlState.ONLINE_LOCAL, "remote": ControlState.ONLINE_REMOTE}
+        if mode not in want:
+            raise ValueError(f"mode: 'local' or 'remote', got {mode!r}")
+        current = self._control_state.current
+        if current == want[mode]:
+            return current.name
+        if current not in (ControlState.ONLINE_LOCAL, ControlState.ONLINE_REMOTE):
+            raise CommandRefused(None, None, f"GEM control switch to {mode.upper()} refused "
+                                 f"in control state {current.name}: the equipment is not "
+                                 "ONLINE (the host goes online first, S1F17)")
+        if mode == "local":
+            self.control_switch_online_local()
+        else:
+            self.control_switch_online_remote()
+        return str(self._control_state.current.name)
 
     # ---- model ---------------------------------------------------------------------------
     def _define(self) -> None:
@@ -489,12 +516,16 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
 
 
 def start_secs(config: SecsConfig, access: StationAccess, say: Callable[[str], None], *,
-               base: Path | None = None, jobs: Any = None) -> Callable[[], None]:
+               base: Path | None = None, jobs: Any = None,
+               handles: dict[str, Any] | None = None) -> Callable[[], None]:
     """Start the GEM equipment of ``config`` on ``access`` (``jobs``: the job supervisor
-    PP-SELECT loads recipes through); ``say`` prints the endpoint. Returns the closer;
+    PP-SELECT loads recipes through); ``say`` prints the endpoint; ``handles["secs"]`` is
+    set to the equipment (the API's control switch uses it). Returns the closer;
     SecsStartError when it cannot listen."""
     equipment = SecsEquipment(config, access, base=base, jobs=jobs)
     host, port = equipment.start()
+    if handles is not None:
+        handles["secs"] = equipment
     say(f"SECS/GEM equipment (HSMS passive) on {host}:{port}, device id {config.device_id}, "
         f"MDLN {config.mdln}")
     if host not in ("127.0.0.1", "localhost", "::1"):

@@ -22,17 +22,21 @@ machine, no job):
   HCACK 2 with the reason;
 - S2F13 / S2F15 / S2F29: equipment constants read, set, range-checked (EAC 3), named;
 - S1F11 names the status variables; S5F5 lists every alarm; S5F3 disables one;
-- in ONLINE LOCAL or offline, remote commands get HCACK 2; the operator switch to REMOTE
-  reports ControlStateRemote and lets them through.
+- in ONLINE LOCAL or offline, remote commands get HCACK 2; the operator's switch to REMOTE,
+  made in the HMI's API (``POST /gem/control``), reports ControlStateRemote and lets them
+  through; offline the switch is refused (409, "not ONLINE").
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import socket
 import threading
 import time
+import urllib.error
+import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -43,6 +47,7 @@ import secsgem.gem
 import secsgem.hsms
 import secsgem.secs
 
+from controller.api import ControlApi
 from controller.job.run import run_job
 from controller.line.secs import (
     SecsEquipment,
@@ -399,6 +404,17 @@ def test_a_taken_port_is_a_clear_error(tmp_path: Path) -> None:
         access.close()
 
 
+def _post(url: str, body: dict[str, Any]) -> tuple[int, dict[str, Any]]:
+    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as resp:
+            return resp.status, json.loads(resp.read())
+    except urllib.error.HTTPError as exc:
+        with contextlib.closing(exc):
+            return exc.code, json.loads(exc.read())
+
+
 def test_local_control_refuses_remote_commands(tmp_path: Path) -> None:
     port = free_port()
     machine = StateMachine()
@@ -421,13 +437,20 @@ def test_local_control_refuses_remote_commands(tmp_path: Path) -> None:
         assert client.h.send_remote_command("RESET", []).HCACK.get() == 2  # local
         seen("terminal reason", lambda: [t for t in client.terminal
                                           if "not ONLINE REMOTE" in t])
-        equipment.control_switch_online_remote()  # the operator hands control to the host
+        # the operator hands control to the host, in the HMI's API (operator role)
+        with ControlApi(access, port=0, line={"secs": equipment}) as api:
+            code, doc = _post(api.url + "/gem/control", {"mode": "remote"})
+            assert (code, doc["control"]) == (200, "ONLINE_REMOTE"), doc
+            assert _post(api.url + "/gem/control", {"mode": "nearby"})[0] == 400
         seen("ControlStateRemote event", lambda: [e for e in client.events if e[0] == 3])
         assert next(e for e in client.events if e[0] == 3)[1] == [5]
         assert client.h.send_remote_command("RESET", []).HCACK.get() == 0
         assert machine.state.value == "Resetting"
         assert client.h.go_offline() == 0
         assert client.h.send_remote_command("STOP", []).HCACK.get() == 2  # host offline
+        with ControlApi(access, port=0, line={"secs": equipment}) as api:
+            code, doc = _post(api.url + "/gem/control", {"mode": "local"})
+            assert code == 409 and "not ONLINE" in doc["error"], doc
     finally:
         stop_secsgem_threads(client.h)
         equipment.close()

@@ -7,8 +7,8 @@ driven through its public interfaces: the control API with role tokens, and a se
 - a calibration run from the API (202) in Complete, with Reset refused while it runs; its
   result (new creation time, residuals) is shown by ``GET /calibration``;
 - the host's PP-SELECT of recipe B in Complete: HCACK 0; START: HCACK 0, B runs; while it
-  runs a PP-SELECT (HCACK 2) and an API select (409) are refused with the reason; JobStarted
-  and JobComplete name B; the journal holds both jobs complete.
+  runs a PP-SELECT (HCACK 2) is refused; JobStarted and JobComplete name B, JobComplete with
+  B's own placed count; the journal holds both jobs complete.
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import pytest
 
 from controller.job.run import serve_station
 from controller.line.secs import stop_secsgem_threads
@@ -91,6 +93,7 @@ def until(what: str, probe: Callable[[], Any], ok: Callable[[Any], bool],
                          + " | ".join(lines[-10:]))
 
 
+@pytest.mark.timeout(420)  # two jobs and a calibration; about 2 min on a quiet machine
 def test_jobs_one_after_another_from_the_api_and_the_host(tmp_path: Path) -> None:
     calibration_for(1, tmp_path)
     folder = recipes(tmp_path / "recipes")
@@ -183,8 +186,8 @@ def _drive(api: Api, host: Host, lines: list[str]) -> None:
     h = host.handler
     h.enable()
     assert h.waitfor_communicating(40)
-    for ceid in (CE.JOB_STARTED, CE.JOB_COMPLETE):
-        h.subscribe_collection_event(ceid, [DV.JOB_ID])
+    h.subscribe_collection_event(CE.JOB_STARTED, [DV.JOB_ID])
+    h.subscribe_collection_event(CE.JOB_COMPLETE, [DV.JOB_ID, DV.UNITS_PLACED])
     assert h.go_online() == 0
     until("online remote", lambda: host.sv(1002), lambda v: v == 5, lines, 20)
     assert host.rcmd("PP-SELECT", [("PPID", "missing")]) == 3
@@ -195,7 +198,8 @@ def _drive(api: Api, host: Host, lines: list[str]) -> None:
     assert host.rcmd("PP-SELECT", [("PPID", "a")]) == 2
     until("JobComplete for B", lambda: host.of(CE.JOB_COMPLETE), bool, lines)
     assert [e[DV.JOB_ID] for e in host.of(CE.JOB_STARTED)] == ["h3-b"]
-    assert [e[DV.JOB_ID] for e in host.of(CE.JOB_COMPLETE)] == ["h3-b"]
+    assert [(e[DV.JOB_ID], e[DV.UNITS_PLACED]) for e in host.of(CE.JOB_COMPLETE)] == [
+        ("h3-b", 2)]  # B's own units, not A's too
     doc = status()
     assert doc["state"] == "Complete" and doc["job"]["job_id"] == "h3-b"
     assert doc["counters"]["placed"] == 2

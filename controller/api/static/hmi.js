@@ -73,7 +73,7 @@ function showTab() {
   refreshPage(name);
 }
 function refreshPage(name) {
-  ({ alarms: loadAlarms, production: loadProduction, maps: loadMaps, quality: loadQuality,
+  ({ station: loadGem, alarms: loadAlarms, production: loadProduction, maps: loadMaps, quality: loadQuality,
      job: loadJob })[name]?.();
 }
 
@@ -160,6 +160,20 @@ async function setMode() {
   if (r.status === 200) say(`mode ${r.doc.mode}`, true);
   else say(`mode refused: ${r.doc ? r.doc.error : r.status}`);
   loadStatus();
+}
+
+async function loadGem() {
+  const r = await api("/gem");
+  const on = r.status === 200;
+  $("gem-state").textContent = on ? `${r.doc.control} (${r.doc.communication})` : (r.doc ? r.doc.error : "no SECS/GEM");
+  $("gem-local").disabled = !on || r.doc.control !== "ONLINE_REMOTE";
+  $("gem-remote").disabled = !on || r.doc.control !== "ONLINE_LOCAL";
+}
+async function gemSwitch(mode) {
+  const r = await post("/gem/control", { mode });
+  if (r.status === 200) say(`GEM control ${r.doc.control}`, true);
+  else say(`GEM switch refused: ${r.doc ? r.doc.error : r.status}`);
+  loadGem();
 }
 
 // ---- live events (SSE over fetch, so the token can go in a header) ---------------------------
@@ -471,6 +485,8 @@ function init() {
   const lamps = $("lamps");
   for (const [key, label] of LAMPS) { const l = el("span", { class: "lamp", "data-lamp": key }); l.append(el("i"), document.createTextNode(label)); lamps.append(l); }
   $("mode-set").onclick = setMode;
+  $("gem-local").onclick = () => gemSwitch("local");
+  $("gem-remote").onclick = () => gemSwitch("remote");
   $("job-start").onclick = () => jobAction("/job/start", {}, "start");
   $("calibrate").onclick = () => jobAction("/calibration/run", {}, "calibration");
   $("token").value = "";
