@@ -1,7 +1,9 @@
 """The GEM control state switch at the equipment (SEMI E30: the operator switches ONLINE LOCAL
-/ REMOTE), for the HMI. Needs the SECS/GEM equipment (``[secs] enabled``); 404 without it.
+/ REMOTE), for the HMI. The switch needs the SECS/GEM equipment (``[secs] enabled``); 404
+without it.
 
-- ``GET /gem`` (viewer): ``{"communication": "COMMUNICATING", "control": "ONLINE_REMOTE"}``;
+- ``GET /gem`` (viewer): ``{"enabled": true, "communication": "COMMUNICATING", "control":
+  "ONLINE_REMOTE"}`` (``enabled`` false and the states null without the equipment);
 - ``POST /gem/control`` ``{"mode": "local" | "remote"}`` (operator): the switch; 409 with the
   reason when the equipment is not ONLINE (the host goes online first).
 """
@@ -31,8 +33,9 @@ class GemReply(BaseModel):
     """The GEM communication and control states (secsgem names)."""
 
     ok: bool = True
-    communication: str
-    control: str
+    enabled: bool = True
+    communication: str | None
+    control: str | None
 
 
 def add_gem_routes(app: FastAPI, backend: Any, *, viewer: Any, operator: Any,
@@ -49,6 +52,8 @@ def add_gem_routes(app: FastAPI, backend: Any, *, viewer: Any, operator: Any,
     @app.get("/gem", response_model=GemReply, responses=errors)
     def gem(_: Any = viewer) -> GemReply:
         """The GEM communication and control states."""
+        if backend.line.get("secs") is None:
+            return GemReply(enabled=False, communication=None, control=None)
         return GemReply(**equipment().gem_status())
 
     @app.post("/gem/control", response_model=GemReply, responses=errors)

@@ -36,6 +36,7 @@ pytestmark = pytest.mark.skipif(browser_missing() is not None,
                                 reason=browser_missing() or "")
 
 
+@pytest.mark.timeout(420)  # the demo job, then the recipe's; about 75 s on a quiet machine
 def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
     from selenium.webdriver.common.by import By
 

@@ -164,8 +164,9 @@ async function setMode() {
 
 async function loadGem() {
   const r = await api("/gem");
-  const on = r.status === 200;
-  $("gem-state").textContent = on ? `${r.doc.control} (${r.doc.communication})` : (r.doc ? r.doc.error : "no SECS/GEM");
+  const on = r.status === 200 && r.doc.enabled;
+  $("gem-state").textContent = on ? `${r.doc.control} (${r.doc.communication})` :
+    r.status === 200 ? "no SECS/GEM equipment on this station" : (r.doc ? r.doc.error : String(r.status));
   $("gem-local").disabled = !on || r.doc.control !== "ONLINE_REMOTE";
   $("gem-remote").disabled = !on || r.doc.control !== "ONLINE_LOCAL";
 }
