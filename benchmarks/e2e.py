@@ -72,7 +72,9 @@ acknowledges and goes on; each one's reason is in ``fault_holds_acknowledged``).
 10 um; a machine calibrated cold drifts past it while it is calibrated, the more so at a
 time scale where the calibration's software time is machine time too; the drift checks, the
 first one before the first unit, correct what it lets pass). ``--warmup-s`` idles the homed
-station before calibrating.
+station before calibrating. ``--fault CLASS=RULE`` lays a ``[faults]`` entry over
+station.toml's (e.g. ``communication=retry 5 then hold`` with ``--acknowledge``: on a loaded
+machine a CANopen SDO reply can miss its 0.3 s timeout, and the default aborts the job).
 
 ``--nominal`` adds a run with design values instead of a calibration. Output:
 ``<out>/e2e.json`` and PNG plots (``error_scatter.png``, ``error_hist.png``).
@@ -329,13 +331,15 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
              out: Path, profile: str = "realistic", wafers: int = 2,
              compensation: dict[str, Any] | None = None, idle_every: int = 0,
              idle_s: float = 0.0, warmup_s: float = 0.0, demo_job: bool = False,
-             start_drift_mm: float | None = None, acknowledge: int = 0) -> dict[str, Any]:
+             start_drift_mm: float | None = None, acknowledge: int = 0,
+             faults: dict[str, str] | None = None) -> dict[str, Any]:
     """One sim, (calibration), one job (with supply waits every ``idle_every`` units of
     ``idle_s`` machine s when both are set; ``warmup_s`` machine s of idling after homing,
     before the calibration; ``demo_job``: the packaged job of ``chipcell demo`` for ``units``
     dies on the profile's own wafers and strips; ``start_drift_mm``: ``[calibration]
     drift_tolerance_mm`` of the check at Starting, default station.toml's; ``acknowledge``:
-    fault Holds a :class:`FaultAcknowledger` Unholds); the per-unit data and the report."""
+    fault Holds a :class:`FaultAcknowledger` Unholds; ``faults``: ``[faults]`` entries laid
+    over station.toml's); the per-unit data and the report."""
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
@@ -362,6 +366,12 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         drivers = sim_drivers(sim.ready)
         cfg = dataclasses.replace(cfg, drivers=drivers, compensation=cfg.compensation.model_copy(
             update=dict(compensation or {})))
+        if faults:
+            from controller.config import default_station_text
+            from controller.fault_policy import FaultPolicy
+
+            table = dict(tomllib.loads(default_station_text()).get("faults", {}))
+            cfg = dataclasses.replace(cfg, faults=FaultPolicy.from_mapping({**table, **faults}))
         if start_drift_mm is not None:
             cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(
                 cfg.calibration, drift_tolerance_mm=start_drift_mm))
@@ -645,6 +655,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--acknowledge", type=int, default=0,
                         help="fault Holds a benchmark operator Unholds after 1 s (default 0: "
                         "the first fault Hold ends the row after 60 s)")
+    parser.add_argument("--fault", action="append", default=[], metavar="CLASS=RULE",
+                        help="a [faults] entry laid over station.toml's, e.g. "
+                        "'communication=retry 5 then hold' (repeatable)")
     parser.add_argument("--idle-s", type=float, default=900.0,
                         help="machine seconds of each supply wait (default 900)")
     parser.add_argument("--profiles", nargs="+", default=["realistic"],
@@ -672,6 +685,19 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--idle-every must be >= 0 and --idle-s > 0")
     if args.warmup_s < 0:
         parser.error("--warmup-s must be >= 0")
+    faults: dict[str, str] = {}
+    for entry in args.fault:
+        name, sep, rule = entry.partition("=")
+        if not sep or not name.strip() or not rule.strip():
+            parser.error(f"--fault must be CLASS=RULE, got {entry!r}")
+        faults[name.strip()] = rule.strip()
+    if faults:
+        from controller.fault_policy import FaultPolicy, FaultPolicyError
+
+        try:
+            FaultPolicy.from_mapping(faults)
+        except FaultPolicyError as exc:
+            parser.error(f"--fault: {exc}")
     if args.acknowledge < 0:
         parser.error("--acknowledge must be >= 0")
     if args.start_drift_mm is not None and not 0 < args.start_drift_mm <= 1:
@@ -690,7 +716,7 @@ def main(argv: list[str] | None = None) -> int:
             run = run_once(slug, row["nominal"], units, args.seed, args.time_scale, out,
                            row["profile"], wafers, row["compensation"], idle_every,
                            args.idle_s, args.warmup_s, args.demo_job, args.start_drift_mm,
-                           args.acknowledge)
+                           args.acknowledge, faults)
         except Exception as exc:  # one failed run must not lose the others
             print(f"e2e: {row['label']} failed: {exc!r}", file=sys.stderr)
             failed.append({"label": row["label"], "error": repr(exc)})
@@ -702,7 +728,7 @@ def main(argv: list[str] | None = None) -> int:
                "time_scale": args.time_scale,
                "supply_waits": {"every_units": idle_every, "idle_machine_s": args.idle_s},
                "warmup_machine_s": args.warmup_s, "start_drift_mm": args.start_drift_mm,
-               "acknowledge_fault_holds": args.acknowledge,
+               "acknowledge_fault_holds": args.acknowledge, "faults": faults,
                "spec": {"xy_um": SPEC_UM, "theta_deg": SPEC_DEG},
                "target": {"xy_um": 5.0, "theta_deg": 0.05},
                "runs": runs, "failed_runs": failed, "plots": [str(p) for p in plots]}
