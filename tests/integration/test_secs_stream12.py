@@ -38,7 +38,13 @@ from controller.line.secs_maps_link import (
     MapTransferTimeoutError,
 )
 
-T3_S = 5.0
+#: short T3 and comm delay on both sides: secsgem drops an S1F13 that arrives before its own
+#: select is processed and retries only after T3 + the comm delay (the link does not use T3)
+T3_S = 2.0
+COMM_DELAY_S = 1
+#: the host's connect retry (T5, 10 s by default): its first connect may come before the
+#: equipment's listening thread is up
+T5_S = 0.2
 CONNECT_S = 30.0
 TABLE = {"01": BinClass.GOOD, "02": BinClass.GOOD, "0B": BinClass.BAD, "FF": BinClass.SKIP}
 
@@ -102,7 +108,8 @@ class MapHost:
     def __init__(self, port: int, stream12: bool = True) -> None:
         settings = secsgem.hsms.HsmsSettings(
             address="127.0.0.1", port=port, connect_mode=secsgem.hsms.HsmsConnectMode.ACTIVE,
-            device_type=secsgem.common.DeviceType.HOST, t3=T3_S)
+            device_type=secsgem.common.DeviceType.HOST, t3=T3_S, t5=T5_S,
+            establish_communication_timeout=COMM_DELAY_S)
         self.h = secsgem.gem.GemHostHandler(settings)
         self.h.protocol.events.connected += lambda _d: tcp_nodelay(self.h)
         self.maps: dict[str, DieMap] = {}
@@ -173,6 +180,23 @@ def wait_until(what: str, probe: Callable[[], Any], timeout: float = CONNECT_S) 
     pytest.fail(f"{what}: not seen after {timeout} s")
 
 
+def connect_before_dispatch(handler: secsgem.gem.GemEquipmentHandler) -> None:
+    """Work around a secsgem 0.3.0 race on the passive side (before ``enable``):
+    ``HsmsProtocol._on_connected`` starts the dispatcher thread before it moves the connection
+    state to CONNECTED, so a select.req dispatched in between is answered but its state change
+    fails (``select`` from NOT_CONNECTED) and the connection never selects (5 of 150
+    connections here). This sets the state first (a passive side sends nothing on connect)."""
+    protocol: Any = handler.protocol
+
+    def on_connected(_data: Any) -> None:
+        protocol._connected = True
+        protocol._connection_state.connect()
+        protocol._thread.start()
+        protocol.events.fire("connected", {"connection": protocol})
+
+    protocol._on_connected = on_connected  # read when the connection is made, at enable()
+
+
 Pair = tuple[HostMapLink, MapHost, secsgem.gem.GemEquipmentHandler]
 
 
@@ -185,9 +209,11 @@ def _pair(stream12: bool) -> Generator[Pair, None, None]:
     port = free_port()
     settings = secsgem.hsms.HsmsSettings(
         address="127.0.0.1", port=port, connect_mode=secsgem.hsms.HsmsConnectMode.PASSIVE,
-        device_type=secsgem.common.DeviceType.EQUIPMENT, t3=T3_S)
+        device_type=secsgem.common.DeviceType.EQUIPMENT, t3=T3_S,
+        establish_communication_timeout=COMM_DELAY_S)
     equipment = secsgem.gem.GemEquipmentHandler(settings)
     equipment.protocol.events.connected += lambda _d: tcp_nodelay(equipment)
+    connect_before_dispatch(equipment)
     link = HostMapLink(equipment, TABLE)
     host = MapHost(port, stream12=stream12)
     equipment.enable()
@@ -295,8 +321,12 @@ def test_a_silent_host_times_out_within_the_timeout(pair: Any, tmp_path: Path) -
             call()
         elapsed = time.monotonic() - start
         assert isinstance(info.value, TimeoutError) and isinstance(info.value, MapTransferError)
-        assert 0.75 <= elapsed < 0.8 + 1.0, elapsed  # not T3 (5 s)
+        assert 0.75 <= elapsed < 0.8 + 1.0, elapsed  # the deadline, not T3
         assert "no reply before the deadline" in str(info.value)
+    start = time.monotonic()  # a deadline beyond T3 is waited for in full
+    with pytest.raises(MapTransferTimeoutError):
+        link.request("W1", timeout_s=T3_S + 1.0)
+    assert time.monotonic() - start >= T3_S + 0.95
     host.mode = "answer"  # the link works again afterwards
     assert link.request("W1", timeout_s=10).rows == 3
 
