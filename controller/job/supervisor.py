@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import logging
 import math
 import threading
@@ -88,7 +89,9 @@ class _SupervisedService(StateService):
     """The state service of a supervised job: its wait in Stopped, Idle or Aborted ends
     (:class:`JobReplacedError`) when another job is waiting to be loaded."""
 
-    replacement: Callable[[], str | None] = staticmethod(lambda: None)
+    def __init__(self, *args: Any, replacement: Callable[[], str | None], **kw: Any) -> None:
+        super().__init__(*args, **kw)
+        self.replacement = replacement
 
     def wait_change(self, state: State, timeout: float) -> None:
         if state in _WAITS:
@@ -359,8 +362,7 @@ class JobSupervisor:
             settings=cycle_settings(config, job, session.time_scale),
             observer=JournalObserver(journal, list(self.observers)), say=session.say,
             measure_on_nozzle=bool(self.measure_on_nozzle), time_scale=session.time_scale)
-        service = _SupervisedService
-        service.replacement = staticmethod(self._replacement)
+        service = functools.partial(_SupervisedService, replacement=self._replacement)
         runner = JobRunner(ctx, auto_start=auto_start,
                            operator_timeout_s=self.operator_timeout_s, service_factory=service)
         runner.faults.interlocks = session.interlocks
