@@ -20,11 +20,19 @@ and returns the closer. :class:`SecsEquipment` is a ``secsgem`` GEM equipment ha
   it; 3 for an unknown or invalid PPID), and START runs it (in Stopped or Complete: Reset,
   then Start once Idle);
 - S7F19 process program list, S7F3 (download to the equipment: checked by the recipe parser
-  :func:`controller.job.recipe.parse_job` before it is stored) and S7F5 (upload to the host).
+  :func:`controller.job.recipe.parse_job` before it is stored) and S7F5 (upload to the host);
+- stream 12 wafer maps (:mod:`.secs_map_worker`): with ``map_upload`` each wafer's output map
+  goes to the host after the wafer; with ``map_request`` PP-SELECT of a recipe naming maps
+  first fetches them from the host and writes them where the recipe names them, and the
+  S2F42 is sent once they are in and the recipe is selected (HCACK 3 for a map the host
+  refuses or sends unusable, 2 when it does not answer within ``map_timeout_s``; nothing
+  changed then). The reply is sent later from the map thread (secsgem sends no reply for a
+  callback returning None; ``send_response`` answers the S2F41's system bytes).
 
 Threads: station events (``StationAccess.subscribe``) go into a queue; one sender thread
 turns them into S6F11 / S5F1 in event order and waits for each reply (T3). Messages from
-the host are handled in secsgem's dispatcher thread. Nothing is spooled while the host is
+the host are handled in secsgem's dispatcher thread; stream 12 transfers run on the map
+thread. Nothing is spooled while the host is
 away: events while not communicating or offline are dropped (GEM spooling is not offered).
 """
 
@@ -55,6 +63,9 @@ from controller.job.recipe import RecipeError, parse_job
 from controller.line.opcua_model import STATE_NUMBERS, counts_of
 from controller.line.secs_alarms import ALARMS, ALTX_MAX, AlarmChange, AlarmTracker
 from controller.line.secs_config import SecsConfig
+from controller.line.secs_hsms import connect_before_dispatch
+from controller.line.secs_map_files import map_targets
+from controller.line.secs_map_worker import MapWorker
 from controller.line.secs_model import (
     CE,
     DV,
@@ -81,6 +92,7 @@ _PPID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,79}")
 #: ACKC7 for a process program the parser refuses (E5: permission not granted).
 _ACKC7_REFUSED = 1
 _STOP = object()
+_DEFERRED = object()  # PP-SELECT answered later, from the map thread
 
 
 class SecsStartError(RuntimeError):
@@ -169,6 +181,10 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         self._unsubscribe: Callable[[], None] | None = None
         self._dataid = 0
         self._define()
+        self._maps = (MapWorker(self, config.map_timeout_s, online=self._online,
+                                terminal=lambda text: self._outbox.put(
+                                    lambda: self._terminal(text)))
+                      if config.map_upload or config.map_request else None)
         # secsgem 0.3.0 never calls on_connection_closed: without this, the communication
         # state stays COMMUNICATING after a host leaves and the next host cannot select
         self.protocol.events.disconnected += self._on_hsms_disconnected
@@ -254,7 +270,10 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         self._sender = threading.Thread(target=self._send_loop, name="secs-sender",
                                         daemon=True)
         self._sender.start()
+        if self._maps is not None:
+            self._maps.start()
         self._unsubscribe = self.access.subscribe(self._on_station_event)
+        connect_before_dispatch(self)
         self.enable()
         return self.config.host, self.config.port
 
@@ -263,6 +282,9 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
+        if self._maps is not None:
+            self._maps.close()
+            self._maps = None
         if self._sender is not None:
             self._outbox.put(_STOP)
             stop_secsgem_threads(self)  # what is still queued is dropped: not communicating
@@ -313,6 +335,11 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         if event.kind == "event" and event.data.get("kind") == "job_loaded":
             recipe = str((event.data.get("data") or {}).get("recipe") or "")
             self.selected_ppid = Path(recipe).stem if recipe else ""
+        if (event.kind == "event" and event.data.get("kind") == "wafer_exported"
+                and self._maps is not None and self.config.map_upload):
+            path = (event.data.get("data") or {}).get("map")
+            if path:
+                self._maps.upload_export(str(event.data.get("ref") or ""), str(path))
         for change in self._tracker.apply(event.kind, event.data, event.time):
             self._send_alarm(change)
         for out in self._mapper.apply(event.kind, event.data):
@@ -401,7 +428,11 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         remote = self._control_state.current == ControlState.ONLINE_REMOTE
         plan = plan_command(rcmd, params, state, remote, frozenset(machine.legal_commands()))
         hcack, reason = plan.hcack, plan.reason
-        if rcmd == "START" and remote and not params and self.jobs is not None \
+        busy = self._maps.selecting if self._maps is not None else ""
+        if busy and hcack == HCACK.OK and rcmd in ("START", PP_SELECT):
+            hcack, reason = HCACK.CANNOT_PERFORM_NOW, (
+                f"{rcmd}: PP-SELECT {busy} is fetching its wafer maps from the host")
+        elif rcmd == "START" and remote and not params and self.jobs is not None \
                 and self.jobs.selectable and state in (State.STOPPED, State.COMPLETE):
             try:  # the selected job: Reset, then Start once Idle
                 new = self.jobs.start("secs")
@@ -409,19 +440,55 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
             except CommandRefused as exc:
                 hcack, reason = HCACK.CANNOT_PERFORM_NOW, f"START: {exc}"
         elif plan.hcack == HCACK.OK and rcmd == PP_SELECT:
-            hcack, reason = self._pp_select(str(params["PPID"]), state)
+            ppid = str(params["PPID"])
+            early = self._maps_first(ppid, message.header.system)
+            if early is _DEFERRED:
+                return None  # answered by the map thread (send_response)
+            hcack, reason = early if isinstance(early, tuple) else self._pp_select(ppid, state)
         elif plan.command is not None:
             try:
                 new = self.access.command(plan.command, "secs")
                 reason = f"{rcmd}: {plan.command.value} accepted, state {new.value}"
             except CommandRefused as exc:  # an interlock guard, or the state moved on
                 hcack, reason = HCACK.CANNOT_PERFORM_NOW, str(exc)
+        return self._s2f42(rcmd, params, hcack, reason)
+
+    def _s2f42(self, rcmd: str, params: Mapping[str, Any], hcack: int, reason: str) -> Any:
+        """The S2F42 of a command; a refusal's reason also goes to the host's terminal."""
         log.info("secs: S2F41 %s -> HCACK %s %s", rcmd, hcack, reason)
         if hcack != HCACK.OK and reason:
             self._outbox.put(lambda: self._terminal(reason))
         cpack = [{"CPNAME": "PPID", "CPACK": 2}] if (
             rcmd == PP_SELECT and hcack == HCACK.PARAMETER_INVALID and "PPID" in params) else []
         return self.stream_function(2, 42)({"HCACK": hcack, "PARAMS": cpack})
+
+    def _maps_first(self, ppid: str, system: int) -> object:
+        """With ``map_request``, a recipe naming maps: refused at once ((HCACK, reason)) or
+        queued on the map thread (:data:`_DEFERRED`); None: select as usual."""
+        if self._maps is None or not self.config.map_request or self.recipes is None:
+            return None
+        try:
+            data = tomllib.loads(self._read_recipe(ppid))
+            targets, bins = map_targets(data, self.recipes)
+        except (FileNotFoundError, tomllib.TOMLDecodeError):
+            return None  # the usual selection names the fault
+        except ValueError as exc:
+            return HCACK.PARAMETER_INVALID, f"PP-SELECT {ppid}: {exc}"
+        if not targets:
+            return None
+        if self.jobs is not None:
+            info = self.jobs.describe()
+            if not info.get("can_select", True):
+                return HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT {ppid}: {info.get('why_not')}"
+
+        def select() -> tuple[int, str]:
+            return self._pp_select(ppid, self.access.machine.snapshot()[0])
+
+        def finish(hcack: int, reason: str) -> None:
+            self.send_response(self._s2f42(PP_SELECT, {"PPID": ppid}, hcack, reason), system)
+
+        self._maps.select_later(ppid, targets, bins, select, finish)
+        return _DEFERRED
 
     def _pp_select(self, ppid: str, state: State) -> tuple[int, str]:
         """PP-SELECT: with a job supervisor, load the recipe as the next job (its state rules

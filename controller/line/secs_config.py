@@ -18,6 +18,14 @@
     alarms_enabled = true   # S5F1 alarm reports enabled at start (the host changes it: S5F3)
     recipes = ""            # folder of process programs (job.toml files, PPID = file stem)
                             #   for S7F3 / S7F5 / S7F19; "" = no process program storage
+    map_upload = false      # after each wafer, send its output map (the E142 export) to the
+                            #   host over stream 12 (S12F1/F5/F9), while online
+    map_request = false     # PP-SELECT of a recipe naming wafer maps ([wafer] map / maps)
+                            #   first asks the host for each map (S12F3/F15) and writes it
+                            #   as E142 where the recipe names it (needs [wafer] bins)
+    map_timeout_s = 30.0    # one deadline per map transfer (1..600 s); with map_request it
+                            #   must be shorter than reply_timeout_s: the host waits T3 for
+                            #   the PP-SELECT reply, which comes after the maps
 
 HSMS has no authentication or encryption: off loopback, bind it only on the line's own
 network. The equipment accepts one host connection at a time.
@@ -28,9 +36,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from drivers.config_model import ConfigModel, NonEmptyStr
+from drivers.config_model import ConfigModel, FieldError, NonEmptyStr
 
 __all__ = ["SecsConfig"]
 
@@ -51,6 +59,21 @@ class SecsConfig(ConfigModel):
     reply_timeout_s: Annotated[float, Field(ge=1.0, le=120.0)] = 45.0
     alarms_enabled: bool = True
     recipes: str = ""
+    map_upload: bool = False
+    map_request: bool = False
+    map_timeout_s: Annotated[float, Field(ge=1.0, le=600.0)] = 30.0
+
+    @model_validator(mode="after")
+    def _check(self) -> SecsConfig:
+        if self.map_request and not self.recipes:
+            raise FieldError("map_request", "needs a process program folder (secs.recipes): "
+                             "the maps are fetched for PP-SELECT of its recipes")
+        if self.map_request and self.map_timeout_s >= self.reply_timeout_s:
+            raise FieldError("map_timeout_s", f"{self.map_timeout_s:g} s must be shorter "
+                             f"than reply_timeout_s ({self.reply_timeout_s:g} s) with "
+                             "map_request: the host waits T3 for the PP-SELECT reply, "
+                             "which comes after the maps")
+        return self
 
     def recipes_path(self, base: Path | None) -> Path | None:
         """The process program folder (relative to ``base``, station.toml's folder), or None."""

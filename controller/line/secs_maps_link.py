@@ -73,21 +73,19 @@ def _plain(value: Any) -> Any:
 
 class HostMapLink:
     """Stream 12 map transfers on ``handler`` (a ``secsgem.gem.GemEquipmentHandler``); maps
-    from the host are classed by ``bin_table`` (codes upper-cased -> good / bad / skip).
+    from the host are classed by ``bin_table`` (codes upper-cased -> good / bad / skip), or
+    by the table given to :meth:`request` (``None`` here: every request names one).
     Takes the handler's S12F19 and S9F1-S9F11 callbacks; :meth:`close` gives them back."""
 
     _CALLBACKS = ((12, 19), (9, 1), (9, 3), (9, 5), (9, 7), (9, 9), (9, 11))
 
-    def __init__(self, handler: Any, bin_table: Mapping[str, BinClass]) -> None:
-        if not isinstance(bin_table, Mapping) or not bin_table or not all(
-                isinstance(k, str) and isinstance(v, BinClass) for k, v in bin_table.items()):
-            raise MapError(f"bin_table: must be a non-empty mapping of bin code -> BinClass, "
-                           f"got {bin_table!r}")
+    def __init__(self, handler: Any, bin_table: Mapping[str, BinClass] | None) -> None:
+        bins = None if bin_table is None else _table(bin_table)
         for stream, function in self._CALLBACKS:
             if f"s{stream:02d}f{function:02d}" in handler.callbacks:
                 raise ValueError(f"S{stream}F{function} already has a callback on {handler!r}")
         self._handler = handler
-        self._bins = {k.upper(): v for k, v in bin_table.items()}
+        self._bins = bins
         self._busy = threading.Lock()
         self._lock = threading.Lock()
         self._pending: dict[int, tuple[str, str, queue.Queue[Any]]] = {}  # system -> step
@@ -100,16 +98,30 @@ class HostMapLink:
         for stream, function in self._CALLBACKS:
             self._handler.unregister_stream_function(stream, function)
 
+    def abort(self, reason: str) -> bool:
+        """End the running transfer's wait now with :class:`MapTransferError` (``reason``,
+        code None), e.g. when the equipment closes; whether one was waiting."""
+        with self._lock:
+            waiting = list(self._pending.values())
+        for mid, step, replies in waiting:
+            replies.put_nowait(MapTransferError(mid, step, reason))
+        return bool(waiting)
+
     # ---- transfers -----------------------------------------------------------------------
-    def request(self, mid: str, timeout_s: float) -> DieMap:
-        """The host's map of wafer ``mid`` (S12F3/F4, S12F15/F16) within ``timeout_s`` s."""
+    def request(self, mid: str, timeout_s: float,
+                bin_table: Mapping[str, BinClass] | None = None) -> DieMap:
+        """The host's map of wafer ``mid`` (S12F3/F4, S12F15/F16) within ``timeout_s`` s,
+        classed by ``bin_table`` (default: the link's)."""
         check_mid(mid)
+        bins = self._bins if bin_table is None else _table(bin_table)
+        if bins is None:
+            raise MapError("bin_table: this link has none: give request() one")
         deadline = self._deadline(timeout_s)
         with self._transfer(mid, "S12F3", deadline):
-            setup = self._ask(mid, 3, setup_request(mid, self._bins), deadline)
+            setup = self._ask(mid, 3, setup_request(mid, bins), deadline)
             data = self._ask(mid, 15, {"MID": mid, "IDTYP": IDTYP_WAFER}, deadline)
             try:
-                return die_map_from_s12(mid, setup, data, self._bins, praxi=0)
+                return die_map_from_s12(mid, setup, data, bins, praxi=0)
             except S12DataError as exc:
                 self._report(exc)
                 raise
@@ -225,6 +237,16 @@ class HostMapLink:
         if system is None or not self._fail_pending(system, reason,
                                                     int(message.header.function)):
             log.warning("secs: %s (not a map transfer of this link)", reason)
+
+
+def _table(bin_table: Any) -> dict[str, BinClass]:
+    """``bin_table`` with its codes upper-cased; MapError unless a non-empty code -> BinClass
+    mapping."""
+    if not isinstance(bin_table, Mapping) or not bin_table or not all(
+            isinstance(k, str) and isinstance(v, BinClass) for k, v in bin_table.items()):
+        raise MapError(f"bin_table: must be a non-empty mapping of bin code -> BinClass, "
+                       f"got {bin_table!r}")
+    return {k.upper(): v for k, v in bin_table.items()}
 
 
 def _s9_reason(handler: Any, message: Any) -> tuple[int | None, str]:

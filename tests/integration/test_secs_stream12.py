@@ -31,6 +31,7 @@ from secsgem.gem.communication_state_machine import CommunicationState
 
 from controller.job.maps import BinClass, DieMap, read_map
 from controller.line.secs import stop_secsgem_threads, tcp_nodelay
+from controller.line.secs_hsms import connect_before_dispatch
 from controller.line.secs_maps import S12DataError
 from controller.line.secs_maps_link import (
     HostMapLink,
@@ -178,23 +179,6 @@ def wait_until(what: str, probe: Callable[[], Any], timeout: float = CONNECT_S) 
             return value
         time.sleep(0.05)
     pytest.fail(f"{what}: not seen after {timeout} s")
-
-
-def connect_before_dispatch(handler: secsgem.gem.GemEquipmentHandler) -> None:
-    """Work around a secsgem 0.3.0 race on the passive side (before ``enable``):
-    ``HsmsProtocol._on_connected`` starts the dispatcher thread before it moves the connection
-    state to CONNECTED, so a select.req dispatched in between is answered but its state change
-    fails (``select`` from NOT_CONNECTED) and the connection never selects (5 of 150
-    connections here). This sets the state first (a passive side sends nothing on connect)."""
-    protocol: Any = handler.protocol
-
-    def on_connected(_data: Any) -> None:
-        protocol._connected = True
-        protocol._connection_state.connect()
-        protocol._thread.start()
-        protocol.events.fire("connected", {"connection": protocol})
-
-    protocol._on_connected = on_connected  # read when the connection is made, at enable()
 
 
 Pair = tuple[HostMapLink, MapHost, secsgem.gem.GemEquipmentHandler]

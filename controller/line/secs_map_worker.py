@@ -1,0 +1,160 @@
+"""The equipment's stream 12 transfers (``[secs] map_upload`` / ``map_request``) on one
+thread of their own, never in a secsgem callback and never in the job's thread.
+
+- :meth:`MapWorker.upload_export`: a wafer's output map (the E142 file of its
+  ``wafer_exported`` journal event) is read back and sent (S12F1/F5/F9) while the equipment
+  is communicating and online; a map already sent unchanged for that wafer (the job's end
+  exports the last wafer again) is not sent twice. A failure is logged and shown on the
+  host's terminal; the file stays.
+- :meth:`MapWorker.select_later`: PP-SELECT of a recipe naming maps: each is requested
+  (S12F3/F15) within one deadline of ``map_timeout_s`` for them all, written as E142
+  (:class:`.secs_map_files.MapInstall`), then the recipe is selected; a refused map or
+  selection puts the folder back. ``finish(hcack, reason)`` answers the host.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from controller.job.maps import BinClass, DieMap, MapError, read_e142
+from controller.line.secs_map_files import MapInstall, MapTarget
+from controller.line.secs_maps_link import HostMapLink, MapTransferTimeoutError
+from controller.line.secs_model import HCACK
+
+__all__ = ["MapWorker"]
+
+log = logging.getLogger(__name__)
+
+_STOP = object()
+
+
+def _digest(die_map: DieMap) -> str:
+    return hashlib.sha256(repr(die_map.bins).encode()).hexdigest()
+
+
+class MapWorker:
+    """Stream 12 on ``handler`` (the equipment): ``timeout_s`` s per transfer (per selection
+    for all its maps); ``online()`` whether events may be sent now; ``terminal(text)`` shows
+    a text on the host's terminal (queued, not waited for)."""
+
+    def __init__(self, handler: Any, timeout_s: float, *, online: Callable[[], bool],
+                 terminal: Callable[[str], None]) -> None:
+        self.link = HostMapLink(handler, None)
+        self.timeout_s = timeout_s
+        self._online = online
+        self._terminal = terminal
+        self._queue: queue.Queue[Any] = queue.Queue()
+        self._uploaded: dict[str, str] = {}  # wafer id -> digest of the bins last sent
+        self._thread: threading.Thread | None = None
+        self._selecting = ""
+
+    @property
+    def selecting(self) -> str:
+        """The PPID whose maps are being fetched ("" when none)."""
+        return self._selecting
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="secs-maps", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """End a running transfer's wait, then the thread; give the callbacks back."""
+        if self._thread is not None:
+            self._queue.put(_STOP)
+            self.link.abort("the equipment is closing")
+            self._thread.join(self.timeout_s + 5.0)
+            self._thread = None
+        self.link.close()
+
+    def _loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                return
+            try:
+                item()
+            except Exception:  # one failed transfer must not end the worker
+                log.exception("secs: map transfer failed")
+
+    # ---- upload ------------------------------------------------------------------------
+    def upload_export(self, wafer_id: str, path: str) -> None:
+        """Queue the upload of wafer ``wafer_id``'s output map at ``path``."""
+        self._queue.put(lambda: self._upload(wafer_id, Path(path)))
+
+    def _upload(self, wafer_id: str, path: Path) -> None:
+        if not self._online():
+            log.info("secs: map of wafer %s not sent: the host is not online", wafer_id)
+            return
+        try:
+            die_map = read_e142(path)
+            digest = _digest(die_map)
+            if self._uploaded.get(wafer_id) == digest:
+                log.debug("secs: map of wafer %s sent already, unchanged", wafer_id)
+                return
+            self.link.upload(wafer_id, die_map, self.timeout_s)
+        except MapError as exc:  # MapTransferError, S12DataError too
+            reason = f"map upload of wafer {wafer_id} ({path.name}) failed: {exc}"
+            log.warning("secs: %s", reason)
+            self._terminal(reason)
+            return
+        self._uploaded[wafer_id] = digest
+        log.info("secs: map of wafer %s sent (%s)", wafer_id, path.name)
+
+    # ---- PP-SELECT ---------------------------------------------------------------------
+    def select_later(self, ppid: str, targets: Sequence[MapTarget],
+                     bins: Mapping[str, BinClass], select: Callable[[], tuple[int, str]],
+                     finish: Callable[[int, str], None]) -> None:
+        """Queue PP-SELECT ``ppid``: fetch ``targets`` (classed by ``bins``), write them, then
+        ``select()`` -> (HCACK, reason); ``finish(hcack, reason)`` in every case."""
+        self._selecting = ppid
+        self._queue.put(lambda: self._select(ppid, list(targets), bins, select, finish))
+
+    def _select(self, ppid: str, targets: list[MapTarget], bins: Mapping[str, BinClass],
+                select: Callable[[], tuple[int, str]],
+                finish: Callable[[int, str], None]) -> None:
+        hcack, reason = HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT {ppid}: not done"
+        try:
+            hcack, reason = self._fetch_and_select(ppid, targets, bins, select)
+        finally:
+            self._selecting = ""
+            finish(hcack, reason)
+
+    def _fetch_and_select(self, ppid: str, targets: list[MapTarget],
+                          bins: Mapping[str, BinClass], select: Callable[[], tuple[int, str]]
+                          ) -> tuple[int, str]:
+        deadline = time.monotonic() + self.timeout_s
+        maps: list[tuple[MapTarget, DieMap]] = []
+        for target in targets:
+            left = deadline - time.monotonic()
+            try:
+                if left <= 0:
+                    raise MapTransferTimeoutError(target.mid, "S12F3", "no time left of "
+                                                  f"secs.map_timeout_s ({self.timeout_s:g} s)")
+                maps.append((target, self.link.request(target.mid, left, bins)))
+            except MapTransferTimeoutError as exc:
+                return HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT {ppid}: {target.key}: {exc}"
+            except MapError as exc:  # refused by the host, or data we cannot use
+                return HCACK.PARAMETER_INVALID, f"PP-SELECT {ppid}: {target.key}: {exc}"
+        install = MapInstall()
+        try:
+            install.write(maps)
+        except (MapError, OSError) as exc:
+            return HCACK.PARAMETER_INVALID, f"PP-SELECT {ppid}: {exc}"
+        try:
+            hcack, reason = select()
+        except BaseException:
+            install.rollback()
+            raise
+        if hcack == HCACK.OK:
+            install.commit()
+            log.info("secs: PP-SELECT %s: %d map(s) from the host written", ppid, len(maps))
+        else:
+            install.rollback()
+        return hcack, reason
