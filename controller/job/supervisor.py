@@ -167,8 +167,13 @@ class JobSupervisor:
     # ---- commands (API / SECS threads) ---------------------------------------------------
     def select(self, job: Job, recipe: str, source: str, timeout: float = 30.0) -> str:
         """Make ``job`` (from recipe file ``recipe``) the loaded job; returns its id once
-        loaded. :class:`JobRefused` with the reason when not allowed or not loadable."""
+        loaded. :class:`JobRefused` with the reason when not allowed or not loadable. On a
+        session that runs one job only that job's own recipe is accepted (nothing changes)."""
         with self._lock:
+            runner = self._runner
+            if not self.selectable and runner is not None and \
+                    runner.ctx.job.digest == job.digest and self.sm.state in SELECT_STATES:
+                return job.job_id  # the loaded job's own recipe: selected already
             why = self._why_not(self.sm.state, "Select")
             if why is not None:
                 raise JobRefused(self.sm.state, "Select", why)

@@ -23,7 +23,7 @@ from controller.config import StationConfig, load_default_station_config
 from controller.cycle.motion import Motion
 from controller.job.recipe import load_default_job
 from controller.job.session import JobStartError, open_job_journal
-from controller.job.supervisor import JobRefused, JobSupervisor
+from controller.job.supervisor import JobRefused, JobSupervisor, _Pending
 from controller.journal import Journal
 from controller.station.states import State, StateMachine
 
@@ -117,13 +117,17 @@ def test_a_job_id_the_journal_holds_complete_is_refused(parts: Any) -> None:
         open_job_journal(session.config, job, None, journal)
 
 
-def test_a_session_that_runs_one_job_refuses_selections(tmp_path: Path) -> None:
+def test_a_session_that_runs_one_job_refuses_other_recipes(tmp_path: Path) -> None:
     machine = StateMachine()
     session = Session(load_default_station_config(tmp_path), machine)
     supervisor = JobSupervisor(session, nominal=True, selectable=False)  # type: ignore[arg-type]
     try:
         with pytest.raises(JobRefused, match="this session runs one job"):
             supervisor.select(load_default_job(2), "a.toml", "api")
+        supervisor._load(_Pending(load_default_job(3), "", "run", None), auto_start=False)
+        assert supervisor.select(load_default_job(3), "demo.toml", "secs") == "demo-24"
+        with pytest.raises(JobRefused, match="this session runs one job"):
+            supervisor.select(load_default_job(2), "a.toml", "api")  # another die count
     finally:
         supervisor.close()
 
