@@ -588,6 +588,12 @@ class Journal:
         self._job_id = job_id
         return JobRecord(**{**self._job_from(rows[0]).__dict__, "resumed": True})
 
+    def find_job(self, job_id: str) -> JobRecord | None:
+        """The row of ``job_id`` (``None`` when the journal has no such job), without making
+        it current."""
+        rows = self._read("SELECT * FROM jobs WHERE job_id=?", (job_id,))
+        return self._job_from(rows[0]) if rows else None
+
     def latest_job(self) -> JobRecord | None:
         """The most recently started job, or ``None`` in an empty journal."""
         rows = self._read("SELECT * FROM jobs ORDER BY started DESC, rowid DESC LIMIT 1")

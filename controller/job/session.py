@@ -75,14 +75,8 @@ def load_job_calibration(config: StationConfig, nominal: bool) -> Any:
 def job_status_in(journal: Journal, job_id: str) -> str | None:
     """The journal's status of ``job_id`` (None: not in it), leaving the current job as it
     was."""
-    before = journal._job_id  # the journal has no read-only lookup by id
-    try:
-        journal.resume_job(job_id)
-        return journal.job.status
-    except JournalError:  # no such job in this journal; a damaged journal propagates
-        return None
-    finally:
-        journal._job_id = before
+    found = journal.find_job(job_id)
+    return None if found is None else found.status
 
 
 def open_job_journal(config: StationConfig, job: Job, resume: bool | None,

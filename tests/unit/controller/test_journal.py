@@ -221,6 +221,15 @@ def test_finish_job_and_latest(journal: Journal) -> None:
     assert journal.latest_job().job_id == "J1"  # type: ignore[union-attr]
 
 
+def test_find_job_reads_another_job_without_making_it_current(journal: Journal) -> None:
+    journal.finish_job("complete")
+    journal.start_job("J2", "digest-2")
+    found = journal.find_job("J1")
+    assert found is not None and found.job_id == "J1" and found.status == "complete"
+    assert journal.job_id == "J2"
+    assert journal.find_job("nope") is None
+
+
 def test_concurrent_reader_thread_sees_consistent_counters(journal: Journal) -> None:
     import threading
 
