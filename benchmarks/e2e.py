@@ -618,8 +618,9 @@ def plan_rows(args: argparse.Namespace) -> list[dict[str, Any]]:
     rows = [{"label": f"{p}", "profile": p, "nominal": False, "compensation": {}}
             for p in args.profiles]
     if args.ablation:
+        names = args.ablation_rows or [n for n, change in ABLATIONS.items() if change]
         rows += [{"label": f"realistic, {name}", "profile": "realistic", "nominal": False,
-                  "compensation": change} for name, change in ABLATIONS.items() if change]
+                  "compensation": ABLATIONS[name]} for name in names]
     if args.nominal:
         rows.append({"label": "realistic, nominal geometry", "profile": "realistic",
                      "nominal": True, "compensation": {}})
@@ -664,6 +665,9 @@ def main(argv: list[str] | None = None) -> int:
                         choices=("ideal", "realistic", "harsh"), help="one row per profile")
     parser.add_argument("--ablation", action="store_true",
                         help="also the realistic run with each compensation off in turn")
+    parser.add_argument("--ablation-rows", nargs="+", default=None,
+                        choices=[n for n, change in ABLATIONS.items() if change],
+                        help="with --ablation: only these rows (default all)")
     parser.add_argument("--nominal", action="store_true",
                         help="also a run with design values instead of a calibration")
     parser.add_argument("--seed", type=int, default=1, help="the machine (sim seed)")
