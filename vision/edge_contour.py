@@ -20,11 +20,12 @@ image border are left out (filters pad the image there).
 
 The same contour only: after each stage the band is cut, on either side, at the first arc
 position (1 px bins) whose pixels do not fit the step (mean squared residual above
-(3 noise)^2 + (5 % of the step)^2: the edge ended, bent into a corner, or met another
-structure), backed off by ``BACKOFF`` px (the blurred end of the edge), and refitted on what
-is left. A stage that fails (too little support, a fit
-moving more than 1 px from the single-point estimate, a residual above that of a blurred step)
-keeps the previous stage's point, so the single-point estimate is the fallback.
+(1.5 noise)^2 + (2 % of the step)^2: the edge ended, bent into a corner, met another
+structure, or its profile changed along a photographed edge), backed off by ``BACKOFF`` px
+(the blurred end of the edge), and refitted on what is left. A stage that fails (too little
+support, a fit moving more than 1 px from the single-point estimate, a residual above that of
+a blurred step) keeps the previous stage's point, so the single-point estimate is the
+fallback.
 
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
@@ -44,8 +45,8 @@ HALF_WIDTH = 5.0  # px across the edge
 STAGES = (8.0, 14.0, 24.0)  # px half lengths along the edge
 STEPS = 5  # Gauss-Newton steps per fit
 CHUNK = 256  # points per vectorised block
-BIN_RESIDUAL = 3.0  # noise sigmas: an arc bin whose pixels fit worse ends the contour
-BIN_STEP = 0.05  # ... plus this fraction of the step
+BIN_RESIDUAL = 1.5  # noise sigmas: an arc bin whose pixels fit worse ends the contour
+BIN_STEP = 0.02  # ... plus this fraction of the step
 MIN_PIXELS = 24
 BACKOFF = 3.0  # px: the band ends this far before the first bin that does not fit
 EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad them there)
