@@ -283,6 +283,9 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
             self._unsubscribe()
             self._unsubscribe = None
         if self._maps is not None:
+            handed = threading.Event()  # the sender reached it: every export is queued
+            self._outbox.put(handed.set)
+            handed.wait(self.config.reply_timeout_s + 5.0)
             self._maps.close()
             self._maps = None
         if self._sender is not None:

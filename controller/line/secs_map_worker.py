@@ -65,11 +65,14 @@ class MapWorker:
         self._thread.start()
 
     def close(self) -> None:
-        """End a running transfer's wait, then the thread; give the callbacks back."""
+        """Let the queued transfers run for up to ``timeout_s``, then end a running one's
+        wait and the thread; give the callbacks back."""
         if self._thread is not None:
             self._queue.put(_STOP)
-            self.link.abort("the equipment is closing")
-            self._thread.join(self.timeout_s + 5.0)
+            self._thread.join(self.timeout_s)
+            if self._thread.is_alive():
+                self.link.abort("the equipment is closing")
+                self._thread.join(5.0)
             self._thread = None
         self.link.close()
 

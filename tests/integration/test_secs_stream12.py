@@ -44,7 +44,9 @@ from controller.line.secs_maps_link import (
 T3_S = 2.0
 COMM_DELAY_S = 1
 #: the host's connect retry (T5, 10 s by default): its first connect may come before the
-#: equipment's listening thread is up
+#: equipment's listening thread is up. Below 1 s secsgem 0.3.0's retry loop never looks at
+#: its stop flag (it idles int(T5) * 5 steps of 0.2 s): a host whose equipment went away
+#: first then never disables; these tests stop the host first
 T5_S = 0.2
 CONNECT_S = 30.0
 TABLE = {"01": BinClass.GOOD, "02": BinClass.GOOD, "0B": BinClass.BAD, "FF": BinClass.SKIP}
@@ -106,10 +108,11 @@ class MapHost:
 
     ORLOC: ClassVar[dict[str, int]] = {"UpperLeft": 2, "LowerLeft": 3}
 
-    def __init__(self, port: int, stream12: bool = True) -> None:
+    def __init__(self, port: int, stream12: bool = True, t3: float = T3_S,
+                 t5: float = T5_S) -> None:
         settings = secsgem.hsms.HsmsSettings(
             address="127.0.0.1", port=port, connect_mode=secsgem.hsms.HsmsConnectMode.ACTIVE,
-            device_type=secsgem.common.DeviceType.HOST, t3=T3_S, t5=T5_S,
+            device_type=secsgem.common.DeviceType.HOST, t3=t3, t5=t5,
             establish_communication_timeout=COMM_DELAY_S)
         self.h = secsgem.gem.GemHostHandler(settings)
         self.h.protocol.events.connected += lambda _d: tcp_nodelay(self.h)
