@@ -4,11 +4,14 @@
   DieMap round trip for each origin corner, U1 and ASCII bins, with null cells, a reference
   die, the pitch and the flat;
 - the process axis: hand-written bin orders for PRAXI 0-7 land in the right cells;
-- every bad item gives an S12DataError naming the MID, the message and the item.
+- every bad item gives an S12DataError naming the MID, the message and the item;
+- the maps a recipe names for PP-SELECT with ``map_request`` (MID, path inside the recipe
+  folder, bin table), written as E142 and put back on a refusal; the ``[secs]`` map keys.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -244,3 +247,103 @@ def test_setup_request_asks_for_type_2_rows_from_the_top() -> None:
     f3 = wire(fn.SecsS12F03, setup_request("W7", HEX_TABLE))
     assert (f3["MID"], f3["IDTYP"], f3["MAPFT"], f3["ORLOC"], f3["PRAXI"]) == ("W7", 0, 1, 2, 0)
     assert f3["BCEQU"] == [1, 2]  # the table's good codes
+
+
+# ---- the maps a recipe names, written for PP-SELECT (controller/line/secs_map_files.py) ----
+def _hex_map(bins: tuple[tuple[str | None, ...], ...] = HEX_BINS, wafer: str = "W1") -> DieMap:
+    return DieMap(source=Path("x"), format="s12", wafer_id=wafer, lot_id="", rows=len(bins),
+                  cols=len(bins[0]), bins=bins, classes=HEX_TABLE, null_bin="EE")
+
+
+def test_map_targets_name_mid_path_and_bin_table(tmp_path: Path) -> None:
+    from controller.line.secs_map_files import map_targets
+
+    bins = {"01": "good", "0b": "bad"}
+    one, table = map_targets({"wafer": {"map": "maps/W1.xml", "id": "WX", "bins": bins}},
+                             tmp_path)
+    assert [(t.mid, t.path, t.key) for t in one] == [
+        ("WX", (tmp_path / "maps" / "W1.xml").resolve(), "wafer.map")]
+    assert table == {"01": GOOD, "0B": BAD}
+    stem, _ = map_targets({"wafer": {"map": "W1.xml", "bins": bins}}, tmp_path)
+    assert stem[0].mid == "W1"  # no [wafer] id: the file's stem
+    many, _ = map_targets({"wafer": {"maps": ["A.xml", "B.sinf"], "bins": bins}}, tmp_path)
+    assert [(t.mid, t.key) for t in many] == [("A", "wafer.maps[0]"), ("B", "wafer.maps[1]")]
+    assert map_targets({"wafer": {"rows": 8}}, tmp_path) == ([], {})
+
+
+@pytest.mark.parametrize(("wafer", "message"), [
+    ({"map": "../W1.xml", "bins": {"01": "good"}}, r"wafer\.map: '\.\./W1\.xml' is outside"),
+    ({"map": "/etc/W1.xml", "bins": {"01": "good"}}, r"wafer\.map: .* is outside"),
+    ({"maps": ["A.xml", "sub/../../B.xml"], "bins": {"01": "good"}},
+     r"wafer\.maps\[1\]: .* is outside"),
+    ({"map": "W1.xml"}, r"^wafer\.bins: a map from the host .* needs the recipe's bin table"),
+    ({"map": "W1.xml", "bins": {"01": "fine"}}, r"wafer\.bins\.01: must be good, bad or skip"),
+    ({"map": "W1.xml", "maps": ["W2.xml"], "bins": {"01": "good"}}, "not both"),
+    ({"maps": [], "bins": {"01": "good"}}, r"wafer\.maps: must be a list"),
+])
+def test_map_targets_refuse_what_cannot_be_fetched(tmp_path: Path, wafer: dict[str, Any],
+                                                   message: str) -> None:
+    from controller.line.secs_map_files import map_targets
+
+    with pytest.raises(ValueError, match=message):
+        map_targets({"wafer": wafer}, tmp_path)
+
+
+def test_map_install_writes_e142_and_rolls_back(tmp_path: Path) -> None:
+    from controller.job.maps import read_map
+    from controller.line.secs_map_files import MapInstall, MapTarget
+
+    old = tmp_path / "W1.xml"
+    old.write_bytes(b"the map that was here")
+    targets = [MapTarget("W1", old, "wafer.maps[0]"), MapTarget("W2", tmp_path / "W2.xml",
+                                                                "wafer.maps[1]")]
+    install = MapInstall()
+    install.write([(targets[0], _hex_map()), (targets[1], _hex_map(wafer="W2"))])
+    assert read_map(old, HEX_TABLE).bins == HEX_BINS
+    assert read_map(tmp_path / "W2.xml", HEX_TABLE).wafer_id == "W2"
+    install.rollback()
+    assert old.read_bytes() == b"the map that was here"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["W1.xml"]
+
+    install = MapInstall()
+    install.write([(targets[0], _hex_map())])
+    install.commit()
+    assert read_map(old, HEX_TABLE).bins == HEX_BINS
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["W1.xml"]  # no .prev left
+
+
+def test_map_install_refuses_a_map_e142_cannot_hold(tmp_path: Path) -> None:
+    from controller.line.secs_map_files import MapInstall, MapTarget
+
+    first = tmp_path / "A.xml"
+    first.write_bytes(b"kept")
+    ascii_map = dataclasses.replace(_hex_map(), bins=(("A", "B"),), rows=1, cols=2,
+                                    classes={"A": GOOD, "B": BAD})
+    with pytest.raises(MapError, match=r"wafer\.maps\[1\]: the host's map of 'B' cannot be "
+                                       r"written as E142: .*not two hexadecimal digits"):
+        MapInstall().write([(MapTarget("A", first, "wafer.maps[0]"), _hex_map()),
+                            (MapTarget("B", tmp_path / "B.xml", "wafer.maps[1]"), ascii_map)])
+    assert first.read_bytes() == b"kept"  # the first was put back
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["A.xml"]
+
+
+def test_secs_config_map_keys(tmp_path: Path) -> None:
+    """Checked when station.toml is loaded, the message naming the key."""
+    from controller.config import ConfigError, parse_station_config
+    from tests.integration.job_support import station_data
+
+    def secs(**table: Any) -> Any:
+        return parse_station_config({**station_data(None), "secs": table}, tmp_path).secs
+
+    ok = secs(map_upload=True, map_request=True, recipes="r", map_timeout_s=10.0)
+    assert (ok.map_upload, ok.map_request, ok.map_timeout_s) == (True, True, 10.0)
+    assert (secs().map_upload, secs().map_request, secs().map_timeout_s) == (False, False, 30.0)
+    with pytest.raises(ConfigError, match=r"^secs\.map_timeout_s: 45 s must be shorter than "
+                                          r"reply_timeout_s \(45 s\) with map_request"):
+        secs(map_request=True, recipes="r", map_timeout_s=45.0, reply_timeout_s=45.0)
+    with pytest.raises(ConfigError, match=r"^secs\.map_request: needs .*secs\.recipes"):
+        secs(map_request=True)
+    with pytest.raises(ConfigError, match=r"^secs\.map_timeout_s: "):
+        secs(map_timeout_s=0.5)
+    with pytest.raises(ConfigError, match=r"^secs\.map_upload: "):
+        secs(map_upload="yes")
