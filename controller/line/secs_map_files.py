@@ -87,9 +87,11 @@ class MapInstall:
                 try:
                     write_e142(die_map, tmp)
                 except MapError as exc:
+                    tmp.unlink(missing_ok=True)
                     raise MapError(f"{target.key}: the host's map of {target.mid!r} cannot be "
                                    f"written as E142: {exc}") from exc
                 except OSError as exc:
+                    tmp.unlink(missing_ok=True)
                     raise MapError(f"{target.key}: {target.path}: cannot write: "
                                    f"{exc.strerror or exc}") from exc
                 kept: Path | None = None

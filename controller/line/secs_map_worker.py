@@ -122,7 +122,7 @@ class MapWorker:
     def _select(self, ppid: str, targets: list[MapTarget], bins: Mapping[str, BinClass],
                 select: Callable[[], tuple[int, str]],
                 finish: Callable[[int, str], None]) -> None:
-        hcack, reason = HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT {ppid}: not done"
+        hcack, reason = HCACK.CANNOT_PERFORM_NOW, f"PP-SELECT {ppid}: failed (see the log)"
         try:
             hcack, reason = self._fetch_and_select(ppid, targets, bins, select)
         finally:
