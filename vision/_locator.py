@@ -278,7 +278,14 @@ class Locator:
         owner = np.repeat(np.arange(len(cands)), [len(s) for s in starts])
         best = np.zeros(len(cands))
         np.maximum.at(best, owner, quick)
-        fit = np.flatnonzero(quick >= 0.8 * best[owner])
+        # ... and each candidate's four best options whatever their unrefined scores: a square
+        # frame around a mark gives up to four rotation peaks at one position and out-votes
+        # the mark (a framed L's true rotation scored 0.50 against 0.80 unrefined, 0.998 after)
+        order = np.lexsort((-quick, owner))
+        rank = np.empty(len(quick), dtype=np.int64)
+        first = np.searchsorted(owner[order], owner[order])
+        rank[order] = np.arange(len(quick)) - first
+        fit = np.flatnonzero((quick >= 0.8 * best[owner]) | (rank < 4))
         fitted, values = refine.eq9_refine(field, lm.rel, lm.unit, np.concatenate(starts)[fit],
                                            angle_step, self.ignore_polarity,
                                            climb_above=0.5 * min_score)
