@@ -342,7 +342,8 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
                 and self._maps is not None and self.config.map_upload):
             path = (event.data.get("data") or {}).get("map")
             if path:
-                self._maps.upload_export(str(event.data.get("ref") or ""), str(path))
+                self._maps.upload_export(str(event.data.get("ref") or ""), str(path),
+                                         str(event.data.get("job_id") or ""))
         for change in self._tracker.apply(event.kind, event.data, event.time):
             self._send_alarm(change)
         for out in self._mapper.apply(event.kind, event.data):

@@ -3,9 +3,9 @@ thread of their own, never in a secsgem callback and never in the job's thread.
 
 - :meth:`MapWorker.upload_export`: a wafer's output map (the E142 file of its
   ``wafer_exported`` journal event) is read back and sent (S12F1/F5/F9) while the equipment
-  is communicating and online; a map already sent unchanged for that wafer (the job's end
-  exports the last wafer again) is not sent twice. A failure is logged and shown on the
-  host's terminal; the file stays.
+  is communicating and online; a map already sent unchanged for that wafer of that job (the
+  job's end exports the last wafer again) is not sent twice. A failure is logged and shown
+  on the host's terminal; the file stays.
 - :meth:`MapWorker.select_later`: PP-SELECT of a recipe naming maps: each is requested
   (S12F3/F15) within one deadline of ``map_timeout_s`` for them all, written as E142
   (:class:`.secs_map_files.MapInstall`), then the recipe is selected; a refused map or
@@ -51,7 +51,7 @@ class MapWorker:
         self._online = online
         self._terminal = terminal
         self._queue: queue.Queue[Any] = queue.Queue()
-        self._uploaded: dict[str, str] = {}  # wafer id -> digest of the bins last sent
+        self._uploaded: dict[tuple[str, str], str] = {}  # (job, wafer) -> bins last sent
         self._thread: threading.Thread | None = None
         self._selecting = ""
 
@@ -87,18 +87,19 @@ class MapWorker:
                 log.exception("secs: map transfer failed")
 
     # ---- upload ------------------------------------------------------------------------
-    def upload_export(self, wafer_id: str, path: str) -> None:
-        """Queue the upload of wafer ``wafer_id``'s output map at ``path``."""
-        self._queue.put(lambda: self._upload(wafer_id, Path(path)))
+    def upload_export(self, wafer_id: str, path: str, job_id: str = "") -> None:
+        """Queue the upload of wafer ``wafer_id``'s output map at ``path`` (of job
+        ``job_id``)."""
+        self._queue.put(lambda: self._upload(wafer_id, Path(path), job_id))
 
-    def _upload(self, wafer_id: str, path: Path) -> None:
+    def _upload(self, wafer_id: str, path: Path, job_id: str) -> None:
         if not self._online():
             log.info("secs: map of wafer %s not sent: the host is not online", wafer_id)
             return
         try:
             die_map = read_e142(path)
             digest = _digest(die_map)
-            if self._uploaded.get(wafer_id) == digest:
+            if self._uploaded.get((job_id, wafer_id)) == digest:
                 log.debug("secs: map of wafer %s sent already, unchanged", wafer_id)
                 return
             self.link.upload(wafer_id, die_map, self.timeout_s)
@@ -107,7 +108,7 @@ class MapWorker:
             log.warning("secs: %s", reason)
             self._terminal(reason)
             return
-        self._uploaded[wafer_id] = digest
+        self._uploaded[(job_id, wafer_id)] = digest
         log.info("secs: map of wafer %s sent (%s)", wafer_id, path.name)
 
     # ---- PP-SELECT ---------------------------------------------------------------------
