@@ -4,7 +4,9 @@
 
 - map_upload: a two-wafer magazine job started by the host uploads one map per wafer
   (S12F1/F5/F9, MID = the wafer id), each the wafer's exported E142 output map bin for bin
-  (placed dies 01, the map's bad dies 0B, dies never reached 12);
+  (placed dies 01, the map's bad dies 0B, dies never reached 12); the host refuses W2's data
+  (MDACK 3): the reason reaches its terminal, the job completes, the job's end export sends
+  W2 once more (an accepted map is not sent again) and the file stays;
 - map_request: PP-SELECT of a recipe naming ``W1.xml`` fetches W1's map from the host
   (S12F3/F15), writes it as E142 in the recipe folder and selects the recipe (HCACK 0, sent
   after the fetch); the job then skips exactly the map's bad dies it reaches; a host that
@@ -55,7 +57,16 @@ class Host(MapHost):
     def __init__(self, port: int) -> None:
         super().__init__(port, t3=T3_S, t5=1.0)  # the equipment may go first (see T5_S)
         self.terminal: list[str] = []
+        self.refuse_data: set[str] = set()  # MIDs whose S12F9 gets MDACK 3
         self.h.register_stream_function(10, 1, self._s10f01)
+        for function in (1, 3, 5, 9, 15, 19):
+            self.h.register_stream_function(12, function, self._on_s12_refusing)
+
+    def _on_s12_refusing(self, handler: Any, message: Any) -> Any:
+        if message.header.function == 9:
+            mid = self.h.settings.streams_functions.decode(message).get()["MID"]
+            self.acks["MDACK"] = 3 if mid in self.refuse_data else 0
+        return self._on_s12(handler, message)
 
     def _s10f01(self, handler: Any, message: Any) -> Any:
         text = self.h.settings.streams_functions.decode(message).TEXT.get()
@@ -144,6 +155,7 @@ def test_each_wafers_output_map_goes_to_the_host(tmp_path: Path) -> None:
                   or outcome.get("error"), lines)
             assert "error" not in outcome, outcome["error"]
             host = Host(port)
+            host.refuse_data = {"W2"}
             host.connect()
             assert host.rcmd("RESET") == 0
             until("Idle", lambda: machine.state is State.IDLE, lines)
@@ -151,7 +163,7 @@ def test_each_wafers_output_map_goes_to_the_host(tmp_path: Path) -> None:
             until("job complete", lambda: machine.state is State.COMPLETE, lines)
             runner.join(60)
             h = host
-            until("two uploads", lambda: len(h.received("S12F9")) >= 2, lines, 20)
+            until("three uploads", lambda: len(h.received("S12F9")) >= 3, lines, 20)
             time.sleep(1.0)  # an upload more would come now
         except BaseException:
             with contextlib.suppress(ValueError):
@@ -165,8 +177,12 @@ def test_each_wafers_output_map_goes_to_the_host(tmp_path: Path) -> None:
     assert "error" not in outcome, outcome.get("error")
     assert outcome["result"].status == "complete", outcome["result"].message
     f1s, f9s = host.received("S12F1"), host.received("S12F9")
-    assert [f["MID"] for f in f9s] == ["W1", "W2"]  # one per wafer, in order
-    assert [f["MID"] for f in f1s] == ["W1", "W2"]
+    # one per wafer, in order; W2's, refused (MDACK 3), again from the job's end export
+    assert [f["MID"] for f in f9s] == ["W1", "W2", "W2"]
+    assert [f["MID"] for f in f1s] == ["W1", "W2", "W2"]
+    refusals = [t for t in host.terminal if "map upload of wafer" in t]
+    assert len(refusals) == 2 and all("W2" in t and "MDACK 3" in t for t in refusals), refusals
+    assert (tmp_path / "exports" / f"{job.job_id}-W2.xml").is_file()  # the file stays
     units = journal_units(config.journal_path)
     for f1, f9 in zip(f1s, f9s, strict=True):
         wafer = f9["MID"]
