@@ -433,7 +433,7 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
         plan = plan_command(rcmd, params, state, remote, frozenset(machine.legal_commands()))
         hcack, reason = plan.hcack, plan.reason
         busy = self._maps.selecting if self._maps is not None else ""
-        if busy and hcack == HCACK.OK and rcmd in ("START", PP_SELECT):
+        if busy and remote and rcmd in ("START", PP_SELECT):
             hcack, reason = HCACK.CANNOT_PERFORM_NOW, (
                 f"{rcmd}: PP-SELECT {busy} is fetching its wafer maps from the host")
         elif rcmd == "START" and remote and not params and self.jobs is not None \

@@ -11,8 +11,9 @@
   (S12F3/F15), writes it as E142 in the recipe folder and selects the recipe (HCACK 0, sent
   after the fetch); the job then skips exactly the map's bad dies it reaches; a host that
   answers S12F19 instead of the map: HCACK 3, the reason on its terminal (S10F1), nothing
-  selected and the recipe's map file left as it was; a map path outside the recipe folder:
-  HCACK 3 without a transfer.
+  selected and the recipe's map file left as it was; a silent host: HCACK 2 after
+  ``map_timeout_s`` (START meanwhile: HCACK 2, the selection is not done); a map path
+  outside the recipe folder: HCACK 3 without a transfer.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from tests.integration.test_secs_stream12 import MapHost
 from tests.support.simproc import SimProcess
 
 T3_S = 10.0  # both sides; the equipment's map_timeout_s must be shorter
-MAP_TIMEOUT_S = 6.0
+MAP_TIMEOUT_S = 3.0
 WAIT_S = 90.0
 BINS = {"01": "good", "0B": "bad"}
 
@@ -265,6 +266,25 @@ def test_pp_select_fetches_the_hosts_map_first(tmp_path: Path) -> None:
             assert sup.describe()["loaded"] is None
             assert (folder / "W9.xml").read_bytes() == kept
             assert [f["MID"] for f in host.received("S12F3")] == ["W9"]  # not for "out"
+
+            # a silent host: HCACK 2 once map_timeout_s is over (within the host's T3);
+            # START meanwhile is refused (the selection is not done)
+            host.mode = "silent"
+            late: dict[str, int] = {}
+            asking = threading.Thread(target=lambda: late.update(
+                hcack=h.rcmd("PP-SELECT", [("PPID", "r")])), name="pp-select")
+            began = time.monotonic()
+            asking.start()
+            until("the second S12F3", lambda: len(h.received("S12F3")) == 2, lines, 10)
+            assert host.rcmd("START") == 2
+            asking.join(T3_S + 2.0)
+            assert late == {"hcack": 2} and time.monotonic() - began >= MAP_TIMEOUT_S - 0.1
+            until("the timeout on the terminal", lambda: [
+                t for t in h.terminal if "PP-SELECT r: wafer.map:" in t
+                and "no reply before the deadline" in t], lines, 10)
+            assert any("START: PP-SELECT r is fetching" in t for t in host.terminal)
+            assert sup.describe()["loaded"] is None
+            assert (folder / "W9.xml").read_bytes() == kept
 
             host.mode = "answer"
             assert not (folder / "W1.xml").exists()
