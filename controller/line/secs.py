@@ -32,8 +32,8 @@ and returns the closer. :class:`SecsEquipment` is a ``secsgem`` GEM equipment ha
 Threads: station events (``StationAccess.subscribe``) go into a queue; one sender thread
 turns them into S6F11 / S5F1 in event order and waits for each reply (T3). Messages from
 the host are handled in secsgem's dispatcher thread; stream 12 transfers run on the map
-thread. Nothing is spooled while the host is
-away: events while not communicating or offline are dropped (GEM spooling is not offered).
+thread. Nothing is spooled while the host is away: events while not communicating or offline
+are dropped (GEM spooling is not offered).
 """
 
 from __future__ import annotations
@@ -283,9 +283,10 @@ class SecsEquipment(secsgem.gem.GemEquipmentHandler):
             self._unsubscribe()
             self._unsubscribe = None
         if self._maps is not None:
-            handed = threading.Event()  # the sender reached it: every export is queued
-            self._outbox.put(handed.set)
-            handed.wait(self.config.reply_timeout_s + 5.0)
+            if self._sender is not None:
+                handed = threading.Event()  # the sender reached it: every export is queued
+                self._outbox.put(handed.set)
+                handed.wait(self.config.reply_timeout_s + 5.0)
             self._maps.close()
             self._maps = None
         if self._sender is not None:
