@@ -21,19 +21,20 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 
 def test_a_short_long_run_crosses_wafers_waits_for_supply_and_checks_drift(
         tmp_path: Path) -> None:
-    code = e2e.main(["--profiles", "realistic", "--units", "30", "--wafers", "3",
-                     "--idle-every", "10", "--idle-s", "450", "--time-scale", "10",
+    # 4 x 4 dies per wafer (the benchmark sizes them to the job's share): 40 good dies need 3
+    code = e2e.main(["--profiles", "realistic", "--units", "40", "--wafers", "3",
+                     "--idle-every", "15", "--idle-s", "450", "--time-scale", "10",
                      "--start-drift-mm", "0.03", "--out", str(tmp_path)])
     summary = json.loads((tmp_path / "e2e.json").read_text())
     assert code == 0, summary["failed_runs"]
     run = summary["runs"][0]
-    assert run["status"] == "complete" and run["placed"] == 30
+    assert run["status"] == "complete" and run["placed"] == 40
     assert len(run["wafers_used"]) == 3
     waits = run["supply_waits"]
-    assert waits["waits"] == 2 and waits["errors"] == []  # after 10 and 20 units, not after 30
+    assert waits["waits"] == 2 and waits["errors"] == []  # after 15 and 30 units
     assert waits["waited_machine_s"] >= 2 * 450 * 0.95
     # the covered machine time holds the waits on top of the Execute phase
-    assert run["covered_machine_h"] * 3600 > waits["waited_machine_s"] + 30 * 2.0
+    assert run["covered_machine_h"] * 3600 > waits["waited_machine_s"] + 40 * 2.0
     # 300 machine s between drift checks (station.toml): each wait makes one due by time
     assert run["drift_checks"]["reasons"].get("time", 0) >= 2
     assert run["drift_checks"]["all_applied"]
