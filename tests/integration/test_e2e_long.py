@@ -1,6 +1,6 @@
 """A shortened ``python -m benchmarks.e2e --long``: realistic, three wafers, supply waits.
 
-The real run (500 units, 4 wafers, a 900 s supply wait every 50 units) takes ~20 min of wall
+The real run (500 units, 4 wafers, a 900 s supply wait every 50 units) takes 40-60 min of wall
 time; this one keeps its shape: a job across three magazine wafers with two supply waits
 (operator Hold, then Unhold, through the state machine) during which the machine's thermal
 drift goes on, and checks that the drift check acted after them, that the covered machine time
@@ -24,7 +24,8 @@ def test_a_short_long_run_crosses_wafers_waits_for_supply_and_checks_drift(
     # 4 x 4 dies per wafer (the benchmark sizes them to the job's share): 40 good dies need 3
     code = e2e.main(["--profiles", "realistic", "--units", "40", "--wafers", "3",
                      "--idle-every", "15", "--idle-s", "450", "--time-scale", "10",
-                     "--start-drift-mm", "0.03", "--out", str(tmp_path)])
+                     "--start-drift-mm", "0.03", "--acknowledge", "5",
+                     "--fault", "communication=retry 5 then hold", "--out", str(tmp_path)])
     summary = json.loads((tmp_path / "e2e.json").read_text())
     assert code == 0, summary["failed_runs"]
     run = summary["runs"][0]
