@@ -242,14 +242,16 @@ def _drive(host: Host, sim: SimProcess, machine: StateMachine) -> None:
                                                  if a[1] == INTERLOCK_ALID and a[0] & 0x80], bool)
     until("Held", lambda: host.sv(SV.PACKML_STATE), lambda s: s == 11)
     assert host.rcmd("PAUSE") == 5  # already held
-    assert INTERLOCK_ALID in [v[DV.ALID] for v in host.of(CE.ALARM_SET)]  # with its event
+    until("AlarmSet event (after its S5F1)", lambda: INTERLOCK_ALID in [
+        v[DV.ALID] for v in host.of(CE.ALARM_SET)], bool, timeout=10)
     sim.control({"cmd": "fault", "kind": "door", "open": False})
     until("RESUME accepted once the door is closed", lambda: host.rcmd("RESUME"),
           lambda code: code == 0, timeout=10)
     until("interlock alarm cleared (S5F1)", lambda: [a for a in host.alarms
                                                      if a[1] == INTERLOCK_ALID
                                                      and not a[0] & 0x80], bool)
-    assert INTERLOCK_ALID in [v[DV.ALID] for v in host.of(CE.ALARM_CLEARED)]
+    until("AlarmCleared event (sent after its S5F1 is answered)", lambda: INTERLOCK_ALID in [
+        v[DV.ALID] for v in host.of(CE.ALARM_CLEARED)], bool, timeout=10)
     until("four units placed", lambda: len(host.of(CE.UNIT_PLACED)), lambda n: n >= 4)
     assert host.rcmd("STOP") == 0
     until("Stopped", lambda: host.sv(SV.PACKML_STATE), lambda s: s == 2)
