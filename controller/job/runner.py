@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from controller.cycle import Cycle, CycleContext, CycleError
+from controller.cycle import Cycle, CycleContext, CycleError, CycleInterrupted
 from controller.cycle.backlash import plan_from_config
 from controller.cycle.settle import SettleConfirm
 from controller.cycle.steps import build_steps
@@ -377,18 +377,24 @@ class JobRunner:
         t0 = self._clock()
         try:
             self.service.gate("start")
-            if self.load_first is not None:
-                first, self.load_first = self.load_first, None
-                self.change_wafer(first)
             while True:
-                self.hold_until_clear()
-                exhausted = self.units.execute_units()
-                self.finish_cycle()
-                self.export("wafer done")
-                following = self.ctx.job.next_wafer() if exhausted else None
-                if following is None:
-                    break
-                self.change_wafer(following)
+                try:
+                    if self.load_first is not None:
+                        first, self.load_first = self.load_first, None
+                        self.change_wafer(first)
+                    self.hold_until_clear()
+                    exhausted = self.units.execute_units()
+                    self.finish_cycle()
+                    self.export("wafer done")
+                    following = self.ctx.job.next_wafer() if exhausted else None
+                    if following is None:
+                        break
+                    self.change_wafer(following)
+                except CycleInterrupted as intr:
+                    # a Hold (or an interlock) while a wafer was being mapped: the map is not
+                    # made (ctx.cycle is None), so it is made again after Unhold; Stop and
+                    # Abort end the routine (the gate raises)
+                    self.service.gate(intr.step)
             self.service.complete(State.EXECUTE)
         except CycleError as err:  # outside a unit (e.g. an index): the policy, then Execute
             self.fault_outside_unit(err)
