@@ -552,6 +552,25 @@ def eval_light(seeds: Sequence[int]) -> Result:
 
 # -- real texture ----------------------------------------------------------------------------
 
+def _texture_pairs_source(name: str, seeds: Sequence[int], source: str, noise: float
+                          ) -> tuple[int, int, list[Any], Callable[[Any, int], np.ndarray]]:
+    """(h, w, one motion per seed, image(motion, seed)) of photo ``name``: its 4x upsampled
+    copy (``"upsampled"``) or the photo itself as the 4x scene (``"native"``)."""
+    if source == "native":
+        h, w = tx.native_shape(name)
+        moves = tx.native_motions(name, seeds)
+    else:
+        h, w = tx.photo(name).shape
+        moves = tx.motions(name, seeds, similarity=True, max_angle=30.0)
+
+    def image(m: Any, seed: int) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        if source == "native":
+            return tx.warp_native(name, m, noise=noise, rng=rng)
+        return tx.warp(name, m, noise=noise, rng=rng)
+    return h, w, moves, image
+
+
 def texture_edge_pairs(name: str, seeds: Sequence[int], source: str = "upsampled",
                        support: str = "contour", noise: float = 1.0) -> list[float]:
     """|d| (px) between an edge point refined in the unmoved photo A, mapped through the
@@ -567,18 +586,7 @@ def texture_edge_pairs(name: str, seeds: Sequence[int], source: str = "upsampled
     from vision.edge_fit import fit_edge_states
     from vision.zernike import estimate_edges
 
-    if source == "native":
-        h, w = tx.native_shape(name)
-        moves = tx.native_motions(name, seeds)
-    else:
-        h, w = tx.photo(name).shape
-        moves = tx.motions(name, seeds, similarity=True, max_angle=30.0)
-
-    def image(m: tx.Motion, seed: int) -> np.ndarray:
-        rng = np.random.default_rng(seed)
-        if source == "native":
-            return tx.warp_native(name, m, noise=noise, rng=rng)
-        return tx.warp(name, m, noise=noise, rng=rng)
+    h, w, moves, image = _texture_pairs_source(name, seeds, source, noise)
 
     errs: list[float] = []
     for k, m in enumerate(moves):
@@ -617,18 +625,7 @@ def texture_corner_pairs(name: str, seeds: Sequence[int], source: str = "upsampl
     0.3-2 px and a residual <= 2 noise + 4 % of the step."""
     from vision.intersections import fit_intersections
 
-    if source == "native":
-        h, w = tx.native_shape(name)
-        moves = tx.native_motions(name, seeds)
-    else:
-        h, w = tx.photo(name).shape
-        moves = tx.motions(name, seeds, similarity=True, max_angle=30.0)
-
-    def image(m: tx.Motion, seed: int) -> np.ndarray:
-        rng = np.random.default_rng(seed)
-        if source == "native":
-            return tx.warp_native(name, m, noise=noise, rng=rng)
-        return tx.warp(name, m, noise=noise, rng=rng)
+    h, w, moves, image = _texture_pairs_source(name, seeds, source, noise)
 
     errs: list[float] = []
     tried = 0

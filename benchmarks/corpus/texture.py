@@ -118,11 +118,9 @@ def warp_native(name: str, motion: Motion, noise: float = 0.0,
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def native_motions(name: str, seeds: Sequence[int], similarity: bool = True,
-                   max_angle: float = 30.0, max_shift: float = 3.0,
-                   factor: int = UP) -> list[Motion]:
-    """As :func:`motions`, about the centre of the :func:`warp_native` output."""
-    h, w = native_shape(name, factor)
+def _random_motions(seeds: Sequence[int], h: int, w: int, similarity: bool, max_angle: float,
+                    max_shift: float) -> list[Motion]:
+    """One random motion per seed about the centre of an h x w image."""
     out = []
     for seed in seeds:
         rng = np.random.default_rng(seed)
@@ -134,6 +132,14 @@ def native_motions(name: str, seeds: Sequence[int], similarity: bool = True,
             centre=((w - 1) / 2.0, (h - 1) / 2.0),
         ))
     return out
+
+
+def native_motions(name: str, seeds: Sequence[int], similarity: bool = True,
+                   max_angle: float = 30.0, max_shift: float = 3.0,
+                   factor: int = UP) -> list[Motion]:
+    """As :func:`motions`, about the centre of the :func:`warp_native` output."""
+    h, w = native_shape(name, factor)
+    return _random_motions(seeds, h, w, similarity, max_angle, max_shift)
 
 
 def reference(name: str) -> np.ndarray:
@@ -146,14 +152,4 @@ def motions(name: str, seeds: Sequence[int], similarity: bool = False,
             max_angle: float = 180.0, max_shift: float = 6.0) -> list[Motion]:
     """One random motion per seed about the photo's centre (scale 0.97-1.03 if similarity)."""
     h, w = photo(name).shape
-    out = []
-    for seed in seeds:
-        rng = np.random.default_rng(seed)
-        out.append(Motion(
-            angle=float(rng.uniform(-max_angle, max_angle)),
-            scale=float(rng.uniform(0.97, 1.03)) if similarity else 1.0,
-            shift=(float(rng.uniform(-max_shift, max_shift)),
-                   float(rng.uniform(-max_shift, max_shift))),
-            centre=((w - 1) / 2.0, (h - 1) / 2.0),
-        ))
-    return out
+    return _random_motions(seeds, h, w, similarity, max_angle, max_shift)
