@@ -133,6 +133,20 @@ def _connect_host(host: str) -> str:
 # ---- argument parsing ----------------------------------------------------------------------
 
 
+def _add_station_options(p: argparse.ArgumentParser) -> None:
+    """--nominal and --ready, for the commands that run jobs on a station."""
+    p.add_argument(
+        "--nominal",
+        action="store_true",
+        help="run on nominal geometry without a calibration file (baseline runs only)",
+    )
+    p.add_argument(
+        "--ready",
+        help="a running chipcell-sim's ready line (its first stdout line, saved to a file): "
+        "use its endpoints as [drivers] and its time scale",
+    )
+
+
 def _add_api_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", help="control API host (default $CHIPCELL_API_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, help="control API port (default $CHIPCELL_API_PORT or 8765)")
@@ -168,16 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="station.toml")
     p.add_argument("--job", required=True, help="job.toml (recipe)")
     p.add_argument("--resume", action="store_true", help="resume the job from its journal")
-    p.add_argument(
-        "--nominal",
-        action="store_true",
-        help="run on nominal geometry without a calibration file (baseline runs only)",
-    )
-    p.add_argument(
-        "--ready",
-        help="a running chipcell-sim's ready line (its first stdout line, saved to a file): "
-        "use its endpoints as [drivers] and its time scale",
-    )
+    _add_station_options(p)
     p.add_argument("--no-api", action="store_true", help="do not serve the control API")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
 
@@ -194,16 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--job", help="a job.toml to load at once (started with --start)")
     p.add_argument("--start", action="store_true", help="start the --job at once")
-    p.add_argument(
-        "--nominal",
-        action="store_true",
-        help="run on nominal geometry without a calibration file (baseline runs only)",
-    )
-    p.add_argument(
-        "--ready",
-        help="a running chipcell-sim's ready line (saved to a file): use its endpoints as "
-        "[drivers] and its time scale",
-    )
+    _add_station_options(p)
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
 
     sub.add_parser(
