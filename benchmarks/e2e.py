@@ -332,14 +332,15 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
              compensation: dict[str, Any] | None = None, idle_every: int = 0,
              idle_s: float = 0.0, warmup_s: float = 0.0, demo_job: bool = False,
              start_drift_mm: float | None = None, acknowledge: int = 0,
-             faults: dict[str, str] | None = None) -> dict[str, Any]:
+             faults: dict[str, str] | None = None, sim_extra: str = "") -> dict[str, Any]:
     """One sim, (calibration), one job (with supply waits every ``idle_every`` units of
     ``idle_s`` machine s when both are set; ``warmup_s`` machine s of idling after homing,
     before the calibration; ``demo_job``: the packaged job of ``chipcell demo`` for ``units``
     dies on the profile's own wafers and strips; ``start_drift_mm``: ``[calibration]
     drift_tolerance_mm`` of the check at Starting, default station.toml's; ``acknowledge``:
     fault Holds a :class:`FaultAcknowledger` Unholds; ``faults``: ``[faults]`` entries laid
-    over station.toml's); the per-unit data and the report."""
+    over station.toml's; ``sim_extra``: sim TOML appended to the benchmark's own, e.g. one
+    error model switched off); the per-unit data and the report."""
     from controller.calibration import run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
@@ -357,8 +358,9 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     # each wafer holds about its share of the job (85 % good dies), so the job uses them all
     side = max(3, math.ceil(math.sqrt(units / wafers / 0.85)))
     sim_toml = run_dir / "sim.toml"
-    sim_toml.write_text(sim_config_text(side, side, wafers))
-    sim_args = [] if demo_job else ["--config", str(sim_toml)]
+    extra = f"\n{sim_extra}\n" if sim_extra else ""
+    sim_toml.write_text(extra if demo_job else sim_config_text(side, side, wafers) + extra)
+    sim_args = [] if demo_job and not extra else ["--config", str(sim_toml)]
     notes: list[str] = []
     with SimProcess(*sim_args, "--profile", profile, "--seed", str(seed),
                     "--time-scale", str(time_scale), truth=True, start_timeout=60.0) as sim:
@@ -632,6 +634,25 @@ def _check(acc: dict[str, Any], key: str) -> float | None:
     return None if a["mean"] is None else abs(a["mean"]) + a["three_sigma"]
 
 
+#: sim tables the benchmark writes itself (a repeat would be a TOML error in the sim)
+_OWN_SIM_TABLES = (("world", "wafer"), ("world", "substrate"), ("world", "magazine"))
+
+
+def _sim_extra(parser: argparse.ArgumentParser, path: str | None) -> str:
+    """The text of ``--sim-extra`` (checked: TOML, no table the benchmark writes), or ""."""
+    if not path:
+        return ""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        parser.error(f"--sim-extra {path}: {exc}")
+    for top, sub in _OWN_SIM_TABLES:
+        if sub in data.get(top, {}):
+            parser.error(f"--sim-extra {path}: [{top}.{sub}] is written by the benchmark")
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="chipcell end-to-end benchmark")
     parser.add_argument("--units", type=int, default=None,
@@ -671,6 +692,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nominal", action="store_true",
                         help="also a run with design values instead of a calibration")
     parser.add_argument("--seed", type=int, default=1, help="the machine (sim seed)")
+    parser.add_argument("--sim-extra", metavar="FILE",
+                        help="sim TOML laid over the profile after the benchmark's own sim "
+                        "config, e.g. one error model off ('[world.place] enabled = false'); "
+                        "it may not repeat [world.wafer], [world.substrate], [world.magazine]")
     parser.add_argument("--time-scale", type=float, default=10.0,
                         help="sim time scale (default 10; the cycle-time ratio means something "
                         "only at 1, software latency is multiplied by it)")
@@ -702,6 +727,7 @@ def main(argv: list[str] | None = None) -> int:
             FaultPolicy.from_mapping(faults)
         except FaultPolicyError as exc:
             parser.error(f"--fault: {exc}")
+    sim_extra = _sim_extra(parser, args.sim_extra)
     if args.acknowledge < 0:
         parser.error("--acknowledge must be >= 0")
     if args.start_drift_mm is not None and not 0 < args.start_drift_mm <= 1:
@@ -720,7 +746,7 @@ def main(argv: list[str] | None = None) -> int:
             run = run_once(slug, row["nominal"], units, args.seed, args.time_scale, out,
                            row["profile"], wafers, row["compensation"], idle_every,
                            args.idle_s, args.warmup_s, args.demo_job, args.start_drift_mm,
-                           args.acknowledge, faults)
+                           args.acknowledge, faults, sim_extra)
         except Exception as exc:  # one failed run must not lose the others
             print(f"e2e: {row['label']} failed: {exc!r}", file=sys.stderr)
             failed.append({"label": row["label"], "error": repr(exc)})
