@@ -48,18 +48,13 @@ from tests.integration.job_support import (
     station_config,
 )
 from tests.support.simproc import SimProcess
+from tests.support.waits import free_port
 
 MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto"
                                           if os.path.exists("/usr/sbin/mosquitto") else None)
 pytestmark = pytest.mark.skipif(MOSQUITTO is None,
                                 reason="mosquitto not installed (Debian package mosquitto)")
 PREFIX = "fleet-test"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Broker:

@@ -49,16 +49,11 @@ from tests.integration.job_support import (
     station_data,
 )
 from tests.support.simproc import SimProcess
+from tests.support.waits import free_port
 
 SEED = 1
 DIES = 6
 WAIT_S = 60.0
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
 
 
 def non_loopback_address() -> str | None:

@@ -31,12 +31,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import socket
 import threading
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -68,7 +65,9 @@ from tests.integration.job_support import (
     journal_units,
     station_config,
 )
+from tests.support import waits
 from tests.support.simproc import SimProcess
+from tests.support.waits import free_port, json_request
 
 REPO = Path(__file__).resolve().parents[2]
 JOB_TEXT = (REPO / "controller" / "defaults" / "job.toml").read_text(encoding="utf-8")
@@ -80,12 +79,6 @@ DIES = 6
 WAIT_S = 60.0
 CONTROL_STATE_SV = 1002  # secsgem's ControlState status variable
 INTERLOCK_ALID = next(a.alid for a in ALARMS if a.fault_class is FaultClass.INTERLOCK)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _plain(value: Any) -> Any:
@@ -143,15 +136,7 @@ CONTEXT: list[str] = []
 
 def until(what: str, probe: Callable[[], Any], ok: Callable[[Any], bool],
           timeout: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout
-    value: Any = None
-    while time.monotonic() < deadline:
-        value = probe()
-        if ok(value):
-            return value
-        time.sleep(0.1)
-    pytest.fail(f"{what}: still {value!r} after {timeout} s; station said: "
-                + " | ".join(CONTEXT[-8:]))
+    return waits.until(what, probe, ok, timeout=timeout, said=CONTEXT)
 
 
 def test_gem_host_drives_and_watches_a_job(tmp_path: Path) -> None:
@@ -407,14 +392,7 @@ def test_a_taken_port_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def _post(url: str, body: dict[str, Any]) -> tuple[int, dict[str, Any]]:
-    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
-                                 headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=10) as resp:
-            return resp.status, json.loads(resp.read())
-    except urllib.error.HTTPError as exc:
-        with contextlib.closing(exc):
-            return exc.code, json.loads(exc.read())
+    return json_request(url, "POST", body)
 
 
 def test_local_control_refuses_remote_commands(tmp_path: Path) -> None:

@@ -42,9 +42,10 @@ from tests.integration.job_support import (
     toml_text,
 )
 from tests.integration.test_job_wafer_map import ORIGIN, SEED, prober_map, sim_config
-from tests.integration.test_secs_gem import free_port
 from tests.integration.test_secs_stream12 import MapHost
+from tests.support import waits
 from tests.support.simproc import SimProcess
+from tests.support.waits import free_port
 
 T3_S = 10.0  # both sides; the equipment's map_timeout_s must be shorter
 MAP_TIMEOUT_S = 3.0
@@ -88,15 +89,7 @@ class Host(MapHost):
 
 def until(what: str, probe: Callable[[], Any], lines: list[str],
           timeout: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout
-    value: Any = None
-    while time.monotonic() < deadline:
-        value = probe()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"{what}: still {value!r} after {timeout} s; station said: "
-                         + " | ".join(lines[-10:]))
+    return waits.until(what, probe, timeout=timeout, said=lines)
 
 
 def usable(truth: dict[str, Any], wafer: str) -> list[tuple[int, int]]:

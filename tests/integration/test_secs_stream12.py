@@ -16,7 +16,6 @@ module's) and records S12F1 / S12F5 / S12F9, granting or refusing. Checked:
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Callable, Generator, Iterator
@@ -38,6 +37,7 @@ from controller.line.secs_maps_link import (
     MapTransferError,
     MapTransferTimeoutError,
 )
+from tests.support.waits import free_port
 
 #: short T3 and comm delay on both sides: secsgem drops an S1F13 that arrives before its own
 #: select is processed and retries only after T3 + the comm delay (the link does not use T3)
@@ -89,12 +89,6 @@ E142 = """<?xml version="1.0" encoding="UTF-8"?>
   </SubstrateMaps>
 </MapData>
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def plain(value: Any) -> Any:

@@ -15,11 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import threading
-import time
-import urllib.error
-import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -38,8 +34,10 @@ from tests.integration.job_support import (
     station_config,
     toml_text,
 )
-from tests.integration.test_secs_gem import Host, free_port
+from tests.integration.test_secs_gem import Host
+from tests.support import waits
 from tests.support.simproc import SimProcess
+from tests.support.waits import free_port, json_request
 
 ENGINEER, OPERATOR = "eng-token", "op-token"
 WAIT_S = 120.0
@@ -69,28 +67,12 @@ class Api:
 
     def call(self, method: str, path: str, body: dict[str, Any] | None = None,
              token: str = ENGINEER) -> tuple[int, dict[str, Any]]:
-        data = None if body is None else json.dumps(body).encode()
-        req = urllib.request.Request(self.url + path, data=data, method=method, headers={
-            "Authorization": f"Bearer {token}", "Content-Type": "application/json"})
-        try:
-            with urllib.request.urlopen(req, timeout=30) as resp:
-                return resp.status, json.loads(resp.read())
-        except urllib.error.HTTPError as exc:
-            with contextlib.closing(exc):
-                return exc.code, json.loads(exc.read())
+        return json_request(self.url + path, method, body, token, timeout=30)
 
 
 def until(what: str, probe: Callable[[], Any], ok: Callable[[Any], bool],
           lines: list[str], timeout: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout
-    value: Any = None
-    while time.monotonic() < deadline:
-        value = probe()
-        if ok(value):
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"{what}: still {value!r} after {timeout} s; station said: "
-                         + " | ".join(lines[-10:]))
+    return waits.until(what, probe, ok, timeout=timeout, said=lines)
 
 
 @pytest.mark.timeout(420)  # two jobs and a calibration; about 2 min on a quiet machine
