@@ -388,7 +388,7 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                     notes.append(f"warm-up: {warmup_s:g} machine s before calibrating")
                     time.sleep(warmup_s / time_scale)
                 cal = run_calibration(station, cfg.geometry, notes.append,
-                                      station_id=cfg.station_id)
+                                      station_id=cfg.station_id, time_scale=time_scale)
             finally:
                 station.close()
             save_calibration(cal, cfg.calibration.path)

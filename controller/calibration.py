@@ -30,7 +30,13 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    turns theta to the same angle from below and from above (``theta_backlash_travel_deg``,
    ``repeats`` times); the die's outline angle differs by the play. The die is put back
    where it was picked. Kept as ``details["backlash"]["theta"]`` (deg).
-7. **Gantry non-squareness.** It is observable only as the shear of the camera fits (moves are
+7. **Structural mode of x and y** (:mod:`controller.vibration`): each axis makes a fast move
+   of ``vibration_travel_mm`` out and back, its feedback position is read through the ringing
+   after the profile's end and fitted with a decaying cosine: natural frequency, damping and
+   ringing gain, kept as ``details["vibration"]`` for the shaped moves of
+   ``[compensation] shaping``. An axis whose link is too slow for its mode (at a simulator
+   time scale above ~2) is recorded as not measured, with the reason, and moves unshaped.
+8. **Gantry non-squareness.** It is observable only as the shear of the camera fits (moves are
    in skewed axis coordinates, pixel rows and columns are taken as perpendicular), so it cannot
    be told apart from a sensor shear without an external square artifact. Both cameras give an
    estimate; their mean is reported. Because every position is measured and commanded in the
@@ -63,6 +69,7 @@ from controller.calibration_model import (
     utc_now_iso,
 )
 from controller.geometry import NominalGeometry
+from controller.vibration import VibrationMeasurementError, measure_mode
 from drivers.axis import move_together, wait_all
 from vision.calibration import PixelToStage, fit_circle, fit_pixel_to_stage
 from vision.disc import locate_disc
@@ -104,6 +111,10 @@ class CalibrationPlan:
     theta_die_mm: float = 0.9  # its side, mm
     theta_backlash_travel_deg: float = 0.5  # approach angle of the theta backlash measurement
     vacuum_sealed_kpa: float = 40.0  # a held die reads above this
+    #: axes whose structural mode is measured (step 7; feedback read per request: Modbus)
+    vibration_axes: tuple[str, ...] = ("x", "y")
+    vibration_travel_mm: float = 10.0  # length of the ring-down move
+    vibration_record_s: float = 0.4  # machine s of ringing recorded after the profile's end
 
     def check(self) -> None:
         """Raise CalibrationError naming the field that is out of range."""
@@ -127,6 +138,15 @@ class CalibrationPlan:
         if not 0.1 <= self.theta_die_mm <= 20.0:
             raise CalibrationError(f"plan.theta_die_mm must be in 0.1..20, got "
                                    f"{self.theta_die_mm}")
+        if not 1.0 <= self.vibration_travel_mm <= 50.0:
+            raise CalibrationError("plan.vibration_travel_mm must be in 1..50, got "
+                                   f"{self.vibration_travel_mm}")
+        if not 0.05 <= self.vibration_record_s <= 5.0:
+            raise CalibrationError("plan.vibration_record_s must be in 0.05..5, got "
+                                   f"{self.vibration_record_s}")
+        unknown = sorted(set(self.vibration_axes) - {"x", "y"})
+        if unknown:
+            raise CalibrationError(f"plan.vibration_axes: {unknown[0]!r} is not x or y")
         if self.radial_terms not in (0, 1, 2):
             raise CalibrationError(f"plan.radial_terms must be 0, 1 or 2, got {self.radial_terms}")
 
@@ -179,7 +199,10 @@ class _Routine:
     """One run of the routine against one station (keeps its own measurements)."""
 
     def __init__(self, station: Any, nominal: NominalGeometry, log: Log, plan: CalibrationPlan,
-                 cross: MarkFinder, tip: MarkFinder) -> None:
+                 cross: MarkFinder, tip: MarkFinder, time_scale: float = 1.0) -> None:
+        if not time_scale > 0:
+            raise CalibrationError(f"time_scale must be > 0, got {time_scale}")
+        self.time_scale = time_scale  # machine s per wall s (a simulator's; 1 on a machine)
         self.st = station
         self.g = nominal
         self.log = log
@@ -439,6 +462,42 @@ class _Routine:
         self.log(f"backlash: theta {play:.4f} deg (die at {x:.3f}, {y:.3f} mm, put back)")
         return play
 
+    def vibration(self) -> dict[str, dict[str, Any]]:
+        """Structural mode per axis of ``plan.vibration_axes`` (step 7): the mode's fields and
+        the fit's quality, or ``{"not_measured": reason}``."""
+        out: dict[str, dict[str, Any]] = {}
+        for name in self.plan.vibration_axes:
+            axis = self.axis(name)
+            travel = self.plan.vibration_travel_mm
+            velocity = getattr(axis, "default_velocity", None)
+            accel = getattr(axis, "default_accel", None)
+            limits = getattr(axis, "limits", None)  # a guarded axis: soft limits and maxima
+            if limits is not None:
+                if axis.position + travel > limits.maximum:
+                    travel = -travel
+                velocity = min(velocity or math.inf, limits.max_velocity)
+                accel = min(accel or math.inf, limits.max_accel)
+            if not (velocity and accel and math.isfinite(velocity) and math.isfinite(accel)):
+                out[name] = {"not_measured": f"axis {name} has no default velocity and "
+                                             "acceleration"}
+                continue
+            try:
+                mode, fit = measure_mode(
+                    axis, travel, float(velocity), float(accel),
+                    self.time_scale, self.plan.vibration_record_s,
+                    self.plan.move_timeout_s)
+            except VibrationMeasurementError as exc:
+                out[name] = {"not_measured": str(exc)}
+                self.log(f"vibration of {name}: not measured: {exc}")
+                continue
+            out[name] = {**mode.to_dict(), "r2": fit.r2,
+                         "samples_per_period": fit.samples_per_period,
+                         "amplitude_um": fit.amplitude * 1e3, "travel_mm": travel}
+            self.log(f"vibration of {name}: {mode.frequency_hz:.1f} Hz, damping "
+                     f"{mode.damping_ratio:.3f}, {fit.amplitude * 1e3:.1f} um after a "
+                     f"{abs(travel):g} mm move (fit R^2 {fit.r2:.3f})")
+        return out
+
     def _z_to(self, height: float) -> None:
         z = self.axis("z")
         move_together({z: float(height)})
@@ -468,6 +527,7 @@ class _Routine:
         self.z_safe_travel()
         top_fit, top_uv, top_heads, fid_minus_cam = self.top_grid()
         play = self.backlash(top_fit)
+        vibration = self.vibration()
         bottom_fit, bottom_uv, bottom_heads = self.bottom_grid()
         theta = self.theta_turn(bottom_fit)
         runout = theta["runout"]
@@ -511,6 +571,7 @@ class _Routine:
             "runout_radius_um": float(np.linalg.norm(runout) * 1e3),
             "runout_phase_deg": math.degrees(math.atan2(runout[1], runout[0])),
             "backlash": play,
+            "vibration": vibration,
         }
         return StationCalibration(
             version=CALIBRATION_VERSION, station_id=station_id, created=utc_now_iso(),
@@ -530,15 +591,18 @@ def run_calibration(
     station_id: str = "station",
     cross_finder: MarkFinder | None = None,
     tip_finder_fn: MarkFinder | None = None,
+    time_scale: float = 1.0,
 ) -> StationCalibration:
     """Run the whole routine on a connected, homed ``station`` (drivers.station.Station).
 
     ``log`` receives one line per step. Raises :class:`CalibrationAbortedError` when a mark is not
     found (nothing moves after that), :class:`CalibrationError` on an unsafe state or a bad
-    plan, and driver errors (drivers.errors.DriverError) as they come.
+    plan, and driver errors (drivers.errors.DriverError) as they come. ``time_scale``: machine
+    s per wall s of the station (a simulator's; the ring-down of step 7 is timed with it).
     """
     routine = _Routine(station, nominal, log, plan or CalibrationPlan(),
-                       cross_finder or find_cross, tip_finder_fn or tip_finder(nominal))
+                       cross_finder or find_cross, tip_finder_fn or tip_finder(nominal),
+                       time_scale)
     return routine.run(station_id)
 
 
@@ -649,10 +713,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         plan.check()
         config = load_station_config(args.config)
         drivers = config.drivers
+        time_scale = 1.0
         if args.ready:
-            from controller.demo.ready import read_ready, sim_drivers
+            from controller.demo.ready import read_ready, sim_drivers, sim_time_scale
 
-            drivers = sim_drivers(read_ready(Path(args.ready)))
+            ready = read_ready(Path(args.ready))
+            drivers, time_scale = sim_drivers(ready), sim_time_scale(ready)
         if drivers is None:
             raise ValueError(f"{args.config}: no [drivers] table; add one or pass --ready")
     except (ValueError, OSError, CalibrationError) as exc:
@@ -667,7 +733,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if not args.no_home:
             _home(station, log)
-        cal = run_calibration(station, config.geometry, log, plan, config.station_id)
+        cal = run_calibration(station, config.geometry, log, plan, config.station_id,
+                              time_scale=time_scale)
     except CalibrationAbortedError as exc:
         print(f"chipcell calibrate: aborted: {exc}", file=sys.stderr)
         return 4

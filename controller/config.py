@@ -67,6 +67,10 @@ Sections (all optional except ``[station]``; defaults shown)::
                                       #   added in the direction of motion)
     backlash_overshoot_mm = 0.02      # one-sided approach distance (x, y)
     backlash_overshoot_deg = 0.1      # one-sided approach angle (theta)
+    shaping = true                    # vibration-aware moves: each move of an axis whose
+                                      #   structural mode chipcell calibrate measured gets the
+                                      #   velocity / acceleration (within its limits) with the
+                                      #   shortest profile + predicted ringing into its window
     drift_every_units = 25            # drift check every N units (0 = never by count)
     drift_every_s = 300.0             #   and every M machine s (0 = never by time)
     drift_temperature_k = 0.5         #   and when the IO board's TEMP_C moved this much (0 =
@@ -378,6 +382,7 @@ class CompensationConfig(ConfigModel):
     backlash: dict[str, BacklashMode] = Field(default_factory=_one_sided)
     backlash_overshoot_mm: Annotated[float, Field(gt=0, le=1)] = 0.02
     backlash_overshoot_deg: Annotated[float, Field(gt=0, le=5)] = 0.1
+    shaping: bool = True
     drift_every_units: Annotated[int, Field(ge=0, le=1_000_000)] = 25
     drift_every_s: Annotated[float, Field(ge=0, le=86_400)] = 300.0
     drift_temperature_k: Annotated[float, Field(ge=0, le=50)] = 0.5

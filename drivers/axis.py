@@ -280,12 +280,15 @@ class GroupChecker(Protocol):
     def check_group(self, targets: Mapping[str, float]) -> None: ...
 
 
-def move_together(targets: Mapping[Axis, float], velocity: float | None = None) -> None:
+def move_together(targets: Mapping[Axis, float], velocity: float | None = None,
+                  rates: Mapping[Axis, tuple[float, float]] | None = None) -> None:
     """Start every move in ``targets`` ({axis: position}); all are checked before any is sent.
 
     Guarded axes sharing a guard are also checked as a group (e.g. Z down with X moving).
-    ``velocity`` (unit/s) applies to every axis, clamped per axis by its guard.
+    ``velocity`` (unit/s) applies to every axis, clamped per axis by its guard; ``rates``
+    ({axis: (velocity unit/s, accel unit/s^2)}) gives an axis its own instead.
     """
+    rates = rates or {}
     guards: dict[int, tuple[GroupChecker, dict[str, float]]] = {}
     for axis, position in targets.items():
         guard = getattr(axis, "guard", None)
@@ -294,9 +297,9 @@ def move_together(targets: Mapping[Axis, float], velocity: float | None = None) 
     for guard, group in guards.values():
         guard.check_group(group)
     for axis, position in targets.items():
-        axis.check_move(position, velocity)
+        axis.check_move(position, *rates.get(axis, (velocity,)))
     for axis, position in targets.items():
-        axis.move_to(position, velocity)
+        axis.move_to(position, *rates.get(axis, (velocity,)))
 
 
 def wait_all(axes: Iterable[Axis], timeout: float, clock: Callable[[], float] = time.monotonic,

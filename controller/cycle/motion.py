@@ -27,6 +27,11 @@ configured in-position time to the profile time (the physics-limited cycle,
 Backlash (:mod:`controller.cycle.backlash`): with a :attr:`Motion.backlash` plan a move may
 first go to a one-sided approach point (waited for inside :meth:`Motion.start`), or have the
 measured play added in its direction; :meth:`Motion.position` then reports the load position.
+
+Vibration shaping (:mod:`controller.cycle.shaping`): an axis with a measured structural mode
+in :attr:`Motion.modes` gets, per move, the velocity and acceleration (within its profile's
+limits) that minimise profile time plus the predicted ringing into its window
+(:attr:`Motion.windows`); the ledger books the profile time of what was commanded.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from typing import Any, Protocol
 
 from controller.cycle.backlash import BacklashPlan
 from controller.cycle.model import CycleInterrupted
+from controller.cycle.shaping import StructuralMode, shape
 from drivers.axis import move_together, wait_all
 from drivers.errors import DriverError, MotionCancelled
 
@@ -119,7 +125,8 @@ class Motion:
         self,
         axes: Mapping[str, AxisLike],
         profiles: Mapping[str, AxisProfile],
-        move_together: Callable[[Mapping[Any, float]], None] | None = None,
+        move_together: Callable[[Mapping[Any, float], Mapping[Any, tuple[float, float]]],
+                                None] | None = None,
         wait_all: Callable[..., None] | None = None,
         clock: Callable[[], float] = time.monotonic,
         time_scale: float = 1.0,
@@ -140,6 +147,9 @@ class Motion:
         self.approach_timeout = approach_timeout  # wall s for a one-sided approach leg
         self._started = 0.0
         self._profile = 0.0
+        #: measured structural mode per axis name (shaped moves); window per axis (units)
+        self.modes: dict[str, StructuralMode] = {}
+        self.windows: dict[str, float] = {}
 
     def position(self, name: str) -> float:
         """Where axis ``name`` is (mm or deg): the drive's reading, corrected for the play of a
@@ -147,13 +157,26 @@ class Motion:
         raw = self.axes[name].position
         return raw if self.backlash is None else self.backlash.load_position(name, raw)
 
-    def _profile_time(self, moves: Mapping[str, float], start: Mapping[str, float]) -> float:
+    def _plan(self, moves: Mapping[str, float], start: Mapping[str, float]
+              ) -> tuple[dict[Any, tuple[float, float]], float]:
+        """Per-axis (velocity, accel) of the shaped axes and the move's profile time (the
+        slowest axis, machine s)."""
+        rates: dict[Any, tuple[float, float]] = {}
         longest = 0.0
         for name, target in moves.items():
             profile = self.profiles.get(name)
-            if profile is not None:
-                longest = max(longest, profile.move_time(target - start[name]))
-        return longest
+            if profile is None:
+                continue
+            distance = target - start[name]
+            mode = self.modes.get(name)
+            if mode is None:
+                longest = max(longest, profile.move_time(distance))
+                continue
+            shaped = shape(distance, profile.velocity, profile.accel, mode,
+                           self.windows.get(name, 0.001))
+            rates[self.axes[name]] = (shaped.velocity, shaped.accel)
+            longest = max(longest, shaped.profile_s)
+        return rates, longest
 
     def start(self, targets: Mapping[str, float], label: str) -> None:
         """Start moving every named axis to its target together (returns once accepted).
@@ -166,17 +189,17 @@ class Motion:
         if self.backlash is not None:
             first, moves = self.backlash.approach(moves, here)
             if first is not None:  # the one-sided approach leg, waited for here
-                leg = self._profile_time(first, here)
+                rates, leg = self._plan(first, here)
                 self._moving, self._label = list(first), label
-                self._move_together({self.axes[n]: t for n, t in first.items()})
+                self._move_together({self.axes[n]: t for n, t in first.items()}, rates)
                 self.ledger.book(label, leg)
                 self.ledger.book_move(label, first)
                 self._started, self._profile = self.clock(), leg
                 self.wait(self.approach_timeout)
                 here = {n: self.axes[n].position for n in moves}
-        profile_time = self._profile_time(moves, here)
+        rates, profile_time = self._plan(moves, here)
         self._moving, self._label = list(moves), label
-        self._move_together({self.axes[n]: t for n, t in moves.items()})
+        self._move_together({self.axes[n]: t for n, t in moves.items()}, rates)
         self.ledger.book(label, profile_time)
         self.ledger.book_move(label, moves)
         self._started, self._profile = self.clock(), profile_time
@@ -223,8 +246,9 @@ def profile_seconds(motion_times: Mapping[str, float]) -> float:
     return sum(float(v) for k, v in motion_times.items() if ":" not in str(k))
 
 
-def _move_together(targets: Mapping[Any, float]) -> None:
-    move_together(targets)
+def _move_together(targets: Mapping[Any, float],
+                   rates: Mapping[Any, tuple[float, float]]) -> None:
+    move_together(targets, rates=rates)
 
 
 def _wait_all(axes: Iterable[Any], timeout: float, cancel: threading.Event | None = None

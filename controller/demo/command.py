@@ -179,7 +179,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         if not station.axes[name].status.homed:
                             station.axes[name].home()
                     cal = run_calibration(station, config.geometry, _say,
-                                          station_id=config.station_id)
+                                          station_id=config.station_id,
+                                          time_scale=args.time_scale)
                 finally:
                     station.close()
                 save_calibration(cal, cal_path)

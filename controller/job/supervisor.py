@@ -447,7 +447,8 @@ class JobSupervisor:
                 station.axes[name].enable()
                 if not station.axes[name].status.homed:
                     station.axes[name].home(cancel=self.session.motion.cancel)
-            cal = run_calibration(station, config.geometry, say, station_id=config.station_id)
+            cal = run_calibration(station, config.geometry, say, station_id=config.station_id,
+                                  time_scale=self.session.time_scale)
             save_calibration(cal, config.calibration.path)
             ok = True
             message = (f"calibrated in {time.monotonic() - t0:.1f} s -> "

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 from controller.calibration import run_calibration
 from controller.calibration_model import save_calibration
 from controller.config import StationConfig, parse_station_config, read_toml
-from controller.demo.ready import sim_drivers, sim_mapping
+from controller.demo.ready import sim_drivers, sim_mapping, sim_time_scale
 from controller.job.recipe import Job, parse_job
 from drivers.station import Station
 from tests.support.simproc import SimProcess
@@ -83,7 +83,7 @@ def calibrate_to(ready: Mapping[str, Any], path: Path) -> None:
             station.axes[name].enable()
             station.axes[name].home()
         cal = run_calibration(station, config.geometry, lambda line: None,
-                              station_id=config.station_id)
+                              station_id=config.station_id, time_scale=sim_time_scale(ready))
     finally:
         station.close()
     save_calibration(cal, path)

@@ -174,7 +174,7 @@ class FakeAxis:
         return self.world.pos[self.name]
 
 
-def move_together(targets: Mapping[Any, float]) -> None:
+def move_together(targets: Mapping[Any, float], rates: Any = None) -> None:
     for axis, target in targets.items():
         axis.move_to(target)
 

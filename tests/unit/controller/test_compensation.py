@@ -101,7 +101,7 @@ class FakeAxis:
 
 
 def _motion(clock: Clock, axes: dict[str, FakeAxis], **kw: Any) -> Motion:
-    def together(targets: Any) -> None:
+    def together(targets: Any, rates: Any = None) -> None:
         for axis, t in targets.items():
             axis.move_to(t)
 

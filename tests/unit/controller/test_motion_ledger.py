@@ -33,7 +33,7 @@ class _Axis:
 def _motion(**kw: Any) -> Motion:
     axes = {n: _Axis(n) for n in ("x", "y", "theta")}
 
-    def together(targets: Any) -> None:
+    def together(targets: Any, rates: Any = None) -> None:
         for axis, t in targets.items():
             axis.move_to(t)
 

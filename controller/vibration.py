@@ -1,0 +1,174 @@
+"""Ring-down measurement of an axis's structural mode, for :mod:`controller.cycle.shaping`.
+
+The axis makes a fast move (the drive's own trapezoid, full acceleration) and its feedback
+position is read as fast as the link allows until ``record_s`` machine seconds after the
+profile's end. The deflection from the target after the profile's end is fitted with a
+decaying cosine ``B exp(-sigma s) cos(w_d s + phi) + c`` (``scipy.optimize.curve_fit``,
+started from the zero crossings), which gives the natural frequency, the damping ratio and,
+with the move's acceleration steps (:func:`controller.cycle.shaping.residual_amplitude`), the
+ringing gain. The move is made once each way (out and back) and the better-resolved fit kept.
+
+A ring-down needs several position samples per period: at a simulator time scale K the link's
+latency is K times longer in machine time, so the measurement refuses (a
+:class:`VibrationMeasurementError` naming the sampling) when there are fewer than
+``MIN_SAMPLES_PER_PERIOD``; a station then moves on the drives' own profiles.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import OptimizeWarning, curve_fit
+
+from controller.cycle.shaping import StructuralMode, residual_amplitude, trapezoid
+from drivers.axis import move_together, wait_all
+
+MIN_SAMPLES_PER_PERIOD = 6
+MIN_CYCLES = 3  # zero crossings / 2 seen in the record
+MIN_R2 = 0.8
+
+
+class VibrationMeasurementError(RuntimeError):
+    """The ring-down could not be measured or fitted; the message says why."""
+
+
+@dataclass(frozen=True)
+class RingdownFit:
+    """A fitted ring-down: ``mode`` (gain left 0 until the move is known), the envelope
+    ``amplitude`` at the profile's end (units), the fit's ``r2`` and ``samples_per_period``."""
+
+    frequency_hz: float
+    damping_ratio: float
+    amplitude: float
+    r2: float
+    samples_per_period: float
+
+
+def _model(s: np.ndarray, b: float, sigma: float, wd: float, phi: float, c: float
+           ) -> np.ndarray:
+    return np.asarray(b * np.exp(-sigma * s) * np.cos(wd * s + phi) + c)
+
+
+def fit_ringdown(s: np.ndarray, deflection: np.ndarray) -> RingdownFit:
+    """Fit ``deflection`` (units) at times ``s`` (machine s since the profile's end) with a
+    decaying cosine. VibrationMeasurementError when the record is too short, too coarse or
+    not a ring-down."""
+    s = np.asarray(s, dtype=np.float64)
+    x = np.asarray(deflection, dtype=np.float64)
+    if s.size < 12 or s.size != x.size:
+        raise VibrationMeasurementError(f"ring-down: {s.size} samples, need >= 12")
+    centred = x - np.median(x[-max(3, x.size // 5):])
+    sign = np.signbit(centred)
+    crossings = np.nonzero(sign[1:] != sign[:-1])[0]
+    if crossings.size:  # from the first crossing on: a drive that started late is still
+        first = int(crossings[0]) + 1  # arriving before it, which is not ringing
+        s, x, centred = s[first:], x[first:], centred[first:]
+        crossings = crossings[1:] - first
+    if crossings.size < 2 * MIN_CYCLES:
+        raise VibrationMeasurementError(
+            f"ring-down: {crossings.size} zero crossings in {s[-1] - s[0]:.3f} s, need "
+            f"{2 * MIN_CYCLES} (no oscillation above the position resolution?)")
+    half = float(np.median(np.diff(s[crossings])))
+    period0 = 2.0 * half
+    per_period = period0 / float(np.median(np.diff(s)))
+    if per_period < MIN_SAMPLES_PER_PERIOD:
+        raise VibrationMeasurementError(
+            f"ring-down: {per_period:.1f} position samples per {period0 * 1e3:.1f} ms period, "
+            f"need >= {MIN_SAMPLES_PER_PERIOD} (the link is too slow for this mode; at a "
+            "simulator time scale > 1 every read takes that many times longer)")
+    b0 = float(np.max(np.abs(centred[: max(3, int(per_period))])))
+    p0 = (b0, 1.0 / max(s[-1] - s[0], 1e-3), 2.0 * math.pi / period0, 0.0, 0.0)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", OptimizeWarning)
+            params, _ = curve_fit(_model, s, centred, p0=p0, maxfev=5000)
+    except (RuntimeError, OptimizeWarning, ValueError) as exc:
+        raise VibrationMeasurementError(f"ring-down: the decaying-cosine fit failed ({exc})"
+                                        ) from exc
+    b, sigma, wd, _, _ = (float(v) for v in params)
+    resid = centred - _model(s, *params)
+    total = float(np.sum((centred - centred.mean()) ** 2))
+    r2 = 1.0 - float(np.sum(resid ** 2)) / total if total > 0 else 0.0
+    if r2 < MIN_R2 or not (sigma > 0 and wd > 0) or sigma / math.hypot(wd, sigma) > 0.5:
+        raise VibrationMeasurementError(
+            f"ring-down: no decaying oscillation fits (R^2 {r2:.2f}, decay {sigma:.3g} 1/s)")
+    w = math.hypot(wd, sigma)
+    return RingdownFit(frequency_hz=w / (2.0 * math.pi), damping_ratio=sigma / w,
+                       amplitude=abs(b), r2=r2,
+                       samples_per_period=2.0 * math.pi / wd / float(np.median(np.diff(s))))
+
+
+def mode_from_fit(fit: RingdownFit, distance: float, velocity: float, accel: float
+                  ) -> StructuralMode:
+    """The mode with its gain: the fitted envelope over the envelope a unit gain gives for
+    the move that excited it."""
+    unit = residual_amplitude(StructuralMode(fit.frequency_hz, fit.damping_ratio, 1.0),
+                              distance, velocity, accel)
+    if unit <= 0:
+        raise VibrationMeasurementError("ring-down: the move excites no ringing")
+    return StructuralMode(fit.frequency_hz, fit.damping_ratio, fit.amplitude / unit)
+
+
+def record_move(axis: Any, target: float, velocity: float, accel: float, time_scale: float,
+                record_s: float, timeout_s: float,
+                clock: Callable[[], float] = time.monotonic) -> tuple[np.ndarray, np.ndarray]:
+    """Move ``axis`` to ``target`` and read its position until ``record_s`` machine s after
+    the profile's end: (machine s since the profile's end, deflection from the target)."""
+    start = axis.position
+    ramp, cruise = trapezoid(target - start, velocity, accel)
+    profile = 2.0 * ramp + cruise
+    t0 = clock()
+    axis.move_to(target, velocity, accel)
+    end = t0 + (profile + record_s) / time_scale
+    times, values = [], []
+    while True:
+        before = clock()
+        if before >= end:
+            break
+        if before - t0 > timeout_s:
+            raise VibrationMeasurementError(f"ring-down of {axis.name}: timed out")
+        value = axis.position
+        times.append(((before + clock()) / 2.0 - t0) * time_scale - profile)
+        values.append(value - target)
+    wait_all([axis], timeout_s)
+    s, x = np.array(times), np.array(values)
+    keep = s >= 0.001
+    return s[keep], x[keep]
+
+
+#: ring-down moves are made at these fractions of the travel, out and back: a move whose
+#: profile happens to be tuned to the mode hardly rings, a second length does
+TRAVEL_FRACTIONS = (1.0, 0.63)
+
+
+def measure_mode(axis: Any, distance: float, velocity: float, accel: float,
+                 time_scale: float = 1.0, record_s: float = 0.4, timeout_s: float = 10.0,
+                 clock: Callable[[], float] = time.monotonic
+                 ) -> tuple[StructuralMode, RingdownFit]:
+    """Ring down ``axis`` out by ``distance`` (and a shorter move) and back; the mode of the
+    best fit (the largest envelope against the same position resolution).
+    VibrationMeasurementError when none fits."""
+    here = float(axis.position)
+    fits: list[tuple[RingdownFit, StructuralMode]] = []
+    errors: list[str] = []
+    legs = [(here + k * distance, k * distance) for k in TRAVEL_FRACTIONS]
+    for target, travel in [leg for out in legs for leg in (out, (here, out[1]))]:
+        try:
+            s, x = record_move(axis, target, velocity, accel, time_scale, record_s, timeout_s,
+                               clock)
+            fit = fit_ringdown(s, x)
+            fits.append((fit, mode_from_fit(fit, travel, velocity, accel)))
+        except VibrationMeasurementError as exc:
+            errors.append(str(exc))
+            move_together({axis: target})
+            wait_all([axis], timeout_s)
+    if not fits:
+        raise VibrationMeasurementError(f"axis {axis.name}: {'; '.join(dict.fromkeys(errors))}")
+    fit, mode = max(fits, key=lambda pair: pair[0].amplitude)
+    return mode, fit
