@@ -27,7 +27,6 @@ import numpy as np
 from scipy.optimize import OptimizeWarning, curve_fit
 
 from controller.cycle.shaping import StructuralMode, residual_amplitude, trapezoid
-from drivers.axis import move_together, wait_all
 
 MIN_SAMPLES_PER_PERIOD = 6
 MIN_CYCLES = 3  # zero crossings / 2 seen in the record
@@ -136,7 +135,7 @@ def record_move(axis: Any, target: float, velocity: float, accel: float, time_sc
         value = axis.position
         times.append(((before + clock()) / 2.0 - t0) * time_scale - profile)
         values.append(value - target)
-    wait_all([axis], timeout_s)
+    axis.wait_in_position(timeout_s)
     s, x = np.array(times), np.array(values)
     keep = s >= 0.001
     return s[keep], x[keep]
@@ -166,8 +165,8 @@ def measure_mode(axis: Any, distance: float, velocity: float, accel: float,
             fits.append((fit, mode_from_fit(fit, travel, velocity, accel)))
         except VibrationMeasurementError as exc:
             errors.append(str(exc))
-            move_together({axis: target})
-            wait_all([axis], timeout_s)
+            axis.move_to(target)  # the record ended early or did not fit: be there anyway
+            axis.wait_in_position(timeout_s)
     if not fits:
         raise VibrationMeasurementError(f"axis {axis.name}: {'; '.join(dict.fromkeys(errors))}")
     fit, mode = max(fits, key=lambda pair: pair[0].amplitude)

@@ -1,0 +1,103 @@
+"""Ring-down measurement (controller.vibration): the fit on synthetic records, and the
+measurement against a fake axis whose feedback rings like a second-order mode (injected
+clock: each read advances it by the link's latency)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.cycle.shaping import StructuralMode, residual_amplitude, trapezoid
+from controller.vibration import VibrationMeasurementError, fit_ringdown, measure_mode
+
+TRUE = StructuralMode(frequency_hz=35.0, damping_ratio=0.05, gain_s2=2.5e-6)
+
+
+def ringdown(s: np.ndarray, amplitude: float, mode: StructuralMode = TRUE,
+             phase: float = 0.4) -> np.ndarray:
+    wd = 2 * math.pi / mode.damped_period
+    return amplitude * np.exp(-mode.sigma * s) * np.cos(wd * s + phase)
+
+
+def test_fit_recovers_the_mode_from_a_quantised_noisy_record() -> None:
+    rng = np.random.default_rng(7)
+    s = np.sort(rng.uniform(0.001, 0.4, 300))
+    x = ringdown(s, 0.012) + rng.normal(0, 0.00005, s.size)
+    x = np.round(x / 1e-4) * 1e-4  # 0.1 um encoder counts
+    fit = fit_ringdown(s, x)
+    assert fit.frequency_hz == pytest.approx(35.0, rel=0.01)
+    assert fit.damping_ratio == pytest.approx(0.05, rel=0.1)
+    assert fit.amplitude == pytest.approx(0.012, rel=0.1)
+
+
+def test_too_coarse_sampling_is_refused_naming_it() -> None:
+    s = np.arange(0.001, 0.4, 0.006)  # ~4.8 samples per 28.6 ms period
+    with pytest.raises(VibrationMeasurementError, match="samples per"):
+        fit_ringdown(s, ringdown(s, 0.012))
+
+
+def test_no_oscillation_is_refused() -> None:
+    s = np.arange(0.001, 0.4, 0.001)
+    with pytest.raises(VibrationMeasurementError, match="zero crossings"):
+        fit_ringdown(s, 0.003 * np.exp(-s / 0.05))
+
+
+class RingingAxis:
+    """Feedback = commanded trapezoid + the mode's response to its acceleration steps; each
+    read takes ``latency_s`` wall s, machine time runs ``time_scale`` times faster."""
+
+    name = "y"
+
+    def __init__(self, clock: list[float], latency_s: float, time_scale: float = 1.0) -> None:
+        self.clock, self.latency, self.scale = clock, latency_s, time_scale  # wall s
+        self.start, self.target, self.t0, self.v, self.a = 0.0, 0.0, 0.0, 1.0, 1.0
+
+    def move_to(self, target: float, velocity: float | None = None,
+                accel: float | None = None) -> None:
+        self.start, self.target = self.position, target
+        self.t0, self.v, self.a = self.clock[0] * self.scale, velocity or 400.0, accel or 4000.0
+
+    def _at(self, t: float) -> float:
+        d = self.target - self.start
+        ramp, cruise = trapezoid(d, self.v, self.a)
+        end = 2 * ramp + cruise
+        tau = t - self.t0
+        if tau < end:
+            return self.start + d * tau / end  # on the way (not used by the fit)
+        p = complex(-TRUE.sigma, 2 * math.pi / TRUE.damped_period)
+        steps = ((0.0, self.a), (ramp, -self.a), (ramp + cruise, -self.a), (end, self.a))
+        z = TRUE.damping_ratio
+        c = z / math.sqrt(1 - z * z)
+        ring = TRUE.gain_s2 * sum(da * ((1 - 1j * c) * np.exp(p * (tau - tk))).real
+                                  for tk, da in steps)
+        return self.target + float(ring)
+
+    @property
+    def position(self) -> float:
+        self.clock[0] += self.latency
+        return self._at(self.clock[0] * self.scale)  # the mode rings in machine time
+
+    def wait_in_position(self, timeout: float, cancel: object = None) -> None:
+        self.clock[0] += 0.5
+
+
+def test_measure_mode_finds_the_axis_mode_and_gain() -> None:
+    clock = [100.0]
+    axis = RingingAxis(clock, latency_s=0.0008)
+    mode, fit = measure_mode(axis, 10.0, 400.0, 4000.0, time_scale=1.0,
+                             clock=lambda: clock[0])
+    assert mode.frequency_hz == pytest.approx(35.0, rel=0.01)
+    assert mode.damping_ratio == pytest.approx(0.05, rel=0.05)
+    assert mode.gain_s2 == pytest.approx(TRUE.gain_s2, rel=0.05)
+    assert fit.amplitude == pytest.approx(max(
+        residual_amplitude(TRUE, k * 10.0, 400.0, 4000.0) for k in (1.0, 0.63)), rel=0.05)
+    assert axis.position == pytest.approx(0.0, abs=1e-4)  # left where it started
+
+
+def test_measure_mode_on_a_slow_link_says_so() -> None:
+    clock = [0.0]
+    axis = RingingAxis(clock, latency_s=0.0008, time_scale=8.0)
+    with pytest.raises(VibrationMeasurementError, match="link is too slow"):
+        measure_mode(axis, 10.0, 400.0, 4000.0, time_scale=8.0, clock=lambda: clock[0])
