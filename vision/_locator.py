@@ -8,9 +8,13 @@
    the voting level, then with the photometric Gauss-Newton alignment at each finer level
    down to level 0 (``vision._refine``, ``vision._align``), all candidates of a round at
    once (``vision._poses``).
-4. Score at level 0 with the normalised gradient-direction similarity; drop hits below
-   ``min_score``; suppress hits closer than half the template's smaller side to a better
-   one; return the best ``max_matches``.
+4. Score at level 0 as shape matchers do: the fraction of the template's level-0 edge
+   points with an image edge pixel within ``score_distance`` px whose gradient direction
+   agrees within ``score_angle`` degrees (:mod:`vision.match_score`; a die with 40 % of
+   its outline missing or covered scores about 0.6); drop hits below ``min_score``;
+   suppress hits closer than half the template's smaller side to a better one; return the
+   best ``max_matches``. (The eq. (9) fit and the coarse cuts before refinement use the
+   gradient-direction similarity of ``vision._similarity``.)
 
 Poses are (x, y, angle): template origin in image pixels, angle in degrees CCW on screen.
 """
@@ -25,13 +29,13 @@ from typing import Any, ClassVar, Self
 import cv2
 import numpy as np
 
-from vision import _inputs, _pyramid, edges
+from vision import _inputs, _pyramid, edges, match_score
 from vision import _poses as poses
 from vision import _refine as refine
 from vision import _similarity as sim
 from vision.match import Match
 
-_FORMAT = 3  # bump when the pickled model layout changes
+_FORMAT = 4  # bump when the pickled model layout changes
 #: voting-level Canny thresholds, as fractions of the template's median edge strength
 EDGE_FLOOR_HIGH = 0.5
 EDGE_FLOOR_LOW = 0.3
@@ -101,7 +105,9 @@ class Locator:
     contrast-inverted instances (votes with both gradient signs, scores ``|sum cos|``);
     ``level`` voting pyramid level (default: coarsest with the template's smaller side
     >= 40 px); ``max_align_points`` template pixels used by the level-0 alignment (1500);
-    ``align_smoothing`` Gaussian sigma in px applied to template and image before it (0.7).
+    ``align_smoothing`` Gaussian sigma in px applied to template and image before it (0.7);
+    ``score_distance`` (px, 1.0) and ``score_angle`` (degrees, 30) how near and how
+    parallel an image edge pixel must be to match a model edge point in the score.
 
     Models are plain Python objects of numpy arrays: picklable, or :meth:`save` / :meth:`load`.
     """
@@ -117,6 +123,8 @@ class Locator:
         level: int | None = None,
         max_align_points: int = 1500,
         align_smoothing: float = 0.7,
+        score_distance: float = 1.0,
+        score_angle: float = 30.0,
     ) -> None:
         tpl = _inputs.grey_image(template, "template")
         h, w = tpl.shape
@@ -126,6 +134,10 @@ class Locator:
         self.template_shape: tuple[int, int] = (h, w)
         self.origin: tuple[float, float] = _inputs.origin_point(origin, (h, w))
         self.ignore_polarity = bool(ignore_polarity)
+        match_score.check_tolerances(score_distance, score_angle)
+        #: score tolerances (:func:`vision.match_score.coverage`): px, degrees
+        self.score_distance = float(score_distance)
+        self.score_angle = float(score_angle)
         auto = _pyramid.choose_level((h, w))
         if level is not None and (not isinstance(level, int) or level < 0 or level > 6):
             raise _inputs.SearchParameterError(f"level must be an int in 0..6, got {level!r}")
@@ -146,6 +158,9 @@ class Locator:
         if len(self.levels[0].points) < 8 or len(self.levels[-1].points) < 8:
             raise _inputs.NoEdgesError(
                 "template has no usable edges (flat or too faint); it cannot be matched")
+        lm0 = self.levels[0]
+        self.coverage_model = match_score.CoverageModel.from_points(
+            lm0.points, lm0.gx, lm0.gy, lm0.origin)
         #: reference point P_r (edge centroid) relative to the origin, voting-level px
         self.ref_rel: complex = complex(self.levels[self.level].rel.mean())
         self._build_tables()

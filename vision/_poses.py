@@ -3,7 +3,8 @@
 Each voted pose (eq. (9) already applied at the voting level) is aligned photometrically at
 every finer pyramid level down to level 0 (:func:`vision._align.align`), restarted from
 nearby poses when level 0 ended in a false minimum, tried at the other strong rotation peaks
-of a near-symmetric die, and scored at level 0 with the gradient-direction similarity.
+of a near-symmetric die (the one with the higher gradient-direction similarity wins), and
+scored at level 0 by the fraction of model edge points matched (:mod:`vision.match_score`).
 Dies whose alignment windows lie close together (a wafer grid) share one crop per level:
 one conversion, one presmoothing, one clipped-pixel mask and one alignment pass for all of
 them, so the cost per die falls as dies are added. Poses are (x, y, angle): template
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from vision import _align, edges
+from vision import _align, edges, match_score
 from vision import _refine as refine
 from vision import _similarity as sim
 from vision.match import Match
@@ -70,8 +71,10 @@ def refine_poses(
     """Matches (one per row of ``poses`` (D, 3), level-0 px) refined down to level 0.
 
     ``alternatives[k]``: rotation offsets (deg) of other strong rotation peaks of pose k;
-    each is tried about the refined reference point at level 0 and wins if it scores
-    higher. ``votes[k]``: the accumulator height, carried into the match.
+    each is tried about the refined reference point at level 0 and wins if its
+    gradient-direction similarity is higher. The match score is the matched fraction of
+    :func:`vision.match_score.coverage`. ``votes[k]``: the accumulator height, carried into
+    the match.
     """
     fits = Fits.start(poses)
     if len(poses) == 0:
@@ -80,10 +83,13 @@ def refine_poses(
         new, valid = align_level(loc, pyr[lv], lv, fits.pose, fits.photo)
         fits.update(new, valid)
     _restart_false_minima(loc, pyr[0], fits)
-    score = score_poses(loc, pyr[0], fits.pose)
-    for k, offsets in enumerate(alternatives):
-        if offsets:
-            score[k] = _try_alternatives(loc, pyr[0], fits, k, offsets, float(score[k]))
+    if any(alternatives):  # decided on the gradient-direction similarity (finer than a count)
+        similarity = score_poses(loc, pyr[0], fits.pose)
+        for k, offsets in enumerate(alternatives):
+            if offsets:
+                _try_alternatives(loc, pyr[0], fits, k, offsets, float(similarity[k]))
+    score = match_score.coverage(loc.coverage_model, pyr[0], fits.pose, loc.ignore_polarity,
+                                 loc.score_distance, loc.score_angle)
     return [Match(x=float(p[0]), y=float(p[1]), angle=float(sim.wrap_deg(p[2])),
                   score=float(s), votes=float(v), residual=float(r), level=loc.level)
             for p, s, v, r in zip(fits.pose, score, votes, fits.residual, strict=True)]
