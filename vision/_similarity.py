@@ -5,8 +5,10 @@ the pose is expressed in) and a rotation ``angle`` in degrees, counter-clockwise
 In image coordinates (y down), such a rotation multiplies the complex vector ``dx + i dy`` by
 ``exp(-i angle)``; this is exactly ``cv2.getRotationMatrix2D``'s matrix.
 
-Similarity (the normalised score the issue asks for, Steger's measure): for model edge points
-with unit gradient ``m_k`` at offsets ``r_k`` from the origin,
+Similarity (Steger's normalised measure; it drives the eq. (9) fit, the coarse cuts and the
+choice between rotation peaks, while the match score is the matched fraction of
+:mod:`vision.match_score`): for model edge points with unit gradient ``m_k`` at offsets
+``r_k`` from the origin,
 
     s = (1 / N) * sum_k  cos(angle between m_k rotated by the pose and the image gradient at
                               the posed point),

@@ -13,6 +13,14 @@ accumulator collects ``theta_n - theta_i`` (eq. 8) from the A-table. The voted p
 refined (eq. 9 and the alignment in :mod:`vision._refine`) and scored, see
 :mod:`vision._locator`.
 
+Score (``Match.score``, what ``min_score`` thresholds): as shape matchers score, the fraction
+of the template's full-resolution (level-0) model edge points that are matched at the refined
+pose: an image Canny edge pixel within ``score_distance`` px (1) whose gradient direction
+agrees within ``score_angle`` degrees (30); with ``ignore_polarity`` the better of the two
+polarities. A die with 40 % of its outline missing or covered scores about 0.6, an unrelated
+frame about 0.1 or less (:mod:`vision.match_score`). It is no longer the gradient-direction
+similarity (mean cosine), which still drives the eq. (9) fit and the coarse cuts.
+
 Voting runs on a coarse pyramid level (template's smaller side >= 40 px), which is what makes
 an 800x800 frame take milliseconds; refinement climbs back to full resolution.
 """
@@ -42,7 +50,12 @@ class LIGHT(Locator):
     (default 5, the paper's); ``beta_bin`` and ``beta_tol`` R-table bin width and +-Delta in
     degrees (3, 3); ``phi_bin`` A-table bin (2 degrees); ``ignore_polarity`` score
     contrast-inverted instances as matches; ``level`` voting pyramid level (default: auto);
-    ``max_votes`` cap on position votes per search (image points are subsampled beyond it).
+    ``max_votes`` cap on position votes per search (image points are subsampled beyond it);
+    ``score_distance`` (px) and ``score_angle`` (degrees) the tolerances of the score.
+
+    ``find`` returns matches whose ``score`` is the matched fraction of the template's
+    level-0 edge points (module docstring): 1.0 for an undamaged instance, about the visible
+    fraction for a damaged or partly covered one.
     """
 
     kind = "LIGHT"
