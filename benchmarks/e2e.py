@@ -55,7 +55,12 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   (backlash, drift, local alignment, feedback) and with camera settle confirmation switched
   on, which stands in for the settle row: the drives' in-position wait cannot be switched off
   (it is the drivers' wait), so the row shows what confirming settling by camera costs and
-  gives on top of it.
+  gives on top of it. Two rows are about the cycle more than accuracy: ``shaping off`` (the
+  drives' own trapezoids instead of the vibration-aware ones of
+  :mod:`controller.cycle.shaping`; the structural modes are measured by the calibration only
+  where the link samples fast enough: at time scale 1, not 10) and ``backlash compensate``
+  (x and y add the measured play instead of a one-sided approach leg; theta stays one-sided,
+  its play needs ``chipcell calibrate --theta-die``).
 
 The long run (``--long``): 500 units over 4 wafers at time scale 10 with a line pattern: after
 every 50 placed units the station waits ``--idle-s`` machine seconds (default 900) for
@@ -324,6 +329,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "local alignment off": {"local_alignment": False},
     "feedback off": {"feedback": False},
     "settle confirmation on": {"settle_confirm": True},
+    "shaping off": {"shaping": False},
+    "backlash compensate": {"backlash": {"x": "compensate", "y": "compensate",
+                                         "theta": "one_sided"}},
 }
 
 

@@ -30,8 +30,9 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    turns theta to the same angle from below and from above (``theta_backlash_travel_deg``,
    ``repeats`` times); the die's outline angle differs by the play. The die is put back
    where it was picked. Kept as ``details["backlash"]["theta"]`` (deg).
-7. **Structural mode of x and y** (:mod:`controller.vibration`): each axis makes a fast move
-   of ``vibration_travel_mm`` out and back, its feedback position is read through the ringing
+7. **Structural mode of x, y and theta** (:mod:`controller.vibration`): each axis makes a fast
+   move of ``vibration_travel_mm`` (theta: ``_deg``) out and back, its feedback position is
+   read (``sample_position``: Modbus register, CANopen SDO upload of 0x6064) through the ringing
    after the profile's end and fitted with a decaying cosine: natural frequency, damping and
    ringing gain, kept as ``details["vibration"]`` for the shaped moves of
    ``[compensation] shaping``. An axis whose link is too slow for its mode (at a simulator
@@ -111,9 +112,10 @@ class CalibrationPlan:
     theta_die_mm: float = 0.9  # its side, mm
     theta_backlash_travel_deg: float = 0.5  # approach angle of the theta backlash measurement
     vacuum_sealed_kpa: float = 40.0  # a held die reads above this
-    #: axes whose structural mode is measured (step 7; feedback read per request: Modbus)
-    vibration_axes: tuple[str, ...] = ("x", "y")
-    vibration_travel_mm: float = 10.0  # length of the ring-down move
+    #: axes whose structural mode is measured (step 7)
+    vibration_axes: tuple[str, ...] = ("x", "y", "theta")
+    vibration_travel_mm: float = 10.0  # length of the ring-down move of x and y
+    vibration_travel_deg: float = 30.0  # and of theta
     vibration_record_s: float = 0.4  # machine s of ringing recorded after the profile's end
 
     def check(self) -> None:
@@ -144,9 +146,12 @@ class CalibrationPlan:
         if not 0.05 <= self.vibration_record_s <= 5.0:
             raise CalibrationError("plan.vibration_record_s must be in 0.05..5, got "
                                    f"{self.vibration_record_s}")
-        unknown = sorted(set(self.vibration_axes) - {"x", "y"})
+        if not 1.0 <= self.vibration_travel_deg <= 180.0:
+            raise CalibrationError("plan.vibration_travel_deg must be in 1..180, got "
+                                   f"{self.vibration_travel_deg}")
+        unknown = sorted(set(self.vibration_axes) - {"x", "y", "theta"})
         if unknown:
-            raise CalibrationError(f"plan.vibration_axes: {unknown[0]!r} is not x or y")
+            raise CalibrationError(f"plan.vibration_axes: {unknown[0]!r} is not x, y or theta")
         if self.radial_terms not in (0, 1, 2):
             raise CalibrationError(f"plan.radial_terms must be 0, 1 or 2, got {self.radial_terms}")
 
@@ -468,7 +473,8 @@ class _Routine:
         out: dict[str, dict[str, Any]] = {}
         for name in self.plan.vibration_axes:
             axis = self.axis(name)
-            travel = self.plan.vibration_travel_mm
+            travel = (self.plan.vibration_travel_deg if name == "theta"
+                      else self.plan.vibration_travel_mm)
             velocity = getattr(axis, "default_velocity", None)
             accel = getattr(axis, "default_accel", None)
             limits = getattr(axis, "limits", None)  # a guarded axis: soft limits and maxima
@@ -490,12 +496,13 @@ class _Routine:
                 out[name] = {"not_measured": str(exc)}
                 self.log(f"vibration of {name}: not measured: {exc}")
                 continue
+            unit = "deg" if name == "theta" else "mm"
             out[name] = {**mode.to_dict(), "r2": fit.r2,
                          "samples_per_period": fit.samples_per_period,
-                         "amplitude_um": fit.amplitude * 1e3, "travel_mm": travel}
+                         "amplitude": fit.amplitude, "travel": travel, "unit": unit}
             self.log(f"vibration of {name}: {mode.frequency_hz:.1f} Hz, damping "
-                     f"{mode.damping_ratio:.3f}, {fit.amplitude * 1e3:.1f} um after a "
-                     f"{abs(travel):g} mm move (fit R^2 {fit.r2:.3f})")
+                     f"{mode.damping_ratio:.3f}, ringing {fit.amplitude * 1e3:.1f} m{unit} after "
+                     f"a {abs(travel):g} {unit} move (fit R^2 {fit.r2:.3f})")
         return out
 
     def _z_to(self, height: float) -> None:

@@ -125,6 +125,10 @@ def record_move(axis: Any, target: float, velocity: float, accel: float, time_sc
     t0 = clock()
     axis.move_to(target, velocity, accel)
     end = t0 + (profile + record_s) / time_scale
+    read = getattr(axis, "sample_position", None)  # a fresh reading, not a cached one
+    if not callable(read):
+        def read() -> float:
+            return float(axis.position)
     times, values = [], []
     while True:
         before = clock()
@@ -132,7 +136,7 @@ def record_move(axis: Any, target: float, velocity: float, accel: float, time_sc
             break
         if before - t0 > timeout_s:
             raise VibrationMeasurementError(f"ring-down of {axis.name}: timed out")
-        value = axis.position
+        value = read()
         times.append(((before + clock()) / 2.0 - t0) * time_scale - profile)
         values.append(value - target)
     axis.wait_in_position(timeout_s)

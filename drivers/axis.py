@@ -211,6 +211,11 @@ class Axis(ABC):
         """Present (feedback) position in axis units."""
         return self.from_counts(self._read_position_counts())
 
+    def sample_position(self) -> float:
+        """A fresh feedback position (axis units) read when called, for sampling a motion
+        (a ring-down): the drive is asked, never a cached reading. Base: :attr:`position`."""
+        return self.position
+
     @property
     def status(self) -> AxisStatus:
         """Present drive status in axis units."""

@@ -471,6 +471,11 @@ class CanopenAxis(Axis):
                 f"{self.retries + 1} tries (statusword 0x{self._statusword():04X}, mode "
                 f"{self._mode_display()})", self.name)
 
+    def sample_position(self) -> float:
+        """0x6064 by SDO upload (the TPDO copy is only as fresh as the last SYNC)."""
+        counts = self._retry("read 0x6064", lambda: int(self.node.sdo[0x6064].raw))
+        return self.from_counts(counts)
+
     def _stop(self) -> None:
         self._send_stop(CW_ENABLE_OPERATION | CW_HALT)
 

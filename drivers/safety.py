@@ -198,6 +198,9 @@ class GuardedAxis(Axis):
     def wait_in_position(self, timeout: float, cancel: threading.Event | None = None) -> None:
         self.inner.wait_in_position(timeout, cancel)
 
+    def sample_position(self) -> float:
+        return self.inner.sample_position()
+
     def stop(self) -> None:
         self.guard.stopped(self.name)
         self.inner.stop()
