@@ -28,10 +28,12 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
 
   * per move (``moves:<step>:<axes>`` in the unit's motion ledger, one per move the cycle
     started, one-sided backlash approach legs included): the trapezoid time of the slowest
-    axis of the move at the velocity and acceleration the controller commands (station.toml's
-    drive profiles capped by the safety limits: :func:`controller.job.context.axis_profiles`;
-    the drives here plan trapezoids, no jerk limit), booked by
-    :class:`controller.cycle.motion.Motion`;
+    axis of the move at the profile limits (station.toml's drive profiles capped by the
+    safety limits: :func:`controller.job.context.axis_profiles`; the drives here plan
+    trapezoids, no jerk limit), booked by :class:`controller.cycle.motion.Motion` as
+    ``limit:<step>``. A vibration-shaped move (:mod:`controller.cycle.shaping`) commands a
+    longer profile than that; the difference is counted against the controller, not in the
+    limit (the step split shows it as "of it shaping");
   * plus, per move, the settle time the in-position window implies: the longest configured
     in-position time of the moved axes (the time the encoder must stay inside the window
     before the drive reports IN-POS / target reached; the drives' ``[axes.<axis>]
@@ -140,16 +142,21 @@ def drive_in_position(profile: str, text: str | None = None) -> dict[str, float]
 def physics_limited(motion_times: dict[str, float], steps: set[str],
                     in_position_s: dict[str, float], dwells: dict[str, float] | None = None
                     ) -> dict[str, float]:
-    """The physics-limited time of one unit (machine s, module doc): ``profile`` (trapezoid
-    times of its moves), ``window`` (per move the longest in-position time of its axes),
+    """The physics-limited time of one unit (machine s, module doc): ``profile`` (the
+    trapezoid times of its moves at the drives' limits: the ledger's ``limit:<step>`` keys,
+    else the commanded profile times), ``commanded`` (the profile times commanded: longer
+    where a move was shaped), ``window`` (per move the longest in-position time of its axes),
     ``exposure`` (one per grabbing step in ``steps``), ``dwell`` (the configured dwells of the
     steps in ``steps``: ``dwells`` step -> machine s, e.g. the place step's blow-off pulse) and
     their ``total``."""
-    profile = window = 0.0
+    commanded = window = 0.0
+    limits: dict[str, float] = {}
     for key, value in motion_times.items():
         parts = str(key).split(":")
         if len(parts) == 1 and key not in NOT_CYCLE:
-            profile += float(value)
+            commanded += float(value)
+        elif parts[0] == "limit" and len(parts) == 2 and parts[1] not in NOT_CYCLE:
+            limits[parts[1]] = float(value)
         elif parts[0] == "moves" and len(parts) == 3 and parts[1] not in NOT_CYCLE:
             axes = [a for a in parts[2].split("+") if a]
             unknown = [a for a in axes if a not in in_position_s]
@@ -159,8 +166,10 @@ def physics_limited(motion_times: dict[str, float], steps: set[str],
             window += float(value) * max((in_position_s[a] for a in axes), default=0.0)
     exposure = sum(n for step, n in FRAMES_PER_UNIT.items() if step in steps) * EXPOSURE_S
     dwell = sum(float(v) for step, v in (dwells or {}).items() if step in steps)
-    return {"profile": profile, "window": window, "exposure": exposure, "dwell": dwell,
-            "total": profile + window + exposure + dwell}
+    profile = sum(limits.get(step, float(v)) for step, v in motion_times.items()
+                  if ":" not in str(step) and step not in NOT_CYCLE)
+    return {"profile": profile, "commanded": commanded, "window": window,
+            "exposure": exposure, "dwell": dwell, "total": profile + window + exposure + dwell}
 
 
 class SupplyWaits:
@@ -539,18 +548,20 @@ def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, flo
             parts[key].append(phys[key])
         for step, wall in steps.items():
             one = physics_limited({k: v for k, v in motion.items()
-                                   if k == step or k.startswith(f"moves:{step}:")},
+                                   if k in (step, f"limit:{step}")
+                                   or k.startswith(f"moves:{step}:")},
                                   {step}, in_position_s, dwells)
             settle = motion.get(f"settle:{step}", 0.0)
             row = split.setdefault(step, {k: [] for k in (
-                "actual", "profile", "window", "dwell", "settle_beyond_window", "rest",
+                "actual", "profile", "shaping", "window", "dwell", "settle_beyond_window", "rest",
                 "cpu_wall_s")})
             row["actual"].append(wall * ts)
-            row["profile"].append(one["profile"])
+            row["profile"].append(one["commanded"])
+            row["shaping"].append(one["commanded"] - one["profile"])
             row["window"].append(one["window"])
             row["dwell"].append(one["dwell"] + one["exposure"])
             row["settle_beyond_window"].append(max(0.0, settle - one["window"]))
-            row["rest"].append(wall * ts - one["profile"] - max(settle, one["window"])
+            row["rest"].append(wall * ts - one["commanded"] - max(settle, one["window"])
                                - one["exposure"] - one["dwell"])
             row["cpu_wall_s"].append(motion.get(f"cpu:{step}", 0.0))
     steps50 = _p50(actual)
@@ -799,11 +810,12 @@ def print_tables(runs: list[dict[str, Any]]) -> None:
     for run in runs:
         tp = run["throughput"]
         print(f"\n{run['row']}: step p50, machine s (cpu: the cycle thread's CPU s, wall)")
-        print("| step | actual | profile | in-position window | exposure, dwell | "
-              "settle beyond window | rest (software, I/O) | cpu |")
-        print("|---|---|---|---|---|---|---|---|")
+        print("| step | actual | profile commanded | of it shaping | in-position window | "
+              "exposure, dwell | settle beyond window | rest (software, I/O) | cpu |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for step, row in tp["steps_p50_machine_s"].items():
             print(f"| {step} | {_f(row['actual'], '.3f')} | {_f(row['profile'], '.3f')} | "
+                  f"{_f(row.get('shaping'), '.3f')} | "
                   f"{_f(row['window'], '.3f')} | {_f(row['dwell'], '.3f')} | "
                   f"{_f(row['settle_beyond_window'], '.3f')} | "
                   f"{_f(row['rest'], '.3f')} | {_f(row['cpu_wall_s'], '.3f')} |")

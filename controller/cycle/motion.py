@@ -31,7 +31,8 @@ measured play added in its direction; :meth:`Motion.position` then reports the l
 Vibration shaping (:mod:`controller.cycle.shaping`): an axis with a measured structural mode
 in :attr:`Motion.modes` gets, per move, the velocity and acceleration (within its profile's
 limits) that minimise profile time plus the predicted ringing into its window
-(:attr:`Motion.windows`); the ledger books the profile time of what was commanded.
+(:attr:`Motion.windows`); the ledger books the profile time of what was commanded, and under
+``limit:<label>`` the time the drives' own trapezoids at the limits would have taken.
 """
 
 from __future__ import annotations
@@ -103,6 +104,12 @@ class MotionLedger:
         key = f"moves:{label}:{'+'.join(sorted(axes))}"
         self.seconds[key] = self.seconds.get(key, 0.0) + 1.0
 
+    def book_limit(self, label: str, seconds: float) -> None:
+        """The time the drives' own trapezoids at the profile limits would take (machine s):
+        a shaped move commands a longer profile than that."""
+        key = f"limit:{label}"
+        self.seconds[key] = self.seconds.get(key, 0.0) + seconds
+
     def book_settle(self, label: str, seconds: float) -> None:
         key = f"settle:{label}"
         self.seconds[key] = self.seconds.get(key, 0.0) + seconds
@@ -157,17 +164,18 @@ class Motion:
         raw = self.axes[name].position
         return raw if self.backlash is None else self.backlash.load_position(name, raw)
 
-    def _plan(self, moves: Mapping[str, float], start: Mapping[str, float]
+    def _plan(self, moves: Mapping[str, float], start: Mapping[str, float], label: str
               ) -> tuple[dict[Any, tuple[float, float]], float]:
         """Per-axis (velocity, accel) of the shaped axes and the move's profile time (the
-        slowest axis, machine s)."""
+        slowest axis, machine s); books the unshaped limit time under ``limit:<label>``."""
         rates: dict[Any, tuple[float, float]] = {}
-        longest = 0.0
+        longest = fastest = 0.0
         for name, target in moves.items():
             profile = self.profiles.get(name)
             if profile is None:
                 continue
             distance = target - start[name]
+            fastest = max(fastest, profile.move_time(distance))
             mode = self.modes.get(name)
             if mode is None:
                 longest = max(longest, profile.move_time(distance))
@@ -176,6 +184,7 @@ class Motion:
                            self.windows.get(name, 0.001))
             rates[self.axes[name]] = (shaped.velocity, shaped.accel)
             longest = max(longest, shaped.profile_s)
+        self.ledger.book_limit(label, fastest)
         return rates, longest
 
     def start(self, targets: Mapping[str, float], label: str) -> None:
@@ -189,7 +198,7 @@ class Motion:
         if self.backlash is not None:
             first, moves = self.backlash.approach(moves, here)
             if first is not None:  # the one-sided approach leg, waited for here
-                rates, leg = self._plan(first, here)
+                rates, leg = self._plan(first, here, label)
                 self._moving, self._label = list(first), label
                 self._move_together({self.axes[n]: t for n, t in first.items()}, rates)
                 self.ledger.book(label, leg)
@@ -197,7 +206,7 @@ class Motion:
                 self._started, self._profile = self.clock(), leg
                 self.wait(self.approach_timeout)
                 here = {n: self.axes[n].position for n in moves}
-        rates, profile_time = self._plan(moves, here)
+        rates, profile_time = self._plan(moves, here, label)
         self._moving, self._label = list(moves), label
         self._move_together({self.axes[n]: t for n, t in moves.items()}, rates)
         self.ledger.book(label, profile_time)

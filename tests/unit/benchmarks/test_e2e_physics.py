@@ -56,6 +56,17 @@ def test_each_move_adds_its_slowest_axis_window_and_frames_their_exposure() -> N
     assert got["total"] == pytest.approx(0.70 + 0.05 + 2 * EXPOSURE_S + 0.01)
 
 
+def test_shaped_moves_count_at_the_limits_not_at_what_was_commanded() -> None:
+    ip = drive_in_position("p", PROFILE)
+    motion = {"move_to_pick": 0.10, "limit:move_to_pick": 0.03, "moves:move_to_pick:x": 1.0,
+              "verify": 0.20, "moves:verify:x": 1.0,  # unshaped: no limit key
+              "wafer_mapping": 9.0, "limit:wafer_mapping": 1.0}
+    got = physics_limited(motion, {"move_to_pick", "verify"}, ip)
+    assert got["commanded"] == pytest.approx(0.30)
+    assert got["profile"] == pytest.approx(0.23)
+    assert got["total"] == pytest.approx(0.23 + 2 * 0.010 + EXPOSURE_S)
+
+
 def test_a_move_of_an_axis_without_a_time_is_refused() -> None:
     with pytest.raises(BenchmarkConfigError, match="axis w"):
         physics_limited({"moves:pick:w": 1.0}, set(), {"x": 0.0})
