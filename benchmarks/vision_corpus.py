@@ -5,8 +5,9 @@ Sections: ``edges`` (zernike7 straight and curved edges, with the Cramer-Rao bou
 (noise-free edge bias against sub-pixel phase and blur), ``corners`` (L-corners and
 X-junctions), ``components`` (the component library and component-free frames), ``marks``
 (cross and fiducial marks at noise sigma 5), ``light`` (LI-GHT suites: clean, noisy, occluded,
-damaged, textured, and an 8-die wafer grid, with the project's own near-clean scene as the
-same-run baseline), ``texture`` (real photographs under known motions). Every figure is on the
+damaged, missing (30-45 % of the die broken off; its score against the visible fraction),
+textured, and an 8-die wafer grid, with the project's own near-clean scene as the same-run
+baseline), ``texture`` (real photographs under known motions). Every figure is on the
 evaluation seeds (:data:`benchmarks.corpus.EVAL_SEEDS`). Prints the issue's target table and
 writes ``corpus.json`` into ``--out`` (default ``bench-out/vision``).
 """
@@ -442,17 +443,50 @@ def die_design(kind: str) -> list[Layer]:
     return layers
 
 
+#: the "missing" suite's break: its distance from the die centre (px) is drawn in this range,
+#: which removes 30-45 % of the die model's edge points whatever the break's direction
+MISSING_DISTANCE = (12.0, 38.0)
+
+
+def missing_cut(seed: int) -> tuple[complex, float]:
+    """The straight break of the "missing" suite's die for ``seed``: unit normal ``n`` (die
+    frame, complex x + i y, template axes) and distance ``c`` (px); the die beyond the line
+    ``Re(p conj(n)) = c`` is gone (background)."""
+    rng = np.random.default_rng((seed, 45))
+    phi = float(rng.uniform(0.0, 2.0 * np.pi))
+    return complex(np.exp(1j * phi)), float(rng.uniform(*MISSING_DISTANCE))
+
+
+def missing_polygon(n: complex, c: float) -> np.ndarray:
+    """Die-frame polygon (4, 2) covering everything of the die beyond the break (n, c)."""
+    t = 1j * n  # along the break
+    corners = [c * n - 200 * t, (c + 200) * n - 200 * t, (c + 200) * n + 200 * t,
+               c * n + 200 * t]
+    return np.array([[z.real, z.imag] for z in corners])
+
+
+def visible_fraction(rel: np.ndarray, seed: int) -> float:
+    """Fraction of model points ``rel`` (complex, die frame) the "missing" break keeps."""
+    n, c = missing_cut(seed)
+    return float(np.mean((rel * np.conj(n)).real <= c))
+
+
 def light_frames(renderer: cs.Renderer, suite: str, seeds: Sequence[int],
                  shape: tuple[int, int] = SHAPE
                  ) -> list[tuple[np.ndarray, list[tuple[float, float, float]]]]:
-    """LI-GHT frames of a suite with the true die poses (one die, or a 3x3 grid less one)."""
+    """LI-GHT frames of a suite with the true die poses (one die, or a 3x3 grid less one).
+
+    Suites: clean, noisy, occluded (a 92 px square over a corner), damaged (a chipped corner
+    and a scratch), missing (a straight break removes 30-45 % of the die, see
+    :func:`missing_cut`), textured, grid."""
     out = []
     layers = die_design("textured" if suite == "textured" else "plain")
     for seed in seeds:
         rng = np.random.default_rng(seed)
         cond = {"clean": cs.Condition(0.8, 0.5), "noisy": cs.Condition(1.0, 5.0, 0.3),
                 "occluded": cs.Condition(0.8, 2.0), "damaged": cs.Condition(0.8, 2.0),
-                "textured": cs.Condition(0.8, 1.0), "grid": cs.Condition(0.8, 2.0)}[suite]
+                "textured": cs.Condition(0.8, 1.0), "grid": cs.Condition(0.8, 2.0),
+                "missing": cs.Condition(0.8, 2.0)}[suite]
         if suite == "grid":
             poses = [(150.0 + 250 * i + rng.uniform(-4, 4), 150.0 + 250 * j + rng.uniform(-4, 4),
                       float(rng.uniform(-180, 180))) for j in range(3) for i in range(3)]
@@ -476,6 +510,9 @@ def light_frames(renderer: cs.Renderer, suite: str, seeds: Sequence[int],
                 chip = np.array([[90 * cx, 90 * cy], [40 * cx, 90 * cy], [90 * cx, 40 * cy]])
                 all_layers.append((lib.place_shape(chip.astype(float), x, y, a),
                                    own_die.BACKGROUND))
+            if suite == "missing":  # a straight break: 30-45 % of the die is gone
+                gone = missing_polygon(*missing_cut(seed))
+                all_layers.append((lib.place_shape(gone, x, y, a), own_die.BACKGROUND))
         out.append((cs.render(renderer, shape, all_layers, own_die.BACKGROUND, cond, rng),
                     poses))
     return out
@@ -500,9 +537,21 @@ def _score_hits(truth: Sequence[tuple[float, float, float]], hits: Sequence[Any]
     return det, used.count(False), pos, ang
 
 
+def _matched_scores(truth: Sequence[tuple[float, float, float]], hits: Sequence[Any]
+                    ) -> list[float]:
+    """Per true pose the score of the best hit within 5 px and 3 deg of it (NaN if none)."""
+    out = []
+    for x, y, a in truth:
+        near = [m.score for m in hits if np.hypot(m.x - x, m.y - y) <= 5.0
+                and abs((m.angle - a + 180.0) % 360.0 - 180.0) <= 3.0]
+        out.append(max(near) if near else float("nan"))
+    return out
+
+
 def _time_find(model: Any, frames: Sequence[tuple[np.ndarray, list[Any]]], grid: bool
                ) -> dict[str, Any]:
     times, cpu, pos, ang, det, fp, dies = [], [], [], [], 0, 0, 0
+    scores: list[float] = []
     for img, truth in frames:
         n = len(truth) + (1 if grid else 0)
         c0 = time.process_time()
@@ -514,10 +563,15 @@ def _time_find(model: Any, frames: Sequence[tuple[np.ndarray, list[Any]]], grid:
         det, fp, dies = det + d, fp + f, dies + len(truth)
         pos += p
         ang += a
-    return {"n": len(frames), "median_ms": float(np.median(times)), "max_ms": float(np.max(times)),
+        scores += _matched_scores(truth, hits)
+    return {"scores": scores, "n": len(frames), "median_ms": float(np.median(times)),
+            "max_ms": float(np.max(times)),
             "cpu_median_ms": float(np.median(cpu)), "cpu_max_ms": float(np.max(cpu)),
             "pos_mean": _mean(pos), "ang_mean": _mean(ang), "pos_max": _max(pos),
             "ang_max": _max(ang), "detected": det, "dies": dies, "false_positives": fp}
+
+
+LIGHT_SUITES = ("clean", "noisy", "occluded", "damaged", "missing", "textured", "grid")
 
 
 def eval_light(seeds: Sequence[int]) -> Result:
@@ -539,10 +593,17 @@ def eval_light(seeds: Sequence[int]) -> Result:
     rows.append({"renderer": "own (vision_locators scene)", "suite": "baseline near-clean",
                  **base})
     for renderer in cs.RENDERERS:
-        for suite in ("clean", "noisy", "occluded", "damaged", "textured", "grid"):
+        for suite in LIGHT_SUITES:
             frames = light_frames(renderer, suite, seeds if suite != "grid" else seeds[:4])
             model = textured if suite == "textured" else plain
             r = _time_find(model, frames, suite == "grid")
+            r["score_mean"] = float(np.nanmean(r["scores"])) if r["detected"] else 0.0
+            if suite == "missing":  # the score against the fraction of the model left
+                vis = np.array([visible_fraction(plain.coverage_model.rel, s) for s in seeds])
+                r["visible"] = vis.tolist()
+                r["score_minus_visible_mean"] = float(np.nanmean(np.array(r["scores"]) - vis))
+                r["score_minus_visible_max"] = float(np.nanmax(np.abs(np.array(r["scores"])
+                                                                      - vis)))
             rows.append({"renderer": renderer, "suite": suite, **r})
             print(f"  light {renderer} {suite}: {r['median_ms']:.1f} ms", file=sys.stderr)
     again = _time_find(plain, baseline, False)
@@ -857,6 +918,15 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
         out.append(("LI-GHT one die, median/max ms", *cells_t, t_t, "<= 8 / 15 ms"))
         out.append(("LI-GHT accuracy px/deg mean, found", *cells_a, t_a, "<= 0.01 / 0.01"))
         out.append(("LI-GHT 8-die grid", *cells_g, "", "<= 25 ms"))
+        cells_m = []
+        for rnd in cs.RENDERERS:
+            m = by("light", renderer=rnd, suite="missing")
+            cells_m.append(f"score - visible {m[0]['score_minus_visible_mean']:+.3f} mean, "
+                           f"{m[0]['score_minus_visible_max']:.3f} max; visible "
+                           f"{min(m[0]['visible']):.2f}-{max(m[0]['visible']):.2f}"
+                           if m and "visible" in m[0] else "")
+        out.append(("LI-GHT missing 30-45 %: score vs visible fraction", *cells_m, "",
+                    "score tracks the visible fraction"))
     if "texture" in results:
         tex = results["texture"]["rows"]
         out.append(("real texture: edge pair |d| median (all straight-ish edge pixels, the "

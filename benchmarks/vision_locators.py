@@ -284,7 +284,7 @@ def _format(rows: Sequence[dict[str, float | int | str]]) -> str:
 
 # -- speed study: time per suite against a fixed baseline, and the cost per die -------------
 
-SPEED_SUITES = ("clean", "noisy", "occluded", "damaged", "textured", "grid")
+SPEED_SUITES = ("clean", "noisy", "occluded", "damaged", "missing", "textured", "grid")
 
 
 def baseline_work(image: np.ndarray) -> None:

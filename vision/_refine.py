@@ -291,12 +291,17 @@ def _lmeds_pairs(n: int, count: int = 40) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
+#: least |gain| (image contrast over the template's) a least-median start may take
+MIN_GAIN = 0.25
+
+
 def robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) -> np.ndarray:
     """Photometric parameters, robust to occlusion.
 
-    Least median of squares over 40 random pixel pairs gives a gain and offset that ignore up
-    to half of the pixels; ``rounds`` of Tukey-reweighted least squares over all columns
-    follow (one is enough: the alignment re-fits all five parameters every step). (Plain
+    Least median of squares over 40 random pixel pairs (those implying a gain of at least
+    ``MIN_GAIN`` in magnitude) gives a gain and offset that ignore up to half of the pixels;
+    ``rounds`` of Tukey-reweighted least squares over all columns follow (one is enough: the
+    alignment re-fits all five parameters every step). (Plain
     least squares first would let an occluded quarter skew gain and offset so much that every
     pixel looks like an outlier afterwards.) ``cols`` rows (5, N): T, T u, T v, 1, Laplacian.
     """
@@ -307,9 +312,13 @@ def robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) ->
     i, j = _lmeds_pairs(n)
     dt = T[j] - T[i]
     good = np.abs(dt) > 10.0
-    if good.any():
-        i, j, dt = i[good], j[good], dt[good]
-        gain = (sample[j] - sample[i]) / dt
+    gain = (sample[j[good]] - sample[i[good]]) / dt[good]
+    # a gain near 0 "explains" every flat pixel: with half of the template's edge band on
+    # background (its margin, plus a broken-off part of the die) it would win the median
+    # and the alignment would then slide freely; such pairs are not candidates
+    plausible = np.abs(gain) >= MIN_GAIN
+    i, gain = i[good][plausible], gain[plausible]
+    if len(gain):
         offset = sample[i] - gain * T[i]
         sub = np.arange(0, n, max(n // 200, 1))  # the median of 200 pixels is enough
         dev = np.abs(sample[None, sub] - gain[:, None] * T[None, sub] - offset[:, None])
