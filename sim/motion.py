@@ -407,6 +407,10 @@ class Axis:
             p += self._settling.deflection(t, self._actual.velocity(t))
         return p
 
+    def planned_position(self, t: float) -> float:
+        """The executed profile's position (units) at ``t``: no ringing, no backlash."""
+        return self._actual.position(t)
+
     def motor_position(self, t: float) -> float:
         """Actual physical position of the motor (what the encoder sees), units."""
         p = self._actual.position(t)

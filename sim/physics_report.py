@@ -37,6 +37,9 @@ class _Still:
     def position(self, t: float) -> float:
         return self.value
 
+    def planned_position(self, t: float) -> float:
+        return self.value
+
     def velocity(self, t: float) -> float:
         return 0.0
 

@@ -35,6 +35,9 @@ class _Axis:
     def position(self, t: float) -> float:
         return self.value + self.speed * t
 
+    def planned_position(self, t: float) -> float:
+        return self.position(t)
+
     def velocity(self, t: float) -> float:
         return self.speed
 

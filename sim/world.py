@@ -63,6 +63,11 @@ class AxisState(Protocol):
 
     def velocity(self, t: float) -> float: ...
 
+    def planned_position(self, t: float) -> float:
+        """Where the drive's profile has the axis at ``t``: the position without the
+        structure's ringing and the backlash (a crash is a move, not a vibration)."""
+        ...
+
 
 class WorldError(ValueError):
     """A bad argument to a world method (unknown camera or light, level out of range)."""
@@ -370,7 +375,9 @@ class World:
 
     def _check_crash(self, now: float) -> None:
         r = self.readings(now)
-        xy = (r["x"], r["y"])
+        # commanded XY motion with the nozzle low is a crash; the frame's ringing inside the
+        # drives' in-position window after a move (realistic profile) is not
+        xy = (self.axes["x"].planned_position(now), self.axes["y"].planned_position(now))
         low = r["z"] < self.config.nozzle.safe_z
         moving = (abs(self.axes["x"].velocity(now)) > _MOTION_EPS
                   or abs(self.axes["y"].velocity(now)) > _MOTION_EPS)
@@ -384,7 +391,7 @@ class World:
                 self._crash_active = True
                 self._event(now, "crash",
                             f"XY motion with z = {r['z']:.3f} below safe "
-                            f"{self.config.nozzle.safe_z} at x = {xy[0]:.3f}, y = {xy[1]:.3f}")
+                            f"{self.config.nozzle.safe_z} at x = {r['x']:.3f}, y = {r['y']:.3f}")
                 self._write_truth()
         elif not low:
             self._crash_active = False

@@ -64,6 +64,9 @@ class _WorldAxis:
     def position(self, t: float) -> float:
         return self._axis.pos
 
+    def planned_position(self, t: float) -> float:
+        return self._axis.pos
+
     def velocity(self, t: float) -> float:
         return 0.0
 

@@ -475,6 +475,9 @@ def test_calibration_measures_the_play_of_x_and_y() -> None:
         def position(self, t: float) -> float:
             return float(self.axis.pos - self.dir * self.p / 2.0)
 
+        def planned_position(self, t: float) -> float:
+            return float(self.axis.pos)
+
         def velocity(self, t: float) -> float:
             return 0.0
 

@@ -148,6 +148,23 @@ def test_xy_motion_with_z_down_is_one_crash_per_episode() -> None:
     assert len([f for f in world.truth()["faults"] if f["kind"] == "crash"]) == 2
 
 
+def test_ringing_inside_the_window_with_z_down_is_no_crash() -> None:
+    """The frame still rings a few tenths of a um after a move the drive reported in
+    position (realistic profile); the nozzle going down then moves no axis."""
+    world, axes, clock, _ = make_world(seed=8)
+    axes["x"].value = axes["y"].value = 100.0
+    t0 = clock.now()
+    axes["x"].path = lambda t: 100.0 + 0.0004 * math.sin(2 * math.pi * 40 * (t - t0))
+    axes["x"].planned_position = lambda t: 100.0  # type: ignore[method-assign]
+    axes["x"].velocity = lambda t: 0.0  # type: ignore[method-assign]  # planned: at rest
+    world.tick()
+    axes["z"].value = -5.0
+    for _ in range(20):
+        clock.advance(0.003)
+        world.tick()
+    assert [f for f in world.truth()["faults"] if f["kind"] == "crash"] == []
+
+
 def test_xy_motion_above_safe_height_is_no_crash() -> None:
     world, axes, clock, _ = make_world(seed=8)
     axes["z"].value = -0.9

@@ -21,6 +21,9 @@ class FakeAxis:
     def position(self, t: float) -> float:
         return self.path(t) if self.path is not None else self.value
 
+    def planned_position(self, t: float) -> float:
+        return self.position(t)
+
     def velocity(self, t: float) -> float:
         if self.path is None:
             return 0.0
