@@ -82,7 +82,8 @@ def align(
         if it == 1 and need_start.any():
             start = need_start
         ran, res, step_px = _iterate(image, model, pa, pha, jac, start,
-                                     it <= huber_iterations, clipped, exact)
+                                     it <= huber_iterations, clipped, exact,
+                                     exact and it > huber_iterations + SPREAD_AFTER)
         rows = np.arange(n_pose) if active is None else active
         if active is not None:
             p[active], photo[active] = pa, pha
@@ -112,6 +113,7 @@ def _iterate(
     huber: bool,
     clipped: np.ndarray | None,
     exact: bool,
+    spread: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One Gauss-Newton step for poses ``p`` (A, 3) with photometric parameters ``photo``
     (A, 5), both updated in place; rows flagged in ``robust_start`` (A,) first get a robust
@@ -166,6 +168,14 @@ def _iterate(
     np.multiply(j0 * o[n_pose:] - j1 * o[:n_pose], np.pi / 180.0, out=jac[:, 2])  # (oy, -ox)
     sigma = _sigma_rows(r, ok, n_ok)
     wts = refine.huber(r, sigma[:, None]) if huber else refine.tukey(r, sigma[:, None])
+    if spread and model.neighbours is not None:
+        # damage is a region: the pixels next to a rejected one are half in it (blur) and
+        # their moderate residuals would still pull the pose
+        rejected = wts == 0.0
+        if ok is not None:
+            rejected &= ok
+        if rejected.any():
+            wts[rejected[:, model.neighbours].any(axis=2)] = 0.0
     if ok is not None:
         wts[~ok] = 0.0
     wr = wts * r
@@ -180,6 +190,8 @@ def _iterate(
     return ran, residual, step_px
 
 
+#: from this many Tukey iterations on, the neighbours of rejected pixels are rejected too
+SPREAD_AFTER = 2
 _REGULARISE = 1e-9 * np.eye(_N_PARAMS)
 
 

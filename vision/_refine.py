@@ -127,6 +127,7 @@ class AlignModel:
     cols: np.ndarray
     basis: np.ndarray
     radius: float
+    neighbours: np.ndarray | None = None
 
     @classmethod
     def from_template(
@@ -165,7 +166,28 @@ class AlignModel:
                            lap.astype(np.float64)]),
             basis=np.stack([one, norm[0], norm[1]]),
             radius=radius,
+            neighbours=_neighbours(xs, ys, (h, w)),
         )
+
+
+#: pixels within this distance (px) of a rejected alignment pixel are left out with it
+NEIGHBOUR_RADIUS = 2.5
+
+
+def _neighbours(xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Indices (N, K) of the chosen pixels within ``NEIGHBOUR_RADIUS`` of each chosen pixel
+    (xs, ys) (the pixel itself where a neighbour is not chosen)."""
+    index = np.full(shape, -1, np.int64)
+    index[ys, xs] = np.arange(len(xs))
+    r = int(NEIGHBOUR_RADIUS)
+    d = np.arange(-r, r + 1)
+    dx, dy = (a.reshape(-1) for a in np.meshgrid(d, d))
+    keep = dx * dx + dy * dy <= NEIGHBOUR_RADIUS ** 2
+    nx = np.clip(xs[:, None] + dx[keep][None, :], 0, shape[1] - 1)
+    ny = np.clip(ys[:, None] + dy[keep][None, :], 0, shape[0] - 1)
+    out = index[ny, nx]
+    self_index = np.broadcast_to(np.arange(len(xs))[:, None], out.shape)
+    return np.where(out >= 0, out, self_index)
 
 
 def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
