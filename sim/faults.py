@@ -22,6 +22,9 @@ vacuum_stuck        count (>= 1, default 1)               next ``count`` release
                                                           sticks: die stays, vacuum held)
 place_slip          dx, dy (mm), dtheta (deg), count      next ``count`` dies released at
                     (>= 1, default 1)                     place height land offset by that
+io_reply_lost       command (e.g. "SET VAC 0"), count     the IO board acts on the next
+                    (>= 1, default 1)                     ``count`` requests starting with
+                                                          ``command`` but sends no reply
 estop               on (bool)                             e-stop input pressed / released
 door                open (bool)                           door interlock open / closed
 clear               (none)                                clear every active fault, incl.
@@ -86,6 +89,7 @@ class FaultBoard:
         self._vacuum_stuck = 0
         self._place_slip: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._place_slip_count = 0
+        self._io_reply_lost: tuple[str, int] = ("", 0)
         self.estop = False
         self.door_open = False
         self._scheduled: list[tuple[float, dict[str, Any]]] = []
@@ -188,6 +192,16 @@ class FaultBoard:
                 return None
             self._place_slip_count -= 1
             return self._place_slip
+
+    def take_io_reply_lost(self, request: str) -> bool:
+        """True if the IO board must not answer ``request`` ("SET VAC 0", after acting on it;
+        one count used)."""
+        with self._lock:
+            prefix, left = self._io_reply_lost
+            if left <= 0 or not request.upper().startswith(prefix):
+                return False
+            self._io_reply_lost = (prefix, left - 1)
+            return True
 
     def snapshot(self) -> dict[str, Any]:
         """Active faults as plain data (for the control endpoint's ``status``)."""
@@ -294,6 +308,14 @@ class FaultBoard:
         return (f"next {count} place(s) slip by dx = {dx} mm, dy = {dy} mm, "
                 f"dtheta = {dtheta} deg")
 
+    def _io_reply_lost_fault(self, c: Mapping[str, Any]) -> str:
+        command = " ".join(_get(c, "command", str).upper().split())
+        if not command:
+            raise FaultCommandError("io_reply_lost.command must name a request, e.g. 'SET VAC 0'")
+        count = _count(c)
+        self._io_reply_lost = (command, count)
+        return f"IO board acts on the next {count} '{command}' request(s) but does not reply"
+
     def _estop(self, c: Mapping[str, Any]) -> str:
         self.estop = _get(c, "on", bool)
         return "e-stop pressed" if self.estop else "e-stop released"
@@ -311,6 +333,7 @@ class FaultBoard:
         self.missing_dies.clear()  # pending injections; a die already gone stays gone
         self._vacuum_stuck = 0  # a die already stuck on the nozzle stays until released
         self._place_slip, self._place_slip_count = (0.0, 0.0, 0.0), 0
+        self._io_reply_lost = ("", 0)
         return "all faults cleared"
 
 
@@ -326,6 +349,7 @@ _HANDLERS: dict[str, Callable[[FaultBoard, Mapping[str, Any]], str]] = {
     "die_missing": FaultBoard._die_missing,
     "vacuum_stuck": FaultBoard._vacuum_stuck_fault,
     "place_slip": FaultBoard._place_slip_fault,
+    "io_reply_lost": FaultBoard._io_reply_lost_fault,
     "estop": FaultBoard._estop,
     "door": FaultBoard._door,
     "clear": FaultBoard._clear,

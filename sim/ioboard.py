@@ -90,17 +90,22 @@ class IoBoardServer:
             if self._discarding:  # the tail of a line already answered as too long
                 self._discarding = False
                 continue
-            replies.append(self.answer(line))
+            reply = self.answer(line)
+            if reply:  # b"": a reply lost on purpose (fault io_reply_lost)
+                replies.append(reply)
 
     def answer(self, line: bytes) -> bytes:
-        """The reply to one request line (with its newline)."""
+        """The reply to one request line (with its newline); b"" when the fault board says
+        this reply is lost (``io_reply_lost``: the request was carried out)."""
         self.lines_served += 1
         try:
             request = proto.decode_request(line)
         except proto.FrameError as exc:
             return _error(exc.seq, exc.code, str(exc))
         try:
-            return self._execute(request)
+            reply = self._execute(request)
+            text = " ".join((request.command, *request.args))
+            return b"" if self._faults.take_io_reply_lost(text) else reply
         except proto.FrameError as exc:
             return _error(request.seq, exc.code, str(exc))
         except ValueError as exc:

@@ -382,8 +382,11 @@ class Place(Step):
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
         s = cx.settings
         cx.motion.move({"z": s.z_place}, self.name, deadline.remaining())
-        cx.io.set_vacuum(False)
+        # released from the moment the command goes out: a reply lost after the valve acted
+        # (a communication fault) must not be taken for a die that is still held, or recovery
+        # writes off a die lying on its site and gives the site to the next unit
         unit.released = True
+        cx.io.set_vacuum(False)
         cx.io.set_blow(True)
         cx.sleep(s.blow_s)
         cx.io.set_blow(False)

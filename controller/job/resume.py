@@ -8,8 +8,9 @@ first makes the head safe (Z straight up, nothing else moves), then asks:
    on, or with it off when the valve sticks and the die stayed on the nozzle at release; the
    valve is then switched on again, so the die is held by command and the next release is a
    real one.) Then it is this unit's die: an open release step is closed ``failed`` (not
-   released, so its site is free again) and the unit goes on from ``move_to_site`` (the cross
-   is located again).
+   released, so its site is free again) and the unit goes on from ``measure_on_nozzle``: the
+   die's pose on the nozzle is measured again (a pick interrupted before it was measured left
+   none, and a die that was nearly released may have moved), then the cross is located again.
 2. Otherwise, did a release begin or finish? Look at the site with the top camera: a die there
    means it was placed (the look gives its post-place offset); none means it was lost.
 3. Otherwise, did a pick begin? Look at the die's wafer position: still there -> the unit starts
@@ -109,7 +110,7 @@ def recover_unit(
             note("nozzle offset from the pick target (pick step not closed)")
         unit.site_pose = None
         unit.place_target = None
-        rec.start_at = "move_to_site"
+        rec.start_at = "measure_on_nozzle"
         return rec
 
     if valve:

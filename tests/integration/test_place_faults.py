@@ -9,7 +9,12 @@ endpoint when the job reaches the place step of its second unit:
   cross. The post-place verify sees it: ``place_verify``, the policy holds; after Unhold the job
   completes with the slipped die where it lies (on its site) and every other die on its own.
 
-Both are judged on the journal's faults (class, die, site, action) and on the sim's truth (every
+- ``io_reply_lost`` (the IO board opens the valve at place but its replies to the three tries
+  of ``SET VAC 0`` are lost): a ``communication`` fault, retried; recovery finds the nozzle
+  empty and the die on its site, so the unit is ``placed`` (it was written off as dropped
+  before, and its site given to the next die, whose cross it covered).
+
+All are judged on the journal's faults (class, die, site, action) and on the sim's truth (every
 die where the journal says; no site with two dies)."""
 
 from __future__ import annotations
@@ -106,3 +111,17 @@ def test_a_die_that_slips_at_place_is_a_place_verify_fault_and_holds(tmp_path: P
             assert 45.0 < err_um < 55.0, f"{die_id}: {err_um:.1f} um off its cross"
         else:
             assert err_um < 1.0, f"{die_id}: {err_um:.1f} um off its cross"
+
+
+def test_a_lost_reply_to_the_release_is_settled_by_looking_at_the_site(tmp_path: Path) -> None:
+    trigger = Trigger("place", NTH_PLACE, (
+        ("fault", {"kind": "io_reply_lost", "command": "SET VAC 0", "count": 3}),))
+    result, units, truth, _, die = _run(tmp_path, trigger)
+    lost = [f for f in result.faults if f["fault_class"] == "communication"]
+    assert lost and lost[0]["die_id"] == die, result.faults
+    assert result.status == "complete", result.message
+    unit = next(u for u in units if u["die_id"] == die)
+    assert unit["result"] == "placed", unit
+    truth_die = next(d for d in truth["dies"] if d["id"] == die)
+    assert truth_die["state"] == "placed" and truth_die["site"] == unit["site_id"]
+    assert len(_sites_of(truth)) == sum(u["result"] == "placed" for u in units)

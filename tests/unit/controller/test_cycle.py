@@ -16,6 +16,7 @@ from controller.cycle import (
     UnitState,
 )
 from controller.vocabulary import FaultClass, UnitResult
+from drivers.errors import CommunicationTimeout
 from tests.unit.controller.cycle_fakes import (
     World,
     make_context,
@@ -130,6 +131,29 @@ def test_no_vacuum_after_pick_raises_with_the_die_as_source_and_leaves_z_up() ->
     assert info.value.fault_class == FaultClass.VACUUM_NOT_REACHED
     assert info.value.source["die"] == "W1-R00C00"
     assert world.pos["z"] >= -1.0 and world.vacuum is False
+
+
+def test_a_lost_reply_to_the_release_command_counts_as_released() -> None:
+    """The valve opened but its reply was lost (a communication fault): the die lies on its
+    site, so the unit must be known as released (its place step then stays done and recovery
+    looks at the site instead of writing the die off)."""
+    world = standard_world()
+    cx = make_context(world)
+    d, c = world.dies["W1-R00C00"].pose, world.crosses["S1-00"]
+    unit = unit_for("W1-R00C00", "S1-00", (d.x, d.y), (c.x, c.y))
+    acting = cx.io.set_vacuum
+
+    def lost_reply(on: bool) -> None:
+        acting(on)
+        if not on:
+            raise CommunicationTimeout("io: no reply to SET VAC 0 within 0.2 s after 3 tries")
+
+    cx.io.set_vacuum = lost_reply  # type: ignore[method-assign]
+    with pytest.raises(CycleError) as info:
+        Cycle(cx).run_unit(unit)
+    assert info.value.step == "place"
+    assert world.dies["W1-R00C00"].state == "placed"
+    assert unit.released is True
 
 
 def test_vacuum_lost_in_the_air_drops_the_die_and_says_so() -> None:

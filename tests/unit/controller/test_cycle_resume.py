@@ -72,7 +72,8 @@ def test_die_on_the_nozzle_during_the_release_frees_the_site_and_places_again(tm
     assert j.site_used("S1-01")
     hw = FakeHw(valve=True, kpa=60.0, seen={})
     rec = recover_unit(j, unit, hw, 40.0)
-    assert rec.start_at == "move_to_site" and rec.result is None
+    # measured on the nozzle again before it goes to a site (a nearly released die may move)
+    assert rec.start_at == "measure_on_nozzle" and rec.result is None
     assert not j.site_used("S1-01")  # the release did not happen
     assert j.pending_steps() == []
     assert hw.log == ["raise_z"]  # nothing else moved, vacuum untouched
