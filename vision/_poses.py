@@ -80,7 +80,8 @@ def refine_poses(
     if len(poses) == 0:
         return []
     for lv in range(max(loc.level - 1, 0), -1, -1):
-        new, valid = align_level(loc, pyr[lv], lv, fits.pose, fits.photo)
+        photo = fits.photo if lv > 0 else np.full_like(fits.photo, np.nan)
+        new, valid = align_level(loc, pyr[lv], lv, fits.pose, photo)
         fits.update(new, valid)
     _restart_false_minima(loc, pyr[0], fits)
     if any(alternatives):  # decided on the gradient-direction similarity (finer than a count)
@@ -96,23 +97,29 @@ def refine_poses(
 
 
 def _restart_false_minima(loc: Locator, image: np.ndarray, fits: Fits) -> None:
-    """Refit, from the estimate and 1 px steps around it with a fresh photometric start,
-    every pose whose level-0 residual is above its limit (a false minimum, seen with
-    occlusion when the start was > 1 px off); keep the best fit of each."""
+    """Refit every pose whose level-0 residual is above its limit (a false minimum, seen with
+    occlusion or a broken-off part when the start was > 1 px off or the photometric
+    parameters carried from the coarser level were wrong); keep the best fit of each.
+
+    First from the estimate with a fresh (robust) photometric start, which is usually
+    enough; the poses still above their limit then from 1 px steps around the estimate.
+    """
     bad = np.flatnonzero(~(fits.residual <= fits.limit))
-    if len(bad) == 0:
-        return
-    starts = (fits.pose[bad][:, None, :] + _RESTARTS[None]).reshape(-1, 3)
-    owner = np.repeat(bad, len(_RESTARTS))
-    new, valid = align_level(loc, image, 0, starts, np.full((len(starts), 5), np.nan))
-    for k in bad:
-        mine = np.flatnonzero(valid & (owner == k))
-        if len(mine) == 0:
-            continue
-        best = mine[int(np.argmin(new.residual[mine]))]
-        if not new.residual[best] >= fits.residual[k]:  # smaller, or the old one is NaN
-            fits.pose[k], fits.residual[k] = new.pose[best], new.residual[best]
-            fits.photo[k] = new.photo[best]
+    for offsets in (_RESTARTS[:1], _RESTARTS[1:]):
+        if len(bad) == 0:
+            return
+        starts = (fits.pose[bad][:, None, :] + offsets[None]).reshape(-1, 3)
+        owner = np.repeat(bad, len(offsets))
+        new, valid = align_level(loc, image, 0, starts, np.full((len(starts), 5), np.nan))
+        for k in bad:
+            mine = np.flatnonzero(valid & (owner == k))
+            if len(mine) == 0:
+                continue
+            best = mine[int(np.argmin(new.residual[mine]))]
+            if not new.residual[best] >= fits.residual[k]:  # smaller, or the old one is NaN
+                fits.pose[k], fits.residual[k] = new.pose[best], new.residual[best]
+                fits.photo[k] = new.photo[best]
+        bad = bad[~(fits.residual[bad] <= fits.limit[bad])]
 
 
 def _try_alternatives(
