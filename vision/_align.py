@@ -50,8 +50,10 @@ def align(
     b L_k)^2 over the pose (c, a) and the photometric parameters (see
     :class:`vision._refine.AlignModel`), with Huber weights (k = 2 sigma) for the first
     ``huber_iterations`` iterations (convex) and Tukey biweights (c = 4.685 sigma) after,
-    so occluded pixels drop out; sigma from the lower quartile of |r| (``_sigma_rows``: up to
-    three quarters of the pixels may be outliers), re-estimated every iteration.
+    so occluded pixels drop out; sigma = 1.4826 median |r|, re-estimated every iteration.
+    With exact sampling, from the ``SPREAD_AFTER`` + 1-th Tukey iteration on, the pixels
+    within ``vision._refine.NEIGHBOUR_RADIUS`` of a rejected one are left out as well (the
+    blurred rim of a covered or broken-off region, whose moderate residuals bias the pose).
     ``photometric`` (D, 5) is the photometric start (a row of NaN, or None for all: a robust
     fit at the starting pose).
     Pixels outside the image's 2 px rim, or within 2 px of a clipped (0 or 255) pixel
@@ -166,7 +168,7 @@ def _iterate(
     np.multiply(g[:n_pose], gain, out=j0)
     np.multiply(g[n_pose:], gain, out=j1)
     np.multiply(j0 * o[n_pose:] - j1 * o[:n_pose], np.pi / 180.0, out=jac[:, 2])  # (oy, -ox)
-    sigma = _sigma_rows(r, ok, n_ok)
+    sigma = 1.4826 * _median_abs_rows(r, ok, n_ok)
     wts = refine.huber(r, sigma[:, None]) if huber else refine.tukey(r, sigma[:, None])
     if spread and model.neighbours is not None:
         # damage is a region: the pixels next to a rejected one are half in it (blur) and
@@ -192,6 +194,7 @@ def _iterate(
 
 #: from this many Tukey iterations on, the neighbours of rejected pixels are rejected too
 SPREAD_AFTER = 2
+
 _REGULARISE = 1e-9 * np.eye(_N_PARAMS)
 
 
@@ -216,31 +219,17 @@ def _solve_many(
     return x, solved
 
 
-#: the quantile of |r| the noise sigma is taken from, and sigma / that quantile for
-#: Gaussian residuals (1 / Phi^-1(0.625))
-SIGMA_QUANTILE = 0.25
-_SIGMA_PER_QUANTILE = 1.0 / 0.31864
-
-
-def _sigma_rows(r: np.ndarray, ok: np.ndarray | None, n_ok: np.ndarray) -> np.ndarray:
-    """Per row of ``r`` (A, N): robust residual sigma from the ``SIGMA_QUANTILE`` quantile
-    of |r| over the usable entries (``ok``), from an evenly strided subsample of about 800.
-
-    Not the median: with a broken-off or covered 40 % of the die, the median |r| lies in the
-    inliers' tail, the Tukey cut-off (4.685 sigma) widens to ~25 grey levels and the
-    partly-covered pixels along the damage pull the pose by up to 0.1 px; the lower quartile
-    stays an inlier up to 75 % outliers.
-    """
+def _median_abs_rows(r: np.ndarray, ok: np.ndarray | None, n_ok: np.ndarray) -> np.ndarray:
+    """Per row of ``r`` (A, N): median |r| over the usable entries (``ok``), from an evenly
+    strided subsample of about 800 of them (as :func:`vision._refine.median_abs`)."""
     n_pose, n = r.shape
-    if ok is None:  # every entry usable: all rows in one partition
+    if ok is None:
         sub = np.abs(r[:, :: max(n // 800, 1)])
-        q = int(SIGMA_QUANTILE * sub.shape[1])
-        out: np.ndarray = np.partition(sub, q, axis=1)[:, q] * _SIGMA_PER_QUANTILE
+        k = sub.shape[1] // 2
+        out: np.ndarray = np.partition(sub, k, axis=1)[:, k]
         return out
-    out = np.zeros(n_pose)
-    for k in np.flatnonzero(n_ok > 0):
-        row = np.abs(r[k][ok[k]])
-        sub = row[:: max(row.size // 800, 1)]
-        q = int(SIGMA_QUANTILE * sub.size)
-        out[k] = float(np.partition(sub, q)[q]) * _SIGMA_PER_QUANTILE
-    return out
+    med = np.zeros(n_pose)
+    for k in range(n_pose):
+        if n_ok[k] > 0:
+            med[k] = refine.median_abs(r[k][ok[k]])
+    return med

@@ -119,7 +119,9 @@ class AlignModel:
     level, (u, v) = rel scaled to about [-1, 1] (spatial gain terms) and L the template
     Laplacian (to first order a blur difference between template and image adds a multiple
     of it); ``basis``: (3, N) ``1, u, v``, so the local gain is ``photometric[:3] @ basis``;
-    ``radius``: RMS length of ``rel`` (px), converting an angle step into a pixel motion.
+    ``radius``: RMS length of ``rel`` (px), converting an angle step into a pixel motion;
+    ``neighbours``: (N, K) indices of the pixels within ``NEIGHBOUR_RADIUS`` of each (itself
+    where there is none), so a rejection can be spread to them.
     """
 
     rel: np.ndarray

@@ -34,8 +34,8 @@ def _die(x: float, y: float, a: float, under: list[vc.Layer] | None = None,
 def test_broken_die_is_found_and_scores_its_visible_fraction(plain: vision.LIGHT) -> None:
     # 30-45 % of the die broken off (the corpus "missing" suite). Seeds 12-14 were missed
     # before: the least-median photometric start chose gain 0 (half the edge band is
-    # background) and the alignment slid 2-6 px; with the median-based Tukey sigma some
-    # fits stopped 0.05-0.1 px off
+    # background) and the alignment slid 2-6 px; while the pixels next to rejected ones
+    # still counted, some fits stopped 0.05-0.1 px off
     seeds = DEV_SEEDS[10:16]
     for seed, (img, truth) in zip(seeds, vc.light_frames("own", "missing", seeds, SHAPE),
                                   strict=True):
