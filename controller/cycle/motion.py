@@ -197,15 +197,20 @@ class Motion:
         here = {n: self.axes[n].position for n in moves}
         if self.backlash is not None:
             first, moves = self.backlash.approach(moves, here)
-            if first is not None:  # the one-sided approach leg, waited for here
+            if first is not None:  # the one-sided approach leg
                 rates, leg = self._plan(first, here, label)
                 self._moving, self._label = list(first), label
                 self._move_together({self.axes[n]: t for n, t in first.items()}, rates)
                 self.ledger.book(label, leg)
                 self.ledger.book_move(label, first)
-                self._started, self._profile = self.clock(), leg
-                self.wait(self.approach_timeout)
-                here = {n: self.axes[n].position for n in moves}
+                # the final leg goes up from the leg's target once its profile has ended: the
+                # frame's ringing after the leg decays during it (waiting for in-position first
+                # cost a second settle); the drives take the new target at once, and one still
+                # decelerating down just reverses, so the last motion is + either way
+                if self.cancel.wait(min(leg / self.time_scale, self.approach_timeout)):
+                    raise CycleInterrupted(label)
+                here = {n: first[n] for n in first} | {n: here[n] for n in moves
+                                                       if n not in first}
         rates, profile_time = self._plan(moves, here, label)
         self._moving, self._label = list(moves), label
         self._move_together({self.axes[n]: t for n, t in moves.items()}, rates)
