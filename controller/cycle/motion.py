@@ -25,7 +25,8 @@ configured in-position time to the profile time (the physics-limited cycle,
 :mod:`benchmarks.e2e`). Keys with a ``:`` are not profile seconds (:func:`profile_seconds`).
 
 Backlash (:mod:`controller.cycle.backlash`): with a :attr:`Motion.backlash` plan a move may
-first go to a one-sided approach point (waited for inside :meth:`Motion.start`), or have the
+first go to a one-sided approach point (for its profile time, inside :meth:`Motion.start`,
+then the final leg starts without waiting for in-position), or have the
 measured play added in its direction; :meth:`Motion.position` then reports the load position.
 
 Vibration shaping (:mod:`controller.cycle.shaping`): an axis with a measured structural mode
