@@ -24,7 +24,8 @@ from drivers.station import Station
 from tests.support.simproc import SimProcess
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow),
+                                  pytest.param(3, marks=pytest.mark.slow)])
 def test_calibrate_recovers_the_seeded_imperfections(
     seed: int, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from controller.job.run import run_job
 from controller.report import build_report
 from tests.integration.job_support import (
@@ -21,6 +23,7 @@ from tests.support.simproc import SimProcess
 SEED = 3  # its first rows hold inked dies: the job must skip them
 
 
+@pytest.mark.slow  # 22 s; test_placement_accuracy runs 20 units in the default run
 def test_a_12_die_job_places_every_die_on_its_cross_and_accounts_for_all(tmp_path: Path) -> None:
     calibration_for(SEED, tmp_path)
     job = job_with(12)

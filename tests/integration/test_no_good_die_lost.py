@@ -26,7 +26,7 @@ from benchmarks.seed_sweep import SeedRun, judge_run, run_demo
 DIES = 12
 TIME_SCALE = 10.0
 TIMEOUT_S = 300.0  # wall, per demo run (about 25-50 s here)
-FAST_SEEDS = (1, 11, 20)
+FAST_SEEDS = (1, 11)  # 20 with the sweep (slow): the default run stays under its budget
 
 
 def _demo(seed: int, tmp_path: Path) -> SeedRun:

@@ -59,8 +59,9 @@ def _history(seen: list[Transition]) -> str:
     return "; ".join(f"{t.target.value}" + (f" ({t.reason})" if t.reason else "") for t in seen)
 
 
-@pytest.mark.parametrize("mode", [Mode.PRODUCE, Mode.MAINTENANCE, Mode.MANUAL],
-                         ids=lambda m: m.value)
+@pytest.mark.parametrize("mode", [  # the other modes in the slow run (time budget)
+    Mode.PRODUCE, pytest.param(Mode.MAINTENANCE, marks=pytest.mark.slow),
+    pytest.param(Mode.MANUAL, marks=pytest.mark.slow)], ids=lambda m: m.value)
 def test_door_and_abort_stop_x_within_50_ms(tmp_path: Path, mode: Mode) -> None:
     machine = StateMachine(mode=mode)
     seen: list[Transition] = []
