@@ -8,10 +8,11 @@ simulator's truth file by :func:`benchmarks.seed_sweep.judge_run`:
   placed die on its own site, as the truth has it;
 - a run that does not complete exits non-zero and says why on its last line.
 
-The default suite runs three seeds: 11 (R01C00 is missing: the map once used four dies of row 0,
-came out 3.8 deg off with a 394.8 um residual, and wrote 49 good dies off as missing), 20 (the
+Three seeds must complete with 12 placed: 11 (in the default suite; R01C00 is missing: the
+map once used four dies of row 0, came out 3.8 deg off with a 394.8 um residual, and wrote 49
+good dies off as missing), 20 (the
 teach die R00C00 is inked: a model taught from it let R00C00 and R00C05 be placed) and 1 (two
-dies missing). Those must complete with 12 placed. The slow test runs seeds 1-30,
+dies missing), the last two in the slow run. The slow sweep runs seeds 1-30,
 where a run that cannot complete may instead stop or hold with a reason
 (``python -m benchmarks.seed_sweep --seeds 1-30`` prints the same as a table)."""
 
@@ -26,7 +27,9 @@ from benchmarks.seed_sweep import SeedRun, judge_run, run_demo
 DIES = 12
 TIME_SCALE = 10.0
 TIMEOUT_S = 300.0  # wall, per demo run (about 25-50 s here)
-FAST_SEEDS = (1, 11)  # 20 with the sweep (slow): the default run stays under its budget
+#: must complete with 12 placed; 11 in the default run, 20 and 1 in the slow one (time budget)
+FAST_SEEDS = (11, pytest.param(20, marks=pytest.mark.slow),
+              pytest.param(1, marks=pytest.mark.slow))
 
 
 def _demo(seed: int, tmp_path: Path) -> SeedRun:

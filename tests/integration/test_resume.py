@@ -33,7 +33,7 @@ POINTS = [
     ("pick", 2, 0.0), ("pick", 2, 0.03), ("move_to_site", 2, 0.0), ("locate_site", 2, 0.01),
     ("move_to_place", 2, 0.0), ("place", 2, 0.04), ("verify", 2, 0.0),
 ]
-DEFAULT = {("pick", 0.03), ("place", 0.04)}  # the rest in the slow run (time budget)
+DEFAULT = {("place", 0.04)}  # the release under way; the rest in the slow run (time budget)
 
 
 def _wait_for_step(journal: Path, proc: subprocess.Popen[bytes], step: str, nth: int,
