@@ -60,9 +60,9 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   gives on top of it. Two rows are about the cycle more than accuracy: ``shaping off`` (the
   drives' own trapezoids instead of the vibration-aware ones of
   :mod:`controller.cycle.shaping`; the structural modes are measured by the calibration only
-  where the link samples fast enough: at time scale 1, not 10) and ``backlash compensate``
-  (x and y add the measured play instead of a one-sided approach leg; theta stays one-sided,
-  its play needs ``chipcell calibrate --theta-die``).
+  where the link samples fast enough: at time scale 1, at 10 only on a quiet machine) and
+  ``backlash compensate`` (x and y add the measured play instead of a one-sided approach leg;
+  theta stays one-sided, its play needs ``chipcell calibrate --theta-die``).
 
 The long run (``--long``): 500 units over 4 wafers at time scale 10 with a line pattern: after
 every 50 placed units the station waits ``--idle-s`` machine seconds (default 900) for
