@@ -6,6 +6,7 @@ against the sim's truth file."""
 from __future__ import annotations
 
 import atexit
+import contextlib
 import dataclasses
 import json
 import math
@@ -15,7 +16,8 @@ import sqlite3
 import subprocess
 import sys
 import tempfile
-from collections.abc import Mapping, Sequence
+import threading
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -25,6 +27,7 @@ from controller.config import StationConfig, parse_station_config, read_toml
 from controller.demo.ready import sim_drivers, sim_mapping, sim_time_scale
 from controller.job.recipe import Job, parse_job
 from drivers.station import Station
+from tests.support import waits
 from tests.support.simproc import SimProcess
 
 if TYPE_CHECKING:
@@ -277,3 +280,38 @@ def run_with_faults(folder: Path, triggers: Sequence[Trigger], dies: int = 4,
     problems = check_accounting(units, truth)
     assert problems == [], "\n".join(problems + [str(f) for f in result.faults])
     return FaultRun(result, units, truth, states, list(injector.fired))
+
+
+@contextlib.contextmanager
+def served_station(config: StationConfig, say: list[str], **options: Any) -> Iterator[Any]:
+    """``serve_station(config, **options)`` on a thread at :data:`TIME_SCALE`, printing into
+    ``say``; yields its supervisor once it serves (60 s). On exit the station is aborted and
+    closed and the thread joined (60 s); what the thread raised is raised here."""
+    from controller.job.run import serve_station
+
+    ready: dict[str, Any] = {}
+    failed: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            serve_station(config, time_scale=float(TIME_SCALE), progress=False,
+                          say=say.append, on_ready=lambda sup: ready.update(sup=sup), **options)
+        except BaseException as exc:  # raised in the test's thread below
+            failed.append(exc)
+
+    thread = threading.Thread(target=serve, name="station")
+    thread.start()
+    try:
+        waits.until("the station serves", lambda: ready or failed, timeout=60, said=say)
+        if failed:
+            raise failed[0]
+        yield ready["sup"]
+    finally:
+        if "sup" in ready:
+            with contextlib.suppress(ValueError):
+                ready["sup"].sm.command("Abort", "test over")
+            ready["sup"].close()
+        thread.join(60)
+    assert not thread.is_alive(), "the station did not end"
+    if failed:
+        raise failed[0]

@@ -30,7 +30,7 @@ import pytest
 
 from controller.job.maps import read_map, write_e142
 from controller.job.recipe import parse_job
-from controller.job.run import run_job, serve_station
+from controller.job.run import run_job
 from controller.line.secs import stop_secsgem_threads
 from controller.line.secs_config import SecsConfig
 from controller.station.states import State, StateMachine
@@ -39,6 +39,7 @@ from tests.integration.job_support import (
     calibration_for,
     job_data,
     journal_units,
+    served_station,
     toml_text,
 )
 from tests.integration.test_job_wafer_map import ORIGIN, SEED, prober_map, sim_config
@@ -213,8 +214,6 @@ def test_pp_select_fetches_the_hosts_map_first(tmp_path: Path) -> None:
     calibration_for(SEED, tmp_path)
     port = free_port()
     lines: list[str] = []
-    ready: dict[str, Any] = {}
-    failed: list[BaseException] = []
     with SimProcess("--seed", str(SEED), "--time-scale", TIME_SCALE, truth=True) as sim:
         truth = sim.truth()
         inked = {(d["row"], d["col"]) for d in truth["dies"] if d["bad"]}
@@ -226,81 +225,62 @@ def test_pp_select_fetches_the_hosts_map_first(tmp_path: Path) -> None:
         config = dataclasses.replace(sim_config(tmp_path, sim.ready), secs=SecsConfig(
             enabled=True, port=port, reply_timeout_s=T3_S, recipes=str(folder),
             map_request=True, map_timeout_s=MAP_TIMEOUT_S))
-
-        def serve() -> None:
-            try:
-                serve_station(config, time_scale=float(TIME_SCALE), progress=False, api=False,
-                              say=lines.append, on_ready=lambda sup: ready.update(sup=sup))
-            except BaseException as exc:  # reported by the test
-                failed.append(exc)
-
-        thread = threading.Thread(target=serve, name="station")
-        thread.start()
         host: Host | None = None
-        try:
-            until("the station serves", lambda: ready or failed, lines, 60)
-            assert not failed, failed
-            sup = ready["sup"]
-            host = Host(port)
-            m = prober_map(tmp_path / "host-W1.xml", map_bad, "UpperLeft", "DownRight")
-            host.maps = {"W1": m, "W9": m}
-            host.connect()
+        with served_station(config, lines, api=False) as sup:
+            try:
+                host = Host(port)
+                m = prober_map(tmp_path / "host-W1.xml", map_bad, "UpperLeft", "DownRight")
+                host.maps = {"W1": m, "W9": m}
+                host.connect()
 
-            # a map path leaving the recipe folder: refused before any transfer
-            assert host.rcmd("PP-SELECT", [("PPID", "out")]) == 3
-            # the host answers S12F19 (MAPER 0) instead of W9's map
-            host.mode = "report"
-            assert host.rcmd("PP-SELECT", [("PPID", "r")]) == 3
-            h = host
-            until("the refusal on the terminal", lambda: [
-                t for t in h.terminal if "PP-SELECT r: wafer.map:" in t and "MAPER 0" in t],
-                lines, 20)
-            assert any("outside the recipe folder" in t for t in host.terminal)
-            assert sup.describe()["loaded"] is None
-            assert (folder / "W9.xml").read_bytes() == kept
-            assert [f["MID"] for f in host.received("S12F3")] == ["W9"]  # not for "out"
+                # a map path leaving the recipe folder: refused before any transfer
+                assert host.rcmd("PP-SELECT", [("PPID", "out")]) == 3
+                # the host answers S12F19 (MAPER 0) instead of W9's map
+                host.mode = "report"
+                assert host.rcmd("PP-SELECT", [("PPID", "r")]) == 3
+                h = host
+                until("the refusal on the terminal", lambda: [
+                    t for t in h.terminal if "PP-SELECT r: wafer.map:" in t and "MAPER 0" in t],
+                    lines, 20)
+                assert any("outside the recipe folder" in t for t in host.terminal)
+                assert sup.describe()["loaded"] is None
+                assert (folder / "W9.xml").read_bytes() == kept
+                assert [f["MID"] for f in host.received("S12F3")] == ["W9"]  # not for "out"
 
-            # a silent host: HCACK 2 once map_timeout_s is over (within the host's T3);
-            # START meanwhile is refused (the selection is not done)
-            host.mode = "silent"
-            late: dict[str, int] = {}
-            asking = threading.Thread(target=lambda: late.update(
-                hcack=h.rcmd("PP-SELECT", [("PPID", "r")])), name="pp-select")
-            began = time.monotonic()
-            asking.start()
-            until("the second S12F3", lambda: len(h.received("S12F3")) == 2, lines, 10)
-            assert host.rcmd("START") == 2
-            asking.join(T3_S + 2.0)
-            assert late == {"hcack": 2} and time.monotonic() - began >= MAP_TIMEOUT_S - 0.1
-            until("the timeout on the terminal", lambda: [
-                t for t in h.terminal if "PP-SELECT r: wafer.map:" in t
-                and "no reply before the deadline" in t], lines, 10)
-            assert any("START: PP-SELECT r is fetching" in t for t in host.terminal)
-            assert sup.describe()["loaded"] is None
-            assert (folder / "W9.xml").read_bytes() == kept
+                # a silent host: HCACK 2 once map_timeout_s is over (within the host's T3);
+                # START meanwhile is refused (the selection is not done)
+                host.mode = "silent"
+                late: dict[str, int] = {}
+                asking = threading.Thread(target=lambda: late.update(
+                    hcack=h.rcmd("PP-SELECT", [("PPID", "r")])), name="pp-select")
+                began = time.monotonic()
+                asking.start()
+                until("the second S12F3", lambda: len(h.received("S12F3")) == 2, lines, 10)
+                assert host.rcmd("START") == 2
+                asking.join(T3_S + 2.0)
+                assert late == {"hcack": 2} and time.monotonic() - began >= MAP_TIMEOUT_S - 0.1
+                until("the timeout on the terminal", lambda: [
+                    t for t in h.terminal if "PP-SELECT r: wafer.map:" in t
+                    and "no reply before the deadline" in t], lines, 10)
+                assert any("START: PP-SELECT r is fetching" in t for t in host.terminal)
+                assert sup.describe()["loaded"] is None
+                assert (folder / "W9.xml").read_bytes() == kept
 
-            host.mode = "answer"
-            assert not (folder / "W1.xml").exists()
-            assert host.rcmd("PP-SELECT", [("PPID", "m")]) == 0  # after the fetch
-            assert sup.describe()["loaded"]["job_id"] == "maps-m"
-            written = read_map(folder / "W1.xml")
-            assert written.bins == m.bins and written.wafer_id == "W1"
-            assert sorted(p.name for p in folder.iterdir()) == [
-                "W1.xml", "W9.xml", "m.toml", "out.toml", "r.toml"]  # no .part / .prev
-            assert host.rcmd("START") == 0
-            until("job complete", lambda: sup.describe()["last_result"], lines)
-            assert sup.describe()["last_result"]["status"] == "complete"
-            after = sim.truth()
-        finally:
-            if host is not None:
-                stop_secsgem_threads(host.h)
-            if "sup" in ready:
-                with contextlib.suppress(ValueError):
-                    ready["sup"].sm.command("Abort", "test over")
-                ready["sup"].close()
-            thread.join(60)
-    assert not thread.is_alive(), "the station did not end"
-    assert not failed, failed
+                host.mode = "answer"
+                assert not (folder / "W1.xml").exists()
+                assert host.rcmd("PP-SELECT", [("PPID", "m")]) == 0  # after the fetch
+                assert sup.describe()["loaded"]["job_id"] == "maps-m"
+                written = read_map(folder / "W1.xml")
+                assert written.bins == m.bins and written.wafer_id == "W1"
+                assert sorted(p.name for p in folder.iterdir()) == [
+                    "W1.xml", "W9.xml", "m.toml", "out.toml", "r.toml"]  # no .part / .prev
+                assert host.rcmd("START") == 0
+                until("job complete", lambda: sup.describe()["last_result"], lines)
+                assert sup.describe()["last_result"]["status"] == "complete"
+                after = sim.truth()
+            finally:
+                if host is not None:
+                    stop_secsgem_threads(host.h)
     units = journal_units(config.journal_path)
     assert sum(u["result"] == "placed" for u in units) == 4
     reached = {(u["wafer_row"], u["wafer_col"]) for u in units}

@@ -13,16 +13,13 @@ driven through its public interfaces: the control API with role tokens, and a se
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from controller.job.run import serve_station
 from controller.line.secs import stop_secsgem_threads
 from controller.line.secs_config import SecsConfig
 from controller.line.secs_model import CE, DV
@@ -31,6 +28,7 @@ from tests.integration.job_support import (
     calibration_for,
     job_data,
     journal_rows,
+    served_station,
     station_config,
     toml_text,
 )
@@ -81,8 +79,6 @@ def test_jobs_one_after_another_from_the_api_and_the_host(tmp_path: Path) -> Non
     folder = recipes(tmp_path / "recipes")
     secs_port = free_port()
     lines: list[str] = []
-    ready: dict[str, Any] = {}
-    failed: list[BaseException] = []
     with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
         config = station_config(tmp_path, sim.ready)
         config = dataclasses.replace(
@@ -90,34 +86,12 @@ def test_jobs_one_after_another_from_the_api_and_the_host(tmp_path: Path) -> Non
                                             operator_token=OPERATOR, recipe_folder=folder),
             secs=SecsConfig(enabled=True, port=secs_port, reply_timeout_s=5.0,
                             recipes=str(folder)))
-
-        def serve() -> None:
-            try:
-                serve_station(config, time_scale=float(TIME_SCALE), progress=False,
-                              say=lines.append, on_ready=lambda sup: ready.update(sup=sup))
-            except BaseException as exc:  # reported by the test
-                failed.append(exc)
-
-        thread = threading.Thread(target=serve, name="station")
-        thread.start()
-        host: Host | None = None
-        try:
-            until("the station serves", lambda: ready or failed, bool, lines, 60)
-            assert not failed, failed
-            sup = ready["sup"]
-            api = Api(sup.session.api.url)
+        with served_station(config, lines) as sup:
             host = Host(secs_port)
-            _drive(api, host, lines)
-        finally:
-            if host is not None:
+            try:
+                _drive(Api(sup.session.api.url), host, lines)
+            finally:
                 stop_secsgem_threads(host.handler)
-            if "sup" in ready:
-                with contextlib.suppress(ValueError):
-                    ready["sup"].sm.command("Abort", "test over")
-                ready["sup"].close()
-            thread.join(60)
-        assert not thread.is_alive(), "the station did not end"
-    assert not failed, failed
     jobs = {r["job_id"]: r["status"] for r in journal_rows(
         config.journal_path, "SELECT job_id, status FROM jobs")}
     assert jobs == {"h3-a": "complete", "h3-b": "complete"}
