@@ -13,6 +13,7 @@ from controller.cycle.shaping import (
     StructuralMode,
     modes_from_details,
     residual_amplitude,
+    settle_time,
     shape,
     shaping_from,
     trapezoid,
@@ -73,7 +74,6 @@ def test_shape_never_loses_against_the_drives_own_profile() -> None:
     for distance in np.linspace(0.01, 60.0, 97):
         own = shape(float(distance), 400.0, 4000.0, None, WINDOW)
         shaped = shape(float(distance), 400.0, 4000.0, MODE, WINDOW)
-        from controller.cycle.shaping import settle_time
         own_total = own.profile_s + settle_time(MODE, float(distance), 400.0, 4000.0, WINDOW)
         assert shaped.total_s <= own_total + 1e-9
 
