@@ -339,6 +339,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "feedback off": {"feedback": False},
     "settle confirmation on": {"settle_confirm": True},
     "shaping off": {"shaping": False},
+    "still window off": {"still_window_um": 0.0, "still_window_deg": 0.0},
     "backlash compensate": {"backlash": {"x": "compensate", "y": "compensate",
                                          "theta": "one_sided"}},
 }
@@ -553,14 +554,15 @@ def throughput(report: dict[str, Any], result: Any, in_position_s: dict[str, flo
                                   {step}, in_position_s, dwells)
             settle = motion.get(f"settle:{step}", 0.0)
             row = split.setdefault(step, {k: [] for k in (
-                "actual", "profile", "shaping", "window", "dwell", "settle_beyond_window", "rest",
-                "cpu_wall_s")})
+                "actual", "profile", "shaping", "window", "dwell", "settle_beyond_window",
+                "still", "rest", "cpu_wall_s")})
             row["actual"].append(wall * ts)
             row["profile"].append(one["commanded"])
             row["shaping"].append(one["commanded"] - one["profile"])
             row["window"].append(one["window"])
             row["dwell"].append(one["dwell"] + one["exposure"])
             row["settle_beyond_window"].append(max(0.0, settle - one["window"]))
+            row["still"].append(motion.get(f"still:{step}", 0.0))
             row["rest"].append(wall * ts - one["commanded"] - max(settle, one["window"])
                                - one["exposure"] - one["dwell"])
             row["cpu_wall_s"].append(motion.get(f"cpu:{step}", 0.0))
@@ -811,13 +813,15 @@ def print_tables(runs: list[dict[str, Any]]) -> None:
         tp = run["throughput"]
         print(f"\n{run['row']}: step p50, machine s (cpu: the cycle thread's CPU s, wall)")
         print("| step | actual | profile commanded | of it shaping | in-position window | "
-              "exposure, dwell | settle beyond window | rest (software, I/O) | cpu |")
-        print("|---|---|---|---|---|---|---|---|---|")
+              "exposure, dwell | settle beyond window | of it still window | "
+              "rest (software, I/O) | cpu |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for step, row in tp["steps_p50_machine_s"].items():
             print(f"| {step} | {_f(row['actual'], '.3f')} | {_f(row['profile'], '.3f')} | "
                   f"{_f(row.get('shaping'), '.3f')} | "
                   f"{_f(row['window'], '.3f')} | {_f(row['dwell'], '.3f')} | "
                   f"{_f(row['settle_beyond_window'], '.3f')} | "
+                  f"{_f(row.get('still'), '.3f')} | "
                   f"{_f(row['rest'], '.3f')} | {_f(row['cpu_wall_s'], '.3f')} |")
 
 

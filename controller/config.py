@@ -71,6 +71,12 @@ Sections (all optional except ``[station]``; defaults shown)::
                                       #   structural mode chipcell calibrate measured gets the
                                       #   velocity / acceleration (within its limits) with the
                                       #   shortest profile + predicted ringing into its window
+    still_window_um = 0.2             # before an exposure the placement depends on (the die
+    still_window_deg = 0.002          #   on the nozzle, the site's cross, verify, the drift
+                                      #   check's marks) and before a die's release, wait until
+                                      #   the ringing predicted from the measured modes is
+                                      #   inside this (x, y / theta; 0 = the in-position
+                                      #   window only)
     drift_every_units = 25            # drift check every N units (0 = never by count)
     drift_every_s = 300.0             #   and every M machine s (0 = never by time)
     drift_temperature_k = 0.5         #   and when the IO board's TEMP_C moved this much (0 =
@@ -383,6 +389,8 @@ class CompensationConfig(ConfigModel):
     backlash_overshoot_mm: Annotated[float, Field(gt=0, le=1)] = 0.02
     backlash_overshoot_deg: Annotated[float, Field(gt=0, le=5)] = 0.1
     shaping: bool = True
+    still_window_um: Annotated[float, Field(ge=0, le=100)] = 0.2
+    still_window_deg: Annotated[float, Field(ge=0, le=1)] = 0.002
     drift_every_units: Annotated[int, Field(ge=0, le=1_000_000)] = 25
     drift_every_s: Annotated[float, Field(ge=0, le=86_400)] = 300.0
     drift_temperature_k: Annotated[float, Field(ge=0, le=50)] = 0.5

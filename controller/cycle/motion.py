@@ -34,6 +34,15 @@ in :attr:`Motion.modes` gets, per move, the velocity and acceleration (within it
 limits) that minimise profile time plus the predicted ringing into its window
 (:attr:`Motion.windows`); the ledger books the profile time of what was commanded, and under
 ``limit:<label>`` the time the drives' own trapezoids at the limits would have taken.
+:attr:`Motion.shaping` False commands the drives' own trapezoids.
+
+Still moves (:mod:`controller.cycle.ringing`): a move that ends in an exposure (``still=True``)
+is shaped into, and waited out until, the axes' *still windows* (:attr:`Motion.still_windows`,
+smaller than the in-position window): after the drives report in position the wait goes on
+until the ringing predicted from every measured mode and every move commanded since is inside
+it. :meth:`Motion.wait_still` does the same for a release. The time is booked with the settle
+(``settle:<label>``) and on its own under ``still:<label>`` (machine s). An axis without a
+measured mode or a still window waits for its in-position window only.
 """
 
 from __future__ import annotations
@@ -48,9 +57,10 @@ from typing import Any, Protocol
 
 from controller.cycle.backlash import BacklashPlan
 from controller.cycle.model import CycleInterrupted
+from controller.cycle.ringing import RingingHistory
 from controller.cycle.shaping import StructuralMode, shape
 from drivers.axis import move_together, wait_all
-from drivers.errors import DriverError, MotionCancelled
+from drivers.errors import DriverError, MotionCancelled, MotionTimeout
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +125,11 @@ class MotionLedger:
         key = f"settle:{label}"
         self.seconds[key] = self.seconds.get(key, 0.0) + seconds
 
+    def book_still(self, label: str, seconds: float) -> None:
+        """Machine s waited beyond in-position for the predicted ringing to be still."""
+        key = f"still:{label}"
+        self.seconds[key] = self.seconds.get(key, 0.0) + seconds
+
     def take(self) -> dict[str, float]:
         """Return the booked times and start a new ledger."""
         out, self.seconds = self.seconds, {}
@@ -155,9 +170,16 @@ class Motion:
         self.approach_timeout = approach_timeout  # wall s for a one-sided approach leg
         self._started = 0.0
         self._profile = 0.0
-        #: measured structural mode per axis name (shaped moves); window per axis (units)
+        #: measured structural mode per axis name; in-position window per axis (units)
         self.modes: dict[str, StructuralMode] = {}
         self.windows: dict[str, float] = {}
+        self.shaping = True  # shape the moves of the axes with a mode
+        #: window (units) the predicted ringing must be inside before an exposure or release
+        self.still_windows: dict[str, float] = {}
+        self._ringing: dict[str, RingingHistory] = {}
+        self._still = False
+        #: waits ``s`` wall seconds, True when :attr:`cancel` was set (tests give a fake clock's)
+        self.pause: Callable[[float], bool] = self.cancel.wait
 
     def position(self, name: str) -> float:
         """Where axis ``name`` is (mm or deg): the drive's reading, corrected for the play of a
@@ -165,10 +187,11 @@ class Motion:
         raw = self.axes[name].position
         return raw if self.backlash is None else self.backlash.load_position(name, raw)
 
-    def _plan(self, moves: Mapping[str, float], start: Mapping[str, float], label: str
-              ) -> tuple[dict[Any, tuple[float, float]], float]:
+    def _plan(self, moves: Mapping[str, float], start: Mapping[str, float], label: str,
+              still: bool) -> tuple[dict[Any, tuple[float, float]], float]:
         """Per-axis (velocity, accel) of the shaped axes and the move's profile time (the
-        slowest axis, machine s); books the unshaped limit time under ``limit:<label>``."""
+        slowest axis, machine s); books the unshaped limit time under ``limit:<label>``.
+        A ``still`` move is shaped into the still window of the axes that have one."""
         rates: dict[Any, tuple[float, float]] = {}
         longest = fastest = 0.0
         for name, target in moves.items():
@@ -177,19 +200,38 @@ class Motion:
                 continue
             distance = target - start[name]
             fastest = max(fastest, profile.move_time(distance))
-            mode = self.modes.get(name)
+            mode = self.modes.get(name) if self.shaping else None
             if mode is None:
                 longest = max(longest, profile.move_time(distance))
                 continue
-            shaped = shape(distance, profile.velocity, profile.accel, mode,
-                           self.windows.get(name, 0.001))
+            window = self.windows.get(name, 0.001)
+            if still and name in self.still_windows:
+                window = min(window, self.still_windows[name])
+            shaped = shape(distance, profile.velocity, profile.accel, mode, window)
             rates[self.axes[name]] = (shaped.velocity, shaped.accel)
             longest = max(longest, shaped.profile_s)
         self.ledger.book_limit(label, fastest)
         return rates, longest
 
-    def start(self, targets: Mapping[str, float], label: str) -> None:
-        """Start moving every named axis to its target together (returns once accepted).
+    def _command(self, moves: Mapping[str, float], start: Mapping[str, float],
+                 rates: Mapping[Any, tuple[float, float]]) -> None:
+        """Send one coordinated move and add its acceleration steps to each moded axis's
+        ringing history (the drives' own limits for an unshaped axis)."""
+        self._move_together({self.axes[n]: t for n, t in moves.items()}, rates)
+        now = self.clock() * self.time_scale
+        for name, target in moves.items():
+            mode, profile = self.modes.get(name), self.profiles.get(name)
+            if mode is None or profile is None:
+                continue
+            history = self._ringing.get(name)
+            if history is None or history.mode != mode:
+                history = self._ringing[name] = RingingHistory(mode)
+            v, a = rates.get(self.axes[name], (profile.velocity, profile.accel))
+            history.add_move(now, target - start[name], v, a)
+
+    def start(self, targets: Mapping[str, float], label: str, still: bool = False) -> None:
+        """Start moving every named axis to its target together (returns once accepted);
+        ``still``: the move ends in an exposure (see the module docstring).
 
         Raises CycleInterrupted, sending nothing, while :attr:`cancel` is set."""
         if self.cancel.is_set():
@@ -199,22 +241,22 @@ class Motion:
         if self.backlash is not None:
             first, moves = self.backlash.approach(moves, here)
             if first is not None:  # the one-sided approach leg
-                rates, leg = self._plan(first, here, label)
+                rates, leg = self._plan(first, here, label, still=False)
                 self._moving, self._label = list(first), label
-                self._move_together({self.axes[n]: t for n, t in first.items()}, rates)
+                self._command(first, here, rates)
                 self.ledger.book(label, leg)
                 self.ledger.book_move(label, first)
                 # the final leg goes up from the leg's target once its profile has ended: the
                 # frame's ringing after the leg decays during it (waiting for in-position first
                 # cost a second settle); the drives take the new target at once, and one still
                 # decelerating down just reverses, so the last motion is + either way
-                if self.cancel.wait(min(leg / self.time_scale, self.approach_timeout)):
+                if self.pause(min(leg / self.time_scale, self.approach_timeout)):
                     raise CycleInterrupted(label)
                 here = {n: first[n] for n in first} | {n: here[n] for n in moves
                                                        if n not in first}
-        rates, profile_time = self._plan(moves, here, label)
-        self._moving, self._label = list(moves), label
-        self._move_together({self.axes[n]: t for n, t in moves.items()}, rates)
+        rates, profile_time = self._plan(moves, here, label, still)
+        self._moving, self._label, self._still = list(moves), label, still
+        self._command(moves, here, rates)
         self.ledger.book(label, profile_time)
         self.ledger.book_move(label, moves)
         self._started, self._profile = self.clock(), profile_time
@@ -229,6 +271,8 @@ class Motion:
                 self._wait_all([self.axes[n] for n in names], timeout, cancel=self.cancel)
             except MotionCancelled as exc:
                 raise CycleInterrupted(self._label) from exc
+            if self._still:
+                self._wait_still(names, self._label, timeout - (self.clock() - waited))
             # only the part of the wait after the profile's end counts (vision work done while
             # the axes moved is not settling)
             profile_end = self._started + self._profile / self.time_scale
@@ -236,9 +280,48 @@ class Motion:
             self.ledger.book_settle(self._label, max(0.0, settle))
         self._moving = []
 
-    def move(self, targets: Mapping[str, float], label: str, timeout: float) -> None:
-        """Start a move and wait for it."""
-        self.start(targets, label)
+    def wait_still(self, names: Iterable[str], label: str, timeout: float) -> float:
+        """Wait until the predicted ringing of each named axis with a mode and a still window
+        is inside that window (before a release); returns the machine s waited after the last
+        move's profile ended (booked under ``still:<label>`` and with the settle).
+
+        MotionTimeout if that is more than ``timeout`` (wall s) away, after waiting it out;
+        CycleInterrupted as soon as :attr:`cancel` is set."""
+        waited = self._wait_still(names, label, timeout)
+        self.ledger.book_settle(label, waited)
+        return waited
+
+    def _wait_still(self, names: Iterable[str], label: str, timeout: float) -> float:
+        """:meth:`wait_still` without booking the settle (a still move's wait books it)."""
+        start = self.clock()
+        still_from = -math.inf
+        slowest = ""
+        for name in names:
+            history, window = self._ringing.get(name), self.still_windows.get(name)
+            if history is None or not window:
+                continue
+            t = history.still_from(window)
+            if t > still_from:
+                still_from, slowest = t, name
+        wall = max(0.0, still_from / self.time_scale - start)
+        if wall > 0.0:
+            if self.pause(min(wall, max(timeout, 0.0))):
+                raise CycleInterrupted(label)
+            if wall > timeout:
+                raise MotionTimeout(
+                    f"{label}: the predicted ringing of {slowest} stays outside its still "
+                    f"window ({self.still_windows[slowest]:g}) for {wall:.3f} s, longer than "
+                    f"the {max(timeout, 0.0):.3f} s left")
+        # like the settle, only the part after the last profile's end is booked
+        waited = (self.clock() - max(start, self._started + self._profile / self.time_scale)
+                  ) * self.time_scale
+        self.ledger.book_still(label, max(0.0, waited))
+        return max(0.0, waited)
+
+    def move(self, targets: Mapping[str, float], label: str, timeout: float,
+             still: bool = False) -> None:
+        """Start a move and wait for it (``still``: see :meth:`start`)."""
+        self.start(targets, label, still)
         self.wait(timeout)
 
     def halt(self) -> list[str]:

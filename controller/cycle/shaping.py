@@ -173,13 +173,24 @@ def modes_from_details(vibration: Any) -> dict[str, StructuralMode]:
     return out
 
 
-def shaping_from(details: Mapping[str, Any], axes: Mapping[str, Any], enabled: bool
+def shaping_from(details: Mapping[str, Any], axes: Mapping[str, Any]
                  ) -> tuple[dict[str, StructuralMode], dict[str, float]]:
     """(mode per axis, in-position window per axis) for :class:`controller.cycle.motion.Motion`
     from a calibration's ``details`` and the station's axes (their ``tolerance``: the window
-    a wait in position requires); nothing when ``enabled`` is false."""
-    if not enabled:
-        return {}, {}
+    a wait in position requires)."""
     modes = {n: m for n, m in modes_from_details(details.get("vibration")).items() if n in axes}
     windows = {n: float(getattr(axes[n], "tolerance", 0.001)) for n in modes}
     return modes, windows
+
+
+def still_windows(still_um: float, still_deg: float, modes: Mapping[str, StructuralMode]
+                  ) -> dict[str, float]:
+    """Still window per axis with a measured mode (x, y: ``still_um`` um as mm; theta:
+    ``still_deg``); an axis whose figure is 0, or z (focus only), gets none."""
+    out: dict[str, float] = {}
+    for name in modes:
+        window = still_um / 1000.0 if name in ("x", "y") else (
+            still_deg if name == "theta" else 0.0)
+        if window > 0:
+            out[name] = window
+    return out

@@ -97,6 +97,8 @@ class MoveToDie(Step):
 
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
         hx, hy = cx.calibration.head_for_camera_at(unit.die.x, unit.die.y)
+        # not a still move: a die found a um off is still picked (the up-looking camera
+        # measures it on the nozzle), so the locate need not wait for the last ringing
         cx.motion.start({"x": hx, "y": hy}, self.name)
         cx.flush_pending()
         cx.motion.wait(deadline.remaining())
@@ -207,7 +209,7 @@ class MeasureOnNozzle(Step):
             return None
         theta = cx.motion.position("theta")
         hx, hy = cx.calibration.head_for_tip_at(axis[0], axis[1], theta)
-        cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining())
+        cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining(), still=True)
         image = grab_settled(cx, self.confirm, cx.bottom, deadline, self.name, "bottom")
         hx, hy = cx.head()
         theta = cx.motion.position("theta")
@@ -298,7 +300,7 @@ class MoveToSite(Step):
         offset = _need(unit.nozzle_offset, self.name, "nozzle offset")
         hx, hy = cx.calibration.head_for_camera_at(unit.site.x, unit.site.y)
         theta = wrap180(0.0 - offset[2])  # the place angle if the cross is at its nominal 0
-        cx.motion.start({"x": hx, "y": hy, "theta": theta}, self.name)
+        cx.motion.start({"x": hx, "y": hy, "theta": theta}, self.name, still=True)
         cx.flush_pending()  # e.g. the die-on-nozzle measurement, while the gantry moves
         cx.motion.wait(deadline.remaining())
         _held(cx, unit, self.name)
@@ -382,6 +384,9 @@ class Place(Step):
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
         s = cx.settings
         cx.motion.move({"z": s.z_place}, self.name, deadline.remaining())
+        # the die lands where the gantry is: the ringing of the move over the site (decaying
+        # while Z went down) must be inside the still window first
+        cx.motion.wait_still(("x", "y", "theta"), self.name, deadline.remaining())
         # released from the moment the command goes out: a reply lost after the valve acted
         # (a communication fault) must not be taken for a die that is still held, or recovery
         # writes off a die lying on its site and gives the site to the next unit
@@ -420,7 +425,7 @@ class Verify(Step):
             return UnitResult.PLACED
         site = _need(unit.site_pose, self.name, "site pose")
         hx, hy = cx.calibration.head_for_camera_at(site.x, site.y)
-        cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining())
+        cx.motion.move({"x": hx, "y": hy}, self.name, deadline.remaining(), still=True)
         image = grab_settled(cx, self.confirm, cx.top, deadline, self.name, "top")
         hx, hy = cx.head()
         feedback = self.feedback

@@ -150,7 +150,7 @@ def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrected
     if reticle is None:
         raise DriftCheckError("drift check: the calibration has no reticle position")
     hx, hy = cal.head_for_camera_at(*reticle)
-    motion.move({"x": hx, "y": hy}, "drift_check", move_timeout)
+    motion.move({"x": hx, "y": hy}, "drift_check", move_timeout, still=True)
     image = np.asarray(top.grab(timeout=grab_timeout).image)
     found = cross_finder(image)
     if found is None:
@@ -162,7 +162,7 @@ def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrected
         return DriftMeasurement(top_shift, None, (found[0], found[1]), None)
     bx, by = cal.bottom_point(*bottom_centre_px)
     hx, hy = cal.head_for_tip_at(bx, by, 0.0)
-    motion.move({"x": hx, "y": hy, "theta": 0.0}, "drift_check", move_timeout)
+    motion.move({"x": hx, "y": hy, "theta": 0.0}, "drift_check", move_timeout, still=True)
     image = np.asarray(bottom.grab(timeout=grab_timeout).image)
     tip = tip_finder(image)
     if tip is None:

@@ -27,7 +27,7 @@ import numpy as np
 from controller.cycle import Cycle, CycleContext, CycleError, CycleInterrupted
 from controller.cycle.backlash import plan_from_config
 from controller.cycle.settle import SettleConfirm
-from controller.cycle.shaping import shaping_from
+from controller.cycle.shaping import shaping_from, still_windows
 from controller.cycle.steps import build_steps
 from controller.job.acting import ActingRoutines
 from controller.job.context import JobContext
@@ -117,8 +117,10 @@ class JobRunner:
         plan, missing = plan_from_config(comp.backlash, comp.backlash_overshoot_mm,
                                          comp.backlash_overshoot_deg, play)
         ctx.motion.backlash = plan
-        ctx.motion.modes, ctx.motion.windows = shaping_from(details, ctx.station.axes,
-                                                            comp.shaping)
+        ctx.motion.modes, ctx.motion.windows = shaping_from(details, ctx.station.axes)
+        ctx.motion.shaping = comp.shaping
+        ctx.motion.still_windows = still_windows(comp.still_window_um, comp.still_window_deg,
+                                                 ctx.motion.modes)
         if missing:
             self.hold_messages.append((FaultClass.CALIBRATION_DRIFT, (
                 f"compensation.backlash: {', '.join(missing)} set to \"compensate\" but the "

@@ -366,7 +366,8 @@ class DriftedMachine:
         self.cal = FakeCal()
 
     # motion
-    def move(self, targets: dict[str, float], label: str, timeout: float) -> None:
+    def move(self, targets: dict[str, float], label: str, timeout: float,
+             still: bool = False) -> None:
         self.pos.update(targets)
 
     def position(self, name: str) -> float:

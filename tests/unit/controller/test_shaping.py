@@ -101,9 +101,8 @@ def test_calibration_details_give_modes_and_windows() -> None:
         tolerance = 0.002
 
     assert set(modes_from_details(details["vibration"])) == {"x"}
-    modes, windows = shaping_from(details, {"x": Axis(), "y": Axis()}, True)
+    modes, windows = shaping_from(details, {"x": Axis(), "y": Axis()})
     assert modes == {"x": MODE} and windows == {"x": 0.002}
-    assert shaping_from(details, {"x": Axis()}, False) == ({}, {})
 
 
 def test_motion_commands_and_books_the_shaped_rates() -> None:
