@@ -154,9 +154,13 @@ def _iterate(
     n_ok = np.full(n_pose, n) if ok is None else np.count_nonzero(ok, axis=1)
     ran = n_ok >= 20
     if robust_start is not None:
-        for k in np.flatnonzero(ran & robust_start):
-            use = slice(None) if ok is None else ok[k]
-            photo[k] = refine.robust_photometric(model.cols[:, use], sample[k, use])
+        fresh = np.flatnonzero(ran & robust_start)
+        whole = fresh if ok is None else fresh[n_ok[fresh] == n]
+        if len(whole):  # every pixel usable: all such poses in one pass
+            photo[whole] = refine.robust_photometric_rows(model.cols, sample[whole])
+        if ok is not None:  # the poses with pixels left out, one by one
+            for k in np.setdiff1d(fresh, whole):
+                photo[k] = refine.robust_photometric(model.cols[:, ok[k]], sample[k, ok[k]])
     r = sample - photo @ model.cols
     if ok is not None:
         r[~ok] = 0.0
@@ -182,7 +186,7 @@ def _iterate(
         wts[~ok] = 0.0
     wr = wts * r
     hess = (jac * wts[:, None, :]) @ jac.transpose(0, 2, 1)
-    rhs = jac @ wr[:, :, None]
+    rhs = np.einsum("dkn,dn->dk", jac, wr)[:, :, None]  # (a BLAS gemv would start threads)
     delta, solved = _solve_many(hess, rhs, ran)
     ran &= solved
     p[ran] -= delta[ran, :3]
