@@ -48,6 +48,14 @@ def _design(z: np.ndarray) -> np.ndarray:
 _PINV = np.linalg.pinv(_design(_GRID))  # (10, 27): least-squares solution operator
 
 
+def _grid_index(offset: np.ndarray) -> np.ndarray:
+    """Row of ``_GRID`` holding integer offsets (..., 3) in {-1, 0, 1} (meshgrid "ij"
+    order: dx slowest, dphi fastest)."""
+    o = np.rint(offset).astype(np.int64) + 1
+    out: np.ndarray = o[..., 0] * 9 + o[..., 1] * 3 + o[..., 2]
+    return out
+
+
 def quadratic_peak(values: np.ndarray) -> tuple[np.ndarray, float, bool]:
     """Peak (3,) in grid steps, its fitted value and whether the quadric gave it, from 27
     similarities on ``_GRID`` (one row of :func:`quadratic_peaks`)."""
@@ -106,21 +114,36 @@ def eq9_refine(
     quadratic over +-1 px when the pose is a cell or more off) is refitted about that
     cell, up to ``climbs`` fits in all, so it climbs to the peak instead of stopping a
     step short of it. Poses whose fitted similarity is below ``climb_above`` (they will be
-    dropped anyway) do not climb.
+    dropped anyway) do not climb. A climb moves by whole cells, so the cells its new grid
+    shares with the old one (9 to 18 of 27) keep their similarities: only the others are
+    computed.
     """
     steps = np.array([1.0, 1.0, angle_step])
     pose = np.array(poses, dtype=np.float64).reshape(-1, 3)
     value = np.zeros(len(pose))
     todo = np.arange(len(pose))
+    values = np.zeros((0, len(_GRID)))
+    reuse = np.zeros((0, len(_GRID)), bool)
     for _ in range(max(int(climbs), 1)):
-        grid = (pose[todo][:, None, :] + _GRID[None] * steps).reshape(-1, 3)
-        values = sim.scores(field, rel, unit, grid, ignore_polarity).reshape(len(todo), -1)
+        grid = pose[todo][:, None, :] + _GRID[None] * steps  # (T, 27, 3)
+        fresh = np.zeros((len(todo), len(_GRID)))
+        need = ~reuse if len(reuse) else np.ones(fresh.shape, bool)
+        fresh[need] = sim.scores(field, rel, unit, grid[need], ignore_polarity)
+        if len(reuse):
+            fresh[reuse] = values[reuse]
+        values = fresh
         z, value[todo], fitted = quadratic_peaks(values)
         pose[todo] += z * steps
-        again = todo[~fitted & (z != 0.0).any(axis=1) & (value[todo] >= climb_above)]
-        if len(again) == 0:
+        climb = ~fitted & (z != 0.0).any(axis=1) & (value[todo] >= climb_above)
+        if not climb.any():
             break
-        todo = again
+        todo, values, z = todo[climb], values[climb], z[climb]
+        # the cells of the next grid that this one already holds (a fallback moves by
+        # whole cells): their similarities are not computed again
+        held = _GRID[None] + z[:, None, :]  # (T, 27, 3) offsets in the old grid
+        reuse = (np.abs(held) <= 1.0).all(axis=2)
+        src = np.where(reuse, _grid_index(held), 0)
+        values = np.take_along_axis(values, src, axis=1)
     return pose, value
 
 

@@ -179,26 +179,32 @@ def _matched_fraction(
     ox, oy, oflat = _offsets(r, cw)
     fx, fy = (qx - cx).astype(np.float32), (qy - cy).astype(np.float32)
     near = np.square(ox - fx) + np.square(oy - fy) <= d2_max  # (K, N)
-    idx = centre + oflat
     if clipped:
         ex, ey = cx + ox, cy + oy
         near &= (ex >= 2) & (ex < cw - 2) & (ey >= 2) & (ey < ch - 2)
-        idx = np.where(near, idx, 0)
+    # only the near pixels are looked at: (neighbour k, point i) pairs
+    n = len(model.rel)
+    sel = np.flatnonzero(near)
+    pt = sel % n
+    pix = centre[pt] + oflat[sel // n, 0]
     # a non-edge pixel never agrees in direction: only edge pixels count
-    near &= edge.take(idx) != 0
+    on_edge = edge.take(pix) != 0
+    pix, pt = pix[on_edge], pt[on_edge]
     # the same pixels in the map's (wider) rows
     mw = gmap.shape[1]
-    midx = idx + (idx // cw) * (mw - cw) + ((y0 - gmap.y0) * mw + (x0 - gmap.x0))
-    # unit gradient at the gathered pixels (float32, as 1 / |g| times g)
-    inv = np.zeros(midx.shape, np.float32)
-    np.divide(np.float32(1.0), gmap.mag.reshape(-1).take(midx), out=inv, where=near)
+    midx = pix + (pix // cw) * (mw - cw) + ((y0 - gmap.y0) * mw + (x0 - gmap.x0))
+    # unit gradient there (float32, as 1 / |g| times g), against the posed model's
+    inv = np.float32(1.0) / gmap.mag.reshape(-1).take(midx)
     m = model.unit * sim.rotor(angle)
-    cos = ((gmap.gx.reshape(-1).take(midx) * inv) * np.float32(m.real)
-           + (gmap.gy.reshape(-1).take(midx) * inv) * np.float32(m.imag))
-    n = len(model.rel)
-    same = np.count_nonzero((near & (cos >= cos_min)).any(axis=0))
+    cos = ((gmap.gx.reshape(-1).take(midx) * inv) * m.real.astype(np.float32).take(pt)
+           + (gmap.gy.reshape(-1).take(midx) * inv) * m.imag.astype(np.float32).take(pt))
+    matched = np.zeros(n, bool)
+    matched[pt[cos >= cos_min]] = True
+    same = np.count_nonzero(matched)
     if ignore_polarity:
-        same = max(same, np.count_nonzero((near & (cos <= -cos_min)).any(axis=0)))
+        inverted = np.zeros(n, bool)
+        inverted[pt[cos <= -cos_min]] = True
+        same = max(same, np.count_nonzero(inverted))
     return same / n
 
 
