@@ -181,7 +181,7 @@ def _iterate(
         if ok is not None:
             rejected &= ok
         if rejected.any():
-            wts[rejected[:, model.neighbours].any(axis=2)] = 0.0
+            wts[rejected.take(model.neighbours, axis=1).any(axis=2)] = 0.0
     if ok is not None:
         wts[~ok] = 0.0
     wr = wts * r

@@ -106,6 +106,8 @@ class LIGHT(Locator):
         self.r_theta_slot = self.r_table.by_slot(np.angle(self.r_unit))
         self.a_d_slot = self.a_table.by_slot(self.a_d)
         self.a_theta_slot = self.a_table.by_slot(np.angle(self.a_unit))
+        #: the A-table sorted by d within each phi bin (the rotation votes' distance test)
+        self.a_sorted = tables.SortedBins.build(self.a_table, self.a_d_slot)
         if len(keep) < 8:
             raise _inputs.NoEdgesError("template has too few edge pairs for LI-GHT")
 
@@ -121,7 +123,7 @@ class LIGHT(Locator):
         gx, gy = grad
         has, beta = tables.pair_points(pts, gx, gy, self.lam)
         idx = np.flatnonzero(has)
-        bins = tables.angle_bins(beta[idx], self.beta_bins)
+        bins = tables.angle_bins(beta.take(idx), self.beta_bins)
         sizes = self.r_table.sizes(bins)
         total = int(sizes.sum())
         if total > self.max_votes:  # cluttered frame: subsample image points evenly
@@ -130,16 +132,17 @@ class LIGHT(Locator):
         q, slot = self.r_table.expand_slots(bins)
         if len(q) == 0:
             return []
-        src = idx[q]
+        src = idx.take(q)
         if angle_range is not None:  # vote only for pairs implying an allowed rotation
-            rot = np.rad2deg(self.r_theta_slot[slot] - pts.theta[src])
+            rot = np.rad2deg(self.r_theta_slot.take(slot) - pts.theta.take(src))
             ok = _in_range(rot, angle_range, 3.0)
             src, slot = src[ok], slot[ok]
         # votes land within max_d of their image point, so an accumulator padded by that
         # much on every side holds them all: no bounds test; the pad is cut off after
         pad = int(np.ceil(self.max_d)) + 1
         wp = w + 2 * pad
-        vote = pts.pos[src] + pts.unit[src] * self.r_w_slot[slot]
+        # (integer gathers by take: numpy's fancy indexing costs several times as much)
+        vote = pts.pos.take(src) + pts.unit.take(src) * self.r_w_slot.take(slot)
         cell = (vote.imag + (pad + 0.5)).astype(np.int64) * wp
         cell += (vote.real + (pad + 0.5)).astype(np.int64)
         cells = np.bincount(cell, minlength=(h + 2 * pad) * wp).astype(np.float32)
@@ -188,16 +191,18 @@ class LIGHT(Locator):
         count = hi - lo
         owner = np.repeat(np.arange(len(peaks)), count)
         src = np.arange(int(count.sum())) + np.repeat(lo - (np.cumsum(count) - count), count)
-        to_ref = (px[owner] + 1j * py[owner]) - pts.pos[src]
+        to_ref = (px.take(owner) + 1j * py.take(owner)) - pts.pos.take(src)
         d = np.abs(to_ref)
         near = d <= reach
         owner, src, to_ref, d = owner[near], src[near], to_ref[near], d[near]
-        phi = np.angle(to_ref * np.conj(pts.unit[src]))
-        q, slot = self.a_table.expand_slots(tables.angle_bins(phi, self.phi_bins))
-        ok = np.abs(self.a_d_slot[slot] - d[q]) <= d_tol
-        q, slot = q[ok], slot[ok]
-        rot = np.rad2deg(self.a_theta_slot[slot] - pts.theta[src[q]])
-        who = owner[q]
+        phi = np.angle(to_ref * np.conj(pts.unit.take(src)))
+        # the A-table entries of each point's phi bin whose d is within d_tol of its own
+        a_sorted = getattr(self, "a_sorted", None)  # (a model pickled before it: build)
+        if a_sorted is None:
+            a_sorted = self.a_sorted = tables.SortedBins.build(self.a_table, self.a_d_slot)
+        q, slot = a_sorted.expand_near(tables.angle_bins(phi, self.phi_bins), d, d_tol)
+        rot = np.rad2deg(self.a_theta_slot.take(slot) - pts.theta.take(src.take(q)))
+        who = owner.take(q)
         if angle_range is not None:
             inside = _in_range(rot, angle_range, 1.0)
             rot, who = rot[inside], who[inside]

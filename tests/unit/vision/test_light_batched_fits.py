@@ -8,7 +8,7 @@ import pytest
 
 import vision
 from benchmarks import vision_scenes as own_die
-from vision import _pyramid, edges
+from vision import _pyramid, edges, light_tables
 from vision import _refine as refine
 from vision import _similarity as sim
 
@@ -113,3 +113,23 @@ def test_eq9_climb_reusing_held_cells_equals_computing_them_all(
     assert np.allclose(pose, want_pose, atol=1e-6) and np.allclose(value, want_value, atol=1e-7)
     assert len(calls) >= 2  # some climbed ...
     assert sum(calls[1:]) < 27 * len(poses) * (len(calls) - 1) / 2  # ... on fewer cells
+
+
+def test_sorted_bins_give_the_entries_near_each_query_as_the_full_expansion_does() -> None:
+    rng = np.random.default_rng(6)
+    key = rng.uniform(-np.pi, np.pi, 400)
+    d = rng.uniform(0.0, 40.0, 400)
+    table = light_tables.BinnedTable.build(key, 180, 2.0 * np.pi / 180)
+    d_slot = table.by_slot(d)
+    sorted_bins = light_tables.SortedBins.build(table, d_slot)
+    bins = rng.integers(0, 180, 3000)
+    centre = rng.uniform(0.0, 40.0, 3000)
+    centre[:10] = d_slot[table.start[bins[:10]]] + 1.5  # exactly at the tolerance
+    q, slot = table.expand_slots(bins)
+    keep = np.abs(d_slot[slot] - centre[q]) <= 1.5
+    want = sorted(zip(q[keep].tolist(), slot[keep].tolist(), strict=True))
+    got_q, got_slot = sorted_bins.expand_near(bins, centre, 1.5)
+    assert sorted(zip(got_q.tolist(), got_slot.tolist(), strict=True)) == want
+    assert len(want) < 0.3 * len(q)  # most of each bin is left out without a look
+    empty = sorted_bins.expand_near(bins[:0], centre[:0], 1.5)
+    assert len(empty[0]) == len(empty[1]) == 0
