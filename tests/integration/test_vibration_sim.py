@@ -2,7 +2,8 @@
 time scale 1 (Modbus feedback reads over loopback, CANopen SDO uploads of 0x6064 for theta),
 judged by the truth file's settling
 parameters; then a short shaped move settles into the window where the drive's own
-trapezoid rings for longer (in-position waits timed over the wire)."""
+trapezoid rings for longer (in-position waits timed over the wire), and a still move ends
+only once the encoder has stopped ringing."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from collections.abc import Iterator
 
 import pytest
 
+from controller.cycle.motion import AxisProfile, Motion
 from controller.cycle.shaping import shape
 from controller.demo.ready import sim_drivers
 from controller.vibration import measure_mode
@@ -77,3 +79,37 @@ def test_a_shaped_short_move_settles_sooner(station: tuple[Station, dict]) -> No
     assert plain[1] > 0.15, (plain, tuned)
     assert tuned[1] < 0.5 * plain[1], (plain, tuned, shaped)
     assert tuned[1] + shaped.profile_s < plain[1] + own.profile_s
+
+
+def _largest_deviation(axis: object, target: float, seconds: float) -> float:
+    """Largest |encoder - target| (axis units) over ``seconds`` of fresh feedback reads."""
+    end, worst = time.monotonic() + seconds, 0.0
+    while time.monotonic() < end:
+        worst = max(worst, abs(axis.sample_position() - target))  # type: ignore[attr-defined]
+    return worst
+
+
+def test_a_still_move_ends_when_the_encoder_has_stopped_ringing(
+        station: tuple[Station, dict]) -> None:
+    """In position (1 um) the frame still rings; a still move (what an exposure waits for)
+    ends once the predicted ringing is inside 0.2 um, seen on the encoder."""
+    st, _ = station
+    axis = st.axes["y"]
+    mode, _ = measure_mode(axis, 10.0, axis.default_velocity, axis.default_accel)
+    motion = Motion({"y": axis}, {"y": AxisProfile(axis.default_velocity, axis.default_accel)})
+    motion.modes, motion.windows = {"y": mode}, {"y": axis.tolerance}
+    motion.shaping = False  # the drive's own trapezoid: it rings the most
+    motion.still_windows = {"y": 0.0002}
+    here = axis.position
+    plain, still = [], []
+    for _ in range(2):
+        motion.move({"y": here + 12.0}, "plain", 5.0)
+        plain.append(_largest_deviation(axis, here + 12.0, 0.06))  # two periods of 35 Hz
+        motion.move({"y": here}, "back", 5.0)
+        motion.move({"y": here + 12.0}, "still", 5.0, still=True)
+        still.append(_largest_deviation(axis, here + 12.0, 0.06))
+        motion.move({"y": here}, "back", 5.0, still=True)
+    # 0.1 um counts and the servo's lag on top of the 0.2 um window
+    assert max(still) <= 0.00035, (plain, still)
+    assert min(plain) > 0.0005, (plain, still)
+    assert motion.ledger.seconds["still:still"] > 0.1
