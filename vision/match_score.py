@@ -171,9 +171,15 @@ def _matched_fraction(
     qx, qy = q.real - x0, q.imag - y0
     cx, cy = np.rint(qx), np.rint(qy)
     centre = (cy * cw + cx).astype(np.int64)
+    # the same pixels in the map's (wider) rows: index = window index + row * (mw - cw) + at
+    mw = gmap.shape[1]
+    at = (y0 - gmap.y0) * mw + (x0 - gmap.x0)
     if clipped:  # points near the image rim: their neighbourhoods are left out below
         centre = np.clip(centre, 0, cw * ch - 1)
-    on_model = mag[(centre // cw), (centre % cw)]
+        on_model = mag[(centre // cw), (centre % cw)]
+    else:
+        map_centre = centre + cy.astype(np.int64) * (mw - cw) + at
+        on_model = gmap.mag.reshape(-1).take(map_centre)
     low, high = _thresholds(model, mag, on_model)
     edge = gmap.canny((x0, y0, x1, y1), low, high).reshape(-1)
     ox, oy, oflat = _offsets(r, cw)
@@ -184,15 +190,16 @@ def _matched_fraction(
         near &= (ex >= 2) & (ex < cw - 2) & (ey >= 2) & (ey < ch - 2)
     # only the near pixels are looked at: (neighbour k, point i) pairs
     n = len(model.rel)
-    sel = np.flatnonzero(near)
-    pt = sel % n
-    pix = centre[pt] + oflat[sel // n, 0]
+    kk, pt = np.divmod(np.flatnonzero(near), n)  # (a 2-D nonzero costs more)
+    pix = centre.take(pt) + oflat.take(kk)
     # a non-edge pixel never agrees in direction: only edge pixels count
     on_edge = edge.take(pix) != 0
-    pix, pt = pix[on_edge], pt[on_edge]
-    # the same pixels in the map's (wider) rows
-    mw = gmap.shape[1]
-    midx = pix + (pix // cw) * (mw - cw) + ((y0 - gmap.y0) * mw + (x0 - gmap.x0))
+    if clipped:
+        pix, pt = pix[on_edge], pt[on_edge]
+        midx = pix + (pix // cw) * (mw - cw) + at
+    else:
+        kk, pt = kk[on_edge], pt[on_edge]
+        midx = map_centre.take(pt) + _offsets(r, mw)[2].take(kk)
     # unit gradient there (float32, as 1 / |g| times g), against the posed model's
     inv = np.float32(1.0) / gmap.mag.reshape(-1).take(midx)
     m = model.unit * sim.rotor(angle)
