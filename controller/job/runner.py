@@ -3,8 +3,10 @@
 :class:`JobRunner` builds the cycle and the job's parts on a :class:`JobContext` and gives the
 state service its routines:
 
-- Starting: drift check (beyond ``[calibration] drift_tolerance_mm``: Hold with "recalibrate"),
-  the strip count and an interrupted index from the journal, the die model and the wafer map
+- Starting: the fiducial check (beyond ``[calibration] drift_tolerance_mm``: Hold with
+  "recalibrate"; with drift checks on, a fiducial within ``[compensation] drift_limit_mm`` first
+  gets a drift check, applied, and is checked again against the corrected model), the strip
+  count and an interrupted index from the journal, the die model and the wafer map
   (:mod:`controller.job.mapping`; a map that does not fit its reference dies holds the station,
   with the dies and their residuals named, before any pick), and the interrupted unit
   (:mod:`controller.job.resume`).
@@ -146,51 +148,60 @@ class JobRunner:
         """A drift check when one is due (:mod:`controller.job.drift`): the shifts applied
         live and journaled; beyond ``[compensation] drift_limit_mm``, or a mark not found,
         Hold with "recalibrate" (Unhold checks again)."""
-        from controller.calibration import find_cross, tip_finder
-
-        ctx, monitor, cal = self.ctx, self.drift, self.ctx.cal
-        if monitor is None or not isinstance(cal, DriftCorrectedCalibration):
+        ctx, monitor = self.ctx, self.drift
+        if monitor is None or not isinstance(ctx.cal, DriftCorrectedCalibration):
             return
         temperature = self.read_temperature()
         while True:
             reason = monitor.due(self.units.placed(), temperature)
             if reason is None:
                 return
-            t0 = self._clock()
-            w, h = ctx.config.geometry.bottom_image_size
-            centre = ((w - 1) / 2.0, (h - 1) / 2.0)
-            bottom = ctx.station.cameras.get("bottom")
-            try:
-                found = measure_drift(
-                    ctx.motion, ctx.station.cameras["top"], bottom, cal,
-                    centre if bottom is not None else None, find_cross,
-                    tip_finder(ctx.config.geometry) if bottom is not None else None,
-                    ctx.settings.timeout("move_to_die"), ctx.settings.grab_timeout)
-            except DriftCheckError as exc:
-                message = f"{exc}; recalibrate (chipcell calibrate), then Unhold"
-            else:
-                monitor.checked(self.units.placed(), temperature)
-                top, bottom_mm = found.top, found.bottom or cal.bottom_mm
-                total = max(math.hypot(*top), math.hypot(*bottom_mm))
-                limit = ctx.config.compensation.drift_limit_mm
-                data = {"reason": reason, "top_mm": list(top), "bottom_mm": list(bottom_mm),
-                        "previous_top_mm": list(cal.top_mm),
-                        "previous_bottom_mm": list(cal.bottom_mm), "temperature_c": temperature,
-                        "seconds": (self._clock() - t0) * ctx.time_scale,
-                        "applied": total <= limit}
-                ctx.journal.record_event("drift_update", data=data)
-                if total <= limit:
-                    cal.top_mm, cal.bottom_mm = top, bottom_mm
-                    return
-                message = (f"drift check: {total * 1000:.1f} um since calibration (top camera "
-                           f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
-                           f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
-                           f"the {limit * 1000:g} um limit: recalibrate (chipcell calibrate)")
+            message = self.measure_drift_now(reason, temperature)
+            if message is None:
+                return
             self.faults.record(FaultClass.CALIBRATION_DRIFT, message, action="hold")
             self.service.command(Command.HOLD, message)
             self.service.gate("drift_check")
             monitor.time_at_check = None  # check again after Unhold
             temperature = self.read_temperature()
+
+    def measure_drift_now(self, reason: str, temperature: float | None = None) -> str | None:
+        """Measure the drift now and apply it (journaled as ``drift_update``); None when
+        applied, else why not (a mark not found, or beyond ``drift_limit_mm``)."""
+        from controller.calibration import find_cross, tip_finder
+
+        ctx, monitor, cal = self.ctx, self.drift, self.ctx.cal
+        if monitor is None or not isinstance(cal, DriftCorrectedCalibration):
+            return "drift check: drift checks are off"
+        t0 = self._clock()
+        w, h = ctx.config.geometry.bottom_image_size
+        centre = ((w - 1) / 2.0, (h - 1) / 2.0)
+        bottom = ctx.station.cameras.get("bottom")
+        try:
+            found = measure_drift(
+                ctx.motion, ctx.station.cameras["top"], bottom, cal,
+                centre if bottom is not None else None, find_cross,
+                tip_finder(ctx.config.geometry) if bottom is not None else None,
+                ctx.settings.timeout("move_to_die"), ctx.settings.grab_timeout)
+        except DriftCheckError as exc:
+            return f"{exc}; recalibrate (chipcell calibrate), then Unhold"
+        monitor.checked(self.units.placed(), temperature)
+        top, bottom_mm = found.top, found.bottom or cal.bottom_mm
+        total = max(math.hypot(*top), math.hypot(*bottom_mm))
+        limit = ctx.config.compensation.drift_limit_mm
+        data = {"reason": reason, "top_mm": list(top), "bottom_mm": list(bottom_mm),
+                "previous_top_mm": list(cal.top_mm),
+                "previous_bottom_mm": list(cal.bottom_mm), "temperature_c": temperature,
+                "seconds": (self._clock() - t0) * ctx.time_scale,
+                "applied": total <= limit}
+        ctx.journal.record_event("drift_update", data=data)
+        if total <= limit:
+            cal.top_mm, cal.bottom_mm = top, bottom_mm
+            return None
+        return (f"drift check: {total * 1000:.1f} um since calibration (top camera "
+                f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
+                f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
+                f"the {limit * 1000:g} um limit: recalibrate (chipcell calibrate)")
 
     def read_temperature(self) -> float | None:
         """The IO board's TEMP_C, or None when it has none or cannot be read."""
@@ -289,10 +300,25 @@ class JobRunner:
         if not ctx.cal.nominal and not self.hold_messages:
             from controller.calibration import check_drift
 
-            drift = check_drift(ctx.station, ctx.cal, ctx.config.calibration.drift_tolerance_mm)
+            tolerance = ctx.config.calibration.drift_tolerance_mm
+            drift = check_drift(ctx.station, ctx.cal, tolerance)
             ctx.journal.record_event("drift_check", data={"ok": drift.ok,
                                                           "error_mm": drift.error_mm})
             ctx.say(drift.message)
+            if (not drift.ok and self.drift is not None
+                    and drift.error_mm <= ctx.config.compensation.drift_limit_mm
+                    and ctx.journal.current_unit() is None):
+                # a machine that drifted since (or while) it was calibrated: what the drift
+                # check measures and applies must explain what the fiducial shows (not on a
+                # resume of an interrupted unit: a die may be on the nozzle)
+                message = self.measure_drift_now("fiducial check at Starting")
+                if message is None:
+                    drift = check_drift(ctx.station, ctx.cal, tolerance)
+                    ctx.journal.record_event("drift_check", data={
+                        "ok": drift.ok, "error_mm": drift.error_mm, "after_drift_update": True})
+                    ctx.say(f"after the drift update: {drift.message}")
+                else:
+                    ctx.say(message)
             if not drift.ok:
                 self.hold_messages.append((FaultClass.CALIBRATION_DRIFT, drift.message))
         self.sites.resume_index()

@@ -5,9 +5,13 @@ with the state left Stopped."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import socket
+import sqlite3
+from contextlib import closing
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from controller.demo.ready import sim_mapping
@@ -111,3 +115,32 @@ def test_a_drifted_station_holds_with_a_message_to_recalibrate(tmp_path: Path) -
     assert drift and "recalibrate" in drift[0]["message"]
     assert machine.state is State.HELD
     assert all(u["result"] != "placed" for u in result.units)
+
+
+def test_a_camera_that_drifted_since_calibration_is_corrected_at_starting(tmp_path: Path
+                                                                           ) -> None:
+    """The top camera 30 um off its calibrated offset (as after a warm-up): the fiducial check
+    sees it, the drift check at Starting measures the same shift on the reticle and applies
+    it, the fiducial checks out against the corrected model and the job runs."""
+    from controller.calibration_model import load_calibration, save_calibration
+    from tests.integration.job_support import calibration_for
+
+    path = calibration_for(1, tmp_path)
+    cal = load_calibration(path, "sim-1", None)
+    top = dataclasses.replace(cal.top, offset=cal.top.offset + np.array([0.030, 0.0]))
+    save_calibration(dataclasses.replace(cal, top=top), path)
+    with SimProcess("--seed", "1", "--time-scale", TIME_SCALE) as sim:
+        config = station_config(tmp_path, sim.ready)
+        result = run_job(config, job_with(2), say=lambda line: None, api=False,
+                         progress=False, operator_timeout_s=1.0)
+    assert result.status == "complete", result.faults
+    assert [u["result"] for u in result.units] == ["placed", "placed"]
+    with closing(sqlite3.connect(config.journal_path)) as db:
+        events = [(kind, json.loads(data)) for kind, data in db.execute(
+            "SELECT kind, data FROM events ORDER BY event_id")]
+    checks = [data for kind, data in events if kind == "drift_check"]
+    updates = [data for kind, data in events if kind == "drift_update"]
+    assert [c["ok"] for c in checks][:2] == [False, True]
+    assert checks[0]["error_mm"] == pytest.approx(0.030, abs=0.003)
+    assert updates[0]["applied"]
+    assert updates[0]["top_mm"][0] == pytest.approx(-0.030, abs=0.003)
