@@ -86,7 +86,7 @@ def _eq9_every_cell(field: sim.DirectionField, model: vision.LIGHT, poses: np.nd
 
 
 def test_eq9_climb_reusing_held_cells_equals_computing_them_all(
-    field_and_model: tuple[sim.DirectionField, vision.LIGHT]
+    field_and_model: tuple[sim.DirectionField, vision.LIGHT], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     field, model = field_and_model
     lm = model.levels[model.level]
@@ -100,15 +100,14 @@ def test_eq9_climb_reusing_held_cells_equals_computing_them_all(
     calls: list[int] = []
     real = sim.scores
 
-    def counted(*args: object) -> np.ndarray:
-        calls.append(len(args[3]))  # type: ignore[arg-type]
-        return real(*args)  # type: ignore[arg-type]
+    def counted(f: sim.DirectionField, rel: np.ndarray, unit: np.ndarray, p: np.ndarray,
+                ignore_polarity: bool = False) -> np.ndarray:
+        calls.append(len(p))
+        return real(f, rel, unit, p, ignore_polarity)
 
-    sim.scores = counted  # type: ignore[assignment]
-    try:
-        pose, value = refine.eq9_refine(field, lm.rel, lm.unit, poses, 1.5, False)
-    finally:
-        sim.scores = real  # type: ignore[assignment]
+    monkeypatch.setattr(sim, "scores", counted)
+    pose, value = refine.eq9_refine(field, lm.rel, lm.unit, poses, 1.5, False)
+    monkeypatch.undo()
     want_pose, want_value = _eq9_every_cell(field, model, poses, 1.5)
     assert np.allclose(pose, want_pose, atol=1e-6) and np.allclose(value, want_value, atol=1e-7)
     assert len(calls) >= 2  # some climbed ...
