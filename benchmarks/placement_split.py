@@ -1,0 +1,95 @@
+"""Split each placed die's x / y error against the simulator's truth into where it arose.
+
+Reads one row of a ``benchmarks.e2e`` output (``DIR/<row>/truth.json`` and
+``journal.sqlite``). Per placed unit, in um along x and y:
+
+- ``site``: the place target minus the site's true position minus the feedback correction the
+  unit got: the site's cross as located, through the calibration;
+- ``correction``: the post-place feedback's correction, rebuilt from the journal's verify
+  offsets with the EWMA's own rule (weight ``--alpha``; each verify feeds the next unit: the
+  deferred verify can land one unit later, so this is close, not exact);
+- ``before release``: where the die was when it was let go (its landed pose minus the place
+  slip the truth drew) minus the place target: the die on the nozzle, the motion, the drift;
+- ``slip``: the place slip the truth drew;
+- ``total``: landed minus the site's true position;
+- ``verify − truth``: the verify step's measured offset minus the true one.
+
+Usage: ``python -m benchmarks.placement_split DIR [--row realistic] [--alpha 0.2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sqlite3
+import sys
+from collections.abc import Sequence
+from contextlib import closing
+from pathlib import Path
+
+import numpy as np
+
+PARTS = ("site", "correction", "before release", "slip", "total", "verify − truth")
+
+
+def split(row_dir: Path, alpha: float) -> dict[str, np.ndarray]:
+    """Per part, an (n, 2) array of the x / y contributions (um), one row per placed unit."""
+    truth = json.loads((row_dir / "truth.json").read_text())
+    sites = {s["id"]: s for s in truth["sites"]}
+    slips = truth["imperfections"]["place"]["draws"]
+    with closing(sqlite3.connect(row_dir / "journal.sqlite")) as db:
+        rows = db.execute(
+            "SELECT die_id, site_id, target_x_mm, target_y_mm, post_dx_mm, post_dy_mm "
+            "FROM units WHERE result='placed' ORDER BY unit_id").fetchall()
+    if not rows:
+        raise ValueError(f"{row_dir}: no placed unit in the journal")
+    estimate: np.ndarray | None = None
+    out: dict[str, list[np.ndarray]] = {p: [] for p in PARTS}
+    for die, site_id, tx, ty, pdx, pdy in rows:
+        applied = np.zeros(2) if estimate is None else -estimate
+        site = sites[site_id]
+        true_site = np.array([site["x"], site["y"]])
+        landed = np.array([site["die_pose"]["x"], site["die_pose"]["y"]])
+        slip = np.array([slips[die]["dx"], slips[die]["dy"]]) if die in slips else np.zeros(2)
+        target = np.array([tx, ty])
+        verify = np.array([pdx, pdy]) * 1e3
+        out["site"].append((target - true_site) * 1e3 - applied)
+        out["correction"].append(applied)
+        out["before release"].append((landed - slip - target) * 1e3)
+        out["slip"].append(slip * 1e3)
+        out["total"].append((landed - true_site) * 1e3)
+        out["verify − truth"].append(verify - (landed - true_site) * 1e3)
+        raw = verify - applied
+        estimate = raw if estimate is None else estimate + alpha * (raw - estimate)
+    return {p: np.array(v) for p, v in out.items()}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.placement_split",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("dir", type=Path, help="a benchmarks.e2e --out directory")
+    p.add_argument("--row", default="realistic", help="the row's folder (default realistic)")
+    p.add_argument("--alpha", type=float, default=0.2, help="[compensation] feedback_alpha")
+    args = p.parse_args(argv)
+    row_dir = args.dir / args.row
+    if not (row_dir / "truth.json").is_file() or not (row_dir / "journal.sqlite").is_file():
+        print(f"placement_split: {row_dir} has no truth.json and journal.sqlite",
+              file=sys.stderr)
+        return 2
+    try:
+        parts = split(row_dir, args.alpha)
+    except (ValueError, KeyError) as exc:
+        print(f"placement_split: {exc}", file=sys.stderr)
+        return 2
+    n = len(parts["total"])
+    print(f"{row_dir}: {n} placed units, um (mean / sigma)")
+    print("| part | x mean | x sigma | y mean | y sigma |")
+    print("|---|---|---|---|---|")
+    for name, v in parts.items():
+        print(f"| {name} | {v[:, 0].mean():+.2f} | {v[:, 0].std(ddof=1):.2f} | "
+              f"{v[:, 1].mean():+.2f} | {v[:, 1].std(ddof=1):.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,61 @@
+"""benchmarks.placement_split on a hand-made truth file and journal with known parts."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from contextlib import closing
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.placement_split import main, split
+
+
+def _row(tmp_path: Path) -> Path:
+    row = tmp_path / "realistic"
+    row.mkdir()
+    # two units; site S1 truly at (10, 20), S2 at (14, 20); slips (+4, +3) um and (+4, +3) um
+    sites = [
+        {"id": "S1", "x": 10.0, "y": 20.0, "die_pose": {"x": 10.0 + 0.0015, "y": 20.0 - 0.001}},
+        {"id": "S2", "x": 14.0, "y": 20.0, "die_pose": {"x": 14.0 - 0.0005, "y": 20.0}},
+    ]
+    draws = {"D1": {"dx": 0.004, "dy": 0.003}, "D2": {"dx": 0.004, "dy": 0.003}}
+    (row / "truth.json").write_text(json.dumps(
+        {"sites": sites, "imperfections": {"place": {"draws": draws}}}))
+    with closing(sqlite3.connect(row / "journal.sqlite")) as db:
+        db.execute("CREATE TABLE units (unit_id INTEGER, die_id TEXT, site_id TEXT, "
+                   "target_x_mm REAL, target_y_mm REAL, post_dx_mm REAL, post_dy_mm REAL, "
+                   "result TEXT)")
+        # unit 1: no correction yet, target 1 um off in x; verify reads +1.6 / -1.0 um
+        db.execute("INSERT INTO units VALUES (1, 'D1', 'S1', 10.001, 20.0, 0.0016, -0.001, "
+                   "'placed')")
+        # unit 2: corrected by -(1.6, -1.0) um (alpha irrelevant: the first estimate is the
+        # first offset), target = site + 2 um of site error + that correction
+        db.execute("INSERT INTO units VALUES (2, 'D2', 'S2', 14.0 + 0.002 - 0.0016, "
+                   "20.0 + 0.001, -0.0005, 0.0, 'placed')")
+        db.execute("INSERT INTO units VALUES (3, 'D3', 'S3', 0, 0, 0, 0, 'skipped_bad')")
+        db.commit()
+    return row
+
+
+def test_the_parts_of_two_units(tmp_path: Path) -> None:
+    parts = split(_row(tmp_path), 0.2)
+    assert parts["total"] == pytest.approx(np.array([[1.5, -1.0], [-0.5, 0.0]]), abs=1e-9)
+    assert parts["slip"] == pytest.approx(np.array([[4.0, 3.0], [4.0, 3.0]]), abs=1e-9)
+    assert parts["correction"] == pytest.approx(np.array([[0.0, 0.0], [-1.6, 1.0]]), abs=1e-9)
+    assert parts["site"] == pytest.approx(np.array([[1.0, 0.0], [2.0, 0.0]]), abs=1e-9)
+    # landed - slip - target
+    assert parts["before release"] == pytest.approx(np.array([[1.5 - 4.0 - 1.0, -1.0 - 3.0],
+                                                      [-0.5 - 4.0 - 0.4, 0.0 - 3.0 - 1.0]]))
+    assert parts["verify − truth"] == pytest.approx(np.array([[0.1, 0.0], [0.0, 0.0]]), abs=1e-9)
+    # the parts add up to the total
+    total = parts["site"] + parts["correction"] + parts["before release"] + parts["slip"]
+    assert total == pytest.approx(parts["total"])
+
+
+def test_a_folder_without_a_run_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                           ) -> None:
+    assert main([str(tmp_path)]) == 2
+    assert "no truth.json" in capsys.readouterr().err
