@@ -55,6 +55,7 @@ from controller.job.result import (
 )
 from controller.job.resume import recover_unit
 from controller.job.sites import Sites
+from controller.job.thermal_slope import ThermalSlope
 from controller.job.unit_journal import unit_from_record
 from controller.job.units import UnitRunner
 from controller.journal import JournalError, StepStatus, UnitResult
@@ -143,6 +144,8 @@ class JobRunner:
             self.drift = DriftMonitor(comp.drift_every_units, comp.drift_every_s,
                                       comp.drift_temperature_k, self._clock, ctx.time_scale)
             ctx.between_units = self.drift_check
+        self.thermal = (ThermalSlope() if self.drift is not None and comp.drift_temperature_k
+                        and comp.drift_follow_temperature else None)
 
     def drift_check(self) -> None:
         """A drift check when one is due (:mod:`controller.job.drift`): the shifts applied
@@ -155,6 +158,7 @@ class JobRunner:
         while True:
             reason = monitor.due(self.units.placed(), temperature)
             if reason is None:
+                self.follow_temperature(temperature)
                 return
             message = self.measure_drift_now(reason, temperature)
             if message is None:
@@ -194,6 +198,10 @@ class JobRunner:
                 "previous_bottom_mm": list(cal.bottom_mm), "temperature_c": temperature,
                 "seconds": (self._clock() - t0) * ctx.time_scale,
                 "applied": total <= limit}
+        if total <= limit and self.thermal is not None and temperature is not None:
+            self.thermal.checked(temperature, (top, bottom_mm))
+            data["slope_mm_per_k"] = (None if self.thermal.slope is None
+                                      else list(self.thermal.slope))
         ctx.journal.record_event("drift_update", data=data)
         if total <= limit:
             cal.top_mm, cal.bottom_mm = top, bottom_mm
@@ -202,6 +210,21 @@ class JobRunner:
                 f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
                 f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
                 f"the {limit * 1000:g} um limit: recalibrate (chipcell calibrate)")
+
+    def follow_temperature(self, temperature: float | None) -> None:
+        """Between checks: the shifts the temperature slope predicts at ``temperature``
+        (:mod:`controller.job.thermal_slope`), if within ``drift_limit_mm``."""
+        cal = self.ctx.cal
+        if (self.thermal is None or temperature is None
+                or not isinstance(cal, DriftCorrectedCalibration)):
+            return
+        predicted = self.thermal.predict(temperature)
+        if predicted is None:
+            return
+        top, bottom = predicted
+        limit = self.ctx.config.compensation.drift_limit_mm
+        if max(math.hypot(*top), math.hypot(*bottom)) <= limit:
+            cal.top_mm, cal.bottom_mm = top, bottom
 
     def read_temperature(self) -> float | None:
         """The IO board's TEMP_C, or None when it has none or cannot be read."""
@@ -311,7 +334,8 @@ class JobRunner:
                 # a machine that drifted since (or while) it was calibrated: what the drift
                 # check measures and applies must explain what the fiducial shows (not on a
                 # resume of an interrupted unit: a die may be on the nozzle)
-                message = self.measure_drift_now("fiducial check at Starting")
+                message = self.measure_drift_now("fiducial check at Starting",
+                                                 self.read_temperature())
                 if message is None:
                     drift = check_drift(ctx.station, ctx.cal, tolerance)
                     ctx.journal.record_event("drift_check", data={
