@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import time
 from collections.abc import Callable
 
@@ -33,12 +32,8 @@ from controller.cycle.shaping import shaping_from, still_windows
 from controller.cycle.steps import build_steps
 from controller.job.acting import ActingRoutines
 from controller.job.context import JobContext
-from controller.job.drift import (
-    DriftCheckError,
-    DriftCorrectedCalibration,
-    DriftMonitor,
-    measure_drift,
-)
+from controller.job.drift import DriftCorrectedCalibration, DriftMonitor
+from controller.job.drift_keeper import DriftKeeper
 from controller.job.fault_log import FaultLog
 from controller.job.feedback import make_feedback
 from controller.job.local_alignment import LocalAlignment
@@ -137,107 +132,17 @@ class JobRunner:
                                          comp.spc_subgroup, comp.spc_baseline, comp.spc_rules)
         ctx.local = LocalAlignment(comp.local_window, comp.local_radius_mm, comp.local_max_mm,
                                    enabled=comp.local_alignment)
-        self.drift: DriftMonitor | None = None
+        self.drift: DriftKeeper | None = None
         if not ctx.cal.nominal and (comp.drift_every_units or comp.drift_every_s
                                     or comp.drift_temperature_k):
             ctx.cal = DriftCorrectedCalibration(ctx.cal)
-            self.drift = DriftMonitor(comp.drift_every_units, comp.drift_every_s,
-                                      comp.drift_temperature_k, self._clock, ctx.time_scale)
-            ctx.between_units = self.drift_check
-        self.thermal = (ThermalSlope() if self.drift is not None and comp.drift_temperature_k
-                        and comp.drift_follow_temperature else None)
-
-    def drift_check(self) -> None:
-        """A drift check when one is due (:mod:`controller.job.drift`): the shifts applied
-        live and journaled; beyond ``[compensation] drift_limit_mm``, or a mark not found,
-        Hold with "recalibrate" (Unhold checks again)."""
-        ctx, monitor = self.ctx, self.drift
-        if monitor is None or not isinstance(ctx.cal, DriftCorrectedCalibration):
-            return
-        temperature = self.read_temperature()
-        while True:
-            reason = monitor.due(self.units.placed(), temperature)
-            if reason is None:
-                self.follow_temperature(temperature)
-                return
-            message = self.measure_drift_now(reason, temperature)
-            if message is None:
-                return
-            self.faults.record(FaultClass.CALIBRATION_DRIFT, message, action="hold")
-            self.service.command(Command.HOLD, message)
-            self.service.gate("drift_check")
-            monitor.time_at_check = None  # check again after Unhold
-            temperature = self.read_temperature()
-
-    def measure_drift_now(self, reason: str, temperature: float | None = None) -> str | None:
-        """Measure the drift now and apply it (journaled as ``drift_update``); None when
-        applied, else why not (a mark not found, or beyond ``drift_limit_mm``)."""
-        from controller.calibration import find_cross, tip_finder
-
-        ctx, monitor, cal = self.ctx, self.drift, self.ctx.cal
-        if monitor is None or not isinstance(cal, DriftCorrectedCalibration):
-            return "drift check: drift checks are off"
-        t0 = self._clock()
-        w, h = ctx.config.geometry.bottom_image_size
-        centre = ((w - 1) / 2.0, (h - 1) / 2.0)
-        bottom = ctx.station.cameras.get("bottom")
-        try:
-            found = measure_drift(
-                ctx.motion, ctx.station.cameras["top"], bottom, cal,
-                centre if bottom is not None else None, find_cross,
-                tip_finder(ctx.config.geometry) if bottom is not None else None,
-                ctx.settings.timeout("move_to_die"), ctx.settings.grab_timeout)
-        except DriftCheckError as exc:
-            return f"{exc}; recalibrate (chipcell calibrate), then Unhold"
-        monitor.checked(self.units.placed(), temperature)
-        top, bottom_mm = found.top, found.bottom or cal.bottom_mm
-        total = max(math.hypot(*top), math.hypot(*bottom_mm))
-        limit = ctx.config.compensation.drift_limit_mm
-        data = {"reason": reason, "top_mm": list(top), "bottom_mm": list(bottom_mm),
-                "previous_top_mm": list(cal.top_mm),
-                "previous_bottom_mm": list(cal.bottom_mm), "temperature_c": temperature,
-                "seconds": (self._clock() - t0) * ctx.time_scale,
-                "applied": total <= limit}
-        if total <= limit and self.thermal is not None and temperature is not None:
-            self.thermal.checked(temperature, (top, bottom_mm))
-            data["slope_mm_per_k"] = (None if self.thermal.slope is None
-                                      else list(self.thermal.slope))
-        ctx.journal.record_event("drift_update", data=data)
-        if total <= limit:
-            cal.top_mm, cal.bottom_mm = top, bottom_mm
-            return None
-        return (f"drift check: {total * 1000:.1f} um since calibration (top camera "
-                f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
-                f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
-                f"the {limit * 1000:g} um limit: recalibrate (chipcell calibrate)")
-
-    def follow_temperature(self, temperature: float | None) -> None:
-        """Between checks: the shifts the temperature slope predicts at ``temperature``
-        (:mod:`controller.job.thermal_slope`), if within ``drift_limit_mm``."""
-        cal = self.ctx.cal
-        if (self.thermal is None or temperature is None
-                or not isinstance(cal, DriftCorrectedCalibration)):
-            return
-        predicted = self.thermal.predict(temperature)
-        if predicted is None:
-            return
-        top, bottom = predicted
-        limit = self.ctx.config.compensation.drift_limit_mm
-        if max(math.hypot(*top), math.hypot(*bottom)) <= limit:
-            cal.top_mm, cal.bottom_mm = top, bottom
-
-    def read_temperature(self) -> float | None:
-        """The IO board's TEMP_C, or None when it has none or cannot be read."""
-        if not self.ctx.config.compensation.drift_temperature_k:
-            return None
-        reader = getattr(self.ctx.station.io, "temperature_c", None)
-        if reader is None:
-            return None
-        try:
-            return float(reader())
-        except DriverError as exc:
-            log.info("temperature not read: %s", exc)
-            return None
+            monitor = DriftMonitor(comp.drift_every_units, comp.drift_every_s,
+                                   comp.drift_temperature_k, self._clock, ctx.time_scale)
+            thermal = (ThermalSlope() if comp.drift_temperature_k
+                       and comp.drift_follow_temperature else None)
+            self.drift = DriftKeeper(ctx, monitor, thermal, self.units.placed, self.faults,
+                                     self.service, self._clock)
+            ctx.between_units = self.drift.between_units
 
     # ---- the run -----------------------------------------------------------------------
     def serve(self) -> JobResult:
@@ -334,8 +239,8 @@ class JobRunner:
                 # a machine that drifted since (or while) it was calibrated: what the drift
                 # check measures and applies must explain what the fiducial shows (not on a
                 # resume of an interrupted unit: a die may be on the nozzle)
-                message = self.measure_drift_now("fiducial check at Starting",
-                                                 self.read_temperature())
+                message = self.drift.measure_now("fiducial check at Starting",
+                                                 self.drift.read_temperature())
                 if message is None:
                     drift = check_drift(ctx.station, ctx.cal, tolerance)
                     ctx.journal.record_event("drift_check", data={
