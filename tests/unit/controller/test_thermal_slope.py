@@ -48,3 +48,29 @@ def test_extrapolation_and_slopes_are_bounded() -> None:
 def test_bad_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="min_delta_k"):
         ThermalSlope(min_delta_k=0.0)
+
+
+def test_the_drift_keeper_applies_the_predicted_shifts_between_checks() -> None:
+    from types import SimpleNamespace
+
+    from controller.job.drift import DriftCorrectedCalibration, DriftMonitor
+    from controller.job.drift_keeper import DriftKeeper
+
+    cal = DriftCorrectedCalibration(SimpleNamespace())
+    ctx = SimpleNamespace(cal=cal, config=SimpleNamespace(
+        compensation=SimpleNamespace(drift_limit_mm=0.080, drift_temperature_k=0.5)))
+    slope = ThermalSlope()
+    slope.checked(20.0, linear(20.0))
+    slope.checked(20.5, linear(20.5))
+    keeper = DriftKeeper(ctx, DriftMonitor(), slope, lambda: 0, None, None, lambda: 0.0)
+    keeper.follow_temperature(20.8)
+    assert cal.top_mm == pytest.approx(linear(20.8)[0])
+    assert cal.bottom_mm == pytest.approx(linear(20.8)[1])
+    keeper.follow_temperature(None)  # not read: left as it was
+    assert cal.top_mm == pytest.approx(linear(20.8)[0])
+    far = ThermalSlope(max_slope_mm_per_k=1.0)
+    far.checked(20.0, ((0.0, 0.0), (0.0, 0.0)))
+    far.checked(20.5, ((0.05, 0.0), (0.0, 0.0)))
+    DriftKeeper(ctx, DriftMonitor(), far, lambda: 0, None, None, lambda: 0.0
+                ).follow_temperature(21.0)  # 0.1 mm predicted: beyond the limit, not applied
+    assert cal.top_mm == pytest.approx(linear(20.8)[0])
