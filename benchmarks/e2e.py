@@ -340,7 +340,6 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "settle confirmation on": {"settle_confirm": True},
     "shaping off": {"shaping": False},
     "still window off": {"still_window_um": 0.0, "still_window_deg": 0.0},
-    "temperature slope off": {"drift_follow_temperature": False},
     "backlash compensate": {"backlash": {"x": "compensate", "y": "compensate",
                                          "theta": "one_sided"}},
 }

@@ -1,11 +1,10 @@
 """The job's drift checks: when they are due, measured, applied, journaled; a Hold beyond the
-limit; between checks the shifts follow the temperature.
+limit.
 
 :class:`DriftKeeper` runs between units (``JobContext.between_units``) and at Starting (a
-fiducial off by more than the tolerance first gets a check). It holds the pieces of
-:mod:`controller.job.drift` (when a check is due, the measurement, the corrected calibration)
-and :mod:`controller.job.thermal_slope` (the shifts at the IO board's temperature between
-checks). Units mm, K; ``clock`` wall s.
+fiducial off by more than the tolerance first gets a check), with the pieces of
+:mod:`controller.job.drift` (when a check is due, the measurement, the corrected calibration).
+Units mm, K; ``clock`` wall s.
 """
 
 from __future__ import annotations
@@ -21,7 +20,6 @@ from controller.job.drift import (
     DriftMonitor,
     measure_drift,
 )
-from controller.job.thermal_slope import ThermalSlope
 from controller.station.states import Command
 from controller.vocabulary import FaultClass
 from drivers.errors import DriverError
@@ -33,12 +31,10 @@ class DriftKeeper:
     """Drift checks of one job on ``ctx`` (a :class:`controller.job.context.JobContext` whose
     ``cal`` is a :class:`DriftCorrectedCalibration`); ``placed`` counts the placed units."""
 
-    def __init__(self, ctx: Any, monitor: DriftMonitor, thermal: ThermalSlope | None,
-                 placed: Callable[[], int], faults: Any, service: Any,
-                 clock: Callable[[], float]) -> None:
+    def __init__(self, ctx: Any, monitor: DriftMonitor, placed: Callable[[], int],
+                 faults: Any, service: Any, clock: Callable[[], float]) -> None:
         self.ctx = ctx
         self.monitor = monitor
-        self.thermal = thermal
         self._placed = placed
         self._faults = faults
         self._service = service
@@ -47,14 +43,13 @@ class DriftKeeper:
     def between_units(self) -> None:
         """A drift check when one is due: the shifts applied live and journaled; beyond
         ``[compensation] drift_limit_mm``, or a mark not found, Hold with "recalibrate"
-        (Unhold checks again). Not due: the shifts at today's temperature."""
+        (Unhold checks again)."""
         if not isinstance(self.ctx.cal, DriftCorrectedCalibration):
             return
         temperature = self.read_temperature()
         while True:
             reason = self.monitor.due(self._placed(), temperature)
             if reason is None:
-                self.follow_temperature(temperature)
                 return
             message = self.measure_now(reason, temperature)
             if message is None:
@@ -94,10 +89,6 @@ class DriftKeeper:
             "previous_top_mm": list(cal.top_mm), "previous_bottom_mm": list(cal.bottom_mm),
             "temperature_c": temperature, "seconds": (self._clock() - t0) * ctx.time_scale,
             "applied": total <= limit}
-        if total <= limit and self.thermal is not None and temperature is not None:
-            self.thermal.checked(temperature, (top, bottom_mm))
-            data["slope_mm_per_k"] = (None if self.thermal.slope is None
-                                      else list(self.thermal.slope))
         ctx.journal.record_event("drift_update", data=data)
         if total <= limit:
             cal.top_mm, cal.bottom_mm = top, bottom_mm
@@ -106,21 +97,6 @@ class DriftKeeper:
                 f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
                 f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
                 f"the {limit * 1000:g} um limit: recalibrate (chipcell calibrate)")
-
-    def follow_temperature(self, temperature: float | None) -> None:
-        """Between checks: the shifts the temperature slope predicts at ``temperature``, if
-        within ``drift_limit_mm``."""
-        cal = self.ctx.cal
-        if (self.thermal is None or temperature is None
-                or not isinstance(cal, DriftCorrectedCalibration)):
-            return
-        predicted = self.thermal.predict(temperature)
-        if predicted is None:
-            return
-        top, bottom = predicted
-        limit = self.ctx.config.compensation.drift_limit_mm
-        if max(math.hypot(*top), math.hypot(*bottom)) <= limit:
-            cal.top_mm, cal.bottom_mm = top, bottom
 
     def read_temperature(self) -> float | None:
         """The IO board's TEMP_C, or None when it has none, cannot be read, or the

@@ -50,7 +50,6 @@ from controller.job.result import (
 )
 from controller.job.resume import recover_unit
 from controller.job.sites import Sites
-from controller.job.thermal_slope import ThermalSlope
 from controller.job.unit_journal import unit_from_record
 from controller.job.units import UnitRunner
 from controller.journal import JournalError, StepStatus, UnitResult
@@ -138,9 +137,7 @@ class JobRunner:
             ctx.cal = DriftCorrectedCalibration(ctx.cal)
             monitor = DriftMonitor(comp.drift_every_units, comp.drift_every_s,
                                    comp.drift_temperature_k, self._clock, ctx.time_scale)
-            thermal = (ThermalSlope() if comp.drift_temperature_k
-                       and comp.drift_follow_temperature else None)
-            self.drift = DriftKeeper(ctx, monitor, thermal, self.units.placed, self.faults,
+            self.drift = DriftKeeper(ctx, monitor, self.units.placed, self.faults,
                                      self.service, self._clock)
             ctx.between_units = self.drift.between_units
 
