@@ -6,8 +6,10 @@ Reads one row of a ``benchmarks.e2e`` output (``DIR/<row>/truth.json`` and
 - ``site``: the place target minus the site's true position minus the feedback correction the
   unit got: the site's cross as located, through the calibration;
 - ``correction``: the post-place feedback's correction, rebuilt from the journal's verify
-  offsets with the EWMA's own rule (weight ``--alpha``; each verify feeds the next unit: the
-  deferred verify can land one unit later, so this is close, not exact);
+  offsets with the EWMA's own rule (weight ``--alpha``; each verify feeds the next unit, a
+  drift update applied after a unit moves the estimate by what it moves the landing,
+  :meth:`controller.job.feedback.PlaceFeedback.model_moved`, before that unit's deferred
+  verify is taken in), so this is close, not exact;
 - ``before release``: where the die was when it was let go (its landed pose minus the place
   slip the truth drew) minus the place target: the die on the nozzle, the motion, the drift;
 - ``slip``: the place slip the truth drew;
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sqlite3
 import sys
 from collections.abc import Sequence
@@ -39,13 +42,16 @@ def split(row_dir: Path, alpha: float) -> dict[str, np.ndarray]:
     slips = truth["imperfections"]["place"]["draws"]
     with closing(sqlite3.connect(row_dir / "journal.sqlite")) as db:
         rows = db.execute(
-            "SELECT die_id, site_id, target_x_mm, target_y_mm, post_dx_mm, post_dy_mm "
-            "FROM units WHERE result='placed' ORDER BY unit_id").fetchall()
+            "SELECT die_id, site_id, target_x_mm, target_y_mm, post_dx_mm, post_dy_mm, "
+            "finished FROM units WHERE result='placed' ORDER BY unit_id").fetchall()
+        updates = [(t, json.loads(d)) for t, d in db.execute(
+            "SELECT time, data FROM events WHERE kind='drift_update' ORDER BY event_id")]
+    moves = [(t, _moved(d)) for t, d in updates if d.get("applied")]
     if not rows:
         raise ValueError(f"{row_dir}: no placed unit in the journal")
     estimate: np.ndarray | None = None
     out: dict[str, list[np.ndarray]] = {p: [] for p in PARTS}
-    for die, site_id, tx, ty, pdx, pdy in rows:
+    for i, (die, site_id, tx, ty, pdx, pdy, _finished) in enumerate(rows):
         applied = np.zeros(2) if estimate is None else -estimate
         site = sites[site_id]
         true_site = np.array([site["x"], site["y"]])
@@ -60,8 +66,23 @@ def split(row_dir: Path, alpha: float) -> dict[str, np.ndarray]:
         out["total"].append((landed - true_site) * 1e3)
         out["verify − truth"].append(verify - (landed - true_site) * 1e3)
         raw = verify - applied
+        # the drift updates after this unit and before the next one ends come before this
+        # unit's deferred verify is taken in: the estimate moves with each (none yet: no-op)
+        bound = rows[i + 1][6] if i + 1 < len(rows) else math.inf
+        while moves and moves[0][0] <= (math.inf if bound is None else bound):
+            if estimate is not None:
+                estimate = estimate + moves[0][1]
+            moves.pop(0)
         estimate = raw if estimate is None else estimate + alpha * (raw - estimate)
     return {p: np.array(v) for p, v in out.items()}
+
+
+def _moved(update: dict[str, list[float]]) -> np.ndarray:
+    """How far a drift update moves every landing (um): the top shift's change minus the
+    up-looking camera's."""
+    top = np.array(update["top_mm"]) - np.array(update["previous_top_mm"])
+    bottom = np.array(update["bottom_mm"]) - np.array(update["previous_bottom_mm"])
+    return (top - bottom) * 1000.0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -91,7 +91,14 @@ class DriftKeeper:
             "applied": total <= limit}
         ctx.journal.record_event("drift_update", data=data)
         if total <= limit:
+            moved = ((top[0] - cal.top_mm[0]) - (bottom_mm[0] - cal.bottom_mm[0]),
+                     (top[1] - cal.top_mm[1]) - (bottom_mm[1] - cal.bottom_mm[1]))
             cal.top_mm, cal.bottom_mm = top, bottom_mm
+            feedback = getattr(ctx, "feedback", None)
+            if feedback is not None:
+                # a site is seen where the top camera's model puts it (+ top shift) and the
+                # die is moved against where the up-looking camera's puts it (- bottom shift)
+                feedback.model_moved(moved[0] * 1000.0, moved[1] * 1000.0)
             return None
         return (f"drift check: {total * 1000:.1f} um since calibration (top camera "
                 f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "

@@ -203,6 +203,17 @@ class PlaceFeedback:
             self.signals.append(signal)
         return signal
 
+    def model_moved(self, dx_um: float, dy_um: float) -> None:
+        """The station's model changed (a drift update) so that every die now lands
+        (``dx_um``, ``dy_um``) further than it did: the estimated bias moves with it at once.
+        The estimate had followed the drift the update now corrects; left alone, it would
+        correct it a second time until the new offsets had pulled it back."""
+        if not (math.isfinite(dx_um) and math.isfinite(dy_um)):
+            raise ValueError(f"model shift must be finite, got {dx_um}, {dy_um}")
+        if self.estimate:
+            self.estimate["x"] += float(dx_um)
+            self.estimate["y"] += float(dy_um)
+
     def take_signals(self) -> list[SpcSignal]:
         """The signals since the last call; the charts' run rules start over after one."""
         out, self.signals = self.signals, []

@@ -18,30 +18,46 @@ def _row(tmp_path: Path) -> Path:
     row.mkdir()
     # two units; site S1 truly at (10, 20), S2 at (14, 20); slips (+4, +3) um and (+4, +3) um
     sites = [
+        {"id": "S3", "x": 18.0, "y": 20.0, "die_pose": {"x": 18.0, "y": 20.0}},
         {"id": "S1", "x": 10.0, "y": 20.0, "die_pose": {"x": 10.0 + 0.0015, "y": 20.0 - 0.001}},
         {"id": "S2", "x": 14.0, "y": 20.0, "die_pose": {"x": 14.0 - 0.0005, "y": 20.0}},
     ]
-    draws = {"D1": {"dx": 0.004, "dy": 0.003}, "D2": {"dx": 0.004, "dy": 0.003}}
+    draws = {"D1": {"dx": 0.004, "dy": 0.003}, "D2": {"dx": 0.004, "dy": 0.003},
+             "D4": {"dx": 0.0, "dy": 0.0}}
     (row / "truth.json").write_text(json.dumps(
         {"sites": sites, "imperfections": {"place": {"draws": draws}}}))
     with closing(sqlite3.connect(row / "journal.sqlite")) as db:
         db.execute("CREATE TABLE units (unit_id INTEGER, die_id TEXT, site_id TEXT, "
                    "target_x_mm REAL, target_y_mm REAL, post_dx_mm REAL, post_dy_mm REAL, "
-                   "result TEXT)")
+                   "result TEXT, finished REAL)")
+        db.execute("CREATE TABLE events (event_id INTEGER, kind TEXT, time REAL, data TEXT)")
         # unit 1: no correction yet, target 1 um off in x; verify reads +1.6 / -1.0 um
         db.execute("INSERT INTO units VALUES (1, 'D1', 'S1', 10.001, 20.0, 0.0016, -0.001, "
-                   "'placed')")
+                   "'placed', 1.0)")
         # unit 2: corrected by -(1.6, -1.0) um (alpha irrelevant: the first estimate is the
         # first offset), target = site + 2 um of site error + that correction
         db.execute("INSERT INTO units VALUES (2, 'D2', 'S2', 14.0 + 0.002 - 0.0016, "
-                   "20.0 + 0.001, -0.0005, 0.0, 'placed')")
-        db.execute("INSERT INTO units VALUES (3, 'D3', 'S3', 0, 0, 0, 0, 'skipped_bad')")
+                   "20.0 + 0.001, -0.0005, 0.0, 'placed', 2.0)")
+        db.execute("INSERT INTO units VALUES (3, 'D3', 'S3', 0, 0, 0, 0, 'skipped_bad', 2.5)")
+        # after unit 2 a drift update moves every landing +1 um in x (top +1.2, bottom +0.2)
+        update = {"applied": True, "top_mm": [0.0012, 0.0], "previous_top_mm": [0.0, 0.0],
+                  "bottom_mm": [0.0002, 0.0], "previous_bottom_mm": [0.0, 0.0]}
+        db.execute("INSERT INTO events VALUES (1, 'drift_update', 2.7, ?)",
+                   (json.dumps(update),))
+        # unit 4 (D4 at S3): its correction is the estimate (1.6, -1.0), moved +1 in x, then
+        # unit 2's raw (-0.5 + 1.6, 0 - 1.0) = (1.1, -1.0) taken in at weight 0.2
+        db.execute("INSERT INTO units VALUES (4, 'D4', 'S3', 18.0, 20.0, 0.0, 0.0, 'placed', "
+                   "3.0)")
         db.commit()
     return row
 
 
 def test_the_parts_of_two_units(tmp_path: Path) -> None:
     parts = split(_row(tmp_path), 0.2)
+    moved = np.array([1.6 + 1.0, -1.0])
+    estimate = moved + 0.2 * (np.array([1.1, -1.0]) - moved)
+    assert parts["correction"][2] == pytest.approx(-estimate)
+    parts = {k: v[:2] for k, v in parts.items()}
     assert parts["total"] == pytest.approx(np.array([[1.5, -1.0], [-0.5, 0.0]]), abs=1e-9)
     assert parts["slip"] == pytest.approx(np.array([[4.0, 3.0], [4.0, 3.0]]), abs=1e-9)
     assert parts["correction"] == pytest.approx(np.array([[0.0, 0.0], [-1.6, 1.0]]), abs=1e-9)

@@ -207,6 +207,24 @@ def test_feedback_learns_the_bias_and_the_offsets_centre_on_zero() -> None:
     assert fb.correction()[0] == pytest.approx(-4.0, abs=0.5)
 
 
+def test_a_model_change_moves_the_feedback_with_it_at_once() -> None:
+    """A drift update that moves every landing by +3 um in x: the bias the feedback learned
+    moves with it, so the next die is not corrected twice (it lands on target at once)."""
+    rng = random.Random(2)
+    fb = PlaceFeedback(alpha=0.2, max_um=10.0, max_deg=0.1)
+    for _ in range(60):
+        _place((4.0, -3.0, 0.0), fb, rng, noise=0.0)
+    fb.model_moved(3.0, 0.0)
+    dx, dy, _ = _place((7.0, -3.0, 0.0), fb, rng, noise=0.0)
+    assert dx == pytest.approx(0.0, abs=1e-3) and dy == pytest.approx(0.0, abs=1e-3)
+    kept = PlaceFeedback(alpha=0.2)
+    for _ in range(60):
+        _place((4.0, -3.0, 0.0), kept, rng, noise=0.0)
+    assert _place((7.0, -3.0, 0.0), kept, rng, noise=0.0)[0] == pytest.approx(3.0, abs=1e-3)
+    with pytest.raises(ValueError, match="finite"):
+        fb.model_moved(math.inf, 0.0)
+
+
 def test_feedback_correction_is_bounded_and_off_corrects_nothing() -> None:
     fb = PlaceFeedback(alpha=1.0, max_um=2.0, max_deg=0.01)
     fb.observe((50.0, -50.0, 1.0), (0.0, 0.0, 0.0))
@@ -489,3 +507,36 @@ def test_calibration_measures_the_play_of_x_and_y() -> None:
     measured = cal.details["backlash"]
     assert measured["x"] == pytest.approx(play["x"], abs=0.0006)
     assert measured["y"] == pytest.approx(play["y"], abs=0.0006)
+
+
+def test_a_drift_update_moves_the_feedback_by_the_top_shift_less_the_bottom_shift(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A site is seen where the top camera's model puts it and the die is moved against where
+    the up-looking camera's model puts it: a drift update of +5 um top and +2 um bottom in x
+    moves every landing +3 um, and the feedback's estimate with it."""
+    from types import SimpleNamespace
+
+    import controller.job.drift_keeper as keeper_module
+    from controller.job.drift import DriftMeasurement, DriftMonitor
+    from controller.job.drift_keeper import DriftKeeper
+
+    cal = DriftCorrectedCalibration(SimpleNamespace())
+    cal.top_mm, cal.bottom_mm = (0.001, 0.0), (0.0, 0.0)
+    fb = PlaceFeedback(alpha=0.2)
+    fb.observe((4.0, -3.0, 0.0), (0.0, 0.0, 0.0))
+    events: list[tuple[str, dict]] = []
+    ctx = SimpleNamespace(
+        cal=cal, feedback=fb, time_scale=1.0, motion=None,
+        station=SimpleNamespace(cameras={"top": None, "bottom": None}),
+        settings=SimpleNamespace(timeout=lambda step: 5.0, grab_timeout=1.0),
+        config=SimpleNamespace(geometry=SimpleNamespace(bottom_image_size=(640, 640)),
+                               compensation=SimpleNamespace(drift_limit_mm=0.080)),
+        journal=SimpleNamespace(record_event=lambda kind, data: events.append((kind, data))))
+    monkeypatch.setattr(keeper_module, "measure_drift", lambda *a, **k: DriftMeasurement(
+        (0.006, 0.0), (0.002, 0.0), (0.0, 0.0), (0.0, 0.0)))
+    keeper = DriftKeeper(ctx, DriftMonitor(), lambda: 1, None, None, lambda: 0.0)
+    assert keeper.measure_now("test") is None
+    assert cal.top_mm == (0.006, 0.0) and cal.bottom_mm == (0.002, 0.0)
+    assert fb.estimate["x"] == pytest.approx(4.0 + 5.0 - 2.0)
+    assert fb.estimate["y"] == pytest.approx(-3.0)
+    assert events[0][0] == "drift_update" and events[0][1]["applied"]
