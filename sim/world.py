@@ -289,8 +289,11 @@ class World:
 
     @property
     def index_done(self) -> bool:
-        """True once the last index finished (and before any index)."""
-        return self._index_done
+        """True once the last index finished (and before any index). Read under the world's
+        lock: a tick that finishes an index writes the truth file before it lets go, so a
+        client told "done" finds the new strip in the truth."""
+        with self._lock:
+            return self._index_done
 
     def temperature_c(self) -> float:
         """The machine temperature sensor's reading now, deg C."""
@@ -323,8 +326,10 @@ class World:
 
     @property
     def wafer_done(self) -> bool:
-        """True once the last wafer exchange finished (and before any)."""
-        return self.magazine.done
+        """True once the last wafer exchange finished (and before any); under the world's
+        lock, like :attr:`index_done`."""
+        with self._lock:
+            return self.magazine.done
 
     def vacuum_kpa(self) -> float:
         """Nozzle vacuum sensor reading, kPa below ambient (>= 0), with noise."""
