@@ -6,7 +6,8 @@ Reads one row of a ``benchmarks.e2e`` output (``DIR/<row>/truth.json`` and
 - ``site``: the place target minus the site's true position minus the feedback correction the
   unit got: the site's cross as located, through the calibration;
 - ``correction``: the post-place feedback's correction, rebuilt from the journal's verify
-  offsets with the EWMA's own rule (weight ``--alpha``; each verify feeds the next unit, a
+  offsets with the feedback's own rule (the first ``1 / alpha`` averaged evenly, then the
+  EWMA weight ``--alpha``; each verify feeds the next unit, a
   drift update applied after a unit moves the estimate by what it moves the landing,
   :meth:`controller.job.feedback.PlaceFeedback.model_moved`, before that unit's deferred
   verify is taken in), so this is close, not exact;
@@ -73,7 +74,8 @@ def split(row_dir: Path, alpha: float) -> dict[str, np.ndarray]:
             if estimate is not None:
                 estimate = estimate + moves[0][1]
             moves.pop(0)
-        estimate = raw if estimate is None else estimate + alpha * (raw - estimate)
+        gain = max(alpha, 1.0 / (i + 1))  # the feedback's own rule: the first 1/alpha evenly
+        estimate = raw if estimate is None else estimate + gain * (raw - estimate)
     return {p: np.array(v) for p, v in out.items()}
 
 

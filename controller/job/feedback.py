@@ -6,10 +6,11 @@ from die to die (a place bias growing with Z speed, the camera-to-nozzle offset 
 temperature, the up-looking camera's own drift) shows as the mean of those offsets.
 :class:`PlaceFeedback` keeps an exponentially weighted moving average per axis of what each
 offset *would have been without the correction applied to that die* (the offset minus that
-correction) and returns the next correction: minus that average, each axis bounded by
-``max_um`` / ``max_deg`` (a larger estimate is clipped, never followed blindly). The
-correction is added to the place target, so a die lands at target + correction + bias and
-its offset minus the correction it got is the bias.
+correction; the first ``1 / alpha`` of them averaged evenly) and returns the next
+correction: minus that average, each axis bounded by ``max_um`` / ``max_deg`` (a larger
+estimate is clipped, never followed blindly). The correction is added to the place target,
+so a die lands at target + correction + bias and its offset minus the correction it got is
+the bias.
 
 The same offsets feed an x̄ chart per axis (:class:`XbarChart`): subgroups of ``subgroup``
 consecutive offsets; the centre line is the target 0; sigma of a subgroup mean comes from the
@@ -148,8 +149,10 @@ def broken_rule(z: Sequence[float], rules: Iterable[int] = (1, 2, 3, 4)) -> int 
 class PlaceFeedback:
     """EWMA per axis of the uncorrected post-place offset; the bounded correction against it.
 
-    ``alpha`` (0, 1] is the EWMA weight of the newest offset; ``max_um`` / ``max_deg`` bound
-    the correction per axis. ``enabled`` False keeps the SPC charts but corrects nothing.
+    ``alpha`` (0, 1] is the EWMA weight of the newest offset once ``1 / alpha`` offsets are in
+    (before that they are averaged evenly: the weight of the n-th is ``max(alpha, 1 / n)``);
+    ``max_um`` / ``max_deg`` bound the correction per axis. ``enabled`` False keeps the SPC
+    charts but corrects nothing.
     """
 
     alpha: float = 0.2
@@ -187,11 +190,14 @@ class PlaceFeedback:
         raw = {a: float(o) - float(c) for a, o, c in zip(AXES, offset, applied, strict=True)}
         if not all(math.isfinite(v) for v in raw.values()):
             raise ValueError(f"post-place offset must be finite, got {offset} / {applied}")
+        # the first offsets are averaged evenly (weight 1/n), then the EWMA's weight: one die's
+        # noise would otherwise stay in the estimate for 1/alpha dies
+        gain = max(self.alpha, 1.0 / (self.count + 1))
         if not self.estimate:
             self.estimate = dict(raw)
         else:
             for a in AXES:
-                self.estimate[a] += self.alpha * (raw[a] - self.estimate[a])
+                self.estimate[a] += gain * (raw[a] - self.estimate[a])
         self.count += 1
         signal = None
         for a, value in zip(AXES, offset, strict=True):

@@ -45,7 +45,7 @@ def _row(tmp_path: Path) -> Path:
         db.execute("INSERT INTO events VALUES (1, 'drift_update', 2.7, ?)",
                    (json.dumps(update),))
         # unit 4 (D4 at S3): its correction is the estimate (1.6, -1.0), moved +1 in x, then
-        # unit 2's raw (-0.5 + 1.6, 0 - 1.0) = (1.1, -1.0) taken in at weight 0.2
+        # unit 2's raw (-0.5 + 1.6, 0 - 1.0) = (1.1, -1.0) taken in at weight 1/2
         db.execute("INSERT INTO units VALUES (4, 'D4', 'S3', 18.0, 20.0, 0.0, 0.0, 'placed', "
                    "3.0)")
         db.commit()
@@ -55,7 +55,7 @@ def _row(tmp_path: Path) -> Path:
 def test_the_parts_of_two_units(tmp_path: Path) -> None:
     parts = split(_row(tmp_path), 0.2)
     moved = np.array([1.6 + 1.0, -1.0])
-    estimate = moved + 0.2 * (np.array([1.1, -1.0]) - moved)
+    estimate = moved + 0.5 * (np.array([1.1, -1.0]) - moved)  # the 2nd offset: weight 1/2
     assert parts["correction"][2] == pytest.approx(-estimate)
     parts = {k: v[:2] for k, v in parts.items()}
     assert parts["total"] == pytest.approx(np.array([[1.5, -1.0], [-0.5, 0.0]]), abs=1e-9)

@@ -207,6 +207,16 @@ def test_feedback_learns_the_bias_and_the_offsets_centre_on_zero() -> None:
     assert fb.correction()[0] == pytest.approx(-4.0, abs=0.5)
 
 
+def test_the_first_offsets_are_averaged_evenly_then_weighted() -> None:
+    fb = PlaceFeedback(alpha=0.25)
+    offsets = [2.0, 6.0, 1.0, 3.0, 10.0]
+    for o in offsets:
+        fb.observe((o, 0.0, 0.0), (0.0, 0.0, 0.0))
+        if fb.count <= 4:
+            assert fb.estimate["x"] == pytest.approx(sum(offsets[:fb.count]) / fb.count)
+    assert fb.estimate["x"] == pytest.approx(3.0 + 0.25 * (10.0 - 3.0))
+
+
 def test_a_model_change_moves_the_feedback_with_it_at_once() -> None:
     """A drift update that moves every landing by +3 um in x: the bias the feedback learned
     moves with it, so the next die is not corrected twice (it lands on target at once)."""
