@@ -78,6 +78,10 @@ def posed_points(rel: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return c[:, None] + rel[None, :] * rotor(poses[:, 2])[:, None]
 
 
+#: samples per block of :func:`scores` (float32: 256 KB per array)
+_BLOCK_SAMPLES = 65536
+
+
 def scores(
     field: DirectionField,
     rel: np.ndarray,
@@ -93,6 +97,12 @@ def scores(
     """
     if rel.size == 0:
         return np.zeros(len(poses))
+    # in blocks of poses whose sample arrays stay small (~256 KB): the eq. (9) batch of a
+    # wafer grid (~900 poses) as one block would be ~1.5 MB per array, out of the cache
+    block = max(_BLOCK_SAMPLES // rel.size, 1)
+    if len(poses) > block:
+        return np.concatenate([scores(field, rel, unit, poses[i:i + block], ignore_polarity)
+                               for i in range(0, len(poses), block)])
     a = np.deg2rad(poses[:, 2])
     c, s = np.cos(a), np.sin(a)
     # posed point = pose centre + rel * exp(-i a): x = c rx + s ry, y = -s rx + c ry

@@ -14,6 +14,7 @@ the image), so its values are the full image's gradient there, image borders ref
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -92,17 +93,25 @@ class GradientMap:
         return out
 
 
-def shared_maps(image: np.ndarray, boxes: np.ndarray) -> list[tuple[GradientMap, np.ndarray]]:
+def shared_maps(
+    image: np.ndarray, boxes: np.ndarray
+) -> Iterator[tuple[GradientMap, np.ndarray]]:
     """Gradient maps covering ``boxes`` (D, 4) x0, y0, x1, y1 (clipped to the image,
     non-empty): one map for all when their covering box is at most ``SHARED_RATIO`` times
-    their summed area, else one per box; each with the row indices of the boxes it covers."""
+    their summed area, else one per box; each with the row indices of the boxes it covers.
+
+    A generator: each map is built when the caller asks for it, so a caller that is done
+    with one map before taking the next holds one at a time (the maps of a wafer grid's
+    eight windows together are ~9 MB, built at once they would leave the cache and the
+    allocator's reused memory)."""
     rows = np.arange(len(boxes))
     if len(boxes) == 0:
-        return []
+        return
     b = np.asarray(boxes, dtype=np.int64)
     area = float(np.prod(b[:, 2:] - b[:, :2], axis=1).sum())
     union = (int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max()))
     if (union[2] - union[0]) * (union[3] - union[1]) <= SHARED_RATIO * area:
-        return [(GradientMap.of(image, union), rows)]
-    return [(GradientMap.of(image, (int(x0), int(y0), int(x1), int(y1))), rows[k:k + 1])
-            for k, (x0, y0, x1, y1) in enumerate(b)]
+        yield GradientMap.of(image, union), rows
+        return
+    for k, (x0, y0, x1, y1) in enumerate(b):
+        yield GradientMap.of(image, (int(x0), int(y0), int(x1), int(y1))), rows[k:k + 1]

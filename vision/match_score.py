@@ -137,6 +137,7 @@ def coverage(
                                                tuple(int(v) for v in boxes[j, :4]),
                                                bool(boxes[j, 4]), ignore_polarity, r,
                                                float(max_distance) ** 2, cos_min)
+        del gmap  # freed before the next one is built: one map in memory at a time
     return out
 
 

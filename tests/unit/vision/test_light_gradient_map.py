@@ -46,11 +46,11 @@ def test_map_canny_is_the_edges_canny_inside_the_box(image: np.ndarray) -> None:
 
 def test_overlapping_boxes_share_one_map_and_apart_boxes_do_not(image: np.ndarray) -> None:
     near = np.array([[10, 10, 90, 80], [12, 14, 92, 82], [8, 12, 88, 78]])
-    maps = gradient_map.shared_maps(image, near)
+    maps = list(gradient_map.shared_maps(image, near))
     assert len(maps) == 1 and maps[0][1].tolist() == [0, 1, 2]
     assert all(maps[0][0].covers(tuple(b)) for b in near)
     apart = np.array([[0, 0, 40, 40], [120, 80, 160, 120]])
-    maps = gradient_map.shared_maps(image, apart)
+    maps = list(gradient_map.shared_maps(image, apart))
     assert [m[1].tolist() for m in maps] == [[0], [1]]
     assert maps[0][0].covers((0, 0, 40, 40)) and not maps[0][0].covers((120, 80, 160, 120))
 
