@@ -242,9 +242,18 @@ def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return sample_points(image, np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64)]))
 
 
+#: points per block of :func:`sample_points` (its (16, n) gather stays ~256 KB)
+_SAMPLE_BLOCK = 2048
+
+
 def sample_points(image: np.ndarray, q: np.ndarray) -> np.ndarray:
     """:func:`catmull_rom` at points ``q`` (2, N) = (x, y): one (16, N) gather of the 4x4
-    neighbourhoods, then the separable weights by ``einsum``."""
+    neighbourhoods, then the separable weights by ``einsum``; in blocks of
+    ``_SAMPLE_BLOCK`` points (the eight dies of a wafer grid at once would gather ~3 MB)."""
+    n = q.shape[1]
+    if n > _SAMPLE_BLOCK:
+        return np.concatenate([sample_points(image, q[:, i:i + _SAMPLE_BLOCK])
+                               for i in range(0, n, _SAMPLE_BLOCK)])
     h, w = image.shape
     qc = np.minimum(np.maximum(q, 1.0), np.array([[w - 2.000001], [h - 2.000001]]))
     iq = qc.astype(np.int64)
