@@ -47,6 +47,10 @@ def ring_offsets(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return dx[order], dy[order], t[order]
 
 
+#: image points per block of :func:`pair_points`
+_PAIR_BLOCK = 1024
+
+
 def pair_points(
     pts: edges.EdgePoints, gx: np.ndarray, gy: np.ndarray, radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -69,11 +73,16 @@ def pair_points(
     # is the one with the largest angle <= theta (cyclically); row s of ``search`` lists the
     # ring's flat offsets in that turning order for searchsorted position s
     start = np.searchsorted(ring_offsets(radius)[2], pts.theta, side="right")
-    cand = base[:, None] + search.take(start, axis=0)  # (N, k) flat indices, search order
-    hit = mask.take(cand)
-    j = np.argmax(hit, axis=1)[:, None]
-    has = np.take_along_axis(hit, j, axis=1)[:, 0] > 0
-    found = np.where(has, np.take_along_axis(cand, j, axis=1)[:, 0], base)
+    has = np.zeros(n, bool)
+    found = base.copy()
+    # in blocks of points, so the (points, ring) candidate arrays stay small (~256 KB)
+    for i in range(0, n, _PAIR_BLOCK):
+        b = slice(i, i + _PAIR_BLOCK)
+        cand = base[b, None] + search.take(start[b], axis=0)  # flat indices, search order
+        hit = mask.take(cand)
+        j = np.argmax(hit, axis=1)[:, None]
+        has[b] = np.take_along_axis(hit, j, axis=1)[:, 0] > 0
+        found[b] = np.where(has[b], np.take_along_axis(cand, j, axis=1)[:, 0], base[b])
     flat = (found // wp - pad) * w + (found % wp - pad)
     gj = (np.ravel(gx).take(flat).astype(np.float64)
           + 1j * np.ravel(gy).take(flat).astype(np.float64))
