@@ -20,9 +20,8 @@ scenario only; its rows say how many.
 the wafer grid, then every LI-GHT suite of the evaluation corpus (``benchmarks.corpus``, both
 renderers, evaluation seeds), each frame ``--repeats`` times with a fixed baseline (Canny and
 two Sobel filters of the same frame) timed after every find, so the figures can be judged on a
-busy machine; ``--quiet-load L`` first waits until the load average is at most L;
-``--cv-threads N`` sets OpenCV's thread count first (1: the CPU time is the work done, not
-the threads' waiting). Writes ``speed.json``.
+busy machine; ``--quiet-load L`` first waits until the load average is at most L. Writes
+``speed.json``.
 """
 
 from __future__ import annotations
@@ -413,8 +412,7 @@ def speed(out: Path, repeats: int, per_suite: int) -> dict[str, object]:
                   f"  {r['pos_mean_px']:.4f}/{r['ang_mean_deg']:.4f}"
                   f"  {r['load_before']:.1f}-{r['load_after']:.1f}", flush=True)
     result: dict[str, object] = {"scaling": scaling, "suites": suites, "repeats": repeats,
-                                 "cpus": os.cpu_count(), "cv2": cv2.__version__,
-                                 "cv2_threads": cv2.getNumThreads()}
+                                 "cpus": os.cpu_count(), "cv2": cv2.__version__}
     (out / "speed.json").write_text(json.dumps(result, indent=1))
     print(f"\nwrote {out / 'speed.json'}")
     return result
@@ -449,18 +447,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="--speed: first wait until the 1-minute load average is at "
                              "most this (up to --max-wait s)")
     parser.add_argument("--max-wait", type=float, default=600.0)
-    parser.add_argument("--cv-threads", type=int, default=None,
-                        help="cv2.setNumThreads(N) before measuring (default: OpenCV's own); "
-                             "1 makes CPU time comparable on a loaded machine")
     args = parser.parse_args(argv)
     if args.frames < 1 or args.guil_frames < 0 or args.fig7_frames < 1:
         parser.error("--frames and --fig7-frames must be >= 1, --guil-frames >= 0")
     if args.repeats < 1 or args.per_suite < 1 or args.max_wait < 0:
         parser.error("--repeats and --per-suite must be >= 1, --max-wait >= 0")
-    if args.cv_threads is not None:
-        if args.cv_threads < 1:
-            parser.error("--cv-threads must be >= 1")
-        cv2.setNumThreads(args.cv_threads)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.speed:
         if args.quiet_load is not None:

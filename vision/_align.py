@@ -154,13 +154,9 @@ def _iterate(
     n_ok = np.full(n_pose, n) if ok is None else np.count_nonzero(ok, axis=1)
     ran = n_ok >= 20
     if robust_start is not None:
-        fresh = np.flatnonzero(ran & robust_start)
-        whole = fresh if ok is None else fresh[n_ok[fresh] == n]
-        if len(whole):  # every pixel usable: all such poses in one pass
-            photo[whole] = refine.robust_photometric_rows(model.cols, sample[whole])
-        if ok is not None:  # the poses with pixels left out, one by one
-            for k in np.setdiff1d(fresh, whole):
-                photo[k] = refine.robust_photometric(model.cols[:, ok[k]], sample[k, ok[k]])
+        for k in np.flatnonzero(ran & robust_start):
+            use = slice(None) if ok is None else ok[k]
+            photo[k] = refine.robust_photometric(model.cols[:, use], sample[k, use])
     r = sample - photo @ model.cols
     if ok is not None:
         r[~ok] = 0.0
@@ -181,12 +177,12 @@ def _iterate(
         if ok is not None:
             rejected &= ok
         if rejected.any():
-            wts[rejected.take(model.neighbours, axis=1).any(axis=2)] = 0.0
+            wts[rejected[:, model.neighbours].any(axis=2)] = 0.0
     if ok is not None:
         wts[~ok] = 0.0
     wr = wts * r
     hess = (jac * wts[:, None, :]) @ jac.transpose(0, 2, 1)
-    rhs = np.einsum("dkn,dn->dk", jac, wr)[:, :, None]  # (a BLAS gemv would start threads)
+    rhs = jac @ wr[:, :, None]
     delta, solved = _solve_many(hess, rhs, ran)
     ran &= solved
     p[ran] -= delta[ran, :3]

@@ -16,15 +16,6 @@
    best ``max_matches``. (The eq. (9) fit and the coarse cuts before refinement use the
    gradient-direction similarity of ``vision._similarity``.)
 
-What a frame's dies share: one pyramid, one edge extraction and one voting pass; the
-rotation accumulators of all position peaks in one pass; one eq. (9) batch (the climbs
-reuse the cells they hold); one alignment pass per level for all dies (one crop when their
-windows lie together, one batched robust photometric start); the score's gradient map
-for overlapping windows (:mod:`vision.gradient_map`). What stays per die is its own:
-the score's thresholds and Canny, the alignment noise of its window. No step goes through
-a threaded BLAS call (OpenBLAS would start its threads for the larger products, which on a
-loaded 2-core machine cost more than they save).
-
 Poses are (x, y, angle): template origin in image pixels, angle in degrees CCW on screen.
 """
 

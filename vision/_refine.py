@@ -48,53 +48,26 @@ def _design(z: np.ndarray) -> np.ndarray:
 _PINV = np.linalg.pinv(_design(_GRID))  # (10, 27): least-squares solution operator
 
 
-def _grid_index(offset: np.ndarray) -> np.ndarray:
-    """Row of ``_GRID`` holding integer offsets (..., 3) in {-1, 0, 1} (meshgrid "ij"
-    order: dx slowest, dphi fastest)."""
-    o = np.rint(offset).astype(np.int64) + 1
-    out: np.ndarray = o[..., 0] * 9 + o[..., 1] * 3 + o[..., 2]
-    return out
-
-
 def quadratic_peak(values: np.ndarray) -> tuple[np.ndarray, float, bool]:
     """Peak (3,) in grid steps, its fitted value and whether the quadric gave it, from 27
-    similarities on ``_GRID`` (one row of :func:`quadratic_peaks`)."""
-    z, value, fitted = quadratic_peaks(np.asarray(values, dtype=np.float64).reshape(1, -1))
-    return z[0], float(value[0]), bool(fitted[0])
+    similarities on ``_GRID``.
 
-
-def quadratic_peaks(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Peaks (P, 3) in grid steps, their fitted values (P,) and whether the quadric gave
-    them (P,) bool, from similarities (P, 27) on ``_GRID``, all rows in one numpy pass.
-
-    A row falls back to its best grid cell (not fitted) when its fitted quadric is not
-    concave (largest Hessian eigenvalue >= -1e-9) or its stationary point lies outside the
-    neighbourhood (|step| > 1 in any coordinate).
+    Falls back to the best grid cell (third value False) when the fitted quadric is not
+    concave or its stationary point lies outside the neighbourhood (|step| > 1 in any
+    coordinate).
     """
-    v = np.asarray(values, dtype=np.float64).reshape(-1, len(_GRID))
-    n = len(v)
-    a = v @ _PINV.T  # (P, 10); (a BLAS gemm this small runs on one thread)
-    grad = a[:, 1:4]
-    hess = np.empty((n, 3, 3))
-    hess[:, 0, 0], hess[:, 1, 1], hess[:, 2, 2] = 2 * a[:, 4], 2 * a[:, 7], 2 * a[:, 9]
-    hess[:, 0, 1] = hess[:, 1, 0] = a[:, 5]
-    hess[:, 0, 2] = hess[:, 2, 0] = a[:, 6]
-    hess[:, 1, 2] = hess[:, 2, 1] = a[:, 8]
-    concave = np.zeros(n, bool)
-    if n:
-        concave = np.linalg.eigvalsh(hess)[:, -1] < -1e-9
-    z = np.zeros((n, 3))
-    if concave.any():
-        # negative definite: regular, so the batched solve cannot fail
-        z[concave] = np.linalg.solve(hess[concave], -grad[concave][:, :, None])[:, :, 0]
-    fitted = concave & (np.abs(z).max(axis=1, initial=0.0) <= 1.0)
-    value = a[:, 0] + np.einsum("pk,pk->p", grad, z) + 0.5 * np.einsum(
-        "pk,pkl,pl->p", z, hess, z)
-    best = np.argmax(v, axis=1) if n else np.zeros(0, np.int64)
-    fallback = ~fitted
-    z[fallback] = _GRID[best[fallback]]
-    value[fallback] = v[fallback, best[fallback]]
-    return z, value, fitted
+    a = _PINV @ values
+    grad = a[1:4]
+    hess = np.array([[2 * a[4], a[5], a[6]], [a[5], 2 * a[7], a[8]], [a[6], a[8], 2 * a[9]]])
+    # cv2's symmetric eigen-solver and LU cost a fifth of numpy's at 3x3
+    eig = cv2.eigen(hess)[1]
+    solved, z = (False, None) if float(eig.max()) >= -1e-9 else cv2.solve(hess, -grad[:, None])
+    if not solved or z is None or float(np.abs(z).max()) > 1.0:
+        best = int(np.argmax(values))
+        return _GRID[best].copy(), float(values[best]), False
+    z = z.reshape(-1)
+    value = float(a[0] + grad @ z + 0.5 * z @ hess @ z)
+    return z, value, True
 
 
 def eq9_refine(
@@ -114,36 +87,24 @@ def eq9_refine(
     quadratic over +-1 px when the pose is a cell or more off) is refitted about that
     cell, up to ``climbs`` fits in all, so it climbs to the peak instead of stopping a
     step short of it. Poses whose fitted similarity is below ``climb_above`` (they will be
-    dropped anyway) do not climb. A climb moves by whole cells, so the cells its new grid
-    shares with the old one (9 to 18 of 27) keep their similarities: only the others are
-    computed.
+    dropped anyway) do not climb.
     """
     steps = np.array([1.0, 1.0, angle_step])
     pose = np.array(poses, dtype=np.float64).reshape(-1, 3)
     value = np.zeros(len(pose))
     todo = np.arange(len(pose))
-    values = np.zeros((0, len(_GRID)))
-    reuse = np.zeros((0, len(_GRID)), bool)
     for _ in range(max(int(climbs), 1)):
-        grid = pose[todo][:, None, :] + _GRID[None] * steps  # (T, 27, 3)
-        fresh = np.zeros((len(todo), len(_GRID)))
-        need = ~reuse if len(reuse) else np.ones(fresh.shape, bool)
-        fresh[need] = sim.scores(field, rel, unit, grid[need], ignore_polarity)
-        if len(reuse):
-            fresh[reuse] = values[reuse]
-        values = fresh
-        z, value[todo], fitted = quadratic_peaks(values)
-        pose[todo] += z * steps
-        climb = ~fitted & (z != 0.0).any(axis=1) & (value[todo] >= climb_above)
-        if not climb.any():
+        grid = (pose[todo][:, None, :] + _GRID[None] * steps).reshape(-1, 3)
+        values = sim.scores(field, rel, unit, grid, ignore_polarity).reshape(len(todo), -1)
+        again = []
+        for k, row in zip(todo.tolist(), values, strict=True):
+            z, value[k], fitted = quadratic_peak(row)
+            pose[k] += z * steps
+            if not fitted and np.any(z != 0.0) and value[k] >= climb_above:
+                again.append(k)
+        if not again:
             break
-        todo, values, z = todo[climb], values[climb], z[climb]
-        # the cells of the next grid that this one already holds (a fallback moves by
-        # whole cells): their similarities are not computed again
-        held = _GRID[None] + z[:, None, :]  # (T, 27, 3) offsets in the old grid
-        reuse = (np.abs(held) <= 1.0).all(axis=2)
-        src = np.where(reuse, _grid_index(held), 0)
-        values = np.take_along_axis(values, src, axis=1)
+        todo = np.array(again)
     return pose, value
 
 
@@ -242,18 +203,9 @@ def catmull_rom(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return sample_points(image, np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64)]))
 
 
-#: points per block of :func:`sample_points` (its (16, n) gather stays ~256 KB)
-_SAMPLE_BLOCK = 2048
-
-
 def sample_points(image: np.ndarray, q: np.ndarray) -> np.ndarray:
     """:func:`catmull_rom` at points ``q`` (2, N) = (x, y): one (16, N) gather of the 4x4
-    neighbourhoods, then the separable weights by ``einsum``; in blocks of
-    ``_SAMPLE_BLOCK`` points (the eight dies of a wafer grid at once would gather ~3 MB)."""
-    n = q.shape[1]
-    if n > _SAMPLE_BLOCK:
-        return np.concatenate([sample_points(image, q[:, i:i + _SAMPLE_BLOCK])
-                               for i in range(0, n, _SAMPLE_BLOCK)])
+    neighbourhoods, then the separable weights by ``einsum``."""
     h, w = image.shape
     qc = np.minimum(np.maximum(q, 1.0), np.array([[w - 2.000001], [h - 2.000001]]))
     iq = qc.astype(np.int64)
@@ -272,23 +224,15 @@ def _block_offsets(width: int) -> np.ndarray:
 
 def _cr_weights(t: np.ndarray) -> np.ndarray:
     """Catmull-Rom weights (4, ...) for taps at -1, 0, 1, 2 and fractional offsets t (...):
-    the cubic polynomials ``_CR_COEFFS @ (1, t, t^2, t^3)``, written out (a BLAS product
-    would start threads for these sizes)."""
+    the cubic polynomials ``_CR_COEFFS @ (1, t, t^2, t^3)``."""
     flat = t.reshape(-1)
-    t2 = flat * flat
-    t3 = t2 * flat
-    out = np.empty((4, flat.size))
-    for k in range(4):
-        c0, c1, c2, c3 = _CR_COEFFS[k].tolist()
-        row = out[k]
-        np.multiply(t3, c3, out=row)
-        if c2:
-            row += c2 * t2
-        if c1:
-            row += c1 * flat
-        if c0:
-            row += c0
-    return out.reshape(4, *t.shape)
+    powers = np.empty((4, flat.size))
+    powers[0] = 1.0
+    powers[1] = flat
+    np.multiply(flat, flat, out=powers[2])
+    np.multiply(powers[2], flat, out=powers[3])
+    out: np.ndarray = (_CR_COEFFS @ powers).reshape(4, *t.shape)
+    return out
 
 
 # Catmull-Rom (a = -0.5) tap weights as polynomials in t, rows: taps -1, 0, 1, 2
@@ -414,56 +358,6 @@ def robust_photometric(cols: np.ndarray, sample: np.ndarray, rounds: int = 1) ->
         if x is None:
             break
         photo = x
-    return photo
-
-
-def robust_photometric_rows(cols: np.ndarray, samples: np.ndarray) -> np.ndarray:
-    """:func:`robust_photometric` (one round) of every row of ``samples`` (R, N) against the
-    same ``cols`` (5, N), all rows in one numpy pass: (R, 5). Each row's result is the one
-    :func:`robust_photometric` gives it alone (to rounding)."""
-    S = np.asarray(samples, dtype=np.float64).reshape(-1, cols.shape[1])
-    n_rows, n = S.shape
-    T = cols[0]
-    photo = np.zeros((n_rows, cols.shape[0]))
-    photo[:, 0] = 1.0
-    if n_rows == 0:
-        return photo
-    i, j = _lmeds_pairs(n)
-    dt = T[j] - T[i]
-    good = np.abs(dt) > 10.0
-    ig, jg = i[good], j[good]
-    if len(ig):
-        gain = (S[:, jg] - S[:, ig]) / dt[good]  # (R, G)
-        plausible = np.abs(gain) >= MIN_GAIN
-        offset = S[:, ig] - gain * T[ig]
-        sub = np.arange(0, n, max(n // 200, 1))
-        dev = np.abs(S[:, None, sub] - gain[:, :, None] * T[sub] - offset[:, :, None])
-        k = dev.shape[2] // 2
-        med = np.partition(dev, k, axis=2)[:, :, k]
-        med[~plausible] = np.inf
-        best = np.argmin(med, axis=1)
-        has = plausible.any(axis=1)
-        rows = np.flatnonzero(has)
-        photo[rows, 0] = gain[rows, best[rows]]
-        photo[rows, 3] = offset[rows, best[rows]]
-    r = S - photo @ cols
-    a = np.abs(r)
-    sub_r = a[:, :: max(n // 800, 1)]
-    k = sub_r.shape[1] // 2
-    sigma = 1.4826 * np.partition(sub_r, k, axis=1)[:, k]
-    w = tukey(r, sigma[:, None])
-    lhs = np.einsum("kn,rn,ln->rkl", cols, w, cols)
-    lhs += 1e-9 * np.eye(cols.shape[0])
-    rhs = np.einsum("kn,rn->rk", cols, w * S)
-    try:
-        out: np.ndarray = np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
-        return out
-    except np.linalg.LinAlgError:
-        pass  # one is singular: that row keeps its least-median start
-    for row in range(n_rows):
-        ok, x = cv2.solve(lhs[row], rhs[row].reshape(-1, 1), flags=cv2.DECOMP_LU)
-        if ok:
-            photo[row] = x.reshape(-1)
     return photo
 
 

@@ -78,10 +78,6 @@ def posed_points(rel: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return c[:, None] + rel[None, :] * rotor(poses[:, 2])[:, None]
 
 
-#: samples per block of :func:`scores` (float32: 256 KB per array)
-_BLOCK_SAMPLES = 65536
-
-
 def scores(
     field: DirectionField,
     rel: np.ndarray,
@@ -97,32 +93,23 @@ def scores(
     """
     if rel.size == 0:
         return np.zeros(len(poses))
-    # in blocks of poses whose sample arrays stay small (~256 KB): the eq. (9) batch of a
-    # wafer grid (~900 poses) as one block would be ~1.5 MB per array, out of the cache
-    block = max(_BLOCK_SAMPLES // rel.size, 1)
-    if len(poses) > block:
-        return np.concatenate([scores(field, rel, unit, poses[i:i + block], ignore_polarity)
-                               for i in range(0, len(poses), block)])
+    n_pose = len(poses)
     a = np.deg2rad(poses[:, 2])
     c, s = np.cos(a), np.sin(a)
     # posed point = pose centre + rel * exp(-i a): x = c rx + s ry, y = -s rx + c ry
-    # float32 maps by broadcasting, not a matrix product: BLAS would start its threads for
-    # these sizes, which costs more than it saves on a loaded 2-core machine
-    rx, ry = rel.real.astype(np.float32), rel.imag.astype(np.float32)
-    c32, s32 = c.astype(np.float32)[:, None], s.astype(np.float32)[:, None]
-    mx = c32 * rx + s32 * ry
-    mx += (poses[:, 0] - field.x0).astype(np.float32)[:, None]
-    my = c32 * ry - s32 * rx
-    my += (poses[:, 1] - field.y0).astype(np.float32)[:, None]
+    rot = np.concatenate([np.stack([c, s], axis=1), np.stack([-s, c], axis=1)])
+    rel_xy = np.stack([rel.real, rel.imag]).astype(np.float32)
+    centre = np.concatenate([poses[:, 0] - field.x0, poses[:, 1] - field.y0])
+    maps = rot.astype(np.float32) @ rel_xy + centre.astype(np.float32)[:, None]
+    mx, my = maps[:n_pose], maps[n_pose:]
     sx = cv2.remap(field.nx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                    borderValue=0.0)
     sy = cv2.remap(field.ny, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                    borderValue=0.0)
     ux = unit.real.astype(np.float32)
     uy = unit.imag.astype(np.float32)
-    # sums by einsum (no BLAS threads, see above)
-    dot = (np.einsum("pn,n->p", sx, ux) + np.einsum("pn,n->p", sy, uy)).astype(np.float64)
-    cross = (np.einsum("pn,n->p", sx, uy) - np.einsum("pn,n->p", sy, ux)).astype(np.float64)
+    dot = (sx @ ux + sy @ uy).astype(np.float64)  # sum of u . s per pose
+    cross = (sx @ uy - sy @ ux).astype(np.float64)  # sum of (uy sx - ux sy) per pose
     total = (c * dot + s * cross) / rel.size
     if ignore_polarity:
         total = np.abs(total)

@@ -106,8 +106,6 @@ class LIGHT(Locator):
         self.r_theta_slot = self.r_table.by_slot(np.angle(self.r_unit))
         self.a_d_slot = self.a_table.by_slot(self.a_d)
         self.a_theta_slot = self.a_table.by_slot(np.angle(self.a_unit))
-        #: the A-table sorted by d within each phi bin (the rotation votes' distance test)
-        self.a_sorted = tables.SortedBins.build(self.a_table, self.a_d_slot)
         if len(keep) < 8:
             raise _inputs.NoEdgesError("template has too few edge pairs for LI-GHT")
 
@@ -123,41 +121,28 @@ class LIGHT(Locator):
         gx, gy = grad
         has, beta = tables.pair_points(pts, gx, gy, self.lam)
         idx = np.flatnonzero(has)
-        bins = tables.angle_bins(beta.take(idx), self.beta_bins)
+        bins = tables.angle_bins(beta[idx], self.beta_bins)
         sizes = self.r_table.sizes(bins)
         total = int(sizes.sum())
         if total > self.max_votes:  # cluttered frame: subsample image points evenly
             keep = np.random.default_rng(0).random(len(idx)) < self.max_votes / total
             idx, bins = idx[keep], bins[keep]
+        q, slot = self.r_table.expand_slots(bins)
+        if len(q) == 0:
+            return []
+        src = idx[q]
+        if angle_range is not None:  # vote only for pairs implying an allowed rotation
+            rot = np.rad2deg(self.r_theta_slot[slot] - pts.theta[src])
+            ok = _in_range(rot, angle_range, 3.0)
+            src, slot = src[ok], slot[ok]
         # votes land within max_d of their image point, so an accumulator padded by that
         # much on every side holds them all: no bounds test; the pad is cut off after
         pad = int(np.ceil(self.max_d)) + 1
         wp = w + 2 * pad
-        n_cells = (h + 2 * pad) * wp
-        cells = None
-        n_votes = 0
-        # in blocks of ~16k votes (a grid's ~75k votes at once are ~1.2 MB per array)
-        ends = np.searchsorted(np.cumsum(self.r_table.sizes(bins)),
-                               np.arange(_VOTE_BLOCK, total + _VOTE_BLOCK, _VOTE_BLOCK))
-        start = 0
-        for end in np.unique(np.minimum(ends + 1, len(idx))).tolist():
-            q, slot = self.r_table.expand_slots(bins[start:end])
-            src = idx[start:end].take(q)
-            start = end
-            if angle_range is not None:  # vote only for pairs implying an allowed rotation
-                rot = np.rad2deg(self.r_theta_slot.take(slot) - pts.theta.take(src))
-                ok = _in_range(rot, angle_range, 3.0)
-                src, slot = src[ok], slot[ok]
-            # (integer gathers by take: numpy's fancy indexing costs several times as much)
-            vote = pts.pos.take(src) + pts.unit.take(src) * self.r_w_slot.take(slot)
-            cell = (vote.imag + (pad + 0.5)).astype(np.int64) * wp
-            cell += (vote.real + (pad + 0.5)).astype(np.int64)
-            counts = np.bincount(cell, minlength=n_cells)
-            cells = counts if cells is None else cells + counts
-            n_votes += len(cell)
-        if n_votes == 0 or cells is None:
-            return []
-        cells = cells.astype(np.float32)
+        vote = pts.pos[src] + pts.unit[src] * self.r_w_slot[slot]
+        cell = (vote.imag + (pad + 0.5)).astype(np.int64) * wp
+        cell += (vote.real + (pad + 0.5)).astype(np.int64)
+        cells = np.bincount(cell, minlength=(h + 2 * pad) * wp).astype(np.float32)
         inner = np.ascontiguousarray(cells.reshape(h + 2 * pad, wp)[pad:pad + h, pad:pad + w])
         acc = cv2.filter2D(inner, cv2.CV_32F, FUZZY_KERNEL, borderType=cv2.BORDER_CONSTANT)
         th, tw = self.levels[self.level].edge_mask.shape
@@ -203,18 +188,16 @@ class LIGHT(Locator):
         count = hi - lo
         owner = np.repeat(np.arange(len(peaks)), count)
         src = np.arange(int(count.sum())) + np.repeat(lo - (np.cumsum(count) - count), count)
-        to_ref = (px.take(owner) + 1j * py.take(owner)) - pts.pos.take(src)
+        to_ref = (px[owner] + 1j * py[owner]) - pts.pos[src]
         d = np.abs(to_ref)
         near = d <= reach
         owner, src, to_ref, d = owner[near], src[near], to_ref[near], d[near]
-        phi = np.angle(to_ref * np.conj(pts.unit.take(src)))
-        # the A-table entries of each point's phi bin whose d is within d_tol of its own
-        a_sorted = getattr(self, "a_sorted", None)  # (a model pickled before it: build)
-        if a_sorted is None:
-            a_sorted = self.a_sorted = tables.SortedBins.build(self.a_table, self.a_d_slot)
-        q, slot = a_sorted.expand_near(tables.angle_bins(phi, self.phi_bins), d, d_tol)
-        rot = np.rad2deg(self.a_theta_slot.take(slot) - pts.theta.take(src.take(q)))
-        who = owner.take(q)
+        phi = np.angle(to_ref * np.conj(pts.unit[src]))
+        q, slot = self.a_table.expand_slots(tables.angle_bins(phi, self.phi_bins))
+        ok = np.abs(self.a_d_slot[slot] - d[q]) <= d_tol
+        q, slot = q[ok], slot[ok]
+        rot = np.rad2deg(self.a_theta_slot[slot] - pts.theta[src[q]])
+        who = owner[q]
         if angle_range is not None:
             inside = _in_range(rot, angle_range, 1.0)
             rot, who = rot[inside], who[inside]
@@ -222,9 +205,6 @@ class LIGHT(Locator):
         hist = np.bincount(cell, minlength=360 * len(peaks)).astype(np.float64)
         return [rotation_peaks(row) if row.any() else [] for row in hist.reshape(-1, 360)]
 
-
-#: votes per block of the position voting
-_VOTE_BLOCK = 16384
 
 _PEAK_SMOOTHING = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 

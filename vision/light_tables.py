@@ -47,10 +47,6 @@ def ring_offsets(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return dx[order], dy[order], t[order]
 
 
-#: image points per block of :func:`pair_points`
-_PAIR_BLOCK = 1024
-
-
 def pair_points(
     pts: edges.EdgePoints, gx: np.ndarray, gy: np.ndarray, radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -73,19 +69,15 @@ def pair_points(
     # is the one with the largest angle <= theta (cyclically); row s of ``search`` lists the
     # ring's flat offsets in that turning order for searchsorted position s
     start = np.searchsorted(ring_offsets(radius)[2], pts.theta, side="right")
-    has = np.zeros(n, bool)
-    found = base.copy()
-    # in blocks of points, so the (points, ring) candidate arrays stay small (~256 KB)
-    for i in range(0, n, _PAIR_BLOCK):
-        b = slice(i, i + _PAIR_BLOCK)
-        cand = base[b, None] + search.take(start[b], axis=0)  # flat indices, search order
-        hit = mask.take(cand)
-        j = np.argmax(hit, axis=1)[:, None]
-        has[b] = np.take_along_axis(hit, j, axis=1)[:, 0] > 0
-        found[b] = np.where(has[b], np.take_along_axis(cand, j, axis=1)[:, 0], base[b])
-    flat = (found // wp - pad) * w + (found % wp - pad)
-    gj = (np.ravel(gx).take(flat).astype(np.float64)
-          + 1j * np.ravel(gy).take(flat).astype(np.float64))
+    cand = base[:, None] + search[start]  # (N, k) flat indices, in search order
+    hit = mask[cand]
+    j = np.argmax(hit, axis=1)
+    rows = np.arange(n)
+    has = hit[rows, j] > 0
+    found = np.where(has, cand[rows, j], base)
+    py = found // wp - pad
+    px = found % wp - pad
+    gj = gx[py, px].astype(np.float64) + 1j * gy[py, px].astype(np.float64)
     gi = pts.gx + 1j * pts.gy
     beta = np.angle(gj * np.conj(gi))
     return has, beta
@@ -156,8 +148,8 @@ class BinnedTable:
     def expand_slots(self, bins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(query index, slot) for every entry in each queried bin; slot indexes ``order``
         (and any per-entry array laid out like it, see :meth:`by_slot`); shapes (M,)."""
-        lo = self.start.take(bins)
-        cnt = self.start.take(bins + 1) - lo
+        lo = self.start[bins]
+        cnt = self.start[bins + 1] - lo
         total = int(cnt.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -174,51 +166,3 @@ class BinnedTable:
     def sizes(self, bins: np.ndarray) -> np.ndarray:
         """Number of entries in each queried bin."""
         return self.start[bins + 1] - self.start[bins]
-
-
-@dataclass(frozen=True)
-class SortedBins:
-    """A :class:`BinnedTable`'s entries sorted by a value within each bin, so a query can
-    take only the entries of its bin whose value is near its own (the A-table's distance
-    test) instead of all of them. ``key`` (M,): the value of each entry in sorted order;
-    ``slot`` (M,): its slot in the table's layout; ``start`` as the table's."""
-
-    start: np.ndarray
-    key: np.ndarray
-    slot: np.ndarray
-
-    @classmethod
-    def build(cls, table: BinnedTable, values_by_slot: np.ndarray) -> SortedBins:
-        """From ``table`` and per-slot ``values_by_slot`` (laid out as
-        :meth:`BinnedTable.by_slot`)."""
-        bin_of_slot = np.repeat(np.arange(table.n_bins), np.diff(table.start))
-        perm = np.lexsort((values_by_slot, bin_of_slot))
-        return cls(start=table.start, key=np.ascontiguousarray(values_by_slot[perm]),
-                   slot=perm.astype(np.int64))
-
-    def expand_near(
-        self, bins: np.ndarray, centre: np.ndarray, tol: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(query index, slot) for every entry of each query's bin ``bins`` (Q,) whose
-        value is within ``tol`` of the query's ``centre`` (Q,): the pairs of
-        :meth:`BinnedTable.expand_slots` that pass ``|value - centre| <= tol`` (in
-        another order)."""
-        if len(self.key) == 0 or len(bins) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        # one searchsorted over all bins: bin b's keys offset by b * span stay in order
-        span = 2.0 * float(np.abs(self.key).max()) + 2.0 * tol + 1.0
-        n_bins = len(self.start) - 1
-        bin_of = np.repeat(np.arange(n_bins), np.diff(self.start))
-        glob = bin_of * span + self.key
-        base = bins * span + centre
-        margin = 1e-9 * (span * n_bins + 1.0)  # a superset; the exact test follows
-        lo = np.searchsorted(glob, base - tol - margin)
-        hi = np.searchsorted(glob, base + tol + margin, side="right")
-        cnt = hi - lo
-        total = int(cnt.sum())
-        if total == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        q = np.repeat(np.arange(len(bins)), cnt)
-        pos = np.arange(total) + np.repeat(lo - (np.cumsum(cnt) - cnt), cnt)
-        ok = np.abs(self.key.take(pos) - centre.take(q)) <= tol
-        return q[ok], self.slot.take(pos[ok])

@@ -16,10 +16,8 @@ With ``ignore_polarity`` a point also matches an edge of opposite gradient sign;
 is the larger of the same-polarity and the inverted-polarity fractions (one polarity for the
 whole instance, as the gradient-direction similarity's ``|sum cos|``).
 
-Vectorised: one 5-tap gradient map for the windows of all poses of a frame when they lie
-close together (:mod:`vision.gradient_map`), per pose one ``cv2.Canny`` of its window on
-that map, then one gather of the (2r+1)^2 pixels around every posed point (r = 1 for
-``max_distance`` 1).
+Vectorised: per pose one gradient + ``cv2.Canny`` of a window around the posed model, then
+one gather of the (2r+1)^2 pixels around every posed point (r = 1 for ``max_distance`` 1).
 """
 
 from __future__ import annotations
@@ -31,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vision import _inputs, edges, gradient_map
+from vision import _inputs, edges
 from vision import _similarity as sim
 
 #: image Canny thresholds, as fractions of the template's median level-0 edge strength
@@ -113,106 +111,66 @@ def coverage(
 ) -> np.ndarray:
     """Fraction (D,) of ``model``'s edge points matched at each of ``poses`` (D, 3) (x, y,
     deg; level-0 px) in the 2-D ``image`` (see the module docstring). Points whose
-    neighbourhood leaves the image count as unmatched; a non-finite pose scores 0.
-
-    The poses' windows share one gradient map when they lie close together (a wafer grid,
-    :func:`vision.gradient_map.shared_maps`); each pose then runs only its own Canny."""
+    neighbourhood leaves the image count as unmatched; a non-finite pose scores 0."""
     check_tolerances(max_distance, max_angle)
     p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     out = np.zeros(len(p))
     if len(model.rel) == 0:
         return out
     r = int(np.floor(max_distance + 0.5))  # |e - round(q)| <= r per axis for |e - q| <= d
-    finite = np.flatnonzero(np.isfinite(p).all(axis=1))
-    if len(finite) == 0:
-        return out
-    q = sim.posed_points(model.rel, p[finite])  # (F, N)
-    boxes = _windows(q, r, image.shape)
-    usable = (boxes[:, 2] - boxes[:, 0] >= 8) & (boxes[:, 3] - boxes[:, 1] >= 8)
-    rows = np.flatnonzero(usable)
-    cos_min = float(np.cos(np.deg2rad(max_angle)))
-    for gmap, mine in gradient_map.shared_maps(image, boxes[rows, :4]):
-        for j in rows[mine]:
-            out[finite[j]] = _matched_fraction(model, gmap, q[j], float(p[finite[j], 2]),
-                                               tuple(int(v) for v in boxes[j, :4]),
-                                               bool(boxes[j, 4]), ignore_polarity, r,
-                                               float(max_distance) ** 2, cos_min)
-        del gmap  # freed before the next one is built: one map in memory at a time
+    for k in np.flatnonzero(np.isfinite(p).all(axis=1)):
+        out[k] = _matched_fraction(model, image, p[k], ignore_polarity, r,
+                                   float(max_distance) ** 2,
+                                   float(np.cos(np.deg2rad(max_angle))))
     return out
 
 
-def _windows(q: np.ndarray, r: int, shape: tuple[int, ...]) -> np.ndarray:
-    """Windows (F, 5) x0, y0, x1, y1 (exclusive), clipped (0/1) of the posed points ``q``
-    (F, N) complex: every gathered pixel (``r`` px about each point) plus the 5-tap reach,
-    clipped to an image of ``shape`` (h, w)."""
-    h, w = shape
-    x0 = np.floor(q.real.min(axis=1)).astype(np.int64) - r - 3
-    y0 = np.floor(q.imag.min(axis=1)).astype(np.int64) - r - 3
-    x1 = np.ceil(q.real.max(axis=1)).astype(np.int64) + r + 4
-    y1 = np.ceil(q.imag.max(axis=1)).astype(np.int64) + r + 4
-    clipped = (x0 < 0) | (y0 < 0) | (x1 > w) | (y1 > h)
-    box = np.stack([np.maximum(x0, 0), np.maximum(y0, 0), np.minimum(x1, w),
-                    np.minimum(y1, h), clipped.astype(np.int64)], axis=1)
-    return box
-
-
 def _matched_fraction(
-    model: CoverageModel, gmap: gradient_map.GradientMap, q: np.ndarray, angle: float,
-    box: tuple[int, ...], clipped: bool, ignore_polarity: bool, r: int, d2_max: float,
-    cos_min: float,
+    model: CoverageModel, image: np.ndarray, pose: np.ndarray, ignore_polarity: bool,
+    r: int, d2_max: float, cos_min: float,
 ) -> float:
-    """:func:`coverage` of one finite pose: posed points ``q`` (N,) complex, rotation
-    ``angle`` (deg), window ``box`` (x0, y0, x1, y1, clipped to the image: ``clipped``) in
-    the shared map ``gmap``; ``r`` neighbourhood radius (px), ``d2_max`` squared distance
-    tolerance, ``cos_min`` cosine of the angle tolerance."""
-    x0, y0, x1, y1 = box[:4]
+    """:func:`coverage` of one finite pose; ``r`` neighbourhood radius (px), ``d2_max``
+    squared distance tolerance, ``cos_min`` cosine of the angle tolerance."""
+    q = sim.posed_points(model.rel, pose.reshape(1, 3))[0]
+    h, w = image.shape
+    # window: every gathered pixel plus the 5-tap reach, clipped to the image
+    x0 = int(np.floor(q.real.min())) - r - 3
+    y0 = int(np.floor(q.imag.min())) - r - 3
+    x1 = int(np.ceil(q.real.max())) + r + 4
+    y1 = int(np.ceil(q.imag.max())) + r + 4
+    clipped = x0 < 0 or y0 < 0 or x1 > w or y1 > h
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return 0.0
+    crop = np.ascontiguousarray(image[y0:y1, x0:x1], dtype=np.float32)
     cw, ch = x1 - x0, y1 - y0
-    rows, cols = gmap.window((x0, y0, x1, y1))
-    mag = gmap.mag[rows, cols]
+    gx, gy = edges.gradient(crop)
+    mag = edges.magnitude(gx, gy)
     qx, qy = q.real - x0, q.imag - y0
     cx, cy = np.rint(qx), np.rint(qy)
     centre = (cy * cw + cx).astype(np.int64)
-    # the same pixels in the map's (wider) rows: index = window index + row * (mw - cw) + at
-    mw = gmap.shape[1]
-    at = (y0 - gmap.y0) * mw + (x0 - gmap.x0)
     if clipped:  # points near the image rim: their neighbourhoods are left out below
         centre = np.clip(centre, 0, cw * ch - 1)
-        on_model = mag[(centre // cw), (centre % cw)]
-    else:
-        map_centre = centre + cy.astype(np.int64) * (mw - cw) + at
-        on_model = gmap.mag.reshape(-1).take(map_centre)
-    low, high = _thresholds(model, mag, on_model)
-    edge = gmap.canny((x0, y0, x1, y1), low, high).reshape(-1)
+    low, high = _thresholds(model, mag, mag.reshape(-1).take(centre))
+    edge = edges.canny(gx, gy, low, high)
+    # unit gradient on edge pixels, 0 elsewhere: a non-edge pixel never agrees in direction
+    inv = np.zeros(mag.shape, np.float32)
+    np.divide(np.float32(1.0), mag, out=inv, where=edge)
+    ux, uy = cv2.multiply(gx, inv).reshape(-1), cv2.multiply(gy, inv).reshape(-1)
     ox, oy, oflat = _offsets(r, cw)
     fx, fy = (qx - cx).astype(np.float32), (qy - cy).astype(np.float32)
     near = np.square(ox - fx) + np.square(oy - fy) <= d2_max  # (K, N)
+    idx = centre + oflat
     if clipped:
         ex, ey = cx + ox, cy + oy
         near &= (ex >= 2) & (ex < cw - 2) & (ey >= 2) & (ey < ch - 2)
-    # only the near pixels are looked at: (neighbour k, point i) pairs
+        idx = np.where(near, idx, 0)
+    m = model.unit * sim.rotor(pose[2])
+    cos = ux.take(idx) * np.float32(m.real) + uy.take(idx) * np.float32(m.imag)
     n = len(model.rel)
-    kk, pt = np.divmod(np.flatnonzero(near), n)  # (a 2-D nonzero costs more)
-    pix = centre.take(pt) + oflat.take(kk)
-    # a non-edge pixel never agrees in direction: only edge pixels count
-    on_edge = edge.take(pix) != 0
-    if clipped:
-        pix, pt = pix[on_edge], pt[on_edge]
-        midx = pix + (pix // cw) * (mw - cw) + at
-    else:
-        kk, pt = kk[on_edge], pt[on_edge]
-        midx = map_centre.take(pt) + _offsets(r, mw)[2].take(kk)
-    # unit gradient there (float32, as 1 / |g| times g), against the posed model's
-    inv = np.float32(1.0) / gmap.mag.reshape(-1).take(midx)
-    m = model.unit * sim.rotor(angle)
-    cos = ((gmap.gx.reshape(-1).take(midx) * inv) * m.real.astype(np.float32).take(pt)
-           + (gmap.gy.reshape(-1).take(midx) * inv) * m.imag.astype(np.float32).take(pt))
-    matched = np.zeros(n, bool)
-    matched[pt[cos >= cos_min]] = True
-    same = np.count_nonzero(matched)
+    same = np.count_nonzero((near & (cos >= cos_min)).any(axis=0))
     if ignore_polarity:
-        inverted = np.zeros(n, bool)
-        inverted[pt[cos <= -cos_min]] = True
-        same = max(same, np.count_nonzero(inverted))
+        same = max(same, np.count_nonzero((near & (cos <= -cos_min)).any(axis=0)))
     return same / n
 
 
