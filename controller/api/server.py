@@ -135,7 +135,8 @@ class ControlApi:
         b.mark_dirty()
 
     def show_calibration(self, calibration: Any) -> None:
-        """Show ``calibration`` (a new one saved while no job is loaded)."""
+        """Show ``calibration`` (a new one just saved; a loaded job shows it again when it is
+        rebuilt with it)."""
         self.backend.calibration = calibration
 
     # ---- lifecycle -----------------------------------------------------------------------

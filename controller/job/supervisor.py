@@ -461,10 +461,12 @@ class JobSupervisor:
             self._calibration.update(running=False, finished=time.time(), ok=ok,
                                      message=message)
             runner = self._runner
+            if ok and self.session.api is not None:
+                # shown at once: the reloaded job below shows it again, but only once rebuilt,
+                # and a client told "not running, ok" must already see the new file
+                self.session.api.show_calibration(cal)
             if ok and runner is not None and self._pending is None:
                 # the loaded job again, with the new calibration (going on from its journal)
                 self._pending = _Pending(runner.ctx.job, self._recipe, "calibration", True)
-            elif ok and self.session.api is not None:
-                self.session.api.show_calibration(cal)
             self._wake.notify_all()
 
