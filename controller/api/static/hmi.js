@@ -107,19 +107,22 @@ function drawDiagram() {
   svg.append(svgEl("text", { x: 20, y: 322, class: "small" },
     "Stop leads to Stopping and Abort to Aborting from every state where they are legal."));
 }
-function renderStatus(doc) {
-  status = doc;
+function showState(name) {  // the state pill and the diagram's current state, together
   const st = $("state");
-  st.textContent = doc.state;
-  st.className = "pill s-" + doc.state;
-  $("mode").textContent = doc.mode;
-  $("since").textContent = "in " + doc.state + " since " + fmt(doc.since, 1) + " s (controller clock)";
+  st.textContent = name;
+  st.className = "pill s-" + name;
   for (const g of document.querySelectorAll("#state-diagram g")) {
-    const on = g.dataset.state === doc.state;
+    const on = g.dataset.state === name;
     g.querySelector("rect").setAttribute("fill", on ? "#1f6feb" : "#252b34");
     g.querySelector("rect").setAttribute("stroke", on ? "#79c0ff" : "#444d58");
     g.classList.toggle("current", on);
   }
+}
+function renderStatus(doc) {
+  status = doc;
+  showState(doc.state);
+  $("mode").textContent = doc.mode;
+  $("since").textContent = "in " + doc.state + " since " + fmt(doc.since, 1) + " s (controller clock)";
   const allowed = new Set(doc.allowed_commands), legal = new Set(doc.legal_commands);
   const why = [];
   for (const b of document.querySelectorAll("#commands button")) {
@@ -217,9 +220,10 @@ async function streamEvents() {
 function onEvent(kind, doc) {
   if (kind === "status") renderStatus(doc.data);
   else if (kind === "state") {  // show the new state at once, then read the rest
-    const st = $("state");
-    st.textContent = doc.data.target;
-    st.className = "pill s-" + doc.data.target;
+    // kept in the last status too: a counters event before /status answers re-renders it,
+    // and must not bring the old state back
+    if (status) status.state = doc.data.target;
+    showState(doc.data.target);
     loadStatus();
     soon();
   }

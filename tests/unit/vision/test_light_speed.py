@@ -8,8 +8,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 import vision
 from benchmarks import vision_corpus as vc
@@ -94,15 +96,23 @@ def test_coarse_pose_of_an_occluded_die_is_within_a_pixel(
 
 
 def _cpu_per_die(model: vision.LIGHT, frames: list[tuple[np.ndarray, list[Any]]]) -> float:
-    """Median over frames of the least CPU time of three finds (ms), divided by the dies."""
+    """Median over frames of the least CPU time of three finds (ms), divided by the dies; one
+    OpenCV and one BLAS thread, so that CPU time is work (a pool's spinning workers count as
+    CPU too, more of it on a loaded machine)."""
     per = []
-    for img, truth in frames:
-        best = np.inf
-        for _ in range(3):
-            c0 = time.process_time()
-            model.find(img, max_matches=len(truth) + 1)
-            best = min(best, time.process_time() - c0)
-        per.append(1e3 * best / len(truth))
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1):
+            for img, truth in frames:
+                best = np.inf
+                for _ in range(3):
+                    c0 = time.process_time()
+                    model.find(img, max_matches=len(truth) + 1)
+                    best = min(best, time.process_time() - c0)
+                per.append(1e3 * best / len(truth))
+    finally:
+        cv2.setNumThreads(threads)
     return float(np.median(per))
 
 
