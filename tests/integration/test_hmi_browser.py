@@ -113,9 +113,18 @@ def test_hmi_holds_and_resumes_the_demo_from_the_page(tmp_path: Path) -> None:
         wait_for(lambda: demo.status()["state"] == "Complete" and job().get("status")
                  == "complete", 120, "the demo job complete", diagnose=demo.diagnosis)
         show(driver, "job")
-        start = driver.find_element(By.CSS_SELECTOR, 'button[data-start="after-demo-4.toml"]')
-        wait_for(start.is_enabled, 10, "Start of the recipe enabled in Complete")
-        start.click()
+
+        def click_start() -> bool:
+            # found again on each try: the recipe table is redrawn as the job's events arrive,
+            # and a button found before a redraw is stale (the click then never happened)
+            start = driver.find_element(By.CSS_SELECTOR,
+                                        'button[data-start="after-demo-4.toml"]')
+            if not start.is_enabled():
+                return False
+            start.click()
+            return True
+
+        wait_for(click_start, 10, "Start of the recipe clicked, enabled in Complete")
         wait_for(lambda: "start after-demo-4.toml accepted" in
                  driver.find_element(By.ID, "message").text, 20, "the page's answer to Start")
         wait_for(lambda: job().get("job_id") == "after-demo-4"
