@@ -152,7 +152,7 @@ class StationAccess:
     def _on_transition(self, t: Transition) -> None:
         self._publish(StationEvent("state", {
             "source": t.source.value, "target": t.target.value, "cause": str(t.cause),
-            "mode": t.mode.value, "reason": t.reason}))
+            "mode": t.mode.value, "reason": t.reason, "since": t.time}))
 
     def _on_journal(self, kind: str, row: Any) -> None:
         data = row.to_dict() if hasattr(row, "to_dict") else dataclasses.asdict(row)

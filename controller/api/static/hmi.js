@@ -118,7 +118,11 @@ function showState(name) {  // the state pill and the diagram's current state, t
     g.classList.toggle("current", on);
   }
 }
+let lastSince = -Infinity;  // the newest state's since (controller clock) seen
 function renderStatus(doc) {
+  // an answer from an older state arriving late (after a state event) is not shown
+  if (doc.since < lastSince) return;
+  lastSince = doc.since;
   status = doc;
   showState(doc.state);
   $("mode").textContent = doc.mode;
@@ -222,7 +226,8 @@ function onEvent(kind, doc) {
   else if (kind === "state") {  // show the new state at once, then read the rest
     // kept in the last status too: a counters event before /status answers re-renders it,
     // and must not bring the old state back
-    if (status) status.state = doc.data.target;
+    if (typeof doc.data.since === "number") lastSince = Math.max(lastSince, doc.data.since);
+    if (status) { status.state = doc.data.target; status.since = lastSince; }
     showState(doc.data.target);
     loadStatus();
     soon();

@@ -296,6 +296,8 @@ def test_event_stream_sends_status_then_transitions(api: ControlApi,
                     break
     assert kinds == ["status", "state"]
     assert seen[0]["data"]["state"] == "Stopped"
+    since = seen[1]["data"].pop("since")  # the target state's since: a status doc older
+    assert since >= seen[0]["data"]["since"]  # than it is stale (the HMI drops it)
     assert seen[1]["data"] == {"source": "Stopped", "target": "Resetting", "cause": "Reset",
                                "mode": "Produce", "reason": "test"}
 
