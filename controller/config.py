@@ -31,6 +31,9 @@ Sections (all optional except ``[station]``; defaults shown)::
     vacuum_sealed_kpa = 40.0          # nozzle vacuum above this: a die is on the nozzle
     vacuum_timeout_s = 1.0            # how long pick waits for the vacuum to seal
     blow_off_s = 0.05                 # blow-off pulse after release
+    place_touchdown_mm = 0.2          # soft landing: the last 0.2 mm of Z's descent at place
+    place_touchdown_speed = 10.0      #   at 10 mm/s at most (the place slip grows with the
+                                      #   landing speed); 0 mm = one move at Z's limits
     place_tolerance_mm = 0.020        # post-place offset beyond this: place_verify fault
     place_tolerance_deg = 0.2
     camera_retries = 2                # grabs again after a lost or black frame
@@ -349,6 +352,8 @@ class CycleConfig(ConfigModel):
     vacuum_sealed_kpa: Annotated[float, Field(gt=0, le=200)] = 40.0
     vacuum_timeout_s: Annotated[float, Field(gt=0, le=60)] = 1.0
     blow_off_s: Annotated[float, Field(ge=0, le=5)] = 0.05
+    place_touchdown_mm: Annotated[float, Field(ge=0, le=5)] = 0.2
+    place_touchdown_speed: Annotated[float, Field(gt=0, le=1000)] = 10.0
     place_tolerance_mm: Annotated[float, Field(gt=0, le=5)] = 0.020
     place_tolerance_deg: Annotated[float, Field(gt=0, le=45)] = 0.2
     camera_retries: Annotated[int, Field(ge=0, le=10)] = 2

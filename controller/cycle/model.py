@@ -145,6 +145,10 @@ class CycleSettings:
     vacuum_sealed_kpa: float = 40.0  # a die on the nozzle reads ~60, an open nozzle ~15
     vacuum_timeout: float = 1.0
     blow_s: float = 0.005
+    #: soft landing at place: the last ``touchdown_mm`` of Z's descent at ``touchdown_speed``
+    #: mm/s at most (0 mm: one move at Z's profile limits)
+    touchdown_mm: float = 0.0
+    touchdown_speed: float = 10.0
     poll_s: float = 0.001
     camera_retries: int = 2
     grab_timeout: float = 2.0

@@ -36,6 +36,10 @@ limits) that minimise profile time plus the predicted ringing into its window
 ``limit:<label>`` the time the drives' own trapezoids at the limits would have taken.
 :attr:`Motion.shaping` False commands the drives' own trapezoids.
 
+Soft landing: :meth:`Motion.touch_down` moves an axis fast to a height short of its target and
+the rest at a capped speed (``speeds`` of :meth:`Motion.start`: a per-move velocity cap, booked
+as the limit of that leg).
+
 Still moves (:mod:`controller.cycle.ringing`): a move that ends in an exposure (``still=True``)
 is shaped into, and waited out until, the axes' *still windows* (:attr:`Motion.still_windows`,
 smaller than the in-position window): after the drives report in position the wait goes on
@@ -188,21 +192,32 @@ class Motion:
         return raw if self.backlash is None else self.backlash.load_position(name, raw)
 
     def _plan(self, moves: Mapping[str, float], start: Mapping[str, float], label: str,
-              still: bool) -> tuple[dict[Any, tuple[float, float]], float]:
-        """Per-axis (velocity, accel) of the shaped axes and the move's profile time (the
-        slowest axis, machine s); books the unshaped limit time under ``limit:<label>``.
-        A ``still`` move is shaped into the still window of the axes that have one."""
+              still: bool, speeds: Mapping[str, float] | None = None
+              ) -> tuple[dict[Any, tuple[float, float]], float]:
+        """Per-axis (velocity, accel) of the shaped or speed-capped axes and the move's profile
+        time (the slowest axis, machine s); books the unshaped limit time under
+        ``limit:<label>``. A ``still`` move is shaped into the still window of the axes that
+        have one; ``speeds`` caps an axis's velocity for this move (the cap is a limit too)."""
         rates: dict[Any, tuple[float, float]] = {}
         longest = fastest = 0.0
         for name, target in moves.items():
             profile = self.profiles.get(name)
+            cap = (speeds or {}).get(name)
             if profile is None:
+                if cap is not None:
+                    raise ValueError(f"{label}: axis {name} has no profile to cap at {cap:g}")
                 continue
+            if cap is not None:
+                if not cap > 0.0:
+                    raise ValueError(f"{label}: speed cap of {name} must be > 0, got {cap:g}")
+                profile = AxisProfile(min(profile.velocity, cap), profile.accel)
             distance = target - start[name]
             fastest = max(fastest, profile.move_time(distance))
             mode = self.modes.get(name) if self.shaping else None
             if mode is None:
                 longest = max(longest, profile.move_time(distance))
+                if cap is not None:
+                    rates[self.axes[name]] = (profile.velocity, profile.accel)
                 continue
             window = self.windows.get(name, 0.001)
             if still and name in self.still_windows:
@@ -229,9 +244,11 @@ class Motion:
             v, a = rates.get(self.axes[name], (profile.velocity, profile.accel))
             history.add_move(now, target - start[name], v, a)
 
-    def start(self, targets: Mapping[str, float], label: str, still: bool = False) -> None:
+    def start(self, targets: Mapping[str, float], label: str, still: bool = False,
+              speeds: Mapping[str, float] | None = None) -> None:
         """Start moving every named axis to its target together (returns once accepted);
-        ``still``: the move ends in an exposure (see the module docstring).
+        ``still``: the move ends in an exposure (see the module docstring); ``speeds``: a
+        velocity cap per axis for this move (units/s), e.g. a soft landing.
 
         Raises CycleInterrupted, sending nothing, while :attr:`cancel` is set."""
         if self.cancel.is_set():
@@ -254,7 +271,7 @@ class Motion:
                     raise CycleInterrupted(label)
                 here = {n: first[n] for n in first} | {n: here[n] for n in moves
                                                        if n not in first}
-        rates, profile_time = self._plan(moves, here, label, still)
+        rates, profile_time = self._plan(moves, here, label, still, speeds)
         self._moving, self._label, self._still = list(moves), label, still
         self._command(moves, here, rates)
         self.ledger.book(label, profile_time)
@@ -322,6 +339,27 @@ class Motion:
              still: bool = False) -> None:
         """Start a move and wait for it (``still``: see :meth:`start`)."""
         self.start(targets, label, still)
+        self.wait(timeout)
+
+    def touch_down(self, name: str, target: float, height: float, speed: float, label: str,
+                   timeout: float) -> None:
+        """Move axis ``name`` to ``target`` with the last ``height`` (units) at ``speed``
+        (units/s) at most: a soft landing (a die's place slip grows with the speed it lands
+        at). The fast leg to ``height`` short of the target is not waited out: the slow leg
+        starts when the fast leg's profile ends, as the one-sided approach's final leg does.
+        ``height`` 0: one move at the profile's limits. Waits ``timeout`` s for the end."""
+        if height <= 0.0:
+            self.move({name: target}, label, timeout)
+            return
+        if name not in self.profiles or not speed > 0.0:
+            raise ValueError(f"{label}: a soft landing of {name} needs an axis profile and a "
+                             f"speed > 0 (got {speed:g}); nothing was sent")
+        here = self.axes[name].position
+        if abs(here - target) > height:
+            self.start({name: target + math.copysign(height, here - target)}, label)
+            if self.pause(min(self._profile / self.time_scale, self.approach_timeout)):
+                raise CycleInterrupted(label)
+        self.start({name: target}, label, speeds={name: speed})
         self.wait(timeout)
 
     def halt(self) -> list[str]:

@@ -15,8 +15,8 @@ measure_on_nozzle   optional: die over the up-looking camera, its outline measur
 move_to_site        top camera over the site (theta pre-turned), check the die is still held
 locate_site         grab, ``locate_cross`` -> site pose
 move_to_place       tip over the corrected pose: X, Y, theta together; check vacuum
-place               descend, vacuum off (release), blow off, rise; a die still held after
-                    the rise is ``die_on_nozzle``
+place               descend (the last ``touchdown_mm`` slowly), vacuum off (release), blow
+                    off, rise; a die still held after the rise is ``die_on_nozzle``
 verify              (``verify_place``) top camera over the placed die, grab; the locate runs
                     while the next move is under way (deferred): no die found, or a post-place
                     offset beyond the tolerance, is ``place_verify``
@@ -383,7 +383,9 @@ class Place(Step):
 
     def run(self, cx: CycleContext, unit: UnitState, deadline: Deadline) -> UnitResult | None:
         s = cx.settings
-        cx.motion.move({"z": s.z_place}, self.name, deadline.remaining())
+        # a soft landing: the die's slip on the site grows with the speed it lands at
+        cx.motion.touch_down("z", s.z_place, s.touchdown_mm, s.touchdown_speed, self.name,
+                             deadline.remaining())
         # the die lands where the gantry is: the ringing of the move over the site (decaying
         # while Z went down) must be inside the still window first
         cx.motion.wait_still(("x", "y", "theta"), self.name, deadline.remaining())

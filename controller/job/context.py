@@ -89,6 +89,8 @@ def cycle_settings(config: StationConfig, job: Job, time_scale: float) -> CycleS
         vacuum_sealed_kpa=cyc.vacuum_sealed_kpa,
         vacuum_timeout=cyc.vacuum_timeout_s,
         blow_s=cyc.blow_off_s / time_scale,
+        touchdown_mm=cyc.place_touchdown_mm,
+        touchdown_speed=cyc.place_touchdown_speed,
         poll_s=0.002 / time_scale,
         camera_retries=cyc.camera_retries,
         grab_timeout=cyc.grab_timeout_s,

@@ -93,6 +93,11 @@ def test_a_realistic_job_shows_each_compensation_acting(tmp_path: Path) -> None:
     assert len(errors) == 8
     assert max(e[1] for e in errors) <= 10.0, errors
     assert max(e[2] for e in errors) <= 0.1, errors
+    # soft landing: every die came down its last 0.2 mm at 10 mm/s (the truth's place draws
+    # keep the peak speed of the last Z move; the whole descent peaks at 100 mm/s)
+    draws = truth["imperfections"]["place"]["draws"]
+    speeds = [draws[u["die_id"]]["z_speed"] for u in placed]
+    assert max(speeds) <= 10.0 + 1e-6, speeds
     # the wafer's coarse offset (the magazine put it ~0.4 mm off) was found at the teach die
     mapped = journal_rows(config.journal_path, "SELECT data FROM events WHERE "
                           "kind='wafer_mapped'")
