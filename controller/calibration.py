@@ -43,6 +43,12 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    estimate; their mean is reported. Because every position is measured and commanded in the
    axis frame, a linear skew cancels out of camera -> nozzle moves and needs no correction term.
 
+Every XY move of the routine ends only once the x and y readings have stayed within
+``still_um`` for ``still_hold_s`` (:func:`controller.vibration.wait_until_still`): the drives
+report in position inside their window while the frame still rings, and a grid exposed then
+turns the ringing into a rotation (on realistic at time scale 1, without the wait, the camera
+rotations came out 0.008-0.023 deg off the truth, against 0.0004 deg with the sim's ringing off).
+
 Safety: z goes to the travel height first and every XY move checks z is at or above the safe
 height. A mark that cannot be found aborts the routine (:class:`CalibrationAbortedError`, naming the
 step and grid point) and nothing moves after it.
@@ -70,7 +76,12 @@ from controller.calibration_model import (
     utc_now_iso,
 )
 from controller.geometry import NominalGeometry
-from controller.vibration import VibrationMeasurementError, measure_mode
+from controller.vibration import (
+    StillnessTimeoutError,
+    VibrationMeasurementError,
+    measure_mode,
+    wait_until_still,
+)
 from drivers.axis import move_together, wait_all
 from vision.calibration import PixelToStage, fit_circle, fit_pixel_to_stage
 from vision.disc import locate_disc
@@ -117,6 +128,12 @@ class CalibrationPlan:
     vibration_travel_mm: float = 10.0  # length of the ring-down move of x and y
     vibration_travel_deg: float = 30.0  # and of theta
     vibration_record_s: float = 0.4  # machine s of ringing recorded after the profile's end
+    #: after each XY move the x and y readings must stay within this band (um, peak to peak)
+    #: for ``still_hold_s`` machine s before a frame is grabbed (0: the drives' in-position
+    #: only). The frame rings on inside the drives' window: on realistic's 40 Hz, zeta 0.05
+    #: frame, camera rotations calibrated without it came out 0.008-0.023 deg off
+    still_um: float = 0.2
+    still_hold_s: float = 0.04
 
     def check(self) -> None:
         """Raise CalibrationError naming the field that is out of range."""
@@ -152,6 +169,11 @@ class CalibrationPlan:
         unknown = sorted(set(self.vibration_axes) - {"x", "y", "theta"})
         if unknown:
             raise CalibrationError(f"plan.vibration_axes: {unknown[0]!r} is not x, y or theta")
+        if not 0.0 <= self.still_um <= 50.0:
+            raise CalibrationError(f"plan.still_um must be in 0..50, got {self.still_um}")
+        if not 0.005 <= self.still_hold_s <= 1.0:
+            raise CalibrationError(f"plan.still_hold_s must be in 0.005..1, got "
+                                   f"{self.still_hold_s}")
         if self.radial_terms not in (0, 1, 2):
             raise CalibrationError(f"plan.radial_terms must be 0, 1 or 2, got {self.radial_terms}")
 
@@ -242,6 +264,12 @@ class _Routine:
         ax, ay = self.axis("x"), self.axis("y")
         move_together({ax: float(x), ay: float(y)}, velocity=self.plan.xy_velocity)
         wait_all([ax, ay], self.plan.move_timeout_s)
+        if self.plan.still_um > 0.0:
+            try:
+                wait_until_still([ax, ay], self.plan.still_um / 1000.0, self.plan.still_hold_s,
+                                 self.time_scale, self.plan.move_timeout_s)
+            except StillnessTimeoutError as exc:
+                raise CalibrationError(f"{what}: {exc}") from exc
 
     def move_theta(self, theta: float) -> None:
         t = self.axis("theta")

@@ -8,6 +8,10 @@ started from the zero crossings), which gives the natural frequency, the damping
 with the move's acceleration steps (:func:`controller.cycle.shaping.residual_amplitude`), the
 ringing gain. The move is made once each way (out and back) and the better-resolved fit kept.
 
+:func:`wait_until_still` is the model-free wait of a measurement that needs the stage at rest
+(the calibration's grids): the feedback positions are read until each axis has stayed inside a
+band for a hold time longer than a period of its mode.
+
 A ring-down needs several position samples per period: at a simulator time scale K the link's
 latency is K times longer in machine time, so the measurement refuses (a
 :class:`VibrationMeasurementError` naming the sampling) when there are fewer than
@@ -175,3 +179,50 @@ def measure_mode(axis: Any, distance: float, velocity: float, accel: float,
         raise VibrationMeasurementError(f"axis {axis.name}: {'; '.join(dict.fromkeys(errors))}")
     fit, mode = max(fits, key=lambda pair: pair[0].amplitude)
     return mode, fit
+
+
+class StillnessTimeoutError(VibrationMeasurementError):
+    """The axes did not come to rest within the band in time; the message names the axis."""
+
+
+def wait_until_still(axes: list[Any], band: float, hold_s: float, time_scale: float,
+                     timeout_s: float, clock: Callable[[], float] = time.monotonic,
+                     min_samples: int = 3) -> float:
+    """Read the feedback position of every axis until each has stayed within ``band`` (units,
+    peak to peak) for ``hold_s`` machine s over at least ``min_samples`` readings; returns the
+    machine s waited. :class:`StillnessTimeoutError` after ``timeout_s`` wall s.
+
+    The drives report in position once inside their window; the frame rings on inside it
+    (a frame exposed then is off by up to the window). Polling is as fast as the link answers:
+    at a simulator time scale K the readings are K times sparser in machine time, and the wait
+    is correspondingly coarse (the software's own latency then lets the ringing decay)."""
+    readers = []
+    for axis in axes:
+        read = getattr(axis, "sample_position", None)  # a fresh reading, not a cached one
+        readers.append(read if callable(read) else (lambda a=axis: float(a.position)))
+    t0 = clock()
+    history: list[list[tuple[float, float]]] = [[] for _ in axes]
+    while True:
+        for reader, seen in zip(readers, history, strict=True):
+            value = float(reader())
+            seen.append((clock(), value))
+        now = clock()
+        settled = True
+        for seen in history:
+            # drop readings older than the hold, keeping one at or before its start and at
+            # least min_samples
+            while len(seen) > min_samples and (now - seen[1][0]) * time_scale >= hold_s:
+                seen.pop(0)
+            values = [v for _, v in seen]
+            if ((now - seen[0][0]) * time_scale < hold_s or len(seen) < min_samples
+                    or max(values) - min(values) > band):
+                settled = False
+        if settled:
+            return (clock() - t0) * time_scale
+        if clock() - t0 > timeout_s:
+            worst = max(range(len(axes)), key=lambda i: max(v for _, v in history[i])
+                        - min(v for _, v in history[i]))
+            values = [v for _, v in history[worst]]
+            raise StillnessTimeoutError(
+                f"axis {axes[worst].name} did not come to rest within {band:g} for {hold_s:g} s "
+                f"in {timeout_s:g} s (last spread {max(values) - min(values):.6g})")

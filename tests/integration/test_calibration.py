@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 from benchmarks.calibration_truth import calibration_errors, misses
-from controller.calibration import CalibrationAbortedError, find_cross, main, run_calibration
+from controller.calibration import (
+    CalibrationAbortedError,
+    CalibrationPlan,
+    find_cross,
+    main,
+    run_calibration,
+)
 from controller.calibration_model import load_calibration
 from controller.config import default_station_path
 from controller.demo.ready import sim_drivers
@@ -80,3 +86,40 @@ def test_lost_fiducial_aborts_and_nothing_moves_after(tmp_path: Path) -> None:
         reported = axes[name]["position"] if isinstance(axes[name], dict) else axes[name]
         assert reported == pytest.approx(where[name], abs=1e-3)
     assert where["z"] >= -1.0
+
+
+def _realistic_rotation_errors(tmp_path: Path, still_um: float) -> tuple[float, float]:
+    """Top and bottom camera rotation errors (deg) of a calibration on the realistic sim at
+    time scale 2 (its frame rings 40 / 35 Hz at zeta 0.05 inside the drives' 1 um window)."""
+    from controller.demo.ready import sim_time_scale
+    from tests.integration.job_support import station_config
+
+    with SimProcess("--profile", "realistic", "--seed", "4", "--time-scale", "2",
+                    truth=True, start_timeout=60.0) as sim:
+        config = station_config(tmp_path, sim.ready)
+        assert config.drivers is not None
+        station = Station.connect(config.drivers)
+        try:
+            for name in ("z", "theta", "x", "y"):
+                station.axes[name].enable()
+                station.axes[name].home()
+            plan = CalibrationPlan(still_um=still_um, vibration_axes=())
+            cal = run_calibration(station, config.geometry, lambda line: None, plan=plan,
+                                  station_id=config.station_id,
+                                  time_scale=sim_time_scale(sim.ready))
+        finally:
+            station.close()
+        truth = sim.truth()["imperfections"]
+    return (cal.top.rotation_deg - truth["top_camera"]["rotation_deg"],
+            cal.bottom.rotation_deg - truth["bottom_camera"]["rotation_deg"])
+
+
+def test_the_grids_wait_for_the_ringing_frame_so_the_camera_rotations_hold(
+        tmp_path: Path) -> None:
+    # every grid point is grabbed once x and y have stayed within 0.2 um for 40 ms; exposed at
+    # the drives' in-position instead, the ringing turned into 0.008-0.026 deg of rotation
+    # (which the two cameras add at place: the first die of a job landed up to 0.047 deg off)
+    top, bottom = _realistic_rotation_errors(tmp_path, CalibrationPlan().still_um)
+    print(f"rotation errors: top {top:+.4f} deg, bottom {bottom:+.4f} deg")
+    # (without the wait, at this time scale: 0.0068 / 0.0032 and 0.0098 / 0.0157 deg)
+    assert abs(top) <= 0.004 and abs(bottom) <= 0.004, (top, bottom)
