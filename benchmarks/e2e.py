@@ -62,7 +62,10 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   :mod:`controller.cycle.shaping`; the structural modes are measured by the calibration only
   where the link samples fast enough: at time scale 1, at 10 only on a quiet machine) and
   ``backlash compensate`` (x and y add the measured play instead of a one-sided approach leg;
-  theta stays one-sided, its play needs ``chipcell calibrate --theta-die``).
+  theta stays one-sided, its play needs ``chipcell calibrate --theta-die``). Two rows change
+  other than [compensation] keys: ``soft landing off`` (``[cycle] place_touchdown_mm = 0``: Z
+  lands at its full speed) and ``calibration still off`` (the calibration grabs at the
+  drives' in-position, ``CalibrationPlan.still_um = 0``).
 
 The long run (``--long``): 500 units over 4 wafers at time scale 10 with a line pattern: after
 every 50 placed units the station waits ``--idle-s`` machine seconds (default 900) for
@@ -330,7 +333,8 @@ def job_for(units: int, rows: int, cols: int, wafers: int, job_id: str) -> Any:
     return parse_job(data, default_job_path().parent)
 
 
-#: ablation rows: [compensation] keys changed from the defaults
+#: ablation rows: [compensation] keys changed from the defaults ("cycle.<key>": a [cycle]
+#: key; "calibration.<field>": a field of the calibration's CalibrationPlan)
 ABLATIONS: dict[str, dict[str, Any]] = {
     "all on": {},
     "backlash off": {"backlash": {"x": "off", "y": "off", "theta": "off"}},
@@ -342,6 +346,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "still window off": {"still_window_um": 0.0, "still_window_deg": 0.0},
     "backlash compensate": {"backlash": {"x": "compensate", "y": "compensate",
                                          "theta": "one_sided"}},
+    "soft landing off": {"cycle.place_touchdown_mm": 0.0},
+    "calibration still off": {"calibration.still_um": 0.0},
 }
 
 
@@ -359,7 +365,7 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
     fault Holds a :class:`FaultAcknowledger` Unholds; ``faults``: ``[faults]`` entries laid
     over station.toml's; ``sim_extra``: sim TOML appended to the benchmark's own, e.g. one
     error model switched off); the per-unit data and the report."""
-    from controller.calibration import run_calibration
+    from controller.calibration import CalibrationPlan, run_calibration
     from controller.calibration_model import save_calibration
     from controller.config import load_default_station_config
     from controller.demo.ready import sim_drivers
@@ -384,8 +390,13 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                     "--time-scale", str(time_scale), truth=True, start_timeout=60.0) as sim:
         cfg = load_default_station_config(run_dir)
         drivers = sim_drivers(sim.ready)
+        changes = dict(compensation or {})
+        cycle = {k.split(".", 1)[1]: changes.pop(k) for k in list(changes)
+                 if k.startswith("cycle.")}
+        plan = {k.split(".", 1)[1]: changes.pop(k) for k in list(changes)
+                if k.startswith("calibration.")}
         cfg = dataclasses.replace(cfg, drivers=drivers, compensation=cfg.compensation.model_copy(
-            update=dict(compensation or {})))
+            update=changes), cycle=cfg.cycle.model_copy(update=cycle))
         if faults:
             from controller.config import default_station_text
             from controller.fault_policy import FaultPolicy
@@ -406,7 +417,8 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                     notes.append(f"warm-up: {warmup_s:g} machine s before calibrating")
                     time.sleep(warmup_s / time_scale)
                 cal = run_calibration(station, cfg.geometry, notes.append,
-                                      station_id=cfg.station_id, time_scale=time_scale)
+                                      plan=CalibrationPlan(**plan), station_id=cfg.station_id,
+                                      time_scale=time_scale)
             finally:
                 station.close()
             save_calibration(cal, cfg.calibration.path)
