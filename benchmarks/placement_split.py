@@ -17,6 +17,15 @@ Reads one row of a ``benchmarks.e2e`` output (``DIR/<row>/truth.json`` and
 - ``total``: landed minus the site's true position;
 - ``verify − truth``: the verify step's measured offset minus the true one.
 
+And per placed unit in degrees (:func:`split_theta`; exact, from the journal, nothing rebuilt):
+
+- ``site``: the site's cross angle as located minus its true angle;
+- ``correction``: the feedback's θ correction the unit got (the commanded place angle minus
+  the located site angle plus the die's measured angle on the nozzle);
+- ``nozzle and theta``: the die's angle before release minus the commanded nozzle angle minus
+  its measured angle on the nozzle: the up-looking measurement's error and θ's positioning;
+- ``slip``, ``total``, ``verify − truth`` as for x and y.
+
 Usage: ``python -m benchmarks.placement_split DIR [--row realistic] [--alpha 0.2]``.
 """
 
@@ -79,6 +88,42 @@ def split(row_dir: Path, alpha: float) -> dict[str, np.ndarray]:
     return {p: np.array(v) for p, v in out.items()}
 
 
+THETA_PARTS = ("site", "correction", "nozzle and theta", "slip", "total", "verify − truth")
+
+
+def split_theta(row_dir: Path) -> dict[str, np.ndarray]:
+    """Per θ part, an (n,) array of the contributions (deg), one per placed unit."""
+    truth = json.loads((row_dir / "truth.json").read_text())
+    sites = {s["id"]: s for s in truth["sites"]}
+    slips = truth["imperfections"]["place"]["draws"]
+    with closing(sqlite3.connect(row_dir / "journal.sqlite")) as db:
+        rows = db.execute(
+            "SELECT u.unit_id, u.die_id, u.site_id, u.target_theta_deg, u.nozzle_dtheta_deg, "
+            "u.post_dtheta_deg, s.data FROM units u JOIN steps s ON s.unit_id = u.unit_id "
+            "WHERE u.result = 'placed' AND s.step = 'place' AND s.status = 'done' "
+            "ORDER BY u.unit_id, s.step_id").fetchall()
+    out: dict[str, list[float]] = {p: [] for p in THETA_PARTS}
+    seen: set[int] = set()
+    for unit_id, die, site_id, located, on_nozzle, verify, data in rows:
+        if unit_id in seen:  # a place retried: the last one that was done is not needed
+            continue
+        seen.add(unit_id)
+        commanded = json.loads(data)["place_target"][2]
+        site = sites[site_id]
+        landed = site["die_pose"]["angle"]
+        slip = slips[die]["dtheta"] if die in slips else 0.0
+        out["site"].append(located - site["angle"])
+        out["correction"].append(commanded - located + on_nozzle)
+        out["nozzle and theta"].append(landed - slip - commanded - on_nozzle)
+        out["slip"].append(slip)
+        out["total"].append(landed - site["angle"])
+        out["verify − truth"].append(math.nan if verify is None
+                                     else verify - (landed - site["angle"]))
+    if not out["total"]:
+        raise ValueError(f"{row_dir}: no placed unit with a place step in the journal")
+    return {p: np.array(v) for p, v in out.items()}
+
+
 def _moved(update: dict[str, list[float]]) -> np.ndarray:
     """How far a drift update moves every landing (um): the top shift's change minus the
     up-looking camera's."""
@@ -101,7 +146,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         parts = split(row_dir, args.alpha)
-    except (ValueError, KeyError) as exc:
+        theta = split_theta(row_dir)
+    except (ValueError, KeyError, sqlite3.Error) as exc:
         print(f"placement_split: {exc}", file=sys.stderr)
         return 2
     n = len(parts["total"])
@@ -111,6 +157,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, v in parts.items():
         print(f"| {name} | {v[:, 0].mean():+.2f} | {v[:, 0].std(ddof=1):.2f} | "
               f"{v[:, 1].mean():+.2f} | {v[:, 1].std(ddof=1):.2f} |")
+    print("\ntheta, mdeg (mean / sigma)")
+    print("| part | mean | sigma |")
+    print("|---|---|---|")
+    for name, a in theta.items():
+        a = a[np.isfinite(a)]
+        sd = a.std(ddof=1) * 1e3 if len(a) > 1 else math.nan
+        print(f"| {name} | {a.mean() * 1e3:+.1f} | {sd:.1f} |")
     return 0
 
 

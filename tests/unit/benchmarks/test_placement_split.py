@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.placement_split import main, split
+from benchmarks.placement_split import main, split, split_theta
 
 
 def _row(tmp_path: Path) -> Path:
@@ -75,3 +75,36 @@ def test_a_folder_without_a_run_is_refused(tmp_path: Path, capsys: pytest.Captur
                                            ) -> None:
     assert main([str(tmp_path)]) == 2
     assert "no truth.json" in capsys.readouterr().err
+
+
+def test_the_theta_parts_come_from_the_journal_as_commanded(tmp_path: Path) -> None:
+    row = tmp_path / "realistic"
+    row.mkdir()
+    # site S1 truly at 0.30 deg, located at 0.31; the die measured 0.50 deg on the nozzle; the
+    # feedback added -0.02: commanded = 0.31 - 0.02 - 0.50 = -0.21. It landed at 0.295 with a
+    # slip of +0.004 drawn, so before release it was at 0.291: 0.001 past commanded + measured
+    sites = [{"id": "S1", "x": 0.0, "y": 0.0, "angle": 0.30,
+              "die_pose": {"x": 0.0, "y": 0.0, "angle": 0.295}}]
+    draws = {"D1": {"dx": 0.0, "dy": 0.0, "dtheta": 0.004}}
+    (row / "truth.json").write_text(json.dumps(
+        {"sites": sites, "imperfections": {"place": {"draws": draws}}}))
+    with closing(sqlite3.connect(row / "journal.sqlite")) as db:
+        db.execute("CREATE TABLE units (unit_id INTEGER, die_id TEXT, site_id TEXT, "
+                   "target_theta_deg REAL, nozzle_dtheta_deg REAL, post_dtheta_deg REAL, "
+                   "result TEXT)")
+        db.execute("CREATE TABLE steps (step_id INTEGER, unit_id INTEGER, step TEXT, "
+                   "status TEXT, data TEXT)")
+        db.execute("INSERT INTO units VALUES (1, 'D1', 'S1', 0.31, 0.50, -0.012, 'placed')")
+        for step_id, status in ((1, "failed"), (2, "done")):  # a retried place
+            db.execute("INSERT INTO steps VALUES (?, 1, 'place', ?, ?)",
+                       (step_id, status, json.dumps({"place_target": [1.0, 2.0, -0.21]})))
+        db.commit()
+    parts = {k: float(v[0]) for k, v in split_theta(row).items()}
+    assert parts["site"] == pytest.approx(0.01)
+    assert parts["correction"] == pytest.approx(-0.02)
+    assert parts["nozzle and theta"] == pytest.approx(0.001)
+    assert parts["slip"] == pytest.approx(0.004)
+    assert parts["total"] == pytest.approx(-0.005)
+    assert parts["verify − truth"] == pytest.approx(-0.007)
+    assert sum(parts[k] for k in ("site", "correction", "nozzle and theta", "slip")) == \
+        pytest.approx(parts["total"])
