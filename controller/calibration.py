@@ -131,8 +131,10 @@ class CalibrationPlan:
     #: after each XY move the x and y readings must stay within this band (um, peak to peak)
     #: for ``still_hold_s`` machine s before a frame is grabbed (0: the drives' in-position
     #: only). The frame rings on inside the drives' window: on realistic's 40 Hz, zeta 0.05
-    #: frame, camera rotations calibrated without it came out 0.008-0.023 deg off
-    still_um: float = 0.2
+    #: frame, camera rotations calibrated without it came out 0.008-0.023 deg off. The band
+    #: must exceed the encoders' own dither (the simulator's resolve 0.1 um: readings one
+    #: count apart pass)
+    still_um: float = 0.1
     still_hold_s: float = 0.04
 
     def check(self) -> None:
@@ -703,6 +705,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--theta-steps", type=int, default=CalibrationPlan.theta_steps)
     p.add_argument("--theta-die", metavar="X,Y", help="machine position (mm) of a spare or "
                    "inked die the routine may pick to measure theta's backlash (it is put back)")
+    p.add_argument("--still-um", type=float, default=CalibrationPlan.still_um,
+                   help="each XY move ends once x and y have stayed within this band (um, "
+                        "peak to peak) for 40 ms; at least two counts of the encoders "
+                        "(0: the drives' in-position only)")
     p.add_argument("--no-home", action="store_true", help="axes are already homed")
     return p
 
@@ -744,7 +750,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         plan = CalibrationPlan(grid=args.grid, theta_steps=args.theta_steps,
-                               theta_die=_xy(args.theta_die) if args.theta_die else None)
+                               theta_die=_xy(args.theta_die) if args.theta_die else None,
+                               still_um=args.still_um)
         plan.check()
         config = load_station_config(args.config)
         drivers = config.drivers

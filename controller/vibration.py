@@ -214,8 +214,10 @@ def wait_until_still(axes: list[Any], band: float, hold_s: float, time_scale: fl
             while len(seen) > min_samples and (now - seen[1][0]) * time_scale >= hold_s:
                 seen.pop(0)
             values = [v for _, v in seen]
+            # readings a whole band apart pass: quantised counts differ by float rounding
+            slack = 1e-9 * max(1.0, abs(values[-1]))
             if ((now - seen[0][0]) * time_scale < hold_s or len(seen) < min_samples
-                    or max(values) - min(values) > band):
+                    or max(values) - min(values) > band + slack):
                 settled = False
         if settled:
             return (clock() - t0) * time_scale

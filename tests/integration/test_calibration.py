@@ -116,7 +116,7 @@ def _realistic_rotation_errors(tmp_path: Path, still_um: float) -> tuple[float, 
 
 def test_the_grids_wait_for_the_ringing_frame_so_the_camera_rotations_hold(
         tmp_path: Path) -> None:
-    # every grid point is grabbed once x and y have stayed within 0.2 um for 40 ms; exposed at
+    # every grid point is grabbed once x and y have stayed within 0.1 um for 40 ms; exposed at
     # the drives' in-position instead, the ringing turned into 0.008-0.026 deg of rotation
     # (which the two cameras add at place: the first die of a job landed up to 0.047 deg off)
     top, bottom = _realistic_rotation_errors(tmp_path, CalibrationPlan().still_um)

@@ -63,3 +63,21 @@ def test_an_axis_that_never_settles_times_out_naming_it() -> None:
     with pytest.raises(StillnessTimeoutError, match="axis y did not come to rest"):
         wait_until_still(axes, 0.0002, 0.04, 1.0, 0.5, clock)
     assert clock.t == pytest.approx(0.5, abs=0.01)
+
+
+class _CountingAxis:
+    """An encoder of 0.1 um counts dithering between two neighbouring counts."""
+
+    def __init__(self, clock: _Clock) -> None:
+        self.name, self.clock, self.n = "x", clock, 0
+
+    def sample_position(self) -> float:
+        self.clock.t += self.clock.step
+        self.n += 1
+        return 220.0091 + (0.0001 if self.n % 2 else 0.0)
+
+
+def test_readings_one_count_apart_pass_a_band_of_one_count() -> None:
+    clock = _Clock()
+    assert wait_until_still([_CountingAxis(clock)], 0.0001, 0.04, 1.0, 1.0,
+                            clock) == pytest.approx(0.04, abs=0.005)
