@@ -39,17 +39,22 @@ import sys
 from collections.abc import Sequence
 from contextlib import closing
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 PARTS = ("site", "correction", "before release", "slip", "total", "verify − truth")
 
 
+def _truth(row_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The truth file's sites by id and its place-slip draws by die id."""
+    truth = json.loads((row_dir / "truth.json").read_text())
+    return {s["id"]: s for s in truth["sites"]}, truth["imperfections"]["place"]["draws"]
+
+
 def split(row_dir: Path, alpha: float) -> dict[str, np.ndarray]:
     """Per part, an (n, 2) array of the x / y contributions (um), one row per placed unit."""
-    truth = json.loads((row_dir / "truth.json").read_text())
-    sites = {s["id"]: s for s in truth["sites"]}
-    slips = truth["imperfections"]["place"]["draws"]
+    sites, slips = _truth(row_dir)
     with closing(sqlite3.connect(row_dir / "journal.sqlite")) as db:
         rows = db.execute(
             "SELECT die_id, site_id, target_x_mm, target_y_mm, post_dx_mm, post_dy_mm, "
@@ -93,9 +98,7 @@ THETA_PARTS = ("site", "correction", "nozzle and theta", "slip", "total", "verif
 
 def split_theta(row_dir: Path) -> dict[str, np.ndarray]:
     """Per θ part, an (n,) array of the contributions (deg), one per placed unit."""
-    truth = json.loads((row_dir / "truth.json").read_text())
-    sites = {s["id"]: s for s in truth["sites"]}
-    slips = truth["imperfections"]["place"]["draws"]
+    sites, slips = _truth(row_dir)
     with closing(sqlite3.connect(row_dir / "journal.sqlite")) as db:
         rows = db.execute(
             "SELECT u.unit_id, u.die_id, u.site_id, u.target_theta_deg, u.nozzle_dtheta_deg, "

@@ -21,8 +21,8 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from controller.calibration import run_calibration
-from controller.calibration_model import save_calibration
+from controller.calibration import CalibrationPlan, run_calibration
+from controller.calibration_model import StationCalibration, save_calibration
 from controller.config import StationConfig, parse_station_config, read_toml
 from controller.demo.ready import sim_drivers, sim_mapping, sim_time_scale
 from controller.job.recipe import Job, parse_job
@@ -76,20 +76,26 @@ def job_data(dies: int, **changes: Any) -> dict[str, Any]:
     return data
 
 
-def calibrate_to(ready: Mapping[str, Any], path: Path) -> None:
-    """Home and calibrate the simulator of ``ready`` and save the calibration at ``path``."""
-    config = station_config(path.parent, ready)
+def calibrate(ready: Mapping[str, Any], folder: Path,
+              plan: CalibrationPlan | None = None) -> StationCalibration:
+    """Home and calibrate the simulator of ``ready`` (station.toml in ``folder``)."""
+    config = station_config(folder, ready)
     assert config.drivers is not None
     station = Station.connect(config.drivers)
     try:
         for name in ("z", "theta", "x", "y"):
             station.axes[name].enable()
             station.axes[name].home()
-        cal = run_calibration(station, config.geometry, lambda line: None,
-                              station_id=config.station_id, time_scale=sim_time_scale(ready))
+        return run_calibration(station, config.geometry, lambda line: None, plan=plan,
+                               station_id=config.station_id,
+                               time_scale=sim_time_scale(dict(ready)))
     finally:
         station.close()
-    save_calibration(cal, path)
+
+
+def calibrate_to(ready: Mapping[str, Any], path: Path) -> None:
+    """Home and calibrate the simulator of ``ready`` and save the calibration at ``path``."""
+    save_calibration(calibrate(ready, path.parent), path)
 
 
 def calibration_for(seed: int, folder: Path) -> Path:

@@ -91,24 +91,12 @@ def test_lost_fiducial_aborts_and_nothing_moves_after(tmp_path: Path) -> None:
 def _realistic_rotation_errors(tmp_path: Path, still_um: float) -> tuple[float, float]:
     """Top and bottom camera rotation errors (deg) of a calibration on the realistic sim at
     time scale 2 (its frame rings 40 / 35 Hz at zeta 0.05 inside the drives' 1 um window)."""
-    from controller.demo.ready import sim_time_scale
-    from tests.integration.job_support import station_config
+    from tests.integration.job_support import calibrate
 
     with SimProcess("--profile", "realistic", "--seed", "4", "--time-scale", "2",
                     truth=True, start_timeout=60.0) as sim:
-        config = station_config(tmp_path, sim.ready)
-        assert config.drivers is not None
-        station = Station.connect(config.drivers)
-        try:
-            for name in ("z", "theta", "x", "y"):
-                station.axes[name].enable()
-                station.axes[name].home()
-            plan = CalibrationPlan(still_um=still_um, vibration_axes=())
-            cal = run_calibration(station, config.geometry, lambda line: None, plan=plan,
-                                  station_id=config.station_id,
-                                  time_scale=sim_time_scale(sim.ready))
-        finally:
-            station.close()
+        cal = calibrate(sim.ready, tmp_path, CalibrationPlan(still_um=still_um,
+                                                             vibration_axes=()))
         truth = sim.truth()["imperfections"]
     return (cal.top.rotation_deg - truth["top_camera"]["rotation_deg"],
             cal.bottom.rotation_deg - truth["bottom_camera"]["rotation_deg"])

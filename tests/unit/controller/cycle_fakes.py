@@ -174,6 +174,27 @@ class FakeAxis:
         return self.world.pos[self.name]
 
 
+class PlainAxis:
+    """An axis alone, outside any world: it is where it was last told to go, at once."""
+
+    def __init__(self, name: str, position: float = 0.0) -> None:
+        self.name, self._position = name, position
+
+    def move_to(self, position: float, velocity: float | None = None,
+                accel: float | None = None) -> None:
+        self._position = position
+
+    def wait_in_position(self, timeout: float, cancel: threading.Event | None = None) -> None:
+        pass
+
+    def quick_stop(self) -> None:
+        pass
+
+    @property
+    def position(self) -> float:
+        return self._position
+
+
 def move_together(targets: Mapping[Any, float], rates: Any = None) -> None:
     for axis, target in targets.items():
         axis.move_to(target)

@@ -2,36 +2,17 @@
 
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import pytest
 
 from controller.cycle.backlash import AxisBacklash, BacklashPlan
 from controller.cycle.motion import AxisProfile, Motion, profile_seconds
-
-
-class _Axis:
-    def __init__(self, name: str, position: float = 0.0) -> None:
-        self.name, self._position = name, position
-
-    def move_to(self, position: float, velocity: float | None = None,
-                accel: float | None = None) -> None:
-        self._position = position
-
-    def wait_in_position(self, timeout: float, cancel: threading.Event | None = None) -> None:
-        pass
-
-    def quick_stop(self) -> None:
-        pass
-
-    @property
-    def position(self) -> float:
-        return self._position
+from tests.unit.controller.cycle_fakes import PlainAxis
 
 
 def _motion(**kw: Any) -> Motion:
-    axes = {n: _Axis(n) for n in ("x", "y", "theta")}
+    axes = {n: PlainAxis(n) for n in ("x", "y", "theta")}
 
     def together(targets: Any, rates: Any = None) -> None:
         for axis, t in targets.items():

@@ -4,39 +4,20 @@ ends (an injected pause, no sleeping)."""
 
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import pytest
 
 from controller.cycle.model import CycleInterrupted
 from controller.cycle.motion import AxisProfile, Motion
-
-
-class _Axis:
-    def __init__(self, name: str, position: float = 0.0) -> None:
-        self.name, self._position = name, position
-
-    def move_to(self, position: float, velocity: float | None = None,
-                accel: float | None = None) -> None:
-        self._position = position
-
-    def wait_in_position(self, timeout: float, cancel: threading.Event | None = None) -> None:
-        pass
-
-    def quick_stop(self) -> None:
-        pass
-
-    @property
-    def position(self) -> float:
-        return self._position
+from tests.unit.controller.cycle_fakes import PlainAxis
 
 
 class _Rig:
     """A Z axis at 0 mm (100 mm/s, 2000 mm/s^2) with every command and pause recorded."""
 
     def __init__(self, profiles: dict[str, AxisProfile] | None = None) -> None:
-        self.z = _Axis("z")
+        self.z = PlainAxis("z")
         self.sent: list[tuple[float, tuple[float, float] | None]] = []
         self.events: list[str] = []
         self.pauses: list[float] = []
