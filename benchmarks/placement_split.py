@@ -8,9 +8,9 @@ Reads one row of a ``benchmarks.e2e`` output (``DIR/<row>/truth.json`` and
 - ``correction``: the post-place feedback's correction, rebuilt from the journal's verify
   offsets with the feedback's own rule (the first ``1 / alpha`` averaged evenly, then the
   EWMA weight ``--alpha``; each verify feeds the next unit, a
-  drift update applied after a unit moves the estimate by what it moves the landing,
-  :meth:`controller.job.feedback.PlaceFeedback.model_moved`, before that unit's deferred
-  verify is taken in), so this is close, not exact;
+  drift update applied after a unit moves the estimate by the part of the drift it had seen,
+  :meth:`controller.job.feedback.PlaceFeedback.model_moved`, as journaled with the update,
+  before that unit's deferred verify is taken in), so this is close, not exact;
 - ``before release``: where the die was when it was let go (its landed pose minus the place
   slip the truth drew) minus the place target: the die on the nozzle, the motion, the drift;
 - ``slip``: the place slip the truth drew;
@@ -128,8 +128,11 @@ def split_theta(row_dir: Path) -> dict[str, np.ndarray]:
 
 
 def _moved(update: dict[str, list[float]]) -> np.ndarray:
-    """How far a drift update moves every landing (um): the top shift's change minus the
-    up-looking camera's."""
+    """How far a drift update moved the feedback's estimate (um): as journaled, else (before
+    ``feedback_moved_um`` was journaled) by how far it moves every landing, the top shift's
+    change minus the up-looking camera's."""
+    if "feedback_moved_um" in update:
+        return np.array(update["feedback_moved_um"], dtype=float)
     top = np.array(update["top_mm"]) - np.array(update["previous_top_mm"])
     bottom = np.array(update["bottom_mm"]) - np.array(update["previous_bottom_mm"])
     return (top - bottom) * 1000.0

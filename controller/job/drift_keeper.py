@@ -89,7 +89,6 @@ class DriftKeeper:
             "previous_top_mm": list(cal.top_mm), "previous_bottom_mm": list(cal.bottom_mm),
             "temperature_c": temperature, "seconds": (self._clock() - t0) * ctx.time_scale,
             "applied": total <= limit}
-        ctx.journal.record_event("drift_update", data=data)
         if total <= limit:
             moved = ((top[0] - cal.top_mm[0]) - (bottom_mm[0] - cal.bottom_mm[0]),
                      (top[1] - cal.top_mm[1]) - (bottom_mm[1] - cal.bottom_mm[1]))
@@ -98,8 +97,11 @@ class DriftKeeper:
             if feedback is not None:
                 # a site is seen where the top camera's model puts it (+ top shift) and the
                 # die is moved against where the up-looking camera's puts it (- bottom shift)
-                feedback.model_moved(moved[0] * 1000.0, moved[1] * 1000.0)
+                data["feedback_moved_um"] = list(
+                    feedback.model_moved(moved[0] * 1000.0, moved[1] * 1000.0))
+            ctx.journal.record_event("drift_update", data=data)
             return None
+        ctx.journal.record_event("drift_update", data=data)
         return (f"drift check: {total * 1000:.1f} um since calibration (top camera "
                 f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
                 f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "

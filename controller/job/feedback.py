@@ -25,13 +25,23 @@ the four zone rules):
 4. eight consecutive points on the same side of the centre line.
 
 A signal (:class:`SpcSignal`) names the axis and the rule; the job runner holds the station
-with it. Units: um for x and y, deg for theta; no clock, no I/O.
+with it.
+
+A drift update corrects the model for the drift since the previous update; the estimate holds
+only the part of that drift the offsets observed since then had seen. With the drift taken as
+linear in time between updates, that part is the drift times the estimate's weighted mean age
+of those offsets over the time between the updates (:meth:`PlaceFeedback.model_moved`). After
+a long stop with no die placed (a supply wait) almost none of it: moving the estimate by the
+whole update had placed the dies after each wait 2-6 um off, and held the station on the SPC
+chart (500-unit run, issue 11). Units: um for x and y, deg for theta; an injected clock (any
+seconds: only ratios of times are used), no I/O.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 AXES: tuple[str, ...] = ("x", "y", "theta")
@@ -164,12 +174,19 @@ class PlaceFeedback:
     count: int = 0
     #: SPC signals not yet dealt with (the job runner takes them with :meth:`take_signals`)
     signals: list[SpcSignal] = field(default_factory=list)
+    clock: Callable[[], float] = time.monotonic
+    #: when the model last moved (or the feedback started), and the estimate's weighted mean
+    #: of its offsets' times after that (s; the weights are the estimate's own)
+    _since: float = field(default=math.nan, repr=False)
+    _age: float = field(default=0.0, repr=False)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.max_um < 0 or self.max_deg < 0:
             raise ValueError("max_um and max_deg must be >= 0")
+        if math.isnan(self._since):
+            self._since = self.clock()
 
     def correction(self) -> tuple[float, float, float]:
         """Correction (dx um, dy um, dtheta deg) to add to the next place target."""
@@ -193,11 +210,14 @@ class PlaceFeedback:
         # the first offsets are averaged evenly (weight 1/n), then the EWMA's weight: one die's
         # noise would otherwise stay in the estimate for 1/alpha dies
         gain = max(self.alpha, 1.0 / (self.count + 1))
+        age = max(0.0, self.clock() - self._since)
         if not self.estimate:
             self.estimate = dict(raw)
+            self._age = age
         else:
             for a in AXES:
                 self.estimate[a] += gain * (raw[a] - self.estimate[a])
+            self._age += gain * (age - self._age)
         self.count += 1
         signal = None
         for a, value in zip(AXES, offset, strict=True):
@@ -209,16 +229,27 @@ class PlaceFeedback:
             self.signals.append(signal)
         return signal
 
-    def model_moved(self, dx_um: float, dy_um: float) -> None:
+    def model_moved(self, dx_um: float, dy_um: float) -> tuple[float, float]:
         """The station's model changed (a drift update) so that every die now lands
-        (``dx_um``, ``dy_um``) further than it did: the estimated bias moves with it at once.
-        The estimate had followed the drift the update now corrects; left alone, it would
-        correct it a second time until the new offsets had pulled it back."""
+        (``dx_um``, ``dy_um``) further than it did; returns how far the estimate moved (um).
+
+        The estimate had followed the part of the drift its offsets since the last update had
+        seen: drift taken as linear in time, the update times the estimate's weighted mean age
+        of those offsets over the time since that update. That part moves at once (left
+        alone, it would be corrected a second time until new offsets had pulled it back); the
+        rest (drift while nothing was placed) the estimate never had."""
         if not (math.isfinite(dx_um) and math.isfinite(dy_um)):
             raise ValueError(f"model shift must be finite, got {dx_um}, {dy_um}")
+        now = self.clock()
+        span = now - self._since
+        seen = 1.0 if span <= 0.0 else min(1.0, max(0.0, self._age / span))
+        moved = (0.0, 0.0)
         if self.estimate:
-            self.estimate["x"] += float(dx_um)
-            self.estimate["y"] += float(dy_um)
+            moved = (seen * float(dx_um), seen * float(dy_um))
+            self.estimate["x"] += moved[0]
+            self.estimate["y"] += moved[1]
+        self._since, self._age = now, 0.0
+        return moved
 
     def take_signals(self) -> list[SpcSignal]:
         """The signals since the last call; the charts' run rules start over after one."""
@@ -234,7 +265,8 @@ class PlaceFeedback:
 
 
 def make_feedback(alpha: float, max_um: float, max_deg: float, enabled: bool, spc: bool,
-                  subgroup: int, baseline: int, rules: Sequence[int]) -> PlaceFeedback:
+                  subgroup: int, baseline: int, rules: Sequence[int],
+                  clock: Callable[[], float] = time.monotonic) -> PlaceFeedback:
     """A :class:`PlaceFeedback` with an x̄ chart per axis when ``spc`` is on."""
     charts = ({a: XbarChart(a, subgroup, baseline, tuple(rules)) for a in AXES} if spc else {})
-    return PlaceFeedback(alpha, max_um, max_deg, enabled, charts)
+    return PlaceFeedback(alpha, max_um, max_deg, enabled, charts, clock=clock)

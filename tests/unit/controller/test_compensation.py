@@ -217,22 +217,37 @@ def test_the_first_offsets_are_averaged_evenly_then_weighted() -> None:
     assert fb.estimate["x"] == pytest.approx(3.0 + 0.25 * (10.0 - 3.0))
 
 
-def test_a_model_change_moves_the_feedback_with_it_at_once() -> None:
-    """A drift update that moves every landing by +3 um in x: the bias the feedback learned
-    moves with it, so the next die is not corrected twice (it lands on target at once)."""
-    rng = random.Random(2)
-    fb = PlaceFeedback(alpha=0.2, max_um=10.0, max_deg=0.1)
-    for _ in range(60):
-        _place((4.0, -3.0, 0.0), fb, rng, noise=0.0)
-    fb.model_moved(3.0, 0.0)
-    dx, dy, _ = _place((7.0, -3.0, 0.0), fb, rng, noise=0.0)
-    assert dx == pytest.approx(0.0, abs=1e-3) and dy == pytest.approx(0.0, abs=1e-3)
-    kept = PlaceFeedback(alpha=0.2)
-    for _ in range(60):
-        _place((4.0, -3.0, 0.0), kept, rng, noise=0.0)
-    assert _place((7.0, -3.0, 0.0), kept, rng, noise=0.0)[0] == pytest.approx(3.0, abs=1e-3)
+def test_a_model_change_moves_the_feedback_by_the_drift_its_offsets_had_seen() -> None:
+    """Drift linear in time, 0.05 um/s in x from t = 0, corrected by a drift update at 300 s.
+    Placed all along, the estimate had followed it (lagging): it moves by that part, and the
+    next die lands on target. Placed only in the first 30 s, then a supply wait: it had seen a
+    fifteenth of it and keeps the rest, where moving it by the whole update lands the die off."""
+    rate, bias = 0.05, 4.0
+
+    def run(times: list[float], update_at: float) -> tuple[float, tuple[float, float]]:
+        now = [0.0]
+        fb = PlaceFeedback(alpha=0.2, max_um=20.0, clock=lambda: now[0])
+        for t in times:
+            now[0] = t
+            c = fb.correction()
+            fb.observe((bias + rate * t + c[0], 0.0, 0.0), c)
+        now[0] = update_at
+        drift = rate * update_at
+        moved = fb.model_moved(-drift, 0.0)  # every die now lands that much less far
+        # the next die: the model has the drift, the estimate has the bias
+        landed = bias + rate * update_at - drift + fb.correction()[0]
+        return landed, moved
+
+    placed_all_along = [3.0 * i for i in range(1, 101)]
+    landed, moved = run(placed_all_along, 300.0)
+    assert abs(landed) < 0.1, landed
+    assert -15.0 < moved[0] < -12.0  # most of the 15 um: the estimate lagged a few dies
+    landed, moved = run([3.0 * i for i in range(1, 11)], 300.0)
+    assert abs(landed) < 0.2, landed
+    assert -1.5 < moved[0] < -0.5
+    # the whole update moved the estimate before: that die landed 14 um off
     with pytest.raises(ValueError, match="finite"):
-        fb.model_moved(math.inf, 0.0)
+        PlaceFeedback().model_moved(math.inf, 0.0)
 
 
 def test_feedback_correction_is_bounded_and_off_corrects_nothing() -> None:
@@ -532,7 +547,9 @@ def test_a_drift_update_moves_the_feedback_by_the_top_shift_less_the_bottom_shif
 
     cal = DriftCorrectedCalibration(SimpleNamespace())
     cal.top_mm, cal.bottom_mm = (0.001, 0.0), (0.0, 0.0)
-    fb = PlaceFeedback(alpha=0.2)
+    now = [0.0]
+    fb = PlaceFeedback(alpha=0.2, clock=lambda: now[0])
+    now[0] = 10.0  # the offset is as young as the update: it saw the whole drift
     fb.observe((4.0, -3.0, 0.0), (0.0, 0.0, 0.0))
     events: list[tuple[str, dict]] = []
     ctx = SimpleNamespace(
@@ -550,3 +567,4 @@ def test_a_drift_update_moves_the_feedback_by_the_top_shift_less_the_bottom_shif
     assert fb.estimate["x"] == pytest.approx(4.0 + 5.0 - 2.0)
     assert fb.estimate["y"] == pytest.approx(-3.0)
     assert events[0][0] == "drift_update" and events[0][1]["applied"]
+    assert events[0][1]["feedback_moved_um"] == pytest.approx([3.0, 0.0])
