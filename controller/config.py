@@ -93,9 +93,7 @@ Sections (all optional except ``[station]``; defaults shown)::
     local_max_mm = 0.15               #   a residual beyond this is not learned from
     feedback = true                   # post-place feedback (needs verify_place): EWMA of the
                                       #   verify offsets, bounded, added to the place target,
-    feedback_alpha = 0.2              #   weight of the newest one (x, y: they follow the drift)
-    feedback_alpha_theta = 0.05       #   and of theta (nothing drifts it: a longer average
-                                      #   keeps the place slip's random turn out)
+    feedback_alpha = 0.2              #   weight of the newest one
     feedback_max_um = 15.0            #   bound of the x / y correction
     feedback_max_deg = 0.3            #   bound of the theta correction
     spc = true                        # x-bar chart per axis of the verify offsets; a Western
@@ -408,7 +406,6 @@ class CompensationConfig(ConfigModel):
     local_max_mm: Annotated[float, Field(gt=0, le=5)] = 0.15
     feedback: bool = True
     feedback_alpha: Annotated[float, Field(gt=0, le=1)] = 0.2
-    feedback_alpha_theta: Annotated[float, Field(gt=0, le=1)] = 0.05
     feedback_max_um: Annotated[float, Field(ge=0, le=1000)] = 15.0
     feedback_max_deg: Annotated[float, Field(ge=0, le=10)] = 0.3
     spc: bool = True

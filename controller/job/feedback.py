@@ -161,8 +161,6 @@ class PlaceFeedback:
 
     ``alpha`` (0, 1] is the EWMA weight of the newest offset once ``1 / alpha`` offsets are in
     (before that they are averaged evenly: the weight of the n-th is ``max(alpha, 1 / n)``);
-    ``alpha_theta`` the same for theta (None: ``alpha``). Nothing drifts theta, and the place
-    slip's random turn, followed with a weight of 0.2, added about 0.005 deg of sigma;
     ``max_um`` / ``max_deg`` bound the correction per axis. ``enabled`` False keeps the SPC
     charts but corrects nothing.
     """
@@ -177,16 +175,14 @@ class PlaceFeedback:
     #: SPC signals not yet dealt with (the job runner takes them with :meth:`take_signals`)
     signals: list[SpcSignal] = field(default_factory=list)
     clock: Callable[[], float] = time.monotonic
-    alpha_theta: float | None = None
     #: when the model last moved (or the feedback started), and the estimate's weighted mean
     #: of its offsets' times after that (s; the weights are the estimate's own)
     _since: float = field(default=math.nan, repr=False)
     _age: float = field(default=0.0, repr=False)
 
     def __post_init__(self) -> None:
-        for name, value in (("alpha", self.alpha), ("alpha_theta", self.alpha_theta)):
-            if value is not None and not 0.0 < value <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], got {value}")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.max_um < 0 or self.max_deg < 0:
             raise ValueError("max_um and max_deg must be >= 0")
         if math.isnan(self._since):
@@ -214,16 +210,13 @@ class PlaceFeedback:
         # the first offsets are averaged evenly (weight 1/n), then the EWMA's weight: one die's
         # noise would otherwise stay in the estimate for 1/alpha dies
         gain = max(self.alpha, 1.0 / (self.count + 1))
-        theta_alpha = self.alpha if self.alpha_theta is None else self.alpha_theta
-        gains = {"x": gain, "y": gain, "theta": max(theta_alpha, 1.0 / (self.count + 1))}
         age = max(0.0, self.clock() - self._since)
         if not self.estimate:
             self.estimate = dict(raw)
             self._age = age
         else:
             for a in AXES:
-                self.estimate[a] += gains[a] * (raw[a] - self.estimate[a])
-            # the drift model_moved corrects is in x and y: their weights
+                self.estimate[a] += gain * (raw[a] - self.estimate[a])
             self._age += gain * (age - self._age)
         self.count += 1
         signal = None
@@ -273,9 +266,7 @@ class PlaceFeedback:
 
 def make_feedback(alpha: float, max_um: float, max_deg: float, enabled: bool, spc: bool,
                   subgroup: int, baseline: int, rules: Sequence[int],
-                  clock: Callable[[], float] = time.monotonic,
-                  alpha_theta: float | None = None) -> PlaceFeedback:
+                  clock: Callable[[], float] = time.monotonic) -> PlaceFeedback:
     """A :class:`PlaceFeedback` with an x̄ chart per axis when ``spc`` is on."""
     charts = ({a: XbarChart(a, subgroup, baseline, tuple(rules)) for a in AXES} if spc else {})
-    return PlaceFeedback(alpha, max_um, max_deg, enabled, charts, clock=clock,
-                         alpha_theta=alpha_theta)
+    return PlaceFeedback(alpha, max_um, max_deg, enabled, charts, clock=clock)

@@ -129,8 +129,7 @@ class JobRunner:
             ctx.feedback = make_feedback(comp.feedback_alpha, comp.feedback_max_um,
                                          comp.feedback_max_deg, comp.feedback, comp.spc,
                                          comp.spc_subgroup, comp.spc_baseline, comp.spc_rules,
-                                         clock=self._clock,
-                                         alpha_theta=comp.feedback_alpha_theta)
+                                         clock=self._clock)
         ctx.local = LocalAlignment(comp.local_window, comp.local_radius_mm, comp.local_max_mm,
                                    enabled=comp.local_alignment)
         self.drift: DriftKeeper | None = None

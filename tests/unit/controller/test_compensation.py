@@ -217,31 +217,6 @@ def test_the_first_offsets_are_averaged_evenly_then_weighted() -> None:
     assert fb.estimate["x"] == pytest.approx(3.0 + 0.25 * (10.0 - 3.0))
 
 
-def test_theta_has_its_own_weight_and_so_follows_the_slips_random_turn_less() -> None:
-    fb = PlaceFeedback(alpha=0.25, alpha_theta=0.1)
-    offsets = [2.0, 6.0, 1.0, 3.0, 10.0]
-    for o in offsets:
-        fb.observe((o, 0.0, o / 100.0), (0.0, 0.0, 0.0))
-    assert fb.estimate["x"] == pytest.approx(3.0 + 0.25 * (10.0 - 3.0))
-    assert fb.estimate["theta"] == pytest.approx(sum(offsets) / 5 / 100.0)  # still 1/n
-    # a constant 0.01 deg bias under 0.012 deg of random turn per die: the correction's own
-    # scatter is what the placement inherits
-    rng = random.Random(3)
-
-    def scatter(alpha_theta: float) -> float:
-        fb = PlaceFeedback(alpha=0.2, alpha_theta=alpha_theta)
-        seen = []
-        for i in range(400):
-            c = fb.correction()
-            fb.observe((0.0, 0.0, 0.01 + c[2] + rng.gauss(0.0, 0.012)), c)
-            if i >= 100:
-                seen.append(c[2])
-        m = sum(seen) / len(seen)
-        return math.sqrt(sum((v - m) ** 2 for v in seen) / (len(seen) - 1))
-
-    assert scatter(0.05) < 0.6 * scatter(0.2)
-
-
 def test_a_model_change_moves_the_feedback_by_the_drift_its_offsets_had_seen() -> None:
     """Drift linear in time, 0.05 um/s in x from t = 0, corrected by a drift update at 300 s.
     Placed all along, the estimate had followed it (lagging): it moves by that part, and the
