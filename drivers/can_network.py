@@ -156,9 +156,17 @@ class CanNetwork:
             self._shutdown()
 
     def _shutdown(self) -> None:
+        heartbeat = self._heartbeat
         self.stop_heartbeat()
         with contextlib.suppress(can.CanError, OSError, RuntimeError):
             self.network.sync.stop()
+        # python-can's stop() only flags its send thread: one that is sending as the bus shuts
+        # raises in that thread (a closed socketcand socket); let each finish its period first
+        wait = max(self.sync_period, self.heartbeat_s) + 0.2
+        for task in (heartbeat, getattr(self.network.sync, "_task", None)):
+            thread = getattr(task, "thread", None)
+            if isinstance(thread, threading.Thread) and thread is not threading.current_thread():
+                thread.join(wait)
         try:
             self.network.disconnect()
         except (can.CanError, OSError, RuntimeError, ValueError) as exc:
