@@ -47,7 +47,7 @@ Every XY move of the routine ends only once the x and y readings have stayed wit
 ``still_um`` for ``still_hold_s`` (:func:`controller.vibration.wait_until_still`): the drives
 report in position inside their window while the frame still rings, and a grid exposed then
 turns the ringing into a rotation (on realistic at time scale 1, without the wait, the camera
-rotations came out 0.008-0.023 deg off the truth, against 0.0004 deg with the sim's ringing off).
+rotations came out 0.0075-0.026 deg off the truth, against 0.0004 deg with the sim's ringing off).
 
 Safety: z goes to the travel height first and every XY move checks z is at or above the safe
 height. A mark that cannot be found aborts the routine (:class:`CalibrationAbortedError`, naming the
@@ -131,7 +131,7 @@ class CalibrationPlan:
     #: after each XY move the x and y readings must stay within this band (um, peak to peak)
     #: for ``still_hold_s`` machine s before a frame is grabbed (0: the drives' in-position
     #: only). The frame rings on inside the drives' window: on realistic's 40 Hz, zeta 0.05
-    #: frame, camera rotations calibrated without it came out 0.008-0.023 deg off. The band
+    #: frame, camera rotations calibrated without it came out 0.0075-0.026 deg off. The band
     #: must exceed the encoders' own dither (the simulator's resolve 0.1 um: readings one
     #: count apart pass)
     still_um: float = 0.1
@@ -707,8 +707,8 @@ def _parser() -> argparse.ArgumentParser:
                    "inked die the routine may pick to measure theta's backlash (it is put back)")
     p.add_argument("--still-um", type=float, default=CalibrationPlan.still_um,
                    help="each XY move ends once x and y have stayed within this band (um, "
-                        "peak to peak) for 40 ms; at least two counts of the encoders "
-                        "(0: the drives' in-position only)")
+                        f"peak to peak) for {CalibrationPlan.still_hold_s * 1000:g} ms; wider "
+                        "than the encoders' dither (0: the drives' in-position only)")
     p.add_argument("--no-home", action="store_true", help="axes are already homed")
     return p
 

@@ -89,7 +89,7 @@ class DriftKeeper:
             "previous_top_mm": list(cal.top_mm), "previous_bottom_mm": list(cal.bottom_mm),
             "temperature_c": temperature, "seconds": (self._clock() - t0) * ctx.time_scale,
             "applied": total <= limit}
-        if total <= limit:
+        if data["applied"]:
             moved = ((top[0] - cal.top_mm[0]) - (bottom_mm[0] - cal.bottom_mm[0]),
                      (top[1] - cal.top_mm[1]) - (bottom_mm[1] - cal.bottom_mm[1]))
             cal.top_mm, cal.bottom_mm = top, bottom_mm
@@ -99,9 +99,9 @@ class DriftKeeper:
                 # die is moved against where the up-looking camera's puts it (- bottom shift)
                 data["feedback_moved_um"] = list(
                     feedback.model_moved(moved[0] * 1000.0, moved[1] * 1000.0))
-            ctx.journal.record_event("drift_update", data=data)
-            return None
         ctx.journal.record_event("drift_update", data=data)
+        if data["applied"]:
+            return None
         return (f"drift check: {total * 1000:.1f} um since calibration (top camera "
                 f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
                 f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
