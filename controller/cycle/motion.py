@@ -229,10 +229,15 @@ class Motion:
         return rates, longest
 
     def _command(self, moves: Mapping[str, float], start: Mapping[str, float],
-                 rates: Mapping[Any, tuple[float, float]]) -> None:
+                 rates: Mapping[Any, tuple[float, float]], label: str) -> None:
         """Send one coordinated move and add its acceleration steps to each moded axis's
-        ringing history (the drives' own limits for an unshaped axis)."""
-        self._move_together({self.axes[n]: t for n, t in moves.items()}, rates)
+        ringing history (the drives' own limits for an unshaped axis). A send overtaken by a
+        stop (the drivers' MotionCancelled: a Hold landed between the check of :attr:`cancel`
+        and the drive's turn on its link) is the interruption it stands for."""
+        try:
+            self._move_together({self.axes[n]: t for n, t in moves.items()}, rates)
+        except MotionCancelled as exc:
+            raise CycleInterrupted(label) from exc
         now = self.clock() * self.time_scale
         for name, target in moves.items():
             mode, profile = self.modes.get(name), self.profiles.get(name)
@@ -250,7 +255,8 @@ class Motion:
         ``still``: the move ends in an exposure (see the module docstring); ``speeds``: a
         velocity cap per axis for this move (units/s), e.g. a soft landing.
 
-        Raises CycleInterrupted, sending nothing, while :attr:`cancel` is set."""
+        Raises CycleInterrupted, sending nothing, while :attr:`cancel` is set, and when a stop
+        overtakes the send."""
         if self.cancel.is_set():
             raise CycleInterrupted(label)
         moves = {n: float(t) for n, t in targets.items()}
@@ -260,7 +266,7 @@ class Motion:
             if first is not None:  # the one-sided approach leg
                 rates, leg = self._plan(first, here, label, still=False)
                 self._moving, self._label = list(first), label
-                self._command(first, here, rates)
+                self._command(first, here, rates, label)
                 self.ledger.book(label, leg)
                 self.ledger.book_move(label, first)
                 # the final leg goes up from the leg's target once its profile has ended: the
@@ -273,7 +279,7 @@ class Motion:
                                                        if n not in first}
         rates, profile_time = self._plan(moves, here, label, still, speeds)
         self._moving, self._label, self._still = list(moves), label, still
-        self._command(moves, here, rates)
+        self._command(moves, here, rates, label)
         self.ledger.book(label, profile_time)
         self.ledger.book_move(label, moves)
         self._started, self._profile = self.clock(), profile_time

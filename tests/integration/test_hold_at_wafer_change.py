@@ -79,7 +79,7 @@ def test_a_hold_while_the_next_wafer_is_mapped_maps_it_again_after_unhold(
             stop.set()
             watcher.join(10.0)
         truth = sim.truth()
-    assert seen["errors"] == []
+    assert seen["errors"] == [], (seen, result.message, result.faults)
     # the Hold landed while W2 was loaded and not yet mapped
     assert seen.get("mapped_before_hold") == 0 and seen.get("mapped_when_held") == 0, seen
     assert not [f for f in result.faults if f["fault_class"] == "software"], result.faults
