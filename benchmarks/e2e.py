@@ -54,7 +54,8 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   machine time. A second ratio puts the measured in-position waits (ringing included) in
   place of the window times: actual / that is the share of software and I/O alone;
 - with ``--ablation``: the same realistic run with each compensation switched off in turn
-  (backlash, drift, local alignment, feedback) and with camera settle confirmation switched
+  (backlash, drift, the drift check's axis scale, local alignment, feedback) and with camera
+  settle confirmation switched
   on, which stands in for the settle row: the drives' in-position wait cannot be switched off
   (it is the drivers' wait), so the row shows what confirming settling by camera costs and
   gives on top of it. Two rows are about the cycle more than accuracy: ``shaping off`` (the
@@ -339,6 +340,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "all on": {},
     "backlash off": {"backlash": {"x": "off", "y": "off", "theta": "off"}},
     "drift off": {"drift_every_units": 0, "drift_every_s": 0.0, "drift_temperature_k": 0.0},
+    "drift scale off": {"drift_scale": "off"},
     "local alignment off": {"local_alignment": False},
     "feedback off": {"feedback": False},
     "settle confirmation on": {"settle_confirm": True},

@@ -42,6 +42,11 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    be told apart from a sensor shear without an external square artifact. Both cameras give an
    estimate; their mean is reported. Because every position is measured and commanded in the
    axis frame, a linear skew cancels out of camera -> nozzle moves and needs no correction term.
+9. **Drift reference.** With the calibration made, the top camera looks at the fiducial and the
+   reticle once more the way a drift check does (each at the image centre, approached from
+   ``reference_approach_mm`` below in x and y), kept as ``details["drift_reference"]`` (mm, in
+   the calibration's model): the drift check measures the axes' thermal scale as the change
+   of the two marks' positions against it (:mod:`controller.job.drift`).
 
 Every XY move of the routine ends only once the x and y readings have stayed within
 ``still_um`` for ``still_hold_s`` (:func:`controller.vibration.wait_until_still`): the drives
@@ -83,6 +88,7 @@ from controller.vibration import (
     wait_until_still,
 )
 from drivers.axis import move_together, wait_all
+from drivers.errors import DriverError
 from vision.calibration import PixelToStage, fit_circle, fit_pixel_to_stage
 from vision.disc import locate_disc
 
@@ -136,11 +142,17 @@ class CalibrationPlan:
     #: count apart pass)
     still_um: float = 0.1
     still_hold_s: float = 0.04
+    #: step 9 approaches each mark from this far below in x and y (mm), as the controller's
+    #: one-sided approach does ([compensation] backlash_overshoot_mm)
+    reference_approach_mm: float = 0.02
 
     def check(self) -> None:
         """Raise CalibrationError naming the field that is out of range."""
         if self.grid < 3:
             raise CalibrationError(f"plan.grid must be >= 3, got {self.grid}")
+        if not 0.0 <= self.reference_approach_mm <= 1.0:
+            raise CalibrationError("plan.reference_approach_mm must be in 0..1, got "
+                                   f"{self.reference_approach_mm}")
         for name in ("top_span", "bottom_span"):
             value = getattr(self, name)
             if not 0.1 <= value <= 0.95:
@@ -610,7 +622,7 @@ class _Routine:
             "backlash": play,
             "vibration": vibration,
         }
-        return StationCalibration(
+        cal = StationCalibration(
             version=CALIBRATION_VERSION, station_id=station_id, created=utc_now_iso(),
             software_version=software_version(), residuals=residuals,
             fiducial=(float(fiducial[0]), float(fiducial[1])), top=top, bottom=bottom,
@@ -618,6 +630,34 @@ class _Routine:
             reticle=(float(reticle_xy[0]), float(reticle_xy[1])), gantry_skew_deg=skew,
             details=details,
         )
+        details["drift_reference"] = self.drift_reference(cal)
+        return cal
+
+    def drift_reference(self, cal: StationCalibration) -> dict[str, Any]:
+        """Step 9: the fiducial and the reticle seen as a drift check sees them (each at the
+        image centre, approached from below in x and y as the one-sided approach does), in
+        ``cal``'s model (mm): what the drift check's scale is measured against; with the IO
+        board's temperature then (deg C, None without a sensor)."""
+        self.st.io.set_light("top", self.plan.light_top)
+        reference: dict[str, Any] = {"temperature_c": None}
+        reader = getattr(self.st.io, "temperature_c", None)
+        if reader is not None:
+            try:
+                reference["temperature_c"] = float(reader())
+            except DriverError as exc:
+                self.log(f"drift reference: temperature not read ({exc})")
+        for name, mark in (("fiducial", cal.fiducial), ("reticle", cal.reticle)):
+            if mark is None:
+                continue
+            head = np.array(cal.head_for_camera_at(*mark))
+            what = f"drift reference: top camera over the {name}"
+            self.move_xy(head - self.plan.reference_approach_mm, what)
+            self.move_xy(head, what)
+            uv = self.look("top", self.cross, what, self.top_centre)
+            hx, hy = self.head()
+            reference[f"{name}_mm"] = list(cal.top_point(float(uv[0]), float(uv[1]),
+                                                         float(hx), float(hy)))
+        return reference
 
 
 def run_calibration(

@@ -87,6 +87,10 @@ Sections (all optional except ``[station]``; defaults shown)::
                                       #   tip (up-looking camera) are re-measured and the
                                       #   model updated live, journaled (drift_update)
     drift_limit_mm = 0.080            # a drift beyond this since calibration: Hold "recalibrate"
+    drift_scale = "xy"                # the axes' thermal scale: "xy" the check also sees the
+                                      #   fiducial, takes the x scale from it and the reticle
+                                      #   (130 mm apart in x) off the camera's shift, y taken
+                                      #   to expand as x; "x" x only; "off" the reticle only
     local_alignment = true            # refine the wafer map from the recent dies' positions
     local_window = 8                  #   dies remembered
     local_radius_mm = 3.0             #   only dies this near count
@@ -400,6 +404,7 @@ class CompensationConfig(ConfigModel):
     drift_every_s: Annotated[float, Field(ge=0, le=86_400)] = 300.0
     drift_temperature_k: Annotated[float, Field(ge=0, le=50)] = 0.5
     drift_limit_mm: Annotated[float, Field(gt=0, le=5)] = 0.080
+    drift_scale: Literal["off", "x", "xy"] = "xy"
     local_alignment: bool = True
     local_window: Annotated[int, Field(ge=1, le=1000)] = 8
     local_radius_mm: Annotated[float, Field(gt=0, le=100)] = 3.0

@@ -8,11 +8,29 @@ and the up-looking camera moves too. :class:`DriftMonitor` says when a check is 
 A check (:func:`measure_drift`) takes a few seconds between two units, with Z at travel height
 and no die on the nozzle:
 
-1. the top camera over the reticle (a fixed cross on the up-looking camera's window, at the
-   position the calibration measured): where it is seen minus where it is, is the top camera's
-   drift against the axes (the camera-to-nozzle offset);
+1. the top camera over the machine fiducial, then over the reticle (a fixed cross on the
+   up-looking camera's window), both at the positions the calibration measured: where each
+   is seen minus where it is, is its shift;
 2. the nozzle tip over the up-looking camera at theta 0: where the tip is (from the axes and
    the run-out) minus where the camera sees it, is that camera's drift.
+
+The axes expand with the machine (their scale, tens of ppm over a warm-up): a mark at head
+reading ``r`` then shifts by ``s * r`` on top of the camera's own drift. The controller works
+in the frame of the axes' readings, and what a placement needs in it is the camera's offset
+from the nozzle: the reticle's shift less ``s`` times the reticle's x, y (the camera's axis
+over it). So the reticle's shift alone, taken as the camera's, would put every die ``s``
+times 150 mm off (10 um at 70 ppm) where no check at all leaves ``s`` times the 40 mm camera
+offset. ``scale`` (``[compensation] drift_scale``) says what is done about it:
+
+- ``"xy"`` (default): the x scale from the two marks' shifts (130 mm apart in x on the
+  standard machine) is taken off, and y is taken to expand as x does (the marks are level in
+  y, so y's own scale is not measured: same screws or scales on both axes). The shifts are
+  compared with the calibration's ``drift_reference`` (both marks seen the way a check sees
+  them, at the end of ``chipcell calibrate``): the calibration's own fiducial and reticle
+  come from different steps (a grid fit, a re-centred look), and on the realistic simulator
+  they disagree by 1-2 um, which would read as 10 ppm of scale;
+- ``"x"``: x's only (y's part, ``s`` times the reticle's y, is left);
+- ``"off"``: the reticle only, its whole shift taken as the camera's.
 
 :class:`DriftCorrectedCalibration` wraps the station calibration and applies both shifts to
 every conversion the cycle and the mapping use (top pixel <-> machine, head for the camera,
@@ -23,6 +41,7 @@ not followed: the runner holds with "recalibrate". Units mm; ``clock`` wall seco
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,9 +51,20 @@ import numpy as np
 
 MarkFinder = Callable[[np.ndarray], tuple[float, float] | None]
 
+#: what a drift check does about the axes' thermal scale (module doc)
+SCALE_MODES = ("off", "x", "xy")
+#: the fiducial and the reticle must be this far apart in x (mm) to measure the x scale
+MIN_SCALE_SPAN_MM = 50.0
+
 
 class DriftCheckError(RuntimeError):
-    """A drift check could not measure (a mark not found, no reticle in the calibration)."""
+    """A drift check could not measure (a mark not found, no reticle in the calibration);
+    ``remedy`` says what the operator does about it."""
+
+    def __init__(self, message: str,
+                 remedy: str = "recalibrate (chipcell calibrate), then Unhold") -> None:
+        super().__init__(message)
+        self.remedy = remedy
 
 
 class DriftCorrectedCalibration:
@@ -130,36 +160,91 @@ class DriftMonitor:
 
 @dataclass(frozen=True)
 class DriftMeasurement:
-    """Drift shifts measured now (mm): ``top`` the top camera's, ``bottom`` the up-looking
-    camera's; the reticle and tip pixels seen."""
+    """Drift measured now (mm): ``top`` the top camera's offset shift to apply, ``bottom`` the
+    up-looking camera's; the reticle and tip pixels seen. With the scale measured: ``scale``
+    the x, y relative scale change of the axes (dimensionless, y's as configured), and the
+    two marks' own shifts (``reticle_shift``, ``fiducial_shift``) and the fiducial's pixel."""
 
     top: tuple[float, float]
     bottom: tuple[float, float] | None
     reticle_px: tuple[float, float]
     tip_px: tuple[float, float] | None
+    scale: tuple[float, float] | None = None
+    reticle_shift: tuple[float, float] | None = None
+    fiducial_shift: tuple[float, float] | None = None
+    fiducial_px: tuple[float, float] | None = None
 
 
-def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrectedCalibration,
-                  bottom_centre_px: tuple[float, float] | None, cross_finder: MarkFinder,
-                  tip_finder: MarkFinder | None, move_timeout: float, grab_timeout: float
-                  ) -> DriftMeasurement:
-    """One drift check (module doc); Z must be at travel height with no die on the nozzle.
-    DriftCheckError when a mark is not found."""
-    base = cal.base
-    reticle = getattr(base, "reticle", None)
-    if reticle is None:
-        raise DriftCheckError("drift check: the calibration has no reticle position")
-    hx, hy = cal.head_for_camera_at(*reticle)
+@dataclass(frozen=True)
+class _MarkSeen:
+    seen: tuple[float, float]  # where it is seen now (machine mm, the calibration's model)
+    shift: tuple[float, float]  # calibrated position - seen, mm
+    px: tuple[float, float]
+    head: tuple[float, float]  # the x, y readings it was seen at, mm
+
+
+def _look_at_mark(motion: Any, top: Any, cal: DriftCorrectedCalibration,
+                  mark: tuple[float, float], what: str, cross_finder: MarkFinder,
+                  move_timeout: float, grab_timeout: float) -> _MarkSeen:
+    hx, hy = cal.head_for_camera_at(*mark)
     motion.move({"x": hx, "y": hy}, "drift_check", move_timeout, still=True)
     image = np.asarray(top.grab(timeout=grab_timeout).image)
     found = cross_finder(image)
     if found is None:
-        raise DriftCheckError("drift check: the reticle was not found by the top camera")
+        raise DriftCheckError(f"drift check: the {what} was not found by the top camera")
     hx, hy = motion.position("x"), motion.position("y")
-    mx, my = base.top_point(found[0], found[1], hx, hy)
-    top_shift = (reticle[0] - mx, reticle[1] - my)
+    mx, my = cal.base.top_point(found[0], found[1], hx, hy)
+    return _MarkSeen((mx, my), (mark[0] - mx, mark[1] - my), (found[0], found[1]), (hx, hy))
+
+
+def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrectedCalibration,
+                  bottom_centre_px: tuple[float, float] | None, cross_finder: MarkFinder,
+                  tip_finder: MarkFinder | None, move_timeout: float, grab_timeout: float,
+                  scale: str = "off") -> DriftMeasurement:
+    """One drift check (module doc; ``scale`` one of :data:`SCALE_MODES`); Z must be at
+    travel height with no die on the nozzle. DriftCheckError when a mark is not found, or
+    when the scale is to be measured and the marks are under :data:`MIN_SCALE_SPAN_MM` apart
+    in x."""
+    if scale not in SCALE_MODES:
+        raise ValueError(f"drift scale must be one of {SCALE_MODES}, got {scale!r}")
+    base = cal.base
+    reticle = getattr(base, "reticle", None)
+    if reticle is None:
+        raise DriftCheckError("drift check: the calibration has no reticle position")
+
+    def look(mark: tuple[float, float], what: str) -> _MarkSeen:
+        return _look_at_mark(motion, top, cal, mark, what, cross_finder, move_timeout,
+                             grab_timeout)
+
+    reference = None
+    if scale != "off":
+        reference = (getattr(base, "details", None) or {}).get("drift_reference")
+        if reference is None:
+            raise DriftCheckError(
+                "drift check: the calibration has no drift reference (it was made before "
+                "the axes' scale was checked)",
+                remedy='recalibrate (chipcell calibrate), or set [compensation] drift_scale = '
+                       '"off", then Unhold')
+    fiducial = look(tuple(base.fiducial), "machine fiducial") if reference else None
+    seen = look(tuple(reticle), "reticle")
+    measured = DriftMeasurement(seen.shift, None, seen.px, None)
+    if fiducial is not None and reference is not None:
+        span = seen.head[0] - fiducial.head[0]
+        if abs(span) < MIN_SCALE_SPAN_MM:
+            raise DriftCheckError(
+                f"drift check: the fiducial and the reticle are {abs(span):.1f} mm apart in x, "
+                f"under the {MIN_SCALE_SPAN_MM:g} mm the axes' scale is measured over",
+                remedy='set [compensation] drift_scale = "off" (or move the fiducial)')
+        # each mark's move since the reference: the reticle's less the fiducial's is the scale
+        moved_r = float(reference["reticle_mm"][0]) - seen.seen[0]
+        moved_f = float(reference["fiducial_mm"][0]) - fiducial.seen[0]
+        sx = (moved_r - moved_f) / span
+        sy = sx if scale == "xy" else 0.0
+        measured = DriftMeasurement(
+            (seen.shift[0] - sx * reticle[0], seen.shift[1] - sy * reticle[1]), None, seen.px,
+            None, (sx, sy), seen.shift, fiducial.shift, fiducial.px)
     if bottom is None or bottom_centre_px is None or tip_finder is None:
-        return DriftMeasurement(top_shift, None, (found[0], found[1]), None)
+        return measured
     bx, by = cal.bottom_point(*bottom_centre_px)
     hx, hy = cal.head_for_tip_at(bx, by, 0.0)
     motion.move({"x": hx, "y": hy, "theta": 0.0}, "drift_check", move_timeout, still=True)
@@ -170,6 +255,6 @@ def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrected
                               "camera")
     tx, ty = cal.tip_position(motion.position("x"), motion.position("y"),
                               motion.position("theta"))
-    sx, sy = base.bottom_point(tip[0], tip[1])
-    return DriftMeasurement(top_shift, (tx - sx, ty - sy), (found[0], found[1]),
-                            (tip[0], tip[1]))
+    seen_x, seen_y = base.bottom_point(tip[0], tip[1])
+    return dataclasses.replace(measured, bottom=(tx - seen_x, ty - seen_y),
+                               tip_px=(tip[0], tip[1]))

@@ -77,18 +77,28 @@ class DriftKeeper:
                 ctx.motion, ctx.station.cameras["top"], bottom, cal,
                 centre if bottom is not None else None, find_cross,
                 tip_finder(ctx.config.geometry) if bottom is not None else None,
-                ctx.settings.timeout("move_to_die"), ctx.settings.grab_timeout)
+                ctx.settings.timeout("move_to_die"), ctx.settings.grab_timeout,
+                scale=ctx.config.compensation.drift_scale)
         except DriftCheckError as exc:
-            return f"{exc}; recalibrate (chipcell calibrate), then Unhold"
+            return f"{exc}; {exc.remedy}"
         self.monitor.checked(self._placed(), temperature)
         top, bottom_mm = found.top, found.bottom or cal.bottom_mm
-        total = max(math.hypot(*top), math.hypot(*bottom_mm))
+        # the scale's own part: what it moves the reticle by (taken off the top shift)
+        scale_mm = 0.0
+        if found.scale is not None:
+            reticle = cal.base.reticle
+            scale_mm = math.hypot(found.scale[0] * reticle[0], found.scale[1] * reticle[1])
+        total = max(math.hypot(*top), math.hypot(*bottom_mm), scale_mm)
         limit = ctx.config.compensation.drift_limit_mm
         data: dict[str, Any] = {
             "reason": reason, "top_mm": list(top), "bottom_mm": list(bottom_mm),
             "previous_top_mm": list(cal.top_mm), "previous_bottom_mm": list(cal.bottom_mm),
             "temperature_c": temperature, "seconds": (self._clock() - t0) * ctx.time_scale,
             "applied": total <= limit}
+        if found.scale is not None:
+            data.update(scale_ppm=[v * 1e6 for v in found.scale],
+                        reticle_shift_mm=list(found.reticle_shift or ()),
+                        fiducial_shift_mm=list(found.fiducial_shift or ()))
         if data["applied"]:
             moved = ((top[0] - cal.top_mm[0]) - (bottom_mm[0] - cal.bottom_mm[0]),
                      (top[1] - cal.top_mm[1]) - (bottom_mm[1] - cal.bottom_mm[1]))
@@ -102,9 +112,12 @@ class DriftKeeper:
         ctx.journal.record_event("drift_update", data=data)
         if data["applied"]:
             return None
+        scale = ("" if found.scale is None else
+                 f"; the axes' scale {found.scale[0] * 1e6:+.0f} ppm, "
+                 f"{scale_mm * 1000:.1f} um at the reticle")
         return (f"drift check: {total * 1000:.1f} um since calibration (top camera "
                 f"{top[0] * 1000:+.1f}, {top[1] * 1000:+.1f} um; up-looking camera "
-                f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um), over "
+                f"{bottom_mm[0] * 1000:+.1f}, {bottom_mm[1] * 1000:+.1f} um{scale}), over "
                 f"the {limit * 1000:g} um limit: recalibrate (chipcell calibrate)")
 
     def read_temperature(self) -> float | None:

@@ -87,6 +87,16 @@ def test_a_realistic_job_shows_each_compensation_acting(tmp_path: Path) -> None:
     updates = [json.loads(e["data"]) for e in events]
     assert all(u["applied"] for u in updates)
     assert any(abs(v) > 0.0005 for u in updates for v in u["top_mm"])
+    # the axes' thermal scale, measured by each check against the calibration's reference: the
+    # truth's ppm/K times the IO board's temperature change since the reference (both
+    # readings carry 0.02 K of noise, ~0.3 ppm; against the calibration's own fiducial
+    # instead of the reference it read 9-12 ppm here)
+    reference = cal.details["drift_reference"]
+    ppm_per_k = truth["imperfections"]["thermal"]["axis_ppm_per_k"]
+    for u in updates:
+        warmer = u["temperature_c"] - reference["temperature_c"]
+        assert u["scale_ppm"][0] == pytest.approx(ppm_per_k[0] * warmer, abs=2.0), (u, reference)
+        assert u["scale_ppm"][1] == u["scale_ppm"][0]  # drift_scale "xy": y taken as x
     # local alignment and feedback act on what the cameras see: the placed dies land on the
     # crosses (truth) well inside the verify tolerance, the machine's errors notwithstanding
     errors = placement_errors(truth)

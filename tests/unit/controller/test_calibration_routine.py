@@ -129,6 +129,19 @@ def test_calibration_meets_the_targets_against_truth(calibrated: Any) -> None:
     assert any("fiducial grid fitted" in line for line in lines)
 
 
+def test_the_drift_reference_sees_both_marks_where_the_calibration_puts_them(
+        calibrated: Any) -> None:
+    """Step 9: the marks looked at once more the way a drift check does; on a machine that
+    did not change meanwhile they are where the calibration puts them (the fake io board has
+    no temperature sensor)."""
+    _, cal, lines = calibrated
+    reference = cal.details["drift_reference"]
+    assert reference["fiducial_mm"] == pytest.approx(cal.fiducial, abs=0.001)
+    assert reference["reticle_mm"] == pytest.approx(cal.reticle, abs=0.001)
+    assert reference["temperature_c"] is None
+    assert not [line for line in lines if "temperature not read" in line]
+
+
 def test_nominal_values_miss_the_targets(calibrated: Any) -> None:
     """The comparison can fail: design values are far off the seeded machine."""
     station, _, _ = calibrated

@@ -557,7 +557,8 @@ def test_a_drift_update_moves_the_feedback_by_the_top_shift_less_the_bottom_shif
         station=SimpleNamespace(cameras={"top": None, "bottom": None}),
         settings=SimpleNamespace(timeout=lambda step: 5.0, grab_timeout=1.0),
         config=SimpleNamespace(geometry=SimpleNamespace(bottom_image_size=(640, 640)),
-                               compensation=SimpleNamespace(drift_limit_mm=0.080)),
+                               compensation=SimpleNamespace(drift_limit_mm=0.080,
+                                                            drift_scale="xy")),
         journal=SimpleNamespace(record_event=lambda kind, data: events.append((kind, data))))
     monkeypatch.setattr(keeper_module, "measure_drift", lambda *a, **k: DriftMeasurement(
         (0.006, 0.0), (0.002, 0.0), (0.0, 0.0), (0.0, 0.0)))
