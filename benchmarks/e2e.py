@@ -717,8 +717,9 @@ def main(argv: list[str] | None = None) -> int:
                         "'communication=retry 5 then hold' (repeatable)")
     parser.add_argument("--idle-s", type=float, default=900.0,
                         help="machine seconds of each supply wait (default 900)")
-    parser.add_argument("--profiles", nargs="+", default=["realistic"],
-                        choices=("ideal", "realistic", "harsh"), help="one row per profile")
+    parser.add_argument("--profiles", nargs="*", default=["realistic"],
+                        choices=("ideal", "realistic", "harsh"),
+                        help="one row per profile (none given: only the --ablation rows)")
     parser.add_argument("--ablation", action="store_true",
                         help="also the realistic run with each compensation off in turn")
     parser.add_argument("--ablation-rows", nargs="+", default=None,
