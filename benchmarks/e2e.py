@@ -492,14 +492,17 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
 
 def _drift_checks(events: list[dict[str, Any]]) -> dict[str, Any]:
     """The drift checks of a job (``drift_update`` events): how many, why, the largest shift
-    (um) and whether all were applied."""
+    (um), the largest axis scale measured (ppm of x; None with ``drift_scale = "off"``) and
+    whether all were applied."""
     checks = [e.get("data") or {} for e in events if e.get("kind") == "drift_update"]
     reasons: dict[str, int] = {}
     for c in checks:
         kind = _reason_kind(str(c.get("reason")))
         reasons[kind] = reasons.get(kind, 0) + 1
     top = [math.hypot(*c["top_mm"]) * 1e3 for c in checks if c.get("top_mm")]
+    scale = [float(c["scale_ppm"][0]) for c in checks if c.get("scale_ppm")]
     return {"n": len(checks), "reasons": reasons, "max_top_um": max(top) if top else None,
+            "max_scale_ppm": max(scale, key=abs) if scale else None,
             "all_applied": all(bool(c.get("applied")) for c in checks)}
 
 

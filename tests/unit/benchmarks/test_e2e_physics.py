@@ -88,3 +88,21 @@ def test_unit_to_unit_cycles_only_between_two_placed_units(tmp_path: Path) -> No
     got = unit_to_unit(db, 10.0)
     # B -> C (missing) and C -> D are not cycles of two placed units; E has no next
     assert got == pytest.approx({"A": 25.0, "D": 26.0})
+
+
+def test_the_drift_check_summary_keeps_the_largest_scale_by_magnitude() -> None:
+    from benchmarks.e2e import _drift_checks
+
+    events = [{"kind": "drift_update", "data": {"reason": "first check", "top_mm": [0.003, 0.004],
+                                                "scale_ppm": [4.0, 4.0], "applied": True}},
+              {"kind": "drift_update", "data": {"reason": "25 units since the last check",
+                                                "top_mm": [0.0, 0.001],
+                                                "scale_ppm": [-9.5, -9.5], "applied": True}},
+              {"kind": "wafer_loaded", "data": {}}]
+    got = _drift_checks(events)
+    assert got["n"] == 2 and got["all_applied"]
+    assert got["max_top_um"] == pytest.approx(5.0)
+    assert got["max_scale_ppm"] == pytest.approx(-9.5)
+    off = _drift_checks([{"kind": "drift_update", "data": {"top_mm": [0.001, 0.0],
+                                                           "applied": False}}])
+    assert off["max_scale_ppm"] is None and not off["all_applied"]
