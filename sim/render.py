@@ -207,19 +207,31 @@ def compose(
     base: Sequence[Ring],
     opaque_masks: Sequence[Ring] = (),
     opaque_content: Sequence[Ring] = (),
+    supersample: int = 1,
 ) -> np.ndarray:
     """Reflectance image, float32: ``background`` plus the additive ``base`` rings (weights =
     level differences), then opaque objects on top: ``masks`` (weight 1 per object outline)
-    hide what lies below and ``content`` (absolute levels inside) paints them.
+    hide what lies below and ``content`` (absolute levels inside) paints them. Rings are in
+    pixels of ``shape``; ``supersample`` > 1: the image is ``supersample`` times finer in each
+    direction (fine pixel k of coarse pixel i: ``k = supersample * i + j``), for
+    :func:`finish` to blur before it samples.
 
     The result is a per-thread buffer, valid until this thread's next call."""
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    if supersample > 1:
+        shape = (shape[0] * supersample, shape[1] * supersample)
+    scale, shift = float(supersample), (supersample - 1) / 2.0
     layer = Coverage(shape, channels=3 if opaque_masks else 1)
     for rings, weights in base:
-        layer.add(rings, weights, channel=0)
+        layer.add(np.asarray(rings) * scale + shift if supersample > 1 else rings, weights,
+                  channel=0)
     for rings, weights in opaque_masks:
-        layer.add(rings, weights, channel=1)
+        layer.add(np.asarray(rings) * scale + shift if supersample > 1 else rings, weights,
+                  channel=1)
     for rings, weights in opaque_content:
-        layer.add(rings, weights, channel=2)
+        layer.add(np.asarray(rings) * scale + shift if supersample > 1 else rings, weights,
+                  channel=2)
     images = layer.images()
     image = _frame_buffer(shape, "reflectance")
     np.add(images[0], background, out=image, casting="unsafe")
@@ -285,12 +297,36 @@ def finish(
     motion_px: tuple[float, float],
     noise: np.ndarray | None,
     light_map: np.ndarray | None = None,
+    supersample: int = 1,
 ) -> np.ndarray:
     """Camera output (uint8, a new array) of a reflectance image (float32, changed in place)
     lit at ``light`` (0..1 of full) times ``light_map`` (float32 (h, w) illumination fall-off,
-    if given), with ``noise`` (grey levels) added."""
+    if given), with ``noise`` (grey levels) added.
+
+    ``supersample`` > 1: ``reflectance`` is that many times finer than the output
+    (:func:`compose`); the optical blur (``blur_sigma`` output px) is applied there, and the
+    pixels integrate it (area-downsampling), as a sensor integrates the optical image. Blurring
+    the sampled image instead (``supersample`` 1) is not the same: the coverage of a pixel is
+    not band-limited, and the difference depends on an edge's sub-pixel phase (a near-axis
+    cross mark read up to 10 mdeg turned, against 0.03 mdeg so formed)."""
     image: np.ndarray = reflectance.astype(np.float32, copy=False)
     image *= np.float32(light * gain)
+    if supersample > 1:
+        h, w = image.shape
+        if h % supersample or w % supersample:
+            raise ValueError(f"a {w}x{h} reflectance is not {supersample} times an image")
+        # the fine pixels' own box adds (1 / supersample)^2 / 12 px^2 of blur: taken off
+        sigma = math.sqrt(max(blur_sigma**2 - 1.0 / (12.0 * supersample**2), 0.0))
+        if sigma > 0:
+            fine = _frame_buffer(image.shape, "finish-fine")
+            cv2.GaussianBlur(image, (0, 0), dst=fine, sigmaX=sigma * supersample,
+                             sigmaY=sigma * supersample, borderType=cv2.BORDER_REPLICATE)
+            image = fine
+        out_shape = (h // supersample, w // supersample)
+        coarse = _frame_buffer(out_shape, "finish-coarse")
+        cv2.resize(image, (out_shape[1], out_shape[0]), dst=coarse,
+                   interpolation=cv2.INTER_AREA)
+        image, blur_sigma = coarse, 0.0
     if light_map is not None:
         image *= light_map
     spare = _frame_buffer(image.shape, "finish")

@@ -50,8 +50,9 @@ class BottomRenderer:
         n = int(min(max(64, 8 * math.ceil(math.sqrt(radius_px * 25.0))), 1024))
         return wafer.disc(radius, n)
 
-    def render(self, scene: BottomScene) -> np.ndarray:
-        """Reflectance image (h, w) of ``scene``."""
+    def render(self, scene: BottomScene, supersample: int = 1) -> np.ndarray:
+        """Reflectance image (h, w) of ``scene`` (``supersample`` times finer: see
+        :func:`sim.render.compose`)."""
         model = self.model
         shape = (model.height, model.width)
         tip = np.asarray(scene.tip, dtype=np.float64)
@@ -73,4 +74,4 @@ class BottomRenderer:
             px = model.to_pixel(ring - position)
             masks.append((px, 1.0))
             content.append((px, wafer.BACK_LEVEL))
-        return render.compose(shape, SKY_LEVEL, base, masks, content)
+        return render.compose(shape, SKY_LEVEL, base, masks, content, supersample)

@@ -110,8 +110,9 @@ class TopRenderer:
             return None
         return self._px(self._dense(clipped), centre)
 
-    def render(self, scene: TopScene) -> np.ndarray:
-        """Reflectance image (h, w) of ``scene``."""
+    def render(self, scene: TopScene, supersample: int = 1) -> np.ndarray:
+        """Reflectance image (h, w) of ``scene`` (``supersample`` times finer: see
+        :func:`sim.render.compose`)."""
         model, cfg = self.model, self._cfg
         shape = (model.height, model.width)
         centre = np.asarray(scene.centre, dtype=np.float64)
@@ -143,7 +144,7 @@ class TopRenderer:
         self._dies(dies, near & dies.on_tape, centre, base, wafer.BODY_LEVEL - wafer.TAPE_LEVEL)
         if self._dies(dies, near & ~dies.on_tape, centre, content, wafer.BODY_LEVEL):
             masks.append((content[0][0], 1.0))
-        return render.compose(shape, BED_LEVEL, base, masks, content)
+        return render.compose(shape, BED_LEVEL, base, masks, content, supersample)
 
     def _dies(self, dies: FaceUpDies, which: np.ndarray, centre: np.ndarray,
               out: list[Ring], body_weight: float) -> bool:

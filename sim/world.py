@@ -568,13 +568,13 @@ class World:
         blur = optics.combine_blur(cam_cfg.blur_sigma, self._defocus(camera, scene, t_mid))
         with render.buffers():
             if isinstance(scene, TopScene):
-                reflectance = self._top.render(scene)
+                reflectance = self._top.render(scene, cam_cfg.supersample)
             else:
-                reflectance = self._bottom.render(scene)
+                reflectance = self._bottom.render(scene, cam_cfg.supersample)
             image = render.finish(reflectance, light, cam_cfg.gain, blur,
                                   (float(motion[0]), float(motion[1])),
                                   noise if cam_cfg.noise_sigma > 0 else None,
-                                  self._light_maps[camera])
+                                  self._light_maps[camera], cam_cfg.supersample)
         meta = {"camera": camera, "seq": seq, "timestamp": t0, "exposure": exposure,
                 "moving": moving, "light": round(light * 255)}
         return image, meta

@@ -215,7 +215,9 @@ class VacuumConfig(ConfigModel):
 
 
 class CameraConfig(ConfigModel):
-    """Nominal camera: size (px), pixel size (mm/px), exposure (s), blur (px), noise (grey)."""
+    """Nominal camera: size (px), pixel size (mm/px), exposure (s), blur (px), noise (grey);
+    ``supersample``: coverage grid per pixel side on which the optical blur is applied before
+    the pixels integrate it (1: blur after sampling, see :func:`sim.render.finish`)."""
 
     width: Pixels = 800
     height: Pixels = 800
@@ -224,6 +226,7 @@ class CameraConfig(ConfigModel):
     blur_sigma: Annotated[float, Field(ge=0, le=20)] = 0.6
     noise_sigma: NonNegative = 1.5
     gain: Positive = 1.0
+    supersample: Annotated[int, Field(ge=1, le=4)] = 2
 
 
 class TopCameraConfig(CameraConfig):
