@@ -7,7 +7,9 @@ that body than the reference die did, and a whole-image registration against the
 simulator's own up-looking camera on the ``realistic`` profile
 (seed 1: its true rotation, scale, distortion and mirror, vignetting, the die 0.5 mm out of
 focus and tilted as at pick), the truth from its world. On these 15 dies the registration
-reads rms 0.0046 deg, max 0.0080 deg off; the outline rms 0.0035, max 0.0066 deg.
+reads rms 0.0052 deg, max 0.0101 deg off; the outline rms 0.0041, max 0.0084 deg (with the
+simulator's cameras as they were before they blurred on a finer grid: 0.0046 / 0.0080 and
+0.0035 / 0.0066).
 """
 
 from __future__ import annotations
@@ -90,18 +92,24 @@ def _cases() -> list[tuple[float, tuple[float, float, float], tuple[float, float
 
 def test_die_picked_off_centre_reads_its_true_angle(bottom: _Bottom) -> None:
     ref = _reference(bottom)
-    errors = []
+    errors, by_registration = [], []
     bottom.axes["z"].value = -0.5  # the travel height, out of the camera's focal plane
     for theta, rel, tilt in _cases():
         bottom.die.tilt = tilt
         image, truth = bottom.frame(theta, rel)
         _, _, angle = nozzle_image_pose(image, DIE_PX, ref, measure_component)
         errors.append(_fold(bottom.machine_angle(angle) - truth))
+        registered = measure_component(image, ref.image)
+        by_registration.append(_fold(bottom.machine_angle(ref.angle + float(registered.angle))
+                                     - truth))
     bottom.die.tilt = None
     bottom.axes["z"].value = 0.0
-    err = np.array(errors)
-    assert float(np.sqrt(np.mean(err**2))) < 0.0042, errors
-    assert float(np.abs(err).max()) < 0.0075, errors
+    err, reg = np.array(errors), np.array(by_registration)
+    rms, reg_rms = float(np.sqrt(np.mean(err**2))), float(np.sqrt(np.mean(reg**2)))
+    assert rms < 0.0045 and float(np.abs(err).max()) < 0.009, errors
+    # the registration of the whole frame, on the same frames, reads worse
+    assert rms < 0.85 * reg_rms and float(np.abs(err).max()) < float(np.abs(reg).max()), (
+        errors, by_registration)
 
 
 def test_without_an_outline_the_reference_registration_is_used(bottom: _Bottom) -> None:
