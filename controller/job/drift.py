@@ -197,6 +197,20 @@ def _look_at_mark(motion: Any, top: Any, cal: DriftCorrectedCalibration,
     return _MarkSeen((mx, my), (mark[0] - mx, mark[1] - my), (found[0], found[1]), (hx, hy))
 
 
+def _drift_reference(base: Any) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The calibration's drift reference: the fiducial and the reticle (x, y mm) as step 9 of
+    :mod:`controller.calibration` saw them; None when it has none (or not both, as numbers)."""
+    reference: Any = (getattr(base, "details", None) or {}).get("drift_reference")
+    try:
+        fx, fy = (float(v) for v in reference["fiducial_mm"])
+        rx, ry = (float(v) for v in reference["reticle_mm"])
+    except (TypeError, KeyError, ValueError):
+        return None
+    if not all(math.isfinite(v) for v in (fx, fy, rx, ry)):
+        return None
+    return (fx, fy), (rx, ry)
+
+
 def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrectedCalibration,
                   bottom_centre_px: tuple[float, float] | None, cross_finder: MarkFinder,
                   tip_finder: MarkFinder | None, move_timeout: float, grab_timeout: float,
@@ -218,11 +232,11 @@ def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrected
 
     reference = None
     if scale != "off":
-        reference = (getattr(base, "details", None) or {}).get("drift_reference")
+        reference = _drift_reference(base)
         if reference is None:
             raise DriftCheckError(
-                "drift check: the calibration has no drift reference (it was made before "
-                "the axes' scale was checked)",
+                "drift check: the calibration has no drift reference of the fiducial and the "
+                "reticle (it was made before the axes' scale was checked)",
                 remedy='recalibrate (chipcell calibrate), or set [compensation] drift_scale = '
                        '"off", then Unhold')
     fiducial = look(tuple(base.fiducial), "machine fiducial") if reference else None
@@ -236,8 +250,8 @@ def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrected
                 f"under the {MIN_SCALE_SPAN_MM:g} mm the axes' scale is measured over",
                 remedy='set [compensation] drift_scale = "off" (or move the fiducial)')
         # each mark's move since the reference: the reticle's less the fiducial's is the scale
-        moved_r = float(reference["reticle_mm"][0]) - seen.seen[0]
-        moved_f = float(reference["fiducial_mm"][0]) - fiducial.seen[0]
+        moved_r = reference[1][0] - seen.seen[0]
+        moved_f = reference[0][0] - fiducial.seen[0]
         sx = (moved_r - moved_f) / span
         sy = sx if scale == "xy" else 0.0
         measured = DriftMeasurement(

@@ -140,10 +140,12 @@ def test_marks_too_close_in_x_are_named_with_the_setting_that_skips_the_scale() 
 
 def test_a_calibration_without_a_drift_reference_is_named_with_both_ways_out() -> None:
     machine = ScaledMachine((0.0, 0.0), top=(0.0, 0.0), bottom=(0.0, 0.0))
-    machine.cal.details = {}
-    with pytest.raises(DriftCheckError, match="no drift reference") as got:
-        _checked(machine, "x")
-    assert "chipcell calibrate" in got.value.remedy and "drift_scale" in got.value.remedy
+    for details in ({}, {"drift_reference": {"fiducial_mm": [20.0, 20.0]}},
+                    {"drift_reference": {"fiducial_mm": [20.0, "x"], "reticle_mm": [150, 20]}}):
+        machine.cal.details = details
+        with pytest.raises(DriftCheckError, match="no drift reference") as got:
+            _checked(machine, "x")
+        assert "chipcell calibrate" in got.value.remedy and "drift_scale" in got.value.remedy
     _checked(machine, "off")  # the reticle alone needs none
 
 
