@@ -221,17 +221,12 @@ def compose(
         raise ValueError(f"supersample must be >= 1, got {supersample}")
     if supersample > 1:
         shape = (shape[0] * supersample, shape[1] * supersample)
-    scale, shift = float(supersample), (supersample - 1) / 2.0
     layer = Coverage(shape, channels=3 if opaque_masks else 1)
-    for rings, weights in base:
-        layer.add(np.asarray(rings) * scale + shift if supersample > 1 else rings, weights,
-                  channel=0)
-    for rings, weights in opaque_masks:
-        layer.add(np.asarray(rings) * scale + shift if supersample > 1 else rings, weights,
-                  channel=1)
-    for rings, weights in opaque_content:
-        layer.add(np.asarray(rings) * scale + shift if supersample > 1 else rings, weights,
-                  channel=2)
+    for channel, ring_list in enumerate((base, opaque_masks, opaque_content)):
+        for rings, weights in ring_list:
+            if supersample > 1:  # the coarse pixel's centre is the middle of its fine block
+                rings = np.asarray(rings) * supersample + (supersample - 1) / 2.0
+            layer.add(rings, weights, channel=channel)
     images = layer.images()
     image = _frame_buffer(shape, "reflectance")
     np.add(images[0], background, out=image, casting="unsafe")

@@ -85,9 +85,9 @@ class DriftKeeper:
         top, bottom_mm = found.top, found.bottom or cal.bottom_mm
         # the scale's own part: what it moves the reticle by (taken off the top shift)
         scale_mm = 0.0
-        if found.scale is not None:
-            reticle = cal.base.reticle
-            scale_mm = math.hypot(found.scale[0] * reticle[0], found.scale[1] * reticle[1])
+        if found.reticle_shift is not None:
+            scale_mm = math.hypot(found.reticle_shift[0] - top[0],
+                                  found.reticle_shift[1] - top[1])
         total = max(math.hypot(*top), math.hypot(*bottom_mm), scale_mm)
         limit = ctx.config.compensation.drift_limit_mm
         data: dict[str, Any] = {
