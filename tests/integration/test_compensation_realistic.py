@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from controller.calibration_model import load_calibration
@@ -88,15 +89,18 @@ def test_a_realistic_job_shows_each_compensation_acting(tmp_path: Path) -> None:
     assert all(u["applied"] for u in updates)
     assert any(abs(v) > 0.0005 for u in updates for v in u["top_mm"])
     # the axes' thermal scale, measured by each check against the calibration's reference: the
-    # truth's ppm/K times the IO board's temperature change since the reference (both
-    # readings carry 0.02 K of noise, ~0.3 ppm; against the calibration's own fiducial
-    # instead of the reference it read 9-12 ppm here)
+    # truth's ppm/K times the IO board's temperature change since the reference. A check
+    # scatters by four mark positions over 130 mm and two temperature readings: single checks
+    # came out 0.1-2.7 ppm off when the test ran alone and up to 5.3 ppm with three copies
+    # running at once, so their median gets 5 ppm and each 10. Against the calibration's own
+    # fiducial instead of the reference every check read 9-12 ppm off here.
     reference = cal.details["drift_reference"]
     ppm_per_k = truth["imperfections"]["thermal"]["axis_ppm_per_k"]
-    for u in updates:
-        warmer = u["temperature_c"] - reference["temperature_c"]
-        assert u["scale_ppm"][0] == pytest.approx(ppm_per_k[0] * warmer, abs=2.0), (u, reference)
-        assert u["scale_ppm"][1] == u["scale_ppm"][0]  # drift_scale "xy": y taken as x
+    misses = [u["scale_ppm"][0] - ppm_per_k[0] * (u["temperature_c"] - reference["temperature_c"])
+              for u in updates]
+    assert max(abs(m) for m in misses) <= 10.0, (misses, updates, reference)
+    assert abs(float(np.median(misses))) <= 5.0, (misses, updates, reference)
+    assert all(u["scale_ppm"][1] == u["scale_ppm"][0] for u in updates)  # "xy": y taken as x
     # local alignment and feedback act on what the cameras see: the placed dies land on the
     # crosses (truth) well inside the verify tolerance, the machine's errors notwithstanding
     errors = placement_errors(truth)
