@@ -118,12 +118,49 @@ def mode_from_fit(fit: RingdownFit, distance: float, velocity: float, accel: flo
     return StructuralMode(fit.frequency_hz, fit.damping_ratio, fit.amplitude / unit)
 
 
+def _profile_time(travelled: np.ndarray, distance: float, velocity: float, accel: float
+                  ) -> np.ndarray:
+    """Time into a rest-to-rest trapezoid of ``|distance|`` (s) at which it has covered
+    ``travelled`` (units, 0..|distance|)."""
+    d = abs(distance)
+    ramp, cruise = trapezoid(d, velocity, accel)
+    ramp_d, peak = 0.5 * accel * ramp * ramp, accel * ramp
+    x = np.clip(travelled, 0.0, d)
+    return np.where(x <= ramp_d, np.sqrt(2.0 * x / accel),
+                    np.where(x <= d - ramp_d, ramp + (x - ramp_d) / max(peak, 1e-300),
+                             2.0 * ramp + cruise - np.sqrt(2.0 * np.maximum(d - x, 0.0)
+                                                           / accel)))
+
+
+def start_delay(t: np.ndarray, position: np.ndarray, start: float, target: float,
+                velocity: float, accel: float) -> float:
+    """Machine s from the command to the drive's start (>= 0): the median over readings
+    taken on the way (5-95 % of the travel, where the profile is steep against the ringing)
+    of their time less the profile's time to that point; 0 when fewer than three readings
+    fell on the way (the profile passed between reads)."""
+    distance = target - start
+    if distance == 0.0:
+        return 0.0
+    travelled = (np.asarray(position, dtype=np.float64) - start) * math.copysign(1.0, distance)
+    on_way = (travelled > 0.05 * abs(distance)) & (travelled < 0.95 * abs(distance))
+    if np.count_nonzero(on_way) < 3:
+        return 0.0
+    lag = np.asarray(t, dtype=np.float64)[on_way] - _profile_time(
+        travelled[on_way], distance, velocity, accel)
+    return max(0.0, float(np.median(lag)))
+
+
 def record_move(axis: Any, target: float, velocity: float, accel: float, time_scale: float,
                 record_s: float, timeout_s: float,
                 clock: Callable[[], float] = time.monotonic) -> tuple[np.ndarray, np.ndarray]:
     """Move ``axis`` to ``target`` and read its position until ``record_s`` machine s after
-    the profile's end: (machine s since the profile's end, deflection from the target)."""
-    start = axis.position
+    the profile's end: (machine s since the profile's end, deflection from the target).
+
+    The profile's end is timed from the drive's own start (:func:`start_delay`, seen on the
+    readings taken on the way), not from the command: a drive that starts a few ms late
+    (a loaded link, several SDO writes before the controlword) would otherwise put the
+    envelope at the end exp(sigma * delay) too high."""
+    start = float(axis.position)
     ramp, cruise = trapezoid(target - start, velocity, accel)
     profile = 2.0 * ramp + cruise
     t0 = clock()
@@ -141,12 +178,13 @@ def record_move(axis: Any, target: float, velocity: float, accel: float, time_sc
         if before - t0 > timeout_s:
             raise VibrationMeasurementError(f"ring-down of {axis.name}: timed out")
         value = read()
-        times.append(((before + clock()) / 2.0 - t0) * time_scale - profile)
-        values.append(value - target)
+        times.append(((before + clock()) / 2.0 - t0) * time_scale)
+        values.append(value)
     axis.wait_in_position(timeout_s)
-    s, x = np.array(times), np.array(values)
+    t, p = np.array(times), np.array(values)
+    s = t - start_delay(t, p, start, target, velocity, accel) - profile
     keep = s >= 0.001
-    return s[keep], x[keep]
+    return s[keep], p[keep] - target
 
 
 #: ring-down moves are made at these fractions of the travel, out and back: a move whose

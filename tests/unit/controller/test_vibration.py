@@ -46,33 +46,41 @@ def test_no_oscillation_is_refused() -> None:
 
 class RingingAxis:
     """Feedback = commanded trapezoid + the mode's response to its acceleration steps; each
-    read takes ``latency_s`` wall s, machine time runs ``time_scale`` times faster."""
+    read takes ``latency_s`` wall s, machine time runs ``time_scale`` times faster, and the
+    drive starts ``delay_s`` machine s after the command."""
 
     name = "y"
 
-    def __init__(self, clock: list[float], latency_s: float, time_scale: float = 1.0) -> None:
+    def __init__(self, clock: list[float], latency_s: float, time_scale: float = 1.0,
+                 delay_s: float = 0.0) -> None:
         self.clock, self.latency, self.scale = clock, latency_s, time_scale  # wall s
+        self.delay = delay_s
         self.start, self.target, self.t0, self.v, self.a = 0.0, 0.0, 0.0, 1.0, 1.0
 
     def move_to(self, target: float, velocity: float | None = None,
                 accel: float | None = None) -> None:
-        self.start, self.target = self.position, target
-        self.t0, self.v, self.a = self.clock[0] * self.scale, velocity or 400.0, accel or 4000.0
+        self.start, self.target = self._at(self.clock[0] * self.scale), target
+        self.t0 = self.clock[0] * self.scale + self.delay
+        self.v, self.a = velocity or 400.0, accel or 4000.0
 
     def _at(self, t: float) -> float:
         d = self.target - self.start
         ramp, cruise = trapezoid(d, self.v, self.a)
         end = 2 * ramp + cruise
         tau = t - self.t0
-        if tau < end:
-            return self.start + d * tau / end  # on the way (not used by the fit)
+        if tau <= 0:
+            return self.start
+        a = math.copysign(self.a, d)
+        steps = ((0.0, a), (ramp, -a), (ramp + cruise, -a), (end, a))
+        # the commanded profile: the double integral of the acceleration steps so far
+        path = self.start + sum(da * (tau - tk) ** 2 / 2 for tk, da in steps if tk < tau)
         p = complex(-TRUE.sigma, 2 * math.pi / TRUE.damped_period)
-        steps = ((0.0, self.a), (ramp, -self.a), (ramp + cruise, -self.a), (end, self.a))
         z = TRUE.damping_ratio
         c = z / math.sqrt(1 - z * z)
+        # each step's transient (its static lag left out: the steps' lags cancel at the end)
         ring = TRUE.gain_s2 * sum(da * ((1 - 1j * c) * np.exp(p * (tau - tk))).real
-                                  for tk, da in steps)
-        return self.target + float(ring)
+                                  for tk, da in steps if tk < tau)
+        return float(path + ring)
 
     @property
     def position(self) -> float:
@@ -94,6 +102,16 @@ def test_measure_mode_finds_the_axis_mode_and_gain() -> None:
     assert fit.amplitude == pytest.approx(max(
         residual_amplitude(TRUE, k * 10.0, 400.0, 4000.0) for k in (1.0, 0.63)), rel=0.05)
     assert axis.position == pytest.approx(0.0, abs=1e-4)  # left where it started
+
+
+def test_a_drive_that_starts_late_is_timed_from_its_own_start() -> None:
+    """20 ms from the command to the drive's start (a loaded link): timed from the command,
+    the envelope at the profile's end reads exp(sigma * 0.02) = 25 % high."""
+    clock = [100.0]
+    axis = RingingAxis(clock, latency_s=0.0008, delay_s=0.02)
+    mode, _ = measure_mode(axis, 10.0, 400.0, 4000.0, time_scale=1.0, clock=lambda: clock[0])
+    assert mode.frequency_hz == pytest.approx(35.0, rel=0.01)
+    assert mode.gain_s2 == pytest.approx(TRUE.gain_s2, rel=0.05)
 
 
 def test_measure_mode_on_a_slow_link_says_so() -> None:
