@@ -149,6 +149,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from controller.fault_policy import FaultPolicy, FaultPolicyError
+from controller.job.drift import DriftScale
 from controller.line.mqtt_config import MqttConfig
 from controller.line.opcua_config import OpcUaConfig
 from controller.line.secs_config import SecsConfig
@@ -404,7 +405,7 @@ class CompensationConfig(ConfigModel):
     drift_every_s: Annotated[float, Field(ge=0, le=86_400)] = 300.0
     drift_temperature_k: Annotated[float, Field(ge=0, le=50)] = 0.5
     drift_limit_mm: Annotated[float, Field(gt=0, le=5)] = 0.080
-    drift_scale: Literal["off", "x", "xy"] = "xy"
+    drift_scale: DriftScale = "xy"
     local_alignment: bool = True
     local_window: Annotated[int, Field(ge=1, le=1000)] = 8
     local_radius_mm: Annotated[float, Field(gt=0, le=100)] = 3.0

@@ -45,14 +45,15 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 MarkFinder = Callable[[np.ndarray], tuple[float, float] | None]
 
 #: what a drift check does about the axes' thermal scale (module doc)
-SCALE_MODES = ("off", "x", "xy")
+DriftScale = Literal["off", "x", "xy"]
+SCALE_MODES: tuple[str, ...] = get_args(DriftScale)
 #: the fiducial and the reticle must be this far apart in x (mm) to measure the x scale
 MIN_SCALE_SPAN_MM = 50.0
 
@@ -214,7 +215,7 @@ def _drift_reference(base: Any) -> tuple[tuple[float, float], tuple[float, float
 def measure_drift(motion: Any, top: Any, bottom: Any | None, cal: DriftCorrectedCalibration,
                   bottom_centre_px: tuple[float, float] | None, cross_finder: MarkFinder,
                   tip_finder: MarkFinder | None, move_timeout: float, grab_timeout: float,
-                  scale: str = "off") -> DriftMeasurement:
+                  scale: DriftScale = "off") -> DriftMeasurement:
     """One drift check (module doc; ``scale`` one of :data:`SCALE_MODES`); Z must be at
     travel height with no die on the nozzle. DriftCheckError when a mark is not found, or
     when the scale is to be measured and the marks are under :data:`MIN_SCALE_SPAN_MM` apart
