@@ -1,4 +1,11 @@
-"""Project-wide fixtures: every test fails if it leaks a thread, a socket or a child process."""
+"""Project-wide fixtures: every test fails if it leaks a thread, a socket or a child process.
+
+The default run uses two pytest-xdist workers (``-n 2 --dist loadgroup`` in pyproject.toml):
+the tests under ``tests/integration`` (simulators, brokers, browsers as subprocesses, several
+timed over the wire) run one at a time on one worker, the rest on the other, which lowers its
+own priority (nice 10) so that it takes only what the machine's tests leave of the CPU.
+``-n 0`` runs everything in one process.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +16,26 @@ import time
 from collections.abc import Iterator
 
 import pytest
+
+#: xdist groups: what starts subprocesses and times them, and what runs in-process
+MACHINE_GROUP, IN_PROCESS_GROUP = "machine", "in-process"
+#: niceness the in-process worker takes (it then runs nothing of the machine group)
+IN_PROCESS_NICE = 10
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Put every test in one of the two xdist groups (module doc)."""
+    for item in items:
+        machine = "integration" in item.path.parts
+        item.add_marker(pytest.mark.xdist_group(MACHINE_GROUP if machine else IN_PROCESS_GROUP))
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """On a worker of two or more, an in-process test lowers its worker's priority once: the
+    two groups then run on different workers, so the machine group never runs niced."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers >= 2 and "integration" not in item.path.parts and os.nice(0) < IN_PROCESS_NICE:
+        os.nice(IN_PROCESS_NICE - os.nice(0))
 
 
 def _open_sockets() -> set[str]:
