@@ -23,6 +23,7 @@ MACHINE_GROUP, IN_PROCESS_GROUP = "machine", "in-process"
 IN_PROCESS_NICE = 10
 
 
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the groups
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Put every test in one of the two xdist groups (module doc)."""
     for item in items:
