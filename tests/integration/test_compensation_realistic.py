@@ -142,7 +142,6 @@ def _finish(proc: subprocess.Popen[bytes], timeout: float = 400.0) -> tuple[int,
     return proc.returncode, out.decode(errors="replace")
 
 
-@pytest.mark.slow  # 40 s: the default run's time budget (the hold at a wafer change stays)
 @pytest.mark.timeout(900)
 def test_two_wafer_job_killed_at_the_wafer_change_resumes_on_the_next_wafer(
         tmp_path: Path) -> None:

@@ -66,9 +66,7 @@ def test_sigterm_mid_move_the_controller_stops_the_drives_raises_z_and_keeps_the
     _check_die_held(trial)
 
 
-@pytest.mark.parametrize("sig", [  # SIGSTOP in the slow run (time budget)
-    signal.SIGKILL, pytest.param(signal.SIGSTOP, marks=pytest.mark.slow)],
-    ids=["sigkill", "sigstop"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["sigkill", "sigstop"])
 def test_a_killed_or_stalled_controller_is_stopped_by_the_drive_watchdogs(
         tmp_path: Path, sig: signal.Signals) -> None:
     trial = run_process_trial(tmp_path, sig, xy_mm_s=XY_MM_S, watchdog_s=WATCHDOG_MS / 1000.0)
@@ -90,7 +88,6 @@ def test_a_killed_or_stalled_controller_is_stopped_by_the_drive_watchdogs(
     _check_die_held(trial)
 
 
-@pytest.mark.slow
 def test_sigterm_during_a_z_descent_with_a_die_stops_z_raises_it_and_keeps_the_die(
         tmp_path: Path) -> None:
     # Z at 10 mm/s so its descent with the die (to the bottom camera or the site) lasts long

@@ -33,7 +33,9 @@ POINTS = [
     ("pick", 2, 0.0), ("pick", 2, 0.03), ("move_to_site", 2, 0.0), ("locate_site", 2, 0.01),
     ("move_to_place", 2, 0.0), ("place", 2, 0.04), ("verify", 2, 0.0),
 ]
-DEFAULT = {("place", 0.04)}  # the release under way; the rest in the slow run (time budget)
+#: in the default run: the die held on the nozzle mid-pick, carried to the site, and the
+#: release under way; the rest in the slow run (time budget)
+DEFAULT = {("pick", 0.03), ("move_to_site", 0.0), ("place", 0.04)}
 
 
 def _wait_for_step(journal: Path, proc: subprocess.Popen[bytes], step: str, nth: int,
