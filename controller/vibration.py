@@ -7,6 +7,9 @@ decaying cosine ``B exp(-sigma s) cos(w_d s + phi) + c`` (``scipy.optimize.curve
 started from the zero crossings), which gives the natural frequency, the damping ratio and,
 with the move's acceleration steps (:func:`controller.cycle.shaping.residual_amplitude`), the
 ringing gain. The move is made once each way (out and back) and the better-resolved fit kept.
+The profile's end is timed from the drive's own start, seen on the readings taken on the way
+(:func:`start_delay`); the fit is then refined so that the model lies within each reading's
+encoder count rather than on it (a ring-down of a few counts is otherwise read high).
 
 :func:`wait_until_still` is the model-free wait of a measurement that needs the stage at rest
 (the calibration's grids): the feedback positions are read until each axis has stayed inside a
@@ -28,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import OptimizeWarning, curve_fit
+from scipy.optimize import OptimizeWarning, curve_fit, least_squares
 
 from controller.cycle.shaping import StructuralMode, residual_amplitude, trapezoid
 
@@ -94,6 +97,7 @@ def fit_ringdown(s: np.ndarray, deflection: np.ndarray) -> RingdownFit:
     except (RuntimeError, OptimizeWarning, ValueError) as exc:
         raise VibrationMeasurementError(f"ring-down: the decaying-cosine fit failed ({exc})"
                                         ) from exc
+    params = _within_counts(s, centred, params, resolution(x))
     b, sigma, wd, _, _ = (float(v) for v in params)
     resid = centred - _model(s, *params)
     total = float(np.sum((centred - centred.mean()) ** 2))
@@ -105,6 +109,40 @@ def fit_ringdown(s: np.ndarray, deflection: np.ndarray) -> RingdownFit:
     return RingdownFit(frequency_hz=w / (2.0 * math.pi), damping_ratio=sigma / w,
                        amplitude=abs(b), r2=r2,
                        samples_per_period=2.0 * math.pi / wd / float(np.median(np.diff(s))))
+
+
+def resolution(readings: np.ndarray) -> float:
+    """The readings' step (units): the least difference between two distinct values; 0 when
+    fewer than two are distinct."""
+    values = np.unique(np.asarray(readings, dtype=np.float64))
+    if values.size < 2:
+        return 0.0
+    steps = np.diff(values)
+    # distinct counts converted to units differ by float rounding below 1e-9 of the value
+    steps = steps[steps > 1e-9 * max(1.0, float(np.max(np.abs(values))))]
+    return float(steps.min()) if steps.size else 0.0
+
+
+def _within_counts(s: np.ndarray, centred: np.ndarray, params: np.ndarray, step: float
+                   ) -> np.ndarray:
+    """Refit so that the model need only lie within each reading's count (half a ``step``
+    either way), not on it: an encoder rounds the tail of a ring-down whose amplitude is a few
+    counts to a flat line, which plain least squares reads as a faster decay and a larger
+    envelope at the start (+9 % envelope and +12 % damping at 3.5 counts of amplitude). No
+    change when ``step`` is 0 (readings not quantised)."""
+    if step <= 0.0:
+        return params
+    half = 0.5 * step
+
+    def outside(p: np.ndarray) -> np.ndarray:
+        r = _model(s, *p) - centred
+        return np.asarray(np.sign(r) * np.maximum(np.abs(r) - half, 0.0))
+
+    try:
+        fit = least_squares(outside, params, method="trf", max_nfev=2000)
+    except (ValueError, np.linalg.LinAlgError):
+        return params
+    return np.asarray(fit.x) if fit.success else params
 
 
 def mode_from_fit(fit: RingdownFit, distance: float, velocity: float, accel: float

@@ -32,6 +32,28 @@ def test_fit_recovers_the_mode_from_a_quantised_noisy_record() -> None:
     assert fit.amplitude == pytest.approx(0.012, rel=0.1)
 
 
+def test_a_ring_down_of_a_few_encoder_counts_is_not_read_high() -> None:
+    """3.5 counts of amplitude (realistic theta: 0.0035 deg on 0.001 deg counts): rounding
+    flattens the tail, which a plain least-squares fit read as +9 % envelope and +12 %
+    damping (median of the records that fit)."""
+    rng = np.random.default_rng(11)
+    mode = StructuralMode(frequency_hz=50.0, damping_ratio=0.08, gain_s2=1.0)
+    amplitude, envelopes, dampings = 3.5e-3, [], []
+    for _ in range(30):
+        s = np.sort(rng.uniform(0.001, 0.4, 1200))
+        x = ringdown(s, amplitude, mode, phase=float(rng.uniform(0, 2 * math.pi)))
+        x = np.round(x / 1e-3 + rng.uniform(-0.5, 0.5)) * 1e-3  # counts, any offset
+        try:
+            fit = fit_ringdown(s, x)
+        except VibrationMeasurementError:
+            continue  # a few records are refused: the crossings of a 3-count signal
+        envelopes.append(fit.amplitude / amplitude)
+        dampings.append(fit.damping_ratio / 0.08)
+    assert len(envelopes) >= 12
+    assert float(np.median(envelopes)) == pytest.approx(1.0, abs=0.03)
+    assert float(np.median(dampings)) == pytest.approx(1.0, abs=0.04)
+
+
 def test_too_coarse_sampling_is_refused_naming_it() -> None:
     s = np.arange(0.001, 0.4, 0.006)  # ~4.8 samples per 28.6 ms period
     with pytest.raises(VibrationMeasurementError, match="samples per"):
