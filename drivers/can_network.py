@@ -67,6 +67,16 @@ def bus_kwargs(interface: str, channel: str, bitrate: int, host: str | None = No
                             f"must be one of {', '.join(INTERFACES)}, got {interface!r}")
 
 
+def _send_thread(task: Any) -> threading.Thread | None:
+    """The send thread of a periodic task: canopen's ``PeriodicMessageTask`` wraps python-can's
+    cyclic task (its ``_task``), which owns the thread."""
+    for candidate in (task, getattr(task, "_task", None)):
+        thread = getattr(candidate, "thread", None)
+        if isinstance(thread, threading.Thread):
+            return thread
+    return None
+
+
 class CanNetwork:
     """A canopen ``Network`` on one python-can bus; ``network`` is usable after :meth:`open`.
 
@@ -164,8 +174,8 @@ class CanNetwork:
         # raises in that thread (a closed socketcand socket); let each finish its period first
         wait = max(self.sync_period, self.heartbeat_s) + 0.2
         for task in (heartbeat, getattr(self.network.sync, "_task", None)):
-            thread = getattr(task, "thread", None)
-            if isinstance(thread, threading.Thread) and thread is not threading.current_thread():
+            thread = _send_thread(task)
+            if thread is not None and thread is not threading.current_thread():
                 thread.join(wait)
         try:
             self.network.disconnect()
