@@ -1,6 +1,7 @@
 """Calibration errors against the simulator's ground truth (the truth file's "imperfections").
 
-Run: ``python -m benchmarks.calibration_truth --seeds 1 2 3`` (starts chipcell-sim per seed).
+Run: ``python -m benchmarks.calibration_truth --seeds 1 2 3 [--profile realistic]`` (starts
+chipcell-sim per seed, on its default profile unless ``--profile`` names one).
 
 Everything the calibration holds is in the axis frame; the truth is in the machine frame. The
 two differ by the gantry skew ``G = [[1, tan(skew)], [0, 1]]`` (machine = G @ axis), which this
@@ -102,8 +103,10 @@ def misses(errors: dict[str, float]) -> dict[str, float]:
     return {k: v for k, v in errors.items() if k in TARGETS and abs(v) > TARGETS[k]}
 
 
-def run_seed(seed: int, workdir: Path, time_scale: float = 10.0) -> dict[str, Any]:
-    """Start ``chipcell-sim --seed N``, run ``chipcell calibrate`` on it, compare with truth."""
+def run_seed(seed: int, workdir: Path, time_scale: float = 10.0,
+             profile: str | None = None) -> dict[str, Any]:
+    """Start ``chipcell-sim --seed N [--profile P]``, run ``chipcell calibrate`` on it, compare
+    with truth."""
     from controller.calibration import main as calibrate
     from controller.calibration_model import load_calibration
     from controller.config import default_station_path
@@ -111,7 +114,9 @@ def run_seed(seed: int, workdir: Path, time_scale: float = 10.0) -> dict[str, An
 
     out = workdir / f"calibration-seed{seed}.json"
     ready = workdir / f"ready-seed{seed}.json"
-    with SimProcess("--seed", str(seed), "--time-scale", str(time_scale), truth=True) as sim:
+    extra = ("--profile", profile) if profile else ()
+    with SimProcess("--seed", str(seed), "--time-scale", str(time_scale), *extra,
+                    truth=True) as sim:
         ready.write_text(json.dumps(sim.ready) + "\n")
         started = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
@@ -128,13 +133,16 @@ def run_seed(seed: int, workdir: Path, time_scale: float = 10.0) -> dict[str, An
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m benchmarks.calibration_truth [--seeds 1 2 3] [--out FILE]``: JSON table."""
+    """``python -m benchmarks.calibration_truth [--seeds 1 2 3] [--profile P] [--out FILE]``:
+    JSON table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--profile", help="the simulator's error profile (ideal, realistic, "
+                        "harsh; default: the simulator's own)")
     parser.add_argument("--out", help="write the JSON here too")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="calib-bench-") as tmp:
-        rows = [run_seed(seed, Path(tmp)) for seed in args.seeds]
+        rows = [run_seed(seed, Path(tmp), profile=args.profile) for seed in args.seeds]
     worst = {k: max(abs(r["errors"][k]) for r in rows) for k in rows[0]["errors"]}
     result = {"targets": TARGETS, "per_seed": rows, "worst": worst,
               "all_met": all(not r["misses"] for r in rows)}
