@@ -75,6 +75,44 @@ def _direction_angle(matrix: np.ndarray, image_angle: float) -> float:
     return _wrap_deg(math.degrees(math.atan2(vec[1], vec[0])))
 
 
+def _fold90(a: float) -> float:
+    """``a`` (deg) folded into [-45, 45): an angle between two edges of a square, mod 90."""
+    return (a + 45.0) % 90.0 - 45.0
+
+
+def _square_image_angle(inverse: np.ndarray, machine_deg: float) -> float:
+    """Image angle (deg CCW on screen, y down) an outline fit reads for a machine square at
+    ``machine_deg``: the mean of its two edge families' image angles, taken at the first."""
+    seen = []
+    for k in (0.0, 90.0):
+        a = math.radians(machine_deg + k)
+        u, v = inverse @ np.array([math.cos(a), math.sin(a)])
+        seen.append(math.degrees(math.atan2(-v, u)))
+    return seen[0] + _fold90(seen[1] - seen[0]) / 2.0
+
+
+def _shape_angle(matrix: np.ndarray, image_angle: float) -> float:
+    """Machine angle of a shape (a die outline, a cross, a die found by its template) whose
+    fitted image angle is ``image_angle``: the machine angle whose square the camera shows at
+    that image angle (Newton from the direction's own angle, mod 90 near it).
+
+    With pixels not square (x and y sizes differing by ``d``), a shape's two edge families
+    turn opposite ways in the image and a fit reads their mean; mapping that one direction as
+    a direction read ``d`` times the shape's angle off (0.8 % pixels: 16 mdeg at 2 deg, the
+    up-looking camera's die on a tape-rotated pick, seed 33)."""
+    inverse = np.linalg.inv(matrix)
+    machine = _direction_angle(matrix, image_angle)
+    step = 1e-3  # deg, for the slope (about +-1: the mirror decides the sign)
+    for _ in range(4):
+        here = _square_image_angle(inverse, machine)
+        slope = _fold90(_square_image_angle(inverse, machine + step) - here) / step
+        miss = _fold90(here - image_angle)
+        machine -= miss / slope
+        if abs(miss) < 1e-10:
+            break
+    return _wrap_deg(machine)
+
+
 @dataclass(frozen=True)
 class StationCalibration:
     """Calibrated station geometry (see the module docstring for the model and frames).
@@ -113,8 +151,9 @@ class StationCalibration:
         return float(head_x + p[0]), float(head_y + p[1])
 
     def top_angle(self, image_angle: float) -> float:
-        """Machine angle (deg CCW from above) of a top-camera image angle (deg CCW on screen)."""
-        return _direction_angle(self.top.matrix, image_angle)
+        """Machine angle (deg CCW from above) of a shape at a top-camera image angle (deg CCW
+        on screen): see :func:`_shape_angle`."""
+        return _shape_angle(self.top.matrix, image_angle)
 
     def bottom_point(self, u: float, v: float) -> tuple[float, float]:
         """Machine (x, y) mm of bottom-camera pixel (u, v)."""
@@ -122,8 +161,9 @@ class StationCalibration:
         return float(p[0]), float(p[1])
 
     def bottom_angle(self, image_angle: float) -> float:
-        """Machine angle (deg CCW from above) of a bottom-camera image angle (deg CCW on screen)."""
-        return _direction_angle(self.bottom.matrix, image_angle)
+        """Machine angle (deg CCW from above) of a shape at a bottom-camera image angle (deg
+        CCW on screen): see :func:`_shape_angle`."""
+        return _shape_angle(self.bottom.matrix, image_angle)
 
     def top_pixel(self, x: float, y: float, head_x: float, head_y: float) -> tuple[float, float]:
         """Top-camera pixel (u, v) imaging machine (x, y) with the axes at (head_x, head_y)."""

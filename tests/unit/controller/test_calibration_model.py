@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from datetime import UTC, datetime, timedelta
@@ -88,6 +89,48 @@ def test_image_angles_map_with_the_mirror_of_each_camera() -> None:
     assert cal.bottom_angle(10.0) == pytest.approx(-10.0)  # up-looking: mirrored
     rotated = calibration()
     assert rotated.top_angle(0.0) == pytest.approx(0.3, abs=1e-9)
+
+
+def _image_angle_of_square(matrix: np.ndarray, machine_deg: float) -> float:
+    """What an outline fit reads for a machine square at ``machine_deg``: the mean of its two
+    edge families' image angles (deg CCW on screen, y down), folded to one edge."""
+    inverse = np.linalg.inv(matrix)
+    angles = []
+    for k in (0.0, 90.0):
+        a = np.radians(machine_deg + k)
+        u, v = inverse @ np.array([np.cos(a), np.sin(a)])
+        angles.append(float(np.degrees(np.arctan2(-v, u))))
+    first, second = angles
+    return first + ((second - first + 45.0) % 90.0 - 45.0) / 2.0
+
+
+@pytest.mark.parametrize("machine_deg", [-2.5, 0.7, 3.2, 30.0])
+def test_a_square_on_pixels_that_are_not_square_reads_its_machine_angle(
+        machine_deg: float) -> None:
+    # seed 33's up-looking camera: pixels 5.034 x 4.993 um (0.8 %), turned -0.07 deg, mirrored;
+    # mapping the fitted image angle as one direction read 0.8 % of the angle off
+    # (16 mdeg at 2 deg), the die's "nozzle and theta" error there
+    bottom = PixelToStage.from_parameters(-0.07, 0.005034, 0.004993, (150.0, 20.0),
+                                          (319.5, 319.5), k1=0.0, norm_px=320.0)
+    top = PixelToStage.from_parameters(0.18, 0.004983, -0.004999, (-40.0, 0.0),
+                                       (399.5, 399.5), k1=0.0, norm_px=400.0)
+    cal = dataclasses.replace(calibration(), top=top, bottom=bottom)
+    for camera, model in ((cal.bottom_angle, bottom), (cal.top_angle, top)):
+        seen = _image_angle_of_square(model.matrix, machine_deg)
+        off = (camera(seen) - machine_deg + 45.0) % 90.0 - 45.0  # a square's angle: mod 90
+        assert off == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_shape_angle_keeps_its_turn_beyond_45_degrees() -> None:
+    """A die found by its template over the full circle keeps its own angle, not a folded
+    one: the shape mapping only corrects it, on isotropic and anisotropic pixels alike."""
+    nominal = nominal_calibration(NominalGeometry())
+    assert nominal.top_angle(170.0) == pytest.approx(170.0)
+    assert nominal.bottom_angle(-120.0) == pytest.approx(120.0)
+    cal = calibration()
+    for image_angle in (-170.0, -100.0, 60.0, 135.0):
+        direction = cal.top_angle(image_angle)
+        assert abs((direction - (image_angle + 0.3) + 180.0) % 360.0 - 180.0) < 0.5
 
 
 def test_tip_position_follows_the_runout_and_inverts() -> None:
