@@ -72,6 +72,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.angles import fold90
 from controller.calibration_model import (
     CALIBRATION_VERSION,
     StationCalibration,
@@ -495,7 +496,7 @@ class _Routine:
                         f"theta backlash: die outline not seen on the nozzle ({exc})") from exc
                 if not first:
                     first.append(angle)
-                return first[0] + ((angle - first[0] + 45.0) % 90.0 - 45.0)
+                return first[0] + fold90(angle - first[0])
 
             play = theta_play(self.move_theta, read_angle, 0.0,
                               self.plan.theta_backlash_travel_deg, self.plan.backlash_repeats)

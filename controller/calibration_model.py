@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.angles import fold90, wrap180
 from controller.geometry import NominalGeometry
 from controller.version import software_version
 from vision.calibration import PixelToStage, PointSetError
@@ -59,25 +60,11 @@ def _rot(deg: float) -> np.ndarray:
     return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
 
 
-def _wrap_deg(a: float) -> float:
-    w = math.fmod(a, 360.0)
-    if w <= -180.0:
-        w += 360.0
-    elif w > 180.0:
-        w -= 360.0
-    return w
-
-
 def _direction_angle(matrix: np.ndarray, image_angle: float) -> float:
     """Machine angle of the image direction at ``image_angle`` (deg CCW on screen, y down)."""
     a = math.radians(image_angle)
     vec = matrix @ np.array([math.cos(a), -math.sin(a)])
-    return _wrap_deg(math.degrees(math.atan2(vec[1], vec[0])))
-
-
-def _fold90(a: float) -> float:
-    """``a`` (deg) folded into [-45, 45): an angle between two edges of a square, mod 90."""
-    return (a + 45.0) % 90.0 - 45.0
+    return wrap180(math.degrees(math.atan2(vec[1], vec[0])))
 
 
 def _square_image_angle(inverse: np.ndarray, machine_deg: float) -> float:
@@ -88,7 +75,7 @@ def _square_image_angle(inverse: np.ndarray, machine_deg: float) -> float:
         a = math.radians(machine_deg + k)
         u, v = inverse @ np.array([math.cos(a), math.sin(a)])
         seen.append(math.degrees(math.atan2(-v, u)))
-    return seen[0] + _fold90(seen[1] - seen[0]) / 2.0
+    return seen[0] + fold90(seen[1] - seen[0]) / 2.0
 
 
 def _shape_angle(matrix: np.ndarray, image_angle: float) -> float:
@@ -105,12 +92,12 @@ def _shape_angle(matrix: np.ndarray, image_angle: float) -> float:
     step = 1e-3  # deg, for the slope (about +-1: the mirror decides the sign)
     for _ in range(4):
         here = _square_image_angle(inverse, machine)
-        slope = _fold90(_square_image_angle(inverse, machine + step) - here) / step
-        miss = _fold90(here - image_angle)
+        slope = fold90(_square_image_angle(inverse, machine + step) - here) / step
+        miss = fold90(here - image_angle)
         machine -= miss / slope
         if abs(miss) < 1e-10:
             break
-    return _wrap_deg(machine)
+    return wrap180(machine)
 
 
 @dataclass(frozen=True)

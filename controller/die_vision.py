@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 import vision
+from controller.angles import fold90
 
 
 class TeachError(ValueError):
@@ -129,7 +130,7 @@ def _refine_square(
         ang = math.atan2(-float(d[1]), float(d[0]))  # CCW on screen (y down)
         s4 += math.sin(4.0 * ang)
         c4 += math.cos(4.0 * ang)
-    angle = _wrap45(math.degrees(math.atan2(s4, c4)) / 4.0)
+    angle = fold90(math.degrees(math.atan2(s4, c4)) / 4.0)
     # centre: the two mid-lines (between opposite sides) cross at the die centre
     mid1 = 0.5 * (lines[0][0] + lines[1][0]), lines[0][1] + lines[1][1]
     mid2 = 0.5 * (lines[2][0] + lines[3][0]), lines[2][1] + lines[3][1]
@@ -226,18 +227,6 @@ def _level_along(rows: np.ndarray, vals: np.ndarray, mask: np.ndarray) -> np.nda
         if int(keep.sum()) < 4:
             break
     return np.polyval(k, rows - rows.mean())
-
-
-def _wrap45(angle: float) -> float:
-    """Angle folded into (-45, 45]."""
-    a = (angle + 45.0) % 90.0 - 45.0
-    return 45.0 if a == -45.0 else a
-
-
-def wrap180(angle: float) -> float:
-    """Angle folded into (-180, 180]."""
-    a = (angle + 180.0) % 360.0 - 180.0
-    return 180.0 if a == -180.0 else a
 
 
 def upright_crop(

@@ -45,10 +45,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from controller.angles import fold90, wrap180
 from controller.cycle.context import CycleContext, Deadline, vision_errors
 from controller.cycle.model import CycleError, NozzleReference, Pose, UnitState
 from controller.cycle.settle import SettleConfirm, grab_settled
-from controller.die_vision import TeachError, square_pose, wrap180
+from controller.die_vision import TeachError, square_pose
 from controller.vocabulary import FaultClass, UnitResult
 
 
@@ -56,12 +57,6 @@ def _rot(angle_deg: float, x: float, y: float) -> tuple[float, float]:
     a = math.radians(angle_deg)
     c, s = math.cos(a), math.sin(a)
     return c * x - s * y, s * x + c * y
-
-
-def fold90(angle: float) -> float:
-    """Angle of a 4-fold symmetric mark folded into (-45, 45]."""
-    a = (angle + 45.0) % 90.0 - 45.0
-    return 45.0 if a == -45.0 else a
 
 
 class PlaceFeedbackLike(Protocol):

@@ -6,8 +6,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from controller.angles import wrap180
 from controller.cycle import Pose
-from controller.die_vision import wrap180
 from controller.job.context import JobContext
 
 
