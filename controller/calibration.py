@@ -8,8 +8,19 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    (:func:`vision.calibration.fit_pixel_to_stage`: rotation, scale per axis, shear, radial
    distortion about the image centre). This gives the camera's mapping up to one translation
    (fiducial - camera offset).
+
+   - *Drift references.* Before the first row and after each row the fiducial is seen at the
+     image centre again; its move there, interpolated in time, is taken off every grid point.
+     On a machine still warming up the camera moves against the head during the grid (about
+     0.4 um on realistic's first minutes), which bent the image corners by 0.5-0.7 um.
+   - *Straightened frames.* The cross locator fits straight bars; a lens that bends them
+     biases it at the image corners (realistic seed 33, k1 0.0014: 0.05-0.09 px, k1 fitted
+     14 % low). So the fiducial is located again on each frame resampled on the ideal pixel
+     grid of the first fit (:meth:`vision.calibration.PixelToStage.straightened`) and the
+     camera refitted, ``straighten_passes`` times.
 2. **Bottom camera -> stage.** The nozzle tip (theta at 0) is presented over an n x n grid of
-   positions above the fixed up-looking camera; pixel -> head position is fitted the same way.
+   positions above the fixed up-looking camera; pixel -> head position is fitted the same way,
+   with the same drift references (the tip's circle fit needs no straightening).
 3. **Theta centre and run-out.** At the camera centre the nozzle turns through a full turn in
    equal steps; the tip positions fit ``q_k = a + R(theta_k) r`` (linear least squares), which
    gives the run-out vector ``r`` (tip - theta axis at theta 0) and so the bottom camera's
@@ -17,7 +28,8 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
 4. **Nozzle <-> top camera offset.** The reticle sits on the up-looking camera's window at its
    optical axis, so its machine position is the bottom camera's centre pixel mapped by step 3.
    The top camera then locates the reticle (twice, re-centred), which fixes the camera offset,
-   and with it the fiducial's machine position.
+   and then the fiducial at the image centre, which fixes the fiducial's machine position with
+   the offset of the same moment (the grid's estimate is off by the camera's drift since).
 5. **Backlash (lost motion) of x and y.** With the fiducial at the image centre, each axis
    approaches the same position from above and from below (``backlash_travel_mm``), ``repeats``
    times; the fiducial is seen shifted by the play between the two (the load lags the motor by
@@ -43,10 +55,16 @@ What is measured, all in the frame of the axis readings (mm, deg CCW from above)
    estimate; their mean is reported. Because every position is measured and commanded in the
    axis frame, a linear skew cancels out of camera -> nozzle moves and needs no correction term.
 9. **Drift reference.** With the calibration made, the top camera looks at the fiducial and the
-   reticle once more the way a drift check does (each at the image centre, approached from
-   ``reference_approach_mm`` below in x and y), kept as ``details["drift_reference"]`` (mm, in
-   the calibration's model): the drift check measures the axes' thermal scale as the change
-   of the two marks' positions against it (:mod:`controller.job.drift`).
+   reticle once more the way a drift check does (each at the image centre), kept as
+   ``details["drift_reference"]`` (mm, in the calibration's model): the drift check measures
+   the axes' thermal scale as the change of the two marks' positions against it
+   (:mod:`controller.job.drift`).
+
+Every measuring XY move approaches its position from ``approach_mm`` below in x and y, as
+the controller's one-sided approach does, so the load lags the readings by the same half play
+at every grid point (only step 5 approaches from both sides). With straight moves, the grids'
+points were reached from different sides row by row: on realistic's 3 um of play they fitted
+1.15 um rms, the lens distortion came out with the wrong sign and the image corners 6 um off.
 
 Every XY move of the routine ends only once the x and y readings have stayed within
 ``still_um`` for ``still_hold_s`` (:func:`controller.vibration.wait_until_still`): the drives
@@ -65,6 +83,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -81,6 +100,7 @@ from controller.calibration_model import (
     software_version,
     utc_now_iso,
 )
+from controller.cycle.backlash import AxisBacklash, BacklashPlan
 from controller.geometry import NominalGeometry
 from controller.vibration import (
     StillnessTimeoutError,
@@ -117,6 +137,11 @@ class CalibrationPlan:
     bottom_span: float = 0.80
     theta_steps: int = 12
     radial_terms: int = 1  # 1: k1; 2: k1 and k2 (k2 extrapolates poorly to the image corners)
+    #: the grids' marks are located again this many times on frames straightened with the
+    #: fitted distortion, and the camera refitted. The locators fit straight bars: on a lens
+    #: that bends them (realistic seed 33: k1 0.0014, 0.55 px at the grid's corners) the
+    #: corner points came out 0.05-0.09 px off and k1 14 % low. 0: the first fit only
+    straighten_passes: int = 2
     light_top: int = 200
     light_bottom: int = 200
     move_timeout_s: float = 10.0
@@ -143,17 +168,19 @@ class CalibrationPlan:
     #: count apart pass)
     still_um: float = 0.1
     still_hold_s: float = 0.04
-    #: step 9 approaches each mark from this far below in x and y (mm), as the controller's
-    #: one-sided approach does ([compensation] backlash_overshoot_mm)
-    reference_approach_mm: float = 0.02
+    #: every measuring XY position (grid points, theta turn, reticle, fiducial, drift
+    #: reference) is approached from this far below in x and y (mm), as the controller's
+    #: one-sided approach does ([compensation] backlash_overshoot_mm): the load then lags the
+    #: readings by the same half play at every point. 0: straight moves (on realistic's 3 um
+    #: of play the grids then fitted 1.15 um rms and a lens distortion of the wrong sign)
+    approach_mm: float = 0.02
 
     def check(self) -> None:
         """Raise CalibrationError naming the field that is out of range."""
         if self.grid < 3:
             raise CalibrationError(f"plan.grid must be >= 3, got {self.grid}")
-        if not 0.0 <= self.reference_approach_mm <= 1.0:
-            raise CalibrationError("plan.reference_approach_mm must be in 0..1, got "
-                                   f"{self.reference_approach_mm}")
+        if not 0.0 <= self.approach_mm <= 1.0:
+            raise CalibrationError(f"plan.approach_mm must be in 0..1, got {self.approach_mm}")
         for name in ("top_span", "bottom_span"):
             value = getattr(self, name)
             if not 0.1 <= value <= 0.95:
@@ -189,6 +216,9 @@ class CalibrationPlan:
         if not 0.005 <= self.still_hold_s <= 1.0:
             raise CalibrationError(f"plan.still_hold_s must be in 0.005..1, got "
                                    f"{self.still_hold_s}")
+        if not 0 <= self.straighten_passes <= 5:
+            raise CalibrationError("plan.straighten_passes must be in 0..5, got "
+                                   f"{self.straighten_passes}")
         if self.radial_terms not in (0, 1, 2):
             raise CalibrationError(f"plan.radial_terms must be 0, 1 or 2, got {self.radial_terms}")
 
@@ -237,6 +267,34 @@ def theta_play(turn: Callable[[float], None], read_angle: Callable[[], float], c
     return max(0.0, float(np.mean(seen[1]) - np.mean(seen[-1])))
 
 
+@dataclass(frozen=True)
+class _Seen:
+    """A located mark: ``uv`` px in the whole ``image``; ``box`` (x0, y0, width, height) px
+    the window searched; ``what`` names the look in messages."""
+
+    uv: np.ndarray
+    image: np.ndarray
+    box: tuple[int, int, int, int]
+    what: str
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """One camera's grid: each point's look, the head readings there (N, 2) mm, and the
+    mark's drift in the image at its time (N, 2) px, from the references (step 1)."""
+
+    seen: list[_Seen]
+    heads: np.ndarray
+    drift_px: np.ndarray
+
+
+def grid_drift_px(times: np.ndarray, ref_times: np.ndarray, ref_uv: np.ndarray) -> np.ndarray:
+    """Where the mark seen at the image centre at ``ref_times`` (s) had moved (px, from the
+    first reference) at each of ``times``: linear between the references, held beyond them."""
+    moved = ref_uv - ref_uv[0]
+    return np.column_stack([np.interp(times, ref_times, moved[:, k]) for k in (0, 1)])
+
+
 class _Routine:
     """One run of the routine against one station (keeps its own measurements)."""
 
@@ -258,6 +316,12 @@ class _Routine:
         self.bottom_centre = np.array([(bw - 1) / 2.0, (bh - 1) / 2.0])
         self.top_half = np.array([tw / 2.0, th / 2.0])
         self.bottom_half = np.array([bw / 2.0, bh / 2.0])
+        self._approach = None if plan.approach_mm <= 0.0 else BacklashPlan(
+            {name: AxisBacklash("one_sided", plan.approach_mm) for name in ("x", "y")})
+        self._forget_direction()  # the direction the axes last moved in is not known
+        self._started = time.monotonic()
+        #: wall s since the start at which each step ended (``details["step_end_s"]``)
+        self.step_end_s: dict[str, float] = {}
 
     # --- motion and imaging ------------------------------------------------------------------
     def axis(self, name: str) -> Any:
@@ -268,8 +332,10 @@ class _Routine:
         move_together({z: self.g.z_travel})
         wait_all([z], self.plan.move_timeout_s)
 
-    def move_xy(self, xy: Sequence[float] | np.ndarray, what: str) -> None:
-        x, y = float(xy[0]), float(xy[1])
+    def move_xy(self, xy: Sequence[float] | np.ndarray, what: str,
+                one_sided: bool = True) -> None:
+        """Move the head to ``xy`` (mm) at travel height and wait until it is still; with
+        ``one_sided`` (and ``plan.approach_mm`` > 0) the last leg travels + in x and y."""
         z = self.axis("z").position
         if z < self.g.z_safe:
             raise CalibrationError(
@@ -277,7 +343,15 @@ class _Routine:
                 "no XY move made"
             )
         ax, ay = self.axis("x"), self.axis("y")
-        move_together({ax: float(x), ay: float(y)}, velocity=self.plan.xy_velocity)
+        target = {"x": float(xy[0]), "y": float(xy[1])}
+        if one_sided and self._approach is not None:
+            first, _ = self._approach.approach(target, {"x": ax.position, "y": ay.position})
+            if first is not None:
+                move_together({ax: first["x"], ay: first["y"]}, velocity=self.plan.xy_velocity)
+                wait_all([ax, ay], self.plan.move_timeout_s)
+        else:
+            self._forget_direction()
+        move_together({ax: target["x"], ay: target["y"]}, velocity=self.plan.xy_velocity)
         wait_all([ax, ay], self.plan.move_timeout_s)
         if self.plan.still_um > 0.0:
             try:
@@ -285,6 +359,11 @@ class _Routine:
                                  self.time_scale, self.plan.move_timeout_s)
             except StillnessTimeoutError as exc:
                 raise CalibrationError(f"{what}: {exc}") from exc
+
+    def _forget_direction(self) -> None:
+        """After moves in either direction: the next one-sided move approaches from below."""
+        if self._approach is not None:
+            self._approach.direction.update(x=-1, y=-1)
 
     def move_theta(self, theta: float) -> None:
         t = self.axis("theta")
@@ -296,34 +375,51 @@ class _Routine:
 
     def look(self, camera: str, finder: MarkFinder, what: str,
              expect: np.ndarray | None = None) -> np.ndarray:
-        """Grab and locate; with ``expect`` (px) only a window around it is searched."""
-        frame = self.st.cameras[camera].grab(timeout=self.plan.grab_timeout_s)
-        image = frame.image
-        x0 = y0 = 0
+        """Grab and locate (px); with ``expect`` (px) only a window around it is searched."""
+        return self.see(camera, finder, what, expect).uv
+
+    def see(self, camera: str, finder: MarkFinder, what: str,
+            expect: np.ndarray | None = None) -> _Seen:
+        """:meth:`look`, keeping the frame and the window searched."""
+        image = self.st.cameras[camera].grab(timeout=self.plan.grab_timeout_s).image
+        h, w = image.shape
+        box = (0, 0, w, h)
         if expect is not None:
             half = self.plan.window_px // 2
-            h, w = image.shape
-            x0 = int(np.clip(round(expect[0]) - half, 0, max(w - 2 * half, 0)))
-            y0 = int(np.clip(round(expect[1]) - half, 0, max(h - 2 * half, 0)))
-            image = image[y0:y0 + 2 * half, x0:x0 + 2 * half]
-        found = finder(image)
-        if found is not None:
-            found = (found[0] + x0, found[1] + y0)
+            box = (int(np.clip(round(expect[0]) - half, 0, max(w - 2 * half, 0))),
+                   int(np.clip(round(expect[1]) - half, 0, max(h - 2 * half, 0))),
+                   min(2 * half, w), min(2 * half, h))
+        x0, y0, bw, bh = box
+        return _Seen(self._found(finder(image[y0:y0 + bh, x0:x0 + bw]), box, what), image,
+                     box, what)
+
+    def _found(self, found: tuple[float, float] | None, box: tuple[int, int, int, int],
+               what: str) -> np.ndarray:
         if found is None:
             h = self.head()
             raise CalibrationAbortedError(
                 f"{what} not found (head at x={h[0]:.4f}, y={h[1]:.4f} mm); calibration "
                 "aborted, nothing moved after this point"
             )
-        return np.array(found, dtype=np.float64)
+        return np.array([found[0] + box[0], found[1] + box[1]], dtype=np.float64)
+
+    def refit_straightened(self, grid: _Grid, fit: PixelToStage, finder: MarkFinder,
+                           xy: np.ndarray, centre: np.ndarray, norm: float,
+                           passes: int) -> tuple[PixelToStage, np.ndarray]:
+        """Locate each grid point again on its frame straightened with ``fit``'s distortion
+        and refit, ``passes`` times: (fit, uv px, drift taken off)."""
+        uv = np.array([s.uv for s in grid.seen]) - grid.drift_px
+        if fit.k1 == 0.0 and fit.k2 == 0.0:
+            return fit, uv
+        for _ in range(passes):
+            ideal = np.array([self._found(finder(fit.straightened(s.image, s.box)), s.box,
+                                          f"{s.what} (on the straightened frame)")
+                              for s in grid.seen])
+            uv = fit.distort(ideal) - grid.drift_px
+            fit = self.fit(uv, xy, centre, norm)
+        return fit, uv
 
     # --- steps -------------------------------------------------------------------------------
-    def grid_offsets(self, half: np.ndarray, span: float) -> list[tuple[int, int, np.ndarray]]:
-        n = self.plan.grid
-        steps = np.linspace(-1.0, 1.0, n)
-        return [(r, c, np.array([steps[c], steps[r]]) * half * span)
-                for r in range(n) for c in range(n)]
-
     def top_grid(self) -> tuple[PixelToStage, np.ndarray, np.ndarray, np.ndarray]:
         """Fiducial grid: (pixel -> minus head fit, uv, heads, fiducial - camera offset)."""
         self.st.io.set_light("top", self.plan.light_top)
@@ -333,19 +429,57 @@ class _Routine:
         uv0 = self.look("top", self.cross, "top camera: machine fiducial at the start position")
         # head that puts the fiducial on the centre pixel (nominal scale is good enough here)
         centre_head = start + nominal_top @ (uv0 - self.top_centre)
-        uvs, heads = [], []
+        grid = self.visit_grid("top", self.cross, "machine fiducial", self.top_centre,
+                               self.top_half * self.plan.top_span,
+                               lambda offset: centre_head - nominal_top @ offset)
+        fit, uv = self.grid_fit("top camera", "fiducial", grid, self.cross, -grid.heads,
+                                self.top_centre, self.top_half[0],
+                                self.plan.straighten_passes)
+        return fit, uv, grid.heads, -fit.offset
+
+    def visit_grid(self, camera: str, finder: MarkFinder, mark: str, centre: np.ndarray,
+                   half: np.ndarray, head_for: Callable[[np.ndarray], np.ndarray]) -> _Grid:
+        """See the mark at the ``n x n`` grid of image offsets within ``half`` (px) of
+        ``centre``, row by row, with the head at ``head_for(offset)``; and at the image centre
+        before the first row and after each row (step 1's drift references)."""
         n = self.plan.grid
-        for r, c, offset_px in self.grid_offsets(self.top_half, self.plan.top_span):
-            head = centre_head - nominal_top @ offset_px
-            what = f"top camera: machine fiducial at grid point (row {r}, col {c}) of {n}x{n}"
-            self.move_xy(head, what)
-            uvs.append(self.look("top", self.cross, what, self.top_centre + offset_px))
-            heads.append(self.head())
-        uv, hd = np.array(uvs), np.array(heads)
-        fit = self.fit(uv, -hd, self.top_centre, self.top_half[0])
-        self.log(f"top camera: {n}x{n} fiducial grid fitted, rms {fit.rms_mm * 1e3:.3f} um, "
-                 f"max {fit.max_mm * 1e3:.3f} um")
-        return fit, uv, hd, -fit.offset
+        steps = np.linspace(-1.0, 1.0, n)
+        seen: list[_Seen] = []
+        heads, times, ref_times, ref_uv = [], [], [], []
+
+        def reference(after: str) -> None:
+            what = f"{camera} camera: {mark} at the image centre, {after}"
+            self.move_xy(head_for(np.zeros(2)), what)
+            ref_uv.append(self.look(camera, finder, what, centre))
+            ref_times.append(time.monotonic())
+
+        reference("before the grid")
+        for r in range(n):
+            for c in range(n):
+                offset = np.array([steps[c], steps[r]]) * half
+                what = f"{camera} camera: {mark} at grid point (row {r}, col {c}) of {n}x{n}"
+                self.move_xy(head_for(offset), what)
+                seen.append(self.see(camera, finder, what, centre + offset))
+                heads.append(self.head())
+                times.append(time.monotonic())
+            reference(f"after row {r}")
+        return _Grid(seen, np.array(heads), grid_drift_px(np.array(times), np.array(ref_times),
+                                                          np.array(ref_uv)))
+
+    def grid_fit(self, camera: str, mark: str, grid: _Grid, finder: MarkFinder,
+                 xy: np.ndarray, centre: np.ndarray, norm: float,
+                 passes: int) -> tuple[PixelToStage, np.ndarray]:
+        """Fit the grid (each point less the drift of its time), then ``passes`` times again
+        on frames straightened with the fit (:meth:`refit_straightened`): (fit, uv px)."""
+        first = self.fit(np.array([s.uv for s in grid.seen]) - grid.drift_px, xy, centre, norm)
+        fit, uv = self.refit_straightened(grid, first, finder, xy, centre, norm, passes)
+        n = self.plan.grid
+        drift = float(np.max(np.linalg.norm(grid.drift_px, axis=1)))
+        self.log(f"{camera}: {n}x{n} {mark} grid fitted, rms {fit.rms_mm * 1e3:.3f} um, max "
+                 f"{fit.max_mm * 1e3:.3f} um, k1 {fit.k1:.6f} (first fit: rms "
+                 f"{first.rms_mm * 1e3:.3f} um, k1 {first.k1:.6f}); the mark drifted up to "
+                 f"{drift:.3f} px in the image during the grid")
+        return fit, uv
 
     def backlash(self, top_fit: PixelToStage) -> dict[str, float]:
         """Play of x and y (mm): the fiducial seen after approaching one position from above
@@ -359,8 +493,8 @@ class _Routine:
                     away = centre.copy()
                     away[index] += side * self.plan.backlash_travel_mm
                     what = f"backlash of {name}: fiducial approached from {'+-'[side < 0]}"
-                    self.move_xy(away, what)
-                    self.move_xy(centre, what)
+                    self.move_xy(away, what, one_sided=False)
+                    self.move_xy(centre, what, one_sided=False)
                     uv = self.look("top", self.cross, what, self.top_centre)
                     # head + fit(uv) is 0 where the readings are the load's position
                     seen[side].append(float(self.head()[index] + top_fit.apply(uv)[0][index]))
@@ -378,19 +512,13 @@ class _Routine:
         self.move_xy(start, "bottom camera, nozzle tip search")
         uv0 = self.look("bottom", self.tip, "bottom camera: nozzle tip at the start position")
         centre_head = start - nominal_bottom @ (uv0 - self.bottom_centre)
-        uvs, heads = [], []
-        n = self.plan.grid
-        for r, c, offset_px in self.grid_offsets(self.bottom_half, self.plan.bottom_span):
-            head = centre_head + nominal_bottom @ offset_px
-            what = f"bottom camera: nozzle tip at grid point (row {r}, col {c}) of {n}x{n}"
-            self.move_xy(head, what)
-            uvs.append(self.look("bottom", self.tip, what, self.bottom_centre + offset_px))
-            heads.append(self.head())
-        uv, hd = np.array(uvs), np.array(heads)
-        fit = self.fit(uv, hd, self.bottom_centre, self.bottom_half[0])
-        self.log(f"bottom camera: {n}x{n} nozzle-tip grid fitted, rms {fit.rms_mm * 1e3:.3f} um, "
-                 f"max {fit.max_mm * 1e3:.3f} um")
-        return fit, uv, hd
+        grid = self.visit_grid("bottom", self.tip, "nozzle tip", self.bottom_centre,
+                               self.bottom_half * self.plan.bottom_span,
+                               lambda offset: centre_head + nominal_bottom @ offset)
+        # the tip finder fits a circle, which the lens leaves centred: nothing to straighten
+        fit, uv = self.grid_fit("bottom camera", "nozzle-tip", grid, self.tip, grid.heads,
+                                self.bottom_centre, self.bottom_half[0], 0)
+        return fit, uv, grid.heads
 
     def theta_turn(self, bottom_fit: PixelToStage) -> dict[str, Any]:
         """Full turn over the bottom camera: run-out vector at theta 0 and fit residuals."""
@@ -442,6 +570,23 @@ class _Routine:
             seen.append((uv, offset))
         shift = float(np.linalg.norm(seen[1][1] - seen[0][1]))
         return {"offset": seen[1][1], "uv": seen[1][0], "recentre_shift_mm": shift}
+
+    def fiducial(self, top: PixelToStage, grid_estimate: np.ndarray) -> tuple[np.ndarray, float]:
+        """The fiducial's position (mm), seen at the image centre right after the reticle, and
+        its distance (mm) from the top grid's estimate. The grid gives the fiducial less the
+        camera offset at the grid's time, the reticle the offset now: on a machine still
+        warming up the camera drifts between the two (2.5-3 um on realistic's first two
+        minutes), so the fiducial is seen again with the offset it is combined with."""
+        head = grid_estimate - top.offset  # the camera's axis over the estimate
+        what = "top camera: machine fiducial at the image centre, after the reticle"
+        self.move_xy(head, what)
+        uv = self.look("top", self.cross, what, self.top_centre)
+        seen = top.apply(uv)[0] + self.head()
+        return seen, float(np.linalg.norm(seen - grid_estimate))
+
+    def _step_done(self, name: str) -> None:
+        """Record the wall time (s since the routine started) at which step ``name`` ended."""
+        self.step_end_s[name] = round(time.monotonic() - self._started, 3)
 
     def theta_backlash(self, cal: StationCalibration) -> float:
         """Play of theta (deg) with a borrowed die (step 6 of the module doc); the die is put
@@ -546,6 +691,7 @@ class _Routine:
             self.log(f"vibration of {name}: {mode.frequency_hz:.1f} Hz, damping "
                      f"{mode.damping_ratio:.3f}, ringing {fit.amplitude * 1e3:.1f} m{unit} after "
                      f"a {abs(travel):g} {unit} move (fit R^2 {fit.r2:.3f})")
+        self._forget_direction()
         return out
 
     def _z_to(self, height: float) -> None:
@@ -555,8 +701,6 @@ class _Routine:
 
     def _wait_vacuum(self) -> bool:
         """Poll the nozzle vacuum until it reads sealed (True) or a second passes (False)."""
-        import time
-
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline:
             if float(self.st.io.vacuum_kpa()) >= self.plan.vacuum_sealed_kpa:
@@ -573,20 +717,27 @@ class _Routine:
     # --- the whole routine -------------------------------------------------------------------
     def run(self, station_id: str) -> StationCalibration:
         self.plan.check()
+        self._started = time.monotonic()
         self.log("calibration: z to travel height")
         self.z_safe_travel()
         top_fit, top_uv, top_heads, fid_minus_cam = self.top_grid()
+        self._step_done("top grid")
         play = self.backlash(top_fit)
+        self._step_done("backlash")
         vibration = self.vibration()
+        self._step_done("vibration")
         bottom_fit, bottom_uv, bottom_heads = self.bottom_grid()
+        self._step_done("bottom grid")
         theta = self.theta_turn(bottom_fit)
+        self._step_done("theta turn")
         runout = theta["runout"]
         bottom = bottom_fit.with_offset(bottom_fit.offset + runout)
         reticle_xy = bottom.apply(self.bottom_centre)[0]
         top_rel = top_fit.with_offset((0.0, 0.0))
         ret = self.reticle(top_rel, reticle_xy)
         top = top_fit.with_offset(ret["offset"])
-        fiducial = fid_minus_cam + ret["offset"]
+        fiducial, fiducial_shift = self.fiducial(top, fid_minus_cam + ret["offset"])
+        self._step_done("reticle and fiducial")
         skew_top, skew_bottom = -top.shear_deg, -bottom.shear_deg
         skew = 0.5 * (skew_top + skew_bottom)
         self.log(f"camera offset {ret['offset'][0]:.4f}, {ret['offset'][1]:.4f} mm; fiducial "
@@ -597,6 +748,7 @@ class _Routine:
             "theta_rms_um": theta["rms_mm"] * 1e3,
             "theta_closure_um": theta["closure_mm"] * 1e3,
             "reticle_recentre_um": ret["recentre_shift_mm"] * 1e3,
+            "fiducial_since_grid_um": fiducial_shift * 1e3,
             "skew_disagreement_deg": abs(skew_top - skew_bottom),
         }
         if self.plan.theta_die is not None:
@@ -606,6 +758,7 @@ class _Routine:
                 fiducial=(float(fiducial[0]), float(fiducial[1])), top=top, bottom=bottom,
                 runout=(float(runout[0]), float(runout[1])),
                 reticle=(float(reticle_xy[0]), float(reticle_xy[1]))))
+            self._step_done("theta backlash")
         cx, cy, radius, circle_rms = theta["circle"]
         details = {
             "plan": asdict(self.plan),
@@ -632,6 +785,8 @@ class _Routine:
             details=details,
         )
         details["drift_reference"] = self.drift_reference(cal)
+        self._step_done("drift reference")
+        details["step_end_s"] = dict(self.step_end_s)
         return cal
 
     def drift_reference(self, cal: StationCalibration) -> dict[str, Any]:
@@ -652,7 +807,6 @@ class _Routine:
                 continue
             head = np.array(cal.head_for_camera_at(*mark))
             what = f"drift reference: top camera over the {name}"
-            self.move_xy(head - self.plan.reference_approach_mm, what)
             self.move_xy(head, what)
             uv = self.look("top", self.cross, what, self.top_centre)
             hx, hy = self.head()

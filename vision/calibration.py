@@ -1,4 +1,5 @@
-"""Calibration fitting math: pixel -> stage mappings and circles, pure numpy.
+"""Calibration fitting math: pixel -> stage mappings and circles (numpy; OpenCV resamples a
+frame on the ideal pixel grid).
 
 Pixel convention as everywhere in :mod:`vision`: pixel (0, 0)'s centre is (0.0, 0.0), x right,
 y down. Stage coordinates are mm in whatever frame the caller measured the targets in (for the
@@ -26,6 +27,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from vision.errors import VisionInputError
@@ -114,6 +116,28 @@ class PixelToStage:
                 break
         scale = np.where(rq > 0, r / np.where(rq > 0, rq, 1.0), 1.0)
         return self.centre + self.norm_px * q * scale[:, None]
+
+    def straightened(self, image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """The ``box`` (x0, y0, width, height, px) of a grey ``image`` resampled on the ideal,
+        distortion-free pixel grid: pixel (j, i) of the result shows ideal pixel (x0 + i,
+        y0 + j). Lanczos (8 x 8) resampling, of the image's dtype (rounded for uint8): bicubic
+        moved sharp edges by up to 0.03 px. A straight edge is straight in the result, so a
+        locator that fits straight lines is not biased by the lens; :meth:`distort` takes what
+        it finds back to the observed image."""
+        x0, y0, w, h = (int(v) for v in box)
+        if w <= 0 or h <= 0:
+            raise PointSetError(f"box width and height must be > 0, got {w} x {h}")
+        grey = np.asarray(image)
+        if grey.ndim != 2:
+            raise PointSetError(f"image must be 2-D grey, got shape {grey.shape}")
+        ys, xs = np.mgrid[y0:y0 + h, x0:x0 + w].astype(np.float64)
+        source = self.distort(np.column_stack([xs.ravel(), ys.ravel()]), iterations=8)
+        source = source.reshape(h, w, 2).astype(np.float32)
+        out = cv2.remap(grey.astype(np.float32), source[..., 0], source[..., 1],
+                        cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REPLICATE)
+        if grey.dtype == np.uint8:
+            return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        return out.astype(grey.dtype) if np.issubdtype(grey.dtype, np.floating) else out
 
     def apply(self, uv: Any) -> np.ndarray:
         """Stage positions (N, 2) mm of pixels ``uv`` (N, 2) or (2,)."""

@@ -65,7 +65,9 @@ def test_lost_fiducial_aborts_and_nothing_moves_after(tmp_path: Path) -> None:
             def finder(image: np.ndarray) -> Any:
                 nonlocal calls
                 calls += 1
-                if calls == 7:  # after the start shot and 6 grid points: black frames
+                # after the start shot, a drift reference, row 0, a reference and the first
+                # point of row 1: black frames
+                if calls == 9:
                     sim.control({"cmd": "fault", "kind": "camera_black", "camera": "top",
                                  "count": 5})
                 return find_cross(image)
@@ -79,7 +81,7 @@ def test_lost_fiducial_aborts_and_nothing_moves_after(tmp_path: Path) -> None:
         finally:
             station.close()
     assert "nothing moved" in str(info.value)
-    assert calls == 8
+    assert calls == 10
     axes = status["axes"]
     # the sim's axes stand where the routine stopped, z up
     for name in ("x", "y", "z"):

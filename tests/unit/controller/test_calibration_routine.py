@@ -168,13 +168,14 @@ def test_drift_check_passes_then_fails_after_a_shift(calibrated: Any) -> None:
 
 
 def test_lost_fiducial_aborts_naming_the_grid_point_and_moves_nothing_more() -> None:
-    station = FakeStation(seed=3, blank_top_after=8)  # start shot + 7 grid points, then black
+    # the start shot, a drift reference, row 0, a reference, 2 points of row 1; then black
+    station = FakeStation(seed=3, blank_top_after=10)
     with pytest.raises(CalibrationAbortedError, match=r"grid point \(row 1, col 2\) of 5x5"):
         run_calibration(station, NominalGeometry(), lambda line: None)
     last_xy = [m for m in station.moves if m[0] in ("x", "y")][-2:]
     # the last move made is the one to the failing grid point; nothing after it
     assert station.moves[-2:] == last_xy
-    assert station.cameras["top"].count == 9
+    assert station.cameras["top"].count == 11
 
 
 def test_low_z_refuses_xy_motion() -> None:
