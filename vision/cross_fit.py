@@ -133,7 +133,9 @@ def fit_cross(
         model = b0 + bx * (px[sel] - mx) + by * (py[sel] - my) + k * b
         r = gg - model
         mad = float(np.median(np.abs(r - np.median(r))))
-        sigma = max(1.4826 * mad, 1e-3)
+        # floor: on a clean frame the MAD is the uint8 rounding (0.3 grey) and the weights
+        # would drop pixels for the model's own small mismatch (pixel box vs erf)
+        sigma = max(1.4826 * mad, 0.01 * abs(k), 0.5)
         if it < 6:  # Huber first, then Tukey's biweight: damage and clutter drop out
             wgt = np.minimum(1.0, 2.5 * sigma / np.maximum(np.abs(r), 1e-12))
         else:

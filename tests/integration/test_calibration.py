@@ -113,3 +113,32 @@ def test_the_grids_wait_for_the_ringing_frame_so_the_camera_rotations_hold(
     print(f"rotation errors: top {top:+.4f} deg, bottom {bottom:+.4f} deg")
     # (without the wait, at this time scale: 0.0068 / 0.0032 and 0.0098 / 0.0157 deg)
     assert abs(top) <= 0.004 and abs(bottom) <= 0.004, (top, bottom)
+
+
+def test_calibration_on_a_realistic_warming_machine_holds_the_targets(tmp_path: Path) -> None:
+    """Realistic seed 33 (the largest lens distortion of the seeds tried, k1 -0.0014), warming
+    up while it is calibrated, with 3 um of backlash in x and y. Before the one-sided approach,
+    the drift references and the straightened frames, its image corners came out 5.8 um off
+    (1.24 um with the approach alone, 0.62 um without the references); now 0.07-0.14 um."""
+    out = tmp_path / "calibration.json"
+    ready = tmp_path / "ready.json"
+    with SimProcess("--seed", "33", "--profile", "realistic", "--time-scale", "10",
+                    truth=True, start_timeout=60.0) as sim:
+        ready.write_text(json.dumps(sim.ready) + "\n")
+        code = main(["--config", str(default_station_path()), "--ready", str(ready),
+                     "--out", str(out)])
+        t_end = float(sim.control({"cmd": "time"})["t"])
+        truth = sim.truth()
+    assert code == 0
+    cal = load_calibration(out, "sim-1", max_age_s=3600.0)
+    errors = calibration_errors(cal, truth, t_end, time_scale=10.0)
+    print("realistic seed 33: " + json.dumps({k: round(v, 4) for k, v in errors.items()}))
+    assert errors["top_fov_max_um"] <= 0.4, errors
+    assert errors["bottom_fov_max_um"] <= 0.6, errors
+    # the camera offset, less the reticle's distance from the warming camera's axis (which
+    # no step can see), and the fiducial, which is fixed with it
+    assert errors["camera_offset_own_um"] <= 0.5, errors
+    assert errors["fiducial_um"] <= errors["reticle_off_axis_um"] + 0.5, errors
+    for key in ("top_scale_x_pct", "top_scale_y_pct", "top_rotation_deg", "bottom_scale_x_pct",
+                "bottom_scale_y_pct", "bottom_rotation_deg", "theta_centre_um"):
+        assert key not in misses(errors), errors

@@ -150,3 +150,55 @@ def test_rigid_fit_recovers_rotation_and_shift() -> None:
     assert fit.angle_deg == pytest.approx(12.0)
     np.testing.assert_allclose(fit.inverse(fit.apply(src)), src, atol=1e-9)
     assert np.abs(fit.residuals).max() < 1e-9
+
+
+def _distorted_cross(fit: PixelToStage, centre_ideal: np.ndarray, size: int = 320,
+                     half_len: float = 100.0, half_width: float = 10.0) -> np.ndarray:
+    """A bright "+" with straight bars in ``fit``'s ideal pixels, imaged through its
+    distortion: 4 x 4 supersampled coverage (its edges fall on quarter pixels where the lens
+    does not move them), area-downsampled, blurred (sigma 1 px)."""
+    import cv2
+
+    ss = 4
+    ys, xs = np.mgrid[0:size * ss, 0:size * ss].astype(np.float64)
+    px = np.column_stack([(xs.ravel() + 0.5) / ss - 0.5, (ys.ravel() + 0.5) / ss - 0.5])
+    u, v = (fit.undistort(px) - centre_ideal).T
+    bars = (((np.abs(u) <= half_len) & (np.abs(v) <= half_width))
+            | ((np.abs(v) <= half_len) & (np.abs(u) <= half_width)))
+    img = cv2.resize(bars.reshape(size * ss, size * ss).astype(np.float64), (size, size),
+                     interpolation=cv2.INTER_AREA)
+    return np.round(50 + 150 * cv2.GaussianBlur(img, (0, 0), 1.0)).astype(np.uint8)
+
+
+def test_a_straightened_frame_unbends_the_bars_for_the_cross_locator() -> None:
+    """Near an image corner a strong lens bends the bars; the locator, which fits straight
+    ones, is biased there, and on the straightened frame it is not."""
+    from vision.cross import locate_cross
+
+    fit = PixelToStage(np.diag([0.005, -0.005]), np.zeros(2), np.array(CENTRE), 400.0, k1=0.004)
+    raw, straight = [], []
+    for phase in (0.0, 0.25, 0.5, 0.75):  # quarter pixels: what 4 x 4 supersampling draws
+        ideal = np.array([110.0 + phase, 120.0 + phase])  # ~400 px from the centre
+        image = _distorted_cross(fit, ideal)
+        truth = fit.distort(ideal[None])[0]
+        found = locate_cross(image)
+        again = locate_cross(fit.straightened(image, (0, 0, 320, 320)))
+        assert found is not None and again is not None
+        raw.append(np.hypot(*(np.array([found.x, found.y]) - truth)))
+        seen = fit.distort(np.array([[again.x, again.y]]))[0]
+        straight.append(np.hypot(*(seen - truth)))
+    assert max(raw) > 0.08  # the bias is there to remove
+    assert max(straight) < 0.045, straight
+
+
+def test_straightened_keeps_the_dtype_and_checks_the_box() -> None:
+    fit = PixelToStage(np.eye(2) * 0.005, np.zeros(2), np.array(CENTRE), 400.0, k1=0.001)
+    image = np.full((40, 50), 100, np.uint8)
+    out = fit.straightened(image, (5, 6, 20, 10))
+    assert out.dtype == np.uint8 and out.shape == (10, 20)
+    assert np.all(out == 100)
+    assert fit.straightened(image.astype(np.float64), (0, 0, 8, 8)).dtype == np.float64
+    with pytest.raises(PointSetError, match="width and height"):
+        fit.straightened(image, (0, 0, 0, 10))
+    with pytest.raises(PointSetError, match="2-D"):
+        fit.straightened(np.zeros((4, 4, 3)), (0, 0, 2, 2))

@@ -85,3 +85,30 @@ def test_many_crosses() -> None:
         centre.append(np.hypot(mark.x - x, mark.y - y))
         angle.append(_angle_error(mark.angle, a))
     assert np.mean(centre) <= 0.03 and np.mean(angle) <= 0.03
+
+
+def _clean_cross(cx: float, cy: float, size: int = 320, half_len: float = 100.0,
+                 half_width: float = 10.0) -> np.ndarray:
+    """A noise-free bright "+": 8 x 8 supersampled coverage (exact for centres on 1/8 px),
+    area-downsampled, Gaussian blur sigma 1 px, rounded to uint8."""
+    import cv2
+
+    k = 8
+    ys, xs = np.mgrid[0:size * k, 0:size * k].astype(np.float64)
+    u, v = (xs + 0.5) / k - 0.5 - cx, (ys + 0.5) / k - 0.5 - cy
+    bars = (((np.abs(u) <= half_len) & (np.abs(v) <= half_width))
+            | ((np.abs(v) <= half_len) & (np.abs(u) <= half_width)))
+    image = cv2.resize(bars.astype(np.float64), (size, size), interpolation=cv2.INTER_AREA)
+    return np.round(50 + 150 * cv2.GaussianBlur(image, (0, 0), 1.0)).astype(np.uint8)
+
+
+def test_a_noise_free_cross_is_found_within_a_hundredth_at_every_phase() -> None:
+    """On a clean frame the residuals' MAD is the uint8 rounding; with no floor under the
+    robust sigma, Tukey's weights dropped pixels for the model's own small mismatch and the
+    centre jumped 0.097 px at phase 0.75 (0.01 px at its neighbours)."""
+    errors = []
+    for phase in np.arange(8) / 8.0:
+        mark = vision.locate_cross(_clean_cross(110.0 + phase, 120.0 + phase))
+        assert mark is not None
+        errors.append(max(abs(mark.x - 110.0 - phase), abs(mark.y - 120.0 - phase)))
+    assert max(errors) <= 0.012, np.round(errors, 4)
