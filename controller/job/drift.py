@@ -26,9 +26,10 @@ offset. ``scale`` (``[compensation] drift_scale``) says what is done about it:
   standard machine) is taken off, and y is taken to expand as x does (the marks are level in
   y, so y's own scale is not measured: same screws or scales on both axes). The shifts are
   compared with the calibration's ``drift_reference`` (both marks seen the way a check sees
-  them, at the end of ``chipcell calibrate``): the calibration's own fiducial and reticle
-  come from different steps (a grid fit, a re-centred look), and on the realistic simulator
-  they disagree by 1-2 um, which would read as 10 ppm of scale;
+  them, at the end of ``chipcell calibrate``), so a check compares like with like. (The
+  calibration's own fiducial and reticle once came from steps minutes apart and disagreed
+  with them by 1-2 um on the realistic simulator, 10 ppm of scale; since the fiducial is
+  seen right after the reticle, by under 0.1 um);
 - ``"x"``: x's only (y's part, ``s`` times the reticle's y, is left);
 - ``"off"``: the reticle only, its whole shift taken as the camera's.
 
