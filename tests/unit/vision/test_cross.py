@@ -112,3 +112,36 @@ def test_a_noise_free_cross_is_found_within_a_hundredth_at_every_phase() -> None
         assert mark is not None
         errors.append(max(abs(mark.x - 110.0 - phase), abs(mark.y - 120.0 - phase)))
     assert max(errors) <= 0.012, np.round(errors, 4)
+
+
+def _sharp_site_cross(machine_angle: float, camera_rotation: float, phase: float) -> np.ndarray:
+    """The simulator's substrate cross (0.6 mm arms, 0.06 mm bars: 120 x 12 px) drawn with
+    exact polygon coverage and no blur, on a camera turned ``camera_rotation`` deg, the view
+    ``phase`` px off the cross."""
+    from sim.optics import CameraModel
+    from sim.render_top import FaceUpDies, TopRenderer, TopScene
+    from sim.world_config import WorldConfig
+
+    model = CameraModel(400, 400, 0.005, 0.005, camera_rotation, 0.0, False)
+    strip = np.array([[25.0, 25.0], [35.0, 25.0], [35.0, 35.0], [25.0, 35.0]])
+    view = (30.0 + phase * 0.005, 30.0 - phase * 0.005)
+    scene = TopScene(view, FaceUpDies.none(), strip, np.array([[30.0, 30.0]]),
+                     np.array([machine_angle]))
+    image = TopRenderer(model, WorldConfig()).render(scene)
+    return np.clip(np.round(image), 0, 255).astype(np.uint8)
+
+
+def test_a_sharp_cross_nearly_along_the_pixel_axes_keeps_its_angle() -> None:
+    """Unblurred, a bar's edges keep nearly one pixel phase all along it. The strip model
+    without the pixel's own box (an erf of one effective sigma) read such crosses up to
+    0.48 deg off; averaged over the pixel, within 0.0073 deg (0.0003-0.0073)."""
+    errors = []
+    for rotation in (0.18, -0.4):
+        for angle in (0.0, 0.7, -1.5):
+            for phase in (0.0, 0.3, 0.5):
+                mark = vision.locate_cross(_sharp_site_cross(angle, rotation, phase))
+                assert mark is not None
+                # square pixels: the image angle (CCW on screen) is the machine angle less
+                # the camera's rotation
+                errors.append(_angle_error(mark.angle, angle - rotation))
+    assert max(errors) <= 0.01, np.round(errors, 4)
