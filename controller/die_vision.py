@@ -45,8 +45,6 @@ class DieSighting:
     angle: float  # image degrees, CCW on screen
     score: float
     inked: bool
-    #: LI-GHT's pose (u, v px, angle deg) before the template bias was taken off (None: same)
-    raw: tuple[float, float, float] | None = None
 
 
 def square_pose(
@@ -269,54 +267,27 @@ class DieModel:
         self.ink_min_area_px = ink_min_area_px
         self.angle_range = angle_range
         self.matcher = matcher if matcher is not None else vision.LIGHT.from_template(self.template)
-        # template bias against the dies' outlines (template frame px, deg): see add_bias_samples
+        # template bias against the dies' outlines (template frame px, deg): see set_bias
         self.bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self._bias_samples: list[tuple[float, float, float]] = []
 
-    #: dies whose outline is compared with LI-GHT's pose for the template bias (the first of
-    #: a wafer's mapping and its cycle, see :meth:`refine_bias`)
-    max_bias_samples: int = 32
+    def set_bias(self, samples: list[tuple[DieSighting, tuple[float, float, float]]]) -> None:
+        """Average (LI-GHT pose - outline pose) over dies and subtract it from every locate.
 
-    def add_bias_samples(self, samples: list[tuple[DieSighting, tuple[float, float, float]]]
-                         ) -> None:
-        """Average (LI-GHT pose - outline pose) over every die sampled so far (up to
-        :attr:`max_bias_samples`) and subtract it from every locate.
-
-        ``samples``: (a sighting, ``square_pose`` of the same die). Removes what one teach
-        die's outline fit left in the template's origin and angle. One outline's angle is
-        3-6 mdeg sigma on the realistic simulator, so the wafer mapping's 3-4 reference dies
-        left the angle a few mdeg off (seed 33: LI-GHT read every die 5.5-6.4 mdeg low, and
-        the post-place verify with it); each located die of the cycle adds one more.
+        ``samples``: (sighting with no bias applied, ``square_pose`` of the same die). Removes
+        what one teach die's outline fit left in the template's origin and angle.
         """
-        for seen, (u, v, a) in samples:
-            if not self.wants_bias_samples():
-                break
-            ru, rv, ra = seen.raw if seen.raw is not None else (seen.u, seen.v, seen.angle)
-            # position difference turned into the template frame
-            rx, ry = _turn(-ra, ru - u, rv - v)
-            self._bias_samples.append((rx, ry, (ra - a + 45.0) % 90.0 - 45.0))
-        if self._bias_samples:
-            du, dv, da = np.mean(np.array(self._bias_samples), axis=0)
-            self.bias = (float(du), float(dv), float(da))
-
-    @property
-    def bias_sample_count(self) -> int:
-        """How many dies the template bias is averaged over."""
-        return len(self._bias_samples)
-
-    def wants_bias_samples(self) -> bool:
-        """True while fewer than :attr:`max_bias_samples` dies have been sampled."""
-        return self.max_bias_samples > 0 and len(self._bias_samples) < self.max_bias_samples
-
-    def refine_bias(self, image: np.ndarray, seen: DieSighting) -> None:
-        """Add the die ``seen`` in ``image`` to the template bias (:meth:`add_bias_samples`),
-        unless its outline cannot be measured there (a neighbour or the frame's edge in the
-        way: then nothing changes)."""
-        try:
-            outline = square_pose(image, self.size_px, (seen.u, seen.v))
-        except (TeachError, vision.VisionInputError):
+        if not samples:
             return
-        self.add_bias_samples([(seen, outline)])
+        du = dv = da = 0.0
+        for seen, (u, v, a) in samples:
+            d_ang = seen.angle - a
+            da += (d_ang + 45.0) % 90.0 - 45.0
+            # position difference turned into the template frame
+            rx, ry = _turn(-seen.angle, seen.u - u, seen.v - v)
+            du += rx
+            dv += ry
+        n = float(len(samples))
+        self.bias = (du / n, dv / n, da / n)
 
     @classmethod
     def teach(
@@ -357,7 +328,7 @@ class DieModel:
         ox, oy = _turn(best.angle, bu, bv)
         u, v, angle = best.x - ox, best.y - oy, best.angle - ba
         inked = self.is_inked(image, u, v, angle)
-        return DieSighting(u, v, angle, best.score, inked, (best.x, best.y, best.angle))
+        return DieSighting(u, v, angle, best.score, inked)
 
     def is_inked(self, image: np.ndarray, u: float, v: float, angle: float) -> bool:
         """True if a dark blob (ink dot) lies inside the die at pixel pose (u, v, angle)."""

@@ -126,11 +126,6 @@ class LocateDie(Step):
             return UnitResult.SKIPPED_BAD
         x, y = cx.calibration.top_point(sighting.u, sighting.v, hx, hy)
         unit.die_pose = Pose(x, y, wrap180(cx.calibration.top_angle(sighting.angle)))
-        model = cx.die_model
-        if model.wants_bias_samples():
-            # the die's outline refines the template's bias, measured during the next move
-            # (the verify's angle is LI-GHT's: a bias left in it is fed back into every place)
-            cx.defer(unit, self.name, lambda: model.refine_bias(image, sighting))
         return None
 
     @staticmethod

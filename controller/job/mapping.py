@@ -355,7 +355,7 @@ class WaferMapper:
                 f"{limit_mm * 1000:g} um (residuals: {detail}; tried {_describe(wafer, tried)}); "
                 "check the wafer's position and the recipe's reference dies, then Unhold to "
                 "map again")
-        model.add_bias_samples(bias_samples)
+        model.set_bias(bias_samples)
         return mapping, {wafer.die_id(*c): round(r * 1000.0, 2) for c, r in residuals.items()}
 
 

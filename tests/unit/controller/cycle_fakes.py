@@ -277,10 +277,7 @@ class FakeCalibration:
 
 
 class FakeDieModel(DieModel):
-    """Sees the world's dies (wafer or placed) in the current top-camera view; its sightings
-    are exact, so it takes no bias samples."""
-
-    max_bias_samples = 0
+    """Sees the world's dies (wafer or placed) in the current top-camera view."""
 
     def __init__(self, world: World) -> None:
         self.world = world
