@@ -289,6 +289,16 @@ class DieModel:
         n = float(len(samples))
         self.bias = (du / n, dv / n, da / n)
 
+    def outline_angle(self, image: np.ndarray, seen: DieSighting) -> float:
+        """The image angle (deg) of the die ``seen`` in ``image`` by its square outline
+        (:func:`square_pose` near LI-GHT's centre), folded next to LI-GHT's angle; LI-GHT's own
+        where the outline cannot be measured (a neighbour or the frame's edge in the way)."""
+        try:
+            _, _, angle = square_pose(image, self.size_px, (seen.u, seen.v))
+        except (TeachError, vision.VisionInputError):
+            return seen.angle
+        return seen.angle + fold90(angle - seen.angle)
+
     @classmethod
     def teach(
         cls,
