@@ -46,8 +46,10 @@ def test_crosses_formed_on_the_finer_grid_read_their_true_angle() -> None:
 
 
 def test_blurring_the_sampled_coverage_turns_them_by_several_mdeg() -> None:
-    """What the finer grid removes (so the test above can fail): 7.5 mdeg sd here."""
-    assert np.std(_angle_errors_mdeg(1)) >= 4.0
+    """What the finer grid removes (so the test above can fail): 2.3 mdeg sd here, over the
+    1.5 the test above allows (7.5 mdeg with the cross fit before 24 Dec, whose strips had no
+    pixel box and which read such crosses worse whatever their image formation)."""
+    assert np.std(_angle_errors_mdeg(1)) >= 2.0
 
 
 def test_the_finer_grid_keeps_each_pixels_coverage() -> None:
