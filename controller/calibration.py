@@ -137,10 +137,11 @@ class CalibrationPlan:
     bottom_span: float = 0.80
     theta_steps: int = 12
     radial_terms: int = 1  # 1: k1; 2: k1 and k2 (k2 extrapolates poorly to the image corners)
-    #: the grids' marks are located again this many times on frames straightened with the
-    #: fitted distortion, and the camera refitted. The locators fit straight bars: on a lens
-    #: that bends them (realistic seed 33: k1 0.0014, 0.55 px at the grid's corners) the
-    #: corner points came out 0.05-0.09 px off and k1 14 % low. 0: the first fit only
+    #: the top grid's fiducial is located again this many times on frames straightened with
+    #: the fitted distortion, and the camera refitted. The cross locator fits straight bars:
+    #: on a lens that bends them (realistic seed 33: k1 0.0014, 0.55 px at the grid's
+    #: corners) the corner points came out 0.05-0.09 px off and k1 14 % low. 0: the first
+    #: fit only. (The up-looking grid's tip is a circle, which the lens leaves centred.)
     straighten_passes: int = 2
     light_top: int = 200
     light_bottom: int = 200
