@@ -109,6 +109,10 @@ class ReadingFrame:
         return self.delta(np.asarray(r, dtype=np.float64) - self.half)
 
 
+#: the routine's steps (``details["step_end_s"]`` keys) whose time the truth is taken at
+MEASURING_STEPS = ("top grid", "bottom grid", "reticle and fiducial")
+
+
 def step_times(cal: StationCalibration, t_end: float | None,
                time_scale: float) -> dict[str, float | None]:
     """Machine time (s) at which each step of ``cal`` ended, from its ``step_end_s`` (wall s)
@@ -116,9 +120,9 @@ def step_times(cal: StationCalibration, t_end: float | None,
     ends = (cal.details or {}).get("step_end_s") or {}
     last = ends.get("drift reference")
     if t_end is None or last is None:
-        return {name: t_end for name in ("top grid", "bottom grid", "reticle and fiducial")}
+        return {name: t_end for name in MEASURING_STEPS}
     return {name: t_end - time_scale * (float(last) - float(ends.get(name, last)))
-            for name in ("top grid", "bottom grid", "reticle and fiducial")}
+            for name in MEASURING_STEPS}
 
 
 def calibration_errors(cal: StationCalibration, truth: dict[str, Any],
@@ -130,8 +134,7 @@ def calibration_errors(cal: StationCalibration, truth: dict[str, Any],
     plan = (cal.details or {}).get("plan") or {}
     below = float(plan.get("approach_mm", 0.0)) > 0.0
     times = step_times(cal, t_end, time_scale)
-    at_top, at_bottom, at_offset = (TrueDrift(imp, times[name]) for name in
-                                    ("top grid", "bottom grid", "reticle and fiducial"))
+    at_top, at_bottom, at_offset = (TrueDrift(imp, times[name]) for name in MEASURING_STEPS)
     top_frame = ReadingFrame(truth, at_top, below)
     frame = ReadingFrame(truth, at_offset, below)
     top_true, bottom_true = camera_model(imp["top_camera"]), camera_model(imp["bottom_camera"])

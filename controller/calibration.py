@@ -718,7 +718,6 @@ class _Routine:
     # --- the whole routine -------------------------------------------------------------------
     def run(self, station_id: str) -> StationCalibration:
         self.plan.check()
-        self._started = time.monotonic()
         self.log("calibration: z to travel height")
         self.z_safe_travel()
         top_fit, top_uv, top_heads, fid_minus_cam = self.top_grid()
