@@ -78,6 +78,26 @@ def posed_points(rel: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return c[:, None] + rel[None, :] * rotor(poses[:, 2])[:, None]
 
 
+def _sampling_maps(
+    field: DirectionField, rel: np.ndarray, poses: np.ndarray, c: np.ndarray, s: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Field-pixel maps x, y (P, N) float32 of the posed points ``pose centre + rel * exp(-i a)``
+    (``c``, ``s``: cos, sin of the poses' angles): x = c rx + s ry, y = -s rx + c ry.
+
+    Written as outer products: a (2P, 2) @ (2, N) matrix product costs 4-7x as much in BLAS
+    (inner dimension 2) on the machines measured.
+    """
+    rx, ry = rel.real.astype(np.float32), rel.imag.astype(np.float32)
+    c32, s32 = c.astype(np.float32), s.astype(np.float32)
+    mx = np.multiply.outer(c32, rx)
+    mx += np.multiply.outer(s32, ry)
+    mx += (poses[:, 0] - field.x0).astype(np.float32)[:, None]
+    my = np.multiply.outer(c32, ry)
+    my -= np.multiply.outer(s32, rx)
+    my += (poses[:, 1] - field.y0).astype(np.float32)[:, None]
+    return mx, my
+
+
 def scores(
     field: DirectionField,
     rel: np.ndarray,
@@ -93,15 +113,9 @@ def scores(
     """
     if rel.size == 0:
         return np.zeros(len(poses))
-    n_pose = len(poses)
     a = np.deg2rad(poses[:, 2])
     c, s = np.cos(a), np.sin(a)
-    # posed point = pose centre + rel * exp(-i a): x = c rx + s ry, y = -s rx + c ry
-    rot = np.concatenate([np.stack([c, s], axis=1), np.stack([-s, c], axis=1)])
-    rel_xy = np.stack([rel.real, rel.imag]).astype(np.float32)
-    centre = np.concatenate([poses[:, 0] - field.x0, poses[:, 1] - field.y0])
-    maps = rot.astype(np.float32) @ rel_xy + centre.astype(np.float32)[:, None]
-    mx, my = maps[:n_pose], maps[n_pose:]
+    mx, my = _sampling_maps(field, rel, poses, c, s)
     sx = cv2.remap(field.nx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                    borderValue=0.0)
     sy = cv2.remap(field.ny, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
