@@ -176,8 +176,9 @@ def _iterate(
         rejected = wts == 0.0
         if ok is not None:
             rejected &= ok
-        if rejected.any():
-            wts[rejected[:, model.neighbours].any(axis=2)] = 0.0
+        if rejected.any():  # neighbourhoods are symmetric: scatter from the rejected pixels
+            rows, cols = np.nonzero(rejected)
+            wts[rows[:, None], model.neighbours[cols]] = 0.0
     if ok is not None:
         wts[~ok] = 0.0
     wr = wts * r

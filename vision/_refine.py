@@ -178,7 +178,8 @@ NEIGHBOUR_RADIUS = 2.5
 
 def _neighbours(xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Indices (N, K) of the chosen pixels within ``NEIGHBOUR_RADIUS`` of each chosen pixel
-    (xs, ys) (the pixel itself where a neighbour is not chosen)."""
+    (xs, ys) (the pixel itself where a neighbour is not chosen). The relation is symmetric:
+    j is among i's neighbours exactly when i is among j's."""
     index = np.full(shape, -1, np.int64)
     index[ys, xs] = np.arange(len(xs))
     r = int(NEIGHBOUR_RADIUS)

@@ -52,3 +52,14 @@ def test_a_fit_above_its_residual_limit_restarts_nearby(
     assert err[0] < 0.01 and err[2] < 0.01
     assert err[1] == pytest.approx(1.0)  # within its limit: left alone
     assert fits.residual[0] < 3.0 and fits.residual[2] < 3.0
+
+
+def test_alignment_neighbourhoods_are_symmetric(model: vision.LIGHT) -> None:
+    """The damage spread scatters a rejection to the rejected pixel's neighbours; that equals
+    rejecting every pixel with a rejected neighbour only when j neighbours i exactly when i
+    neighbours j."""
+    nb = model.align_models[0].neighbours
+    assert nb is not None and nb.shape[1] > 1
+    rows = np.repeat(np.arange(len(nb)), nb.shape[1])
+    pairs = set(zip(rows.tolist(), nb.reshape(-1).tolist(), strict=True))
+    assert all((j, i) in pairs for i, j in pairs)
