@@ -22,6 +22,9 @@ counter-clockwise on screen.
 from __future__ import annotations
 
 import math
+import statistics
+import threading
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +33,29 @@ import numpy as np
 
 import vision
 from controller.angles import fold90
+
+#: placed dies whose (LI-GHT - outline) angle :meth:`DieModel.placed_angle` keeps
+PLACED_OFFSETS_KEPT = 200
+
+
+class TemplateZero:
+    """The median of the last ``PLACED_OFFSETS_KEPT`` (LI-GHT - outline) angle offsets (deg)
+    of placed dies: the die template's angle zero as the outlines show it. Thread-safe (the
+    post-place verify that feeds it runs deferred)."""
+
+    def __init__(self) -> None:
+        self._offsets: deque[float] = deque(maxlen=PLACED_OFFSETS_KEPT)
+        self._lock = threading.Lock()
+
+    def observe(self, offset_deg: float) -> None:
+        """One die's LI-GHT angle (before the mapping's bias) less its outline angle, deg."""
+        with self._lock:
+            self._offsets.append(float(offset_deg))
+
+    def value(self) -> float | None:
+        """The median offset (deg); None before any die was observed."""
+        with self._lock:
+            return statistics.median(self._offsets) if self._offsets else None
 
 
 class TeachError(ValueError):
@@ -269,6 +295,8 @@ class DieModel:
         self.matcher = matcher if matcher is not None else vision.LIGHT.from_template(self.template)
         # template bias against the dies' outlines (template frame px, deg): see set_bias
         self.bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        #: the template's angle against the placed dies' outlines: see placed_angle
+        self.placed_zero = TemplateZero()
 
     def set_bias(self, samples: list[tuple[DieSighting, tuple[float, float, float]]]) -> None:
         """Average (LI-GHT pose - outline pose) over dies and subtract it from every locate.
@@ -293,11 +321,35 @@ class DieModel:
         """The image angle (deg) of the die ``seen`` in ``image`` by its square outline
         (:func:`square_pose` near LI-GHT's centre), folded next to LI-GHT's angle; LI-GHT's own
         where the outline cannot be measured (a neighbour or the frame's edge in the way)."""
+        outline = self._outline(image, seen)
+        return seen.angle if outline is None else outline
+
+    def _outline(self, image: np.ndarray, seen: DieSighting) -> float | None:
+        """:meth:`outline_angle`, None where the outline cannot be measured."""
         try:
             _, _, angle = square_pose(image, self.size_px, (seen.u, seen.v))
         except (TeachError, vision.VisionInputError):
-            return seen.angle
+            return None
         return seen.angle + fold90(angle - seen.angle)
+
+    def placed_angle(self, image: np.ndarray, seen: DieSighting) -> float:
+        """The image angle (deg) of a placed die ``seen``: LI-GHT's angle less the template's
+        angle against the outlines of the dies placed so far (this one included).
+
+        LI-GHT reads the whole die pattern, so die to die its angle scatters about half as
+        much as the outline's line fits (4.5-5.5 against 7.6-9.8 mdeg verify - truth on
+        ``realistic``), but it carries the template's zero (a few mdeg, a different amount
+        per job, see :meth:`set_bias`). The median over the placed dies of (LI-GHT -
+        outline) is that zero as the placed dies show it; for the first die the result is its
+        outline angle, and it tends to LI-GHT's less the zero as dies are placed. Kept before
+        the mapping's bias (:attr:`bias`), so a wafer's new mapping does not reset it.
+        """
+        raw = seen.angle + self.bias[2]
+        outline = self._outline(image, seen)
+        if outline is not None:
+            self.placed_zero.observe(fold90(raw - outline))
+        zero = self.placed_zero.value()
+        return seen.angle if zero is None else raw - zero
 
     @classmethod
     def teach(

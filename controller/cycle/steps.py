@@ -442,7 +442,7 @@ class Verify(Step):
                                  f"no die found at site {unit.site.site_id} after placing "
                                  f"{unit.die.die_id}", self.name, source)
             x, y = cal.top_point(seen.u, seen.v, hx, hy)
-            angle = cal.top_angle(cx.die_model.outline_angle(image, seen))
+            angle = cal.top_angle(cx.die_model.placed_angle(image, seen))
             dx, dy, da = (x - site.x) * 1000.0, (y - site.y) * 1000.0, wrap180(angle - site.angle)
             unit.post_place = (dx, dy, da)
             tol_um = cx.settings.place_tolerance_mm * 1000.0

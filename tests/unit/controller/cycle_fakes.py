@@ -25,7 +25,7 @@ from controller.cycle import (
     UnitState,
 )
 from controller.cycle.motion import AxisProfile, Motion
-from controller.die_vision import DieModel, DieSighting
+from controller.die_vision import DieModel, DieSighting, TemplateZero
 from drivers.errors import CameraError, MotionCancelled
 
 CAMERA_OFFSET = (-40.0, 0.0)
@@ -282,6 +282,8 @@ class FakeDieModel(DieModel):
     def __init__(self, world: World) -> None:
         self.world = world
         self.size_px = 180.0
+        self.bias = (0.0, 0.0, 0.0)
+        self.placed_zero = TemplateZero()
 
     def locate(
         self, image: np.ndarray, expect: tuple[float, float], radius_px: float

@@ -1,10 +1,12 @@
-"""The post-place verify reads the placed die's angle by its outline, not by LI-GHT.
+"""The post-place verify reads the placed die's angle by LI-GHT less the template's zero as
+the placed dies' outlines show it.
 
 LI-GHT's angle is relative to the die template, whose zero is one teach die's outline angle
 corrected by the wafer mapping's 3-4 reference dies; one outline's angle is 3-6 mdeg sigma on
 the realistic simulator, so LI-GHT read every die a few mdeg off, a different amount per run
 (seed 33: 5.5-10 mdeg low), and the verify fed that into every place. The outline carries no
-template.
+template but scatters twice as much as LI-GHT die to die; the median of (LI-GHT - outline)
+over the placed dies gives the zero without that scatter.
 """
 
 from __future__ import annotations
@@ -44,13 +46,36 @@ def test_outline_angle_reads_the_die_and_falls_back_where_there_is_none() -> Non
     assert model.outline_angle(blank, off) == off.angle
 
 
-def test_the_verify_takes_the_outline_angle() -> None:
-    class OutlineOff(FakeDieModel):
-        def outline_angle(self, image: np.ndarray, seen: DieSighting) -> float:
+def test_placed_angle_takes_out_the_template_zero_and_keeps_lights_precision() -> None:
+    rng = np.random.default_rng(5)
+    model = DieModel.teach(_square(0.0, (119.5, 119.5)), SIDE_PX)
+    zero = 0.008  # the template's zero: LI-GHT reads every die 8 mdeg high
+    placed, outline, truth = [], [], []
+    for k in range(40):
+        if k == 20:  # a new wafer's mapping moves the bias LI-GHT's angles are given with
+            model.bias = (0.0, 0.0, 0.003)
+        angle = float(rng.uniform(-0.5, 0.5))
+        image = _square(angle, (121.3, 118.6))
+        noisy = np.clip(image + rng.normal(0.0, 6.0, image.shape), 0, 255).astype(np.uint8)
+        light = angle + zero + float(rng.normal(0.0, 0.001)) - model.bias[2]
+        seen = DieSighting(121.3, 118.6, light, 0.9, False)
+        outline.append(model.outline_angle(noisy, seen))
+        placed.append(model.placed_angle(noisy, seen))
+        truth.append(angle)
+    assert placed[0] == outline[0]  # the first die: its outline
+    err_placed = np.array(placed[10:]) - np.array(truth[10:])
+    err_outline = np.array(outline[10:]) - np.array(truth[10:])
+    assert abs(err_placed.mean()) < 0.002  # LI-GHT's own reading is 8 mdeg off
+    assert err_placed.std() < 0.7 * err_outline.std()
+
+
+def test_the_verify_takes_the_placed_angle() -> None:
+    class PlacedOff(FakeDieModel):
+        def placed_angle(self, image: np.ndarray, seen: DieSighting) -> float:
             return seen.angle + 0.02
 
     results = []
-    for model_class in (FakeDieModel, OutlineOff):
+    for model_class in (FakeDieModel, PlacedOff):
         world = standard_world()
         cx = make_context(world)
         cx.die_model = model_class(world)
