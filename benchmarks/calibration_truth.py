@@ -195,9 +195,10 @@ def misses(errors: dict[str, float]) -> dict[str, float]:
 
 
 def run_seed(seed: int, workdir: Path, time_scale: float = 10.0,
-             profile: str | None = None, sim_config: str | None = None) -> dict[str, Any]:
+             profile: str | None = None, sim_config: str | None = None,
+             warm_up: float | None = None) -> dict[str, Any]:
     """Start ``chipcell-sim --seed N [--profile P] [--config FILE]``, run ``chipcell
-    calibrate`` on it, compare with truth."""
+    calibrate [--warm-up K_PER_MIN]`` on it, compare with truth."""
     from controller.calibration import main as calibrate
     from controller.calibration_model import load_calibration
     from controller.config import default_station_path
@@ -213,7 +214,8 @@ def run_seed(seed: int, workdir: Path, time_scale: float = 10.0,
         started = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
             code = calibrate(["--config", str(default_station_path()), "--ready", str(ready),
-                              "--out", str(out)])
+                              "--out", str(out),
+                              *(("--warm-up", str(warm_up)) if warm_up is not None else ())])
         wall = time.perf_counter() - started
         t_end = float(sim.control({"cmd": "time"})["t"])
         truth = sim.truth()
@@ -234,10 +236,14 @@ def main(argv: list[str] | None = None) -> int:
                         "harsh; default: the simulator's own)")
     parser.add_argument("--sim-config", help="a chipcell-sim TOML laid over the profile (to "
                         "switch one error model off, e.g. [world.thermal] enabled = false)")
+    parser.add_argument("--warm-up", type=float, metavar="K_PER_MIN",
+                        help="calibrate once the machine is warm: chipcell calibrate's "
+                             "--warm-up (the wait is in the sim's machine time)")
     parser.add_argument("--out", help="write the JSON here too")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="calib-bench-") as tmp:
-        rows = [run_seed(seed, Path(tmp), profile=args.profile, sim_config=args.sim_config)
+        rows = [run_seed(seed, Path(tmp), profile=args.profile, sim_config=args.sim_config,
+                         warm_up=args.warm_up)
                 for seed in args.seeds]
     worst = {k: max(abs(r["errors"][k]) for r in rows) for k in rows[0]["errors"]}
     result = {"targets": TARGETS, "per_seed": rows, "worst": worst,

@@ -108,6 +108,7 @@ from controller.vibration import (
     measure_mode,
     wait_until_still,
 )
+from controller.warm_up import WarmUpError, WarmUpPlan, WarmUpTimeoutError, wait_until_warm
 from drivers.axis import move_together, wait_all
 from drivers.errors import DriverError
 from vision.calibration import PixelToStage, fit_circle, fit_pixel_to_stage
@@ -905,7 +906,33 @@ def _parser() -> argparse.ArgumentParser:
                         f"peak to peak) for {CalibrationPlan.still_hold_s * 1000:g} ms; wider "
                         "than the encoders' dither (0: the drives' in-position only)")
     p.add_argument("--no-home", action="store_true", help="axes are already homed")
+    p.add_argument("--warm-up", type=float, metavar="K_PER_MIN",
+                   help="first wait until the IO board's temperature changes by at most this "
+                        "many K/min over --warm-up-window-s (controller.warm_up)")
+    p.add_argument("--warm-up-window-s", type=float, default=WarmUpPlan.window_s,
+                   help="machine s over which the warm-up rate is judged")
+    p.add_argument("--warm-up-timeout-min", type=float, default=WarmUpPlan.timeout_s / 60.0,
+                   help="machine minutes after which a machine still warming aborts (exit 4)")
     return p
+
+
+def _warm_up_plan(args: argparse.Namespace) -> WarmUpPlan | None:
+    """The --warm-up options as a checked plan (None without --warm-up)."""
+    if args.warm_up is None:
+        return None
+    plan = WarmUpPlan(rate_k_per_min=args.warm_up, window_s=args.warm_up_window_s,
+                      poll_s=min(WarmUpPlan.poll_s, args.warm_up_window_s),
+                      timeout_s=args.warm_up_timeout_min * 60.0)
+    plan.check()
+    return plan
+
+
+def _wait_until_warm(station: Any, plan: WarmUpPlan, log: Log, time_scale: float) -> None:
+    """:func:`controller.warm_up.wait_until_warm` on the station's IO board temperature."""
+    reader = getattr(station.io, "temperature_c", None)
+    if reader is None:
+        raise WarmUpError("--warm-up: the IO board has no temperature reading")
+    wait_until_warm(reader, plan, log, time_scale)
 
 
 def _xy(text: str) -> tuple[float, float]:
@@ -933,7 +960,8 @@ def _home(station: Any, log: Log) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """`chipcell calibrate --config station.toml [--out FILE]`; returns the exit code
-    (0 done, 2 bad config/arguments, 3 station/driver failure, 4 calibration aborted)."""
+    (0 done, 2 bad config/arguments, 3 station/driver failure, 4 calibration aborted or the
+    machine still warming after --warm-up-timeout-min)."""
     from controller.config import load_station_config
     from drivers.errors import DriverError
     from drivers.station import Station
@@ -948,6 +976,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                theta_die=_xy(args.theta_die) if args.theta_die else None,
                                still_um=args.still_um)
         plan.check()
+        warm_up = _warm_up_plan(args)
         config = load_station_config(args.config)
         drivers = config.drivers
         time_scale = 1.0
@@ -958,7 +987,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             drivers, time_scale = sim_drivers(ready), sim_time_scale(ready)
         if drivers is None:
             raise ValueError(f"{args.config}: no [drivers] table; add one or pass --ready")
-    except (ValueError, OSError, CalibrationError) as exc:
+    except (ValueError, OSError, CalibrationError, WarmUpError) as exc:
         print(f"chipcell calibrate: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else config.calibration.path
@@ -970,12 +999,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if not args.no_home:
             _home(station, log)
+        if warm_up is not None:
+            _wait_until_warm(station, warm_up, log, time_scale)
         cal = run_calibration(station, config.geometry, log, plan, config.station_id,
                               time_scale=time_scale)
-    except CalibrationAbortedError as exc:
+    except (CalibrationAbortedError, WarmUpTimeoutError) as exc:
         print(f"chipcell calibrate: aborted: {exc}", file=sys.stderr)
         return 4
-    except (CalibrationError, DriverError, ValueError) as exc:
+    except (CalibrationError, DriverError, ValueError, WarmUpError) as exc:
         print(f"chipcell calibrate: failed: {exc}", file=sys.stderr)
         return 3
     finally:

@@ -26,6 +26,7 @@ from controller.calibration_model import load_calibration
 from controller.config import default_station_path
 from controller.demo.ready import sim_drivers
 from controller.geometry import NominalGeometry
+from controller.warm_up import WarmUpPlan, wait_until_warm
 from drivers.station import Station
 from tests.support.simproc import SimProcess
 
@@ -142,3 +143,33 @@ def test_calibration_on_a_realistic_warming_machine_holds_the_targets(tmp_path: 
     for key in ("top_scale_x_pct", "top_scale_y_pct", "top_rotation_deg", "bottom_scale_x_pct",
                 "bottom_scale_y_pct", "bottom_rotation_deg", "theta_centre_um"):
         assert key not in misses(errors), errors
+
+
+def test_warm_up_reads_the_io_boards_temperature_and_a_warming_machine_aborts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`chipcell calibrate --warm-up` on a realistic machine just powered up (0.3 K/min):
+    a rate it cannot reach within the timeout aborts with exit 4 and writes nothing; the same
+    wait with a rate the machine meets ends after one window, having seen it warm."""
+    out = tmp_path / "calibration.json"
+    ready = tmp_path / "ready.json"
+    with SimProcess("--seed", "1", "--profile", "realistic", "--time-scale", "20",
+                    start_timeout=60.0) as sim:
+        ready.write_text(json.dumps(sim.ready) + "\n")
+        code = main(["--config", str(default_station_path()), "--ready", str(ready),
+                     "--out", str(out), "--no-home", "--warm-up", "0.001",
+                     "--warm-up-window-s", "30", "--warm-up-timeout-min", "1"])
+        err = capsys.readouterr().err
+        assert code == 4, err
+        assert "still warming after 1.0 min" in err and "K/min" in err
+        assert not out.exists()
+        station = Station.connect(sim_drivers(sim.ready))
+        try:
+            lines: list[str] = []
+            rate = wait_until_warm(station.io.temperature_c,
+                                   WarmUpPlan(rate_k_per_min=1.0, window_s=60.0), lines.append,
+                                   time_scale=20.0)
+        finally:
+            station.close()
+    assert 0.05 < rate <= 1.0, lines  # the realistic warm-up: 6 K with tau 20 min
+    assert len(lines) == 1
