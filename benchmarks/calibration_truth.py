@@ -22,7 +22,8 @@ drifted from the simulator's start when the camera offset was measured, and
 ``reticle_off_axis_um`` how far the up-looking camera's axis had moved from the reticle
 (which the simulator keeps where the axis was at power-up) by the bottom grid: the routine
 takes the reticle to sit on the axis, so that much of the camera offset's error no step of it
-can see (``camera_offset_own_um`` is the error less that part). Calibrate a warm machine.
+can see (``camera_offset_own_um`` is the error less that part). On the simulator that part
+grows as the machine warms: with ``--warm-up`` it is the whole warm-up drift.
 
 Errors reported (um, %, deg):
 
