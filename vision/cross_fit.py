@@ -151,7 +151,8 @@ def fit_cross(
         r = gg - model
         mad = float(np.median(np.abs(r - np.median(r))))
         # floor: on a clean frame the MAD is the uint8 rounding (0.3 grey) and the weights
-        # would drop pixels for the model's own small mismatch (pixel box vs erf)
+        # would drop pixels for the model's own small mismatch (the union at the centre, the
+        # box being exact only along the pixel axes)
         sigma = max(1.4826 * mad, 0.01 * abs(k), 0.5)
         if it < 6:  # Huber first, then Tukey's biweight: damage and clutter drop out
             wgt = np.minimum(1.0, 2.5 * sigma / np.maximum(np.abs(r), 1e-12))
