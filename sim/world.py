@@ -6,7 +6,8 @@ Geometry (machine frame, mm; angles deg CCW from above):
   ``x + y * tan(skew), y`` (gantry non-squareness);
 - the nozzle tip sits at the theta axis plus the run-out vector turned by theta;
 - the top camera's optical axis is the true theta axis plus the true camera offset;
-- the bottom camera is fixed; its reticle cross lies on its optical axis.
+- the bottom camera's reticle cross is fixed to the frame at its configured position, where
+  the camera's optical axis is on a cold machine; the thermal model moves the axis away.
 
 Physics rules, checked on every :meth:`World.tick` and at every IO event:
 
