@@ -166,6 +166,9 @@ def _refine_square(
     return float(u), float(v), angle
 
 
+LEVEL_NOISE = 4.0  # a plateau row this many noise sigmas off the level is not on it
+
+
 def _fit_edge(
     img: np.ndarray, point: np.ndarray, direction: np.ndarray, half_len: float,
     reach: float = 3.0, passes: int = 3,
@@ -214,19 +217,20 @@ def _fit_edge(
             cols - 0.5, (lo - plateau)[:, None]), 0.0, 1.0) >= 1.0
         after = np.clip(np.minimum(cols + 0.5, (lo + 2 * reach + plateau)[:, None])
                         - np.maximum(cols - 0.5, (lo + 2 * reach)[:, None]), 0.0, 1.0) >= 1.0
-        a = _level_along(rows, vals, before)
-        b = _level_along(rows, vals, after)
+        a, a_flat = _level_along(vals, before)
+        b, b_flat = _level_along(vals, after)
         contrast = a - b
-        if np.any(np.abs(contrast) < 1e-6):
+        flat = a_flat & b_flat & (np.abs(contrast) > 1e-6)
+        if int(flat.sum()) < 8:
             return point, t0
-        area = np.sum(inside * (vals - b[:, None]), axis=1) / contrast
+        area = np.sum(inside * (vals - b[:, None]), axis=1) / np.where(flat, contrast, 1.0)
         x = lo + area
-        keep = np.ones(len(rows), dtype=bool)
+        keep = flat.copy()
         for _ in range(3):  # least squares, then without rows far off the line (clutter)
             k = np.polyfit(rows[keep] - yc, x[keep], 1)
             res = x - np.polyval(k, rows - yc)
             scale = max(1.4826 * float(np.median(np.abs(res[keep]))), 1e-3)
-            keep = np.abs(res) <= 3.0 * scale
+            keep = flat & (np.abs(res) <= 3.0 * scale)
             if int(keep.sum()) < 8:
                 return point, t0
         slope, xc = float(k[0]), float(k[1])
@@ -236,23 +240,32 @@ def _fit_edge(
     return np.array([xc, yc]), d
 
 
-def _level_along(rows: np.ndarray, vals: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Grey level per row: a line along the rows fitted to the ``mask``ed plateau pixels,
-    refitted without those far off it (where something else lies beyond the edge, e.g. the
-    rim of the nozzle body behind a die picked off centre)."""
-    r = np.broadcast_to(rows[:, None], vals.shape)[mask].astype(np.float64) - rows.mean()
-    v = vals[mask]
-    if len(v) < 4:
-        return np.full(len(rows), float(v.mean()) if len(v) else 0.0)
-    keep = np.ones(len(v), dtype=bool)
-    for _ in range(3):
-        k = np.polyfit(r[keep], v[keep], 1)
-        res = v - np.polyval(k, r)
-        scale = max(1.4826 * float(np.median(np.abs(res[keep]))), 0.5)
-        keep = np.abs(res) <= 3.5 * scale
-        if int(keep.sum()) < 4:
-            break
-    return np.polyval(k, rows - rows.mean())
+def _level_along(vals: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grey level per row of one plateau (the ``mask``ed pixels), and whether the row is on it.
+
+    The level is a line along the rows through the rows' means, fitted from the median of
+    them outwards and refitted on the rows within ``LEVEL_NOISE`` times the plateau's
+    own noise (judged within each row) of it, so that where something else lies beyond part
+    of the edge (the rim of the nozzle body behind a die picked off centre: the body's grey
+    on one part, black on the rest) the line is the larger part's level, not a ramp between
+    the two. A row is not on it where its mean strays from the line, or where its plateau is
+    not one level (the rim's blurred edge lies in it): its edge position would be measured
+    against the wrong level.
+    """
+    v = np.where(mask, vals, np.nan)
+    level = np.nanmean(v, axis=1)
+    spread = np.nanmax(v, axis=1) - np.nanmin(v, axis=1)
+    noise = max(float(np.median(spread)) / 2.3, 0.5)  # the range of ~5 samples: ~2.3 sigma
+    r = np.arange(len(level), dtype=np.float64) - 0.5 * (len(level) - 1)
+    k = np.array([0.0, float(np.median(level))])
+    on = np.ones(len(level), dtype=bool)
+    for _ in range(4):
+        on = np.abs(level - np.polyval(k, r)) <= LEVEL_NOISE * noise
+        if int(on.sum()) < 4:
+            return np.polyval(k, r), on
+        k = np.polyfit(r[on], level[on], 1)
+    on = np.abs(level - np.polyval(k, r)) <= LEVEL_NOISE * noise
+    return np.polyval(k, r), on & (spread <= LEVEL_NOISE * 2.3 * noise)
 
 
 def upright_crop(

@@ -7,9 +7,9 @@ that body than the reference die did, and a whole-image registration against the
 simulator's own up-looking camera on the ``realistic`` profile
 (seed 1: its true rotation, scale, distortion and mirror, vignetting, the die 0.5 mm out of
 focus and tilted as at pick), the truth from its world. On these 15 dies the registration
-reads rms 0.0052 deg, max 0.0101 deg off; the outline rms 0.0041, max 0.0084 deg (with the
-simulator's cameras as they were before they blurred on a finer grid: 0.0046 / 0.0080 and
-0.0035 / 0.0066).
+reads rms 0.0052 deg, max 0.0103 deg off; the outline rms 0.0040, max 0.0078 deg (0.0041 /
+0.0084 before its plateau levels were judged row by row; with the simulator's cameras as they
+were before they blurred on a finer grid: 0.0046 / 0.0080 and 0.0035 / 0.0066).
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ DIE_PX = 180.0
 class _Bottom:
     """The sim world's up-looking camera with a die carried at a chosen pose."""
 
-    def __init__(self) -> None:
-        self.world, self.axes, _, _ = make_world(load_config(None, "realistic").world, seed=1)
+    def __init__(self, profile: str = "realistic") -> None:
+        self.world, self.axes, _, _ = make_world(load_config(None, profile).world, seed=1)
         self.die = self.world._dies[0]
         self.model = self.world.imperfections.bottom
 
@@ -110,6 +110,38 @@ def test_die_picked_off_centre_reads_its_true_angle(bottom: _Bottom) -> None:
     # the registration of the whole frame, on the same frames, reads worse
     assert rms < 0.85 * reg_rms and float(np.abs(err).max()) < float(np.abs(reg).max()), (
         errors, by_registration)
+
+
+def _harsh_cases(n: int) -> list[tuple[float, tuple[float, float, float], tuple[float, float]]]:
+    """The ``harsh`` profile's pick: 25 um sigma plus the ejector's (15, -10) um, 0.8 deg plus
+    0.3 deg, tilt 1.5 deg sigma. Many such dies sit far enough off the nozzle's centre that the
+    rim of the nozzle body crosses their sides."""
+    rng = np.random.default_rng(5)
+    out = []
+    for _ in range(n):
+        theta = float(rng.uniform(-2.5, 2.5))
+        rel = (0.015 + float(rng.normal(0, 0.025)), -0.010 + float(rng.normal(0, 0.025)),
+               0.3 + float(rng.normal(0, 0.8)))
+        out.append((theta, rel, (abs(float(rng.normal(0, 1.5))), float(rng.uniform(0, 360)))))
+    return out
+
+
+def test_a_side_crossed_by_the_nozzle_bodys_rim_reads_its_true_angle() -> None:
+    """Beyond a die picked far off centre the background changes along a side, from the
+    nozzle body's grey to black. Measured against one level for the whole side (a line along
+    it), that side turned by up to 0.6 deg and the die by up to 0.1 deg: on ``harsh`` rms
+    0.025 deg, max 0.10 deg over 40 such dies (these 16: 0.020 rms), and the two worst dies of
+    a 30-unit job landed 0.057 and 0.070 deg off. Each row's level is now checked against the
+    side's: 0.0032 rms, 0.0078 max on these 16."""
+    bottom = _Bottom("harsh")
+    errors = []
+    for theta, rel, tilt in _harsh_cases(16):
+        bottom.die.tilt = tilt
+        image, truth = bottom.frame(theta, rel)  # z at 0: the measuring height
+        _, _, angle = square_pose(image, DIE_PX)
+        errors.append(_fold(bottom.machine_angle(angle) - truth))
+    err = np.array(errors)
+    assert float(np.sqrt(np.mean(err**2))) < 0.006 and float(np.abs(err).max()) < 0.012, errors
 
 
 def test_without_an_outline_the_reference_registration_is_used(bottom: _Bottom) -> None:
