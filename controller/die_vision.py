@@ -177,16 +177,17 @@ def _fit_edge(
 
     Each pixel row (columns for an edge nearer the horizontal) crossing the edge within
     ``half_len`` px of ``point`` is integrated over a window of +-``reach`` px centred on the
-    current line: with the two grey levels known (the plateaus just beyond the window,
-    fitted linearly along the edge), the normalised area on the first side is the distance from
-    the window's start to the edge. That is exact for any symmetric or asymmetric blur that
-    keeps the light (optics, motion, the pixel box), so the edge is not pulled towards pixel
-    centres by an amount depending on its sub-pixel phase. Such a pull (a level crossing on
-    interpolated samples, or a blurred-step model fitted to pixels) barely changes along a
+    current line: with the two grey levels known (the plateaus just beyond the window, fitted
+    linearly along the edge, :func:`_level_along`), the normalised area on the first side is the
+    distance from the window's start to the edge. That is exact for any symmetric or asymmetric
+    blur that keeps the light (optics, motion, the pixel box), so the edge is not pulled towards
+    pixel centres by an amount depending on its sub-pixel phase. Such a pull (a level crossing
+    on interpolated samples, or a blurred-step model fitted to pixels) barely changes along a
     side a few tenths of a degree off the pixel axes, so it turns the side: 0.05-0.1 deg on a
-    180 px die (the theta error of issue 11). A line is fitted to the row positions, the
-    windows re-centred on it, ``passes`` times. Returns (point on the line, unit direction);
-    the start if too few rows are usable.
+    180 px die (the theta error of issue 11). A line is fitted to the row positions, the windows
+    re-centred on it, ``passes`` times. Returns (point on the line, unit direction). Raises
+    TeachError where fewer than 8 rows are usable (the side too short, its windows off the
+    image, its plateaus not one level), rather than return the rough start.
     """
     t0 = direction / float(np.hypot(*direction))
     if abs(t0[0]) > abs(t0[1]):  # nearer the horizontal: the same on the transposed image
@@ -198,7 +199,7 @@ def _fit_edge(
     span = half_len * abs(t0[1])
     rows = np.arange(max(math.ceil(yc - span), 0), min(math.floor(yc + span), h - 1) + 1)
     if len(rows) < 8:
-        return point, t0
+        raise TeachError(f"die outline: a side of {len(rows)} rows is too short to fit")
     plateau = 5.0
     for _ in range(passes):
         xe = xc + slope * (rows - yc)
@@ -207,7 +208,7 @@ def _fit_edge(
         count = int(2 * (reach + plateau)) + 3
         cols = first[:, None] + np.arange(count)[None, :]
         if cols.min() < 0 or cols.max() >= w:
-            return point, t0
+            raise TeachError("die outline: a side lies too near the frame's edge to fit")
         vals = img[rows[:, None], cols].astype(np.float64)
         # each pixel's overlap with the window [lo, lo + 2 reach], and with the plateaus
         left = np.clip(cols - 0.5, lo[:, None], (lo + 2 * reach)[:, None])
@@ -222,7 +223,7 @@ def _fit_edge(
         contrast = a - b
         flat = a_flat & b_flat & (np.abs(contrast) > 1e-6)
         if int(flat.sum()) < 8:
-            return point, t0
+            raise TeachError("die outline: too few rows of a side have one level beyond it")
         area = np.sum(inside * (vals - b[:, None]), axis=1) / np.where(flat, contrast, 1.0)
         x = lo + area
         keep = flat.copy()
@@ -232,7 +233,7 @@ def _fit_edge(
             scale = max(1.4826 * float(np.median(np.abs(res[keep]))), 1e-3)
             keep = flat & (np.abs(res) <= 3.0 * scale)
             if int(keep.sum()) < 8:
-                return point, t0
+                raise TeachError("die outline: too few rows of a side lie on one line")
         slope, xc = float(k[0]), float(k[1])
     d = np.array([slope, 1.0]) / math.hypot(slope, 1.0)
     if float(d @ t0) < 0:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 
-from controller.die_vision import square_pose
+from controller.die_vision import TeachError, square_pose
 from sim.raster import coverage
 
 SIDE_PX = 180.0
@@ -77,3 +77,17 @@ def test_an_upright_die_is_read_upright() -> None:
     u, v, angle = square_pose(_square(0.0, (149.5, 149.5), 0.6, 0.0, rng), SIDE_PX)
     assert abs(angle) < 1e-3
     assert abs(u - 149.5) < 1e-3 and abs(v - 149.5) < 1e-3
+
+
+def test_a_side_too_near_the_frames_edge_is_an_error_not_a_rough_angle() -> None:
+    # the right side 5 px inside the frame: its integration windows and plateaus reach past
+    # the edge. The rough side (level crossings, phase-pulled) was returned silently before,
+    # and this die read 0.025 deg off; now the caller is told and takes its fallback (the
+    # reference registration, LI-GHT's angle)
+    rng = np.random.default_rng(3)
+    image = _square(0.4, (205.0 - SIDE_PX / 2.0, 149.5), 0.6, 0.0, rng, shape=(300, 210))
+    with pytest.raises(TeachError, match="frame's edge"):
+        square_pose(image, SIDE_PX, (205.0 - SIDE_PX / 2.0, 149.5))
+    # the same die with room around it is measured
+    u, _, angle = square_pose(_square(0.4, (149.5, 149.5), 0.6, 0.0, rng), SIDE_PX)
+    assert abs(_fold(angle - 0.4)) < 0.005 and abs(u - 149.5) < 0.01
