@@ -130,9 +130,9 @@ def test_a_side_crossed_by_the_nozzle_bodys_rim_reads_its_true_angle() -> None:
     """Beyond a die picked far off centre the background changes along a side, from the
     nozzle body's grey to black. Measured against one level for the whole side (a line along
     it), that side turned by up to 0.6 deg and the die by up to 0.1 deg: on ``harsh`` rms
-    0.025 deg, max 0.10 deg over 40 such dies (these 16: 0.020 rms), and the two worst dies of
-    a 30-unit job landed 0.057 and 0.070 deg off. Each row's level is now checked against the
-    side's: 0.0032 rms, 0.0078 max on these 16."""
+    0.025 deg, max 0.10 deg over 40 such dies (these 16: 0.020 rms), and two of the three
+    worst dies of a 30-unit job landed 0.057 and 0.070 deg off. Each row's level is now
+    checked against the side's: 0.0032 rms, 0.0078 max on these 16."""
     bottom = _Bottom("harsh")
     errors = []
     for theta, rel, tilt in _harsh_cases(16):
