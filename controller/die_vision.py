@@ -244,28 +244,31 @@ def _fit_edge(
 def _level_along(vals: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Grey level per row of one plateau (the ``mask``ed pixels), and whether the row is on it.
 
-    The level is a line along the rows through the rows' means, fitted from the median of
-    them outwards and refitted on the rows within ``LEVEL_NOISE`` times the plateau's
-    own noise (judged within each row) of it, so that where something else lies beyond part
-    of the edge (the rim of the nozzle body behind a die picked off centre: the body's grey
-    on one part, black on the rest) the line is the larger part's level, not a ramp between
-    the two. A row is not on it where its mean strays from the line, or where its plateau is
-    not one level (the rim's blurred edge lies in it): its edge position would be measured
-    against the wrong level.
+    The level is a line along the rows through the rows' means, fitted outwards from the level
+    most rows share and refitted on the rows within ``LEVEL_NOISE`` times the plateau's own
+    noise (judged within each row) of it, so that where something else lies beyond part of the
+    edge (the rim of the nozzle body behind a die picked off centre: the body's grey on one
+    part, black on the rest, the rim's blurred edge between) the line is the largest part's
+    level, not a ramp between them. A row is not on it where its mean strays from the line, or
+    where its plateau is not one level (the rim's blurred edge lies in it): its edge position
+    would be measured against the wrong level.
     """
     v = np.where(mask, vals, np.nan)
     level = np.nanmean(v, axis=1)
     spread = np.nanmax(v, axis=1) - np.nanmin(v, axis=1)
     noise = max(float(np.median(spread)) / 2.3, 0.5)  # the range of ~5 samples: ~2.3 sigma
     r = np.arange(len(level), dtype=np.float64) - 0.5 * (len(level) - 1)
-    k = np.array([0.0, float(np.median(level))])
+    tol = LEVEL_NOISE * noise
+    # start from the level most rows share (neither part need be a majority)
+    shared = (np.abs(level[:, None] - level[None, :]) <= tol).sum(axis=1)
+    k = np.array([0.0, float(level[int(np.argmax(shared))])])
     on = np.ones(len(level), dtype=bool)
     for _ in range(4):
-        on = np.abs(level - np.polyval(k, r)) <= LEVEL_NOISE * noise
+        on = np.abs(level - np.polyval(k, r)) <= tol
         if int(on.sum()) < 4:
             return np.polyval(k, r), on
         k = np.polyfit(r[on], level[on], 1)
-    on = np.abs(level - np.polyval(k, r)) <= LEVEL_NOISE * noise
+    on = np.abs(level - np.polyval(k, r)) <= tol
     return np.polyval(k, r), on & (spread <= LEVEL_NOISE * 2.3 * noise)
 
 

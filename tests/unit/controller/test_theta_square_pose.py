@@ -91,3 +91,32 @@ def test_a_side_too_near_the_frames_edge_is_an_error_not_a_rough_angle() -> None
     # the same die with room around it is measured
     u, _, angle = square_pose(_square(0.4, (149.5, 149.5), 0.6, 0.0, rng), SIDE_PX)
     assert abs(_fold(angle - 0.4)) < 0.005 and abs(u - 149.5) < 0.01
+
+
+def _on_nozzle_body(dx: float, angle_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """The die ``dx`` px right of the centre of a 120 px radius nozzle body (level 55 on a
+    black 8), so that beyond its right side the body shows in the middle and black at both
+    ends, the rim's blurred edge in between; blur 0.6 px, noise 1 grey level."""
+    shape, c = (320, 340), np.array([150.0, 160.0])
+    t = np.linspace(0.0, 2.0 * np.pi, 721)[:-1]
+    body = coverage(shape, np.stack([c[0] + 120.0 * np.cos(t), c[1] + 120.0 * np.sin(t)], 1))
+    h, a = SIDE_PX / 2.0, math.radians(angle_deg)
+    turn = np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+    die = coverage(shape, np.array([[-h, -h], [h, -h], [h, h], [-h, h]]) @ turn.T
+                   + c + np.array([dx, 0.0]))
+    img = (8.0 + 47.0 * body) * (1.0 - die) + HIGH * die
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.6)
+    img = img + rng.normal(0.0, 1.0, img.shape).astype(np.float32)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def test_a_side_with_the_nozzle_body_beyond_its_middle_only_is_measured() -> None:
+    # neither the body's level nor black is beyond most of that side's rows, so a level
+    # started from the rows' median sat on the rim between them and no row was on it
+    # (dx 20: a TeachError on the first die of an ideal-machine job); before that, one line
+    # for the whole side turned it
+    rng = np.random.default_rng(4)
+    for dx in np.arange(18.0, 44.0, 2.0):
+        image = _on_nozzle_body(float(dx), 0.3, rng)
+        _, _, angle = square_pose(image, SIDE_PX, (150.0 + float(dx), 160.0))
+        assert abs(_fold(angle - 0.3)) < 0.01, (dx, angle)
