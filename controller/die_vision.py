@@ -262,7 +262,6 @@ def _level_along(vals: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.nda
     # start from the level most rows share (neither part need be a majority)
     shared = (np.abs(level[:, None] - level[None, :]) <= tol).sum(axis=1)
     k = np.array([0.0, float(level[int(np.argmax(shared))])])
-    on = np.ones(len(level), dtype=bool)
     for _ in range(4):
         on = np.abs(level - np.polyval(k, r)) <= tol
         if int(on.sum()) < 4:
