@@ -3,7 +3,10 @@
 While a machine warms up, the up-looking camera moves against the reticle and the top camera
 against the nozzle. A calibration taken then carries the camera's motion before its grid in
 the nozzle offset (1.2-1.4 um on the ``realistic`` simulator in its first minutes), which no
-calibration step can see. The wait reads the IO board's temperature (``TEMP_C``) every
+calibration step can see. Waiting helps on a machine whose reticle moves with that camera. The
+simulator keeps its reticle where the camera's axis was at power-up, so there a warm
+calibration carries the camera's whole warm-up drift instead (11.4-11.6 um, README
+*Calibration*). The wait reads the IO board's temperature (``TEMP_C``) every
 ``poll_s`` machine seconds and ends once it has changed by at most ``rate_k_per_min`` over the
 last ``window_s`` machine seconds; after ``timeout_s`` machine seconds it raises
 :class:`WarmUpTimeoutError` and the calibration does not start.
@@ -90,6 +93,6 @@ def wait_until_warm(
             raise WarmUpTimeoutError(
                 f"machine still warming after {now / 60.0:.1f} min: {temperature:.2f} C, "
                 f"{rate:.3f} K/min over the last {now - t0:.0f} s (warm at <= "
-                f"{plan.rate_k_per_min:g} K/min); wait longer (--warm-up-timeout) or "
+                f"{plan.rate_k_per_min:g} K/min); wait longer (--warm-up-timeout-min) or "
                 "calibrate anyway without --warm-up")
         sleep(plan.poll_s / time_scale)
