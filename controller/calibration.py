@@ -927,14 +927,6 @@ def _warm_up_plan(args: argparse.Namespace) -> WarmUpPlan | None:
     return plan
 
 
-def _wait_until_warm(station: Any, plan: WarmUpPlan, log: Log, time_scale: float) -> None:
-    """:func:`controller.warm_up.wait_until_warm` on the station's IO board temperature."""
-    reader = getattr(station.io, "temperature_c", None)
-    if reader is None:
-        raise WarmUpError("--warm-up: the IO board has no temperature reading")
-    wait_until_warm(reader, plan, log, time_scale)
-
-
 def _xy(text: str) -> tuple[float, float]:
     """``"X,Y"`` (mm) as a pair; ValueError naming --theta-die if it is not two numbers."""
     parts = text.split(",")
@@ -1000,7 +992,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.no_home:
             _home(station, log)
         if warm_up is not None:
-            _wait_until_warm(station, warm_up, log, time_scale)
+            wait_until_warm(station.io.temperature_c, warm_up, log, time_scale)
         cal = run_calibration(station, config.geometry, log, plan, config.station_id,
                               time_scale=time_scale)
     except (CalibrationAbortedError, WarmUpTimeoutError) as exc:
