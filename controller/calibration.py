@@ -690,8 +690,9 @@ class _Routine:
             out[name] = {**mode.to_dict(), "r2": fit.r2,
                          "samples_per_period": fit.samples_per_period,
                          "amplitude": fit.amplitude, "travel": travel, "unit": unit}
+            small = "mdeg" if unit == "deg" else "um"  # thousandths of the axis unit
             self.log(f"vibration of {name}: {mode.frequency_hz:.1f} Hz, damping "
-                     f"{mode.damping_ratio:.3f}, ringing {fit.amplitude * 1e3:.1f} m{unit} after "
+                     f"{mode.damping_ratio:.3f}, ringing {fit.amplitude * 1e3:.1f} {small} after "
                      f"a {abs(travel):g} {unit} move (fit R^2 {fit.r2:.3f})")
         self._forget_direction()
         return out
