@@ -346,6 +346,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "settle confirmation on": {"settle_confirm": True},
     "shaping off": {"shaping": False},
     "still window off": {"still_window_um": 0.0, "still_window_deg": 0.0},
+    "still window 0.5 um": {"still_window_um": 0.5, "still_window_deg": 0.005},
+    "still window 1 um": {"still_window_um": 1.0, "still_window_deg": 0.01},
     "backlash compensate": {"backlash": {"x": "compensate", "y": "compensate",
                                          "theta": "one_sided"}},
     "soft landing off": {"cycle.place_touchdown_mm": 0.0},

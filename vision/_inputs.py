@@ -97,6 +97,19 @@ def check_min_score(min_score: Any) -> float:
     return value
 
 
+def check_option(name: str, value: Any, low: float, high: float, *,
+                 include_low: bool = False) -> float:
+    """A locator option ``name`` as a float in (``low``, ``high``] (``include_low``:
+    [``low``, ``high``]); SearchParameterError naming it otherwise (a bool is not a number)."""
+    number = isinstance(value, int | float | np.integer | np.floating) and \
+        not isinstance(value, bool)
+    inside = number and (low <= value if include_low else low < value) and value <= high
+    if not inside:
+        bounds = f"[{low:g}, {high:g}]" if include_low else f"({low:g}, {high:g}]"
+        raise SearchParameterError(f"{name} must be in {bounds}, got {value!r}")
+    return float(value)
+
+
 def check_angle_range(angle_range: Any) -> tuple[float, float] | None:
     """``angle_range`` (lo, hi) in degrees CCW, as (start, width) with width in (0, 360].
 

@@ -48,14 +48,10 @@ class GHT(Locator):
         theta_tol: float = 2.0,
         **options: Any,
     ) -> None:
-        for name, value in (("angle_step", angle_step), ("theta_bin", theta_bin)):
-            if not (isinstance(value, int | float) and 0 < value <= 45):
-                raise _inputs.SearchParameterError(f"{name} must be in (0, 45], got {value!r}")
-        if not (isinstance(theta_tol, int | float) and 0 <= theta_tol <= 45):
-            raise _inputs.SearchParameterError(f"theta_tol must be in [0, 45], got {theta_tol!r}")
-        self.angle_step = float(angle_step)
-        self.theta_bins = round(360.0 / theta_bin)
-        self.theta_tol = np.deg2rad(theta_tol)
+        self.angle_step = _inputs.check_option("angle_step", angle_step, 0, 45)
+        self.theta_bins = round(360.0 / _inputs.check_option("theta_bin", theta_bin, 0, 45))
+        self.theta_tol = np.deg2rad(_inputs.check_option("theta_tol", theta_tol, 0, 45,
+                                                         include_low=True))
         super().__init__(template, origin, **options)
 
     def _build_tables(self) -> None:

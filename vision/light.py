@@ -72,15 +72,11 @@ class LIGHT(Locator):
         max_votes: int = 400_000,
         **options: Any,
     ) -> None:
-        for name, value in (("lam", lam), ("beta_bin", beta_bin), ("phi_bin", phi_bin)):
-            if not (isinstance(value, int | float) and 0 < value <= 90):
-                raise _inputs.SearchParameterError(f"{name} must be in (0, 90], got {value!r}")
-        if not (isinstance(beta_tol, int | float) and 0 <= beta_tol <= 45):
-            raise _inputs.SearchParameterError(f"beta_tol must be in [0, 45], got {beta_tol!r}")
-        self.lam = float(lam)
-        self.beta_bins = round(360.0 / beta_bin)
-        self.beta_tol = np.deg2rad(beta_tol)
-        self.phi_bins = round(360.0 / phi_bin)
+        self.lam = _inputs.check_option("lam", lam, 0, 90)
+        self.beta_bins = round(360.0 / _inputs.check_option("beta_bin", beta_bin, 0, 90))
+        self.beta_tol = np.deg2rad(_inputs.check_option("beta_tol", beta_tol, 0, 45,
+                                                        include_low=True))
+        self.phi_bins = round(360.0 / _inputs.check_option("phi_bin", phi_bin, 0, 90))
         self.max_votes = int(max_votes)
         super().__init__(template, origin, **options)
 

@@ -200,3 +200,24 @@ def test_bad_search_parameters_raise(model: vision.LIGHT, kwargs: dict[str, obje
 def test_bad_origin_raises(template: np.ndarray) -> None:
     with pytest.raises(vision.VisionInputError):
         vision.LIGHT.from_template(template, origin=(1.0, "x"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [
+        ({"lam": 0.0}, "lam must be in \\(0, 90\\]"),
+        ({"lam": True}, "lam"),
+        ({"beta_bin": float("nan")}, "beta_bin"),
+        ({"beta_tol": -1.0}, "beta_tol must be in \\[0, 45\\]"),
+        ({"phi_bin": "2"}, "phi_bin"),
+    ],
+)
+def test_bad_model_options_raise_naming_the_option(template: np.ndarray,
+                                                   kwargs: dict[str, object],
+                                                   named: str) -> None:
+    with pytest.raises(vision.VisionInputError, match=named):
+        vision.LIGHT.from_template(template, **kwargs)
+
+
+def test_a_tolerance_of_zero_is_accepted(template: np.ndarray) -> None:
+    assert vision.LIGHT.from_template(template, beta_tol=0).beta_tol == 0.0
