@@ -66,7 +66,9 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   theta stays one-sided, its play needs ``chipcell calibrate --theta-die``). Two rows change
   other than [compensation] keys: ``soft landing off`` (``[cycle] place_touchdown_mm = 0``: Z
   lands at its full speed) and ``calibration still off`` (the calibration grabs at the
-  drives' in-position, ``CalibrationPlan.still_um = 0``).
+  drives' in-position, ``CalibrationPlan.still_um = 0``). ``still window 0.5 um`` and
+  ``still window 1 um`` widen ``[compensation] still_window_um`` from its 0.2 um (and
+  ``still_window_deg`` to 0.005 / 0.01): cycle time against accuracy.
 
 The long run (``--long``): 500 units over 4 wafers at time scale 10 with a line pattern: after
 every 50 placed units the station waits ``--idle-s`` machine seconds (default 900) for
