@@ -151,28 +151,32 @@ def _trim(res: np.ndarray, arc: np.ndarray, wgt: np.ndarray, half: float, k: np.
 
 
 def contour_fit(grey: np.ndarray, seed: EdgeFit, noise: float,
-                stages: tuple[float, ...] = STAGES) -> np.ndarray:
-    """Edge points (N, 2) refined on a band along each point's contour; see the module doc.
+                stages: tuple[float, ...] = STAGES) -> EdgeFit:
+    """Edge states refined on a band along each point's contour; see the module doc.
 
     ``seed`` is the single-point fit (:func:`vision.edge_fit.fit_edge_states`); points whose
-    seed fit failed, or whose every stage fails, keep the seed's point. ``noise`` is the image
-    noise sigma (grey levels).
+    seed fit failed, or whose every stage fails, keep the seed's point and parameters.
+    ``noise`` is the image noise sigma (grey levels). ``ok`` is the seed's; ``rms`` is the
+    residual of the last accepted stage (the seed's where none was).
     """
-    out = seed.points.copy()
+    out = {name: getattr(seed, name).copy() for name in ("points", "phi", "curv", "s", "b", "k",
+                                                         "rms")}
     todo = np.flatnonzero(seed.ok)
     for start in range(0, len(todo), CHUNK):
         sel = todo[start:start + CHUNK]
-        out[sel] = _contour_block(grey, seed, sel, noise, stages)
-    return out
+        for name, value in _contour_block(grey, seed, sel, noise, stages).items():
+            out[name][sel] = value
+    return EdgeFit(ok=seed.ok.copy(), **out)
 
 
 def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: float,
-                   stages: tuple[float, ...]) -> np.ndarray:
+                   stages: tuple[float, ...]) -> dict[str, np.ndarray]:
     p = seed.points[sel]
     n = len(sel)
     state: tuple[np.ndarray, ...] = (np.zeros(n), seed.phi[sel].copy(), seed.curv[sel].copy(),
                                      seed.s[sel].copy(), seed.b[sel].copy(), seed.k[sel].copy())
     best = p.copy()
+    best_rms = seed.rms[sel].copy()
     alive = np.ones(n, bool)
     h, w = grey.shape
     limit_rms = MAX_RESIDUAL * max(noise, 0.5)
@@ -201,6 +205,8 @@ def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: floa
         ok &= rms <= limit_rms + 0.02 * np.abs(k)
         nvec = np.stack([np.cos(phi), np.sin(phi)], axis=1)
         best = np.where(ok[:, None], p + ell[:, None] * nvec, best)
+        best_rms = np.where(ok, rms, best_rms)
         state = tuple(np.where(ok, new, old) for new, old in zip(fitted, state, strict=True))
         alive = ok
-    return best
+    _ell, phi, curv, s, b, k = state
+    return {"points": best, "phi": phi, "curv": curv, "s": s, "b": b, "k": k, "rms": best_rms}

@@ -46,6 +46,7 @@ from typing import Literal
 
 import numpy as np
 
+from vision.edge_fit import EdgeFit
 from vision.errors import VisionInputError
 from vision.preprocess import as_grey
 from vision.zernike_masks import GHOSAL_KERNELS, IMPROVED_KERNELS, masks, shifted_masks
@@ -58,6 +59,10 @@ METHODS: dict[str, tuple[int, tuple[str, ...]]] = {
 RECENTRE_KERNELS = ("11x", "11y", "20", "22x", "22y")
 # windows whose step k is below this (grey levels) hold no edge: the point is returned unchanged
 MIN_STEP = 1e-6
+# residual of the blurred-step fit beyond the noise, as a share of the step: below MISMATCH_FIT
+# the fit's point is kept, from MISMATCH_PEAK the gradient peak's (vision.edge_gradient)
+MISMATCH_FIT = 0.01
+MISMATCH_PEAK = 0.02
 
 
 class PointArrayError(VisionInputError):
@@ -261,13 +266,33 @@ def refine_edge_points(
         return est.points
     from vision.edge_contour import contour_fit
     from vision.edge_fit import fit_edge_states
+    from vision.edge_gradient import gradient_peaks
     from vision.zernike_candidates import noise_sigma
 
     grey = as_grey(image)
-    moving = est.step > MIN_STEP
+    moving = np.flatnonzero(est.step > MIN_STEP)
     out = est.points.copy()
     noise = noise_sigma(grey)
     seed = fit_edge_states(grey, est.points[moving], est.normal[moving], est.step[moving],
                            est.background[moving], noise=noise)
-    out[moving] = seed.points if support == "point" else contour_fit(grey, seed, noise)
+    fit = seed if support == "point" else contour_fit(grey, seed, noise)
+    out[moving] = fit.points
+    # where the blurred step does not fit (a photographed edge), the gradient's peak
+    share = mismatch_share(seed, noise)
+    sel = np.flatnonzero(share > 0)
+    if len(sel):
+        normal = np.where(seed.ok, fit.phi, est.normal[moving])[sel]
+        peaks, ok = gradient_peaks(grey, fit.points[sel], normal)
+        wgt = (share[sel] * ok)[:, None]
+        out[moving[sel]] = fit.points[sel] + wgt * (peaks - fit.points[sel])
     return out
+
+
+def mismatch_share(seed: EdgeFit, noise: float) -> np.ndarray:
+    """Weight (N,) 0-1 of the gradient-peak estimate per point: 0 where the single-point
+    blurred-step fit explains its window to within the noise plus ``MISMATCH_FIT`` of the
+    step, 1 from ``MISMATCH_PEAK`` (and where the fit found no step), linear between."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        excess = np.sqrt(np.maximum(seed.rms**2 - noise**2, 0.0)) / seed.k
+    excess = np.where((seed.k > 0) & np.isfinite(excess), excess, np.inf)
+    return np.clip((excess - MISMATCH_FIT) / (MISMATCH_PEAK - MISMATCH_FIT), 0.0, 1.0)
