@@ -5,7 +5,7 @@ the edge is a blurred step, but a photographed edge is not one: its plateaus slo
 texture, its profile changes along the edge. Where the model does not fit, the fitted offset
 depends on where the pixel grid cuts the profile, so the estimate does not move with the
 scene: on the real-texture suite (``python -m benchmarks.vision_corpus --only texture``) the
-same edge measured in two sub-pixel positions disagrees by 0.01-0.04 px.
+same edge measured in two sub-pixel positions disagreed by 0.013-0.08 px.
 
 This estimator is a smooth functional of the image at a continuous position ``x``::
 
@@ -24,8 +24,9 @@ the smoothed gradient's peak lies ``c S^2 / 2`` off the edge towards the centre 
 (the level line's curvature) and ``S^2 = -J_n / J_nnn``, so the shift is ``J_tt / (2 J_nnn)``
 and no fitted parameter enters.
 
-Its price is noise: about 2.5-3x the error of the contour fit at noise sigma 1 on an ideal
-step, because a second derivative weighs the pixels away from the peak. So
+Its price is noise: about 2-2.5x the error of the contour fit at noise sigma 1 on an ideal
+step (0.006-0.011 px against 0.003-0.006), because a second derivative weighs the pixels
+away from the peak; noise-free on the corpus's ideal edges it is within 0.003 px. So
 :func:`vision.zernike.refine_edge_points` uses it only where the step model does not fit.
 """
 
@@ -36,7 +37,7 @@ import functools
 import numpy as np
 
 SIGMA = 1.3  # px
-ALONG = 3.0  # px of smoothing along the edge for its curvature
+ALONG = 2.0  # px of smoothing along the edge for its curvature (3: 0.012 px bias at r 14 px)
 STEPS = 5  # Newton steps
 MAX_STEP = 0.5  # px per Newton step
 MAX_MOVE = 1.0  # px from the start: further is another structure, not this edge

@@ -258,6 +258,13 @@ def refine_edge_points(
     along its own contour, up to 14 px either side, cut where the edge ends or bends into a
     corner (:mod:`vision.edge_contour`): the point's estimate uses its neighbours' pixels, about
     1.5-2x less noise error. ``"point"`` uses only the pixels within 4 px of the point.
+
+    Where the single-point fit leaves a residual beyond the noise of more than 1 % of the step
+    (``MISMATCH_FIT``: the edge is not a blurred step, as photographed edges are not), the
+    point moves towards the peak of the Gaussian-smoothed gradient
+    (:mod:`vision.edge_gradient`), all the way from 2 % (``MISMATCH_PEAK``). That estimate
+    moves with the scene where the fit does not, and costs about 2-2.5x more noise error,
+    which is why ideal steps keep the fit.
     """
     if support not in ("contour", "point"):
         raise UnknownMethodError(f"support must be 'contour' or 'point', got {support!r}")

@@ -1,0 +1,59 @@
+"""The gradient-peak edge estimate, and refine_edge_points on photographed edges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks import vision_corpus as vc
+from benchmarks.corpus import DEV_SEEDS
+from benchmarks.corpus import scenes as cs
+from vision.edge_gradient import gradient_peaks
+
+PAD = 12  # px of background round the corpus disc: the curvature window is 17 px wide
+
+
+def _disc(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """(image, start points 0.4 px outside the circle, their inward normals, centre, radius)
+    of a corpus disc."""
+    sc = cs.curved_edges("second", [seed], cs.Condition(1.0, 0.0))[0]
+    c, r = sc.truth["centre"] + PAD, sc.truth["radius"]
+    ang = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+    start = c + (r + 0.4) * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    img = np.pad(sc.image.astype(np.float64), PAD, mode="edge")
+    return img, start, ang + np.pi, c, r
+
+
+@pytest.mark.parametrize("seed", DEV_SEEDS[:3])
+def test_gradient_peak_lies_on_a_curved_edge(seed: int) -> None:
+    # a 12-40 px disc: the smoothed gradient's peak lies c S^2 / 2 inside the circle
+    # (0.02-0.09 px here); the estimate removes it with its own curvature and blur (left:
+    # 0.0003-0.0018 px mean, radius 14-38 px)
+    img, start, normals, centre, r = _disc(seed)
+    out, ok = gradient_peaks(img, start, normals)
+    assert ok.all()
+    err = np.hypot(*(out - centre).T) - r
+    assert np.abs(err).mean() <= 0.005, (np.abs(err).mean(), r)
+
+
+def test_gradient_peak_refuses_a_window_off_the_image_or_no_peak() -> None:
+    img, start, normals, _c, _r = _disc(DEV_SEEDS[0])
+    near = np.array([[3.0, 3.0], [start[0, 0], start[0, 1]]])
+    out, ok = gradient_peaks(img, near, normals[:2])
+    assert not ok[0] and np.array_equal(out[0], near[0])
+    assert ok[1]
+    # the normal pointing to the dark side: a minimum of the gradient, not a peak
+    _out, ok = gradient_peaks(img, start[:4], normals[:4] + np.pi)
+    assert not ok.any()
+
+
+@pytest.mark.parametrize(("photo", "limit"), [("camera", 0.009), ("coins", 0.008)])
+def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> None:
+    # the real-texture pairs (benchmarks.vision_corpus.texture_edge_pairs), two development
+    # seeds, noise-free: one measurement 0.0069 px (camera) and 0.0060 (coins); with the
+    # blurred-step fit alone 0.0127 and 0.0131
+    pairs = np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
+                                           noise=0.0))
+    assert len(pairs) >= 80
+    single = pairs.mean() / np.sqrt(2.0)
+    assert single <= limit, single
