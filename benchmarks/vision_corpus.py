@@ -784,12 +784,12 @@ def eval_texture(seeds: Sequence[int]) -> Result:
                 c_err += d[d < 1.5].tolist()
         steps = {}
         for source in ("upsampled", "native"):
-            for support in ("contour", "point"):
-                e = texture_edge_pairs(name, seeds, source, support)
-                steps[f"step_{source}_{support}_n"] = len(e)
-                steps[f"step_{source}_{support}_median"] = (float(np.median(e)) if e
-                                                           else float("nan"))
-                steps[f"step_{source}_{support}_single"] = _mean(e) / np.sqrt(2.0)
+            for support, noise in (("contour", 1.0), ("point", 1.0), ("contour", 0.0)):
+                e = texture_edge_pairs(name, seeds, source, support, noise=noise)
+                key = f"step_{source}_{support}" + ("_noisefree" if noise == 0 else "")
+                steps[f"{key}_n"] = len(e)
+                steps[f"{key}_median"] = float(np.median(e)) if e else float("nan")
+                steps[f"{key}_single"] = _mean(e) / np.sqrt(2.0)
         for source in ("upsampled", "native"):
             e, tried = texture_corner_pairs(name, seeds, source)
             steps[f"corner_{source}_n"] = len(e)
@@ -934,10 +934,13 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
                     "; ".join(f"{r['photo']} {r['edge_pair_median']:.4f}" for r in tex),
                     "same as synthetic"))
         for source in ("upsampled", "native"):
-            for support in ("contour", "point"):
-                key = f"step_{source}_{support}"
+            for support, noise in (("contour", "noise 1"), ("point", "noise 1"),
+                                   ("contour", "noise-free")):
+                key = f"step_{source}_{support}" + ("_noisefree" if noise == "noise-free"
+                                                    else "")
                 out.append((f"real texture, genuine step edges, {source} source, {support} "
-                            "support: one measurement (pair mean / sqrt 2), pair median, n",
+                            f"support, {noise}: one measurement (pair mean / sqrt 2), pair "
+                            "median, n",
                             "", "", "; ".join(
                                 f"{r['photo']} {fmt(r[key + '_single'])} / "
                                 f"{fmt(r[key + '_median'])} n{r[key + '_n']}" for r in tex),
