@@ -61,8 +61,8 @@ RECENTRE_KERNELS = ("11x", "11y", "20", "22x", "22y")
 MIN_STEP = 1e-6
 # residual of the blurred-step fit beyond the noise, as a share of the step: below MISMATCH_FIT
 # the fit's point is kept, from MISMATCH_PEAK the gradient peak's (vision.edge_gradient)
-MISMATCH_FIT = 0.01
-MISMATCH_PEAK = 0.02
+MISMATCH_FIT = 0.0075
+MISMATCH_PEAK = 0.015
 
 
 class PointArrayError(VisionInputError):
@@ -259,10 +259,10 @@ def refine_edge_points(
     corner (:mod:`vision.edge_contour`): the point's estimate uses its neighbours' pixels, about
     1.5-2x less noise error. ``"point"`` uses only the pixels within 4 px of the point.
 
-    Where the single-point fit leaves a residual beyond the noise of more than 1 % of the step
-    (``MISMATCH_FIT``: the edge is not a blurred step, as photographed edges are not), the
-    point moves towards the peak of the Gaussian-smoothed gradient
-    (:mod:`vision.edge_gradient`), all the way from 2 % (``MISMATCH_PEAK``). That estimate
+    Where the single-point fit leaves a residual beyond the noise of more than 0.75 % of the
+    step (``MISMATCH_FIT``: the edge is not a blurred step, as photographed edges are not),
+    the point moves towards the peak of the Gaussian-smoothed gradient
+    (:mod:`vision.edge_gradient`), all the way from 1.5 % (``MISMATCH_PEAK``). That estimate
     moves with the scene where the fit does not, and costs about 2-2.5x more noise error,
     which is why ideal steps keep the fit.
     """

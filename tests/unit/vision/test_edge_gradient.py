@@ -50,7 +50,7 @@ def test_gradient_peak_refuses_a_window_off_the_image_or_no_peak() -> None:
 @pytest.mark.parametrize(("photo", "limit"), [("camera", 0.009), ("coins", 0.008)])
 def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> None:
     # the real-texture pairs (benchmarks.vision_corpus.texture_edge_pairs), two development
-    # seeds, noise-free: one measurement 0.0069 px (camera) and 0.0060 (coins); with the
+    # seeds, noise-free: one measurement 0.0056 px (camera) and 0.0060 (coins); with the
     # blurred-step fit alone 0.0127 and 0.0131
     pairs = np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
                                            noise=0.0))
