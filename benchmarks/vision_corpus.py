@@ -632,6 +632,21 @@ def _texture_pairs_source(name: str, seeds: Sequence[int], source: str, noise: f
     return h, w, moves, image
 
 
+def _genuine_steps(a: np.ndarray, noise: float) -> tuple[np.ndarray, Any, np.ndarray]:
+    """(edge pixels, their blurred-step fit, which are genuine step edges) of photo ``a``: see
+    :func:`texture_edge_pairs`."""
+    from vision.edge_fit import fit_edge_states
+    from vision.zernike import estimate_edges
+
+    px = edge_pixels(a, margin=12, relative=0.15)
+    est = estimate_edges(a, px, "zernike7")
+    fit = fit_edge_states(a.astype(np.float64), est.points, est.normal, est.step,
+                          est.background)
+    keep = (fit.k >= 40) & (fit.s > 0.3) & (fit.s < 2.0) & (np.abs(fit.curv) <= 0.05)
+    keep &= fit.rms <= 2.0 * noise + 0.04 * fit.k
+    return px, fit, keep
+
+
 def texture_edge_pairs(name: str, seeds: Sequence[int], source: str = "upsampled",
                        support: str = "contour", noise: float = 1.0) -> list[float]:
     """|d| (px) between an edge point refined in the unmoved photo A, mapped through the
@@ -644,22 +659,12 @@ def texture_edge_pairs(name: str, seeds: Sequence[int], source: str = "upsampled
     point is kept when the blurred-step fit in A (:func:`vision.edge_fit.fit_edge_states`)
     finds a step >= 40 grey levels, blur 0.3-2 px, |curvature| <= 0.05 / px and a residual
     <= 2 noise + 4 % of the step (lines, ramps and texture fail this)."""
-    from vision.edge_fit import fit_edge_states
-    from vision.zernike import estimate_edges
-
     h, w, moves, image = _texture_pairs_source(name, seeds, source, noise)
 
     errs: list[float] = []
     for k, m in enumerate(moves):
         a = image(tx.Motion(0.0, 1.0, (0.0, 0.0), m.centre), seeds[k] + 2)
-        px = edge_pixels(a, margin=12, relative=0.15)
-        if not len(px):
-            continue
-        est = estimate_edges(a, px, "zernike7")
-        fit = fit_edge_states(a.astype(np.float64), est.points, est.normal, est.step,
-                              est.background)
-        keep = (fit.k >= 40) & (fit.s > 0.3) & (fit.s < 2.0) & (np.abs(fit.curv) <= 0.05)
-        keep &= fit.rms <= 2.0 * noise + 0.04 * fit.k
+        px, fit, keep = _genuine_steps(a, noise)
         if not keep.any():
             continue
         ref = vision.refine_edge_points(a, px[keep], support=support)  # type: ignore[arg-type]
@@ -675,6 +680,32 @@ def texture_edge_pairs(name: str, seeds: Sequence[int], source: str = "upsampled
         d = np.abs(np.einsum("ij,ij->i", q - mapped[ok], nn))
         errs += d[d < 1.0].tolist()
     return errs
+
+
+def texture_edge_crb(name: str, seeds: Sequence[int], source: str = "upsampled",
+                     noise: float = 1.0) -> float:
+    """Cramer-Rao bound on the mean |error| (px) of one measurement of the genuine step
+    edges that :func:`texture_edge_pairs` compares: per point, :func:`crb_edge_unknowns`
+    (six unknowns, the pixels within 4 px) at the step and blur fitted in A, the variances
+    averaged. A bound for an edge that is the model; a photographed one is not quite."""
+    _h, _w, moves, image = _texture_pairs_source(name, seeds, source, noise)
+    variances: list[float] = []
+    for k, m in enumerate(moves):
+        _px, fit, keep = _genuine_steps(
+            image(tx.Motion(0.0, 1.0, (0.0, 0.0), m.centre), seeds[k] + 2), noise)
+        for step, blur in zip(fit.k[keep], fit.s[keep], strict=True):
+            bound = _crb_at_120(round(float(blur) * 10)) * 120.0 / float(step)
+            variances.append((bound / np.sqrt(2.0 / np.pi)) ** 2)
+    if not variances or noise <= 0:
+        return float("nan")
+    return float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances))) * noise
+
+
+@functools.cache
+def _crb_at_120(blur_tenths: int) -> float:
+    """:func:`crb_edge_unknowns` for a 120 grey step at noise 1 (the bound scales as noise /
+    step), blur in tenths of a pixel."""
+    return crb_edge_unknowns(120.0, blur_tenths / 10.0, 1.0)
 
 
 def texture_corner_pairs(name: str, seeds: Sequence[int], source: str = "upsampled",
@@ -790,6 +821,7 @@ def eval_texture(seeds: Sequence[int]) -> Result:
                 steps[f"{key}_n"] = len(e)
                 steps[f"{key}_median"] = float(np.median(e)) if e else float("nan")
                 steps[f"{key}_single"] = _mean(e) / np.sqrt(2.0)
+            steps[f"step_{source}_crb"] = texture_edge_crb(name, seeds, source)
         for source in ("upsampled", "native"):
             e, tried = texture_corner_pairs(name, seeds, source)
             steps[f"corner_{source}_n"] = len(e)
@@ -945,6 +977,11 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
                                 f"{r['photo']} {fmt(r[key + '_single'])} / "
                                 f"{fmt(r[key + '_median'])} n{r[key + '_n']}" for r in tex),
                             "<= 0.005 px"))
+            out.append((f"real texture, genuine step edges, {source} source, noise 1: "
+                        "Cramer-Rao bound of one measurement (six unknowns, pixels within "
+                        "4 px, at the fitted step and blur)", "", "", "; ".join(
+                            f"{r['photo']} {fmt(r[f'step_{source}_crb'])}" for r in tex),
+                        "<= 3x CRB"))
         for source in ("upsampled", "native"):
             key = f"corner_{source}"
             out.append((f"real texture, genuine L-corners / X-junctions (wedge fit), {source} "
