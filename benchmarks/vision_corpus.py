@@ -39,6 +39,7 @@ from benchmarks.corpus import texture as tx
 from benchmarks.corpus.optics import Disc, Layer
 from vision.component import NoComponentError
 from vision.disc import locate_disc
+from vision.edge_fit import EdgeFit
 from vision.zernike_candidates import edge_pixels
 
 Result = dict[str, Any]
@@ -632,7 +633,7 @@ def _texture_pairs_source(name: str, seeds: Sequence[int], source: str, noise: f
     return h, w, moves, image
 
 
-def _genuine_steps(a: np.ndarray, noise: float) -> tuple[np.ndarray, Any, np.ndarray]:
+def _genuine_steps(a: np.ndarray, noise: float) -> tuple[np.ndarray, EdgeFit, np.ndarray]:
     """(edge pixels, their blurred-step fit, which are genuine step edges) of photo ``a``: see
     :func:`texture_edge_pairs`."""
     from vision.edge_fit import fit_edge_states

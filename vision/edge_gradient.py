@@ -32,9 +32,9 @@ away from the peak; noise-free on the corpus's ideal edges it is within 0.003 px
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
+
+from vision.edge_contour import _box
 
 SIGMA = 1.3  # px
 ALONG = 2.0  # px of smoothing along the edge for its curvature (3: 0.012 px bias at r 14 px)
@@ -43,11 +43,10 @@ MAX_STEP = 0.5  # px per Newton step
 MAX_MOVE = 1.0  # px from the start: further is another structure, not this edge
 
 
-@functools.lru_cache(maxsize=4)
 def _window(sigma: float) -> tuple[int, np.ndarray]:
+    """(half width px, (M, 2) pixel offsets) of the square holding 4 ``sigma`` either side."""
     r = int(np.ceil(4.0 * sigma))
-    ys, xs = np.mgrid[-r:r + 1, -r:r + 1]
-    return r, np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int64)
+    return r, _box(r)
 
 
 def _sums(grey: np.ndarray, x: np.ndarray, n_vec: np.ndarray, sigma: float, along: float
