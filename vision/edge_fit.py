@@ -41,6 +41,10 @@ def _offsets(radius: float) -> np.ndarray:
     return np.stack([xs[keep], ys[keep]], axis=1).astype(np.int64)
 
 
+FIT_PIXELS = len(_offsets(RADIUS))  # pixels in the default window (49)
+UNKNOWNS = 6  # offset, angle, curvature, blur, background, step
+
+
 @dataclass(frozen=True)
 class EdgeFit:
     """Per-point results (N,) of :func:`fit_edge_states`: ``points`` (N, 2) px (the Zernike

@@ -46,7 +46,7 @@ from typing import Literal
 
 import numpy as np
 
-from vision.edge_fit import EdgeFit
+from vision.edge_fit import FIT_PIXELS, UNKNOWNS, EdgeFit
 from vision.errors import VisionInputError
 from vision.preprocess import as_grey
 from vision.zernike_masks import GHOSAL_KERNELS, IMPROVED_KERNELS, masks, shifted_masks
@@ -298,8 +298,12 @@ def refine_edge_points(
 def mismatch_share(seed: EdgeFit, noise: float) -> np.ndarray:
     """Weight (N,) 0-1 of the gradient-peak estimate per point: 0 where the single-point
     blurred-step fit explains its window to within the noise plus ``MISMATCH_FIT`` of the
-    step, 1 from ``MISMATCH_PEAK`` (and where the fit found no step), linear between."""
+    step, 1 from ``MISMATCH_PEAK`` (and where the fit found no step), linear between.
+
+    The noise's share of the fit's mean squared residual is ``noise^2 (M - 6) / M`` for the
+    window's ``M`` pixels and the fit's six unknowns; the rest is the model's mismatch."""
+    noise_share = noise**2 * (FIT_PIXELS - UNKNOWNS) / FIT_PIXELS
     with np.errstate(invalid="ignore", divide="ignore"):
-        excess = np.sqrt(np.maximum(seed.rms**2 - noise**2, 0.0)) / seed.k
+        excess = np.sqrt(np.maximum(seed.rms**2 - noise_share, 0.0)) / seed.k
     excess = np.where((seed.k > 0) & np.isfinite(excess), excess, np.inf)
     return np.clip((excess - MISMATCH_FIT) / (MISMATCH_PEAK - MISMATCH_FIT), 0.0, 1.0)

@@ -3,10 +3,12 @@
 Gradient magnitude (Sobel on a lightly smoothed copy), non-maximum suppression across the
 edge (gradient direction quantised to 4 directions) and a threshold. The threshold defaults to
 the larger of a fraction of the strongest gradient and a multiple of the noise, estimated from
-the median absolute deviation of the image's second differences.
+the spread of the image's second differences (:func:`noise_sigma`).
 """
 
 from __future__ import annotations
+
+from statistics import NormalDist
 
 import cv2
 import numpy as np
@@ -15,12 +17,28 @@ from vision.preprocess import as_grey
 
 
 def noise_sigma(image: np.ndarray) -> float:
-    """Robust estimate (grey levels) of white-noise sigma from horizontal second differences."""
+    """Robust estimate (grey levels) of white-noise sigma from horizontal second differences.
+
+    The second difference of white noise has variance 6 sigma^2; its spread is read from the
+    median absolute deviation, which edges and texture barely move. On an integer-valued image
+    (8-bit frames) the differences are integers, so their median deviation takes whole values
+    and would put the estimate in steps of 0.6 grey levels (sigma 1.5 and 2 both read 1.82).
+    There the spread is read instead from the share ``p`` of deviations <= ``m``, the smallest
+    whole value with ``p`` >= one half: for a Gaussian, ``m + 0.5 = z((1 + p) / 2) sd``.
+    """
     grey = as_grey(image)
     if grey.shape[1] < 3:
         return 0.0
     d2 = grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2]  # var = 6 sigma^2
-    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
+    centre = float(np.median(d2))
+    if not np.array_equal(d2, np.rint(d2)):
+        return float(1.4826 * np.median(np.abs(d2 - centre)) / np.sqrt(6.0))
+    dev = np.abs(d2 - np.rint(centre)).astype(np.int64).ravel()
+    share = np.cumsum(np.bincount(dev)) / dev.size  # share of deviations <= 0, 1, 2, ...
+    m = int(np.searchsorted(share, 0.5))
+    if share[m] >= 1.0:
+        return 0.0
+    return float((m + 0.5) / NormalDist().inv_cdf(0.5 + 0.5 * float(share[m])) / np.sqrt(6.0))
 
 
 def gradient(image: np.ndarray, smooth: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,43 @@
+"""The white-noise estimate behind the edge, cross and component thresholds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vision.zernike_candidates import noise_sigma
+
+QUANTISATION = 1.0 / 12.0  # grey levels^2: the variance rounding to whole grey levels adds
+
+
+def _flat(sd: float, seed: int, bits8: bool) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    image = 128.3 + rng.normal(0.0, sd, (300, 300))
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8) if bits8 else image
+
+
+@pytest.mark.parametrize("sd", [0.8, 1.0, 1.5, 2.0, 3.0, 5.0])
+def test_an_8_bit_frame_reads_its_noise_not_a_whole_step(sd: float) -> None:
+    # the median deviation of integer second differences is a whole number, which read
+    # directly gives 0.61, 1.21, 1.82, ... (sd 1.5 and 2 both read 1.82, sd 0.8 reads 0.61)
+    expected = np.sqrt(sd * sd + QUANTISATION)
+    for seed in (3, 4):
+        got = noise_sigma(_flat(sd, seed, bits8=True))
+        assert abs(got - expected) <= 0.03 * expected, (sd, got, expected)
+
+
+@pytest.mark.parametrize("sd", [0.3, 1.0, 2.5])
+def test_a_float_frame_reads_its_noise(sd: float) -> None:
+    got = noise_sigma(_flat(sd, 5, bits8=False))
+    assert abs(got - sd) <= 0.03 * sd, (sd, got)
+
+
+def test_an_edge_does_not_count_as_noise() -> None:
+    image = np.full((200, 200), 40.0)
+    assert noise_sigma(image) == 0.0
+    image[:, 100:] = 200.0
+    # 1 % of the differences are the edge's: far below rounding's own 0.29 grey levels
+    assert noise_sigma(image) < 0.1
+    rng = np.random.default_rng(6)
+    noisy = np.clip(np.rint(image + rng.normal(0.0, 1.5, image.shape)), 0, 255)
+    assert abs(noise_sigma(noisy) - np.sqrt(1.5**2 + QUANTISATION)) <= 0.05 * 1.5
