@@ -23,9 +23,13 @@ position (1 px bins) whose pixels do not fit the step (mean squared residual abo
 (1.5 noise)^2 + (2 % of the step)^2: the edge ended, bent into a corner, met another
 structure, or its profile changed along a photographed edge), backed off by ``BACKOFF`` px
 (the blurred end of the edge), and refitted on what is left. A stage that fails (too little
-support, a fit moving more than 1 px from the single-point estimate, a residual above that of
-a blurred step) keeps the previous stage's point, so the single-point estimate is the
-fallback.
+support, a residual above that of a blurred step, a point further from the single-point estimate
+than 1 px or than that estimate's noise explains: ``MAX_SHIFT`` + ``SHIFT_SIGMAS`` x
+:func:`point_sd`) keeps the previous stage's point, so the single-point estimate is the
+fallback. The last test matters on photographs: a band that fits the step bin by bin can
+still take in a neighbouring structure or a changed profile, and without the test 3 % of the
+real-texture suite's camera pairs (development seeds, noise 1) differed by more than 0.05 px,
+up to 0.35 px. The corpus's synthetic edge figures, up to noise sigma 3, do not change.
 
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
@@ -50,6 +54,9 @@ BIN_STEP = 0.02  # ... plus this fraction of the step
 MIN_PIXELS = 24
 BACKOFF = 3.0  # px: the band ends this far before the first bin that does not fit
 EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad them there)
+MAX_SHIFT = 0.03  # px a stage may leave the single-point estimate by, beyond its noise ...
+SHIFT_SIGMAS = 4.0  # ... of this many of the single-point fit's standard deviations
+QUANTISATION = 12.0 ** -0.5  # grey levels rms: an 8-bit frame's noise floor
 
 
 @functools.lru_cache(maxsize=4)
@@ -150,6 +157,14 @@ def _trim(res: np.ndarray, arc: np.ndarray, wgt: np.ndarray, half: float, k: np.
     return lo, hi
 
 
+def point_sd(noise: float, blur: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """Standard deviation (px) of the single-point fit's offset, ``1.45 s noise / k``: its
+    Cramer-Rao bound (six unknowns, the pixels within 4 px) to within 5 % for blur ``s``
+    0.7-1.2 px; ``noise`` grey levels rms (at least the 8-bit floor), ``step`` grey levels."""
+    return 1.45 * max(noise, QUANTISATION) * np.maximum(blur, 0.5) / np.maximum(np.abs(step),
+                                                                                1e-9)
+
+
 def contour_fit(grey: np.ndarray, seed: EdgeFit, noise: float,
                 stages: tuple[float, ...] = STAGES) -> EdgeFit:
     """Edge states refined on a band along each point's contour; see the module doc.
@@ -203,6 +218,7 @@ def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: floa
         ok = alive & (count >= MIN_PIXELS) & (np.abs(ell) <= 1.0) & (k > 0)
         ok &= (s > 0.3) & (s < 4.0) & (np.abs(curv) < 0.5) & np.isfinite(ell)
         ok &= rms <= limit_rms + 0.02 * np.abs(k)
+        ok &= np.abs(ell) <= MAX_SHIFT + SHIFT_SIGMAS * point_sd(noise, s, k)
         nvec = np.stack([np.cos(phi), np.sin(phi)], axis=1)
         best = np.where(ok[:, None], p + ell[:, None] * nvec, best)
         best_rms = np.where(ok, rms, best_rms)

@@ -52,3 +52,19 @@ def test_bad_support_is_refused() -> None:
     img = np.zeros((20, 20), np.uint8)
     with pytest.raises(UnknownMethodError, match="support"):
         vision.refine_edge_points(img, [[10.0, 10.0]], support="line")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("blur", [0.7, 1.0, 1.2])
+def test_the_shift_allowance_follows_the_single_point_bound(blur: float) -> None:
+    # a contour stage may not leave the single-point estimate by more than that estimate's
+    # noise explains: point_sd is the bound of the single-point fit (six unknowns, r 4 px)
+    from benchmarks.vision_corpus import crb_edge_unknowns
+    from vision.edge_contour import point_sd
+
+    bound_sd = crb_edge_unknowns(120.0, blur, 1.0) / np.sqrt(2.0 / np.pi)
+    got = float(point_sd(1.0, np.array([blur]), np.array([120.0]))[0])
+    assert abs(got - bound_sd) <= 0.05 * bound_sd, (got, bound_sd)
+    # half the step, twice the error; the 8-bit floor where the frame reads no noise
+    assert point_sd(1.0, np.array([blur]), np.array([60.0]))[0] == pytest.approx(2 * got)
+    assert point_sd(0.0, np.array([blur]), np.array([120.0]))[0] == pytest.approx(
+        got / np.sqrt(12.0))

@@ -50,10 +50,13 @@ def test_gradient_peak_refuses_a_window_off_the_image_or_no_peak() -> None:
 @pytest.mark.parametrize(("photo", "limit"), [("camera", 0.009), ("coins", 0.008)])
 def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> None:
     # the real-texture pairs (benchmarks.vision_corpus.texture_edge_pairs), two development
-    # seeds, noise-free: one measurement 0.0056 px (camera) and 0.0060 (coins); with the
-    # blurred-step fit alone 0.0127 and 0.0131
+    # seeds, noise-free: one measurement 0.0050 px (camera) and 0.0060 (coins); with the
+    # blurred-step fit alone 0.0127 and 0.0131. The pairs' 99th percentile is 0.032 and
+    # 0.030 px; without the contour stages' shift test (vision.edge_contour.point_sd) camera's
+    # is 0.061, from bands that took in another structure in one position and not the other
     pairs = np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
                                            noise=0.0))
     assert len(pairs) >= 80
     single = pairs.mean() / np.sqrt(2.0)
     assert single <= limit, single
+    assert np.percentile(pairs, 99) <= 0.045, np.percentile(pairs, 99)
