@@ -255,9 +255,11 @@ def refine_edge_points(
     gives the moment estimate alone.
 
     ``support`` (with ``blur_model``): ``"contour"`` (default) fits each point's edge on a band
-    along its own contour, up to 14 px either side, cut where the edge ends or bends into a
-    corner (:mod:`vision.edge_contour`): the point's estimate uses its neighbours' pixels, about
-    1.5-2x less noise error. ``"point"`` uses only the pixels within 4 px of the point.
+    along its own contour, up to 24 px either side, cut where the edge ends or bends into a
+    corner, and not used where its point leaves the single-point estimate by more than that
+    estimate's noise explains (:mod:`vision.edge_contour`): the point's estimate uses its
+    neighbours' pixels, about 1.5-2x less noise error on ideal steps, about the single point's
+    on photographed edges. ``"point"`` uses only the pixels within 4 px of the point.
 
     Where the single-point fit leaves a residual beyond the noise of more than 0.75 % of the
     step (``MISMATCH_FIT``: the edge is not a blurred step, as photographed edges are not),
