@@ -15,6 +15,8 @@ import numpy as np
 
 from vision.preprocess import as_grey
 
+WHOLE_STEPS = 16  # median deviations (grey levels) up to which rounding is read out
+
 
 def noise_sigma(image: np.ndarray) -> float:
     """Robust estimate (grey levels) of white-noise sigma from horizontal second differences.
@@ -24,20 +26,28 @@ def noise_sigma(image: np.ndarray) -> float:
     (8-bit frames) the differences are integers, so their median deviation takes whole values
     and would put the estimate in steps of 0.6 grey levels (sigma 1.5 and 2 both read 1.82).
     There the spread is read instead from the share ``p`` of deviations <= ``m``, the smallest
-    whole value with ``p`` >= one half: for a Gaussian, ``m + 0.5 = z((1 + p) / 2) sd``.
+    whole value with ``p`` >= one half: for a Gaussian, ``m + 0.5 = z((1 + p) / 2) sd``. Past
+    ``WHOLE_STEPS`` the whole values no longer matter and the deviation is read directly.
     """
     grey = as_grey(image)
     if grey.shape[1] < 3:
         return 0.0
     d2 = grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2]  # var = 6 sigma^2
     centre = float(np.median(d2))
-    if not np.array_equal(d2, np.rint(d2)):
-        return float(1.4826 * np.median(np.abs(d2 - centre)) / np.sqrt(6.0))
-    dev = np.abs(d2 - np.rint(centre)).astype(np.int64).ravel()
-    share = np.cumsum(np.bincount(dev)) / dev.size  # share of deviations <= 0, 1, 2, ...
+    whole = np.array_equal(d2, np.rint(d2))
+    dev = np.abs(d2 - (round(centre) if whole else centre)).ravel()
+    mad = float(np.median(dev))
+    if mad > WHOLE_STEPS or not whole:
+        return float(1.4826 * mad / np.sqrt(6.0))
+    counts = np.bincount(np.minimum(dev, 2 * WHOLE_STEPS + 1).astype(np.int64))
+    share = np.cumsum(counts) / dev.size  # share of deviations <= 0, 1, 2, ...
     m = int(np.searchsorted(share, 0.5))
-    if share[m] >= 1.0:
+    if share[m] >= 1.0:  # nothing above m: read the whole value below it
+        m -= 1
+    if m < 0:
         return 0.0
+    if share[m] <= 0.0:
+        return float(1.4826 * mad / np.sqrt(6.0))
     return float((m + 0.5) / NormalDist().inv_cdf(0.5 + 0.5 * float(share[m])) / np.sqrt(6.0))
 
 

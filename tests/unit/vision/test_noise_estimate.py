@@ -41,3 +41,14 @@ def test_an_edge_does_not_count_as_noise() -> None:
     rng = np.random.default_rng(6)
     noisy = np.clip(np.rint(image + rng.normal(0.0, 1.5, image.shape)), 0, 255)
     assert abs(noise_sigma(noisy) - np.sqrt(1.5**2 + QUANTISATION)) <= 0.05 * 1.5
+
+
+def test_whole_valued_frames_off_the_usual_range_read_a_finite_noise() -> None:
+    # second differences of 0 (30 %) and +-1 (70 %): no deviation above the median's whole
+    # value; and a range where a table of whole values would not fit in memory
+    rng = np.random.default_rng(8)
+    steps = rng.choice([-1.0, 0.0, 1.0], p=[0.35, 0.3, 0.35], size=(60, 60))
+    frame = np.cumsum(np.cumsum(steps, axis=1), axis=1)  # its second differences are steps
+    assert 0.3 < noise_sigma(frame) < 0.8
+    wide = np.rint(np.random.default_rng(9).normal(0.0, 1e8, (300, 300)))
+    assert abs(noise_sigma(wide) - 1e8) <= 0.03 * 1e8
