@@ -34,21 +34,27 @@ def noise_sigma(image: np.ndarray) -> float:
         return 0.0
     d2 = grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2]  # var = 6 sigma^2
     centre = float(np.median(d2))
-    whole = np.array_equal(d2, np.rint(d2))
-    dev = np.abs(d2 - (round(centre) if whole else centre)).ravel()
-    mad = float(np.median(dev))
-    if mad > WHOLE_STEPS or not whole:
-        return float(1.4826 * mad / np.sqrt(6.0))
-    counts = np.bincount(np.minimum(dev, 2 * WHOLE_STEPS + 1).astype(np.int64))
+    whole = np.issubdtype(np.asarray(image).dtype, np.integer) or np.array_equal(d2, np.rint(d2))
+    if not whole:
+        return _from_mad(np.abs(d2 - centre))
+    dev = np.abs(d2 - round(centre))
+    counts = np.bincount(np.minimum(dev, WHOLE_STEPS + 1).astype(np.int64).ravel())
     share = np.cumsum(counts) / dev.size  # share of deviations <= 0, 1, 2, ...
     m = int(np.searchsorted(share, 0.5))
+    if m > WHOLE_STEPS:  # rounding no longer matters
+        return _from_mad(dev)
     if share[m] >= 1.0:  # nothing above m: read the whole value below it
         m -= 1
     if m < 0:
         return 0.0
     if share[m] <= 0.0:
-        return float(1.4826 * mad / np.sqrt(6.0))
+        return _from_mad(dev)
     return float((m + 0.5) / NormalDist().inv_cdf(0.5 + 0.5 * float(share[m])) / np.sqrt(6.0))
+
+
+def _from_mad(dev: np.ndarray) -> float:
+    """White-noise sigma from the absolute deviations of second differences (var 6 sigma^2)."""
+    return float(1.4826 * np.median(dev) / np.sqrt(6.0))
 
 
 def gradient(image: np.ndarray, smooth: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
