@@ -215,10 +215,10 @@ def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: floa
         count = wgt.sum(axis=1)
         rms = np.sqrt((res * res * wgt).sum(axis=1) / np.maximum(count, 1.0))
         ell, phi, curv, s, _b, k = fitted
-        ok = alive & (count >= MIN_PIXELS) & (np.abs(ell) <= 1.0) & (k > 0)
+        shift = np.minimum(1.0, MAX_SHIFT + SHIFT_SIGMAS * point_sd(noise, s, k))
+        ok = alive & (count >= MIN_PIXELS) & (np.abs(ell) <= shift) & (k > 0)
         ok &= (s > 0.3) & (s < 4.0) & (np.abs(curv) < 0.5) & np.isfinite(ell)
         ok &= rms <= limit_rms + 0.02 * np.abs(k)
-        ok &= np.abs(ell) <= MAX_SHIFT + SHIFT_SIGMAS * point_sd(noise, s, k)
         nvec = np.stack([np.cos(phi), np.sin(phi)], axis=1)
         best = np.where(ok[:, None], p + ell[:, None] * nvec, best)
         best_rms = np.where(ok, rms, best_rms)
