@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.special import erf
 
 from benchmarks import vision_corpus as vc
 from benchmarks.corpus import DEV_SEEDS
@@ -27,8 +28,8 @@ def _disc(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, fl
 @pytest.mark.parametrize("seed", DEV_SEEDS[:3])
 def test_gradient_peak_lies_on_a_curved_edge(seed: int) -> None:
     # a 12-40 px disc: the smoothed gradient's peak lies c S^2 / 2 inside the circle
-    # (0.02-0.09 px here); the estimate removes it with its own curvature and blur (left:
-    # 0.0003-0.0018 px mean, radius 14-38 px)
+    # (0.02-0.09 px here); the estimate removes it with the curvature of the peaks traced
+    # along the edge and its own blur (left: 0.0023-0.0027 px mean |error|, radius 14-26 px)
     img, start, normals, centre, r = _disc(seed)
     out, ok = gradient_peaks(img, start, normals)
     assert ok.all()
@@ -50,13 +51,38 @@ def test_gradient_peak_refuses_a_window_off_the_image_or_no_peak() -> None:
 @pytest.mark.parametrize(("photo", "limit"), [("camera", 0.009), ("coins", 0.008)])
 def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> None:
     # the real-texture pairs (benchmarks.vision_corpus.texture_edge_pairs), two development
-    # seeds, noise-free: one measurement 0.0050 px (camera) and 0.0060 (coins); with the
-    # blurred-step fit alone 0.0127 and 0.0131. The pairs' 99th percentile is 0.032 and
-    # 0.030 px; without the contour stages' shift test (vision.edge_contour.point_sd) camera's
-    # is 0.061, from bands that took in another structure in one position and not the other
+    # seeds, noise-free: one measurement 0.0047 px (camera) and 0.0041 (coins); with the
+    # blurred-step fit alone 0.0127 and 0.0131. The pairs' 99th percentile is 0.040 and
+    # 0.020 px; without the contour stages' shift test (vision.edge_contour.point_sd) camera's
+    # was 0.061, from bands that took in another structure in one position and not the other
     pairs = np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
                                            noise=0.0))
     assert len(pairs) >= 80
     single = pairs.mean() / np.sqrt(2.0)
     assert single <= limit, single
     assert np.percentile(pairs, 99) <= 0.045, np.percentile(pairs, 99)
+
+
+@pytest.mark.parametrize(("photo", "limit"), [("camera", 0.0090), ("coins", 0.0072)])
+def test_noisy_photographed_edges_use_the_length_of_the_edge(photo: str, limit: float) -> None:
+    # the same pairs at noise sigma 1, where most points take the gradient peak: the peaks
+    # traced 10 px along the edge give one measurement 0.0084 px (camera) and 0.0065 (coins);
+    # the centre peak alone gives 0.0095 and 0.0081
+    pairs = np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
+                                           noise=1.0))
+    assert len(pairs) >= 400
+    single = pairs.mean() / np.sqrt(2.0)
+    assert single <= limit, single
+
+
+def test_an_edge_traced_too_short_keeps_its_centre_peak() -> None:
+    # a blurred step at y = 20.3, the point 10 px from the left border: the window leaves the
+    # image after 2 peaks on that side (fewer than MIN_SIDE), so the centre peak, with the
+    # local curvature, is the estimate
+    ys = np.arange(48, dtype=np.float64)[:, None]
+    img = np.repeat(30.0 + 170.0 * 0.5 * (1.0 + erf((ys - 20.3) / np.sqrt(2.0))), 48, axis=1)
+    start = np.array([[10.0, 20.0], [24.0, 20.0]])
+    out, ok = gradient_peaks(img, start, np.full(2, np.pi / 2))
+    assert ok.all()
+    assert np.abs(out[:, 1] - 20.3).max() <= 0.005, out
+    assert np.array_equal(out[:, 0], start[:, 0])
