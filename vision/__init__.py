@@ -16,7 +16,8 @@ Sub-pixel measurement API (issue 3, issue 12):
   7x7 Zernike, re-centred, then a blur-aware step fit: on a band up to 24 px along the
   point's own contour, :mod:`vision.edge_contour`, or with ``support="point"`` on the pixels
   within 4 px, :mod:`vision.edge_fit`; where that step does not fit the pixels, as on a
-  photographed edge, the Gaussian-smoothed gradient's peak, :mod:`vision.edge_gradient`;
+  photographed edge, the Gaussian-smoothed gradient's peak, traced along the edge,
+  :mod:`vision.edge_gradient`;
   or ``"ghosal5"``).
 * ``refine_intersections(image, points, *, reach=40)``: (N, 2) points within ~2 px of
   L-corners or X-junctions -> (N, 2) sub-pixel apexes (both edge lines fitted at once as a

@@ -88,12 +88,23 @@ def _sums(grey: np.ndarray, x: np.ndarray, n_vec: np.ndarray, sigma: float, alon
 
 def _normal_derivatives(grey: np.ndarray, x: np.ndarray, n_vec: np.ndarray, sigma: float
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """dJ/dn, d^2J/dn^2, d^3J/dn^3 at ``x``, up to one positive factor."""
+    """dJ/dn, d^2J/dn^2, d^3J/dn^3 at ``x``, up to one positive factor. The isotropic
+    Gaussian is separable: the square's rows and columns are weighted apart."""
+    h, w = grey.shape
+    r = int(np.ceil(4.0 * sigma))
+    steps = np.arange(-r, r + 1)
+    base = np.floor(x + 0.5).astype(np.int64)
+    qx = np.clip(base[:, 0:1] + steps[None], 0, w - 1)
+    qy = np.clip(base[:, 1:2] + steps[None], 0, h - 1)
+    dx, dy = qx - x[:, 0:1], qy - x[:, 1:2]
     s2 = sigma * sigma
-    u, _t, g = _sums(grey, x, n_vec, sigma, sigma)
-    d1 = (g * u).sum(axis=1)
-    d2 = (g * (u * u / s2 - 1.0)).sum(axis=1)
-    d3 = (g * (u * u / s2 - 3.0) * u).sum(axis=1) / s2
+    weight = np.exp(-dy * dy / (2.0 * s2))[:, :, None] * np.exp(-dx * dx / (2.0 * s2))[:, None]
+    g = grey[qy[:, :, None], qx[:, None, :]] * weight
+    u = dx[:, None, :] * n_vec[:, 0, None, None] + dy[:, :, None] * n_vec[:, 1, None, None]
+    uu = u * u / s2
+    d1 = (g * u).sum(axis=(1, 2))
+    d2 = (g * (uu - 1.0)).sum(axis=(1, 2))
+    d3 = (g * (uu - 3.0) * u).sum(axis=(1, 2)) / s2
     return d1, d2, d3
 
 

@@ -264,8 +264,9 @@ def refine_edge_points(
     Where the single-point fit leaves a residual beyond the noise of more than 0.75 % of the
     step (``MISMATCH_FIT``: the edge is not a blurred step, as photographed edges are not),
     the point moves towards the peak of the Gaussian-smoothed gradient
-    (:mod:`vision.edge_gradient`), all the way from 1.5 % (``MISMATCH_PEAK``). That estimate
-    moves with the scene where the fit does not, and costs about 2-2.5x more noise error,
+    (:mod:`vision.edge_gradient`: peaks traced up to 10 px along the edge either side, a
+    circle through them), all the way from 1.5 % (``MISMATCH_PEAK``). That estimate moves
+    with the scene where the fit does not, and costs about 2-3x the contour fit's noise error,
     which is why ideal steps keep the fit.
     """
     if support not in ("contour", "point"):
