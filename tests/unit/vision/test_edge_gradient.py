@@ -29,7 +29,7 @@ def _disc(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, fl
 def test_gradient_peak_lies_on_a_curved_edge(seed: int) -> None:
     # a 12-40 px disc: the smoothed gradient's peak lies c S^2 / 2 inside the circle
     # (0.02-0.09 px here); the estimate removes it with the curvature of the peaks traced
-    # along the edge and its own blur (left: 0.0023-0.0027 px mean |error|, radius 14-26 px)
+    # along the edge and its own blur (left: 0.0020-0.0039 px mean |error|, radius 14-26 px)
     img, start, normals, centre, r = _disc(seed)
     out, ok = gradient_peaks(img, start, normals)
     assert ok.all()
