@@ -48,6 +48,12 @@ def test_gradient_peak_refuses_a_window_off_the_image_or_no_peak() -> None:
     assert not ok.any()
 
 
+def _photo_pairs(photo: str, noise: float) -> np.ndarray:
+    """The real-texture pairs' |d| (px), two development seeds, contour support."""
+    return np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
+                                          noise=noise))
+
+
 @pytest.mark.parametrize(("photo", "limit"), [("camera", 0.009), ("coins", 0.008)])
 def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> None:
     # the real-texture pairs (benchmarks.vision_corpus.texture_edge_pairs), two development
@@ -55,8 +61,7 @@ def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> Non
     # blurred-step fit alone 0.0127 and 0.0131. The pairs' 99th percentile is 0.040 and
     # 0.020 px; without the contour stages' shift test (vision.edge_contour.point_sd) camera's
     # was 0.061, from bands that took in another structure in one position and not the other
-    pairs = np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
-                                           noise=0.0))
+    pairs = _photo_pairs(photo, 0.0)
     assert len(pairs) >= 80
     single = pairs.mean() / np.sqrt(2.0)
     assert single <= limit, single
@@ -68,11 +73,9 @@ def test_noisy_photographed_edges_use_the_length_of_the_edge(photo: str, limit: 
     # the same pairs at noise sigma 1, where most points take the gradient peak: the peaks
     # traced 10 px along the edge give one measurement 0.0084 px (camera) and 0.0065 (coins);
     # the centre peak alone gives 0.0095 and 0.0081
-    pairs = np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
-                                           noise=1.0))
+    pairs = _photo_pairs(photo, 1.0)
     assert len(pairs) >= 400
-    single = pairs.mean() / np.sqrt(2.0)
-    assert single <= limit, single
+    assert pairs.mean() / np.sqrt(2.0) <= limit, pairs.mean() / np.sqrt(2.0)
 
 
 def test_an_edge_traced_too_short_keeps_its_centre_peak() -> None:
