@@ -40,9 +40,9 @@ the step model does not fit.
 
 Where the traced curve runs into another structure (a junction, the edge's end), the samples
 past it are not used: tracing stops at the first sample whose peak is not found or lies more
-than ``MAX_BEND`` px off the curve traced so far. An edge traced fewer than ``MIN_SIDE`` px on
-either side keeps its centre peak, with the level line's curvature from a Gaussian of
-``ALONG`` px along it.
+than ``MAX_BEND`` px off the line through the two before it. An edge traced by fewer than
+``MIN_SIDE`` peaks on either side keeps its centre peak, with the level line's curvature from
+a Gaussian of ``ALONG`` px along it.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ ALONG = 2.0  # px of smoothing along a short edge for its curvature (3: 0.012 px
 ALONG_SAMPLES = 10  # peaks found this many px either side along the edge, 1 px apart
 ALONG_WEIGHT = 3.5  # px: Gaussian weight of a sample in the fit of the curve through them
 MIN_SIDE = 3  # samples on either side of the centre for the traced curve; fewer: one peak
-MAX_BEND = 0.3  # px a sample's peak may leave the curve traced so far: further, the curve ends
+MAX_BEND = 0.3  # px a sample's peak may leave the line through the two before: further, it ends
 FIT_ROUNDS = 2  # fits of the curve (the t^4 term takes the previous round's curvature)
 
 
@@ -203,7 +203,7 @@ def gradient_peaks(grey: np.ndarray, points: np.ndarray, normals: np.ndarray,
     side = found[:, :ALONG_SAMPLES].sum(axis=1), found[:, ALONG_SAMPLES + 1:].sum(axis=1)
     traced = (side[0] >= MIN_SIDE) & (side[1] >= MIN_SIDE)
     wgt = found * np.exp(-0.5 * (t / ALONG_WEIGHT) ** 2)
-    a, curv = _fit_curve(t, u, wgt)
+    a, curv = _fit_curve(np.where(found, t, 0.0), np.where(found, u, 0.0), wgt)
     # too short to trace: the centre peak, with the level line's curvature there
     short = np.flatnonzero(~traced)
     a[short] = 0.0
