@@ -91,7 +91,7 @@ def _normal_derivatives(grey: np.ndarray, x: np.ndarray, n_vec: np.ndarray, sigm
     """dJ/dn, d^2J/dn^2, d^3J/dn^3 at ``x``, up to one positive factor. The isotropic
     Gaussian is separable: the square's rows and columns are weighted apart."""
     h, w = grey.shape
-    r = int(np.ceil(4.0 * sigma))
+    r, _off = _window(sigma)
     steps = np.arange(-r, r + 1)
     base = np.floor(x + 0.5).astype(np.int64)
     qx = np.clip(base[:, 0:1] + steps[None], 0, w - 1)
