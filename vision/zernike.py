@@ -277,12 +277,12 @@ def refine_edge_points(
     from vision.edge_contour import contour_fit
     from vision.edge_fit import fit_edge_states
     from vision.edge_gradient import gradient_peaks
-    from vision.zernike_candidates import noise_sigma
+    from vision.zernike_candidates import flat_noise_sigma
 
     grey = as_grey(image)
     moving = np.flatnonzero(est.step > MIN_STEP)
     out = est.points.copy()
-    noise = noise_sigma(grey)
+    noise = flat_noise_sigma(grey)
     seed = fit_edge_states(grey, est.points[moving], est.normal[moving], est.step[moving],
                            est.background[moving], noise=noise)
     fit = seed if support == "point" else contour_fit(grey, seed, noise)

@@ -16,13 +16,22 @@ import numpy as np
 from vision.preprocess import as_grey
 
 WHOLE_STEPS = 16  # median deviations (grey levels) up to which rounding is read out
+FLAT_BLOCK = 8  # px: side of the blocks :func:`flat_noise_sigma` reads the noise in
+# For white Gaussian noise, an 8 x 8 block's mean square of horizontal second differences over
+# 6 sigma^2 (simulated, 2000 x 2000 px; the differences correlate, so it is no chi-square):
+FLAT_START = (0.1, 0.712)  # ... its 10 % quantile: the first estimate, from the flattest blocks
+FLAT_CUT = 1.429  # ... its 95 % quantile: blocks above it are texture or edges
+FLAT_KEPT_MEAN = 0.970  # ... its mean below FLAT_CUT
+FLAT_ROUNDS = 5
+MIN_FLAT_BLOCKS = 10  # fewer blocks: the image is too small to have flat ones; noise_sigma
 
 
 def noise_sigma(image: np.ndarray) -> float:
     """Robust estimate (grey levels) of white-noise sigma from horizontal second differences.
 
     The second difference of white noise has variance 6 sigma^2; its spread is read from the
-    median absolute deviation, which edges and texture barely move. On an integer-valued image
+    median absolute deviation, which edges barely move. Texture does: a photograph with no
+    noise added reads 1.4-2.5 grey levels (see :func:`flat_noise_sigma`). On an integer-valued image
     (8-bit frames) the differences are integers, so their median deviation takes whole values
     and would put the estimate in steps of 0.6 grey levels (sigma 1.5 and 2 both read 1.82).
     There the spread is read instead from the share ``p`` of deviations <= ``m``, the smallest
@@ -50,6 +59,34 @@ def noise_sigma(image: np.ndarray) -> float:
     if share[m] <= 0.0:
         return _from_mad(dev)
     return float((m + 0.5) / NormalDist().inv_cdf(0.5 + 0.5 * float(share[m])) / np.sqrt(6.0))
+
+
+def flat_noise_sigma(image: np.ndarray) -> float:
+    """White-noise sigma (grey levels) read in the image's flattest regions.
+
+    The image is cut into blocks of ``FLAT_BLOCK`` px and each block's mean square of the
+    horizontal second differences (variance 6 sigma^2) is taken. A first sigma comes from the
+    flattest 10 % of the blocks (``FLAT_START``); then, ``FLAT_ROUNDS`` times, the blocks a
+    white noise of that sigma would leave below ``FLAT_CUT`` are kept and sigma is read from
+    their mean (``FLAT_KEPT_MEAN``). Texture and edges raise :func:`noise_sigma`'s median but
+    are cut here: scikit-image's camera photo, upsampled, with noise sigma 1 added, reads 1.14
+    here against 2.0 there; with texture over 80 % of a frame this still reads its noise.
+    Rounding to whole grey levels adds its 1/12 grey levels^2, as it does to the frame. Where
+    the image gives fewer than ``MIN_FLAT_BLOCKS`` blocks this is :func:`noise_sigma`; in an
+    image with no flat region it reads the texture too.
+    """
+    grey = as_grey(image)
+    d2 = grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2] if grey.shape[1] >= 3 else grey[:, :0]
+    rows, cols = d2.shape[0] // FLAT_BLOCK, d2.shape[1] // FLAT_BLOCK
+    if rows * cols < MIN_FLAT_BLOCKS:
+        return noise_sigma(image)
+    cut = d2[:rows * FLAT_BLOCK, :cols * FLAT_BLOCK] ** 2
+    blocks = (cut.reshape(rows, FLAT_BLOCK, cols, FLAT_BLOCK).mean(axis=(1, 3)) / 6.0).ravel()
+    share, quantile = FLAT_START
+    variance = float(np.quantile(blocks, share)) / quantile
+    for _ in range(FLAT_ROUNDS):  # never empty: the flattest share lies below the cut
+        variance = float(blocks[blocks <= FLAT_CUT * variance].mean()) / FLAT_KEPT_MEAN
+    return float(np.sqrt(variance))
 
 
 def _from_mad(dev: np.ndarray) -> float:

@@ -48,19 +48,20 @@ def test_gradient_peak_refuses_a_window_off_the_image_or_no_peak() -> None:
     assert not ok.any()
 
 
-def _photo_pairs(photo: str, noise: float) -> np.ndarray:
+def _photo_pairs(photo: str, noise: float, source: str = "upsampled") -> np.ndarray:
     """The real-texture pairs' |d| (px), two development seeds, contour support."""
-    return np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), "upsampled", "contour",
+    return np.array(vc.texture_edge_pairs(photo, list(DEV_SEEDS[:2]), source, "contour",
                                           noise=noise))
 
 
 @pytest.mark.parametrize(("photo", "limit"), [("camera", 0.009), ("coins", 0.008)])
 def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> None:
     # the real-texture pairs (benchmarks.vision_corpus.texture_edge_pairs), two development
-    # seeds, noise-free: one measurement 0.0047 px (camera) and 0.0041 (coins); with the
+    # seeds, noise-free: one measurement 0.0040 px (camera) and 0.0039 (coins); with the
     # blurred-step fit alone 0.0127 and 0.0131. The pairs' 99th percentile is 0.040 and
     # 0.020 px; without the contour stages' shift test (vision.edge_contour.point_sd) camera's
-    # was 0.061, from bands that took in another structure in one position and not the other
+    # was 0.061, from bands that took in another structure in one position and not the other.
+    # (0.0047 and 0.0041 while the fit read the photo's texture as noise: see the next test)
     pairs = _photo_pairs(photo, 0.0)
     assert len(pairs) >= 80
     single = pairs.mean() / np.sqrt(2.0)
@@ -68,11 +69,24 @@ def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> Non
     assert np.percentile(pairs, 99) <= 0.045, np.percentile(pairs, 99)
 
 
-@pytest.mark.parametrize(("photo", "limit"), [("camera", 0.0090), ("coins", 0.0072)])
+@pytest.mark.parametrize(("noise", "limit"), [(0.0, 0.0055), (1.0, 0.0088)])
+def test_the_texture_of_a_photo_is_not_taken_for_noise(noise: float, limit: float) -> None:
+    # camera with the photo itself as the 4x scene: its texture reads as noise sigma 1.9 (no
+    # noise added) and 2.5 (noise 1) to vision.zernike_candidates.noise_sigma, against 0.4
+    # and 1.2 in its flattest blocks (flat_noise_sigma). Read from the flattest blocks, the
+    # residual left by a texture is not discounted as noise, so more points take the gradient
+    # peak: one measurement 0.0046 px noise-free and 0.0078 at noise 1, against 0.0065 and
+    # 0.0099 with noise_sigma
+    pairs = _photo_pairs("camera", noise, "native")
+    assert len(pairs) >= 100
+    assert pairs.mean() / np.sqrt(2.0) <= limit, pairs.mean() / np.sqrt(2.0)
+
+
+@pytest.mark.parametrize(("photo", "limit"), [("camera", 0.0083), ("coins", 0.0072)])
 def test_noisy_photographed_edges_use_the_length_of_the_edge(photo: str, limit: float) -> None:
     # the same pairs at noise sigma 1, where most points take the gradient peak: the peaks
-    # traced 10 px along the edge give one measurement 0.0084 px (camera) and 0.0065 (coins);
-    # the centre peak alone gives 0.0095 and 0.0081
+    # traced 10 px along the edge give one measurement 0.0077 px (camera) and 0.0064 (coins);
+    # the centre peak alone gives 0.0089 and 0.0081
     pairs = _photo_pairs(photo, 1.0)
     assert len(pairs) >= 400
     assert pairs.mean() / np.sqrt(2.0) <= limit, pairs.mean() / np.sqrt(2.0)

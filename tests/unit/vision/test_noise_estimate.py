@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vision.zernike_candidates import noise_sigma
+from vision.zernike_candidates import flat_noise_sigma, noise_sigma
 
 QUANTISATION = 1.0 / 12.0  # grey levels^2: the variance rounding to whole grey levels adds
 
@@ -52,3 +52,28 @@ def test_whole_valued_frames_off_the_usual_range_read_a_finite_noise() -> None:
     assert 0.3 < noise_sigma(frame) < 0.8
     wide = np.rint(np.random.default_rng(9).normal(0.0, 1e8, (300, 300)))
     assert abs(noise_sigma(wide) - 1e8) <= 0.03 * 1e8
+
+
+@pytest.mark.parametrize("sd", [0.5, 1.0, 2.0, 5.0])
+def test_the_flattest_blocks_read_white_noise(sd: float) -> None:
+    for bits8 in (True, False):
+        expected = np.sqrt(sd * sd + QUANTISATION) if bits8 else sd
+        got = flat_noise_sigma(_flat(sd, 7, bits8))
+        assert abs(got - expected) <= 0.03 * expected, (sd, bits8, got, expected)
+
+
+def test_texture_over_most_of_a_frame_is_not_read_as_noise() -> None:
+    # fine texture (sd 6 grey levels, 1 px grain) over 80 % of the frame, noise sd 1.5
+    # everywhere: the median of the second differences is the texture's, the flattest blocks
+    # are not
+    rng = np.random.default_rng(10)
+    frame = 128.0 + rng.normal(0.0, 1.5, (240, 240))
+    frame[:, 48:] += rng.normal(0.0, 6.0, (240, 192))
+    assert noise_sigma(frame) > 4.0
+    assert abs(flat_noise_sigma(frame) - 1.5) <= 0.05 * 1.5
+
+
+def test_a_frame_too_small_for_flat_blocks_reads_the_median() -> None:
+    image = _flat(1.0, 11, bits8=True)[:20, :30]
+    assert flat_noise_sigma(image) == noise_sigma(image)
+    assert flat_noise_sigma(np.zeros((40, 40))) == 0.0
