@@ -261,8 +261,10 @@ def refine_edge_points(
     neighbours' pixels, about 1.5-2x less noise error on ideal steps, about the single point's
     on photographed edges. ``"point"`` uses only the pixels within 4 px of the point.
 
-    Where the single-point fit leaves a residual beyond the noise of more than 0.75 % of the
-    step (``MISMATCH_FIT``: the edge is not a blurred step, as photographed edges are not),
+    Where the single-point fit leaves a residual beyond the noise (read in the image's
+    flattest blocks, :func:`vision.zernike_candidates.flat_noise_sigma`, so that a photo's
+    texture does not count as noise) of more than 0.75 % of the step (``MISMATCH_FIT``: the
+    edge is not a blurred step, as photographed edges are not),
     the point moves towards the peak of the Gaussian-smoothed gradient
     (:mod:`vision.edge_gradient`: peaks traced up to 10 px along the edge either side, a
     circle through them), all the way from 1.5 % (``MISMATCH_PEAK``). That estimate moves
