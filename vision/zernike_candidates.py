@@ -41,7 +41,7 @@ def noise_sigma(image: np.ndarray) -> float:
     grey = as_grey(image)
     if grey.shape[1] < 3:
         return 0.0
-    d2 = grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2]  # var = 6 sigma^2
+    d2 = _second_differences(grey)
     centre = float(np.median(d2))
     whole = np.issubdtype(np.asarray(image).dtype, np.integer) or np.array_equal(d2, np.rint(d2))
     if not whole:
@@ -75,8 +75,7 @@ def flat_noise_sigma(image: np.ndarray) -> float:
     the image gives fewer than ``MIN_FLAT_BLOCKS`` blocks this is :func:`noise_sigma`; in an
     image with no flat region it reads the texture too.
     """
-    grey = as_grey(image)
-    d2 = grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2] if grey.shape[1] >= 3 else grey[:, :0]
+    d2 = _second_differences(as_grey(image))
     rows, cols = d2.shape[0] // FLAT_BLOCK, d2.shape[1] // FLAT_BLOCK
     if rows * cols < MIN_FLAT_BLOCKS:
         return noise_sigma(image)
@@ -87,6 +86,12 @@ def flat_noise_sigma(image: np.ndarray) -> float:
     for _ in range(FLAT_ROUNDS):  # never empty: the flattest share lies below the cut
         variance = float(blocks[blocks <= FLAT_CUT * variance].mean()) / FLAT_KEPT_MEAN
     return float(np.sqrt(variance))
+
+
+def _second_differences(grey: np.ndarray) -> np.ndarray:
+    """Horizontal second differences (H, W - 2) of ``grey``: white noise's have variance
+    6 sigma^2 (none for an image narrower than 3 px)."""
+    return grey[:, 2:] - 2.0 * grey[:, 1:-1] + grey[:, :-2]
 
 
 def _from_mad(dev: np.ndarray) -> float:
