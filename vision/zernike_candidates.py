@@ -30,10 +30,11 @@ def noise_sigma(image: np.ndarray) -> float:
     """Robust estimate (grey levels) of white-noise sigma from horizontal second differences.
 
     The second difference of white noise has variance 6 sigma^2; its spread is read from the
-    median absolute deviation, which edges barely move. Texture does: a photograph with no
-    noise added reads 1.4-2.5 grey levels (see :func:`flat_noise_sigma`). On an integer-valued image
-    (8-bit frames) the differences are integers, so their median deviation takes whole values
-    and would put the estimate in steps of 0.6 grey levels (sigma 1.5 and 2 both read 1.82).
+    median absolute deviation, which edges barely move. Texture does: scikit-image's photos
+    with no noise added read 1.0-2.5 grey levels (see :func:`flat_noise_sigma`). On an
+    integer-valued image (8-bit frames) the differences are integers, so their median
+    deviation takes whole values and would put the estimate in steps of 0.6 grey levels
+    (sigma 1.5 and 2 both read 1.82).
     There the spread is read instead from the share ``p`` of deviations <= ``m``, the smallest
     whole value with ``p`` >= one half: for a Gaussian, ``m + 0.5 = z((1 + p) / 2) sd``. Past
     ``WHOLE_STEPS`` the whole values no longer matter and the deviation is read directly.

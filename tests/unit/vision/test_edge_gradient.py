@@ -72,8 +72,8 @@ def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> Non
 @pytest.mark.parametrize(("noise", "limit"), [(0.0, 0.0055), (1.0, 0.0088)])
 def test_the_texture_of_a_photo_is_not_taken_for_noise(noise: float, limit: float) -> None:
     # camera with the photo itself as the 4x scene: its texture reads as noise sigma 1.9 (no
-    # noise added) and 2.5 (noise 1) to vision.zernike_candidates.noise_sigma, against 0.4
-    # and 1.2 in its flattest blocks (flat_noise_sigma). Read from the flattest blocks, the
+    # noise added) and 2.5 (noise 1) to vision.zernike_candidates.noise_sigma, against 0.3
+    # and 1.1 in its flattest blocks (flat_noise_sigma). Read from the flattest blocks, the
     # residual left by a texture is not discounted as noise, so more points take the gradient
     # peak: one measurement 0.0046 px noise-free and 0.0078 at noise 1, against 0.0065 and
     # 0.0099 with noise_sigma
