@@ -86,7 +86,7 @@ def test_the_texture_of_a_photo_is_not_taken_for_noise(noise: float, limit: floa
 def test_noisy_photographed_edges_use_the_length_of_the_edge(photo: str, limit: float) -> None:
     # the same pairs at noise sigma 1, where most points take the gradient peak: the peaks
     # traced 10 px along the edge give one measurement 0.0077 px (camera) and 0.0064 (coins);
-    # the centre peak alone gives 0.0089 and 0.0081
+    # the centre peak alone gives 0.0088 and 0.0081
     pairs = _photo_pairs(photo, 1.0)
     assert len(pairs) >= 400
     assert pairs.mean() / np.sqrt(2.0) <= limit, pairs.mean() / np.sqrt(2.0)
