@@ -95,25 +95,30 @@ def test_coarse_pose_of_an_occluded_die_is_within_a_pixel(
     assert worst <= 1.0
 
 
-def _cpu_per_die(model: vision.LIGHT, frames: list[tuple[np.ndarray, list[Any]]]) -> float:
-    """Median over frames of the least CPU time of three finds (ms), divided by the dies; one
-    OpenCV and one BLAS thread, so that CPU time is work (a pool's spinning workers count as
-    CPU too, more of it on a loaded machine)."""
-    per = []
+def _cpu_per_die(model: vision.LIGHT, *suites: list[tuple[np.ndarray, list[Any]]]
+                 ) -> list[float]:
+    """Per suite of frames, the median over its frames of the least CPU time of three finds
+    (ms), divided by the dies. The suites' frames take turns, so that a change in the
+    machine's load falls on all of them alike; one OpenCV and one BLAS thread, so that CPU
+    time is work (a pool's spinning workers count as CPU too, more of it on a loaded
+    machine)."""
+    best = [np.full(len(frames), np.inf) for frames in suites]
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         with threadpool_limits(limits=1):
-            for img, truth in frames:
-                best = np.inf
-                for _ in range(3):
-                    c0 = time.process_time()
-                    model.find(img, max_matches=len(truth) + 1)
-                    best = min(best, time.process_time() - c0)
-                per.append(1e3 * best / len(truth))
+            for _ in range(3):
+                for i in range(max(len(frames) for frames in suites)):
+                    for least, frames in zip(best, suites, strict=True):
+                        if i < len(frames):
+                            img, truth = frames[i]
+                            c0 = time.process_time()
+                            model.find(img, max_matches=len(truth) + 1)
+                            spent = 1e3 * (time.process_time() - c0) / len(truth)
+                            least[i] = min(least[i], spent)
     finally:
         cv2.setNumThreads(threads)
-    return float(np.median(per))
+    return [float(np.median(least)) for least in best]
 
 
 def test_cost_per_die_falls_with_eight_dies(plain: vision.LIGHT) -> None:
@@ -132,4 +137,5 @@ def test_cost_per_die_falls_with_eight_dies(plain: vision.LIGHT) -> None:
 
     one, eight = frames(1), frames(8)
     plain.find(one[0][0])
-    assert _cpu_per_die(plain, eight) <= 0.85 * _cpu_per_die(plain, one)
+    per_eight, per_one = _cpu_per_die(plain, eight, one)
+    assert per_eight <= 0.85 * per_one, (per_eight, per_one)
