@@ -58,7 +58,7 @@ def _photo_pairs(photo: str, noise: float, source: str = "upsampled") -> np.ndar
 def test_photographed_edges_move_with_the_photo(photo: str, limit: float) -> None:
     # the real-texture pairs (benchmarks.vision_corpus.texture_edge_pairs), two development
     # seeds, noise-free: one measurement 0.0040 px (camera) and 0.0039 (coins); with the
-    # blurred-step fit alone 0.0127 and 0.0131. The pairs' 99th percentile is 0.040 and
+    # blurred-step fit alone 0.0127 and 0.0131. The pairs' 99th percentile is 0.034 and
     # 0.020 px; without the contour stages' shift test (vision.edge_contour.point_sd) camera's
     # was 0.061, from bands that took in another structure in one position and not the other.
     # (0.0047 and 0.0041 while the fit read the photo's texture as noise: see the next test)
