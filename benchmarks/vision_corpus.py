@@ -7,7 +7,8 @@ X-junctions), ``components`` (the component library and component-free frames), 
 (cross and fiducial marks at noise sigma 5), ``light`` (LI-GHT suites: clean, noisy, occluded,
 damaged, missing (30-45 % of the die broken off; its score against the visible fraction),
 textured, and an 8-die wafer grid, with the project's own near-clean scene as the same-run
-baseline), ``texture`` (real photographs under known motions). Every figure is on the
+baseline), ``texture`` (real photographs under known motions), ``surfaces`` (edges and
+corners drawn on surfaces textured by real photographs, exact truth). Every figure is on the
 evaluation seeds (:data:`benchmarks.corpus.EVAL_SEEDS`). Prints the issue's target table and
 writes ``corpus.json`` into ``--out`` (default ``bench-out/vision``).
 """
@@ -35,6 +36,7 @@ from benchmarks import vision_scenes as own_die
 from benchmarks.corpus import DEV_SEEDS, EVAL_SEEDS
 from benchmarks.corpus import library as lib
 from benchmarks.corpus import scenes as cs
+from benchmarks.corpus import surfaces as surf
 from benchmarks.corpus import texture as tx
 from benchmarks.corpus.optics import Disc, Layer
 from vision.component import NoComponentError
@@ -180,13 +182,13 @@ def _circle_distance(p: np.ndarray, c: np.ndarray, r: float) -> np.ndarray:
     return np.hypot(*(p - c).T) - r
 
 
-def edge_errors(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
+def edge_errors(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition,
                 kind: str, **kw: Any) -> list[float]:
     """|error| (px) of every zernike7 edge point on straight or curved edge scenes."""
     return edge_errors_and_bound(renderer, seeds, cond, kind, **kw)[0]
 
 
-def edge_errors_and_bound(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
+def edge_errors_and_bound(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition,
                           kind: str, bound: bool = False, **kw: Any
                           ) -> tuple[list[float], float]:
     """(|error| px of every zernike7 edge point, the contour-support Cramer-Rao bound on the
@@ -281,7 +283,7 @@ def eval_bias(quick: bool) -> Result:
 
 # -- corners ---------------------------------------------------------------------------------
 
-def corner_errors(renderer: cs.Renderer, seeds: Sequence[int], cond: cs.Condition,
+def corner_errors(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition,
                   kind: str) -> list[float]:
     """|error| (px) of ``vision.refine_intersections`` started 0-1 px off the apex."""
     errs = []
@@ -839,6 +841,30 @@ def eval_texture(seeds: Sequence[int]) -> Result:
     return {"rows": rows}
 
 
+# -- real-texture surfaces --------------------------------------------------------------------
+
+SURFACE_CONTRASTS = (0.01, 0.02)  # texture std relative to the region's grey level
+
+
+def eval_surfaces(seeds: Sequence[int]) -> Result:
+    """Edges and corners drawn with exact truth on surfaces textured by each photograph
+    (:mod:`benchmarks.corpus.surfaces`), blur 0.8, noise 0 and 1; contrast 0 is the same
+    pipeline untextured, for reference."""
+    rows = []
+    cells = [(tx.PHOTOS[0], 0.0)] + [(p, c) for c in SURFACE_CONTRASTS for p in tx.PHOTOS]
+    for photo, contrast in cells:
+        surface = surf.Surface(photo, contrast)
+        for noise in (0.0, 1.0):
+            cond = cs.Condition(blur=0.8, noise=noise)
+            for kind in ("straight", "curved", "L", "X"):
+                e = (edge_errors(surface, seeds, cond, kind) if kind in ("straight", "curved")
+                     else corner_errors(surface, seeds, cond, kind))
+                rows.append({"photo": photo if contrast else "none", "contrast": contrast,
+                             "noise": noise, "kind": kind, "n": len(e), "mean": _mean(e),
+                             "max": _max(e)})
+    return {"rows": rows}
+
+
 # -- report ----------------------------------------------------------------------------------
 
 def _print_section(name: str, result: Result) -> None:
@@ -991,10 +1017,24 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
                             f"{r['photo']} {fmt(r[key + '_single'])} / "
                             f"{fmt(r[key + '_median'])} n{r[key + '_n']}/{r[key + '_tried']}"
                             for r in tex), "<= 0.01 px"))
+    if "surfaces" in results:
+        for contrast in (0.0, *SURFACE_CONTRASTS):
+            for noise in (0.0, 1.0):
+                rows = by("surfaces", contrast=contrast, noise=noise)
+                kinds = ("straight", "curved", "L", "X")
+                cell = "; ".join(
+                    f"{k} {_mean([r['mean'] for r in rows if r['kind'] == k]):.4f} (worst "
+                    f"photo {_max([r['mean'] for r in rows if r['kind'] == k]):.4f})"
+                    for k in kinds)
+                what = (f"photo texture {100 * contrast:g} %" if contrast
+                        else "untextured (same pipeline)")
+                out.append((f"real-texture surfaces, drawn edges / L-corners / X-junctions, "
+                            f"{what}, noise {noise:g}: mean over the photos", "", "", cell,
+                            "<= 0.005 px edges, <= 0.01 px corners"))
     return out
 
 
-SECTIONS = ("edges", "bias", "corners", "components", "marks", "light", "texture")
+SECTIONS = ("edges", "bias", "corners", "components", "marks", "light", "texture", "surfaces")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1009,9 +1049,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     n = {"edges": 6, "bias": 0, "corners": 12, "components": 2, "marks": 3, "light": 6,
-         "texture": 4} if args.quick else {"edges": 20, "bias": 0, "corners": 40,
-                                           "components": 5, "marks": 8, "light": 15,
-                                           "texture": 8}
+         "texture": 4, "surfaces": 3} if args.quick else {
+             "edges": 20, "bias": 0, "corners": 40, "components": 5, "marks": 8, "light": 15,
+             "texture": 8, "surfaces": 8}
     results: dict[str, Result] = {}
     t_start = time.perf_counter()
     for section in args.only:
@@ -1031,6 +1071,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             results[section] = eval_light(seeds)
         elif section == "texture":
             results[section] = eval_texture(seeds)
+        elif section == "surfaces":
+            results[section] = eval_surfaces(seeds)
         print(f"  {section}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         _print_section(section, results[section])
     which = "development" if args.dev else "evaluation"

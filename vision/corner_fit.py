@@ -14,6 +14,15 @@ length, the pixels round the apex included. Where an arm ends before ``reach`` (
 stops, bends, or meets another structure) its band is cut at the first 1 px bin along the arm
 whose pixels do not fit (mean squared residual above (3 noise)^2 + (5 % of the step)^2), and
 the fit is repeated on what is left.
+
+Shading. A real surface is not flat: illumination falls off, and a die or tape carries
+texture. Each fit is therefore also tried with the background and the step planar in the
+image, ``b + bx x + by y`` and ``k + kx x + ky y`` (x, y about the start apex), eleven
+unknowns. The shaded model is kept when it lowers the residual sum of squares by more than
+``SHADING_GAIN`` noise variances (four more unknowns lower it by about 4 on a flat scene, by
+more than 18.5 one time in a thousand), so a flat corner keeps the seven-unknown fit and
+its noise error. On the corpus's surfaces textured with real photographs at 1 % contrast
+(``python -m benchmarks.vision_corpus --only surfaces``) it halves the X-junctions' error.
 """
 
 from __future__ import annotations
@@ -31,13 +40,17 @@ BIN_STEP = 0.05  # fraction of the step
 MIN_PIXELS = 40
 GAP = 3  # px: pixels this near the image border are left out
 START_RADIUS = 8.0  # px round the apex: the starting background and step come from here
+SHADING_GAIN = 30.0  # noise variances the shaded model must take off the residual sum
+FLAT_UNKNOWNS = 7  # two angles, two offsets, blur, background, step
+SHADED_UNKNOWNS = 11  # ... and the background's and the step's slopes in x and y
 
 
 @dataclass(frozen=True)
 class CornerFit:
     """Fitted lines (normal angles rad, offsets px), apex (2,) px, residual rms (grey
-    levels), pixels used, blur (px), step (grey levels, negative for a dark wedge), and
-    whether the X-junction model was fitted."""
+    levels), pixels used, blur (px), step (grey levels at the apex, negative for a dark
+    wedge), whether the X-junction model was fitted, and whether the shaded model (planar
+    background and step) was kept."""
 
     angles: tuple[float, float]
     rhos: tuple[float, float]
@@ -47,6 +60,7 @@ class CornerFit:
     blur: float = 0.0
     step: float = 0.0
     cross: bool = False
+    shaded: bool = False
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
@@ -80,12 +94,19 @@ def _bvn_terms(h: np.ndarray, k: np.ndarray, rho: float
 
 def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
            ) -> tuple[np.ndarray, np.ndarray]:
-    """Model grey levels and the Jacobian (m, 7) for parameters p = (a1, r1, a2, r2, s, b, k).
+    """Model grey levels and the Jacobian (m, len(p)) for parameters p = (a1, r1, a2, r2, s,
+    b, k), or with the shading (..., bx, by, kx, ky): background ``b + bx x + by y`` and step
+    ``k + kx x + ky y`` at pixel (x, y).
 
     The bright wedge {u1 >= 0, u2 >= 0} blurred by a Gaussian of sigma s is the bivariate
     normal probability Phi2(u1 / s, u2 / s; n1 . n2); an X-junction adds the opposite wedge,
     Phi2(-u1 / s, -u2 / s; n1 . n2)."""
-    a1, r1, a2, r2, s, b, k = p
+    a1, r1, a2, r2, s, b, k = p[:FLAT_UNKNOWNS]
+    shaded = len(p) == SHADED_UNKNOWNS
+    if shaded:
+        bx, by, kx, ky = p[FLAT_UNKNOWNS:]
+        b = b + bx * px + by * py
+        k = k + kx * px + ky * py
     rho = float(np.clip(np.cos(a1 - a2), -0.95, 0.95))
     u1 = px * np.cos(a1) + py * np.sin(a1) - r1
     u2 = px * np.cos(a2) + py * np.sin(a2) - r2
@@ -97,13 +118,15 @@ def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
     drho_da1 = -np.sin(a1 - a2)
     du1_da = -px * np.sin(a1) + py * np.cos(a1)
     du2_da = -px * np.sin(a2) + py * np.cos(a2)
-    jac = np.stack([
+    columns = [
         k * (d1 * du1_da / s + dr * drho_da1), -k * d1 / s,
         k * (d2 * du2_da / s - dr * drho_da1), -k * d2 / s,
         -k * (d1 * z1 + d2 * z2) / s,
         np.ones_like(px), shape,
-    ], axis=1)
-    return b + k * shape, jac
+    ]
+    if shaded:
+        columns += [px, py, px * shape, py * shape]
+    return b + k * shape, np.stack(columns, axis=1)
 
 
 def _band(px: np.ndarray, py: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -138,7 +161,7 @@ def _gauss_newton(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
     for _ in range(STEPS):
         model, jac = _model(px, py, p, cross)
         a = jac.T @ jac
-        a += np.eye(7) * (1e-9 * np.trace(a) + 1e-12)
+        a += np.eye(len(p)) * (1e-9 * np.trace(a) + 1e-12)
         try:
             delta = np.linalg.solve(a, jac.T @ (vals - model))
         except np.linalg.LinAlgError:
@@ -150,6 +173,28 @@ def _gauss_newton(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
         if np.all(np.abs(delta[:4]) < 1e-7):
             break
     return p
+
+
+def _fit_shading(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
+                 cross: bool, noise: float) -> np.ndarray | None:
+    """The flat fit from ``p``'s first seven unknowns, or the shaded one started from it when
+    that lowers the residual sum of squares by more than ``SHADING_GAIN`` noise variances."""
+    flat = _gauss_newton(px, py, vals, p[:FLAT_UNKNOWNS], cross)
+    if flat is None or _apex(flat) is None:
+        return None
+    start = np.concatenate([flat, p[FLAT_UNKNOWNS:] if len(p) == SHADED_UNKNOWNS
+                            else np.zeros(SHADED_UNKNOWNS - FLAT_UNKNOWNS)])
+    shaded = _gauss_newton(px, py, vals, start, cross)
+    if shaded is None or _apex(shaded) is None:
+        return flat
+    gain = _sum_squares(px, py, vals, flat, cross) - _sum_squares(px, py, vals, shaded, cross)
+    return shaded if gain > SHADING_GAIN * max(noise, 0.5) ** 2 else flat
+
+
+def _sum_squares(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
+                 cross: bool) -> float:
+    model, _ = _model(px, py, p, cross)
+    return float(np.sum((vals - model) ** 2))
 
 
 def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float, float],
@@ -194,8 +239,8 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
         near = _band(px_all, py_all, p) & (along >= lo[which]) & (along <= hi[which])
         if near.sum() < MIN_PIXELS:
             return None
-        fitted = _gauss_newton(px_all[near], py_all[near], vals_all[near], p, cross)
-        if fitted is None or _apex(fitted) is None:
+        fitted = _fit_shading(px_all[near], py_all[near], vals_all[near], p, cross, noise)
+        if fitted is None:
             return None
         p = fitted
         model, _ = _model(px_all[near], py_all[near], p, cross)
@@ -210,8 +255,15 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
     rho1 = p[1] + np.cos(p[0]) * origin[0] + np.sin(p[0]) * origin[1]
     rho2 = p[3] + np.cos(p[2]) * origin[0] + np.sin(p[2]) * origin[1]
     return CornerFit((float(p[0]), float(p[2])), (float(rho1), float(rho2)),
-                     apex_local + origin, rms, int(near.sum()), float(p[4]), float(p[6]),
-                     cross)
+                     apex_local + origin, rms, int(near.sum()), float(p[4]),
+                     _step_at(p, apex_local), cross, len(p) == SHADED_UNKNOWNS)
+
+
+def _step_at(p: np.ndarray, point: np.ndarray) -> float:
+    """The fitted step (grey levels) at ``point`` (px about the start apex)."""
+    if len(p) == SHADED_UNKNOWNS:
+        return float(p[6] + p[9] * point[0] + p[10] * point[1])
+    return float(p[6])
 
 
 def _trim(res: np.ndarray, which: np.ndarray, along: np.ndarray, reach: float, k: float,

@@ -7,7 +7,9 @@ Renderers (``renderer`` argument):
   and the older benchmarks draw);
 * ``"second"``: :mod:`benchmarks.corpus.optics`, exact fine coverage, PSF before sampling,
   vignetting, PRNU, shot and read noise. At noise ``sigma`` the shot noise gives 60 % and
-  the read noise 40 % of the variance at grey 128.
+  the read noise 40 % of the variance at grey 128;
+* a :class:`benchmarks.corpus.surfaces.Surface`: the second renderer's coverage, optics and
+  sensor, with every region textured by a crop of a real photograph.
 
 Scene generators take a list of seeds; each seed gives one scene, so the evaluation seeds
 (:data:`benchmarks.corpus.EVAL_SEEDS`) and the development seeds never overlap.
@@ -25,10 +27,14 @@ import numpy as np
 from benchmarks.corpus import library as lib
 from benchmarks.corpus import optics
 from benchmarks.corpus.optics import Disc, Layer
+from benchmarks.corpus.surfaces import Surface
+from benchmarks.corpus.surfaces import render as render_surface
 from sim import raster
 
 Renderer = Literal["own", "second"]
 RENDERERS: tuple[Renderer, ...] = ("own", "second")
+#: what the scene generators draw with: a renderer, or a textured surface on the second's optics
+Drawer = Renderer | Surface
 
 
 @dataclass(frozen=True)
@@ -68,7 +74,7 @@ def second_optics(cond: Condition) -> optics.Optics:
 
 
 def render(
-    renderer: Renderer,
+    renderer: Drawer,
     shape: tuple[int, int],
     layers: Sequence[Layer],
     background: float,
@@ -81,6 +87,10 @@ def render(
     ``quantise=False`` (noise-free conditions only) returns the float64 image before rounding,
     to tell an estimator's bias from 8-bit quantisation.
     """
+    if isinstance(renderer, Surface):
+        sensor = second_optics(cond) if cond.noise > 0 or cond.ramp else None
+        return render_surface(renderer, shape, layers, background, cond.blur, sensor, rng,
+                              quantise)
     if not quantise:
         if cond.noise > 0:
             raise ValueError("quantise=False is for noise-free conditions")
@@ -108,7 +118,7 @@ def render(
 EDGE_LOW, EDGE_HIGH = 60.0, 180.0
 
 
-def straight_edges(renderer: Renderer, seeds: Sequence[int], cond: Condition,
+def straight_edges(renderer: Drawer, seeds: Sequence[int], cond: Condition,
                    size: int = 48) -> list[Scene]:
     """A straight step edge at a random angle and sub-pixel offset through the centre region.
 
@@ -130,7 +140,7 @@ def straight_edges(renderer: Renderer, seeds: Sequence[int], cond: Condition,
     return out
 
 
-def curved_edges(renderer: Renderer, seeds: Sequence[int], cond: Condition) -> list[Scene]:
+def curved_edges(renderer: Drawer, seeds: Sequence[int], cond: Condition) -> list[Scene]:
     """A bright disc of radius 12 ... 40 px at a sub-pixel centre. Truth: centre, radius."""
     out = []
     for seed in seeds:
@@ -146,7 +156,7 @@ def curved_edges(renderer: Renderer, seeds: Sequence[int], cond: Condition) -> l
 
 # -- L-corners and X-junctions ---------------------------------------------------------------
 
-def corners(renderer: Renderer, seeds: Sequence[int], cond: Condition, kind: str,
+def corners(renderer: Drawer, seeds: Sequence[int], cond: Condition, kind: str,
             size: int = 64) -> list[Scene]:
     """``kind`` "L" (one bright 90-degree quadrant) or "X" (two opposite bright quadrants, a
     checkerboard junction), apex at a random sub-pixel point, random angle. Truth: ``point``.
