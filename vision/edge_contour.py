@@ -31,6 +31,21 @@ still take in a neighbouring structure or a changed profile, and without the tes
 real-texture suite's camera pairs (development seeds, noise 1) differed by more than 0.05 px,
 up to 0.35 px. The corpus's synthetic edge figures, up to noise sigma 3, do not change.
 
+Shading. Light is never quite even: a gain that changes by a fraction ``a`` per px across the
+edge moves every blurred-step estimate (the single-point fit, the Zernike moments, the
+gradient's peak) by about 3-4 ``a`` px, 0.01 px at 0.3 % per px. Each stage's fit is therefore
+also tried with the background and the step planar over the band, ``b + bu u + bt t`` and
+``k + ku u + kt t`` (``u``, ``t`` across and along the edge at the stage's start, about the
+point), which holds a gain ramp in any direction exactly to first order: ten unknowns. The
+shaded fit is kept where it lowers the residual sum of squares by more than
+``SHADING_GAIN`` noise variances (four more unknowns lower it by about 4 on an evenly lit
+edge, 90 % of the corpus's edges by less than 10; a profile filtered after sampling, as the
+own renderer draws, on an axis-aligned edge by 30-100), so an evenly lit edge keeps the
+six-unknown fit. The band is still cut on the evenly lit fit's residuals, so that the shading
+cannot take in a neighbouring edge. A curved illumination (vignetting near its centre) is not
+held by it. On the corpus's straight edges under a gain ramp of 10 % across 48 px (0.2 % per
+px, noise-free) the error falls 0.015 -> 0.005 px.
+
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
 the measured mean is 1.1-1.25x of it (``python -m benchmarks.vision_corpus --only edges``).
@@ -57,6 +72,7 @@ EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad 
 MAX_SHIFT = 0.03  # px a stage may leave the single-point estimate by, beyond its noise ...
 SHIFT_SIGMAS = 4.0  # ... of this many of the single-point fit's standard deviations
 QUANTISATION = 12.0 ** -0.5  # grey levels rms: an 8-bit frame's noise floor
+SHADING_GAIN = 100.0  # noise variances the shaded fit must take off the residual sum of squares
 
 
 @functools.lru_cache(maxsize=4)
@@ -111,13 +127,85 @@ def _fit_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray
     return ell, phi, curv, s, b, k
 
 
+def _fit_shaded_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
+                      wgt: np.ndarray, state: tuple[np.ndarray, ...]
+                      ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """Gauss-Newton on (l, phi, c, s, b, k) and the shading (bu, bt, ku, kt) (n, 4) over the
+    frame's coordinates ``frame`` (2, n, m) (u across, t along), from no shading."""
+    ell, phi, curv, s, b, k = (a.copy() for a in state)
+    shade = np.zeros((len(ell), 4))
+    u0, t0 = frame
+    for _ in range(STEPS):
+        d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
+        sv, cv = s[:, None], curv[:, None]
+        z = (d - 0.5 * cv * sv * sv) / sv
+        f = _cdf(z)
+        back, step = _shaded(b, k, shade, frame)
+        kg = step * _phi(z) / sv
+        r = (vals - (back + step * f)) * wgt
+        jac = np.stack([kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
+                        np.ones_like(z), f, u0, t0, u0 * f, t0 * f], axis=2) * wgt[:, :, None]
+        a = np.matmul(jac.transpose(0, 2, 1), jac)
+        rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
+        # light damping: the band's coordinates run to 24 px, so a damping scaled by the
+        # trace as in _fit_block would hold back the background and step
+        a += np.eye(10)[None] * (1e-9 * np.trace(a, axis1=1, axis2=2)[:, None, None] + 1e-12)
+        delta = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]
+        ell += np.clip(delta[:, 0], -0.5, 0.5)
+        phi += np.clip(delta[:, 1], -0.1, 0.1)
+        curv += np.clip(delta[:, 2], -0.05, 0.05)
+        s = np.clip(s + np.clip(delta[:, 3], -0.3, 0.3), 0.25, 5.0)
+        b += delta[:, 4]
+        k += delta[:, 5]
+        shade += delta[:, 6:]
+    return (ell, phi, curv, s, b, k), shade
+
+
+def _shaded(b: np.ndarray, k: np.ndarray, shade: np.ndarray, frame: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Background and step (n, m) at the band's pixels: planar in the frame's u and t."""
+    u0, t0 = frame
+    back = b[:, None] + shade[:, 0:1] * u0 + shade[:, 1:2] * t0
+    step = k[:, None] + shade[:, 2:3] * u0 + shade[:, 3:4] * t0
+    return back, step
+
+
+def _frame(dx: np.ndarray, dy: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """(2, n, m): the pixels' coordinates across (u) and along (t) the normal ``phi`` (n,)."""
+    c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    return np.stack([dx * c + dy * sn, -dx * sn + dy * c])
+
+
+def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
+         wgt: np.ndarray, state: tuple[np.ndarray, ...], noise: float
+         ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """Per point the six-unknown fit, or the shaded fit started from it where that lowers the
+    residual sum of squares by more than ``SHADING_GAIN`` noise variances; and the shading
+    (n, 4), zero where the fit is flat."""
+    flat = _fit_block(vals, dx, dy, wgt, state)
+    shaded, shade = _fit_shaded_block(vals, dx, dy, frame, wgt, flat)
+    none = np.zeros_like(shade)
+    r_flat, _ = _residuals(vals, dx, dy, flat, frame, none)
+    r_shaded, _ = _residuals(vals, dx, dy, shaded, frame, shade)
+    gain = ((r_flat * r_flat - r_shaded * r_shaded) * wgt).sum(axis=1)
+    use = gain > SHADING_GAIN * max(noise, 0.5) ** 2
+    chosen = tuple(np.where(use, new, old) for new, old in zip(shaded, flat, strict=True))
+    return chosen, np.where(use[:, None], shade, none)
+
+
 def _residuals(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray,
-               state: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+               state: tuple[np.ndarray, ...], frame: np.ndarray | None = None,
+               shade: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (n, m) of the fitted step (with its shading over ``frame`` when given) and
+    the pixels' arc lengths."""
     ell, phi, curv, s, b, k = state
     d, arc, *_ = _arc_geometry(dx, dy, ell, phi, curv)
     sv = s[:, None]
     z = (d - 0.5 * curv[:, None] * sv * sv) / sv
-    return vals - (b[:, None] + k[:, None] * _cdf(z)), arc
+    if frame is None or shade is None:
+        return vals - (b[:, None] + k[:, None] * _cdf(z)), arc
+    back, step = _shaded(b, k, shade, frame)
+    return vals - (back + step * _cdf(z)), arc
 
 
 def _select(dx: np.ndarray, dy: np.ndarray, valid: np.ndarray, state: tuple[np.ndarray, ...],
@@ -208,10 +296,13 @@ def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: floa
         wgt = keep.astype(np.float64)
         fitted = _fit_block(vals_c, dx_c, dy_c, wgt, state)
         res, arc = _residuals(vals_c, dx_c, dy_c, fitted)
+        # the band is cut on the evenly lit fit: a shaded one would take in a little of a
+        # neighbouring edge, and not cut the band before it
         lo, hi = _trim(res, arc, wgt, half, fitted[5], noise)
+        frame = _frame(dx_c, dy_c, fitted[1])
         wgt = _select(dx_c, dy_c, keep, fitted, lo, hi).astype(np.float64)
-        fitted = _fit_block(vals_c, dx_c, dy_c, wgt, fitted)
-        res, _ = _residuals(vals_c, dx_c, dy_c, fitted)
+        fitted, shade = _fit(vals_c, dx_c, dy_c, frame, wgt, fitted, noise)
+        res, _ = _residuals(vals_c, dx_c, dy_c, fitted, frame, shade)
         count = wgt.sum(axis=1)
         rms = np.sqrt((res * res * wgt).sum(axis=1) / np.maximum(count, 1.0))
         ell, phi, curv, s, _b, k = fitted
