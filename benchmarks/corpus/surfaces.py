@@ -8,9 +8,10 @@ independent of the edge:
 
     grey (1 + contrast t),   t = (crop - mean) / std of the crop,
 
-so ``contrast`` is the texture's standard deviation relative to the region's grey level (1 %:
-1.8 grey levels on a region of 180). A :class:`Surface` is passed wherever the scene
-generators of :mod:`benchmarks.corpus.scenes` take a renderer.
+so ``contrast`` is the texture's standard deviation relative to the region's grey level on the
+4x grid (1 %: 1.8 grey levels on a region of 180); in the output frame, after the blur (0.8 px)
+and the area sampling, it is 0.6-0.9 % depending on the photo. A :class:`Surface` is passed
+wherever the scene generators of :mod:`benchmarks.corpus.scenes` take a renderer.
 
 Pipeline, on a grid ``UP`` = 4 x finer than the output:
 

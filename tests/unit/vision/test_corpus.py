@@ -8,6 +8,7 @@ import pytest
 from benchmarks.corpus import DEV_SEEDS, EVAL_SEEDS, optics
 from benchmarks.corpus import library as lib
 from benchmarks.corpus import scenes as cs
+from benchmarks.corpus import surfaces as surf
 from benchmarks.corpus import texture as tx
 from sim import raster
 
@@ -99,3 +100,47 @@ def test_native_texture_motion_has_exact_truth() -> None:
     assert np.abs(ref.astype(np.float64) - binned).max() <= 0.5 + 1e-9
     moved = tx.warp_native("camera", tx.Motion(0.0, 1.0, (2.0, -1.0), centre))
     assert np.array_equal(moved[5:-5, 7:-5], ref[6:-4, 5:-7])
+
+
+def test_an_untextured_surface_is_the_second_renderer() -> None:
+    poly = lib.place_shape(lib.rect(30.0, 20.0), 32.3, 31.8, 17.0)
+    cond = cs.Condition(0.8, 0.0)
+    flat = cs.render(surf.Surface("camera", 0.0), (64, 64), [(poly, 180.0)], 60.0, cond,
+                     np.random.default_rng(1), quantise=False)
+    second = cs.render("second", (64, 64), [(poly, 180.0)], 60.0, cond,
+                       np.random.default_rng(1), quantise=False)
+    assert np.abs(flat - second).max() < 0.02  # grey levels: 4x grid of 8x8 cells vs 8x
+
+
+@pytest.mark.parametrize("photo", tx.PHOTOS)
+def test_surface_texture_scales_with_contrast_and_differs_per_region(photo: str) -> None:
+    crop = surf.texture_crop(photo, (256, 256), np.random.default_rng(2))
+    assert crop.shape == (256, 256)
+    assert abs(crop.mean()) < 1e-9 and crop.std() == pytest.approx(1.0)
+    spread = []
+    for contrast in (0.01, 0.02):
+        img = cs.render(surf.Surface(photo, contrast), (64, 64), [], 180.0,
+                        cs.Condition(0.8, 0.0), np.random.default_rng(1), quantise=False)
+        spread.append(float(img[8:-8, 8:-8].std()) / 180.0)
+    # 1 % on the 4x grid is 0.6-0.9 % in the output (the blur and the area sampling)
+    assert 0.005 < spread[0] < 0.01 and spread[1] == pytest.approx(2 * spread[0], rel=1e-6)
+    # a region draws its own crop: a layer of the background's grey changes the texture
+    # inside it and nothing outside it
+    half = np.array([[32.0, -10.0], [80.0, -10.0], [80.0, 80.0], [32.0, 80.0]])
+    args = (cs.Condition(0.0, 0.0),)
+    plain = cs.render(surf.Surface(photo, 0.05), (64, 64), [], 100.0, *args,
+                      np.random.default_rng(4), quantise=False)
+    layered = cs.render(surf.Surface(photo, 0.05), (64, 64), [(half, 100.0)], 100.0, *args,
+                        np.random.default_rng(4), quantise=False)
+    assert np.array_equal(plain[:, :32], layered[:, :32])
+    assert np.abs(plain[:, 33:] - layered[:, 33:]).mean() > 1.0
+
+
+def test_bad_surfaces_are_refused() -> None:
+    with pytest.raises(ValueError, match="unknown photo"):
+        surf.Surface("lena", 0.01)
+    with pytest.raises(ValueError, match="contrast"):
+        surf.Surface("camera", 0.9)
+    with pytest.raises(ValueError, match="noise-free"):
+        cs.render(surf.Surface("camera", 0.01), (16, 16), [], 100.0, cs.Condition(0.8, 1.0),
+                  np.random.default_rng(0), quantise=False)

@@ -1,0 +1,57 @@
+"""Corners and edges under uneven light and on textured surfaces: the shaded fits.
+
+The scenes are the corpus's (development seeds) with a gain ramp (``Condition.ramp``: the own
+renderer's gain changes by that fraction across the frame; the second renderer's vignetting),
+or drawn on surfaces textured by real photographs (:mod:`benchmarks.corpus.surfaces`). Each
+limit fails with the shading switched off (the figures quoted "flat fit").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks import vision_corpus as vc
+from benchmarks.corpus import DEV_SEEDS
+from benchmarks.corpus import scenes as cs
+from benchmarks.corpus import surfaces as surf
+from vision.intersections import fit_intersections
+
+SEEDS = DEV_SEEDS[:8]
+
+
+@pytest.mark.parametrize(("renderer", "kind", "limit"),
+                         [("own", "X", 0.012), ("second", "L", 0.025)])
+def test_corners_under_a_gain_ramp(renderer: cs.Renderer, kind: str, limit: float) -> None:
+    # ramp 0.3, noise 1: own X-junctions 0.0063 px mean (flat fit 0.078), second renderer's
+    # L-corners under 30 % vignetting 0.015 (flat fit 0.155)
+    e = vc.corner_errors(renderer, SEEDS, cs.Condition(0.8, 1.0, 0.3), kind)
+    assert np.mean(e) <= limit, e
+
+
+@pytest.mark.parametrize(("kind", "limit"), [("straight", 0.007), ("curved", 0.005)])
+def test_edges_under_a_gain_ramp(kind: str, limit: float) -> None:
+    # own renderer, the gain 10 % higher on one side of the 48-104 px frame (0.1-0.2 % per
+    # px), noise-free: straight 0.0035 px mean (flat fit 0.015), curved 0.0027 (0.0084)
+    e = vc.edge_errors("own", SEEDS, cs.Condition(0.8, 0.0, 0.1), kind)
+    assert np.mean(e) <= limit, np.mean(e)
+
+
+@pytest.mark.parametrize("photo", ["camera", "coins"])
+def test_junctions_on_a_photo_textured_surface(photo: str) -> None:
+    # every region textured at 1 % by its own crop of the photo, noise 1: camera 0.0058 px
+    # mean, coins 0.0074 (flat fit 0.018, 0.011)
+    e = vc.corner_errors(surf.Surface(photo, 0.01), SEEDS, cs.Condition(0.8, 1.0), "X")
+    assert np.mean(e) <= 0.0095, e
+
+
+@pytest.mark.parametrize("renderer", cs.RENDERERS)
+def test_an_evenly_lit_corner_keeps_the_flat_fit(renderer: cs.Renderer) -> None:
+    for ramp, shaded in ((0.0, False), (0.3, True)):
+        for kind in ("L", "X"):
+            for sc in cs.corners(renderer, SEEDS[:4], cs.Condition(0.8, 1.0, ramp), kind):
+                found = fit_intersections(sc.image, np.rint(sc.truth["point"])[None, :])[0]
+                assert found is not None and found[1] is not None
+                # the second renderer's vignetting is near its flat centre at an X's apex
+                if not shaded or renderer == "own" or kind == "L":
+                    assert found[1].shaded is shaded, (renderer, kind, ramp)
