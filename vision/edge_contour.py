@@ -36,15 +36,19 @@ edge moves every blurred-step estimate (the single-point fit, the Zernike moment
 gradient's peak) by about 3-4 ``a`` px, 0.01 px at 0.3 % per px. Each stage's fit is therefore
 also tried with the background and the step planar over the band, ``b + bu u + bt t`` and
 ``k + ku u + kt t`` (``u``, ``t`` across and along the edge at the stage's start, about the
-point), which holds a gain ramp in any direction exactly to first order: ten unknowns. The
-shaded fit is kept where it lowers the residual sum of squares by more than
-``SHADING_GAIN`` noise variances (four more unknowns lower it by about 4 on an evenly lit
-edge, 90 % of the corpus's edges by less than 10; a profile filtered after sampling, as the
-own renderer draws, on an axis-aligned edge by 30-100), so an evenly lit edge keeps the
-six-unknown fit. The band is still cut on the evenly lit fit's residuals, so that the shading
-cannot take in a neighbouring edge. A curved illumination (vignetting near its centre) is not
-held by it. On the corpus's straight edges under a gain ramp of 10 % across 48 px (0.2 % per
-px, noise-free) the error falls 0.015 -> 0.005 px.
+point), which holds a gain ramp in any direction exactly to first order: ten unknowns.
+
+The shaded fit is kept where it lowers the residual sum of squares by more than
+``SHADING_GAIN`` noise variances and then fits to within ``MAX_RESIDUAL`` noise sigmas rms.
+Four more unknowns lower the sum by about 4 on an evenly lit edge (90 % of the corpus's edges
+by less than 10; a profile filtered after sampling, as the own renderer draws, on an
+axis-aligned edge by 30-100), so an evenly lit edge keeps the six-unknown fit. The residual
+test keeps it where shading does not explain the residual, as on many photographed edges
+(with the shaded fit there, camera's noise-free pairs went 0.0040 -> 0.0042 px). The band is
+still cut on the evenly lit fit's residuals, so that the shading cannot take in a neighbouring
+edge. A curved illumination (vignetting near its centre) is not held by it. On the corpus's
+straight edges with the gain 10 % higher on one side of the frame (0.2 % per px, noise-free)
+the mean error falls 0.015 -> 0.0035 px (``tests/unit/vision/test_uneven_light.py``).
 
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
@@ -180,15 +184,18 @@ def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
          wgt: np.ndarray, state: tuple[np.ndarray, ...], noise: float
          ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """Per point the six-unknown fit, or the shaded fit started from it where that lowers the
-    residual sum of squares by more than ``SHADING_GAIN`` noise variances; and the shading
-    (n, 4), zero where the fit is flat."""
+    residual sum of squares by more than ``SHADING_GAIN`` noise variances and leaves no more
+    than ``MAX_RESIDUAL`` noise sigmas rms; and the shading (n, 4), zero where the fit is
+    flat."""
     flat = _fit_block(vals, dx, dy, wgt, state)
     shaded, shade = _fit_shaded_block(vals, dx, dy, frame, wgt, flat)
     none = np.zeros_like(shade)
     r_flat, _ = _residuals(vals, dx, dy, flat, frame, none)
     r_shaded, _ = _residuals(vals, dx, dy, shaded, frame, shade)
     gain = ((r_flat * r_flat - r_shaded * r_shaded) * wgt).sum(axis=1)
-    use = gain > SHADING_GAIN * max(noise, 0.5) ** 2
+    floor = max(noise, 0.5)
+    rms = np.sqrt((r_shaded * r_shaded * wgt).sum(axis=1) / np.maximum(wgt.sum(axis=1), 1.0))
+    use = (gain > SHADING_GAIN * floor ** 2) & (rms <= MAX_RESIDUAL * floor)
     chosen = tuple(np.where(use, new, old) for new, old in zip(shaded, flat, strict=True))
     return chosen, np.where(use[:, None], shade, none)
 
