@@ -34,21 +34,21 @@ up to 0.35 px. The corpus's synthetic edge figures, up to noise sigma 3, do not 
 Shading. Light is never quite even: a gain that changes by a fraction ``a`` per px across the
 edge moves every blurred-step estimate (the single-point fit, the Zernike moments, the
 gradient's peak) by about 3-4 ``a`` px, 0.01 px at 0.3 % per px. Each stage's fit is therefore
-also tried with the background and the step planar over the band, ``b + bu u + bt t`` and
-``k + ku u + kt t`` (``u``, ``t`` across and along the edge at the stage's start, about the
-point), which holds a gain ramp in any direction exactly to first order: ten unknowns.
+also tried under a light whose gain is planar over the band, ``(1 + gu u + gt t) (b + k Phi)``
+(``u``, ``t`` across and along the edge at the stage's start, about the point), which holds a
+gain ramp in any direction exactly to first order: eight unknowns.
 
 The shaded fit is kept where it lowers the residual sum of squares by more than
 ``SHADING_GAIN`` noise variances and then fits to within ``MAX_RESIDUAL`` noise sigmas rms.
-Four more unknowns lower the sum by about 4 on an evenly lit edge (90 % of the corpus's edges
-by less than 10; a profile filtered after sampling, as the own renderer draws, on an
-axis-aligned edge by 30-100), so an evenly lit edge keeps the six-unknown fit. The residual
-test keeps it where shading does not explain the residual, as on many photographed edges
-(with the shaded fit there, camera's noise-free pairs went 0.0040 -> 0.0042 px). The band is
-still cut on the evenly lit fit's residuals, so that the shading cannot take in a neighbouring
-edge. A curved illumination (vignetting near its centre) is not held by it. On the corpus's
-straight edges with the gain 10 % higher on one side of the frame (0.2 % per px, noise-free)
-the mean error falls 0.015 -> 0.0035 px (``tests/unit/vision/test_uneven_light.py``).
+Two more unknowns lower the sum by about 2 on an evenly lit edge, so an evenly lit edge keeps
+the six-unknown fit; a profile filtered after sampling, as the own renderer draws, is not
+taken for shading either. The band is still cut on the evenly lit fit's residuals, so that
+the shading cannot take in a neighbouring edge. A curved illumination (vignetting near its
+centre) is not held by it. On the corpus's straight edges with the gain 10 % higher on one
+side of the frame (0.2 % per px, noise-free) the mean error falls 0.015 -> 0.003 px
+(``tests/unit/vision/test_uneven_light.py``). A background and a step planar each (ten
+unknowns) did less (0.0035 px) and took a profile filtered after sampling for shading: the
+own renderer's worst bias over phase and blur went 0.024 -> 0.039 px.
 
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
@@ -134,26 +134,25 @@ def _fit_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray
 def _fit_shaded_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
                       wgt: np.ndarray, state: tuple[np.ndarray, ...]
                       ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-    """Gauss-Newton on (l, phi, c, s, b, k) and the shading (bu, bt, ku, kt) (n, 4) over the
-    frame's coordinates ``frame`` (2, n, m) (u across, t along), from no shading."""
+    """Gauss-Newton on (l, phi, c, s, b, k) and the light's gain slopes (gu, gt) (n, 2) over
+    the frame's coordinates ``frame`` (2, n, m) (u across, t along), from an even light."""
     ell, phi, curv, s, b, k = (a.copy() for a in state)
-    shade = np.zeros((len(ell), 4))
+    shade = np.zeros((len(ell), 2))
     u0, t0 = frame
     for _ in range(STEPS):
         d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
         sv, cv = s[:, None], curv[:, None]
         z = (d - 0.5 * cv * sv * sv) / sv
         f = _cdf(z)
-        back, step = _shaded(b, k, shade, frame)
-        kg = step * _phi(z) / sv
-        r = (vals - (back + step * f)) * wgt
+        gain = _gain(shade, frame)
+        plain = b[:, None] + k[:, None] * f
+        kg = gain * k[:, None] * _phi(z) / sv
+        r = (vals - gain * plain) * wgt
         jac = np.stack([kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
-                        np.ones_like(z), f, u0, t0, u0 * f, t0 * f], axis=2) * wgt[:, :, None]
+                        gain, gain * f, u0 * plain, t0 * plain], axis=2) * wgt[:, :, None]
         a = np.matmul(jac.transpose(0, 2, 1), jac)
         rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
-        # light damping: the band's coordinates run to 24 px, so a damping scaled by the
-        # trace as in _fit_block would hold back the background and step
-        a += np.eye(10)[None] * (1e-9 * np.trace(a, axis1=1, axis2=2)[:, None, None] + 1e-12)
+        a += np.eye(8)[None] * (1e-9 * np.trace(a, axis1=1, axis2=2)[:, None, None] + 1e-12)
         delta = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]
         ell += np.clip(delta[:, 0], -0.5, 0.5)
         phi += np.clip(delta[:, 1], -0.1, 0.1)
@@ -165,13 +164,10 @@ def _fit_shaded_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: n
     return (ell, phi, curv, s, b, k), shade
 
 
-def _shaded(b: np.ndarray, k: np.ndarray, shade: np.ndarray, frame: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Background and step (n, m) at the band's pixels: planar in the frame's u and t."""
+def _gain(shade: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """The light's relative gain (n, m) at the band's pixels: ``1 + gu u + gt t``."""
     u0, t0 = frame
-    back = b[:, None] + shade[:, 0:1] * u0 + shade[:, 1:2] * t0
-    step = k[:, None] + shade[:, 2:3] * u0 + shade[:, 3:4] * t0
-    return back, step
+    return 1.0 + shade[:, 0:1] * u0 + shade[:, 1:2] * t0
 
 
 def _frame(dx: np.ndarray, dy: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -185,17 +181,17 @@ def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
          ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """Per point the six-unknown fit, or the shaded fit started from it where that lowers the
     residual sum of squares by more than ``SHADING_GAIN`` noise variances and leaves no more
-    than ``MAX_RESIDUAL`` noise sigmas rms; and the shading (n, 4), zero where the fit is
+    than ``MAX_RESIDUAL`` noise sigmas rms; and the gain slopes (n, 2), zero where the fit is
     flat."""
     flat = _fit_block(vals, dx, dy, wgt, state)
     shaded, shade = _fit_shaded_block(vals, dx, dy, frame, wgt, flat)
     none = np.zeros_like(shade)
     r_flat, _ = _residuals(vals, dx, dy, flat, frame, none)
     r_shaded, _ = _residuals(vals, dx, dy, shaded, frame, shade)
-    gain = ((r_flat * r_flat - r_shaded * r_shaded) * wgt).sum(axis=1)
+    drop = ((r_flat * r_flat - r_shaded * r_shaded) * wgt).sum(axis=1)
     floor = max(noise, 0.5)
     rms = np.sqrt((r_shaded * r_shaded * wgt).sum(axis=1) / np.maximum(wgt.sum(axis=1), 1.0))
-    use = (gain > SHADING_GAIN * floor ** 2) & (rms <= MAX_RESIDUAL * floor)
+    use = (drop > SHADING_GAIN * floor ** 2) & (rms <= MAX_RESIDUAL * floor)
     chosen = tuple(np.where(use, new, old) for new, old in zip(shaded, flat, strict=True))
     return chosen, np.where(use[:, None], shade, none)
 
@@ -203,16 +199,15 @@ def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
 def _residuals(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray,
                state: tuple[np.ndarray, ...], frame: np.ndarray | None = None,
                shade: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals (n, m) of the fitted step (with its shading over ``frame`` when given) and
-    the pixels' arc lengths."""
+    """Residuals (n, m) of the fitted step (under the gain slopes ``shade`` over ``frame``
+    when given) and the pixels' arc lengths."""
     ell, phi, curv, s, b, k = state
     d, arc, *_ = _arc_geometry(dx, dy, ell, phi, curv)
     sv = s[:, None]
     z = (d - 0.5 * curv[:, None] * sv * sv) / sv
     if frame is None or shade is None:
         return vals - (b[:, None] + k[:, None] * _cdf(z)), arc
-    back, step = _shaded(b, k, shade, frame)
-    return vals - (back + step * _cdf(z)), arc
+    return vals - _gain(shade, frame) * (b[:, None] + k[:, None] * _cdf(z)), arc
 
 
 def _select(dx: np.ndarray, dy: np.ndarray, valid: np.ndarray, state: tuple[np.ndarray, ...],

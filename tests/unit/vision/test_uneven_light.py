@@ -32,7 +32,7 @@ def test_corners_under_a_gain_ramp(renderer: cs.Renderer, kind: str, limit: floa
 @pytest.mark.parametrize(("kind", "limit"), [("straight", 0.007), ("curved", 0.005)])
 def test_edges_under_a_gain_ramp(kind: str, limit: float) -> None:
     # own renderer, the gain 10 % higher on one side of the 48-104 px frame (0.1-0.2 % per
-    # px), noise-free: straight 0.0035 px mean (flat fit 0.015), curved 0.0027 (0.0084)
+    # px), noise-free: straight 0.0029 px mean (flat fit 0.015), curved 0.0025 (0.0084)
     e = vc.edge_errors("own", SEEDS, cs.Condition(0.8, 0.0, 0.1), kind)
     assert np.mean(e) <= limit, np.mean(e)
 
