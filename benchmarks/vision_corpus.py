@@ -8,7 +8,8 @@ X-junctions), ``components`` (the component library and component-free frames), 
 damaged, missing (30-45 % of the die broken off; its score against the visible fraction),
 textured, and an 8-die wafer grid, with the project's own near-clean scene as the same-run
 baseline), ``texture`` (real photographs under known motions), ``surfaces`` (edges and
-corners drawn on surfaces textured by real photographs, exact truth). Every figure is on the
+corners drawn on surfaces textured by real photographs, exact truth), ``shading`` (edges and
+corners under uneven light). Every figure is on the
 evaluation seeds (:data:`benchmarks.corpus.EVAL_SEEDS`). Prints the issue's target table and
 writes ``corpus.json`` into ``--out`` (default ``bench-out/vision``).
 """
@@ -865,6 +866,29 @@ def eval_surfaces(seeds: Sequence[int]) -> Result:
     return {"rows": rows}
 
 
+# -- uneven light ------------------------------------------------------------------------------
+
+SHADING_RAMPS = (0.1, 0.3)  # the own renderer's gain change across the frame; the second's
+#                             vignetting
+
+
+def eval_shading(seeds: Sequence[int]) -> Result:
+    """Edges and corners under uneven light (``Condition.ramp``), both renderers, blur 0.8,
+    noise 0 and 1."""
+    rows = []
+    for renderer in cs.RENDERERS:
+        for ramp in SHADING_RAMPS:
+            for noise in (0.0, 1.0):
+                cond = cs.Condition(blur=0.8, noise=noise, ramp=ramp)
+                for kind in ("straight", "curved", "L", "X"):
+                    e = (edge_errors(renderer, seeds, cond, kind)
+                         if kind in ("straight", "curved")
+                         else corner_errors(renderer, seeds, cond, kind))
+                    rows.append({"renderer": renderer, "ramp": ramp, "noise": noise,
+                                 "kind": kind, "n": len(e), "mean": _mean(e), "max": _max(e)})
+    return {"rows": rows}
+
+
 # -- report ----------------------------------------------------------------------------------
 
 def _print_section(name: str, result: Result) -> None:
@@ -1031,10 +1055,20 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
                 out.append((f"real-texture surfaces, drawn edges / L-corners / X-junctions, "
                             f"{what}, noise {noise:g}: mean over the photos", "", "", cell,
                             "<= 0.005 px edges, <= 0.01 px corners"))
+    if "shading" in results:
+        for ramp in SHADING_RAMPS:
+            for noise in (0.0, 1.0):
+                cells = ["; ".join(f"{r['kind']} {r['mean']:.4f}" for r in
+                                   by("shading", renderer=rnd, ramp=ramp, noise=noise))
+                         for rnd in cs.RENDERERS]
+                out.append((f"uneven light: gain ramp (own) / vignetting (second) {ramp:g}, "
+                            f"noise {noise:g}: straight, curved edges, L, X mean", *cells, "",
+                            "<= 0.005 px edges, <= 0.01 px corners"))
     return out
 
 
-SECTIONS = ("edges", "bias", "corners", "components", "marks", "light", "texture", "surfaces")
+SECTIONS = ("edges", "bias", "corners", "components", "marks", "light", "texture", "surfaces",
+            "shading")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1049,9 +1083,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     n = {"edges": 6, "bias": 0, "corners": 12, "components": 2, "marks": 3, "light": 6,
-         "texture": 4, "surfaces": 3} if args.quick else {
+         "texture": 4, "surfaces": 3, "shading": 4} if args.quick else {
              "edges": 20, "bias": 0, "corners": 40, "components": 5, "marks": 8, "light": 15,
-             "texture": 8, "surfaces": 8}
+             "texture": 8, "surfaces": 8, "shading": 12}
     results: dict[str, Result] = {}
     t_start = time.perf_counter()
     for section in args.only:
@@ -1073,6 +1107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             results[section] = eval_texture(seeds)
         elif section == "surfaces":
             results[section] = eval_surfaces(seeds)
+        elif section == "shading":
+            results[section] = eval_shading(seeds)
         print(f"  {section}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         _print_section(section, results[section])
     which = "development" if args.dev else "evaluation"
