@@ -108,27 +108,7 @@ def _arc_geometry(dx: np.ndarray, dy: np.ndarray, ell: np.ndarray, phi: np.ndarr
 def _fit_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray,
                state: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     """Gauss-Newton on (l, phi, c, s, b, k) over the weighted pixels (fixed support)."""
-    ell, phi, curv, s, b, k = (a.copy() for a in state)
-    for _ in range(STEPS):
-        d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
-        sv, cv = s[:, None], curv[:, None]
-        z = (d - 0.5 * cv * sv * sv) / sv
-        f = _cdf(z)
-        kg = k[:, None] * _phi(z) / sv
-        r = (vals - (b[:, None] + k[:, None] * f)) * wgt
-        jac = np.stack([kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
-                        np.ones_like(z), f], axis=2) * wgt[:, :, None]
-        a = np.matmul(jac.transpose(0, 2, 1), jac)
-        rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
-        a += np.eye(6)[None] * (1e-6 * np.trace(a, axis1=1, axis2=2)[:, None, None] + 1e-12)
-        delta = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]
-        ell += np.clip(delta[:, 0], -0.5, 0.5)
-        phi += np.clip(delta[:, 1], -0.1, 0.1)
-        curv += np.clip(delta[:, 2], -0.05, 0.05)
-        s = np.clip(s + np.clip(delta[:, 3], -0.3, 0.3), 0.25, 5.0)
-        b += delta[:, 4]
-        k += delta[:, 5]
-    return ell, phi, curv, s, b, k
+    return _gauss_newton(vals, dx, dy, wgt, state, None)[0]
 
 
 def _fit_shaded_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
@@ -136,23 +116,36 @@ def _fit_shaded_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: n
                       ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """Gauss-Newton on (l, phi, c, s, b, k) and the light's gain slopes (gu, gt) (n, 2) over
     the frame's coordinates ``frame`` (2, n, m) (u across, t along), from an even light."""
+    return _gauss_newton(vals, dx, dy, wgt, state, frame)
+
+
+def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray,
+                  state: tuple[np.ndarray, ...], frame: np.ndarray | None
+                  ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """STEPS Gauss-Newton steps on the six unknowns, and on the gain slopes with ``frame``."""
     ell, phi, curv, s, b, k = (a.copy() for a in state)
     shade = np.zeros((len(ell), 2))
-    u0, t0 = frame
+    # the flat fit is damped by its trace; the shaded one lightly, since its coordinates run
+    # to 24 px and a damping that large would hold back the background and step
+    damping = 1e-6 if frame is None else 1e-9
     for _ in range(STEPS):
         d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
         sv, cv = s[:, None], curv[:, None]
         z = (d - 0.5 * cv * sv * sv) / sv
         f = _cdf(z)
-        gain = _gain(shade, frame)
         plain = b[:, None] + k[:, None] * f
+        gain = np.ones_like(z) if frame is None else _gain(shade, frame)
         kg = gain * k[:, None] * _phi(z) / sv
+        columns = [kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
+                   gain, gain * f]
+        if frame is not None:
+            columns += [frame[0] * plain, frame[1] * plain]
+        jac = np.stack(columns, axis=2) * wgt[:, :, None]
         r = (vals - gain * plain) * wgt
-        jac = np.stack([kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
-                        gain, gain * f, u0 * plain, t0 * plain], axis=2) * wgt[:, :, None]
         a = np.matmul(jac.transpose(0, 2, 1), jac)
         rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
-        a += np.eye(8)[None] * (1e-9 * np.trace(a, axis1=1, axis2=2)[:, None, None] + 1e-12)
+        a += np.eye(len(columns))[None] * (damping * np.trace(a, axis1=1, axis2=2)[:, None, None]
+                                           + 1e-12)
         delta = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]
         ell += np.clip(delta[:, 0], -0.5, 0.5)
         phi += np.clip(delta[:, 1], -0.1, 0.1)
@@ -160,7 +153,8 @@ def _fit_shaded_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: n
         s = np.clip(s + np.clip(delta[:, 3], -0.3, 0.3), 0.25, 5.0)
         b += delta[:, 4]
         k += delta[:, 5]
-        shade += delta[:, 6:]
+        if frame is not None:
+            shade += delta[:, 6:]
     return (ell, phi, curv, s, b, k), shade
 
 
