@@ -22,7 +22,11 @@ unknowns. The shaded model is kept when it lowers the residual sum of squares by
 ``SHADING_GAIN`` noise variances (four more unknowns lower it by about 4 on a flat scene, by
 more than 18.5 one time in a thousand), so a flat corner keeps the seven-unknown fit and
 its noise error. On the corpus's surfaces textured with real photographs at 1 % contrast
-(``python -m benchmarks.vision_corpus --only surfaces``) it halves the X-junctions' error.
+(``python -m benchmarks.vision_corpus --only surfaces``) it halves the X-junctions' error
+(0.012 -> 0.0064 px at noise 1); under a gain 10 % higher on one side of the frame
+(``--only shading``) L-corners go 0.034 -> 0.0095 and X-junctions 0.070 -> 0.0032. On the own
+renderer's noise-free L-corners, whose profile is filtered after sampling, it is kept on 4
+of 40 and costs 0.0006 px mean. The arms are cut on the fit kept in the first round.
 """
 
 from __future__ import annotations
