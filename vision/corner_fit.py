@@ -15,18 +15,18 @@ stops, bends, or meets another structure) its band is cut at the first 1 px bin 
 whose pixels do not fit (mean squared residual above (3 noise)^2 + (5 % of the step)^2), and
 the fit is repeated on what is left.
 
-Shading. A real surface is not flat: illumination falls off, and a die or tape carries
-texture. Each fit is therefore also tried with the background and the step planar in the
-image, ``b + bx x + by y`` and ``k + kx x + ky y`` (x, y about the start apex), eleven
-unknowns. The shaded model is kept when it lowers the residual sum of squares by more than
-``SHADING_GAIN`` noise variances (four more unknowns lower it by about 4 on a flat scene, by
-more than 18.5 one time in a thousand), so a flat corner keeps the seven-unknown fit and
-its noise error. On the corpus's surfaces textured with real photographs at 1 % contrast
-(``python -m benchmarks.vision_corpus --only surfaces``) it halves the X-junctions' error
-(0.012 -> 0.0064 px at noise 1); under a gain 10 % higher on one side of the frame
-(``--only shading``) L-corners go 0.034 -> 0.0095 and X-junctions 0.070 -> 0.0032. On the own
-renderer's noise-free L-corners, whose profile is filtered after sampling, it is kept on 4
-of 40 and costs 0.0006 px mean. The arms are cut on the fit kept in the first round.
+Shading. Light is never quite even. Each fit is therefore also tried under a light whose gain
+is planar in the image, ``(1 + gx x + gy y) (b + k Phi2 ...)`` (x, y about the start apex),
+nine unknowns. The shaded model is kept when it lowers the residual sum of squares by more
+than ``SHADING_GAIN`` noise variances (two more unknowns lower it by about 2 on an evenly lit
+scene, by more than 13.8 one time in a thousand), so an evenly lit corner keeps the
+seven-unknown fit and its noise error. Under a gain 10 % higher on one side of the frame
+(``python -m benchmarks.vision_corpus --only shading``) L-corners and X-junctions come back to
+about their evenly lit error, and on surfaces textured with real photographs at 1 %
+(``--only surfaces``) X-junctions' error halves. A background and a step planar each (eleven
+unknowns) did as well on ramps and better on textured L-corners, but took a neighbouring
+edge 5 px away for shading (0.0055 -> 0.012 px) and the own renderer's profile, filtered after
+sampling, too. The arms are cut on the fit kept in the first round.
 """
 
 from __future__ import annotations
@@ -46,15 +46,15 @@ GAP = 3  # px: pixels this near the image border are left out
 START_RADIUS = 8.0  # px round the apex: the starting background and step come from here
 SHADING_GAIN = 30.0  # noise variances the shaded model must take off the residual sum
 FLAT_UNKNOWNS = 7  # two angles, two offsets, blur, background, step
-SHADED_UNKNOWNS = 11  # ... and the background's and the step's slopes in x and y
+SHADED_UNKNOWNS = 9  # ... and the light's gain slopes in x and y
 
 
 @dataclass(frozen=True)
 class CornerFit:
     """Fitted lines (normal angles rad, offsets px), apex (2,) px, residual rms (grey
     levels), pixels used, blur (px), step (grey levels at the apex, negative for a dark
-    wedge), whether the X-junction model was fitted, and whether the shaded model (planar
-    background and step) was kept."""
+    wedge), whether the X-junction model was fitted, and whether the shaded model (the
+    light's gain planar in the image) was kept."""
 
     angles: tuple[float, float]
     rhos: tuple[float, float]
@@ -99,18 +99,15 @@ def _bvn_terms(h: np.ndarray, k: np.ndarray, rho: float
 def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
            ) -> tuple[np.ndarray, np.ndarray]:
     """Model grey levels and the Jacobian (m, len(p)) for parameters p = (a1, r1, a2, r2, s,
-    b, k), or with the shading (..., bx, by, kx, ky): background ``b + bx x + by y`` and step
-    ``k + kx x + ky y`` at pixel (x, y).
+    b, k), or with the shading (..., gx, gy): the light's gain ``1 + gx x + gy y`` at pixel
+    (x, y) times the evenly lit model.
 
     The bright wedge {u1 >= 0, u2 >= 0} blurred by a Gaussian of sigma s is the bivariate
     normal probability Phi2(u1 / s, u2 / s; n1 . n2); an X-junction adds the opposite wedge,
     Phi2(-u1 / s, -u2 / s; n1 . n2)."""
     a1, r1, a2, r2, s, b, k = p[:FLAT_UNKNOWNS]
     shaded = len(p) == SHADED_UNKNOWNS
-    if shaded:
-        bx, by, kx, ky = p[FLAT_UNKNOWNS:]
-        b = b + bx * px + by * py
-        k = k + kx * px + ky * py
+    gain = 1.0 + p[7] * px + p[8] * py if shaded else 1.0
     rho = float(np.clip(np.cos(a1 - a2), -0.95, 0.95))
     u1 = px * np.cos(a1) + py * np.sin(a1) - r1
     u2 = px * np.cos(a2) + py * np.sin(a2) - r2
@@ -122,15 +119,17 @@ def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
     drho_da1 = -np.sin(a1 - a2)
     du1_da = -px * np.sin(a1) + py * np.cos(a1)
     du2_da = -px * np.sin(a2) + py * np.cos(a2)
+    kg = gain * k
     columns = [
-        k * (d1 * du1_da / s + dr * drho_da1), -k * d1 / s,
-        k * (d2 * du2_da / s - dr * drho_da1), -k * d2 / s,
-        -k * (d1 * z1 + d2 * z2) / s,
-        np.ones_like(px), shape,
+        kg * (d1 * du1_da / s + dr * drho_da1), -kg * d1 / s,
+        kg * (d2 * du2_da / s - dr * drho_da1), -kg * d2 / s,
+        -kg * (d1 * z1 + d2 * z2) / s,
+        gain * np.ones_like(px), gain * shape,
     ]
+    plain = b + k * shape
     if shaded:
-        columns += [px, py, px * shape, py * shape]
-    return b + k * shape, np.stack(columns, axis=1)
+        columns += [px * plain, py * plain]
+    return gain * plain, np.stack(columns, axis=1)
 
 
 def _band(px: np.ndarray, py: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -266,7 +265,7 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
 def _step_at(p: np.ndarray, point: np.ndarray) -> float:
     """The fitted step (grey levels) at ``point`` (px about the start apex)."""
     if len(p) == SHADED_UNKNOWNS:
-        return float(p[6] + p[9] * point[0] + p[10] * point[1])
+        return float(p[6] * (1.0 + p[7] * point[0] + p[8] * point[1]))
     return float(p[6])
 
 

@@ -51,6 +51,7 @@ CornerMethod = Literal["lines", "moments"]
 T_ETA = 2.5
 T_EPS = 0.4
 T_CORNER = 0.15
+PARALLEL_GAP = 1.5  # px between the offsets of two parallel edges in one orientation group
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ def corner_lines(
                 centres[g] = c / max(np.hypot(*c), 1e-12)
     lines = []
     for g in (0, 1):
-        sel = est.points[label == g]
+        sel = _nearest_parallel(est.points[label == g], centres[g], corner)
         if len(sel) < 3:
             return None
         line = fit_line(sel)
@@ -165,6 +166,24 @@ def corner_lines(
             return None
         lines.append(fit_line(sel[keep]))
     return lines[0], lines[1]
+
+
+def _nearest_parallel(points: np.ndarray, doubled: np.ndarray, corner: np.ndarray
+                      ) -> np.ndarray:
+    """Of one orientation group's edge points (M, 2), those on the line nearest ``corner``:
+    the group's offsets along its normal (from the doubled-angle mean ``doubled``) split where
+    they jump by more than ``PARALLEL_GAP`` px, and the run whose median offset is nearest the
+    corner's kept. A parallel edge nearby (a neighbouring pad or die) is another run."""
+    if len(points) == 0:
+        return points
+    half = 0.5 * float(np.arctan2(doubled[1], doubled[0]))
+    normal = np.array([np.cos(half), np.sin(half)])
+    rho = points @ normal
+    order = np.argsort(rho)
+    runs = np.split(order, np.flatnonzero(np.diff(rho[order]) > PARALLEL_GAP) + 1)
+    target = float(corner @ normal)
+    best = min(runs, key=lambda run: abs(float(np.median(rho[run])) - target))
+    return points[best]
 
 
 def _bilinear_window(grey: np.ndarray, centre: np.ndarray, size: int) -> np.ndarray:

@@ -88,3 +88,31 @@ def test_bad_arguments_are_refused() -> None:
         vision.refine_intersections(img, [[1.0, 20.0]])  # too near the border
     flat = vision.refine_intersections(img, [[20.0, 20.0]])
     assert np.array_equal(flat, [[20.0, 20.0]])  # nothing to refine: unchanged
+
+
+def _rectangle_corners_beside_a_neighbour(gap: float, noise: float) -> list[float]:
+    """|error| (px) at the four corners of a 30 x 20 px rectangle with a second one ``gap`` px
+    beyond its long side: their short sides are collinear, their long sides parallel."""
+    errs = []
+    for seed in DEV_SEEDS[:10]:
+        rng = np.random.default_rng(seed)
+        c = 48.0 + rng.uniform(-1.0, 1.0, 2)
+        ang = float(rng.uniform(-40.0, 40.0))
+        poly = lib.place_shape(lib.rect(30.0, 20.0), c[0], c[1], ang)
+        assert isinstance(poly, np.ndarray)
+        off = lib.rotation(ang) @ np.array([0.0, 20.0 + gap])
+        other = lib.place_shape(lib.rect(30.0, 20.0), c[0] + off[0], c[1] + off[1], ang)
+        img = cs.render("second", (112, 112), [(poly, 180.0), (other, 180.0)], 60.0,
+                        cs.Condition(0.8, noise), rng)
+        found = vision.refine_intersections(img, np.rint(poly))
+        errs += np.hypot(*(found - poly).T).tolist()
+    return errs
+
+
+@pytest.mark.parametrize(("noise", "limit"), [(0.0, 0.008), (1.0, 0.015)])
+def test_corners_beside_a_neighbouring_pad(noise: float, limit: float) -> None:
+    # a neighbour 6 px away: 0.0036 / 0.0099 px mean. The Zernike seed lines used to fit the
+    # two parallel long sides as one line, miss the apex by more than 3 px and leave the
+    # corners facing the neighbour unrefined: 0.19 px mean, 0.53 max
+    e = _rectangle_corners_beside_a_neighbour(6.0, noise)
+    assert np.mean(e) <= limit, (np.mean(e), max(e))

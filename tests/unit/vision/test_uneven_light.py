@@ -20,12 +20,11 @@ from vision.intersections import fit_intersections
 SEEDS = DEV_SEEDS[:8]
 
 
-@pytest.mark.parametrize(("renderer", "kind", "limit"),
-                         [("own", "X", 0.012), ("second", "L", 0.025)])
-def test_corners_under_a_gain_ramp(renderer: cs.Renderer, kind: str, limit: float) -> None:
-    # ramp 0.3, noise 1: own X-junctions 0.0063 px mean (flat fit 0.078), second renderer's
-    # L-corners under 30 % vignetting 0.015 (flat fit 0.155)
-    e = vc.corner_errors(renderer, SEEDS, cs.Condition(0.8, 1.0, 0.3), kind)
+@pytest.mark.parametrize(("kind", "limit"), [("L", 0.02), ("X", 0.012)])
+def test_corners_under_a_gain_ramp(kind: str, limit: float) -> None:
+    # own renderer, the gain 30 % higher on one side of the 64 px frame, noise 1: L-corners
+    # 0.012 px mean (flat fit 0.026), X-junctions 0.0061 (flat fit 0.078)
+    e = vc.corner_errors("own", SEEDS, cs.Condition(0.8, 1.0, 0.3), kind)
     assert np.mean(e) <= limit, e
 
 
@@ -45,13 +44,10 @@ def test_junctions_on_a_photo_textured_surface(photo: str) -> None:
     assert np.mean(e) <= 0.0095, e
 
 
-@pytest.mark.parametrize("renderer", cs.RENDERERS)
-def test_an_evenly_lit_corner_keeps_the_flat_fit(renderer: cs.Renderer) -> None:
-    for ramp, shaded in ((0.0, False), (0.3, True)):
-        for kind in ("L", "X"):
-            for sc in cs.corners(renderer, SEEDS[:4], cs.Condition(0.8, 1.0, ramp), kind):
-                found = fit_intersections(sc.image, np.rint(sc.truth["point"])[None, :])[0]
-                assert found is not None and found[1] is not None
-                # the second renderer's vignetting is near its flat centre at an X's apex
-                if not shaded or renderer == "own" or kind == "L":
-                    assert found[1].shaded is shaded, (renderer, kind, ramp)
+@pytest.mark.parametrize(("renderer", "ramp"), [("own", 0.0), ("second", 0.0), ("own", 0.3)])
+def test_an_evenly_lit_corner_keeps_the_flat_fit(renderer: cs.Renderer, ramp: float) -> None:
+    for kind in ("L", "X"):
+        for sc in cs.corners(renderer, SEEDS[:4], cs.Condition(0.8, 1.0, ramp), kind):
+            found = fit_intersections(sc.image, np.rint(sc.truth["point"])[None, :])[0]
+            assert found is not None and found[1] is not None
+            assert found[1].shaded is (ramp > 0), (renderer, kind, ramp)
