@@ -25,9 +25,11 @@ Refinement of an intersection, two ways:
   Jacobian, on 7x7 windows of bilinearly interpolated grey levels.
 * ``"lines"`` (default): sub-pixel edge points (improved method) on the two edges leaving the
   corner, 5.5..``reach`` px from it, are split into two orientation groups, each fitted with a
-  least-squares line, and the lines intersected. Blur rounds the apex, which biases any
-  apex-local estimate; the straight edges away from it are unaffected, so this is more
-  accurate (see the lattice test and the benchmark).
+  least-squares line, and the lines intersected. Of parallel edges in one group (a
+  neighbouring pad's side a few px away) only the one nearest the corner is fitted: fitted as
+  one line, they missed the apex and left a corner beside a pad unrefined (0.19 px). Blur
+  rounds the apex, which biases any apex-local estimate; the straight edges away from it are
+  unaffected, so this is more accurate (see the lattice test and the benchmark).
 """
 
 from __future__ import annotations
