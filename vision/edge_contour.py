@@ -35,20 +35,20 @@ Shading. Light is never quite even: a gain that changes by a fraction ``a`` per 
 edge moves every blurred-step estimate (the single-point fit, the Zernike moments, the
 gradient's peak) by about 3-4 ``a`` px, 0.01 px at 0.3 % per px. Each stage's fit is therefore
 also tried under a light whose gain is planar over the band, ``(1 + gu u + gt t) (b + k Phi)``
-(``u``, ``t`` across and along the edge at the stage's start, about the point), which holds a
-gain ramp in any direction exactly to first order: eight unknowns.
+(``u``, ``t`` across and along the edge as the stage's first, evenly lit fit found it, about
+the point), which holds a gain ramp in any direction exactly to first order: eight unknowns.
 
 The shaded fit is kept where it lowers the residual sum of squares by more than
 ``SHADING_GAIN`` noise variances and then fits to within ``MAX_RESIDUAL`` noise sigmas rms.
 Two more unknowns lower the sum by about 2 on an evenly lit edge, so an evenly lit edge keeps
-the six-unknown fit; a profile filtered after sampling, as the own renderer draws, is not
-taken for shading either. The band is still cut on the evenly lit fit's residuals, so that
-the shading cannot take in a neighbouring edge. A curved illumination (vignetting near its
-centre) is not held by it. On the corpus's straight edges with the gain 10 % higher on one
-side of the frame (0.2 % per px, noise-free) the mean error falls 0.015 -> 0.003 px
-(``tests/unit/vision/test_uneven_light.py``). A background and a step planar each (ten
-unknowns) did less (0.0035 px) and took a profile filtered after sampling for shading: the
-own renderer's worst bias over phase and blur went 0.024 -> 0.039 px.
+the six-unknown fit; a profile filtered after sampling, as the own renderer draws, is taken
+for shading only at blur 0.5 (that renderer's worst bias over phase 0.024 -> 0.029 px). The
+band is still cut on the evenly lit fit's residuals, so that the shading cannot take in a
+neighbouring edge. A curved illumination (vignetting near its centre) is not held by it. On
+the corpus's straight edges with the gain 10 % higher on one side of the frame (0.2 % per px,
+noise-free) the mean error falls 0.015 -> 0.003 px (``tests/unit/vision/test_uneven_light.py``).
+A background and a step planar each (ten unknowns) did less (0.0035 px) and took a profile
+filtered after sampling for shading: the own renderer's worst bias went 0.024 -> 0.039 px.
 
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
