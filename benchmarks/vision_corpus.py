@@ -842,6 +842,15 @@ def eval_texture(seeds: Sequence[int]) -> Result:
     return {"rows": rows}
 
 
+def _kind_errors(drawer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition, kind: str
+                 ) -> list[float]:
+    """|error| (px) of the edge (``"straight"``, ``"curved"``) or corner (``"L"``, ``"X"``)
+    scenes of ``kind``."""
+    if kind in ("straight", "curved"):
+        return edge_errors(drawer, seeds, cond, kind)
+    return corner_errors(drawer, seeds, cond, kind)
+
+
 # -- real-texture surfaces --------------------------------------------------------------------
 
 SURFACE_CONTRASTS = (0.01, 0.02)  # texture std relative to the region's grey level
@@ -858,8 +867,7 @@ def eval_surfaces(seeds: Sequence[int]) -> Result:
         for noise in (0.0, 1.0):
             cond = cs.Condition(blur=0.8, noise=noise)
             for kind in ("straight", "curved", "L", "X"):
-                e = (edge_errors(surface, seeds, cond, kind) if kind in ("straight", "curved")
-                     else corner_errors(surface, seeds, cond, kind))
+                e = _kind_errors(surface, seeds, cond, kind)
                 rows.append({"photo": photo if contrast else "none", "contrast": contrast,
                              "noise": noise, "kind": kind, "n": len(e), "mean": _mean(e),
                              "max": _max(e)})
@@ -881,9 +889,7 @@ def eval_shading(seeds: Sequence[int]) -> Result:
             for noise in (0.0, 1.0):
                 cond = cs.Condition(blur=0.8, noise=noise, ramp=ramp)
                 for kind in ("straight", "curved", "L", "X"):
-                    e = (edge_errors(renderer, seeds, cond, kind)
-                         if kind in ("straight", "curved")
-                         else corner_errors(renderer, seeds, cond, kind))
+                    e = _kind_errors(renderer, seeds, cond, kind)
                     rows.append({"renderer": renderer, "ramp": ramp, "noise": noise,
                                  "kind": kind, "n": len(e), "mean": _mean(e), "max": _max(e)})
     return {"rows": rows}

@@ -111,18 +111,13 @@ def _fit_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray
     return _gauss_newton(vals, dx, dy, wgt, state, None)[0]
 
 
-def _fit_shaded_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
-                      wgt: np.ndarray, state: tuple[np.ndarray, ...]
-                      ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-    """Gauss-Newton on (l, phi, c, s, b, k) and the light's gain slopes (gu, gt) (n, 2) over
-    the frame's coordinates ``frame`` (2, n, m) (u across, t along), from an even light."""
-    return _gauss_newton(vals, dx, dy, wgt, state, frame)
-
-
 def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray,
                   state: tuple[np.ndarray, ...], frame: np.ndarray | None
                   ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-    """STEPS Gauss-Newton steps on the six unknowns, and on the gain slopes with ``frame``."""
+    """STEPS Gauss-Newton steps on (l, phi, c, s, b, k) over the weighted pixels; with
+    ``frame`` (2, n, m: the pixels' u across and t along the edge) also on the light's gain
+    slopes (gu, gt) (n, 2), from an even light. Returns the six and the slopes (zero without
+    ``frame``)."""
     ell, phi, curv, s, b, k = (a.copy() for a in state)
     shade = np.zeros((len(ell), 2))
     # the flat fit is damped by its trace; the shaded one lightly, since its coordinates run
@@ -178,9 +173,9 @@ def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
     than ``MAX_RESIDUAL`` noise sigmas rms; and the gain slopes (n, 2), zero where the fit is
     flat."""
     flat = _fit_block(vals, dx, dy, wgt, state)
-    shaded, shade = _fit_shaded_block(vals, dx, dy, frame, wgt, flat)
+    shaded, shade = _gauss_newton(vals, dx, dy, wgt, flat, frame)
     none = np.zeros_like(shade)
-    r_flat, _ = _residuals(vals, dx, dy, flat, frame, none)
+    r_flat, _ = _residuals(vals, dx, dy, flat)
     r_shaded, _ = _residuals(vals, dx, dy, shaded, frame, shade)
     drop = ((r_flat * r_flat - r_shaded * r_shaded) * wgt).sum(axis=1)
     floor = max(noise, 0.5)
