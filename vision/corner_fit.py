@@ -34,8 +34,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from vision.cross_fit import _cdf, _phi
+from vision.texture_noise import texture_whitening
 
 BAND = 4.0  # px either side of a line
 STEPS = 10
@@ -53,8 +55,9 @@ SHADED_UNKNOWNS = 9  # ... and the light's gain slopes in x and y
 class CornerFit:
     """Fitted lines (normal angles rad, offsets px), apex (2,) px, residual rms (grey
     levels), pixels used, blur (px), step (grey levels at the apex, negative for a dark
-    wedge), whether the X-junction model was fitted, and whether the shaded model (the
-    light's gain planar in the image) was kept."""
+    wedge), whether the X-junction model was fitted, whether the shaded model (the light's
+    gain planar in the image) was kept, and whether the last round weighted its pixels by the
+    surface texture's estimated covariance (:mod:`vision.texture_noise`)."""
 
     angles: tuple[float, float]
     rhos: tuple[float, float]
@@ -65,6 +68,7 @@ class CornerFit:
     step: float = 0.0
     cross: bool = False
     shaded: bool = False
+    textured: bool = False
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
@@ -159,14 +163,20 @@ def _apex(p: np.ndarray) -> np.ndarray | None:
 
 
 def _gauss_newton(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
-                  cross: bool) -> np.ndarray | None:
+                  cross: bool, whitening: np.ndarray | None = None) -> np.ndarray | None:
+    """Least squares from ``p``; with ``whitening`` (the lower Cholesky factor of the pixels'
+    noise covariance) weighted by that covariance's inverse."""
     p = p.copy()
     for _ in range(STEPS):
         model, jac = _model(px, py, p, cross)
+        res = vals - model
+        if whitening is not None:
+            jac = solve_triangular(whitening, jac, lower=True)
+            res = solve_triangular(whitening, res, lower=True)
         a = jac.T @ jac
         a += np.eye(len(p)) * (1e-9 * np.trace(a) + 1e-12)
         try:
-            delta = np.linalg.solve(a, jac.T @ (vals - model))
+            delta = np.linalg.solve(a, jac.T @ res)
         except np.linalg.LinAlgError:
             return None
         delta[[0, 2]] = np.clip(delta[[0, 2]], -0.05, 0.05)
@@ -251,6 +261,11 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
         if _round == 0:
             lo2, hi2 = _trim(res, which[near], along[near], reach, abs(p[6]), noise)
             lo, hi = np.maximum(lo, lo2), np.minimum(hi, hi2)
+    weighted = _fit_textured(px_all[near], py_all[near], vals_all[near], p, cross, res)
+    if weighted is not None:
+        p = weighted
+        model, _ = _model(px_all[near], py_all[near], p, cross)
+        res = vals_all[near] - model
     apex_local = _apex(p)
     if apex_local is None:
         return None
@@ -259,7 +274,25 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
     rho2 = p[3] + np.cos(p[2]) * origin[0] + np.sin(p[2]) * origin[1]
     return CornerFit((float(p[0]), float(p[2])), (float(rho1), float(rho2)),
                      apex_local + origin, rms, int(near.sum()), float(p[4]),
-                     _step_at(p, apex_local), cross, len(p) == SHADED_UNKNOWNS)
+                     _step_at(p, apex_local), cross, len(p) == SHADED_UNKNOWNS,
+                     weighted is not None)
+
+
+def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
+                  cross: bool, res: np.ndarray) -> np.ndarray | None:
+    """The fit ``p`` (residuals ``res``) again, weighted by the surface texture's covariance
+    estimated from ``res``; None where the texture is too weak to weight or the fit fails."""
+    if abs(p[6]) < 1e-6:
+        return None
+    model, _ = _model(px, py, p, cross)
+    gain = 1.0 + p[7] * px + p[8] * py if len(p) == SHADED_UNKNOWNS else np.ones_like(px)
+    shape = np.clip((model / gain - p[5]) / p[6], 0.0, 1.0)
+    whitening = texture_whitening(px, py, res, gain * (p[5] + p[6]) * shape,
+                                  gain * p[5] * (1.0 - shape))
+    if whitening is None:
+        return None
+    fitted = _gauss_newton(px, py, vals, p, cross, whitening)
+    return fitted if fitted is not None and _apex(fitted) is not None else None
 
 
 def _step_at(p: np.ndarray, point: np.ndarray) -> float:
