@@ -38,8 +38,9 @@ def test_edges_under_a_gain_ramp(kind: str, limit: float) -> None:
 
 @pytest.mark.parametrize("photo", ["camera", "coins"])
 def test_junctions_on_a_photo_textured_surface(photo: str) -> None:
-    # every region textured at 1 % by its own crop of the photo, noise 1: camera 0.0059 px
-    # mean, coins 0.0066 (flat fit 0.018, 0.011)
+    # every region textured at 1 % by its own crop of the photo, noise 1: camera 0.0033 px
+    # mean, coins 0.0031 with the texture weighting (test_textured_corners.py), 0.0059 and
+    # 0.0066 without it; flat fit 0.018, 0.011
     e = vc.corner_errors(surf.Surface(photo, 0.01), SEEDS, cs.Condition(0.8, 1.0), "X")
     assert np.mean(e) <= 0.0095, e
 
