@@ -27,6 +27,14 @@ about their evenly lit error, and on surfaces textured with real photographs at 
 unknowns) did as well on ramps and better on textured L-corners, but took a neighbouring
 edge 5 px away for shading (0.0055 -> 0.012 px) and the own renderer's profile, filtered after
 sampling, too. The arms are cut on the fit kept in the first round.
+
+Texture. A textured surface adds correlated noise that an unweighted fit reads as a shifted
+edge. After the second round, the texture's covariance is estimated from that fit's residual
+(:mod:`vision.texture_noise`) and, where the texture is not negligible against the white noise,
+the fit is repeated weighted by its inverse (``CornerFit.textured``). On photo-textured surfaces
+at 1 % (development seeds) L-corners went 0.019 -> 0.0089 px noise-free and 0.021 -> 0.015 at
+noise 1, X-junctions 0.0056 -> 0.0027 and 0.0067 -> 0.0040; under the corpus's vignetting,
+whose curved light leaves a correlated residual too, L-corners went 0.089 -> 0.020 px.
 """
 
 from __future__ import annotations

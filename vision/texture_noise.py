@@ -17,7 +17,10 @@ bound of that model: on photo-textured corners (1 % texture, noise-free) the bou
 the unweighted fit's residual: least squares of the products ``r_i r_j`` of pixel pairs within
 ``TEXTURE_LAG`` px on their expectations. The exponential's length is fixed: 3-12 px gave the
 same figures on the development seeds. Where the texture's variance is under
-``TEXTURE_SHARE`` of the white noise's, the fit stays unweighted.
+``TEXTURE_SHARE`` of the white noise's, or its relative std under ``TEXTURE_FLOOR``, the fit
+stays unweighted: a step drawn with a profile of its own (the corpus's own renderer filters
+after sampling) leaves a residual that reads as texture of up to 0.31 % on the development
+seeds, and weighting it made a noise-free L-corner 0.010 -> 0.017 px.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from vision.edge_contour import QUANTISATION
 TEXTURE_LENGTH = 6.0  # px: correlation length of the texture's exponential covariance
 TEXTURE_LAG = 3.0  # px: pixel pairs this close estimate the noise's and the texture's variance
 TEXTURE_SHARE = 0.05  # texture variance / white noise variance below which nothing is weighted
+TEXTURE_FLOOR = 0.0035  # texture's relative std (of its region's grey): nothing weighted below
 
 
 def _pairs(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,7 +71,8 @@ def texture_whitening(px: np.ndarray, py: np.ndarray, res: np.ndarray, grey_in: 
     (white, texture), *_ = np.linalg.lstsq(design, res[i] * res[j], rcond=None)
     white = max(float(white), QUANTISATION**2)
     texture = max(float(texture), 0.0)
-    if texture * float(np.mean(grey_in**2 + grey_out**2)) <= TEXTURE_SHARE * white:
+    if texture <= TEXTURE_FLOOR**2 or (
+            texture * float(np.mean(grey_in**2 + grey_out**2)) <= TEXTURE_SHARE * white):
         return None
     dist = np.hypot(px[:, None] - px[None, :], py[:, None] - py[None, :])
     cov = texture * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
