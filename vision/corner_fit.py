@@ -179,8 +179,8 @@ def _gauss_newton(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
         model, jac = _model(px, py, p, cross)
         res = vals - model
         if whitening is not None:
-            jac = solve_triangular(whitening, jac, lower=True)
-            res = solve_triangular(whitening, res, lower=True)
+            jac = solve_triangular(whitening, jac, lower=True, check_finite=False)
+            res = solve_triangular(whitening, res, lower=True, check_finite=False)
         a = jac.T @ jac
         a += np.eye(len(p)) * (1e-9 * np.trace(a) + 1e-12)
         try:

@@ -36,11 +36,14 @@ TEXTURE_SHARE = 0.05  # texture variance / white noise variance below which noth
 TEXTURE_FLOOR = 0.0035  # texture's relative std (of its region's grey): nothing weighted below
 
 
+def _grid(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels' integer columns and rows from the least: they lie on one pixel grid."""
+    return (np.rint(px - px.min()).astype(np.int64), np.rint(py - py.min()).astype(np.int64))
+
+
 def _pairs(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i <= j) of pixels within TEXTURE_LAG px of each other; the pixels are
-    on one integer grid."""
-    ix = np.rint(px - px.min()).astype(np.int64)
-    iy = np.rint(py - py.min()).astype(np.int64)
+    """Index pairs (i <= j) of pixels within TEXTURE_LAG px of each other."""
+    ix, iy = _grid(px, py)
     grid = np.full((iy.max() + 1, ix.max() + 1), -1, dtype=np.int64)
     grid[iy, ix] = np.arange(len(px))
     reach = int(TEXTURE_LAG)
@@ -74,11 +77,22 @@ def texture_whitening(px: np.ndarray, py: np.ndarray, res: np.ndarray, grey_in: 
     if texture <= TEXTURE_FLOOR**2 or (
             texture * float(np.mean(grey_in**2 + grey_out**2)) <= TEXTURE_SHARE * white):
         return None
-    dist = np.hypot(px[:, None] - px[None, :], py[:, None] - py[None, :])
-    cov = texture * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
-    cov *= np.exp(-dist / TEXTURE_LENGTH)
+    cov = np.outer(grey_in, grey_in)
+    cov += np.outer(grey_out, grey_out)
+    cov *= _kernel(px, py)
+    cov *= texture
     cov[np.diag_indices_from(cov)] += white
     try:
-        return np.asarray(cholesky(cov, lower=True))
+        return np.asarray(cholesky(cov, lower=True, overwrite_a=True, check_finite=False))
     except LinAlgError:
         return None
+
+
+def _kernel(px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """exp(-d / TEXTURE_LENGTH) (m, m) between the pixels, looked up by their integer offsets."""
+    ix, iy = _grid(px, py)
+    wx, wy = int(ix.max()), int(iy.max())
+    oy, ox = np.mgrid[-wy:wy + 1, -wx:wx + 1]
+    table = np.exp(-np.hypot(ox, oy) / TEXTURE_LENGTH).ravel()
+    flat = (iy[:, None] - iy[None, :] + wy) * (2 * wx + 1) + (ix[:, None] - ix[None, :] + wx)
+    return table[flat]
