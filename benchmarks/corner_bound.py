@@ -1,0 +1,141 @@
+"""Cramér–Rao bound of a corner's apex on a photo-textured surface (the ``surfaces`` section).
+
+The texture of :mod:`benchmarks.corpus.surfaces` is taken as Gaussian noise with its own
+measured autocovariance: a photo's normalised crops, blurred and area-sampled as the surface
+renderer does, averaged over many crops (:func:`texture_autocovariance`). Each region's texture
+scales with its grey, the two regions' textures are independent, and the sensor's white noise
+(shot and read noise, PRNU, rounding) adds to it:
+
+    C = contrast^2 (G_in G_in^T + G_out G_out^T) * R(x_i - x_j) + diag(white)
+
+over the pixels within 4 px of either line (the wedge fit's band). The bound is that of the
+apex under the wedge model with every unknown free (two angles, two offsets, blur, background,
+step and the light's two gain slopes): ``cov = D (J^T C^-1 J)^-1 D^T``, ``D`` the apex's
+derivative by the lines, reported as the mean |error| of that 2-D Gaussian. The lines, blur
+and step come from the wedge fit to the untextured, noise-free scene of the same seed. An
+estimator that knew C exactly could reach it; :mod:`vision.texture_noise` estimates C.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from benchmarks.corpus import scenes as cs
+from benchmarks.corpus import surfaces as surf
+from benchmarks.corpus import texture as tx
+from vision.corner_fit import bivariate_cdf
+from vision.intersections import fit_intersections
+
+BAND = 4.0  # px either side of a line
+GAP = 3  # px: the frame's rim the fit leaves out
+SIZE = 64  # px: the corpus's corner frames
+CROPS = 40  # crops averaged per photo
+UNKNOWNS = 9
+
+
+def texture_autocovariance(photo: str, rng: np.random.Generator, blur: float = 0.8,
+                           crops: int = CROPS) -> np.ndarray:
+    """R (2 SIZE, 2 SIZE), R[dy % 2 SIZE, dx % 2 SIZE]: the relative texture's autocovariance
+    in output pixels (R[0, 0] is its variance after the blur and area sampling)."""
+    size, up = SIZE, surf.UP
+    pad = 2 * size
+    acc = np.zeros((pad, pad))
+    ones = np.zeros((pad, pad))
+    ones[:size, :size] = 1.0
+    overlap = np.real(np.fft.ifft2(np.abs(np.fft.fft2(ones)) ** 2))
+    for _ in range(crops):
+        crop = surf.texture_crop(photo, (size * up, size * up), rng)
+        crop = cv2.GaussianBlur(crop, (0, 0), blur * up, borderType=cv2.BORDER_REPLICATE)
+        field = np.zeros((pad, pad))
+        field[:size, :size] = cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA)
+        acc += np.real(np.fft.ifft2(np.abs(np.fft.fft2(field)) ** 2))
+    return acc / (crops * np.maximum(overlap, 1.0))
+
+
+def _wedge(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool) -> np.ndarray:
+    """Grey levels of the shaded blurred wedge, p = (a1, r1, a2, r2, s, b, k, gx, gy)."""
+    a1, r1, a2, r2, s, b, k, gx, gy = p
+    rho = float(np.clip(np.cos(a1 - a2), -0.95, 0.95))
+    z1 = (px * np.cos(a1) + py * np.sin(a1) - r1) / s
+    z2 = (px * np.cos(a2) + py * np.sin(a2) - r2) / s
+    shape = bivariate_cdf(z1, z2, rho)
+    if cross:
+        shape = shape + bivariate_cdf(-z1, -z2, rho)
+    return (1.0 + gx * px + gy * py) * (b + k * shape)
+
+
+def _apex(p: np.ndarray) -> np.ndarray:
+    m = np.array([[np.cos(p[0]), np.sin(p[0])], [np.cos(p[2]), np.sin(p[2])]])
+    return np.linalg.solve(m, np.array([p[1], p[3]]))
+
+
+def apex_bound(kind: str, seed: int, photo_cov: np.ndarray, contrast: float,
+               noise: float) -> float:
+    """Mean |apex error| (px) bound of one corpus corner (``kind`` "L" or "X", ``seed``) on a
+    surface of relative texture ``contrast`` with autocovariance ``photo_cov``, under the
+    second renderer's sensor at ``noise``."""
+    scene = cs.corners(surf.Surface(tx.PHOTOS[0], 0.0), [seed],
+                       cs.Condition(0.8, 0.0), kind)[0]
+    apex = scene.truth["point"]
+    found = fit_intersections(scene.image, apex[None, :])[0]
+    if found is None or found[1] is None:
+        return float("nan")
+    fit = found[1]
+    ys, xs = np.mgrid[GAP:SIZE - GAP, GAP:SIZE - GAP]
+    px, py = xs.ravel() - apex[0], ys.ravel() - apex[1]
+    a1, a2 = fit.angles
+    r1 = fit.rhos[0] - np.cos(a1) * apex[0] - np.sin(a1) * apex[1]
+    r2 = fit.rhos[1] - np.cos(a2) * apex[0] - np.sin(a2) * apex[1]
+    u1 = px * np.cos(a1) + py * np.sin(a1) - r1
+    u2 = px * np.cos(a2) + py * np.sin(a2) - r2
+    band = np.minimum(np.abs(u1), np.abs(u2)) <= BAND
+    px, py = px[band], py[band]
+    low, high = cs.EDGE_LOW, cs.EDGE_HIGH
+    p = np.array([a1, r1, a2, r2, fit.blur, low, high - low, 0.0, 0.0])
+    cross = kind == "X"
+    model = _wedge(px, py, p, cross)
+    jac = np.empty((len(px), UNKNOWNS))
+    for i in range(UNKNOWNS):
+        h = 1e-5 * max(1.0, abs(p[i]))
+        up, down = p.copy(), p.copy()
+        up[i] += h
+        down[i] -= h
+        jac[:, i] = (_wedge(px, py, up, cross) - _wedge(px, py, down, cross)) / (2 * h)
+    inside = (model - low) / (high - low)
+    grey_in, grey_out = high * inside, low * (1.0 - inside)
+    sensor = cs.second_optics(cs.Condition(0.8, noise))
+    white = np.array([sensor.noise_at(float(g)) ** 2 for g in model])
+    white += (sensor.prnu * model) ** 2 + 1.0 / 12.0
+    n = photo_cov.shape[0]
+    dx = np.rint(px[:, None] - px[None, :]).astype(np.int64) % n
+    dy = np.rint(py[:, None] - py[None, :]).astype(np.int64) % n
+    cov = contrast**2 * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
+    cov = cov * photo_cov[dy, dx] + np.diag(white)
+    info_inv = np.linalg.inv(jac.T @ np.linalg.solve(cov, jac))
+    base = _apex(p)
+    deriv = np.zeros((2, UNKNOWNS))
+    for i in range(4):
+        q = p.copy()
+        q[i] += 1e-6
+        deriv[:, i] = (_apex(q) - base) / 1e-6
+    apex_cov = deriv @ info_inv @ deriv.T
+    draws = np.random.default_rng(0).multivariate_normal(np.zeros(2), apex_cov, 20000)
+    return float(np.mean(np.hypot(draws[:, 0], draws[:, 1])))
+
+
+def surface_bounds(photo: str, contrasts: Sequence[float], kinds: Sequence[str],
+                   seeds: Sequence[int]) -> list[dict[str, object]]:
+    """Rows (photo, contrast, noise 0 and 1, kind, bound): the mean over ``seeds`` of
+    :func:`apex_bound`."""
+    photo_cov = texture_autocovariance(photo, np.random.default_rng(7))
+    rows: list[dict[str, object]] = []
+    for contrast in contrasts:
+        for noise in (0.0, 1.0):
+            for kind in kinds:
+                bound = np.mean([apex_bound(kind, s, photo_cov, contrast, noise) for s in seeds])
+                rows.append({"photo": photo, "contrast": contrast, "noise": noise, "kind": kind,
+                             "bound": float(bound)})
+    return rows
