@@ -122,6 +122,7 @@ def apex_bound(kind: str, seed: int, photo_cov: np.ndarray, contrast: float,
         q[i] += 1e-6
         deriv[:, i] = (_apex(q) - base) / 1e-6
     apex_cov = deriv @ info_inv @ deriv.T
+    apex_cov = 0.5 * (apex_cov + apex_cov.T)  # symmetric to rounding
     draws = np.random.default_rng(0).multivariate_normal(np.zeros(2), apex_cov, 20000)
     return float(np.mean(np.hypot(draws[:, 0], draws[:, 1])))
 

@@ -21,7 +21,8 @@ Sub-pixel measurement API (issue 3, issue 12):
   or ``"ghosal5"``).
 * ``refine_intersections(image, points, *, reach=40)``: (N, 2) points within ~2 px of
   L-corners or X-junctions -> (N, 2) sub-pixel apexes (both edge lines fitted at once as a
-  blurred wedge over the arms' visible length; :mod:`vision.intersections`).
+  blurred wedge over the arms' visible length, weighted by a textured surface's estimated
+  covariance; :mod:`vision.intersections`).
 * ``harris_corners(image, threshold=0.05)``: pixel-level corners, strongest first.
 * ``measure_component(image, reference, method="register")``: ``ComponentPose(dx, dy,
   angle)`` of the component against its reference image.

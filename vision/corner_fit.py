@@ -32,9 +32,10 @@ Texture. A textured surface adds correlated noise that an unweighted fit reads a
 edge. After the second round, the texture's covariance is estimated from that fit's residual
 (:mod:`vision.texture_noise`) and, where the texture is not negligible against the white noise,
 the fit is repeated weighted by its inverse (``CornerFit.textured``). On photo-textured surfaces
-at 1 % (development seeds) L-corners went 0.019 -> 0.0089 px noise-free and 0.021 -> 0.015 at
-noise 1, X-junctions 0.0056 -> 0.0027 and 0.0067 -> 0.0040; under the corpus's vignetting,
-whose curved light leaves a correlated residual too, L-corners went 0.089 -> 0.020 px.
+at 1 % (``--only surfaces``, evaluation seeds) L-corners went 0.015 -> 0.0076 px noise-free and
+0.018 -> 0.013 at noise 1, X-junctions 0.0051 -> 0.0026 and 0.0068 -> 0.0050; under the
+corpus's vignetting, whose curved light leaves a correlated residual too, L-corners went
+0.087 -> 0.020 px.
 """
 
 from __future__ import annotations

@@ -11,6 +11,9 @@
    (a bivariate normal probability, any angle), seven unknowns. Each arm is used over its
    whole visible length, up to ``reach``, and cut where it ends or meets another structure;
    the pixels round the apex are used too. The apex is the intersection of the fitted lines.
+   Under uneven light the light's gain is fitted too; on a textured surface the last round
+   is weighted by the texture's covariance estimated from the residual
+   (:mod:`vision.texture_noise`).
 
 A point whose refinement fails (no two edge directions, parallel lines, a start more than
 ``MAX_MOVE`` px away) is returned unchanged; if only the photometric fit fails, or it moves
