@@ -63,6 +63,7 @@ import numpy as np
 
 from vision.cross_fit import _cdf, _phi
 from vision.edge_fit import MAX_RESIDUAL, EdgeFit
+from vision.texture_noise import QUANTISATION
 
 HALF_WIDTH = 5.0  # px across the edge
 STAGES = (8.0, 14.0, 24.0)  # px half lengths along the edge
@@ -75,7 +76,6 @@ BACKOFF = 3.0  # px: the band ends this far before the first bin that does not f
 EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad them there)
 MAX_SHIFT = 0.03  # px a stage may leave the single-point estimate by, beyond its noise ...
 SHIFT_SIGMAS = 4.0  # ... of this many of the single-point fit's standard deviations
-QUANTISATION = 12.0 ** -0.5  # grey levels rms: an 8-bit frame's noise floor
 SHADING_GAIN = 100.0  # noise variances the shaded fit must take off the residual sum of squares
 
 

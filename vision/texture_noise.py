@@ -29,12 +29,45 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import LinAlgError, cholesky
 
-from vision.edge_contour import QUANTISATION
-
+QUANTISATION = 12.0 ** -0.5  # grey levels rms: an 8-bit frame's noise floor
 TEXTURE_LENGTH = 6.0  # px: correlation length of the texture's exponential covariance
 TEXTURE_LAG = 3.0  # px: pixel pairs this close estimate the noise's and the texture's variance
 TEXTURE_SHARE = 0.05  # texture variance / white noise variance below which nothing is weighted
 TEXTURE_FLOOR = 0.0035  # texture's relative std (of its region's grey): nothing weighted below
+
+
+# pixel offsets (dx, dy) of the pairs within TEXTURE_LAG px, one of each +- pair, (0, 0) first
+LAG_OFFSETS = tuple((dx, dy) for dy in range(int(TEXTURE_LAG) + 1)
+                    for dx in range(-int(TEXTURE_LAG), int(TEXTURE_LAG) + 1)
+                    if not (dy == 0 and dx < 0) and dx * dx + dy * dy <= TEXTURE_LAG**2)
+
+
+def correlation(ox: np.ndarray, oy: np.ndarray) -> np.ndarray:
+    """The texture's correlation exp(-d / TEXTURE_LENGTH) at pixel offsets (ox, oy) px."""
+    return np.exp(-np.hypot(ox, oy) / TEXTURE_LENGTH)
+
+
+def read_texture(products: np.ndarray, shared: np.ndarray, diagonal: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(white, texture) over the last axis of pixel pairs: the least-squares fit of the pairs'
+    residual products on ``white * diagonal + texture * shared`` (``diagonal`` 1 for a pixel
+    with itself; a pair left out has all three 0). The white noise's variance is at least the
+    8-bit floor's, the texture's relative variance at least 0."""
+    s11, s12 = (diagonal * diagonal).sum(-1), (diagonal * shared).sum(-1)
+    s22 = (shared * shared).sum(-1)
+    b1, b2 = (diagonal * products).sum(-1), (shared * products).sum(-1)
+    det = np.maximum(s11 * s22 - s12 * s12, 1e-300)
+    white = (s22 * b1 - s12 * b2) / det
+    texture = (s11 * b2 - s12 * b1) / det
+    return np.maximum(white, QUANTISATION**2), np.maximum(texture, 0.0)
+
+
+def worth_weighting(white: np.ndarray, texture: np.ndarray, mean_square_grey: np.ndarray
+                    ) -> np.ndarray:
+    """Whether a texture of relative variance ``texture`` on regions of mean squared grey
+    ``mean_square_grey`` is strong enough, against white noise of variance ``white``, to
+    weight the fit by it."""
+    return (texture > TEXTURE_FLOOR**2) & (texture * mean_square_grey > TEXTURE_SHARE * white)
 
 
 def _grid(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,19 +80,15 @@ def _pairs(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ix, iy = _grid(px, py)
     grid = np.full((iy.max() + 1, ix.max() + 1), -1, dtype=np.int64)
     grid[iy, ix] = np.arange(len(px))
-    reach = int(TEXTURE_LAG)
     first, second = [], []
-    for dy in range(0, reach + 1):
-        for dx in range(-reach, reach + 1):
-            if (dy == 0 and dx < 0) or dx * dx + dy * dy > TEXTURE_LAG**2:
-                continue
-            x2, y2 = ix + dx, iy + dy
-            inside = (x2 >= 0) & (x2 < grid.shape[1]) & (y2 < grid.shape[0])
-            j = np.full(len(px), -1, dtype=np.int64)
-            j[inside] = grid[y2[inside], x2[inside]]
-            keep = j >= 0
-            first.append(np.flatnonzero(keep))
-            second.append(j[keep])
+    for dx, dy in LAG_OFFSETS:
+        x2, y2 = ix + dx, iy + dy
+        inside = (x2 >= 0) & (x2 < grid.shape[1]) & (y2 < grid.shape[0])
+        j = np.full(len(px), -1, dtype=np.int64)
+        j[inside] = grid[y2[inside], x2[inside]]
+        keep = j >= 0
+        first.append(np.flatnonzero(keep))
+        second.append(j[keep])
     return np.concatenate(first), np.concatenate(second)
 
 
@@ -69,14 +98,11 @@ def texture_whitening(px: np.ndarray, py: np.ndarray, res: np.ndarray, grey_in: 
     (px, py) px, from an unweighted fit's residuals ``res`` (grey levels) and each pixel's grey
     from the wedge's region and from the rest; None when the texture is too weak to weight."""
     i, j = _pairs(px, py)
-    d = np.hypot(px[i] - px[j], py[i] - py[j])
-    shared = (grey_in[i] * grey_in[j] + grey_out[i] * grey_out[j]) * np.exp(-d / TEXTURE_LENGTH)
-    design = np.stack([(i == j).astype(np.float64), shared], axis=1)
-    (white, texture), *_ = np.linalg.lstsq(design, res[i] * res[j], rcond=None)
-    white = max(float(white), QUANTISATION**2)
-    texture = max(float(texture), 0.0)
-    if texture <= TEXTURE_FLOOR**2 or (
-            texture * float(np.mean(grey_in**2 + grey_out**2)) <= TEXTURE_SHARE * white):
+    shared = (grey_in[i] * grey_in[j] + grey_out[i] * grey_out[j]) * correlation(
+        px[i] - px[j], py[i] - py[j])
+    white_a, texture_a = read_texture(res[i] * res[j], shared, (i == j).astype(np.float64))
+    white, texture = float(white_a), float(texture_a)
+    if not worth_weighting(white_a, texture_a, np.mean(grey_in**2 + grey_out**2)):
         return None
     cov = np.outer(grey_in, grey_in)
     cov += np.outer(grey_out, grey_out)
@@ -94,6 +120,6 @@ def _kernel(px: np.ndarray, py: np.ndarray) -> np.ndarray:
     ix, iy = _grid(px, py)
     wx, wy = int(ix.max()), int(iy.max())
     oy, ox = np.mgrid[-wy:wy + 1, -wx:wx + 1]
-    table = np.exp(-np.hypot(ox, oy) / TEXTURE_LENGTH).ravel()
+    table = correlation(ox, oy).ravel()
     flat = (iy[:, None] - iy[None, :] + wy) * (2 * wx + 1) + (ix[:, None] - ix[None, :] + wx)
     return table[flat]
