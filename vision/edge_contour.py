@@ -63,6 +63,7 @@ import numpy as np
 
 from vision.cross_fit import _cdf, _phi
 from vision.edge_fit import MAX_RESIDUAL, EdgeFit
+from vision.edge_texture import BandWhitening, band_whitening, texture_rows
 from vision.texture_noise import QUANTISATION
 
 HALF_WIDTH = 5.0  # px across the edge
@@ -77,6 +78,7 @@ EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad 
 MAX_SHIFT = 0.03  # px a stage may leave the single-point estimate by, beyond its noise ...
 SHIFT_SIGMAS = 4.0  # ... of this many of the single-point fit's standard deviations
 SHADING_GAIN = 100.0  # noise variances the shaded fit must take off the residual sum of squares
+TEXTURE_CHUNK = 32  # points weighted by the texture at a time (bounds the blocks' memory)
 
 
 @functools.lru_cache(maxsize=4)
@@ -112,17 +114,20 @@ def _fit_block(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray
 
 
 def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray,
-                  state: tuple[np.ndarray, ...], frame: np.ndarray | None
+                  state: tuple[np.ndarray, ...], frame: np.ndarray | None,
+                  whitening: BandWhitening | None = None, shade0: np.ndarray | None = None
                   ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """STEPS Gauss-Newton steps on (l, phi, c, s, b, k) over the weighted pixels; with
     ``frame`` (2, n, m: the pixels' u across and t along the edge) also on the light's gain
-    slopes (gu, gt) (n, 2), from an even light. Returns the six and the slopes (zero without
+    slopes (gu, gt) (n, 2), from ``shade0`` (default an even light); with ``whitening``
+    weighted by the texture's covariance. Returns the six and the slopes (zero without
     ``frame``)."""
     ell, phi, curv, s, b, k = (a.copy() for a in state)
-    shade = np.zeros((len(ell), 2))
-    # the flat fit is damped by its trace; the shaded one lightly, since its coordinates run
-    # to 24 px and a damping that large would hold back the background and step
-    damping = 1e-6 if frame is None else 1e-9
+    shade = np.zeros((len(ell), 2)) if shade0 is None else shade0.copy()
+    # the flat fit is damped by its trace; the shaded and the weighted ones lightly, since
+    # their coordinates run to 24 px and a damping that large would hold back the background
+    # and step
+    damping = 1e-6 if frame is None and whitening is None else 1e-9
     for _ in range(STEPS):
         d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
         sv, cv = s[:, None], curv[:, None]
@@ -137,6 +142,8 @@ def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndar
             columns += [frame[0] * plain, frame[1] * plain]
         jac = np.stack(columns, axis=2) * wgt[:, :, None]
         r = (vals - gain * plain) * wgt
+        if whitening is not None:
+            jac, r = whitening.apply(jac, r)
         a = np.matmul(jac.transpose(0, 2, 1), jac)
         rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
         a += np.eye(len(columns))[None] * (damping * np.trace(a, axis1=1, axis2=2)[:, None, None]
@@ -183,6 +190,42 @@ def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
     use = (drop > SHADING_GAIN * floor ** 2) & (rms <= MAX_RESIDUAL * floor)
     chosen = tuple(np.where(use, new, old) for new, old in zip(shaded, flat, strict=True))
     return chosen, np.where(use[:, None], shade, none)
+
+
+def _fit_textured(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
+                  wgt: np.ndarray, state: tuple[np.ndarray, ...], shade: np.ndarray,
+                  half: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The fit again, weighted by the texture's block-diagonal covariance
+    (:mod:`vision.edge_texture`), on the points whose residual shows a texture worth weighting;
+    the others, and any whose blocks do not factorise, keep ``state`` and ``shade``."""
+    res, arc = _residuals(vals, dx, dy, state, frame, shade)
+    ell, phi, curv, s, b, k = state
+    d, *_ = _arc_geometry(dx, dy, ell, phi, curv)
+    sv = s[:, None]
+    step = _cdf((d - 0.5 * curv[:, None] * sv * sv) / sv)
+    gain = _gain(shade, frame)
+    grey_in = gain * (b + k)[:, None] * step
+    grey_out = gain * b[:, None] * (1.0 - step)
+    white, texture, weighted = texture_rows(dx, dy, wgt, res, grey_in, grey_out)
+    out = tuple(a.copy() for a in state)
+    out_shade = shade.copy()
+    shaded = np.any(shade != 0.0, axis=1)
+    for kind in (False, True):
+        rows = np.flatnonzero(weighted & (shaded == kind))
+        for start in range(0, len(rows), TEXTURE_CHUNK):
+            sel = rows[start:start + TEXTURE_CHUNK]
+            whitening = band_whitening(dx[sel], dy[sel], wgt[sel], arc[sel], grey_in[sel],
+                                       grey_out[sel], white[sel], texture[sel], half)
+            if whitening is None:
+                continue
+            fitted, slopes = _gauss_newton(vals[sel], dx[sel], dy[sel], wgt[sel],
+                                           tuple(a[sel] for a in state),
+                                           frame[:, sel] if kind else None, whitening,
+                                           shade[sel] if kind else None)
+            for a, new in zip(out, fitted, strict=True):
+                a[sel] = new
+            out_shade[sel] = slopes
+    return out, out_shade
 
 
 def _residuals(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray,
@@ -293,6 +336,8 @@ def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: floa
         frame = _frame(dx_c, dy_c, fitted[1])
         wgt = _select(dx_c, dy_c, keep, fitted, lo, hi).astype(np.float64)
         fitted, shade = _fit(vals_c, dx_c, dy_c, frame, wgt, fitted, noise)
+        if half == stages[-1]:
+            fitted, shade = _fit_textured(vals_c, dx_c, dy_c, frame, wgt, fitted, shade, half)
         res, _ = _residuals(vals_c, dx_c, dy_c, fitted, frame, shade)
         count = wgt.sum(axis=1)
         rms = np.sqrt((res * res * wgt).sum(axis=1) / np.maximum(count, 1.0))
