@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 import vision
-from benchmarks import corner_bound
+from benchmarks import surface_bound
 from benchmarks import vision_scenes as own_die
 from benchmarks.corpus import DEV_SEEDS, EVAL_SEEDS
 from benchmarks.corpus import library as lib
@@ -865,7 +865,7 @@ def eval_surfaces(seeds: Sequence[int]) -> Result:
     cells = [(tx.PHOTOS[0], 0.0)] + [(p, c) for c in SURFACE_CONTRASTS for p in tx.PHOTOS]
     for photo, contrast in cells:
         surface = surf.Surface(photo, contrast)
-        photo_cov = corner_bound.texture_autocovariance(photo, np.random.default_rng(7))
+        photo_cov = surface_bound.texture_autocovariance(photo, np.random.default_rng(7))
         for noise in (0.0, 1.0):
             cond = cs.Condition(blur=0.8, noise=noise)
             for kind in ("straight", "curved", "L", "X"):
@@ -874,8 +874,10 @@ def eval_surfaces(seeds: Sequence[int]) -> Result:
                        "noise": noise, "kind": kind, "n": len(e), "mean": _mean(e),
                        "max": _max(e)}
                 if kind in ("L", "X"):
-                    row["bound"] = _mean([corner_bound.apex_bound(kind, s, photo_cov, contrast,
-                                                                  noise) for s in seeds])
+                    row["bound"] = _mean([surface_bound.apex_bound(kind, s, photo_cov, contrast,
+                                                                   noise) for s in seeds])
+                elif kind == "straight":
+                    row["bound"] = surface_bound.edge_bound(photo_cov, contrast, noise)
                 rows.append(row)
     return {"rows": rows}
 
@@ -1062,7 +1064,7 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
                     f"{k} {_mean([r['mean'] for r in rows if r['kind'] == k]):.4f} (worst "
                     f"photo {_max([r['mean'] for r in rows if r['kind'] == k]):.4f}"
                     + (f", bound {_mean([r['bound'] for r in rows if r['kind'] == k]):.4f})"
-                       if k in ("L", "X") else ")")
+                       if k != "curved" else ")")
                     for k in kinds)
                 what = (f"photo texture {100 * contrast:g} %" if contrast
                         else "untextured (same pipeline)")

@@ -50,6 +50,13 @@ noise-free) the mean error falls 0.015 -> 0.003 px (``tests/unit/vision/test_une
 A background and a step planar each (ten unknowns) did less (0.0035 px) and took a profile
 filtered after sampling for shading: the own renderer's worst bias went 0.024 -> 0.039 px.
 
+Texture. A textured surface adds noise correlated over a few px, which an unweighted fit
+reads as a shifted edge. The last stage is therefore fitted again, where the residual shows a
+texture worth it, weighted by the texture's covariance estimated from that residual, block by
+block along the edge (:mod:`vision.edge_texture`, :mod:`vision.texture_noise`). On edges drawn
+on photo-textured surfaces at 1 % (development seeds, noise-free) straight edges went 0.0060
+-> 0.0036 px and curved ones 0.0055 -> 0.0034; the band's bound there is 0.0027.
+
 The Cramer-Rao bound for this support (six unknowns, a straight edge, full band) is
 :func:`benchmarks.vision_corpus.crb_edge_contour`; on the corpus's edges (noise 1, step 120)
 the measured mean is 1.1-1.25x of it (``python -m benchmarks.vision_corpus --only edges``).

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks import corner_bound
+from benchmarks import surface_bound
 from benchmarks import vision_corpus as vc
 from benchmarks.corpus import DEV_SEEDS
 from benchmarks.corpus import scenes as cs
@@ -78,9 +78,9 @@ def test_the_texture_covariance_is_read_off_the_residual() -> None:
 
 
 def test_the_apex_bound_grows_with_texture_and_noise() -> None:
-    cov = corner_bound.texture_autocovariance("camera", np.random.default_rng(1), crops=10)
+    cov = surface_bound.texture_autocovariance("camera", np.random.default_rng(1), crops=10)
     seed = SEEDS[0]
-    bounds = [corner_bound.apex_bound("L", seed, cov, c, n)
+    bounds = [surface_bound.apex_bound("L", seed, cov, c, n)
               for c, n in ((0.0, 0.0), (0.0, 1.0), (0.01, 0.0), (0.01, 1.0))]
     # quantisation only, white noise, texture, both: 0.0019, 0.0072, 0.0056, 0.011 px
     assert bounds[0] < bounds[1] < bounds[3] and bounds[0] < bounds[2] < bounds[3], bounds
@@ -90,7 +90,7 @@ def test_the_apex_bound_grows_with_texture_and_noise() -> None:
 def test_the_weighted_fit_is_near_its_bound() -> None:
     # camera surface at 1 %, noise-free: the weighted fit 0.0075 px mean on these seeds, its
     # bound 0.0060 (unweighted 0.023)
-    cov = corner_bound.texture_autocovariance("camera", np.random.default_rng(7))
-    bound = np.mean([corner_bound.apex_bound("L", s, cov, 0.01, 0.0) for s in SEEDS])
+    cov = surface_bound.texture_autocovariance("camera", np.random.default_rng(7))
+    bound = np.mean([surface_bound.apex_bound("L", s, cov, 0.01, 0.0) for s in SEEDS])
     e = vc.corner_errors(surf.Surface("camera", 0.01), SEEDS, cs.Condition(0.8, 0.0), "L")
     assert np.mean(e) <= 2.0 * bound, (np.mean(e), bound)

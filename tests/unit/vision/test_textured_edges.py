@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from benchmarks import surface_bound
 from benchmarks import vision_corpus as vc
 from benchmarks.corpus import DEV_SEEDS
 from benchmarks.corpus import scenes as cs
@@ -23,10 +24,20 @@ SEEDS = DEV_SEEDS[:4]
 @pytest.mark.parametrize(("kind", "limit"), [("straight", 0.0048), ("curved", 0.0045)])
 def test_edges_on_photo_textured_surfaces(kind: str, limit: float) -> None:
     # camera and coins surfaces at 1 %, noise-free, mean of the two: straight 0.0036 px
-    # (unweighted 0.0060), curved 0.0034 (unweighted 0.0055)
+    # (unweighted 0.0060; the bound of the band, benchmarks.surface_bound.edge_bound, 0.0027),
+    # curved 0.0034 (unweighted 0.0055)
     e = [np.mean(vc.edge_errors(surf.Surface(photo, 0.01), SEEDS, cs.Condition(0.8, 0.0), kind))
          for photo in ("camera", "coins")]
     assert np.mean(e) <= limit, e
+
+
+def test_the_edge_bound_grows_with_texture_and_noise() -> None:
+    cov = surface_bound.texture_autocovariance("camera", np.random.default_rng(1), crops=10)
+    bounds = [surface_bound.edge_bound(cov, c, n)
+              for c, n in ((0.0, 0.0), (0.0, 1.0), (0.01, 0.0), (0.01, 1.0))]
+    # quantisation only, white noise, texture, both: about 0.0009, 0.0037, 0.0027, 0.0051 px
+    assert bounds[0] < bounds[1] < bounds[3] and bounds[0] < bounds[2] < bounds[3], bounds
+    assert 0.0005 <= bounds[0] <= 0.0015, bounds
 
 
 def _bands(n: int) -> tuple[np.ndarray, ...]:

@@ -1,4 +1,5 @@
-"""Cramér–Rao bound of a corner's apex on a photo-textured surface (the ``surfaces`` section).
+"""Cramér–Rao bounds on photo-textured surfaces (the ``surfaces`` section): a corner's apex
+(:func:`apex_bound`) and a straight edge's offset on the contour fit's band (:func:`edge_bound`).
 
 The texture of :mod:`benchmarks.corpus.surfaces` is taken as Gaussian noise with its own
 measured autocovariance: a photo's normalised crops, blurred and area-sampled as the surface
@@ -22,6 +23,7 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
+from scipy.special import ndtr
 
 from benchmarks.corpus import scenes as cs
 from benchmarks.corpus import surfaces as surf
@@ -140,3 +142,46 @@ def surface_bounds(photo: str, contrasts: Sequence[float], kinds: Sequence[str],
                 rows.append({"photo": photo, "contrast": contrast, "noise": noise, "kind": kind,
                              "bound": float(bound)})
     return rows
+
+
+EDGE_HALF_WIDTH = 5.0  # px across: the contour fit's band (vision.edge_contour.HALF_WIDTH)
+EDGE_HALF_LENGTH = 24.0  # px along: its last stage
+
+
+def edge_bound(photo_cov: np.ndarray, contrast: float, noise: float, blur: float = 0.8
+               ) -> float:
+    """Mean |offset error| (px) bound of a straight 120-grey edge (60 | 180) on a surface of
+    relative texture ``contrast`` with autocovariance ``photo_cov``, under the second
+    renderer's sensor at ``noise``: the pixels of the contour fit's full band, eight unknowns
+    (offset, angle, curvature, blur, background, step and the light's two gain slopes),
+    averaged over three angles and two sub-pixel phases."""
+    low, high = cs.EDGE_LOW, cs.EDGE_HIGH
+    s = float(np.hypot(blur, np.sqrt(1.0 / 12.0)))  # the PSF and the pixel's box
+    sensor = cs.second_optics(cs.Condition(blur, noise))
+    n = photo_cov.shape[0]
+    reach = int(EDGE_HALF_LENGTH + EDGE_HALF_WIDTH) + 1
+    variances = []
+    for ang in np.deg2rad([7.0, 25.0, 50.0]):
+        for phase in (0.0, 0.3):
+            ys, xs = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+            px, py = xs.ravel() + phase, ys.ravel().astype(np.float64)
+            u = px * np.cos(ang) + py * np.sin(ang)
+            t = -px * np.sin(ang) + py * np.cos(ang)
+            keep = (np.abs(u) <= EDGE_HALF_WIDTH) & (np.abs(t) <= EDGE_HALF_LENGTH)
+            px, py, u, t = px[keep], py[keep], u[keep], t[keep]
+            z = u / s
+            step = ndtr(z)
+            model = low + (high - low) * step
+            kg = (high - low) * np.exp(-0.5 * z * z) / (np.sqrt(2 * np.pi) * s)
+            jac = np.stack([-kg, kg * t, -0.5 * kg * (t * t + s * s), -kg * z,
+                            np.ones_like(z), step, u * model, t * model], axis=1)
+            white = np.array([sensor.noise_at(float(g)) ** 2 for g in model])
+            white += (sensor.prnu * model) ** 2 + 1.0 / 12.0
+            grey_in, grey_out = high * step, low * (1.0 - step)
+            dx = np.rint(px[:, None] - px[None, :]).astype(np.int64) % n
+            dy = np.rint(py[:, None] - py[None, :]).astype(np.int64) % n
+            cov = contrast**2 * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
+            cov = cov * photo_cov[dy, dx] + np.diag(white)
+            info = jac.T @ np.linalg.solve(cov, jac)
+            variances.append(float(np.linalg.inv(info)[0, 0]))
+    return float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances)))
