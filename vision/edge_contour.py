@@ -206,13 +206,11 @@ def _fit_textured(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.nd
     (:mod:`vision.edge_texture`), on the points whose residual shows a texture worth weighting;
     the others, and any whose blocks do not factorise, keep ``state`` and ``shade``."""
     res, arc = _residuals(vals, dx, dy, state, frame, shade)
-    ell, phi, curv, s, b, k = state
-    d, *_ = _arc_geometry(dx, dy, ell, phi, curv)
-    sv = s[:, None]
-    step = _cdf((d - 0.5 * curv[:, None] * sv * sv) / sv)
+    b, k = state[4][:, None], state[5][:, None]
     gain = _gain(shade, frame)
-    grey_in = gain * (b + k)[:, None] * step
-    grey_out = gain * b[:, None] * (1.0 - step)
+    step = np.clip(((vals - res) / gain - b) / np.where(np.abs(k) > 1e-9, k, 1e-9), 0.0, 1.0)
+    grey_in = gain * (b + k) * step
+    grey_out = gain * b * (1.0 - step)
     white, texture, weighted = texture_rows(dx, dy, wgt, res, grey_in, grey_out)
     out = tuple(a.copy() for a in state)
     out_shade = shade.copy()

@@ -24,7 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vision.texture_noise import LAG_OFFSETS, correlation, read_texture, worth_weighting
+from vision.texture_noise import (
+    LAG_OFFSETS,
+    TEXTURE_LAG,
+    correlation,
+    solve_texture,
+    worth_weighting,
+)
 
 BLOCK = 8.0  # px along the edge per block of the block-diagonal covariance
 
@@ -44,30 +50,38 @@ def texture_rows(dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray, res: np.ndarra
     the texture is worth weighting. ``grey_in`` / ``grey_out``: each pixel's grey from the
     bright region and from the dark one."""
     n, m = res.shape
+    reach = int(TEXTURE_LAG)
     ix, iy = _grid_positions(dx, dy)
-    width, height = int(ix.max()) + 1 + 2 * 3, int(iy.max()) + 1 + 3
-    grid = np.full((n, height, width), -1, dtype=np.int64)
-    rows = np.repeat(np.arange(n)[:, None], m, axis=1)
+    ix = ix + reach
+    width, height = int(ix.max()) + 1 + reach, int(iy.max()) + 1 + reach
     used = wgt > 0
-    grid[rows[used], iy[used], ix[used] + 3] = np.broadcast_to(np.arange(m), (n, m))[used]
-    sums = [np.zeros(n) for _ in range(3)]
-    parts = []
+    rows = np.broadcast_to(np.arange(n)[:, None], (n, m))
+    grid = np.full((n, height, width), -1, dtype=np.int64)
+    grid[rows[used], iy[used], ix[used]] = np.broadcast_to(np.arange(m), (n, m))[used]
+    res_u = np.where(used, res, 0.0)
+    s11 = used.sum(axis=1).astype(np.float64)
+    b1 = (res_u * res_u).sum(axis=1)
+    s12 = np.zeros(n)
+    s22 = np.zeros(n)
+    b2 = np.zeros(n)
     for ox, oy in LAG_OFFSETS:
-        partner = grid[rows, np.minimum(iy + oy, height - 1), ix + ox + 3]
-        pair = used & (partner >= 0)
-        j = np.where(pair, partner, 0)
-        gi_j = np.take_along_axis(grey_in, j, axis=1)
-        go_j = np.take_along_axis(grey_out, j, axis=1)
-        shared = (grey_in * gi_j + grey_out * go_j) * float(correlation(np.array(ox),
-                                                                        np.array(oy)))
-        products = res * np.take_along_axis(res, j, axis=1)
-        diagonal = 1.0 if (ox, oy) == (0, 0) else 0.0
-        parts.append((np.where(pair, products, 0.0), np.where(pair, shared, 0.0),
-                      np.where(pair, diagonal, 0.0)))
-    for k in range(3):
-        sums[k] = np.concatenate([p[k] for p in parts], axis=1)
-    white, texture = read_texture(sums[0], sums[1], sums[2])
-    count = np.maximum(used.sum(axis=1), 1)
+        weight = float(correlation(np.array(ox), np.array(oy)))
+        if (ox, oy) == (0, 0):
+            shared = (grey_in * grey_in + grey_out * grey_out) * weight * used
+            products = res_u * res_u
+        else:
+            partner = grid[rows, iy + oy, ix + ox]
+            pair = used & (partner >= 0)
+            j = np.where(pair, partner, 0)
+            shared = (grey_in * np.take_along_axis(grey_in, j, axis=1)
+                      + grey_out * np.take_along_axis(grey_out, j, axis=1)) * (weight * pair)
+            products = res_u * np.take_along_axis(res_u, j, axis=1)
+        if (ox, oy) == (0, 0):
+            s12 += shared.sum(axis=1)
+        s22 += (shared * shared).sum(axis=1)
+        b2 += (shared * products).sum(axis=1)
+    white, texture = solve_texture(s11, s12, s22, b1, b2)
+    count = np.maximum(s11, 1.0)
     mean_square = ((grey_in**2 + grey_out**2) * used).sum(axis=1) / count
     return white, texture, worth_weighting(white, texture, mean_square)
 

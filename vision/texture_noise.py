@@ -53,9 +53,16 @@ def read_texture(products: np.ndarray, shared: np.ndarray, diagonal: np.ndarray
     residual products on ``white * diagonal + texture * shared`` (``diagonal`` 1 for a pixel
     with itself; a pair left out has all three 0). The white noise's variance is at least the
     8-bit floor's, the texture's relative variance at least 0."""
-    s11, s12 = (diagonal * diagonal).sum(-1), (diagonal * shared).sum(-1)
-    s22 = (shared * shared).sum(-1)
-    b1, b2 = (diagonal * products).sum(-1), (shared * products).sum(-1)
+    return solve_texture((diagonal * diagonal).sum(-1), (diagonal * shared).sum(-1),
+                         (shared * shared).sum(-1), (diagonal * products).sum(-1),
+                         (shared * products).sum(-1))
+
+
+def solve_texture(s11: np.ndarray, s12: np.ndarray, s22: np.ndarray, b1: np.ndarray,
+                  b2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`read_texture` from its normal equations' sums: ``s11`` = sum diagonal^2,
+    ``s12`` = sum diagonal shared, ``s22`` = sum shared^2, ``b1`` = sum diagonal products,
+    ``b2`` = sum shared products."""
     det = np.maximum(s11 * s22 - s12 * s12, 1e-300)
     white = (s22 * b1 - s12 * b2) / det
     texture = (s11 * b2 - s12 * b1) / det
