@@ -14,7 +14,8 @@ Sub-pixel measurement API (issue 3, issue 12):
 * ``refine_edge_points(image, points, method="zernike7", *, blur_model=True,
   support="contour")``: (N, 2) pixel edge points -> (N, 2) sub-pixel edge points (improved
   7x7 Zernike, re-centred, then a blur-aware step fit: on a band up to 24 px along the
-  point's own contour, :mod:`vision.edge_contour`, or with ``support="point"`` on the pixels
+  point's own contour, :mod:`vision.edge_contour`, weighted by a textured surface's
+  estimated covariance, :mod:`vision.edge_texture`, or with ``support="point"`` on the pixels
   within 4 px, :mod:`vision.edge_fit`; where that step does not fit the pixels, as on a
   photographed edge, the Gaussian-smoothed gradient's peak, traced along the edge,
   :mod:`vision.edge_gradient`;
