@@ -35,26 +35,28 @@ BAND = 4.0  # px either side of a line
 GAP = 3  # px: the frame's rim the fit leaves out
 SIZE = 64  # px: the corpus's corner frames
 CROPS = 40  # crops averaged per photo
+FIELD = 2 * SIZE  # px: each crop's side, twice the frames' so the long lags are estimated
 UNKNOWNS = 9
 
 
 def texture_autocovariance(photo: str, rng: np.random.Generator, blur: float = 0.8,
                            crops: int = CROPS) -> np.ndarray:
-    """R (2 SIZE, 2 SIZE), R[dy % 2 SIZE, dx % 2 SIZE]: the relative texture's autocovariance
-    in output pixels (R[0, 0] is its variance after the blur and area sampling)."""
-    size, up = SIZE, surf.UP
-    pad = 2 * size
+    """R (2 FIELD, 2 FIELD), R[dy % 2 FIELD, dx % 2 FIELD]: the relative texture's
+    autocovariance in output pixels (R[0, 0] is its variance after the blur and the area
+    sampling), from ``crops`` fields of FIELD px. The estimate divides by the field's size, not
+    by each lag's overlap, so that it stays positive semi-definite (an unbiased estimate at
+    long lags is not, and gave negative apex variances); at the bands' lags (up to about 60 px)
+    that shrinks it by at most half."""
+    up = surf.UP
+    pad = 2 * FIELD
     acc = np.zeros((pad, pad))
-    ones = np.zeros((pad, pad))
-    ones[:size, :size] = 1.0
-    overlap = np.real(np.fft.ifft2(np.abs(np.fft.fft2(ones)) ** 2))
     for _ in range(crops):
-        crop = surf.texture_crop(photo, (size * up, size * up), rng)
+        crop = surf.texture_crop(photo, (FIELD * up, FIELD * up), rng)
         crop = cv2.GaussianBlur(crop, (0, 0), blur * up, borderType=cv2.BORDER_REPLICATE)
         field = np.zeros((pad, pad))
-        field[:size, :size] = cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA)
-        acc += np.real(np.fft.ifft2(np.abs(np.fft.fft2(field)) ** 2))
-    return acc / (crops * np.maximum(overlap, 1.0))
+        field[:FIELD, :FIELD] = cv2.resize(crop, (FIELD, FIELD), interpolation=cv2.INTER_AREA)
+        acc += np.abs(np.fft.fft2(field)) ** 2
+    return np.real(np.fft.ifft2(acc)) / (crops * FIELD * FIELD)
 
 
 def _wedge(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool) -> np.ndarray:
@@ -116,16 +118,19 @@ def apex_bound(kind: str, seed: int, photo_cov: np.ndarray, contrast: float,
     dy = np.rint(py[:, None] - py[None, :]).astype(np.int64) % n
     cov = contrast**2 * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
     cov = cov * photo_cov[dy, dx] + np.diag(white)
-    info_inv = np.linalg.inv(jac.T @ np.linalg.solve(cov, jac))
+    info = jac.T @ np.linalg.solve(cov, jac)
     base = _apex(p)
     deriv = np.zeros((2, UNKNOWNS))
     for i in range(4):
         q = p.copy()
         q[i] += 1e-6
         deriv[:, i] = (_apex(q) - base) / 1e-6
-    apex_cov = deriv @ info_inv @ deriv.T
-    apex_cov = 0.5 * (apex_cov + apex_cov.T)  # symmetric to rounding
-    draws = np.random.default_rng(0).multivariate_normal(np.zeros(2), apex_cov, 20000)
+    apex_cov = deriv @ np.linalg.solve(info, deriv.T)
+    # the 2-D Gaussian's mean |error|, drawn along its principal axes (eigh: rounding cannot
+    # make a variance negative)
+    variances, axes = np.linalg.eigh(0.5 * (apex_cov + apex_cov.T))
+    unit = np.random.default_rng(0).standard_normal((20000, 2))
+    draws = (unit * np.sqrt(np.maximum(variances, 0.0))) @ axes.T
     return float(np.mean(np.hypot(draws[:, 0], draws[:, 1])))
 
 

@@ -82,14 +82,14 @@ def test_the_apex_bound_grows_with_texture_and_noise() -> None:
     seed = SEEDS[0]
     bounds = [surface_bound.apex_bound("L", seed, cov, c, n)
               for c, n in ((0.0, 0.0), (0.0, 1.0), (0.01, 0.0), (0.01, 1.0))]
-    # quantisation only, white noise, texture, both: 0.0019, 0.0072, 0.0056, 0.011 px
+    # quantisation only, white noise, texture, both: 0.0019, 0.0072, 0.0049, 0.010 px
     assert bounds[0] < bounds[1] < bounds[3] and bounds[0] < bounds[2] < bounds[3], bounds
     assert 0.001 <= bounds[0] <= 0.003, bounds
 
 
 def test_the_weighted_fit_is_near_its_bound() -> None:
     # camera surface at 1 %, noise-free: the weighted fit 0.0075 px mean on these seeds, its
-    # bound 0.0060 (unweighted 0.023)
+    # bound 0.0054 (unweighted 0.023)
     cov = surface_bound.texture_autocovariance("camera", np.random.default_rng(7))
     bound = np.mean([surface_bound.apex_bound("L", s, cov, 0.01, 0.0) for s in SEEDS])
     e = vc.corner_errors(surf.Surface("camera", 0.01), SEEDS, cs.Condition(0.8, 0.0), "L")

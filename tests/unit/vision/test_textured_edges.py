@@ -35,7 +35,7 @@ def test_the_edge_bound_grows_with_texture_and_noise() -> None:
     cov = surface_bound.texture_autocovariance("camera", np.random.default_rng(1), crops=10)
     bounds = [surface_bound.edge_bound(cov, c, n)
               for c, n in ((0.0, 0.0), (0.0, 1.0), (0.01, 0.0), (0.01, 1.0))]
-    # quantisation only, white noise, texture, both: about 0.0009, 0.0037, 0.0027, 0.0051 px
+    # quantisation only, white noise, texture, both: about 0.0009, 0.0037, 0.0024, 0.0048 px
     assert bounds[0] < bounds[1] < bounds[3] and bounds[0] < bounds[2] < bounds[3], bounds
     assert 0.0005 <= bounds[0] <= 0.0015, bounds
 
