@@ -4,9 +4,10 @@ The contour fit (:mod:`vision.edge_contour`) fits hundreds of points per frame, 
 of up to ~540 pixels. Weighting each band by the full texture covariance of
 :mod:`vision.texture_noise` would factorise a 540 x 540 matrix per point. The texture is
 correlated over a few px, so the band is cut along the edge into ``BLOCK`` px pieces and each
-piece is weighted by its own covariance, the correlation between pieces left out: on a
-straight edge on the camera surface at 1 % (the Cramér-Rao bound of the band: full covariance
-0.0027 px, blocks of 8 px 0.0029, unweighted 0.0068, noise-free).
+piece is weighted by its own covariance, the correlation between pieces left out. On a
+straight edge on the camera surface at 1 %, noise-free, the band's Cramér-Rao bound is 0.0024
+px with the full covariance, and 8 px blocks reach 0.0025; the unweighted fit's error under
+the same model is 0.0057.
 
 Per point (rows of the block's (n, m) arrays, masked by ``wgt``):
 

@@ -11,7 +11,7 @@ as Gaussian noise of covariance
 from the wedge's region and from the rest, so that the two regions' textures are independent
 and scale with their grey), the weighted fit ``min r^T C^-1 r`` comes close to the Cramér-Rao
 bound of that model: on photo-textured corners (1 % texture, noise-free; evaluation seeds,
-``benchmarks.surface_bound``) the bound is 0.0062 px, the unweighted fit 0.015, the weighted one
+``benchmarks.surface_bound``) the bound is 0.0066 px, the unweighted fit 0.015, the weighted one
 0.0076.
 
 ``w2`` (the white noise's variance) and ``c2`` (the texture's relative variance) are read off
