@@ -19,8 +19,6 @@ estimator that knew C exactly could reach it; :mod:`vision.texture_noise` estima
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import cv2
 import numpy as np
 from scipy.special import ndtr
@@ -132,21 +130,6 @@ def apex_bound(kind: str, seed: int, photo_cov: np.ndarray, contrast: float,
     unit = np.random.default_rng(0).standard_normal((20000, 2))
     draws = (unit * np.sqrt(np.maximum(variances, 0.0))) @ axes.T
     return float(np.mean(np.hypot(draws[:, 0], draws[:, 1])))
-
-
-def surface_bounds(photo: str, contrasts: Sequence[float], kinds: Sequence[str],
-                   seeds: Sequence[int]) -> list[dict[str, object]]:
-    """Rows (photo, contrast, noise 0 and 1, kind, bound): the mean over ``seeds`` of
-    :func:`apex_bound`."""
-    photo_cov = texture_autocovariance(photo, np.random.default_rng(7))
-    rows: list[dict[str, object]] = []
-    for contrast in contrasts:
-        for noise in (0.0, 1.0):
-            for kind in kinds:
-                bound = np.mean([apex_bound(kind, s, photo_cov, contrast, noise) for s in seeds])
-                rows.append({"photo": photo, "contrast": contrast, "noise": noise, "kind": kind,
-                             "bound": float(bound)})
-    return rows
 
 
 EDGE_HALF_WIDTH = 5.0  # px across: the contour fit's band (vision.edge_contour.HALF_WIDTH)

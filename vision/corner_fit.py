@@ -270,7 +270,7 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
         if _round == 0:
             lo2, hi2 = _trim(res, which[near], along[near], reach, abs(p[6]), noise)
             lo, hi = np.maximum(lo, lo2), np.minimum(hi, hi2)
-    weighted = _fit_textured(px_all[near], py_all[near], vals_all[near], p, cross, res)
+    weighted = _fit_textured(px_all[near], py_all[near], vals_all[near], p, cross, model)
     if weighted is not None:
         p = weighted
         model, _ = _model(px_all[near], py_all[near], p, cross)
@@ -288,12 +288,13 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
 
 
 def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
-                  cross: bool, res: np.ndarray) -> np.ndarray | None:
-    """The fit ``p`` (residuals ``res``) again, weighted by the surface texture's covariance
-    estimated from ``res``; None where the texture is too weak to weight or the fit fails."""
+                  cross: bool, model: np.ndarray) -> np.ndarray | None:
+    """The fit ``p`` (its grey levels ``model``) again, weighted by the surface texture's
+    covariance estimated from its residual; None where the texture is too weak to weight or the
+    fit fails."""
     if abs(p[6]) < 1e-6:
         return None
-    model, _ = _model(px, py, p, cross)
+    res = vals - model
     gain = 1.0 + p[7] * px + p[8] * py if len(p) == SHADED_UNKNOWNS else np.ones_like(px)
     shape = np.clip((model / gain - p[5]) / p[6], 0.0, 1.0)
     whitening = texture_whitening(px, py, res, gain * (p[5] + p[6]) * shape,

@@ -70,8 +70,8 @@ import numpy as np
 
 from vision.cross_fit import _cdf, _phi
 from vision.edge_fit import MAX_RESIDUAL, EdgeFit
-from vision.edge_texture import BandWhitening, band_whitening, texture_rows
-from vision.texture_noise import QUANTISATION
+from vision.edge_texture import BandWhitening, band_whitening
+from vision.texture_noise import QUANTISATION, texture_rows
 
 HALF_WIDTH = 5.0  # px across the edge
 STAGES = (8.0, 14.0, 24.0)  # px half lengths along the edge
@@ -201,10 +201,11 @@ def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
 
 def _fit_textured(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
                   wgt: np.ndarray, state: tuple[np.ndarray, ...], shade: np.ndarray,
-                  half: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+                  half: float, alive: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """The fit again, weighted by the texture's block-diagonal covariance
-    (:mod:`vision.edge_texture`), on the points whose residual shows a texture worth weighting;
-    the others, and any whose blocks do not factorise, keep ``state`` and ``shade``."""
+    (:mod:`vision.edge_texture`), on the ``alive`` points whose residual shows a texture worth
+    weighting; the others, and any whose blocks do not factorise, keep ``state`` and
+    ``shade``."""
     res, arc = _residuals(vals, dx, dy, state, frame, shade)
     b, k = state[4][:, None], state[5][:, None]
     gain = _gain(shade, frame)
@@ -216,7 +217,7 @@ def _fit_textured(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.nd
     out_shade = shade.copy()
     shaded = np.any(shade != 0.0, axis=1)
     for kind in (False, True):
-        rows = np.flatnonzero(weighted & (shaded == kind))
+        rows = np.flatnonzero(alive & weighted & (shaded == kind))
         for start in range(0, len(rows), TEXTURE_CHUNK):
             sel = rows[start:start + TEXTURE_CHUNK]
             whitening = band_whitening(dx[sel], dy[sel], wgt[sel], arc[sel], grey_in[sel],
@@ -342,7 +343,8 @@ def _contour_block(grey: np.ndarray, seed: EdgeFit, sel: np.ndarray, noise: floa
         wgt = _select(dx_c, dy_c, keep, fitted, lo, hi).astype(np.float64)
         fitted, shade = _fit(vals_c, dx_c, dy_c, frame, wgt, fitted, noise)
         if half == stages[-1]:
-            fitted, shade = _fit_textured(vals_c, dx_c, dy_c, frame, wgt, fitted, shade, half)
+            fitted, shade = _fit_textured(vals_c, dx_c, dy_c, frame, wgt, fitted, shade, half,
+                                          alive)
         res, _ = _residuals(vals_c, dx_c, dy_c, fitted, frame, shade)
         count = wgt.sum(axis=1)
         rms = np.sqrt((res * res * wgt).sum(axis=1) / np.maximum(count, 1.0))

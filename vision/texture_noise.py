@@ -47,28 +47,6 @@ def correlation(ox: np.ndarray, oy: np.ndarray) -> np.ndarray:
     return np.exp(-np.hypot(ox, oy) / TEXTURE_LENGTH)
 
 
-def read_texture(products: np.ndarray, shared: np.ndarray, diagonal: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(white, texture) over the last axis of pixel pairs: the least-squares fit of the pairs'
-    residual products on ``white * diagonal + texture * shared`` (``diagonal`` 1 for a pixel
-    with itself; a pair left out has all three 0). The white noise's variance is at least the
-    8-bit floor's, the texture's relative variance at least 0."""
-    return solve_texture((diagonal * diagonal).sum(-1), (diagonal * shared).sum(-1),
-                         (shared * shared).sum(-1), (diagonal * products).sum(-1),
-                         (shared * products).sum(-1))
-
-
-def solve_texture(s11: np.ndarray, s12: np.ndarray, s22: np.ndarray, b1: np.ndarray,
-                  b2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`read_texture` from its normal equations' sums: ``s11`` = sum diagonal^2,
-    ``s12`` = sum diagonal shared, ``s22`` = sum shared^2, ``b1`` = sum diagonal products,
-    ``b2`` = sum shared products."""
-    det = np.maximum(s11 * s22 - s12 * s12, 1e-300)
-    white = (s22 * b1 - s12 * b2) / det
-    texture = (s11 * b2 - s12 * b1) / det
-    return np.maximum(white, QUANTISATION**2), np.maximum(texture, 0.0)
-
-
 def worth_weighting(white: np.ndarray, texture: np.ndarray, mean_square_grey: np.ndarray
                     ) -> np.ndarray:
     """Whether a texture of relative variance ``texture`` on regions of mean squared grey
@@ -77,26 +55,58 @@ def worth_weighting(white: np.ndarray, texture: np.ndarray, mean_square_grey: np
     return (texture > TEXTURE_FLOOR**2) & (texture * mean_square_grey > TEXTURE_SHARE * white)
 
 
-def _grid(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The pixels' integer columns and rows from the least: they lie on one pixel grid."""
-    return (np.rint(px - px.min()).astype(np.int64), np.rint(py - py.min()).astype(np.int64))
+def grid_positions(dx: np.ndarray, dy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of (n, m) pixel offsets (px, on one pixel grid), the integer columns and rows
+    from the row's least."""
+    ix = np.rint(dx - dx.min(axis=1, keepdims=True)).astype(np.int64)
+    iy = np.rint(dy - dy.min(axis=1, keepdims=True)).astype(np.int64)
+    return ix, iy
 
 
-def _pairs(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i <= j) of pixels within TEXTURE_LAG px of each other."""
-    ix, iy = _grid(px, py)
-    grid = np.full((iy.max() + 1, ix.max() + 1), -1, dtype=np.int64)
-    grid[iy, ix] = np.arange(len(px))
-    first, second = [], []
-    for dx, dy in LAG_OFFSETS:
-        x2, y2 = ix + dx, iy + dy
-        inside = (x2 >= 0) & (x2 < grid.shape[1]) & (y2 < grid.shape[0])
-        j = np.full(len(px), -1, dtype=np.int64)
-        j[inside] = grid[y2[inside], x2[inside]]
-        keep = j >= 0
-        first.append(np.flatnonzero(keep))
-        second.append(j[keep])
-    return np.concatenate(first), np.concatenate(second)
+def texture_rows(dx: np.ndarray, dy: np.ndarray, wgt: np.ndarray, res: np.ndarray,
+                 grey_in: np.ndarray, grey_out: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(white (n,), texture (n,), weighted (n,) bool): per row, the white noise's variance
+    (at least the 8-bit floor's) and the texture's relative variance (at least 0), read off
+    the residuals ``res`` (n, m) of the pixels at offsets (dx, dy) px with ``wgt`` > 0 by least
+    squares on the products of the pairs within TEXTURE_LAG px, and whether the texture is
+    worth weighting. ``grey_in`` / ``grey_out``: each pixel's grey from the wedge's (bright)
+    region and from the rest."""
+    n, m = res.shape
+    reach = int(TEXTURE_LAG)
+    ix, iy = grid_positions(dx, dy)
+    ix = ix + reach
+    width, height = int(ix.max()) + 1 + reach, int(iy.max()) + 1 + reach
+    used = wgt > 0
+    rows = np.broadcast_to(np.arange(n)[:, None], (n, m))
+    grid = np.full((n, height, width), -1, dtype=np.int64)
+    grid[rows[used], iy[used], ix[used]] = np.broadcast_to(np.arange(m), (n, m))[used]
+    res_u = np.where(used, res, 0.0)
+    # normal equations of products = white * [same pixel] + texture * shared, summed per row
+    s11 = used.sum(axis=1).astype(np.float64)
+    b1 = (res_u * res_u).sum(axis=1)
+    s12 = ((grey_in * grey_in + grey_out * grey_out) * used).sum(axis=1)
+    s22 = np.zeros(n)
+    b2 = np.zeros(n)
+    for ox, oy in LAG_OFFSETS:
+        if (ox, oy) == (0, 0):
+            shared = (grey_in * grey_in + grey_out * grey_out) * used
+            products = res_u * res_u
+        else:
+            partner = grid[rows, iy + oy, ix + ox]
+            pair = used & (partner >= 0)
+            j = np.where(pair, partner, 0)
+            shared = (grey_in * np.take_along_axis(grey_in, j, axis=1)
+                      + grey_out * np.take_along_axis(grey_out, j, axis=1)) * pair
+            shared *= float(correlation(np.array(ox), np.array(oy)))
+            products = res_u * np.take_along_axis(res_u, j, axis=1)
+        s22 += (shared * shared).sum(axis=1)
+        b2 += (shared * products).sum(axis=1)
+    det = np.maximum(s11 * s22 - s12 * s12, 1e-300)
+    white = np.maximum((s22 * b1 - s12 * b2) / det, QUANTISATION**2)
+    texture = np.maximum((s11 * b2 - s12 * b1) / det, 0.0)
+    mean_square = s12 / np.maximum(s11, 1.0)
+    return white, texture, worth_weighting(white, texture, mean_square)
 
 
 def texture_whitening(px: np.ndarray, py: np.ndarray, res: np.ndarray, grey_in: np.ndarray,
@@ -104,13 +114,11 @@ def texture_whitening(px: np.ndarray, py: np.ndarray, res: np.ndarray, grey_in: 
     """The lower Cholesky factor of the texture-and-noise covariance C (m, m) of the pixels at
     (px, py) px, from an unweighted fit's residuals ``res`` (grey levels) and each pixel's grey
     from the wedge's region and from the rest; None when the texture is too weak to weight."""
-    i, j = _pairs(px, py)
-    shared = (grey_in[i] * grey_in[j] + grey_out[i] * grey_out[j]) * correlation(
-        px[i] - px[j], py[i] - py[j])
-    white_a, texture_a = read_texture(res[i] * res[j], shared, (i == j).astype(np.float64))
-    white, texture = float(white_a), float(texture_a)
-    if not worth_weighting(white_a, texture_a, np.mean(grey_in**2 + grey_out**2)):
+    white_a, texture_a, weighted = texture_rows(px[None], py[None], np.ones((1, len(px))),
+                                                res[None], grey_in[None], grey_out[None])
+    if not weighted[0]:
         return None
+    white, texture = float(white_a[0]), float(texture_a[0])
     cov = np.outer(grey_in, grey_in)
     cov += np.outer(grey_out, grey_out)
     cov *= _kernel(px, py)
@@ -124,7 +132,7 @@ def texture_whitening(px: np.ndarray, py: np.ndarray, res: np.ndarray, grey_in: 
 
 def _kernel(px: np.ndarray, py: np.ndarray) -> np.ndarray:
     """exp(-d / TEXTURE_LENGTH) (m, m) between the pixels, looked up by their integer offsets."""
-    ix, iy = _grid(px, py)
+    ix, iy = (a[0] for a in grid_positions(px[None], py[None]))
     wx, wy = int(ix.max()), int(iy.max())
     oy, ox = np.mgrid[-wy:wy + 1, -wx:wx + 1]
     table = correlation(ox, oy).ravel()

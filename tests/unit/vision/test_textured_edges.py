@@ -15,8 +15,8 @@ from benchmarks import vision_corpus as vc
 from benchmarks.corpus import DEV_SEEDS
 from benchmarks.corpus import scenes as cs
 from benchmarks.corpus import surfaces as surf
-from vision.edge_texture import BLOCK, band_whitening, texture_rows
-from vision.texture_noise import correlation
+from vision.edge_texture import BLOCK, band_whitening
+from vision.texture_noise import correlation, texture_rows
 
 SEEDS = DEV_SEEDS[:4]
 
