@@ -58,6 +58,7 @@ START_RADIUS = 8.0  # px round the apex: the starting background and step come f
 SHADING_GAIN = 30.0  # noise variances the shaded model must take off the residual sum
 FLAT_UNKNOWNS = 7  # two angles, two offsets, blur, background, step
 SHADED_UNKNOWNS = 9  # ... and the light's gain slopes in x and y
+CURVED_UNKNOWNS = 10  # ... and its radial curvature
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,7 @@ class CornerFit:
     cross: bool = False
     shaded: bool = False
     textured: bool = False
+    curved: bool = False
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
@@ -119,8 +121,8 @@ def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
     normal probability Phi2(u1 / s, u2 / s; n1 . n2); an X-junction adds the opposite wedge,
     Phi2(-u1 / s, -u2 / s; n1 . n2)."""
     a1, r1, a2, r2, s, b, k = p[:FLAT_UNKNOWNS]
-    shaded = len(p) == SHADED_UNKNOWNS
-    gain = 1.0 + p[7] * px + p[8] * py if shaded else 1.0
+    terms = _gain_terms(px, py, len(p))
+    gain = _gain(px, py, p)
     rho = float(np.clip(np.cos(a1 - a2), -0.95, 0.95))
     u1 = px * np.cos(a1) + py * np.sin(a1) - r1
     u2 = px * np.cos(a2) + py * np.sin(a2) - r2
@@ -140,9 +142,22 @@ def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
         gain * np.ones_like(px), gain * shape,
     ]
     plain = b + k * shape
-    if shaded:
-        columns += [px * plain, py * plain]
+    columns += [term * plain for term in terms]
     return gain * plain, np.stack(columns, axis=1)
+
+
+def _gain_terms(px: np.ndarray, py: np.ndarray, unknowns: int) -> list[np.ndarray]:
+    """The light's gain terms for a fit of ``unknowns`` unknowns: none (flat), x and y
+    (shaded), and x^2 + y^2 (curved)."""
+    return [px, py, px * px + py * py][:unknowns - FLAT_UNKNOWNS]
+
+
+def _gain(px: np.ndarray, py: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The light's relative gain at (px, py) under the fit ``p``."""
+    gain = np.ones_like(px, dtype=np.float64)
+    for coef, term in zip(p[FLAT_UNKNOWNS:], _gain_terms(px, py, len(p)), strict=True):
+        gain = gain + coef * term
+    return gain
 
 
 def _band(px: np.ndarray, py: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -183,7 +198,7 @@ def _gauss_newton(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
             jac = solve_triangular(whitening, jac, lower=True, check_finite=False)
             res = solve_triangular(whitening, res, lower=True, check_finite=False)
         a = jac.T @ jac
-        a += np.eye(len(p)) * (1e-9 * np.trace(a) + 1e-12)
+        a[np.diag_indices_from(a)] += 1e-9 * np.diag(a) + 1e-12
         try:
             delta = np.linalg.solve(a, jac.T @ res)
         except np.linalg.LinAlgError:
@@ -199,18 +214,25 @@ def _gauss_newton(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
 
 def _fit_shading(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
                  cross: bool, noise: float) -> np.ndarray | None:
-    """The flat fit from ``p``'s first seven unknowns, or the shaded one started from it when
-    that lowers the residual sum of squares by more than ``SHADING_GAIN`` noise variances."""
-    flat = _gauss_newton(px, py, vals, p[:FLAT_UNKNOWNS], cross)
-    if flat is None or _apex(flat) is None:
+    """The flat fit from ``p``'s first seven unknowns; then the shaded and the curved ones, each
+    started from the fit kept so far (and ``p``'s own gain terms where it has them) and kept
+    when it lowers the residual sum of squares by more than ``SHADING_GAIN`` noise variances."""
+    kept = _gauss_newton(px, py, vals, p[:FLAT_UNKNOWNS], cross)
+    if kept is None or _apex(kept) is None:
         return None
-    start = np.concatenate([flat, p[FLAT_UNKNOWNS:] if len(p) == SHADED_UNKNOWNS
-                            else np.zeros(SHADED_UNKNOWNS - FLAT_UNKNOWNS)])
-    shaded = _gauss_newton(px, py, vals, start, cross)
-    if shaded is None or _apex(shaded) is None:
-        return flat
-    gain = _sum_squares(px, py, vals, flat, cross) - _sum_squares(px, py, vals, shaded, cross)
-    return shaded if gain > SHADING_GAIN * max(noise, 0.5) ** 2 else flat
+    kept_sum = _sum_squares(px, py, vals, kept, cross)
+    for unknowns in (SHADED_UNKNOWNS, CURVED_UNKNOWNS):
+        start = np.zeros(unknowns)
+        start[:len(kept)] = kept
+        prior = p[len(kept):unknowns]
+        start[len(kept):len(kept) + len(prior)] = prior
+        fitted = _gauss_newton(px, py, vals, start, cross)
+        if fitted is None or _apex(fitted) is None:
+            continue
+        fitted_sum = _sum_squares(px, py, vals, fitted, cross)
+        if kept_sum - fitted_sum > SHADING_GAIN * max(noise, 0.5) ** 2:
+            kept, kept_sum = fitted, fitted_sum
+    return kept
 
 
 def _sum_squares(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
@@ -283,8 +305,8 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
     rho2 = p[3] + np.cos(p[2]) * origin[0] + np.sin(p[2]) * origin[1]
     return CornerFit((float(p[0]), float(p[2])), (float(rho1), float(rho2)),
                      apex_local + origin, rms, int(near.sum()), float(p[4]),
-                     _step_at(p, apex_local), cross, len(p) == SHADED_UNKNOWNS,
-                     weighted is not None)
+                     _step_at(p, apex_local), cross, len(p) > FLAT_UNKNOWNS,
+                     weighted is not None, len(p) == CURVED_UNKNOWNS)
 
 
 def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,
@@ -295,7 +317,7 @@ def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
     if abs(p[6]) < 1e-6:
         return None
     res = vals - model
-    gain = 1.0 + p[7] * px + p[8] * py if len(p) == SHADED_UNKNOWNS else np.ones_like(px)
+    gain = _gain(px, py, p)
     shape = np.clip((model / gain - p[5]) / p[6], 0.0, 1.0)
     whitening = texture_whitening(px, py, res, gain * (p[5] + p[6]) * shape,
                                   gain * p[5] * (1.0 - shape))
@@ -307,9 +329,7 @@ def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
 
 def _step_at(p: np.ndarray, point: np.ndarray) -> float:
     """The fitted step (grey levels) at ``point`` (px about the start apex)."""
-    if len(p) == SHADED_UNKNOWNS:
-        return float(p[6] * (1.0 + p[7] * point[0] + p[8] * point[1]))
-    return float(p[6])
+    return float(p[6] * _gain(point[:1], point[1:], p)[0])
 
 
 def _trim(res: np.ndarray, which: np.ndarray, along: np.ndarray, reach: float, k: float,

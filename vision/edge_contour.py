@@ -85,6 +85,7 @@ EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad 
 MAX_SHIFT = 0.03  # px a stage may leave the single-point estimate by, beyond its noise ...
 SHIFT_SIGMAS = 4.0  # ... of this many of the single-point fit's standard deviations
 SHADING_GAIN = 100.0  # noise variances the shaded fit must take off the residual sum of squares
+GAIN_TERMS = 3  # the shaded light's gain: slopes across and along the edge, radial curvature
 TEXTURE_CHUNK = 32  # points weighted by the texture at a time (bounds the blocks' memory)
 
 
@@ -125,16 +126,15 @@ def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndar
                   whitening: BandWhitening | None = None, shade0: np.ndarray | None = None
                   ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """STEPS Gauss-Newton steps on (l, phi, c, s, b, k) over the weighted pixels; with
-    ``frame`` (2, n, m: the pixels' u across and t along the edge) also on the light's gain
-    slopes (gu, gt) (n, 2), from ``shade0`` (default an even light); with ``whitening``
-    weighted by the texture's covariance. Returns the six and the slopes (zero without
-    ``frame``)."""
+    ``frame`` (the light's gain terms at the pixels, :func:`_frame`) also on their coefficients
+    (n, len(frame)), from ``shade0`` (default an even light); with ``whitening`` weighted by the
+    texture's covariance. Returns the six and the coefficients (zero without ``frame``)."""
     ell, phi, curv, s, b, k = (a.copy() for a in state)
-    shade = np.zeros((len(ell), 2)) if shade0 is None else shade0.copy()
-    # the flat fit is damped by its trace; the shaded and the weighted ones lightly, since
-    # their coordinates run to 24 px and a damping that large would hold back the background
-    # and step
-    damping = 1e-6 if frame is None and whitening is None else 1e-9
+    shade = np.zeros((len(ell), GAIN_TERMS)) if shade0 is None else shade0.copy()
+    # the flat fit is damped by its trace; the shaded and the weighted ones lightly and per
+    # unknown, since their gain terms run to 24^2 px^2 and a damping by the trace would hold
+    # back the offset, background and step
+    scaled = frame is not None or whitening is not None
     for _ in range(STEPS):
         d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
         sv, cv = s[:, None], curv[:, None]
@@ -146,15 +146,16 @@ def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndar
         columns = [kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
                    gain, gain * f]
         if frame is not None:
-            columns += [frame[0] * plain, frame[1] * plain]
+            columns += [term * plain for term in frame]
         jac = np.stack(columns, axis=2) * wgt[:, :, None]
         r = (vals - gain * plain) * wgt
         if whitening is not None:
             jac, r = whitening.apply(jac, r)
         a = np.matmul(jac.transpose(0, 2, 1), jac)
         rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
-        a += np.eye(len(columns))[None] * (damping * np.trace(a, axis1=1, axis2=2)[:, None, None]
-                                           + 1e-12)
+        on = np.arange(len(columns))
+        a[:, on, on] += (1e-9 * a[:, on, on] if scaled
+                         else 1e-6 * np.trace(a, axis1=1, axis2=2)[:, None]) + 1e-12
         delta = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]
         ell += np.clip(delta[:, 0], -0.5, 0.5)
         phi += np.clip(delta[:, 1], -0.1, 0.1)
@@ -168,15 +169,17 @@ def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndar
 
 
 def _gain(shade: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """The light's relative gain (n, m) at the band's pixels: ``1 + gu u + gt t``."""
-    u0, t0 = frame
-    return 1.0 + shade[:, 0:1] * u0 + shade[:, 1:2] * t0
+    """The light's relative gain (n, m) at the band's pixels: ``1 + gu u + gt t + g2 (u^2 +
+    t^2)``."""
+    return 1.0 + np.einsum("nj,jnm->nm", shade, frame)
 
 
 def _frame(dx: np.ndarray, dy: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """(2, n, m): the pixels' coordinates across (u) and along (t) the normal ``phi`` (n,)."""
+    """(GAIN_TERMS, n, m): the light's gain terms at the pixels, their coordinates across (u)
+    and along (t) the normal ``phi`` (n,) and u^2 + t^2."""
     c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
-    return np.stack([dx * c + dy * sn, -dx * sn + dy * c])
+    u, t = dx * c + dy * sn, -dx * sn + dy * c
+    return np.stack([u, t, u * u + t * t])
 
 
 def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,
