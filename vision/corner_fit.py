@@ -28,6 +28,18 @@ unknowns) did as well on ramps and better on textured L-corners, but took a neig
 edge 5 px away for shading (0.0055 -> 0.012 px) and the own renderer's profile, filtered after
 sampling, too. The arms are cut on the fit kept in the first round.
 
+Curved light. A lens's vignetting falls off as r^2 about the optical axis, and a planar gain
+cannot follow it where the corner sits near the axis (the gain's slope vanishes there, its
+curvature does not). After the shaded fit, the fit is tried once more with the gain
+``1 + gx x + gy y + g2 (x^2 + y^2)`` (ten unknowns, ``CornerFit.curved``), kept by the same
+``SHADING_GAIN`` test against the fit kept so far. Under the second renderer's vignetting,
+10 % and 30 % at the 64 px frame's corner (``--only shading``, development seeds, noise 1),
+L-corners went 0.025 -> 0.0076 px and 0.043 -> 0.0098; evenly lit corners and the own
+renderer's planar ramp never keep it. The Gauss-Newton damping is per unknown (a fraction of
+each diagonal term): damped by the trace, which the curvature's column (r^2 up to ~800 px^2)
+dominates, the curved fit had not converged after 10 steps (0.028 px off on a noise-free
+corner, 0.007 after 30).
+
 Texture. A textured surface adds correlated noise that an unweighted fit reads as a shifted
 edge. After the second round, the texture's covariance is estimated from that fit's residual
 (:mod:`vision.texture_noise`) and, where the texture is not negligible against the white noise,
@@ -66,8 +78,9 @@ class CornerFit:
     """Fitted lines (normal angles rad, offsets px), apex (2,) px, residual rms (grey
     levels), pixels used, blur (px), step (grey levels at the apex, negative for a dark
     wedge), whether the X-junction model was fitted, whether the shaded model (the light's
-    gain planar in the image) was kept, and whether the last round weighted its pixels by the
-    surface texture's estimated covariance (:mod:`vision.texture_noise`)."""
+    gain planar in the image) was kept, whether the last round weighted its pixels by the
+    surface texture's estimated covariance (:mod:`vision.texture_noise`), and whether the
+    gain's radial curvature was kept too (``curved``)."""
 
     angles: tuple[float, float]
     rhos: tuple[float, float]

@@ -36,7 +36,9 @@ edge moves every blurred-step estimate (the single-point fit, the Zernike moment
 gradient's peak) by about 3-4 ``a`` px, 0.01 px at 0.3 % per px. Each stage's fit is therefore
 also tried under a light whose gain is planar over the band, ``(1 + gu u + gt t) (b + k Phi)``
 (``u``, ``t`` across and along the edge as the stage's first, evenly lit fit found it, about
-the point), which holds a gain ramp in any direction exactly to first order: eight unknowns.
+the point), which holds a gain ramp in any direction exactly to first order, times
+``g2 (u^2 + t^2)`` for the light's radial curvature (a lens's vignetting, r^2 about its axis):
+nine unknowns (``GAIN_TERMS``).
 
 The shaded fit is kept where it lowers the residual sum of squares by more than
 ``SHADING_GAIN`` noise variances and then fits to within ``MAX_RESIDUAL`` noise sigmas rms.
@@ -44,9 +46,15 @@ Two more unknowns lower the sum by about 2 on an evenly lit edge, so an evenly l
 the six-unknown fit; a profile filtered after sampling, as the own renderer draws, is taken
 for shading only at blur 0.5 (that renderer's worst bias over phase 0.024 -> 0.029 px). The
 band is still cut on the evenly lit fit's residuals, so that the shading cannot take in a
-neighbouring edge. A curved illumination (vignetting near its centre) is not held by it. On
-the corpus's straight edges with the gain 10 % higher on one side of the frame (0.2 % per px,
-noise-free) the mean error falls 0.015 -> 0.003 px (``tests/unit/vision/test_uneven_light.py``).
+neighbouring edge. On the corpus's straight edges with the gain 10 % higher on one side of the
+frame (0.2 % per px, noise-free) the mean error falls 0.015 -> 0.003 px
+(``tests/unit/vision/test_uneven_light.py``). Under the second renderer's vignetting the
+curvature term took straight edges through its centre at 10 % from 0.0052 to 0.0015 px and
+discs about it at 30 % from 0.015 to 0.0012 (development seeds, noise-free). The test still
+misses a slope across the edge alone: discs about the centre at 10 % keep the flat fit (it
+lowers the sum by 3-11 noise-free variances there) and 0.006 px of bias. The shaded and
+weighted fits are damped per unknown: by the trace, which the curvature's column dominates,
+they would hold back the offset.
 A background and a step planar each (ten unknowns) did less (0.0035 px) and took a profile
 filtered after sampling for shading: the own renderer's worst bias went 0.024 -> 0.039 px.
 
@@ -179,7 +187,7 @@ def _frame(dx: np.ndarray, dy: np.ndarray, phi: np.ndarray) -> np.ndarray:
     and along (t) the normal ``phi`` (n,) and u^2 + t^2."""
     c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
     u, t = dx * c + dy * sn, -dx * sn + dy * c
-    return np.stack([u, t, u * u + t * t])
+    return np.stack([u, t, u * u + t * t][:GAIN_TERMS])
 
 
 def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,

@@ -1,7 +1,8 @@
 """Corners and edges under uneven light and on textured surfaces: the shaded fits.
 
 The scenes are the corpus's (development seeds) with a gain ramp (``Condition.ramp``: the own
-renderer's gain changes by that fraction across the frame; the second renderer's vignetting),
+renderer's gain changes by that fraction across the frame, the second renderer's light falls off
+as r^2 about the frame's centre by that fraction at its corner),
 or drawn on surfaces textured by real photographs (:mod:`benchmarks.corpus.surfaces`). Each
 limit fails with the shading switched off (the figures quoted "flat fit").
 """
@@ -36,6 +37,25 @@ def test_edges_under_a_gain_ramp(kind: str, limit: float) -> None:
     assert np.mean(e) <= limit, np.mean(e)
 
 
+@pytest.mark.parametrize("vignetting", [0.1, 0.3])
+def test_l_corners_under_vignetting(vignetting: float) -> None:
+    # second renderer, light falling off as r^2 about the apex to 1 - vignetting at the 64 px
+    # frame's corner, noise 1: 0.0091 and 0.0096 px mean with the gain's radial curvature,
+    # 0.027 and 0.042 with a planar gain only
+    e = vc.corner_errors("second", SEEDS, cs.Condition(0.8, 1.0, vignetting), "L")
+    assert np.mean(e) <= 0.014, e
+
+
+@pytest.mark.parametrize(("kind", "vignetting", "limit"),
+                         [("straight", 0.1, 0.0035), ("curved", 0.3, 0.004)])
+def test_edges_under_vignetting(kind: str, vignetting: float, limit: float) -> None:
+    # second renderer, noise-free: straight edges through the vignetting's centre at 10 %,
+    # 0.0019 px mean with the radial curvature, 0.0051 with a planar gain only; discs about it
+    # at 30 %, 0.0012 against 0.015
+    e = vc.edge_errors("second", SEEDS, cs.Condition(0.8, 0.0, vignetting), kind)
+    assert np.mean(e) <= limit, np.mean(e)
+
+
 @pytest.mark.parametrize("photo", ["camera", "coins"])
 def test_junctions_on_a_photo_textured_surface(photo: str) -> None:
     # every region textured at 1 % by its own crop of the photo, noise 1: camera 0.0033 px
@@ -52,3 +72,11 @@ def test_an_evenly_lit_corner_keeps_the_flat_fit(renderer: cs.Renderer, ramp: fl
             found = fit_intersections(sc.image, np.rint(sc.truth["point"])[None, :])[0]
             assert found is not None and found[1] is not None
             assert found[1].shaded is (ramp > 0), (renderer, kind, ramp)
+            assert not found[1].curved, (renderer, kind, ramp)
+
+
+def test_vignetting_is_fitted_as_curved_light() -> None:
+    for kind in ("L", "X"):
+        for sc in cs.corners("second", SEEDS[:4], cs.Condition(0.8, 1.0, 0.1), kind):
+            found = fit_intersections(sc.image, np.rint(sc.truth["point"])[None, :])[0]
+            assert found[1] is not None and found[1].shaded and found[1].curved, kind
