@@ -36,9 +36,7 @@ edge moves every blurred-step estimate (the single-point fit, the Zernike moment
 gradient's peak) by about 3-4 ``a`` px, 0.01 px at 0.3 % per px. Each stage's fit is therefore
 also tried under a light whose gain is planar over the band, ``(1 + gu u + gt t) (b + k Phi)``
 (``u``, ``t`` across and along the edge as the stage's first, evenly lit fit found it, about
-the point), which holds a gain ramp in any direction exactly to first order, times
-``g2 (u^2 + t^2)`` for the light's radial curvature (a lens's vignetting, r^2 about its axis):
-nine unknowns (``GAIN_TERMS``).
+the point), which holds a gain ramp in any direction exactly to first order: eight unknowns.
 
 The shaded fit is kept where it lowers the residual sum of squares by more than
 ``SHADING_GAIN`` noise variances and then fits to within ``MAX_RESIDUAL`` noise sigmas rms.
@@ -46,15 +44,14 @@ Two more unknowns lower the sum by about 2 on an evenly lit edge, so an evenly l
 the six-unknown fit; a profile filtered after sampling, as the own renderer draws, is taken
 for shading only at blur 0.5 (that renderer's worst bias over phase 0.024 -> 0.029 px). The
 band is still cut on the evenly lit fit's residuals, so that the shading cannot take in a
-neighbouring edge. On the corpus's straight edges with the gain 10 % higher on one side of the
-frame (0.2 % per px, noise-free) the mean error falls 0.015 -> 0.003 px
-(``tests/unit/vision/test_uneven_light.py``). Under the second renderer's vignetting the
-curvature term took straight edges through its centre at 10 % from 0.0052 to 0.0015 px and
-discs about it at 30 % from 0.015 to 0.0012 (development seeds, noise-free). The test still
-misses a slope across the edge alone: discs about the centre at 10 % keep the flat fit (it
-lowers the sum by 3-11 noise-free variances there) and 0.006 px of bias. The shaded and
-weighted fits are damped per unknown: by the trace, which the curvature's column dominates,
-they would hold back the offset.
+neighbouring edge. A curved illumination (vignetting near its centre) is not held by it: a
+radial curvature term as in :mod:`vision.corner_fit` (nine unknowns) took the second renderer's
+straight edges under 10 % vignetting from 0.0052 to 0.0020 px and discs under 30 % from 0.014 to
+0.0013 (evaluation seeds, noise-free), but read texture as curved light (straight edges on
+photo-textured surfaces at 1 %: 0.0057 -> 0.0061), and tried only on top of a kept planar gain
+it lost most of the vignetting's gain; it is not used. On
+the corpus's straight edges with the gain 10 % higher on one side of the frame (0.2 % per px,
+noise-free) the mean error falls 0.015 -> 0.003 px (``tests/unit/vision/test_uneven_light.py``).
 A background and a step planar each (ten unknowns) did less (0.0035 px) and took a profile
 filtered after sampling for shading: the own renderer's worst bias went 0.024 -> 0.039 px.
 
@@ -93,7 +90,6 @@ EDGE_GAP = 3  # px: pixels this near the image border are left out (filters pad 
 MAX_SHIFT = 0.03  # px a stage may leave the single-point estimate by, beyond its noise ...
 SHIFT_SIGMAS = 4.0  # ... of this many of the single-point fit's standard deviations
 SHADING_GAIN = 100.0  # noise variances the shaded fit must take off the residual sum of squares
-GAIN_TERMS = 3  # the shaded light's gain: slopes across and along the edge, radial curvature
 TEXTURE_CHUNK = 32  # points weighted by the texture at a time (bounds the blocks' memory)
 
 
@@ -134,15 +130,16 @@ def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndar
                   whitening: BandWhitening | None = None, shade0: np.ndarray | None = None
                   ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """STEPS Gauss-Newton steps on (l, phi, c, s, b, k) over the weighted pixels; with
-    ``frame`` (the light's gain terms at the pixels, :func:`_frame`) also on their coefficients
-    (n, len(frame)), from ``shade0`` (default an even light); with ``whitening`` weighted by the
-    texture's covariance. Returns the six and the coefficients (zero without ``frame``)."""
+    ``frame`` (2, n, m: the pixels' u across and t along the edge) also on the light's gain
+    slopes (gu, gt) (n, 2), from ``shade0`` (default an even light); with ``whitening``
+    weighted by the texture's covariance. Returns the six and the slopes (zero without
+    ``frame``)."""
     ell, phi, curv, s, b, k = (a.copy() for a in state)
-    shade = np.zeros((len(ell), GAIN_TERMS)) if shade0 is None else shade0.copy()
-    # the flat fit is damped by its trace; the shaded and the weighted ones lightly and per
-    # unknown, since their gain terms run to 24^2 px^2 and a damping by the trace would hold
-    # back the offset, background and step
-    scaled = frame is not None or whitening is not None
+    shade = np.zeros((len(ell), 2)) if shade0 is None else shade0.copy()
+    # the flat fit is damped by its trace; the shaded and the weighted ones lightly, since
+    # their coordinates run to 24 px and a damping that large would hold back the background
+    # and step
+    damping = 1e-6 if frame is None and whitening is None else 1e-9
     for _ in range(STEPS):
         d, _arc, dl, dphi, dc = _arc_geometry(dx, dy, ell, phi, curv)
         sv, cv = s[:, None], curv[:, None]
@@ -154,16 +151,15 @@ def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndar
         columns = [kg * dl, kg * dphi, kg * (dc - 0.5 * sv * sv), -kg * (z + cv * sv),
                    gain, gain * f]
         if frame is not None:
-            columns += [term * plain for term in frame]
+            columns += [frame[0] * plain, frame[1] * plain]
         jac = np.stack(columns, axis=2) * wgt[:, :, None]
         r = (vals - gain * plain) * wgt
         if whitening is not None:
             jac, r = whitening.apply(jac, r)
         a = np.matmul(jac.transpose(0, 2, 1), jac)
         rhs = np.matmul(jac.transpose(0, 2, 1), r[:, :, None])[:, :, 0]
-        on = np.arange(len(columns))
-        a[:, on, on] += (1e-9 * a[:, on, on] if scaled
-                         else 1e-6 * np.trace(a, axis1=1, axis2=2)[:, None]) + 1e-12
+        a += np.eye(len(columns))[None] * (damping * np.trace(a, axis1=1, axis2=2)[:, None, None]
+                                           + 1e-12)
         delta = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]
         ell += np.clip(delta[:, 0], -0.5, 0.5)
         phi += np.clip(delta[:, 1], -0.1, 0.1)
@@ -177,17 +173,15 @@ def _gauss_newton(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, wgt: np.ndar
 
 
 def _gain(shade: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """The light's relative gain (n, m) at the band's pixels: ``1 + gu u + gt t + g2 (u^2 +
-    t^2)``."""
-    return 1.0 + np.einsum("nj,jnm->nm", shade, frame)
+    """The light's relative gain (n, m) at the band's pixels: ``1 + gu u + gt t``."""
+    u0, t0 = frame
+    return 1.0 + shade[:, 0:1] * u0 + shade[:, 1:2] * t0
 
 
 def _frame(dx: np.ndarray, dy: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """(GAIN_TERMS, n, m): the light's gain terms at the pixels, their coordinates across (u)
-    and along (t) the normal ``phi`` (n,) and u^2 + t^2."""
+    """(2, n, m): the pixels' coordinates across (u) and along (t) the normal ``phi`` (n,)."""
     c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
-    u, t = dx * c + dy * sn, -dx * sn + dy * c
-    return np.stack([u, t, u * u + t * t][:GAIN_TERMS])
+    return np.stack([dx * c + dy * sn, -dx * sn + dy * c])
 
 
 def _fit(vals: np.ndarray, dx: np.ndarray, dy: np.ndarray, frame: np.ndarray,

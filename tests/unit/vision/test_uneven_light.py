@@ -46,16 +46,6 @@ def test_l_corners_under_vignetting(vignetting: float) -> None:
     assert np.mean(e) <= 0.014, e
 
 
-@pytest.mark.parametrize(("kind", "vignetting", "limit"),
-                         [("straight", 0.1, 0.0035), ("curved", 0.3, 0.004)])
-def test_edges_under_vignetting(kind: str, vignetting: float, limit: float) -> None:
-    # second renderer, noise-free: straight edges through the vignetting's centre at 10 %,
-    # 0.0019 px mean with the radial curvature, 0.0051 with a planar gain only; discs about it
-    # at 30 %, 0.0012 against 0.015
-    e = vc.edge_errors("second", SEEDS, cs.Condition(0.8, 0.0, vignetting), kind)
-    assert np.mean(e) <= limit, np.mean(e)
-
-
 @pytest.mark.parametrize("photo", ["camera", "coins"])
 def test_junctions_on_a_photo_textured_surface(photo: str) -> None:
     # every region textured at 1 % by its own crop of the photo, noise 1: camera 0.0033 px
