@@ -48,7 +48,7 @@ neighbouring edge. A curved illumination (vignetting near its centre) is not hel
 radial curvature term as in :mod:`vision.corner_fit` (nine unknowns) took the second renderer's
 straight edges under 10 % vignetting from 0.0052 to 0.0020 px and discs under 30 % from 0.014 to
 0.0013 (evaluation seeds, noise-free), but read texture as curved light (straight edges on
-photo-textured surfaces at 1 %: 0.0057 -> 0.0061), and tried only on top of a kept planar gain
+photo-textured surfaces at 1 %: 0.0057 -> 0.0062), and tried only on top of a kept planar gain
 it lost most of the vignetting's gain; it is not used. On
 the corpus's straight edges with the gain 10 % higher on one side of the frame (0.2 % per px,
 noise-free) the mean error falls 0.015 -> 0.003 px (``tests/unit/vision/test_uneven_light.py``).
