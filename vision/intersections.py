@@ -11,7 +11,8 @@
    (a bivariate normal probability, any angle), seven unknowns. Each arm is used over its
    whole visible length, up to ``reach``, and cut where it ends or meets another structure;
    the pixels round the apex are used too. The apex is the intersection of the fitted lines.
-   Under uneven light the light's gain is fitted too; on a textured surface the last round
+   Under uneven light the light's gain is fitted too, planar or with a radial curvature
+   (vignetting); on a textured surface the last round
    is weighted by the texture's covariance estimated from the residual
    (:mod:`vision.texture_noise`).
 
