@@ -40,9 +40,8 @@ def test_edges_under_a_gain_ramp(kind: str, limit: float) -> None:
 @pytest.mark.parametrize("vignetting", [0.1, 0.3])
 def test_l_corners_under_vignetting(vignetting: float) -> None:
     # second renderer, light falling off as r^2 about the frame's centre (within 1.4 px of the
-    # apex) to 1 - vignetting at the 64 px
-    # frame's corner, noise 1: 0.0091 and 0.0096 px mean with the gain's radial curvature,
-    # 0.027 and 0.042 with a planar gain only
+    # apex) to 1 - vignetting at the 64 px frame's corner, noise 1: 0.0091 and 0.0096 px mean
+    # with the gain's radial curvature, 0.027 and 0.042 with a planar gain only
     e = vc.corner_errors("second", SEEDS, cs.Condition(0.8, 1.0, vignetting), "L")
     assert np.mean(e) <= 0.014, e
 
