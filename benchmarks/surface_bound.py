@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 from scipy.special import ndtr
 
+from benchmarks.corpus import optics
 from benchmarks.corpus import scenes as cs
 from benchmarks.corpus import surfaces as surf
 from benchmarks.corpus import texture as tx
@@ -69,6 +70,24 @@ def _wedge(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool) -> np.nda
     return (1.0 + gx * px + gy * py) * (b + k * shape)
 
 
+def _information(px: np.ndarray, py: np.ndarray, model: np.ndarray, grey_in: np.ndarray,
+                 grey_out: np.ndarray, jac: np.ndarray, photo_cov: np.ndarray, contrast: float,
+                 sensor: optics.Optics) -> np.ndarray:
+    """Fisher information ``J^T C^-1 J`` of the pixels at (px, py) px: C the regions' texture
+    (relative std ``contrast``, autocovariance ``photo_cov``, scaled by each pixel's grey from
+    the bright region and from the dark one) plus the sensor's white noise at the model's grey
+    (shot and read noise, PRNU, rounding)."""
+    white = np.array([sensor.noise_at(float(g)) ** 2 for g in model])
+    white += (sensor.prnu * model) ** 2 + 1.0 / 12.0
+    n = photo_cov.shape[0]
+    dx = np.rint(px[:, None] - px[None, :]).astype(np.int64) % n
+    dy = np.rint(py[:, None] - py[None, :]).astype(np.int64) % n
+    cov = contrast**2 * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
+    cov = cov * photo_cov[dy, dx] + np.diag(white)
+    info: np.ndarray = jac.T @ np.linalg.solve(cov, jac)
+    return info
+
+
 def _apex(p: np.ndarray) -> np.ndarray:
     m = np.array([[np.cos(p[0]), np.sin(p[0])], [np.cos(p[2]), np.sin(p[2])]])
     return np.linalg.solve(m, np.array([p[1], p[3]]))
@@ -107,16 +126,8 @@ def apex_bound(kind: str, seed: int, photo_cov: np.ndarray, contrast: float,
         down[i] -= h
         jac[:, i] = (_wedge(px, py, up, cross) - _wedge(px, py, down, cross)) / (2 * h)
     inside = (model - low) / (high - low)
-    grey_in, grey_out = high * inside, low * (1.0 - inside)
-    sensor = cs.second_optics(cs.Condition(0.8, noise))
-    white = np.array([sensor.noise_at(float(g)) ** 2 for g in model])
-    white += (sensor.prnu * model) ** 2 + 1.0 / 12.0
-    n = photo_cov.shape[0]
-    dx = np.rint(px[:, None] - px[None, :]).astype(np.int64) % n
-    dy = np.rint(py[:, None] - py[None, :]).astype(np.int64) % n
-    cov = contrast**2 * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
-    cov = cov * photo_cov[dy, dx] + np.diag(white)
-    info = jac.T @ np.linalg.solve(cov, jac)
+    info = _information(px, py, model, high * inside, low * (1.0 - inside), jac, photo_cov,
+                        contrast, cs.second_optics(cs.Condition(0.8, noise)))
     base = _apex(p)
     deriv = np.zeros((2, UNKNOWNS))
     for i in range(4):
@@ -146,7 +157,6 @@ def edge_bound(photo_cov: np.ndarray, contrast: float, noise: float, blur: float
     low, high = cs.EDGE_LOW, cs.EDGE_HIGH
     s = float(np.hypot(blur, np.sqrt(1.0 / 12.0)))  # the PSF and the pixel's box
     sensor = cs.second_optics(cs.Condition(blur, noise))
-    n = photo_cov.shape[0]
     reach = int(EDGE_HALF_LENGTH + EDGE_HALF_WIDTH) + 1
     variances = []
     for ang in np.deg2rad([7.0, 25.0, 50.0]):
@@ -163,13 +173,7 @@ def edge_bound(photo_cov: np.ndarray, contrast: float, noise: float, blur: float
             kg = (high - low) * np.exp(-0.5 * z * z) / (np.sqrt(2 * np.pi) * s)
             jac = np.stack([-kg, kg * t, -0.5 * kg * (t * t + s * s), -kg * z,
                             np.ones_like(z), step, u * model, t * model], axis=1)
-            white = np.array([sensor.noise_at(float(g)) ** 2 for g in model])
-            white += (sensor.prnu * model) ** 2 + 1.0 / 12.0
-            grey_in, grey_out = high * step, low * (1.0 - step)
-            dx = np.rint(px[:, None] - px[None, :]).astype(np.int64) % n
-            dy = np.rint(py[:, None] - py[None, :]).astype(np.int64) % n
-            cov = contrast**2 * (np.outer(grey_in, grey_in) + np.outer(grey_out, grey_out))
-            cov = cov * photo_cov[dy, dx] + np.diag(white)
-            info = jac.T @ np.linalg.solve(cov, jac)
+            info = _information(px, py, model, high * step, low * (1.0 - step), jac,
+                                photo_cov, contrast, sensor)
             variances.append(float(np.linalg.inv(info)[0, 0]))
     return float(np.sqrt(2.0 / np.pi) * np.sqrt(np.mean(variances)))
