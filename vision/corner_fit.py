@@ -135,7 +135,7 @@ def _model(px: np.ndarray, py: np.ndarray, p: np.ndarray, cross: bool
     Phi2(-u1 / s, -u2 / s; n1 . n2)."""
     a1, r1, a2, r2, s, b, k = p[:FLAT_UNKNOWNS]
     terms = _gain_terms(px, py, len(p))
-    gain = _gain(px, py, p)
+    gain = _gain(terms, p)
     rho = float(np.clip(np.cos(a1 - a2), -0.95, 0.95))
     u1 = px * np.cos(a1) + py * np.sin(a1) - r1
     u2 = px * np.cos(a2) + py * np.sin(a2) - r2
@@ -165,10 +165,11 @@ def _gain_terms(px: np.ndarray, py: np.ndarray, unknowns: int) -> list[np.ndarra
     return [px, py, px * px + py * py][:unknowns - FLAT_UNKNOWNS]
 
 
-def _gain(px: np.ndarray, py: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """The light's relative gain at (px, py) under the fit ``p``."""
-    gain = np.ones_like(px, dtype=np.float64)
-    for coef, term in zip(p[FLAT_UNKNOWNS:], _gain_terms(px, py, len(p)), strict=True):
+def _gain(terms: list[np.ndarray], p: np.ndarray) -> np.ndarray | float:
+    """The light's relative gain under the fit ``p``, from its gain ``terms`` at the pixels
+    (:func:`_gain_terms`); 1.0 for a flat fit."""
+    gain: np.ndarray | float = 1.0
+    for coef, term in zip(p[FLAT_UNKNOWNS:], terms, strict=True):
         gain = gain + coef * term
     return gain
 
@@ -330,7 +331,7 @@ def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
     if abs(p[6]) < 1e-6:
         return None
     res = vals - model
-    gain = _gain(px, py, p)
+    gain = _gain(_gain_terms(px, py, len(p)), p)
     shape = np.clip((model / gain - p[5]) / p[6], 0.0, 1.0)
     whitening = texture_whitening(px, py, res, gain * (p[5] + p[6]) * shape,
                                   gain * p[5] * (1.0 - shape))
@@ -342,7 +343,8 @@ def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarra
 
 def _step_at(p: np.ndarray, point: np.ndarray) -> float:
     """The fitted step (grey levels) at ``point`` (px about the start apex)."""
-    return float(p[6] * _gain(point[:1], point[1:], p)[0])
+    terms = _gain_terms(np.asarray(point[0]), np.asarray(point[1]), len(p))
+    return float(p[6] * _gain(terms, p))
 
 
 def _trim(res: np.ndarray, which: np.ndarray, along: np.ndarray, reach: float, k: float,
