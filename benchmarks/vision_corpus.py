@@ -47,6 +47,8 @@ from vision.edge_fit import EdgeFit
 from vision.zernike_candidates import edge_pixels
 
 Result = dict[str, Any]
+#: a per-frame correction applied before measuring (a flat field's ``correct``)
+Correction = Callable[[np.ndarray], np.ndarray]
 #: keyword arguments of refine_edge_points in the edge sections (development comparisons)
 EDGE_KW: dict[str, Any] = {}
 
@@ -191,11 +193,12 @@ def edge_errors(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition,
 
 
 def edge_errors_and_bound(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition,
-                          kind: str, bound: bool = False, **kw: Any
-                          ) -> tuple[list[float], float]:
+                          kind: str, bound: bool = False, correct: Correction | None = None,
+                          **kw: Any) -> tuple[list[float], float]:
     """(|error| px of every zernike7 edge point, the contour-support Cramer-Rao bound on the
-    mean |error| for those points, :func:`crb_edge_contour`; 0 unless ``bound``). ``kw`` go
-    to ``refine_edge_points`` (after :data:`EDGE_KW`)."""
+    mean |error| for those points, :func:`crb_edge_contour`; 0 unless ``bound``). ``correct``
+    (a flat-field correction) is applied to each frame first; ``kw`` go to
+    ``refine_edge_points`` (after :data:`EDGE_KW`)."""
     errs: list[float] = []
     variances: list[float] = []
     step = cs.EDGE_HIGH - cs.EDGE_LOW
@@ -210,10 +213,11 @@ def edge_errors_and_bound(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Co
         else:
             c, r = sc.truth["centre"], sc.truth["radius"]
             dist = functools.partial(_circle_distance, c=c, r=r)
-        px = _edge_candidates(sc.image, dist)
+        image = sc.image if correct is None else correct(sc.image)
+        px = _edge_candidates(image, dist)
         if not len(px):
             continue
-        out = vision.refine_edge_points(sc.image, px, method="zernike7", **args)
+        out = vision.refine_edge_points(image, px, method="zernike7", **args)
         errs += np.abs(dist(out)).tolist()
         if bound and cond.noise > 0:
             sub = px[:: max(1, len(px) // 12)]
@@ -286,8 +290,9 @@ def eval_bias(quick: bool) -> Result:
 # -- corners ---------------------------------------------------------------------------------
 
 def corner_errors(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition,
-                  kind: str) -> list[float]:
-    """|error| (px) of ``vision.refine_intersections`` started 0-1 px off the apex."""
+                  kind: str, correct: Correction | None = None) -> list[float]:
+    """|error| (px) of ``vision.refine_intersections`` started 0-1 px off the apex, on each
+    frame after ``correct`` (a flat-field correction) if given."""
     errs = []
     refine = getattr(vision, "refine_intersections", None)
     if refine is None:
@@ -295,7 +300,7 @@ def corner_errors(renderer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition,
     for k, sc in enumerate(cs.corners(renderer, seeds, cond, kind)):
         p = sc.truth["point"]
         start = np.rint(p) + np.array([(k % 3) - 1, ((k // 3) % 3) - 1])
-        out = refine(sc.image, start[None, :])
+        out = refine(sc.image if correct is None else correct(sc.image), start[None, :])
         errs.append(float(np.hypot(*(out[0] - p))))
     return errs
 
@@ -843,13 +848,22 @@ def eval_texture(seeds: Sequence[int]) -> Result:
     return {"rows": rows}
 
 
-def _kind_errors(drawer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition, kind: str
-                 ) -> list[float]:
+def _kind_errors(drawer: cs.Drawer, seeds: Sequence[int], cond: cs.Condition, kind: str,
+                 correct: Correction | None = None) -> list[float]:
     """|error| (px) of the edge (``"straight"``, ``"curved"``) or corner (``"L"``, ``"X"``)
-    scenes of ``kind``."""
+    scenes of ``kind``, each frame after ``correct`` if given."""
     if kind in ("straight", "curved"):
-        return edge_errors(drawer, seeds, cond, kind)
-    return corner_errors(drawer, seeds, cond, kind)
+        return edge_errors(drawer, seeds, cond, kind, correct=correct)
+    return corner_errors(drawer, seeds, cond, kind, correct=correct)
+
+
+def flat_corrector(cond: cs.Condition, order: int | None = None) -> Correction:
+    """Each frame divided by the second renderer's flat field for its size under ``cond``
+    (:func:`benchmarks.corpus.scenes.flat_field`: 16 blank frames, per pixel or of degree
+    ``order``)."""
+    def correct(image: np.ndarray) -> np.ndarray:
+        return cs.flat_field(cond, image.shape, order=order).correct(image)
+    return correct
 
 
 # -- real-texture surfaces --------------------------------------------------------------------

@@ -17,6 +17,7 @@ Scene generators take a list of seeds; each seed gives one scene, so the evaluat
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -30,6 +31,7 @@ from benchmarks.corpus.optics import Disc, Layer
 from benchmarks.corpus.surfaces import Surface
 from benchmarks.corpus.surfaces import render as render_surface
 from sim import raster
+from vision.flat_field import FlatField
 
 Renderer = Literal["own", "second"]
 RENDERERS: tuple[Renderer, ...] = ("own", "second")
@@ -111,6 +113,23 @@ def render(
     if not quantise:
         return np.asarray(img, dtype=np.float64)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+#: the blank target's grey level in :func:`flat_field` (a white tile, below saturation)
+FLAT_GREY = 200.0
+
+
+@functools.lru_cache(maxsize=64)
+def flat_field(cond: Condition, shape: tuple[int, int], frames: int = 16,
+               order: int | None = None) -> FlatField:
+    """The second renderer's flat field under ``cond``, as a station measures one:
+    ``frames`` frames of a blank target at :data:`FLAT_GREY` through the same optics and
+    sensor (the same PRNU pattern, fresh shot and read noise), into
+    :meth:`vision.flat_field.FlatField.from_frames` (per pixel, or of degree ``order``)."""
+    rng = np.random.default_rng([shape[0], shape[1], 77])
+    blank = [optics.render(shape, [], FLAT_GREY, second_optics(cond), rng)
+             for _ in range(frames)]
+    return FlatField.from_frames(blank, order=order)
 
 
 # -- sub-pixel edges -------------------------------------------------------------------------
