@@ -904,16 +904,20 @@ SHADING_RAMPS = (0.1, 0.3)  # the own renderer's gain change across the frame; t
 
 def eval_shading(seeds: Sequence[int]) -> Result:
     """Edges and corners under uneven light (``Condition.ramp``), both renderers, blur 0.8,
-    noise 0 and 1."""
+    noise 0 and 1; on the second renderer also after a per-pixel flat field from 16 blank
+    frames (``flat`` "pixel"; also evenly lit, where it takes out the PRNU)."""
     rows = []
-    for renderer in cs.RENDERERS:
-        for ramp in SHADING_RAMPS:
-            for noise in (0.0, 1.0):
-                cond = cs.Condition(blur=0.8, noise=noise, ramp=ramp)
-                for kind in ("straight", "curved", "L", "X"):
-                    e = _kind_errors(renderer, seeds, cond, kind)
-                    rows.append({"renderer": renderer, "ramp": ramp, "noise": noise,
-                                 "kind": kind, "n": len(e), "mean": _mean(e), "max": _max(e)})
+    cells: list[tuple[cs.Renderer, float, str | None]] = [
+        (renderer, ramp, None) for renderer in cs.RENDERERS for ramp in SHADING_RAMPS]
+    cells += [("second", ramp, "pixel") for ramp in (0.0, *SHADING_RAMPS)]
+    for renderer, ramp, flat in cells:
+        for noise in (0.0, 1.0):
+            cond = cs.Condition(blur=0.8, noise=noise, ramp=ramp)
+            correct = flat_corrector(cond) if flat else None
+            for kind in ("straight", "curved", "L", "X"):
+                e = _kind_errors(renderer, seeds, cond, kind, correct)
+                rows.append({"renderer": renderer, "ramp": ramp, "flat": flat, "noise": noise,
+                             "kind": kind, "n": len(e), "mean": _mean(e), "max": _max(e)})
     return {"rows": rows}
 
 
@@ -1089,11 +1093,20 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
         for ramp in SHADING_RAMPS:
             for noise in (0.0, 1.0):
                 cells = ["; ".join(f"{r['kind']} {r['mean']:.4f}" for r in
-                                   by("shading", renderer=rnd, ramp=ramp, noise=noise))
+                                   by("shading", renderer=rnd, ramp=ramp, noise=noise,
+                                      flat=None))
                          for rnd in cs.RENDERERS]
                 out.append((f"uneven light: gain ramp (own) / vignetting (second) {ramp:g}, "
                             f"noise {noise:g}: straight, curved edges, L, X mean", *cells, "",
                             "<= 0.005 px edges, <= 0.01 px corners"))
+        for ramp in (0.0, *SHADING_RAMPS):
+            for noise in (0.0, 1.0):
+                cell = "; ".join(f"{r['kind']} {r['mean']:.4f}" for r in
+                                 by("shading", renderer="second", ramp=ramp, noise=noise,
+                                    flat="pixel"))
+                out.append((f"after a flat field (16 blank frames, per pixel): vignetting "
+                            f"{ramp:g}, noise {noise:g}: straight, curved edges, L, X mean",
+                            "", cell, "", "<= 0.005 px edges, <= 0.01 px corners"))
     return out
 
 

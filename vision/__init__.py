@@ -32,6 +32,13 @@ Sub-pixel measurement API (issue 3, issue 12):
 * ``LIGHT.from_template(template).find(image, max_matches=n)``: chip (or any taught mark)
   poses; one edge extraction and one voting pass serve all ``n`` instances.
 
+Shading correction:
+
+* ``FlatField.from_frames(frames, dark_frames=None, *, order=None)``: a camera's relative
+  gain per pixel (vignetting and PRNU) from frames of a uniform target, or a smooth
+  polynomial of degree ``order``; ``.correct(image)`` -> ``(image - dark) / gain``, float64
+  (:mod:`vision.flat_field`).
+
 Public names are loaded lazily, so importing ``vision`` stays cheap and each submodule only
 pulls in what it needs.
 """
@@ -58,6 +65,8 @@ _PUBLIC: dict[str, str] = {
     "CrossModel": "vision.cross",
     "locate_cross": "vision.cross",
     "refine_intersections": "vision.intersections",
+    # shading correction
+    "FlatField": "vision.flat_field",
     # calibration fitting (issue 7)
     "PixelToStage": "vision.calibration",
     "fit_pixel_to_stage": "vision.calibration",

@@ -53,7 +53,7 @@ def _stack(frames: Sequence[object], what: str) -> np.ndarray:
     items = list(frames)
     if not items:
         raise FlatFieldError(f"{what}: no frames given")
-    out = []
+    out: list[np.ndarray] = []
     for k, frame in enumerate(items):
         arr = np.asarray(frame)
         grey = as_grey(arr, f"{what}[{k}]")
