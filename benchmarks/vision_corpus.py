@@ -909,7 +909,8 @@ def eval_shading(seeds: Sequence[int]) -> Result:
     rows = []
     cells: list[tuple[cs.Renderer, float, str | None]] = [
         (renderer, ramp, None) for renderer in cs.RENDERERS for ramp in SHADING_RAMPS]
-    cells += [("second", ramp, "pixel") for ramp in (0.0, *SHADING_RAMPS)]
+    cells += [("second", 0.0, None)] + [("second", ramp, "pixel")
+                                         for ramp in (0.0, *SHADING_RAMPS)]
     for renderer, ramp, flat in cells:
         for noise in (0.0, 1.0):
             cond = cs.Condition(blur=0.8, noise=noise, ramp=ramp)
@@ -1101,11 +1102,12 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
                             "<= 0.005 px edges, <= 0.01 px corners"))
         for ramp in (0.0, *SHADING_RAMPS):
             for noise in (0.0, 1.0):
-                cell = "; ".join(f"{r['kind']} {r['mean']:.4f}" for r in
-                                 by("shading", renderer="second", ramp=ramp, noise=noise,
-                                    flat="pixel"))
-                out.append((f"after a flat field (16 blank frames, per pixel): vignetting "
-                            f"{ramp:g}, noise {noise:g}: straight, curved edges, L, X mean",
+                pairs = zip(*(by("shading", renderer="second", ramp=ramp, noise=noise,
+                                 flat=flat) for flat in (None, "pixel")), strict=True)
+                cell = "; ".join(f"{raw['kind']} {raw['mean']:.4f} -> {fixed['mean']:.4f}"
+                                 for raw, fixed in pairs)
+                out.append((f"vignetting {ramp:g}, noise {noise:g}, raw -> after a flat field "
+                            f"(16 blank frames, per pixel): straight, curved edges, L, X mean",
                             "", cell, "", "<= 0.005 px edges, <= 0.01 px corners"))
     return out
 

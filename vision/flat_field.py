@@ -83,7 +83,7 @@ def _polynomial(image: np.ndarray, order: int) -> np.ndarray:
     return np.asarray(a @ coef).reshape(h, w)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FlatField:
     """A camera's relative gain ``gain`` (float64 (h, w), mean 1) and its black level
     ``dark`` (float64 (h, w), grey levels)."""
