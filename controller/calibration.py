@@ -956,6 +956,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     (0 done, 2 bad config/arguments, 3 station/driver failure, 4 calibration aborted or the
     machine still warming after --warm-up-timeout-min)."""
     from controller.config import load_station_config
+    from controller.demo.ready import station_drivers
+    from controller.flat_fields import FlatFieldFileError, install_flat_fields
     from drivers.errors import DriverError
     from drivers.station import Station
 
@@ -971,15 +973,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         plan.check()
         warm_up = _warm_up_plan(args)
         config = load_station_config(args.config)
-        drivers = config.drivers
-        time_scale = 1.0
-        if args.ready:
-            from controller.demo.ready import read_ready, sim_drivers, sim_time_scale
-
-            ready = read_ready(Path(args.ready))
-            drivers, time_scale = sim_drivers(ready), sim_time_scale(ready)
-        if drivers is None:
-            raise ValueError(f"{args.config}: no [drivers] table; add one or pass --ready")
+        drivers, time_scale = station_drivers(config.drivers, args.ready, args.config)
     except (ValueError, OSError, CalibrationError, WarmUpError) as exc:
         print(f"chipcell calibrate: {exc}", file=sys.stderr)
         return 2
@@ -989,6 +983,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DriverError as exc:
         print(f"chipcell calibrate: cannot connect the station: {exc}", file=sys.stderr)
         return 3
+    try:
+        corrected = install_flat_fields(station, config)
+        if corrected:
+            log(f"flat field divided out of camera {', '.join(corrected)}")
+    except FlatFieldFileError as exc:
+        station.close()
+        print(f"chipcell calibrate: {exc}", file=sys.stderr)
+        return 2
     try:
         if not args.no_home:
             _home(station, log)

@@ -18,12 +18,14 @@ Run things::
                                                         # or by SECS PP-SELECT
     chipcell demo [demo options]                                   # controller.demo.command
     chipcell calibrate --config station.toml [options]             # controller.calibration
+    chipcell flat-field --config station.toml --camera top [options]
+                                                     # controller.flat_field_command
     chipcell version
 
 Exit codes: 0 success; 2 a user error (bad option, bad config or recipe, a refused command,
 no API reachable), printed as one line ``chipcell: error: ...``; 1 an internal error (one line;
-``--debug`` shows the traceback); 130 interrupted. ``run`` / ``demo`` / ``calibrate`` exit with
-the code their module returns.
+``--debug`` shows the traceback); 130 interrupted. ``run`` / ``demo`` / ``calibrate`` /
+``flat-field`` exit with the code their module returns.
 """
 
 from __future__ import annotations
@@ -209,6 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser(
         "calibrate",
         help="calibrate the station (options: chipcell calibrate --help)",
+        add_help=False,
+    )
+    sub.add_parser(
+        "flat-field",
+        help="measure a camera's flat field (options: chipcell flat-field --help)",
         add_help=False,
     )
     sub.add_parser("version", help="print the software version")
@@ -424,6 +431,7 @@ def main(argv: Sequence[str] | None = None, environ: Any = None) -> int:
     delegated = {
         "demo": ("controller.demo.command", "chipcell demo"),
         "calibrate": ("controller.calibration", "chipcell calibrate"),
+        "flat-field": ("controller.flat_field_command", "chipcell flat-field"),
     }
     if rest and rest[0] in delegated:
         module, what = delegated[rest[0]]

@@ -131,6 +131,16 @@ Sections (all optional except ``[station]``; defaults shown)::
 
     [journal]
     path = "journal.sqlite"           # job journal (SQLite)
+
+    [flat_field]                      # shading correction per camera (controller.flat_fields)
+    top = ""                          # the top camera's flat-field file ("" = none), written
+    bottom = ""                       #   by `chipcell flat-field --camera top`; once set, every
+                                      #   frame of that camera has it divided out (calibration,
+                                      #   jobs, the HMI), and a missing file refuses the start
+    frames = 16                       # frames `chipcell flat-field` averages
+    # top_target_xy = [40.0, 20.0]    # machine (x, y) mm where the top camera sees a uniform
+                                      #   white target (the simulator's white tile); absent:
+                                      #   the camera stays where it is
 """
 
 from __future__ import annotations
@@ -154,7 +164,14 @@ from controller.line.mqtt_config import MqttConfig
 from controller.line.opcua_config import OpcUaConfig
 from controller.line.secs_config import SecsConfig
 from controller.netaddr import is_loopback
-from drivers.config_model import ConfigModel, FieldError, NonEmptyStr, keyed, validate
+from drivers.config_model import (
+    ConfigModel,
+    FieldError,
+    FloatPair,
+    NonEmptyStr,
+    keyed,
+    validate,
+)
 
 if TYPE_CHECKING:
     from controller.geometry import NominalGeometry
@@ -347,6 +364,17 @@ class CalibrationConfig:
     drift_tolerance_mm: float = 0.010
 
 
+@dataclass(frozen=True)
+class FlatFieldConfig:
+    """Flat-field files by camera name (none: no correction), the frames `chipcell
+    flat-field` averages, and where the top camera sees a uniform target (machine mm; None:
+    where it is)."""
+
+    paths: dict[str, Path] = field(default_factory=dict)
+    frames: int = 16
+    top_target_xy: tuple[float, float] | None = None
+
+
 class CycleConfig(ConfigModel):
     """Options of the pick-place cycle ([cycle]); the module docstring gives units and
     meanings. Timeouts in s, per step name (``default`` for others)."""
@@ -488,6 +516,7 @@ class StationConfig:
     secs: SecsConfig = field(default_factory=SecsConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
     compensation: CompensationConfig = field(default_factory=CompensationConfig)
+    flat_field: FlatFieldConfig = field(default_factory=FlatFieldConfig)
     source: Path | None = None
 
 
@@ -566,6 +595,13 @@ class _JournalTable(ConfigModel):
     path: NonEmptyStr = "journal.sqlite"
 
 
+class _FlatFieldTable(ConfigModel):
+    top: str = ""
+    bottom: str = ""
+    frames: Annotated[int, Field(ge=1, le=256)] = 16
+    top_target_xy: FloatPair | None = None
+
+
 class _StationToml(ConfigModel):
     """The whole file; [drivers], [geometry] and [faults] are checked by their own readers."""
 
@@ -579,6 +615,7 @@ class _StationToml(ConfigModel):
     interlocks: InterlockConfig = InterlockConfig()
     api: _ApiTable = _ApiTable()
     journal: _JournalTable = _JournalTable()
+    flat_field: _FlatFieldTable = _FlatFieldTable()
     opcua: OpcUaConfig = OpcUaConfig()
     secs: SecsConfig = SecsConfig()
     mqtt: MqttConfig = MqttConfig()
@@ -659,6 +696,10 @@ def parse_station_config(
         secs=t.secs,
         mqtt=t.mqtt,
         compensation=t.compensation,
+        flat_field=FlatFieldConfig(
+            paths={name: _resolve(base, text) for name in ("top", "bottom")
+                   if (text := getattr(t.flat_field, name))},
+            frames=t.flat_field.frames, top_target_xy=t.flat_field.top_target_xy),
         source=source,
     )
 

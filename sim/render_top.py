@@ -2,7 +2,8 @@
 
 Scene content (machine frame, mm): the bed; the wafer tape with its face-up dies (pattern,
 ink dot on bad ones); the substrate strip with a cross per site; dies placed or dropped; the
-machine fiducial cross; the up-looking camera's window with its reticle cross. Each polygon is
+machine fiducial cross; the up-looking camera's window with its reticle cross; a uniform white
+tile (the top camera's flat-field target). Each polygon is
 mapped vertex by vertex through the true :class:`~sim.optics.CameraModel` (edges densified
 first when there is distortion, so straight edges curve as they do through a real lens).
 """
@@ -24,6 +25,7 @@ BED_LEVEL = 55.0
 WINDOW_LEVEL = 22.0
 FIDUCIAL_LEVEL = 235.0
 RETICLE_LEVEL = 215.0
+WHITE_TILE_LEVEL = 200.0
 EDGE_STEP_PX = 16.0  # longest straight edge mapped through a distorting lens
 
 
@@ -77,6 +79,9 @@ class TopRenderer:
         self._fiducial = self._dense(cross_outline(marks.fiducial_arm, marks.fiducial_width))
         self._reticle = self._dense(cross_outline(marks.reticle_arm, marks.reticle_width))
         self._window = self._disc(marks.window_diameter / 2.0)
+        (tx, ty), half = marks.white_tile, marks.white_tile_size / 2.0
+        self._white_tile = np.array([[tx - half, ty + half], [tx + half, ty + half],
+                                     [tx + half, ty - half], [tx - half, ty - half]])
         w = config.wafer
         margin = 0.75 * w.pitch
         x0, y0 = w.origin
@@ -128,6 +133,9 @@ class TopRenderer:
             if near.any():
                 rings = render.posed(self._cross, scene.cross_xy[near], scene.cross_angle[near])
                 base.append((self._px(rings, centre), CROSS_LEVEL - STRIP_LEVEL))
+        tile = self._region(self._white_tile, centre)
+        if tile is not None:
+            base.append((tile, WHITE_TILE_LEVEL - BED_LEVEL))
         marks = cfg.marks
         fid = np.array([marks.fiducial])
         if self._near(fid, centre, marks.fiducial_arm)[0]:

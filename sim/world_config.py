@@ -244,7 +244,8 @@ class BottomCameraConfig(CameraConfig):
 
 
 class MarksConfig(ConfigModel):
-    """Machine fiducial cross and the bottom camera's reticle cross (arm length, width, mm)."""
+    """Machine fiducial cross and the bottom camera's reticle cross (arm length, width, mm);
+    a uniform white tile on the bed (centre, side, mm) for the top camera's flat field."""
 
     fiducial: FloatPair = (20.0, 20.0)
     fiducial_arm: Positive = 1.0
@@ -252,6 +253,8 @@ class MarksConfig(ConfigModel):
     reticle_arm: Positive = 0.6
     reticle_width: Positive = 0.04
     window_diameter: Positive = 5.0
+    white_tile: FloatPair = (40.0, 20.0)
+    white_tile_size: Positive = 10.0
 
     @model_validator(mode="after")
     def _fits(self) -> MarksConfig:

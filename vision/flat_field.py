@@ -39,11 +39,17 @@ MIN_GAIN = 0.2
 MAX_SATURATED = 1e-3
 #: highest polynomial degree of a smooth gain
 MAX_ORDER = 8
+#: a per-pixel gain this far (relative) from its smooth fall-off marks a pixel of structure
+STRUCTURE_STEP = 0.1
+#: more than this fraction of such pixels: the target was not uniform
+MAX_STRUCTURE = 0.01
+#: degree of the smooth fall-off the structure check compares with
+STRUCTURE_ORDER = 4
 
 
 class FlatFieldError(VisionInputError):
-    """Flat or dark frames that cannot give a gain: none, too dark, saturated, or with pixels
-    whose gain is too low to divide by."""
+    """Flat or dark frames that cannot give a gain: none, too dark, saturated, of a target
+    that is not uniform, or with pixels whose gain is too low to divide by."""
 
 
 def _stack(frames: Sequence[object], what: str) -> np.ndarray:
@@ -72,15 +78,17 @@ def _stack(frames: Sequence[object], what: str) -> np.ndarray:
 
 
 def _polynomial(image: np.ndarray, order: int) -> np.ndarray:
-    """Least-squares 2-D polynomial of total degree ``order`` through ``image``."""
+    """Least-squares 2-D polynomial of total degree ``order`` through ``image`` (fitted on
+    a grid of at most ~40 000 of its pixels, evaluated on all)."""
     h, w = image.shape
     yy, xx = np.mgrid[0:h, 0:w]
     u = (2.0 * xx - (w - 1)) / max(w - 1, 1)  # -1 .. 1 across the frame
     v = (2.0 * yy - (h - 1)) / max(h - 1, 1)
-    terms = [u**i * v**j for i in range(order + 1) for j in range(order + 1 - i)]
-    a = np.stack([t.ravel() for t in terms], 1)
-    coef = np.linalg.lstsq(a, image.ravel(), rcond=None)[0]
-    return np.asarray(a @ coef).reshape(h, w)
+    terms = np.stack([u**i * v**j for i in range(order + 1) for j in range(order + 1 - i)])
+    step = max(1, int(np.sqrt(h * w / 40_000.0)))
+    fit = terms[:, ::step, ::step].reshape(len(terms), -1).T
+    coef = np.linalg.lstsq(fit, image[::step, ::step].ravel(), rcond=None)[0]
+    return np.asarray(np.tensordot(coef, terms, axes=1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,7 +105,9 @@ class FlatField:
         """The flat field from ``frames`` of a uniform target (2-D grey images, one size),
         less the mean of ``dark_frames`` (or 0); per pixel, or a polynomial of degree
         ``order`` (0 .. :data:`MAX_ORDER`). Raises :class:`FlatFieldError` on frames that
-        are too dark, saturated or with dead pixels."""
+        are too dark or saturated, of a target that is not uniform (more than
+        :data:`MAX_STRUCTURE` of the pixels :data:`STRUCTURE_STEP` off a smooth fall-off), or
+        with dead pixels."""
         if order is not None and (isinstance(order, bool) or not isinstance(order, int)
                                   or not 0 <= order <= MAX_ORDER):
             raise FlatFieldError(f"order must be None or an int 0..{MAX_ORDER}, got {order!r}")
@@ -113,15 +123,21 @@ class FlatField:
         if level < MIN_FLAT_LEVEL:
             raise FlatFieldError(f"frames: mean {level:.1f} grey levels above dark; a flat "
                                  f"needs >= {MIN_FLAT_LEVEL:g} (more light or exposure)")
-        if order is not None:
-            signal = _polynomial(signal, order)
-        gain = signal / float(signal.mean())
-        low = int(np.count_nonzero(gain < MIN_GAIN))
+        relative = signal / level
+        low = int(np.count_nonzero(relative < MIN_GAIN))
         if low:
-            y, x = np.unravel_index(int(np.argmin(gain)), gain.shape)
+            y, x = np.unravel_index(int(np.argmin(relative)), relative.shape)
             raise FlatFieldError(f"frames: {low} pixels with a gain below {MIN_GAIN:g} of the "
                                  f"mean (lowest at x={x}, y={y}): dead, shadowed or dirty")
-        return cls(gain, dark)
+        smooth = _polynomial(signal, STRUCTURE_ORDER if order is None else order)
+        off = int(np.count_nonzero(np.abs(signal / smooth - 1.0) > STRUCTURE_STEP))
+        if off > MAX_STRUCTURE * signal.size:
+            raise FlatFieldError(
+                f"frames: {off} of {signal.size} pixels differ from a smooth fall-off by more "
+                f"than {100 * STRUCTURE_STEP:g} %: the target is not uniform (a mark, an "
+                f"edge or a shadow in view)")
+        gain = (smooth if order is not None else signal)
+        return cls(gain / float(gain.mean()), dark)
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -116,3 +116,17 @@ def sim_time_scale(ready: dict[str, Any]) -> float:
     if isinstance(scale, bool) or not isinstance(scale, int | float) or not scale > 0:
         raise ReadyFileError(f"ready line: time_scale must be a number > 0, got {scale!r}")
     return float(scale)
+
+
+def station_drivers(drivers: DriversConfig | None, ready_path: str | None, source: str
+                    ) -> tuple[DriversConfig, float]:
+    """The drivers to connect and the station's time scale: from the ready line at
+    ``ready_path`` if given, else ``drivers`` (station.toml's, time scale 1). ValueError
+    naming ``source`` (station.toml) when there are none."""
+    time_scale = 1.0
+    if ready_path:
+        ready = read_ready(Path(ready_path))
+        drivers, time_scale = sim_drivers(ready), sim_time_scale(ready)
+    if drivers is None:
+        raise ValueError(f"{source}: no [drivers] table; add one or pass --ready")
+    return drivers, time_scale

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from controller.config import StationConfig
 from controller.cycle.motion import Motion
+from controller.flat_fields import FlatFieldFileError, install_flat_fields
 from controller.job.context import axis_profiles
 from controller.job.recipe import Job
 from controller.journal import Journal, JournalError
@@ -121,6 +122,13 @@ class StationSession:
         self.z_travel = max(geo.z_travel, geo.z_safe)
         self.station = connect_station(config, self.say)
         self._closers: list[Callable[[], None]] = [self.station.close]
+        try:
+            corrected = install_flat_fields(self.station, config)
+        except FlatFieldFileError as exc:
+            self.station.close()
+            raise JobStartError(str(exc)) from exc
+        if corrected:
+            self.say(f"flat field divided out of camera {', '.join(corrected)}")
         self.motion = Motion(self.station.axes, axis_profiles(config.drivers))
         self.journal: Journal | None = None
         self.interlocks: Interlocks | None = None

@@ -77,6 +77,8 @@ def test_dark_frames_are_taken_off_first() -> None:
     ([np.full(SHAPE, 255, np.uint8)], None, None, "saturated"),
     ([np.where(np.arange(60) == 7, 10, 200).astype(np.uint8)[None, :].repeat(40, 0)], None,
      None, "x=7"),
+    ([np.pad(np.full((10, 10), 250, np.uint8), ((15, 15), (25, 25)), constant_values=120)],
+     None, None, "not uniform"),
     ([np.full(SHAPE, 200, np.uint8)], None, 9, "order"),
     ([np.full(SHAPE, 200, np.uint8)], None, 2.0, "order"),
     ([np.full(SHAPE, 200, np.uint8)], [np.full((4, 4), 0, np.uint8)], None, "shape"),

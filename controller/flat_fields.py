@@ -1,0 +1,138 @@
+"""Shading correction on the station: flat-field files, and cameras that divide them out.
+
+A camera's flat field (:class:`vision.flat_field.FlatField`) is measured by ``chipcell
+flat-field`` (:mod:`controller.flat_field_command`) and kept in one ``.npz`` file per camera,
+named in station.toml's ``[flat_field]``. :func:`install_flat_fields` puts a
+:class:`FlatFieldCamera` in place of each such camera of a connected station, so that every
+consumer (the calibration, the cycle, the drift checks, the HMI's live view) gets corrected
+frames. Frames stay mono8: the corrected grey levels are rounded and clipped to 0..255.
+
+File: ``np.savez`` of ``gain`` and ``dark`` (float32, (h, w)) and ``meta`` (a JSON string:
+format, version, camera, created, frames, mean level), read with ``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.calibration_model import utc_now_iso
+from controller.config import StationConfig
+from drivers.camera import Frame
+from drivers.errors import CameraError
+from vision.errors import VisionInputError
+from vision.flat_field import FlatField
+from vision.preprocess import to_uint8
+
+FILE_FORMAT = "chipcell-flat-field"
+FILE_VERSION = 1
+_HINT = "run `chipcell flat-field --config station.toml --camera {camera}`"
+
+
+class FlatFieldFileError(ValueError):
+    """A flat-field file is missing, unreadable, not one, of another version, for another
+    camera or of another image size; the message names the file and what to do."""
+
+
+def save_flat_field(flat: FlatField, path: str | os.PathLike[str], *, camera: str,
+                    frames: int, level: float) -> None:
+    """Write ``flat`` for ``camera`` atomically (temp file in the same folder, then
+    os.replace); ``frames`` averaged at a mean ``level`` grey (kept as information)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": FILE_FORMAT, "version": FILE_VERSION, "camera": camera,
+            "created": utc_now_iso(), "frames": int(frames), "level": float(level)}
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, gain=flat.gain.astype(np.float32), dark=flat.dark.astype(np.float32),
+                     meta=np.array(json.dumps(meta)))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_flat_field(path: str | os.PathLike[str], camera: str,
+                    size: tuple[int, int] | None = None) -> FlatField:
+    """The flat field of ``camera`` in ``path``; ``size`` (width, height) px, if given, must
+    be its image size. :class:`FlatFieldFileError` otherwise."""
+    p = Path(path)
+    hint = _HINT.format(camera=camera)
+    try:
+        with np.load(p, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            gain = np.asarray(data["gain"], dtype=np.float64)
+            dark = np.asarray(data["dark"], dtype=np.float64)
+    except FileNotFoundError as exc:
+        raise FlatFieldFileError(f"flat field {p} does not exist; {hint}") from exc
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        raise FlatFieldFileError(f"flat field {p} cannot be read ({exc}); {hint}") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FILE_FORMAT:
+        raise FlatFieldFileError(f"{p} is not a chipcell flat-field file; {hint}")
+    if meta.get("version") != FILE_VERSION:
+        raise FlatFieldFileError(f"flat field {p} has version {meta.get('version')!r}, this "
+                                 f"chipcell reads {FILE_VERSION}; {hint}")
+    if meta.get("camera") != camera:
+        raise FlatFieldFileError(f"flat field {p} is for camera {meta.get('camera')!r}, not "
+                                 f"{camera!r}; {hint}")
+    if gain.ndim != 2 or gain.shape != dark.shape or not np.all(np.isfinite(gain)) \
+            or not np.all(gain > 0):
+        raise FlatFieldFileError(f"flat field {p} holds no usable gain; {hint}")
+    if size is not None and (gain.shape[1], gain.shape[0]) != tuple(size):
+        raise FlatFieldFileError(f"flat field {p} is {gain.shape[1]} x {gain.shape[0]} px, "
+                                 f"camera {camera} {size[0]} x {size[1]}; {hint}")
+    return FlatField(gain, dark)
+
+
+class FlatFieldCamera:
+    """``camera`` with ``flat`` divided out of every frame (mono8 kept); ``raw`` is the
+    camera itself. A frame of another size raises CameraError naming both sizes."""
+
+    def __init__(self, camera: Any, flat: FlatField) -> None:
+        self.raw = camera
+        self.flat = flat
+        self.name = camera.name
+
+    def grab(self, timeout: float = 2.0) -> Frame:
+        frame = self.raw.grab(timeout=timeout)
+        try:
+            image = to_uint8(self.flat.correct(frame.image))
+        except VisionInputError as exc:
+            raise CameraError(f"camera {self.name}: {exc}", self.name) from exc
+        return dataclasses.replace(frame, image=image)
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+def raw_camera(camera: Any) -> Any:
+    """The camera under any :class:`FlatFieldCamera`."""
+    return camera.raw if isinstance(camera, FlatFieldCamera) else camera
+
+
+def install_flat_fields(station: Any, config: StationConfig) -> list[str]:
+    """Give each camera of ``station`` named in ``config``'s ``[flat_field]`` its flat field
+    (and every other camera none), checked against the image sizes of ``[geometry]``.
+    Returns the cameras corrected. Raises :class:`FlatFieldFileError` (nothing changed)
+    when a file is unusable or names a camera the station lacks."""
+    geo = config.geometry
+    sizes = {"top": geo.top_image_size, "bottom": geo.bottom_image_size}
+    flats = {}
+    for name, path in config.flat_field.paths.items():
+        if name not in station.cameras:
+            raise FlatFieldFileError(f"flat_field.{name}: the station has no camera {name!r}")
+        flats[name] = load_flat_field(path, name, sizes.get(name))
+    for name, camera in list(station.cameras.items()):
+        raw = raw_camera(camera)
+        station.cameras[name] = FlatFieldCamera(raw, flats[name]) if name in flats else raw
+    return sorted(flats)
