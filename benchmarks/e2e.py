@@ -66,7 +66,9 @@ calibrates it (``chipcell calibrate``'s routine), runs the job through
   theta stays one-sided, its play needs ``chipcell calibrate --theta-die``). Two rows change
   other than [compensation] keys: ``soft landing off`` (``[cycle] place_touchdown_mm = 0``: Z
   lands at its full speed) and ``calibration still off`` (the calibration grabs at the
-  drives' in-position, ``CalibrationPlan.still_um = 0``). ``still window 0.5 um`` and
+  drives' in-position, ``CalibrationPlan.still_um = 0``). ``flat field on`` measures the top
+  camera's flat field over the sim's white tile first (:mod:`controller.flat_field_command`)
+  and divides it out of every top frame of the calibration and the job. ``still window 0.5 um`` and
   ``still window 1 um`` widen ``[compensation] still_window_um`` from its 0.2 um (and
   ``still_window_deg`` to 0.005 / 0.01): cycle time against accuracy.
 
@@ -354,7 +356,12 @@ ABLATIONS: dict[str, dict[str, Any]] = {
                                          "theta": "one_sided"}},
     "soft landing off": {"cycle.place_touchdown_mm": 0.0},
     "calibration still off": {"calibration.still_um": 0.0},
+    "flat field on": {"flat_field": True},
 }
+
+
+#: the sim's white tile (``[marks] white_tile``), the "flat field on" row's target, mm
+FLAT_TARGET_XY = (40.0, 20.0)
 
 
 def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float,
@@ -401,6 +408,12 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                  if k.startswith("cycle.")}
         plan = {k.split(".", 1)[1]: changes.pop(k) for k in list(changes)
                 if k.startswith("calibration.")}
+        flat_field = bool(changes.pop("flat_field", False))
+        if flat_field:
+            from controller.config import FlatFieldConfig
+
+            cfg = dataclasses.replace(cfg, flat_field=FlatFieldConfig(
+                paths={"top": run_dir / "flat-top.npz"}, top_target_xy=FLAT_TARGET_XY))
         cfg = dataclasses.replace(cfg, drivers=drivers, compensation=cfg.compensation.model_copy(
             update=changes), cycle=cfg.cycle.model_copy(update=cycle))
         if faults:
@@ -422,6 +435,14 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                 if warmup_s > 0:  # the machine warms up (time-based in the sim), then calibrates
                     notes.append(f"warm-up: {warmup_s:g} machine s before calibrating")
                     time.sleep(warmup_s / time_scale)
+                if flat_field:
+                    from controller.flat_field_command import capture
+                    from controller.flat_fields import install_flat_fields, save_flat_field
+
+                    flat, level = capture(station, cfg, "top", cfg.flat_field.frames)
+                    save_flat_field(flat, cfg.flat_field.paths["top"], camera="top",
+                                    frames=cfg.flat_field.frames, level=level)
+                    install_flat_fields(station, cfg)
                 cal = run_calibration(station, cfg.geometry, notes.append,
                                       plan=CalibrationPlan(**plan), station_id=cfg.station_id,
                                       time_scale=time_scale)

@@ -1,0 +1,92 @@
+"""`chipcell flat-field` against `chipcell-sim` (the `realistic` profile's 25 % fall-off on the
+top camera), and the refusals of a station whose flat-field file is missing."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.calibration import main as calibrate_main
+from controller.config import load_station_config
+from controller.flat_fields import FlatFieldCamera, install_flat_fields
+from controller.job.run import run_job
+from controller.job.session import JobStartError
+from drivers.station import Station
+from tests.integration.job_support import job_with, station_data, toml_text
+from tests.support.simproc import SimProcess
+
+#: the sim's white tile (sim.world_config.MarksConfig) and its fiducial cross
+TILE_XY, FIDUCIAL_XY = [40.0, 20.0], [20.0, 20.0]
+
+
+def _station(folder: Path, ready: dict[str, Any], **flat_field: Any) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    data = station_data(ready)
+    data["api"]["port"] = 0
+    data["flat_field"] = flat_field
+    path = folder / "station.toml"
+    path.write_text(toml_text(data))
+    return path
+
+
+def _flat_field_cli(station: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "controller.cli", "flat-field", "--config",
+                           str(station), "--camera", "top", *extra],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_flat_field_capture_over_the_white_tile(tmp_path: Path) -> None:
+    with SimProcess("--profile", "realistic", "--time-scale", "10", truth=True) as sim:
+        station = _station(tmp_path, sim.ready, top="flat-top.npz", top_target_xy=TILE_XY)
+        done = _flat_field_cli(station)
+        assert done.returncode == 0, done.stderr
+        summary = json.loads(done.stdout)
+        falloff = sim.truth()["imperfections"]["optics"]["top_falloff"]
+        # gain 1 - f (r / r_corner)^2 has the mean 1 - f / 3 over the square frame
+        corner = (1.0 - falloff) / (1.0 - falloff / 3.0)
+        assert falloff >= 0.2 and summary["frames"] == 16
+        # the tile's reflectance 200 under the light at 200 of 255, times the mean gain
+        assert summary["mean_level"] == pytest.approx(200.0 * 200.0 / 255.0 * (1 - falloff / 3),
+                                                      rel=0.02)
+        assert summary["gain_corners"] == pytest.approx([corner] * 4, abs=0.01)
+        assert (tmp_path / "flat-top.npz").exists()
+        config = load_station_config(station)
+        st = Station.connect(config.drivers)  # type: ignore[arg-type]
+        try:  # the head is still over the tile
+            raw = np.asarray(st.cameras["top"].grab(timeout=2.0).image, float)
+            assert install_flat_fields(st, config) == ["top"]
+            assert isinstance(st.cameras["top"], FlatFieldCamera)
+            fixed = np.asarray(st.cameras["top"].grab(timeout=2.0).image, float)
+        finally:
+            st.close()
+    # raw: 25 % fall-off (std 8 grey); corrected: the sensor's noise (1.5) and rounding
+    assert float(raw.std()) > 6.0
+    assert float(fixed.std()) < 2.2
+    assert abs(float(fixed[:40, :40].mean() - fixed[380:420, 380:420].mean())) < 1.0
+
+
+def test_a_target_with_a_mark_in_view_is_refused(tmp_path: Path) -> None:
+    with SimProcess("--profile", "realistic", "--time-scale", "10") as sim:
+        station = _station(tmp_path, sim.ready, top="flat-top.npz", top_target_xy=FIDUCIAL_XY)
+        done = _flat_field_cli(station, "--frames", "4")
+    assert done.returncode == 4, done.stderr
+    assert "not uniform" in done.stderr and not (tmp_path / "flat-top.npz").exists()
+
+
+def test_a_missing_flat_field_refuses_calibration_and_jobs(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with SimProcess("--time-scale", "10") as sim:
+        station = _station(tmp_path, sim.ready, top="flat-top.npz")
+        assert calibrate_main(["--config", str(station)]) == 2
+        err = capsys.readouterr().err
+        assert "flat-top.npz does not exist" in err and "chipcell flat-field" in err
+        assert not (tmp_path / "calibration.json").exists()
+        with pytest.raises(JobStartError, match=r"flat-top\.npz does not exist"):
+            run_job(load_station_config(station), job_with(1), nominal=True, api=False,
+                    progress=False, say=lambda line: None)
