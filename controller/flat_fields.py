@@ -29,7 +29,6 @@ from drivers.camera import Frame
 from drivers.errors import CameraError
 from vision.errors import VisionInputError
 from vision.flat_field import FlatField
-from vision.preprocess import to_uint8
 
 FILE_FORMAT = "chipcell-flat-field"
 FILE_VERSION = 1
@@ -106,7 +105,7 @@ class FlatFieldCamera:
     def grab(self, timeout: float = 2.0) -> Frame:
         frame = self.raw.grab(timeout=timeout)
         try:
-            image = to_uint8(self.flat.correct(frame.image))
+            image = self.flat.correct_mono8(frame.image)
         except VisionInputError as exc:
             raise CameraError(f"camera {self.name}: {exc}", self.name) from exc
         return dataclasses.replace(frame, image=image)

@@ -36,8 +36,8 @@ Shading correction:
 
 * ``FlatField.from_frames(frames, dark_frames=None, *, order=None)``: a camera's relative
   gain per pixel (vignetting and PRNU) from frames of a uniform target, or a smooth
-  polynomial of degree ``order``; ``.correct(image)`` -> ``(image - dark) / gain``, float64
-  (:mod:`vision.flat_field`).
+  polynomial of degree ``order``; ``.correct(image)`` -> ``(image - dark) / gain``, float64;
+  ``.correct_mono8(frame)`` the same rounded back to uint8 (:mod:`vision.flat_field`).
 
 Public names are loaded lazily, so importing ``vision`` stays cheap and each submodule only
 pulls in what it needs.

@@ -23,13 +23,14 @@ Pixel convention as in :mod:`vision`: pixel (0, 0)'s centre is (0.0, 0.0), x rig
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from vision.errors import VisionInputError
-from vision.preprocess import ImageSizeMismatchError, as_grey
+from vision.preprocess import ImageShapeError, ImageSizeMismatchError, as_grey
 
 #: the mean flat frame must be at least this far above the dark level, grey levels
 MIN_FLAT_LEVEL = 20.0
@@ -148,7 +149,30 @@ class FlatField:
         """``(image - dark) / gain`` as float64 grey levels; ``image`` must be
         :attr:`shape`."""
         grey = as_grey(image)
-        if grey.shape != self.shape:
-            raise ImageSizeMismatchError(
-                f"image has shape {grey.shape}, the flat field {self.shape}")
+        self._check(grey.shape)
         return np.asarray((grey - self.dark) / self.gain)
+
+    def correct_mono8(self, image: np.ndarray) -> np.ndarray:
+        """The same for a camera's uint8 frame, in float32 and rounded back to uint8 (clipped
+        to 0..255): ~1 ms for 800 x 800 px against ~3 ms for :meth:`correct`."""
+        arr = np.asarray(image)
+        if arr.dtype != np.uint8 or arr.ndim != 2:
+            raise ImageShapeError(f"image must be a 2-D uint8 frame, got {arr.dtype} "
+                                  f"{arr.shape}")
+        self._check(arr.shape)
+        out = arr.astype(np.float32)
+        out -= self._dark32
+        out *= self._inverse32
+        return np.clip(np.rint(out, out=out), 0, 255, out=out).astype(np.uint8)
+
+    def _check(self, shape: tuple[int, ...]) -> None:
+        if shape != self.shape:
+            raise ImageSizeMismatchError(f"image has shape {shape}, the flat field {self.shape}")
+
+    @functools.cached_property
+    def _inverse32(self) -> np.ndarray:
+        return (1.0 / self.gain).astype(np.float32)
+
+    @functools.cached_property
+    def _dark32(self) -> np.ndarray:
+        return self.dark.astype(np.float32)

@@ -112,3 +112,17 @@ def test_l_corners_with_the_prnu_taken_out() -> None:
     cond = cs.Condition(0.8, 1.0)
     e = vc.corner_errors("second", SEEDS, cond, "L", correct=vc.flat_corrector(cond))
     assert np.mean(e) <= 0.008, np.mean(e)
+
+
+def test_a_mono8_frame_is_corrected_as_correct_rounds_it() -> None:
+    rng = np.random.default_rng(5)
+    light = _vignette(SHAPE, 0.25)
+    flat = FlatField.from_frames(_frames(light, 180.0, 8, 1.0), [np.full(SHAPE, 4, np.uint8)])
+    frame = np.clip(rng.normal(120.0, 60.0, SHAPE), 0, 255).astype(np.uint8)  # dark and bright
+    fixed = flat.correct_mono8(frame)
+    assert fixed.dtype == np.uint8
+    assert np.array_equal(fixed, np.clip(np.rint(flat.correct(frame)), 0, 255))
+    with pytest.raises(VisionInputError, match="uint8"):
+        flat.correct_mono8(frame.astype(np.float64))
+    with pytest.raises(ImageSizeMismatchError):
+        flat.correct_mono8(frame[:, 1:])
