@@ -24,7 +24,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from controller.angles import fold90, wrap180
+from controller.atomic_file import write_atomically
 from controller.geometry import NominalGeometry
 from controller.version import software_version
 from vision.calibration import PixelToStage, PointSetError
@@ -384,24 +384,5 @@ def load_calibration(
 
 def save_calibration(cal: StationCalibration, path: str | os.PathLike[str]) -> None:
     """Write ``cal`` as JSON atomically: temp file in the same directory, fsync, os.replace."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(cal.to_dict(), indent=1, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:
-        dir_fd = os.open(p.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    write_atomically(path, text.encode("utf-8"))

@@ -164,14 +164,7 @@ from controller.line.mqtt_config import MqttConfig
 from controller.line.opcua_config import OpcUaConfig
 from controller.line.secs_config import SecsConfig
 from controller.netaddr import is_loopback
-from drivers.config_model import (
-    ConfigModel,
-    FieldError,
-    FloatPair,
-    NonEmptyStr,
-    keyed,
-    validate,
-)
+from drivers.config_model import ConfigModel, FieldError, FloatPair, NonEmptyStr, keyed, validate
 
 if TYPE_CHECKING:
     from controller.geometry import NominalGeometry

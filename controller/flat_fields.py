@@ -14,15 +14,16 @@ format, version, camera, created, frames, mean level), read with ``allow_pickle=
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from controller.atomic_file import write_atomically
 from controller.calibration_model import utc_now_iso
 from controller.config import StationConfig
 from drivers.camera import Frame
@@ -42,23 +43,14 @@ class FlatFieldFileError(ValueError):
 
 def save_flat_field(flat: FlatField, path: str | os.PathLike[str], *, camera: str,
                     frames: int, level: float) -> None:
-    """Write ``flat`` for ``camera`` atomically (temp file in the same folder, then
-    os.replace); ``frames`` averaged at a mean ``level`` grey (kept as information)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
+    """Write ``flat`` for ``camera`` atomically (:func:`controller.atomic_file.write_atomically`);
+    ``frames`` averaged at a mean ``level`` grey (kept as information)."""
     meta = {"format": FILE_FORMAT, "version": FILE_VERSION, "camera": camera,
             "created": utc_now_iso(), "frames": int(frames), "level": float(level)}
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, gain=flat.gain.astype(np.float32), dark=flat.dark.astype(np.float32),
-                     meta=np.array(json.dumps(meta)))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buffer = io.BytesIO()
+    np.savez(buffer, gain=flat.gain.astype(np.float32), dark=flat.dark.astype(np.float32),
+             meta=np.array(json.dumps(meta)))
+    write_atomically(path, buffer.getvalue())
 
 
 def load_flat_field(path: str | os.PathLike[str], camera: str,
