@@ -3,14 +3,15 @@
 ::
 
     chipcell flat-field --config station.toml --camera top [--ready READY.json]
-                        [--frames N] [--out FILE] [--no-home]
+                        [--frames N] [--order K] [--out FILE] [--no-home]
 
 The camera must see a uniform, evenly lit target (a white tile, blank tape). With
 ``[flat_field] top_target_xy`` set, the top camera is moved over it first (Z to travel height,
 then X/Y, by the nominal camera offset of ``[geometry]``: the target must be larger than the
 field of view by that offset's uncertainty). The camera's light is set to ``[cycle]
 light_top`` / ``light_bottom``. ``frames`` raw frames (``[flat_field] frames``, or
-``--frames``) give a per-pixel :class:`vision.flat_field.FlatField`, written to ``--out`` or
+``--frames``) give a :class:`vision.flat_field.FlatField`, per pixel or with ``--order K`` a
+polynomial of degree K (a target with a texture of its own), written to ``--out`` or
 the camera's ``[flat_field]`` file (:mod:`controller.flat_fields`). Prints a JSON summary:
 the file, the frames, their mean grey level and the gain's range and corners.
 
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from vision.flat_field import FlatField, FlatFieldError
+from vision.flat_field import MAX_ORDER, FlatField, FlatFieldError
 
 #: each move of the capture (s)
 MOVE_TIMEOUT_S = 30.0
@@ -46,6 +47,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--ready", help="file with the simulator's ready line, used for [drivers] "
                    "when station.toml has none")
     p.add_argument("--frames", type=int, help="frames to average (default [flat_field] frames)")
+    p.add_argument("--order", type=int, help="fit a 2-D polynomial of this degree (0-8) to the "
+                   "mean frame: the fall-off only, for a target with a texture of its own "
+                   "(default: per pixel, which also takes out the sensor's pixel response)")
     p.add_argument("--out", help="file to write (default: the camera's [flat_field] file)")
     p.add_argument("--no-home", action="store_true", help="axes are already homed")
     return p
@@ -66,10 +70,11 @@ def _over_target(station: Any, config: Any) -> None:
     wait_all([ax, ay], MOVE_TIMEOUT_S)
 
 
-def capture(station: Any, config: Any, camera: str, frames: int) -> tuple[FlatField, float]:
+def capture(station: Any, config: Any, camera: str, frames: int, order: int | None = None
+            ) -> tuple[FlatField, float]:
     """Light ``camera``, move the top camera over its target if configured, and build the
-    flat field from ``frames`` raw frames (any installed correction bypassed); with the
-    frames' mean grey level."""
+    flat field from ``frames`` raw frames (any installed correction bypassed), per pixel or
+    of degree ``order``; with the frames' mean grey level."""
     from controller.flat_fields import raw_camera
 
     level = config.cycle.light_top if camera == "top" else config.cycle.light_bottom
@@ -78,7 +83,7 @@ def capture(station: Any, config: Any, camera: str, frames: int) -> tuple[FlatFi
         _over_target(station, config)
     cam = raw_camera(station.cameras[camera])
     images = [np.asarray(cam.grab(timeout=GRAB_TIMEOUT_S).image) for _ in range(frames)]
-    return FlatField.from_frames(images), float(np.mean(images))
+    return FlatField.from_frames(images, order=order), float(np.mean(images))
 
 
 def summary(flat: FlatField, out: Path, frames: int, level: float) -> dict[str, Any]:
@@ -110,6 +115,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         frames = config.flat_field.frames if args.frames is None else args.frames
         if not 1 <= frames <= 256:
             raise ValueError(f"--frames must be 1..256, got {frames}")
+        if args.order is not None and not 0 <= args.order <= MAX_ORDER:
+            raise ValueError(f"--order must be 0..{MAX_ORDER}, got {args.order}")
         path = config.flat_field.paths.get(args.camera)
         if args.out is None and path is None:
             raise ValueError(f"{args.config}: [flat_field] {args.camera} names no file; set "
@@ -126,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if not args.no_home:
             _home(station, log)
-        flat, level = capture(station, config, args.camera, frames)
+        flat, level = capture(station, config, args.camera, frames, args.order)
     except FlatFieldError as exc:
         print(f"chipcell flat-field: no flat field: {exc}", file=sys.stderr)
         return 4

@@ -14,6 +14,7 @@ import pytest
 
 from controller.calibration import main as calibrate_main
 from controller.config import load_station_config
+from controller.flat_field_command import main as flat_field_main
 from controller.flat_fields import FlatFieldCamera, install_flat_fields
 from controller.job.run import run_job
 from controller.job.session import JobStartError
@@ -56,6 +57,12 @@ def test_flat_field_capture_over_the_white_tile(tmp_path: Path) -> None:
                                                       rel=0.02)
         assert summary["gain_corners"] == pytest.approx([corner] * 4, abs=0.01)
         assert (tmp_path / "flat-top.npz").exists()
+        smooth = _flat_field_cli(station, "--order", "2", "--frames", "4",
+                                 "--out", str(tmp_path / "smooth.npz"))
+        assert smooth.returncode == 0, smooth.stderr
+        # a degree-2 polynomial holds the r^2 fall-off and none of the flat frames' noise
+        assert json.loads(smooth.stdout)["gain_corners"] == pytest.approx([corner] * 4,
+                                                                          abs=0.002)
         config = load_station_config(station)
         st = Station.connect(config.drivers)  # type: ignore[arg-type]
         try:  # the head is still over the tile
@@ -77,6 +84,26 @@ def test_a_target_with_a_mark_in_view_is_refused(tmp_path: Path) -> None:
         done = _flat_field_cli(station, "--frames", "4")
     assert done.returncode == 4, done.stderr
     assert "not uniform" in done.stderr and not (tmp_path / "flat-top.npz").exists()
+
+
+def test_bad_capture_options_are_refused_before_anything_moves(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with SimProcess("--time-scale", "10") as sim:
+        station = str(_station(tmp_path, sim.ready, top="flat-top.npz"))
+        bare = str(_station(tmp_path / "bare", sim.ready))
+        for args, message in ((["--config", station, "--camera", "top", "--order", "9"],
+                               "--order must be 0..8"),
+                              (["--config", station, "--camera", "top", "--frames", "0"],
+                               "--frames must be 1..256"),
+                              (["--config", bare, "--camera", "top"],
+                               "[flat_field] top names no file")):
+            assert flat_field_main(args) == 2
+            assert message in capsys.readouterr().err
+        homed = Station.connect(load_station_config(station).drivers)  # type: ignore[arg-type]
+        try:
+            assert not any(homed.axes[n].status.homed for n in ("x", "y", "z"))
+        finally:
+            homed.close()
 
 
 def test_a_missing_flat_field_refuses_calibration_and_jobs(
