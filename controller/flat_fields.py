@@ -77,7 +77,7 @@ def load_flat_field(path: str | os.PathLike[str], camera: str,
         raise FlatFieldFileError(f"flat field {p} is for camera {meta.get('camera')!r}, not "
                                  f"{camera!r}; {hint}")
     if gain.ndim != 2 or gain.shape != dark.shape or not np.all(np.isfinite(gain)) \
-            or not np.all(gain > 0):
+            or not np.all(gain > 0) or not np.all(np.isfinite(dark)):
         raise FlatFieldFileError(f"flat field {p} holds no usable gain; {hint}")
     if size is not None and (gain.shape[1], gain.shape[0]) != tuple(size):
         raise FlatFieldFileError(f"flat field {p} is {gain.shape[1]} x {gain.shape[0]} px, "

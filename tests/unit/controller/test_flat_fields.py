@@ -61,6 +61,8 @@ def test_a_saved_flat_field_reads_back(tmp_path: Path) -> None:
     ("text", "cannot be read"),
     ("other camera", "for camera 'bottom'"),
     ("other size", "64 x 48 px, camera top 80 x 48"),
+    ("no gain", "no usable gain"),
+    ("not ours", "not a chipcell flat-field file"),
 ])
 def test_an_unusable_file_is_refused_by_name(tmp_path: Path, setup: str, message: str) -> None:
     path, size = tmp_path / "f.npz", (W, H)
@@ -68,6 +70,12 @@ def test_an_unusable_file_is_refused_by_name(tmp_path: Path, setup: str, message
         path.write_text("not a flat field")
     elif setup == "other camera":
         save_flat_field(_flat(), path, camera="bottom", frames=1, level=1.0)
+    elif setup == "no gain":
+        np.savez(path, gain=np.full((H, W), np.nan), dark=np.zeros((H, W)),
+                 meta=np.array('{"format": "chipcell-flat-field", "version": 1, '
+                               '"camera": "top"}'))
+    elif setup == "not ours":
+        np.savez(path, gain=np.ones((H, W)), dark=np.zeros((H, W)), meta=np.array("{}"))
     elif setup == "other size":
         save_flat_field(_flat(), path, camera="top", frames=1, level=1.0)
         size = (80, 48)
