@@ -130,14 +130,18 @@ class FlatField:
             y, x = np.unravel_index(int(np.argmin(relative)), relative.shape)
             raise FlatFieldError(f"frames: {low} pixels with a gain below {MIN_GAIN:g} of the "
                                  f"mean (lowest at x={x}, y={y}): dead, shadowed or dirty")
-        smooth = _polynomial(signal, STRUCTURE_ORDER if order is None else order)
-        off = int(np.count_nonzero(np.abs(signal / smooth - 1.0) > STRUCTURE_STEP))
+        check = _polynomial(signal, max(STRUCTURE_ORDER, order or 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            off = int(np.count_nonzero(~(np.abs(signal / check - 1.0) <= STRUCTURE_STEP)))
         if off > MAX_STRUCTURE * signal.size:
             raise FlatFieldError(
                 f"frames: {off} of {signal.size} pixels differ from a smooth fall-off by more "
                 f"than {100 * STRUCTURE_STEP:g} %: the target is not uniform (a mark, an "
                 f"edge or a shadow in view)")
-        gain = (smooth if order is not None else signal)
+        if order is None:
+            gain = signal
+        else:
+            gain = check if order >= STRUCTURE_ORDER else _polynomial(signal, order)
         return cls(gain / float(gain.mean()), dark)
 
     @property

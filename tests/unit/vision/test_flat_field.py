@@ -55,6 +55,9 @@ def test_a_polynomial_flat_holds_the_falloff_and_not_the_pixels() -> None:
     assert float(np.sqrt(np.mean(miss**2))) < 1e-3
     per_pixel = FlatField.from_frames(_frames(light * prnu, 200.0, 8, 1.0))
     assert float(np.std(per_pixel.gain / flat.gain)) > 0.008
+    # a low degree is the user's choice, not a sign of a target that is not uniform
+    constant = FlatField.from_frames(_frames(light, 200.0, 4, 1.0), order=0)
+    assert float(np.ptp(constant.gain)) < 1e-12
 
 
 def test_dark_frames_are_taken_off_first() -> None:
