@@ -19,7 +19,13 @@ from controller.flat_fields import FlatFieldCamera, install_flat_fields
 from controller.job.run import run_job
 from controller.job.session import JobStartError
 from drivers.station import Station
-from tests.integration.job_support import job_with, station_data, toml_text
+from tests.integration.job_support import (
+    TIME_SCALE,
+    job_with,
+    placement_errors,
+    station_data,
+    toml_text,
+)
 from tests.support.simproc import SimProcess
 
 #: the sim's white tile (sim.world_config.MarksConfig) and its fiducial cross
@@ -117,3 +123,21 @@ def test_a_missing_flat_field_refuses_calibration_and_jobs(
         with pytest.raises(JobStartError, match=r"flat-top\.npz does not exist"):
             run_job(load_station_config(station), job_with(1), nominal=True, api=False,
                     progress=False, say=lambda line: None)
+
+
+def test_a_job_runs_on_corrected_frames(tmp_path: Path) -> None:
+    # flat field first, then calibration and a job on the frames it corrects (realistic
+    # machine, 25 % fall-off): every die placed on its cross within the README's 5 um
+    with SimProcess("--profile", "realistic", "--time-scale", TIME_SCALE, truth=True) as sim:
+        station = _station(tmp_path, sim.ready, top="flat-top.npz", top_target_xy=TILE_XY)
+        assert _flat_field_cli(station).returncode == 0
+        assert calibrate_main(["--config", str(station)]) == 0
+        config = load_station_config(station)
+        said: list[str] = []
+        result = run_job(config, job_with(3), time_scale=float(TIME_SCALE), api=False,
+                         progress=False, say=said.append, operator_timeout_s=5.0)
+        truth = sim.truth()
+    assert result.status == "complete", result.message
+    assert "flat field divided out of camera top" in said
+    errors = placement_errors(truth)
+    assert len(errors) == 3 and all(e < 5.0 and a < 0.05 for _, e, a in errors), errors
