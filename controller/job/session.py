@@ -1,7 +1,8 @@
 """A station session: what is set up once and serves job after job.
 
 :class:`StationSession` connects the station (every unreachable part is reported, the state
-stays Stopped), opens the station's one journal (it keys everything by job id, so it holds
+stays Stopped), puts the flat fields of station.toml's ``[flat_field]`` on its cameras
+(:func:`controller.flat_fields.install_flat_fields`; an unusable file refuses the start), opens the station's one journal (it keys everything by job id, so it holds
 many jobs), and on :meth:`StationSession.start_services` attaches the stop listener, the
 interlocks, :class:`~controller.station.access.StationAccess`, the control API and HMI, the
 line adapters and the progress line. :meth:`StationSession.close` makes the station safe
