@@ -2,12 +2,13 @@
 
 :class:`StationSession` connects the station (every unreachable part is reported, the state
 stays Stopped), puts the flat fields of station.toml's ``[flat_field]`` on its cameras
-(:func:`controller.flat_fields.install_flat_fields`; an unusable file refuses the start), opens the station's one journal (it keys everything by job id, so it holds
-many jobs), and on :meth:`StationSession.start_services` attaches the stop listener, the
-interlocks, :class:`~controller.station.access.StationAccess`, the control API and HMI, the
-line adapters and the progress line. :meth:`StationSession.close` makes the station safe
-(every axis quick-stopped, Z to travel height when safe, the vacuum left as it is) before
-anything closes. Jobs come and go on it through :class:`controller.job.supervisor.JobSupervisor`.
+(:func:`controller.flat_fields.install_flat_fields`; an unusable file refuses the start),
+opens the station's one journal (it keys everything by job id, so it holds many jobs), and
+on :meth:`StationSession.start_services` attaches the stop listener, the interlocks,
+:class:`~controller.station.access.StationAccess`, the control API and HMI, the line
+adapters and the progress line. :meth:`StationSession.close` makes the station safe (every
+axis quick-stopped, Z to travel height when safe, the vacuum left as it is) before anything
+closes. Jobs come and go on it through :class:`controller.job.supervisor.JobSupervisor`.
 """
 
 from __future__ import annotations
