@@ -360,10 +360,6 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 }
 
 
-#: the sim's white tile (``[marks] white_tile``), the "flat field on" row's target, mm
-FLAT_TARGET_XY = (40.0, 20.0)
-
-
 def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float,
              out: Path, profile: str = "realistic", wafers: int = 2,
              compensation: dict[str, Any] | None = None, idle_every: int = 0,
@@ -411,9 +407,10 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
         flat_field = bool(changes.pop("flat_field", False))
         if flat_field:
             from controller.config import FlatFieldConfig
+            from controller.demo.ready import SIM_WHITE_TILE_XY
 
             cfg = dataclasses.replace(cfg, flat_field=FlatFieldConfig(
-                paths={"top": run_dir / "flat-top.npz"}, top_target_xy=FLAT_TARGET_XY))
+                paths={"top": run_dir / "flat-top.npz"}, top_target_xy=SIM_WHITE_TILE_XY))
         cfg = dataclasses.replace(cfg, drivers=drivers, compensation=cfg.compensation.model_copy(
             update=changes), cycle=cfg.cycle.model_copy(update=cycle))
         if faults:

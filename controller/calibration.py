@@ -101,6 +101,7 @@ from controller.calibration_model import (
     utc_now_iso,
 )
 from controller.cycle.backlash import AxisBacklash, BacklashPlan
+from controller.flat_fields import FlatFieldFileError, flat_field_cameras, install_flat_fields
 from controller.geometry import NominalGeometry
 from controller.vibration import (
     StillnessTimeoutError,
@@ -777,6 +778,7 @@ class _Routine:
             "runout_phase_deg": math.degrees(math.atan2(runout[1], runout[0])),
             "backlash": play,
             "vibration": vibration,
+            "flat_fields": flat_field_cameras(self.st),
         }
         cal = StationCalibration(
             version=CALIBRATION_VERSION, station_id=station_id, created=utc_now_iso(),
@@ -942,7 +944,8 @@ def _xy(text: str) -> tuple[float, float]:
     return x, y
 
 
-def _home(station: Any, log: Log) -> None:
+def home_axes(station: Any, log: Log) -> None:
+    """Enable z, theta, x, y in that order and home each one not homed (``log`` says so)."""
     for name in ("z", "theta", "x", "y"):
         axis = station.axes[name]
         axis.enable()
@@ -957,7 +960,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     machine still warming after --warm-up-timeout-min)."""
     from controller.config import load_station_config
     from controller.demo.ready import station_drivers
-    from controller.flat_fields import FlatFieldFileError, install_flat_fields
     from drivers.errors import DriverError
     from drivers.station import Station
 
@@ -993,7 +995,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         if not args.no_home:
-            _home(station, log)
+            home_axes(station, log)
         if warm_up is not None:
             wait_until_warm(station.io.temperature_c, warm_up, log, time_scale)
         cal = run_calibration(station, config.geometry, log, plan, config.station_id,

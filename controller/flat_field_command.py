@@ -97,7 +97,7 @@ def summary(flat: FlatField, out: Path, frames: int, level: float) -> dict[str, 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """`chipcell flat-field ...`; returns the exit code (see the module docstring)."""
-    from controller.calibration import _home
+    from controller.calibration import home_axes
     from controller.config import load_station_config
     from controller.demo.ready import station_drivers
     from controller.flat_fields import save_flat_field
@@ -132,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 3
     try:
         if not args.no_home:
-            _home(station, log)
+            home_axes(station, log)
         flat, level = capture(station, config, args.camera, frames, args.order)
     except FlatFieldError as exc:
         print(f"chipcell flat-field: no flat field: {exc}", file=sys.stderr)

@@ -111,6 +111,23 @@ def raw_camera(camera: Any) -> Any:
     return camera.raw if isinstance(camera, FlatFieldCamera) else camera
 
 
+def flat_field_cameras(station: Any) -> list[str]:
+    """The cameras of ``station`` that have a flat field divided out, sorted."""
+    return sorted(n for n, c in station.cameras.items() if isinstance(c, FlatFieldCamera))
+
+
+def calibration_mismatch(cal: Any, config: StationConfig) -> str | None:
+    """Why ``cal`` was measured on other frames than ``config``'s flat fields give (its
+    ``details["flat_fields"]``; a file without it had none), or None."""
+    used = sorted(cal.details.get("flat_fields", []))
+    now = sorted(config.flat_field.paths)
+    if used == now:
+        return None
+    return (f"the calibration was measured with the flat field of "
+            f"{', '.join(used) or 'no camera'}, the station divides out that of "
+            f"{', '.join(now) or 'no camera'}: run chipcell calibrate again")
+
+
 def install_flat_fields(station: Any, config: StationConfig) -> list[str]:
     """Give each camera of ``station`` named in ``config``'s ``[flat_field]`` its flat field
     (and every other camera none), checked against the image sizes of ``[geometry]``.

@@ -6,7 +6,9 @@ run the packaged 24-die job (``--dies N`` places N good dies; inked and missing 
 with live progress and the chosen fault profile, then write ``OUT/report.json``,
 ``OUT/report.md`` and ``OUT/post_place.png`` and print a summary (with the placement error
 against the simulator's ground truth). Exit 0 when the job completes; the simulator is stopped
-in every case.
+in every case. With ``--flat-field`` the top camera's flat field is measured first over the
+simulator's white tile (``OUT/flat-top.npz``, kept while usable) and divided out of every top
+frame; a calibration measured with other flat fields is made again.
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--recipes", default=None,
                    help="with --serve: the folder of job.toml recipes to offer (default: the "
                    "packaged controller/defaults/recipes, made for after --dies 4)")
+    p.add_argument("--flat-field", action="store_true",
+                   help="measure the top camera's flat field over the simulator's white tile "
+                   "(OUT/flat-top.npz, unless there) and divide it out of every top frame; "
+                   "calibrates again when it was just measured")
     p.add_argument("--mqtt", action="store_true",
                    help="publish units, faults and states to the MQTT broker of [mqtt] "
                    "(default 127.0.0.1:1883, topics chipcell/<station>/...); start the broker "
@@ -100,6 +106,26 @@ def _say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+def _measure_flat_field(config: Any) -> None:
+    """The top camera's flat field over the simulator's white tile, into its
+    ``[flat_field]`` file (``chipcell flat-field``'s capture)."""
+    from controller.calibration import home_axes
+    from controller.flat_field_command import capture
+    from controller.flat_fields import save_flat_field
+    from drivers.station import Station
+
+    path = config.flat_field.paths["top"]
+    station = Station.connect(config.drivers)
+    try:
+        home_axes(station, lambda line: None)
+        flat, level = capture(station, config, "top", config.flat_field.frames)
+    finally:
+        station.close()
+    save_flat_field(flat, path, camera="top", frames=config.flat_field.frames, level=level)
+    _say(f"flat field of the top camera -> {path} ({config.flat_field.frames} frames at grey "
+         f"{level:.0f}; gain {flat.gain.min():.3f}..{flat.gain.max():.3f})")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo; returns the exit code (0 complete, 1 job not complete, 2 setup error)."""
     args = _parser().parse_args(list(argv) if argv is not None else None)
@@ -110,19 +136,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     # demo's terminal for the station's own lines
     for noisy in ("can", "canopen"):
         logging.getLogger(noisy).setLevel(logging.ERROR)
-    from controller.calibration import run_calibration
+    from controller.calibration import home_axes, run_calibration
     from controller.calibration_model import (
         CalibrationFileError,
         load_calibration,
         save_calibration,
     )
-    from controller.config import load_default_station_config
-    from controller.demo.ready import sim_drivers
+    from controller.config import FlatFieldConfig, load_default_station_config
+    from controller.demo.ready import SIM_WHITE_TILE_XY, sim_drivers
     from controller.demo.sim_process import SimLaunchError, SimSubprocess
+    from controller.flat_fields import (
+        FlatFieldFileError,
+        calibration_mismatch,
+        install_flat_fields,
+        load_flat_field,
+    )
     from controller.job.recipe import load_default_job
     from controller.job.run import JobStartError, run_job, serve_station
     from controller.report import build_report, render_summary, write_report
     from drivers.station import Station
+    from vision.flat_field import FlatFieldError
 
     if args.recipes and not args.serve:
         _say("chipcell demo: --recipes needs --serve")
@@ -161,23 +194,44 @@ def main(argv: Sequence[str] | None = None) -> int:
             _say(f"MQTT: mqtt://{config.mqtt.host}:{config.mqtt.port} topics "
                  f"{config.mqtt.topic_prefix}/{config.station_id}/unit|unit_update|fault|state")
         cal_path = config.calibration.path
+        fresh_flat = False
+        if args.flat_field:
+            config = dataclasses.replace(config, flat_field=FlatFieldConfig(
+                paths={"top": out / "flat-top.npz"}, top_target_xy=SIM_WHITE_TILE_XY))
+            flat_path = config.flat_field.paths["top"]
+            fresh_flat = not flat_path.exists()
+            if not fresh_flat:
+                try:
+                    load_flat_field(flat_path, "top", config.geometry.top_image_size)
+                except FlatFieldFileError as exc:
+                    _say(f"{exc}: measuring it again")
+                    fresh_flat = True
+            if fresh_flat:
+                try:
+                    _measure_flat_field(config)
+                except FlatFieldError as exc:
+                    _say(f"chipcell demo: no flat field: {exc}")
+                    return 2
         if not args.nominal:
             cal = None
-            if not args.recalibrate:
+            if not args.recalibrate and not fresh_flat:
                 try:
                     cal = load_calibration(cal_path, config.station_id,
                                            config.calibration.max_age_s)
-                    _say(f"calibration {cal_path} is valid: not recalibrating")
+                    mismatch = calibration_mismatch(cal, config)
+                    if mismatch:
+                        _say(f"calibration needed: {mismatch}")
+                        cal = None
+                    else:
+                        _say(f"calibration {cal_path} is valid: not recalibrating")
                 except CalibrationFileError as exc:
                     _say(f"calibration needed: {exc}")
             if cal is None:
                 t0 = time.monotonic()
                 station = Station.connect(config.drivers)  # type: ignore[arg-type]
                 try:
-                    for name in ("z", "theta", "x", "y"):
-                        station.axes[name].enable()
-                        if not station.axes[name].status.homed:
-                            station.axes[name].home()
+                    install_flat_fields(station, config)
+                    home_axes(station, lambda line: None)
                     cal = run_calibration(station, config.geometry, _say,
                                           station_id=config.station_id,
                                           time_scale=args.time_scale)

@@ -21,6 +21,11 @@ class ReadyFileError(ValueError):
     """The ready file is missing, empty, or not a simulator's ready line (message names it)."""
 
 
+#: the simulator's white tile (``[world.marks] white_tile``), its top camera's flat-field
+#: target, machine mm
+SIM_WHITE_TILE_XY = (40.0, 20.0)
+
+
 def read_ready(path: Path) -> dict[str, Any]:
     """The simulator's ready line (first line of ``path``, JSON) as a dict."""
     try:

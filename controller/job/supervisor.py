@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from controller.flat_fields import calibration_mismatch
 from controller.job.acting import ActingRoutines
 from controller.job.context import JobContext, cycle_settings
 from controller.job.recipe import Job
@@ -359,6 +360,9 @@ class JobSupervisor:
         """Build the runner of ``pending.job``; JobStartError when it cannot start."""
         session, config, job = self.session, self.config, pending.job
         cal = load_job_calibration(config, self.nominal)
+        mismatch = None if self.nominal else calibration_mismatch(cal, config)
+        if mismatch:
+            session.say(f"warning: {mismatch}")
         journal = session.open_journal()
         open_job_journal(config, job, pending.resume, journal)
         ctx = JobContext(

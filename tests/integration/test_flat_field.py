@@ -3,7 +3,9 @@ top camera), and the refusals of a station whose flat-field file is missing."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +15,8 @@ import numpy as np
 import pytest
 
 from controller.calibration import main as calibrate_main
-from controller.config import load_station_config
+from controller.calibration_model import load_calibration
+from controller.config import FlatFieldConfig, load_station_config
 from controller.flat_field_command import main as flat_field_main
 from controller.flat_fields import FlatFieldCamera, install_flat_fields
 from controller.job.run import run_job
@@ -137,7 +140,42 @@ def test_a_job_runs_on_corrected_frames(tmp_path: Path) -> None:
         result = run_job(config, job_with(3), time_scale=float(TIME_SCALE), api=False,
                          progress=False, say=said.append, operator_timeout_s=5.0)
         truth = sim.truth()
+        # the same calibration on a station that no longer corrects: a warning as the job
+        # starts (it then meets the first job's dies on its sites, and holds)
+        raw = dataclasses.replace(config, flat_field=FlatFieldConfig())
+        warned: list[str] = []
+        run_job(raw, job_with(1, **{"job.id": "raw-frames"}), time_scale=float(TIME_SCALE),
+                api=False, progress=False, say=warned.append, operator_timeout_s=1.0)
     assert result.status == "complete", result.message
     assert "flat field divided out of camera top" in said
+    assert not [line for line in said if line.startswith("warning:")], said
+    assert load_calibration(config.calibration.path, "sim-1", None).details["flat_fields"] \
+        == ["top"]
+    assert ("warning: the calibration was measured with the flat field of top, the station "
+            "divides out that of no camera: run chipcell calibrate again") in warned
     errors = placement_errors(truth)
     assert len(errors) == 3 and all(e < 5.0 and a < 0.05 for _, e, a in errors), errors
+
+
+def _demo(out: Path, *extra: str) -> str:
+    env = {**os.environ, "CHIPCELL_API_PORT": "0"}  # ephemeral: tests run side by side
+    proc = subprocess.run([sys.executable, "-m", "controller.cli", "demo", "--dies", "2",
+                           "--time-scale", TIME_SCALE, "--out", str(out), "--no-progress",
+                           *extra], capture_output=True, text=True, timeout=240, env=env)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0, text[-3000:]
+    return text
+
+
+def test_the_demo_with_a_flat_field_and_without_it(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    text = _demo(out, "--flat-field")
+    assert "flat field of the top camera ->" in text and "job demo-24 complete" in text
+    assert "flat field divided out of camera top" in text
+    cal = load_calibration(out / "calibration.json", "sim-1", max_age_s=None)
+    assert cal.details["flat_fields"] == ["top"]
+    # the same folder without the flat field: that calibration does not fit, so it calibrates
+    text = _demo(out)
+    assert "calibration needed: the calibration was measured with the flat field of top" in text
+    assert "flat field divided out" not in text
+    assert load_calibration(out / "calibration.json", "sim-1", None).details["flat_fields"] == []

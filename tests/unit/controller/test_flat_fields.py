@@ -15,6 +15,8 @@ from controller.config import ConfigError, StationConfig, parse_station_config
 from controller.flat_fields import (
     FlatFieldCamera,
     FlatFieldFileError,
+    calibration_mismatch,
+    flat_field_cameras,
     install_flat_fields,
     load_flat_field,
     save_flat_field,
@@ -138,3 +140,21 @@ def test_the_flat_field_table_is_checked(tmp_path: Path) -> None:
                          ({"left": "x.npz"}, "flat_field.left")):
         with pytest.raises(ConfigError, match=message):
             _config(tmp_path, **bad)
+
+
+def test_a_calibration_is_matched_to_the_flat_fields_it_was_measured_on(tmp_path: Path) -> None:
+    save_flat_field(_flat(), tmp_path / "top.npz", camera="top", frames=1, level=1.0)
+    station = SimpleNamespace(cameras={"top": _camera(tmp_path / "t", np.full((H, W), 9.0)),
+                                       "bottom": _camera(tmp_path / "b", np.full((H, W), 9.0))})
+    corrected = _config(tmp_path, top="top.npz")
+    install_flat_fields(station, corrected)
+    assert flat_field_cameras(station) == ["top"]
+    with_top = SimpleNamespace(details={"flat_fields": ["top"]})
+    older = SimpleNamespace(details={})  # a file from before flat fields: none
+    assert calibration_mismatch(with_top, corrected) is None
+    assert calibration_mismatch(older, _config(tmp_path)) is None
+    assert calibration_mismatch(older, corrected) == (
+        "the calibration was measured with the flat field of no camera, the station divides "
+        "out that of top: run chipcell calibrate again")
+    assert "of top, the station divides out that of no camera" in str(
+        calibration_mismatch(with_top, _config(tmp_path)))
