@@ -433,12 +433,11 @@ def run_once(label: str, nominal: bool, units: int, seed: int, time_scale: float
                     notes.append(f"warm-up: {warmup_s:g} machine s before calibrating")
                     time.sleep(warmup_s / time_scale)
                 if flat_field:
-                    from controller.flat_field_command import capture
-                    from controller.flat_fields import install_flat_fields, save_flat_field
+                    from controller.flat_field_command import measure
+                    from controller.flat_fields import install_flat_fields
 
-                    flat, level = capture(station, cfg, "top", cfg.flat_field.frames)
-                    save_flat_field(flat, cfg.flat_field.paths["top"], camera="top",
-                                    frames=cfg.flat_field.frames, level=level)
+                    measure(station, cfg, "top", cfg.flat_field.paths["top"],
+                            cfg.flat_field.frames)
                     install_flat_fields(station, cfg)
                 cal = run_calibration(station, cfg.geometry, notes.append,
                                       plan=CalibrationPlan(**plan), station_id=cfg.station_id,

@@ -3,7 +3,7 @@
 ::
 
     chipcell flat-field --config station.toml --camera top [--ready READY.json]
-                        [--frames N] [--order K] [--out FILE] [--no-home]
+                        [--frames N] [--order K] [--out FILE]
 
 The camera must see a uniform, evenly lit target (a white tile, blank tape). With
 ``[flat_field] top_target_xy`` set, the top camera is moved over it first (Z to travel height,
@@ -51,7 +51,6 @@ def _parser() -> argparse.ArgumentParser:
                    "mean frame: the fall-off only, for a target with a texture of its own "
                    "(default: per pixel, which also takes out the sensor's pixel response)")
     p.add_argument("--out", help="file to write (default: the camera's [flat_field] file)")
-    p.add_argument("--no-home", action="store_true", help="axes are already homed")
     return p
 
 
@@ -86,6 +85,17 @@ def capture(station: Any, config: Any, camera: str, frames: int, order: int | No
     return FlatField.from_frames(images, order=order), float(np.mean(images))
 
 
+def measure(station: Any, config: Any, camera: str, out: Path, frames: int,
+            order: int | None = None) -> tuple[FlatField, float]:
+    """:func:`capture` on a homed ``station``, then the file ``out`` written
+    (:func:`controller.flat_fields.save_flat_field`); the flat field and its mean level."""
+    from controller.flat_fields import save_flat_field
+
+    flat, level = capture(station, config, camera, frames, order)
+    save_flat_field(flat, out, camera=camera, frames=frames, level=level)
+    return flat, level
+
+
 def summary(flat: FlatField, out: Path, frames: int, level: float) -> dict[str, Any]:
     """What the capture printed: file, frames, mean level (grey), gain range and corners."""
     g = flat.gain
@@ -100,7 +110,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     from controller.calibration import home_axes
     from controller.config import load_station_config
     from controller.demo.ready import station_drivers
-    from controller.flat_fields import save_flat_field
     from drivers.errors import DriverError
     from drivers.station import Station
 
@@ -131,21 +140,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"chipcell flat-field: cannot connect the station: {exc}", file=sys.stderr)
         return 3
     try:
-        if not args.no_home:
-            home_axes(station, log)
-        flat, level = capture(station, config, args.camera, frames, args.order)
+        home_axes(station, log)
+        flat, level = measure(station, config, args.camera, out, frames, args.order)
     except FlatFieldError as exc:
         print(f"chipcell flat-field: no flat field: {exc}", file=sys.stderr)
         return 4
     except (DriverError, ValueError) as exc:
         print(f"chipcell flat-field: failed: {exc}", file=sys.stderr)
         return 3
-    finally:
-        station.close()
-    try:
-        save_flat_field(flat, out, camera=args.camera, frames=frames, level=level)
     except OSError as exc:
         print(f"chipcell flat-field: cannot write {out}: {exc}", file=sys.stderr)
         return 3
+    finally:
+        station.close()
     print(json.dumps(summary(flat, out, frames, level), indent=1))
     return 0

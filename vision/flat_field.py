@@ -139,9 +139,8 @@ class FlatField:
                 f"than {100 * STRUCTURE_STEP:g} %: the target is not uniform (a mark, an "
                 f"edge or a shadow in view)")
         if order is None:
-            gain = signal
-        else:
-            gain = check if order >= STRUCTURE_ORDER else _polynomial(signal, order)
+            return cls(relative, dark)
+        gain = check if order >= STRUCTURE_ORDER else _polynomial(signal, order)
         return cls(gain / float(gain.mean()), dark)
 
     @property

@@ -110,18 +110,16 @@ def _measure_flat_field(config: Any) -> None:
     """The top camera's flat field over the simulator's white tile, into its
     ``[flat_field]`` file (``chipcell flat-field``'s capture)."""
     from controller.calibration import home_axes
-    from controller.flat_field_command import capture
-    from controller.flat_fields import save_flat_field
+    from controller.flat_field_command import measure
     from drivers.station import Station
 
     path = config.flat_field.paths["top"]
     station = Station.connect(config.drivers)
     try:
         home_axes(station, lambda line: None)
-        flat, level = capture(station, config, "top", config.flat_field.frames)
+        flat, level = measure(station, config, "top", path, config.flat_field.frames)
     finally:
         station.close()
-    save_flat_field(flat, path, camera="top", frames=config.flat_field.frames, level=level)
     _say(f"flat field of the top camera -> {path} ({config.flat_field.frames} frames at grey "
          f"{level:.0f}; gain {flat.gain.min():.3f}..{flat.gain.max():.3f})")
 
