@@ -101,7 +101,12 @@ from controller.calibration_model import (
     utc_now_iso,
 )
 from controller.cycle.backlash import AxisBacklash, BacklashPlan
-from controller.flat_fields import FlatFieldFileError, flat_field_cameras, install_flat_fields
+from controller.flat_fields import (
+    FlatFieldFileError,
+    flat_field_cameras,
+    flat_field_ids,
+    install_flat_fields,
+)
 from controller.geometry import NominalGeometry
 from controller.vibration import (
     StillnessTimeoutError,
@@ -779,6 +784,7 @@ class _Routine:
             "backlash": play,
             "vibration": vibration,
             "flat_fields": flat_field_cameras(self.st),
+            "flat_field_ids": flat_field_ids(self.st),
         }
         cal = StationCalibration(
             version=CALIBRATION_VERSION, station_id=station_id, created=utc_now_iso(),

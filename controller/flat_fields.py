@@ -14,6 +14,7 @@ format, version, camera, created, frames, mean level), read with ``allow_pickle=
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -85,13 +86,23 @@ def load_flat_field(path: str | os.PathLike[str], camera: str,
     return FlatField(gain, dark)
 
 
+def flat_field_id(flat: FlatField) -> str:
+    """A fingerprint of ``flat``: 16 hex digits of the SHA-256 of its gain and dark as a file
+    holds them (float32), so the same measurement gives the same id, and a new one another."""
+    digest = hashlib.sha256(flat.gain.astype(np.float32).tobytes())
+    digest.update(flat.dark.astype(np.float32).tobytes())
+    return digest.hexdigest()[:16]
+
+
 class FlatFieldCamera:
     """``camera`` with ``flat`` divided out of every frame (mono8 kept); ``raw`` is the
-    camera itself. A frame of another size raises CameraError naming both sizes."""
+    camera itself, ``flat_id`` the flat field's :func:`flat_field_id`. A frame of another
+    size raises CameraError naming both sizes."""
 
     def __init__(self, camera: Any, flat: FlatField) -> None:
         self.raw = camera
         self.flat = flat
+        self.flat_id = flat_field_id(flat)
         self.name = camera.name
 
     def grab(self, timeout: float = 2.0) -> Frame:
@@ -116,16 +127,33 @@ def flat_field_cameras(station: Any) -> list[str]:
     return sorted(n for n, c in station.cameras.items() if isinstance(c, FlatFieldCamera))
 
 
+def flat_field_ids(station: Any) -> dict[str, str]:
+    """Camera name -> :func:`flat_field_id` of the flat field divided out of it, for the
+    cameras of ``station`` that have one."""
+    return {n: c.flat_id for n, c in sorted(station.cameras.items())
+            if isinstance(c, FlatFieldCamera)}
+
+
 def calibration_mismatch(cal: Any, config: StationConfig) -> str | None:
-    """Why ``cal`` was measured on other frames than ``config``'s flat fields give (its
-    ``details["flat_fields"]``; a file without it had none), or None."""
+    """Why ``cal`` was measured on other frames than ``config``'s flat fields give, or None.
+
+    The cameras are compared by ``details["flat_fields"]`` (a file without it had none), and
+    each flat field by ``details["flat_field_ids"]`` against the file ``config`` names (a
+    calibration from before the ids is compared by camera only). Reading a file can raise
+    :class:`FlatFieldFileError`."""
     used = sorted(cal.details.get("flat_fields", []))
     now = sorted(config.flat_field.paths)
-    if used == now:
-        return None
-    return (f"the calibration was measured with the flat field of "
-            f"{', '.join(used) or 'no camera'}, the station divides out that of "
-            f"{', '.join(now) or 'no camera'}: run chipcell calibrate again")
+    if used != now:
+        return (f"the calibration was measured with the flat field of "
+                f"{', '.join(used) or 'no camera'}, the station divides out that of "
+                f"{', '.join(now) or 'no camera'}: run chipcell calibrate again")
+    recorded = cal.details.get("flat_field_ids", {})
+    for name in now:
+        path = config.flat_field.paths[name]
+        if name in recorded and flat_field_id(load_flat_field(path, name)) != recorded[name]:
+            return (f"the flat field of {name} in {path} is not the one the calibration was "
+                    f"measured with (measured again since): run chipcell calibrate again")
+    return None
 
 
 def install_flat_fields(station: Any, config: StationConfig) -> list[str]:

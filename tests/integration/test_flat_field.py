@@ -18,7 +18,7 @@ from controller.calibration import main as calibrate_main
 from controller.calibration_model import load_calibration
 from controller.config import FlatFieldConfig, load_station_config
 from controller.flat_field_command import main as flat_field_main
-from controller.flat_fields import FlatFieldCamera, install_flat_fields
+from controller.flat_fields import FlatFieldCamera, calibration_mismatch, install_flat_fields
 from controller.job.run import run_job
 from controller.job.session import JobStartError
 from drivers.station import Station
@@ -146,15 +146,20 @@ def test_a_job_runs_on_corrected_frames(tmp_path: Path) -> None:
         warned: list[str] = []
         run_job(raw, job_with(1, **{"job.id": "raw-frames"}), time_scale=float(TIME_SCALE),
                 api=False, progress=False, say=warned.append, operator_timeout_s=1.0)
+        cal = load_calibration(config.calibration.path, "sim-1", None)
+        fits = calibration_mismatch(cal, config)
+        # the flat field measured again (fresh frames): the calibration no longer fits it
+        assert _flat_field_cli(station).returncode == 0
+        again = calibration_mismatch(cal, config)
     assert result.status == "complete", result.message
     assert "flat field divided out of camera top" in said
     assert not [line for line in said if line.startswith("warning:")], said
-    assert load_calibration(config.calibration.path, "sim-1", None).details["flat_fields"] \
-        == ["top"]
+    assert cal.details["flat_fields"] == ["top"] and fits is None
     assert ("warning: the calibration was measured with the flat field of top, the station "
             "divides out that of no camera: run chipcell calibrate again") in warned
     errors = placement_errors(truth)
     assert len(errors) == 3 and all(e < 5.0 and a < 0.05 for _, e, a in errors), errors
+    assert "(measured again since): run chipcell calibrate again" in str(again)
 
 
 def _demo(out: Path, *extra: str) -> str:

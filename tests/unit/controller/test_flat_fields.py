@@ -17,6 +17,7 @@ from controller.flat_fields import (
     FlatFieldFileError,
     calibration_mismatch,
     flat_field_cameras,
+    flat_field_ids,
     install_flat_fields,
     load_flat_field,
     save_flat_field,
@@ -158,3 +159,24 @@ def test_a_calibration_is_matched_to_the_flat_fields_it_was_measured_on(tmp_path
         "out that of top: run chipcell calibrate again")
     assert "of top, the station divides out that of no camera" in str(
         calibration_mismatch(with_top, _config(tmp_path)))
+
+
+def test_a_flat_field_measured_again_after_the_calibration_is_told(tmp_path: Path) -> None:
+    save_flat_field(_flat(), tmp_path / "top.npz", camera="top", frames=1, level=1.0)
+    station = SimpleNamespace(cameras={"top": _camera(tmp_path / "t", np.full((H, W), 9.0)),
+                                       "bottom": _camera(tmp_path / "b", np.full((H, W), 9.0))})
+    config = _config(tmp_path, top="top.npz")
+    install_flat_fields(station, config)
+    ids = flat_field_ids(station)
+    assert list(ids) == ["top"] and len(ids["top"]) == 16
+    cal = SimpleNamespace(details={"flat_fields": ["top"], "flat_field_ids": ids})
+    assert calibration_mismatch(cal, config) is None  # the file it was measured with
+    # the same camera measured again, under light 1 % brighter on one side
+    again = FlatField.from_frames([200.0 * _light() * np.linspace(1.0, 1.01, W)[None, :]])
+    save_flat_field(again, tmp_path / "top.npz", camera="top", frames=1, level=1.0)
+    assert calibration_mismatch(cal, config) == (
+        f"the flat field of top in {tmp_path / 'top.npz'} is not the one the calibration was "
+        "measured with (measured again since): run chipcell calibrate again")
+    # a calibration from before the ids: compared by camera only
+    assert calibration_mismatch(SimpleNamespace(details={"flat_fields": ["top"]}),
+                                config) is None
