@@ -3,7 +3,8 @@
 Run ``python -m benchmarks.vision_corpus [--quick] [--only SECTION ...] [--out DIR]``.
 Sections: ``edges`` (zernike7 straight and curved edges, with the Cramer-Rao bound), ``bias``
 (noise-free edge bias against sub-pixel phase and blur), ``corners`` (L-corners and
-X-junctions), ``components`` (the component library and component-free frames), ``marks``
+X-junctions), ``pads`` (the corners of a pad beside a second pad 3-10 px away),
+``components`` (the component library and component-free frames), ``marks``
 (cross and fiducial marks at noise sigma 5), ``light`` (LI-GHT suites: clean, noisy, occluded,
 damaged, missing (30-45 % of the die broken off; its score against the visible fraction),
 textured, and an 8-die wafer grid, with the project's own near-clean scene as the same-run
@@ -313,6 +314,26 @@ def eval_corners(seeds: Sequence[int]) -> Result:
             for kind in ("L", "X"):
                 e = corner_errors(renderer, seeds, cond, kind)
                 rows.append({"renderer": renderer, "kind": kind, "noise": noise, "n": len(e),
+                             "mean": _mean(e), "max": _max(e)})
+    return {"rows": rows}
+
+
+PAD_GAPS = (3.0, 4.0, 5.0, 10.0)  # px between the two pads of :func:`cs.pad_pairs`
+
+
+def eval_pads(seeds: Sequence[int]) -> Result:
+    """The four corners of a pad beside a second pad ``PAD_GAPS`` px away, started at the
+    nearest pixel, on both renderers."""
+    rows = []
+    for renderer in cs.RENDERERS:
+        for gap in PAD_GAPS:
+            for noise in (0.0, 1.0):
+                e: list[float] = []
+                for sc in cs.pad_pairs(renderer, seeds, cs.Condition(0.8, noise), gap):
+                    truth = sc.truth["corners"]
+                    found = vision.refine_intersections(sc.image, np.rint(truth))
+                    e += np.hypot(*(found - truth).T).tolist()
+                rows.append({"renderer": renderer, "gap": gap, "noise": noise, "n": len(e),
                              "mean": _mean(e), "max": _max(e)})
     return {"rows": rows}
 
@@ -985,6 +1006,11 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
         t = fmt(_mean([r["corner_pair_median"] for r in tex])) if tex else ""
         out.append(("L-corners / X-junctions mean/max", *cells, t + " (pair median)" if t else "",
                     "<= 0.01 px"))
+    if "pads" in results:
+        cells = ["; ".join(f"gap {r['gap']:g} n{r['noise']:g} {r['mean']:.4f}/{r['max']:.3f}"
+                           for r in by("pads", renderer=rnd)) for rnd in cs.RENDERERS]
+        out.append(("corners of a pad beside another, mean/max (the gap of 10 px is the pad "
+                    "alone)", *cells, "", "—"))
     if "components" in results:
         cells_f, cells_o, cells_a = [], [], []
         for rnd in cs.RENDERERS:
@@ -1112,8 +1138,8 @@ def summary(results: dict[str, Result]) -> list[tuple[str, str, str, str, str]]:
     return out
 
 
-SECTIONS = ("edges", "bias", "corners", "components", "marks", "light", "texture", "surfaces",
-            "shading")
+SECTIONS = ("edges", "bias", "corners", "pads", "components", "marks", "light", "texture",
+            "surfaces", "shading")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1127,10 +1153,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench-out/vision"))
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    n = {"edges": 6, "bias": 0, "corners": 12, "components": 2, "marks": 3, "light": 6,
-         "texture": 4, "surfaces": 3, "shading": 4} if args.quick else {
-             "edges": 20, "bias": 0, "corners": 40, "components": 5, "marks": 8, "light": 15,
-             "texture": 8, "surfaces": 8, "shading": 12}
+    n = {"edges": 6, "bias": 0, "corners": 12, "pads": 6, "components": 2, "marks": 3,
+         "light": 6, "texture": 4, "surfaces": 3, "shading": 4} if args.quick else {
+             "edges": 20, "bias": 0, "corners": 40, "pads": 20, "components": 5, "marks": 8,
+             "light": 15, "texture": 8, "surfaces": 8, "shading": 12}
     results: dict[str, Result] = {}
     t_start = time.perf_counter()
     for section in args.only:
@@ -1142,6 +1168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             results[section] = eval_bias(args.quick)
         elif section == "corners":
             results[section] = eval_corners(seeds)
+        elif section == "pads":
+            results[section] = eval_pads(seeds)
         elif section == "components":
             results[section] = eval_components(seeds)
         elif section == "marks":

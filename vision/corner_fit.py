@@ -56,6 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.ndimage import distance_transform_edt
 
 from vision.cross_fit import _cdf, _phi
 from vision.texture_noise import texture_whitening
@@ -65,6 +66,7 @@ STEPS = 10
 BIN_RESIDUAL = 3.0  # noise sigmas
 BIN_STEP = 0.05  # fraction of the step
 MIN_PIXELS = 40
+FOREIGN_CLEARANCE = 3.0  # px: pixels this near another structure's edge pixel are left out
 GAP = 3  # px: pixels this near the image border are left out
 START_RADIUS = 8.0  # px round the apex: the starting background and step come from here
 SHADING_GAIN = 30.0  # noise variances the shaded model must take off the residual sum
@@ -256,9 +258,12 @@ def _sum_squares(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray
 
 
 def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float, float],
-               cross: bool, reach: float, noise: float) -> CornerFit | None:
+               cross: bool, reach: float, noise: float,
+               foreign: np.ndarray | None = None) -> CornerFit | None:
     """Fit the corner model starting from two lines (normal angles rad, offsets px, normals
-    into the bright side); None when the fit fails or the lines come out near parallel."""
+    into the bright side); None when the fit fails or the lines come out near parallel.
+    ``foreign`` (M, 2) px are edge pixels of other structures: pixels within
+    ``FOREIGN_CLEARANCE`` px of one are left out of the fit."""
     p = np.array([angles[0], rhos[0], angles[1], rhos[1], 1.0, 0.0, 0.0])
     apex = _apex(p)
     if apex is None:
@@ -274,6 +279,7 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
     px_all = xs.ravel() - apex[0]
     py_all = ys.ravel() - apex[1]
     vals_all = grey[y0:y1, x0:x1].ravel().astype(np.float64)
+    clear = _clear_of(foreign, (x0, y0, x1, y1))
     p[1] -= np.cos(p[0]) * apex[0] + np.sin(p[0]) * apex[1]
     p[3] -= np.cos(p[2]) * apex[0] + np.sin(p[2]) * apex[1]
     origin = apex.copy()
@@ -288,13 +294,13 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
     p[6] = float(np.median(vals_all[inner])) - p[5]
     lo, hi = np.full(2, -reach), np.full(2, reach)
     which, along = _arms(px_all, py_all, p, np.zeros(2))
-    near = _band(px_all, py_all, p) & (along >= lo[which]) & (along <= hi[which])
+    near = _band(px_all, py_all, p) & (along >= lo[which]) & (along <= hi[which]) & clear
     model, _ = _model(px_all[near], py_all[near], p, cross)
     lo, hi = _trim(vals_all[near] - model, which[near], along[near], reach, abs(p[6]), noise)
     for _round in range(2):
         local = _apex(p)
         which, along = _arms(px_all, py_all, p, np.zeros(2) if local is None else local)
-        near = _band(px_all, py_all, p) & (along >= lo[which]) & (along <= hi[which])
+        near = _band(px_all, py_all, p) & (along >= lo[which]) & (along <= hi[which]) & clear
         if near.sum() < MIN_PIXELS:
             return None
         fitted = _fit_shading(px_all[near], py_all[near], vals_all[near], p, cross, noise)
@@ -321,6 +327,22 @@ def fit_corner(grey: np.ndarray, angles: tuple[float, float], rhos: tuple[float,
                      apex_local + origin, rms, int(near.sum()), float(p[4]),
                      _step_at(p, apex_local), cross, len(p) > FLAT_UNKNOWNS,
                      weighted is not None, len(p) == CURVED_UNKNOWNS)
+
+
+def _clear_of(foreign: np.ndarray | None, box: tuple[int, int, int, int]) -> np.ndarray:
+    """Per pixel of ``box`` (x0, y0, x1, y1), raveled: farther than ``FOREIGN_CLEARANCE`` px
+    from every ``foreign`` edge pixel."""
+    x0, y0, x1, y1 = box
+    if foreign is None or len(foreign) == 0:
+        return np.ones((y1 - y0) * (x1 - x0), dtype=bool)
+    free = np.ones((y1 - y0, x1 - x0), dtype=bool)
+    ix = np.rint(foreign[:, 0]).astype(np.int64) - x0
+    iy = np.rint(foreign[:, 1]).astype(np.int64) - y0
+    inside = (ix >= 0) & (ix < x1 - x0) & (iy >= 0) & (iy < y1 - y0)
+    free[iy[inside], ix[inside]] = False
+    if free.all():
+        return free.ravel()
+    return (distance_transform_edt(free) > FOREIGN_CLEARANCE).ravel()
 
 
 def _fit_textured(px: np.ndarray, py: np.ndarray, vals: np.ndarray, p: np.ndarray,

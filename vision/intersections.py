@@ -6,11 +6,16 @@
    meet within ``MAX_MOVE`` px of the point).
 2. The quadrants round that apex tell an L-corner (one odd quadrant, brighter or darker than
    the other three) from an X-junction (opposite quadrants alike), and orient both normals.
+   Edge pixels on neither line (farther than ``ON_LINE`` px from both, and ``APEX_ZONE`` px
+   from the apex) belong to other structures, a neighbouring pad's for one: a quadrant's
+   grey is taken only over the pixels seen from the apex before such an edge.
 3. Both lines are then fitted at once, photometrically, to every pixel within 4 px of either
    line and ``reach`` px of the apex (:mod:`vision.corner_fit`): the exact blurred wedge
    (a bivariate normal probability, any angle), seven unknowns. Each arm is used over its
    whole visible length, up to ``reach``, and cut where it ends or meets another structure;
-   the pixels round the apex are used too. The apex is the intersection of the fitted lines.
+   the pixels round the apex are used too, and no pixel within 3 px of another structure's
+   edge pixel. Beside a pad 3-5 px away the corners facing it went 0.11-0.39 px -> within
+   0.04 px (``test_intersections.py``). The apex is the intersection of the fitted lines.
    Under uneven light the light's gain is fitted too, planar or with a radial curvature
    (vignetting); on a textured surface the last round
    is weighted by the texture's covariance estimated from the residual
@@ -35,24 +40,31 @@ from vision.zernike_corners import corner_lines
 
 MAX_MOVE = 3.0  # px
 DEFAULT_REACH = 40.0  # px
+ON_LINE = 1.5  # px: an edge pixel this near a corner's line is one of its arms'
+APEX_ZONE = 2.5  # px: edge pixels this near the apex belong to the corner's own rounding
+SIGHT = 0.75  # px: a quadrant's pixel counts when its line of sight passes this clear of them
+QUADRANT_MARGIN = 2.0  # px: a quadrant's pixels lie this far beyond both lines
 SEED_REACHES = (24.0, 12.0, 8.0)  # px: the Zernike lines that start the fit, tried in turn
 
 
-def _oriented(grey: np.ndarray, lines: tuple[Line, Line], apex: np.ndarray, reach: float
-              ) -> tuple[tuple[float, float], tuple[float, float], bool] | None:
+def _oriented(grey: np.ndarray, lines: tuple[Line, Line], apex: np.ndarray, reach: float,
+              foreign: np.ndarray) -> tuple[tuple[float, float], tuple[float, float], bool] | None:
     """Normal angles and offsets with the normals into the odd (L) or the (+, +) (X)
-    quadrant, and whether the four quadrants look like an X-junction; None if flat."""
+    quadrant, and whether the four quadrants look like an X-junction; None if flat. Each
+    quadrant's grey is taken over the pixels seen from the apex before any ``foreign`` edge
+    pixel (:func:`_visible`), so a neighbouring pad does not pass for a bright quadrant."""
     h, w = grey.shape
     r = int(np.ceil(min(reach, 10.0)))
     x0, x1 = max(int(apex[0]) - r, 0), min(int(apex[0]) + r + 1, w)
     y0, y1 = max(int(apex[1]) - r, 0), min(int(apex[1]) + r + 1, h)
     ys, xs = np.mgrid[y0:y1, x0:x1]
     vals = grey[y0:y1, x0:x1].ravel()
+    seen = _visible(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64), apex, foreign)
     u = [xs.ravel() * ln.normal[0] + ys.ravel() * ln.normal[1] - ln.rho for ln in lines]
     med = {}
     for s1 in (1, -1):
         for s2 in (1, -1):
-            sel = (s1 * u[0] > 2.5) & (s2 * u[1] > 2.5)
+            sel = (s1 * u[0] > QUADRANT_MARGIN) & (s2 * u[1] > QUADRANT_MARGIN) & seen
             if sel.sum() < 3:
                 return None
             med[s1, s2] = float(np.median(vals[sel]))
@@ -74,6 +86,20 @@ def _oriented(grey: np.ndarray, lines: tuple[Line, Line], apex: np.ndarray, reac
     return (angles[0], angles[1]), (rhos[0], rhos[1]), cross
 
 
+def _visible(pixels: np.ndarray, apex: np.ndarray, foreign: np.ndarray) -> np.ndarray:
+    """Per pixel (N, 2): whether the segment from ``apex`` to it passes farther than
+    ``SIGHT`` px from every ``foreign`` edge pixel (M, 2)."""
+    seen = np.ones(len(pixels), dtype=bool)
+    if len(foreign) == 0:
+        return seen
+    d = pixels - apex  # (N, 2)
+    f = foreign - apex  # (M, 2)
+    length2 = np.maximum(np.sum(d * d, axis=1), 1e-12)
+    t = np.clip((d @ f.T) / length2[:, None], 0.0, 1.0)  # (N, M): nearest point's fraction
+    gap2 = np.sum(f * f, axis=1)[None, :] - 2 * t * (d @ f.T) + t * t * length2[:, None]
+    return ~np.any(gap2 <= SIGHT * SIGHT, axis=1)
+
+
 def _seed_lines(grey: np.ndarray, p: np.ndarray, candidates: np.ndarray, reach: float
                 ) -> tuple[tuple[Line, Line], np.ndarray] | None:
     """The Zernike edge lines of the corner near ``p`` and their intersection, from the
@@ -89,6 +115,17 @@ def _seed_lines(grey: np.ndarray, p: np.ndarray, candidates: np.ndarray, reach: 
         if np.hypot(*(apex - p)) <= MAX_MOVE:
             return lines, apex
     return None
+
+
+def _foreign_edges(candidates: np.ndarray, lines: tuple[Line, Line], apex: np.ndarray,
+                   reach: float) -> np.ndarray:
+    """The edge pixels within the fit's window that lie on neither line of the corner (more
+    than ``ON_LINE`` px from both) nor round its apex (within ``APEX_ZONE`` px): the edges
+    of other structures, a neighbouring pad's for one."""
+    d_apex = np.hypot(*(candidates - apex).T)
+    near = candidates[(d_apex <= reach + 8.0) & (d_apex > APEX_ZONE)]
+    off = np.minimum(np.abs(lines[0].distance(near)), np.abs(lines[1].distance(near)))
+    return near[off > ON_LINE]
 
 
 def refine_intersections(
@@ -134,10 +171,11 @@ def fit_intersections(
             continue
         lines, apex = seed
         out[i] = (apex, None)
-        start = _oriented(grey, lines, apex, float(reach))
+        foreign = _foreign_edges(candidates, lines, apex, float(reach))
+        start = _oriented(grey, lines, apex, float(reach), foreign)
         if start is None:
             continue
-        fit = fit_corner(grey, start[0], start[1], start[2], float(reach), noise)
+        fit = fit_corner(grey, start[0], start[1], start[2], float(reach), noise, foreign)
         if fit is not None and np.hypot(*(fit.apex - apex)) <= 1.0:
             out[i] = (fit.apex, fit)
     return out

@@ -197,6 +197,25 @@ def corners(renderer: Drawer, seeds: Sequence[int], cond: Condition, kind: str,
     return out
 
 
+def pad_pairs(renderer: Drawer, seeds: Sequence[int], cond: Condition, gap: float,
+              size: int = 112) -> list[Scene]:
+    """Two 30 x 20 px bright pads on a dark ground, ``gap`` px apart beyond their long sides
+    (long sides parallel, short sides collinear), centred near the frame's middle at a random
+    angle in [-40, 40] degrees. Truth: ``corners`` (4, 2) px, the first pad's."""
+    out = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        c = (size - 16) / 2.0 + rng.uniform(-1.0, 1.0, 2)
+        ang = float(rng.uniform(-40.0, 40.0))
+        pad = lib.place_shape(lib.rect(30.0, 20.0), c[0], c[1], ang)
+        off = lib.rotation(ang) @ np.array([0.0, 20.0 + gap])
+        other = lib.place_shape(lib.rect(30.0, 20.0), c[0] + off[0], c[1] + off[1], ang)
+        img = render(renderer, (size, size), [(pad, EDGE_HIGH), (other, EDGE_HIGH)], EDGE_LOW,
+                     cond, rng)
+        out.append(Scene(img, {"corners": np.asarray(pad, dtype=np.float64)}))
+    return out
+
+
 # -- components ------------------------------------------------------------------------------
 
 def component_pairs(renderer: Renderer, design: lib.Design, seeds: Sequence[int],

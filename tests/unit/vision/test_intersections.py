@@ -94,18 +94,10 @@ def _rectangle_corners_beside_a_neighbour(gap: float, noise: float) -> list[floa
     """|error| (px) at the four corners of a 30 x 20 px rectangle with a second one ``gap`` px
     beyond its long side: their short sides are collinear, their long sides parallel."""
     errs = []
-    for seed in DEV_SEEDS[:10]:
-        rng = np.random.default_rng(seed)
-        c = 48.0 + rng.uniform(-1.0, 1.0, 2)
-        ang = float(rng.uniform(-40.0, 40.0))
-        poly = lib.place_shape(lib.rect(30.0, 20.0), c[0], c[1], ang)
-        assert isinstance(poly, np.ndarray)
-        off = lib.rotation(ang) @ np.array([0.0, 20.0 + gap])
-        other = lib.place_shape(lib.rect(30.0, 20.0), c[0] + off[0], c[1] + off[1], ang)
-        img = cs.render("second", (112, 112), [(poly, 180.0), (other, 180.0)], 60.0,
-                        cs.Condition(0.8, noise), rng)
-        found = vision.refine_intersections(img, np.rint(poly))
-        errs += np.hypot(*(found - poly).T).tolist()
+    for sc in cs.pad_pairs("second", DEV_SEEDS[:10], cs.Condition(0.8, noise), gap):
+        truth = sc.truth["corners"]
+        found = vision.refine_intersections(sc.image, np.rint(truth))
+        errs += np.hypot(*(found - truth).T).tolist()
     return errs
 
 
@@ -116,3 +108,17 @@ def test_corners_beside_a_neighbouring_pad(noise: float, limit: float) -> None:
     # corners facing the neighbour unrefined: 0.19 px mean, 0.53 max
     e = _rectangle_corners_beside_a_neighbour(6.0, noise)
     assert np.mean(e) <= limit, (np.mean(e), max(e))
+
+
+@pytest.mark.parametrize(("gap", "noise", "limit", "worst"),
+                         [(4.0, 0.0, 0.008, 0.03), (4.0, 1.0, 0.015, 0.03),
+                          (3.0, 0.0, 0.02, 0.06), (3.0, 1.0, 0.03, 0.1)])
+def test_corners_beside_a_nearer_pad(gap: float, noise: float, limit: float,
+                                     worst: float) -> None:
+    # 3-4 px away, the neighbour's blurred edge lies in the wedge fit's 4 px band, and its pad
+    # fills a quadrant round the apex. 4 px: 0.0036 / 0.0099 px mean, as far away; 3 px:
+    # 0.012 / 0.019. With the fit blind to the neighbour's edge pixels 4 px gave 0.059 / 0.058
+    # (the facing corners 0.11); with the quadrants' grey taken past the neighbour's edge the
+    # orientation failed, leaving those corners unrefined (3 px: 0.16 / 0.11)
+    e = _rectangle_corners_beside_a_neighbour(gap, noise)
+    assert np.mean(e) <= limit and max(e) <= worst, (np.mean(e), max(e))
