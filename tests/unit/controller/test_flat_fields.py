@@ -143,12 +143,19 @@ def test_the_flat_field_table_is_checked(tmp_path: Path) -> None:
             _config(tmp_path, **bad)
 
 
-def test_a_calibration_is_matched_to_the_flat_fields_it_was_measured_on(tmp_path: Path) -> None:
+def _station_with_top_flat_field(tmp_path: Path) -> tuple[SimpleNamespace, StationConfig]:
+    """A station of two replaying cameras with top.npz installed on its top camera, and the
+    config that names it."""
     save_flat_field(_flat(), tmp_path / "top.npz", camera="top", frames=1, level=1.0)
     station = SimpleNamespace(cameras={"top": _camera(tmp_path / "t", np.full((H, W), 9.0)),
                                        "bottom": _camera(tmp_path / "b", np.full((H, W), 9.0))})
-    corrected = _config(tmp_path, top="top.npz")
-    install_flat_fields(station, corrected)
+    config = _config(tmp_path, top="top.npz")
+    install_flat_fields(station, config)
+    return station, config
+
+
+def test_a_calibration_is_matched_to_the_flat_fields_it_was_measured_on(tmp_path: Path) -> None:
+    station, corrected = _station_with_top_flat_field(tmp_path)
     assert flat_field_cameras(station) == ["top"]
     with_top = SimpleNamespace(details={"flat_fields": ["top"]})
     older = SimpleNamespace(details={})  # a file from before flat fields: none
@@ -162,11 +169,7 @@ def test_a_calibration_is_matched_to_the_flat_fields_it_was_measured_on(tmp_path
 
 
 def test_a_flat_field_measured_again_after_the_calibration_is_told(tmp_path: Path) -> None:
-    save_flat_field(_flat(), tmp_path / "top.npz", camera="top", frames=1, level=1.0)
-    station = SimpleNamespace(cameras={"top": _camera(tmp_path / "t", np.full((H, W), 9.0)),
-                                       "bottom": _camera(tmp_path / "b", np.full((H, W), 9.0))})
-    config = _config(tmp_path, top="top.npz")
-    install_flat_fields(station, config)
+    station, config = _station_with_top_flat_field(tmp_path)
     ids = flat_field_ids(station)
     assert list(ids) == ["top"] and len(ids["top"]) == 16
     cal = SimpleNamespace(details={"flat_fields": ["top"], "flat_field_ids": ids})
