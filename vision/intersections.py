@@ -59,7 +59,10 @@ def _oriented(grey: np.ndarray, lines: tuple[Line, Line], apex: np.ndarray, reac
     y0, y1 = max(int(apex[1]) - r, 0), min(int(apex[1]) + r + 1, h)
     ys, xs = np.mgrid[y0:y1, x0:x1]
     vals = grey[y0:y1, x0:x1].ravel()
-    seen = _visible(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64), apex, foreign)
+    # a sight line within the box stays within r sqrt 2 of the apex: farther edges cannot block it
+    blocking = foreign[np.hypot(*(foreign - apex).T) <= r * np.sqrt(2.0) + SIGHT]
+    seen = _visible(np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64), apex,
+                    blocking)
     u = [xs.ravel() * ln.normal[0] + ys.ravel() * ln.normal[1] - ln.rho for ln in lines]
     med = {}
     for s1 in (1, -1):
