@@ -892,10 +892,13 @@ def flat_corrector(cond: cs.Condition, order: int | None = None) -> Correction:
 SURFACE_CONTRASTS = (0.01, 0.02)  # texture std relative to the region's grey level
 
 
-def eval_surfaces(seeds: Sequence[int]) -> Result:
+def eval_surfaces(seeds: Sequence[int], edge_seeds: Sequence[int] | None = None) -> Result:
     """Edges and corners drawn with exact truth on surfaces textured by each photograph
     (:mod:`benchmarks.corpus.surfaces`), blur 0.8, noise 0 and 1; contrast 0 is the same
-    pipeline untextured, for reference."""
+    pipeline untextured, for reference. Edges on ``edge_seeds`` (default ``seeds``): every
+    point of an edge frame shares one band of texture, so a frame is one sample: 8 frames left
+    a photo's mean up to 1.6x off that of 40 (coins at 1 %, noise-free: 0.0077 against
+    0.0047 px)."""
     rows = []
     cells = [(tx.PHOTOS[0], 0.0)] + [(p, c) for c in SURFACE_CONTRASTS for p in tx.PHOTOS]
     for photo, contrast in cells:
@@ -904,7 +907,8 @@ def eval_surfaces(seeds: Sequence[int]) -> Result:
         for noise in (0.0, 1.0):
             cond = cs.Condition(blur=0.8, noise=noise)
             for kind in ("straight", "curved", "L", "X"):
-                e = _kind_errors(surface, seeds, cond, kind)
+                frames = seeds if kind in ("L", "X") or edge_seeds is None else edge_seeds
+                e = _kind_errors(surface, frames, cond, kind)
                 row = {"photo": photo if contrast else "none", "contrast": contrast,
                        "noise": noise, "kind": kind, "n": len(e), "mean": _mean(e),
                        "max": _max(e)}
@@ -1154,9 +1158,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     n = {"edges": 6, "bias": 0, "corners": 12, "pads": 6, "components": 2, "marks": 3,
-         "light": 6, "texture": 4, "surfaces": 3, "shading": 4} if args.quick else {
+         "light": 6, "texture": 4, "surfaces": 3, "surface edges": 3,
+         "shading": 4} if args.quick else {
              "edges": 20, "bias": 0, "corners": 40, "pads": 20, "components": 5, "marks": 8,
-             "light": 15, "texture": 8, "surfaces": 8, "shading": 12}
+             "light": 15, "texture": 8, "surfaces": 8, "surface edges": 40, "shading": 12}
     results: dict[str, Result] = {}
     t_start = time.perf_counter()
     for section in args.only:
@@ -1179,7 +1184,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif section == "texture":
             results[section] = eval_texture(seeds)
         elif section == "surfaces":
-            results[section] = eval_surfaces(seeds)
+            edge_seeds = (DEV_SEEDS if args.dev else EVAL_SEEDS)[:n["surface edges"]]
+            results[section] = eval_surfaces(seeds, edge_seeds)
         elif section == "shading":
             results[section] = eval_shading(seeds)
         print(f"  {section}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
