@@ -14,8 +14,9 @@
    (a bivariate normal probability, any angle), seven unknowns. Each arm is used over its
    whole visible length, up to ``reach``, and cut where it ends or meets another structure;
    the pixels round the apex are used too, and no pixel within 3 px of another structure's
-   edge pixel. Beside a pad 3-5 px away the corners facing it went 0.11-0.39 px -> within
-   0.04 px (``test_intersections.py``). The apex is the intersection of the fitted lines.
+   edge pixel. Beside a pad 4 px away the corners' mean went 0.060 -> 0.0036 px noise-free
+   (as far as alone), 3 px 0.16 -> 0.011 (``python -m benchmarks.vision_corpus --only
+   pads``). The apex is the intersection of the fitted lines.
    Under uneven light the light's gain is fitted too, planar or with a radial curvature
    (vignetting); on a textured surface the last round
    is weighted by the texture's covariance estimated from the residual
