@@ -19,6 +19,7 @@ import io
 import json
 import os
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -134,25 +135,33 @@ def flat_field_ids(station: Any) -> dict[str, str]:
             if isinstance(c, FlatFieldCamera)}
 
 
-def calibration_mismatch(cal: Any, config: StationConfig) -> str | None:
-    """Why ``cal`` was measured on other frames than ``config``'s flat fields give, or None.
+def configured_flat_field_ids(config: StationConfig) -> dict[str, str]:
+    """Camera name -> :func:`flat_field_id` of the flat field each file of ``config``'s
+    ``[flat_field]`` holds. Raises :class:`FlatFieldFileError` for an unusable file."""
+    return {name: flat_field_id(load_flat_field(path, name))
+            for name, path in sorted(config.flat_field.paths.items())}
+
+
+def calibration_mismatch(cal: Any, divided: Mapping[str, str]) -> str | None:
+    """Why ``cal`` was measured on other frames than those with the flat fields ``divided``
+    (camera name -> :func:`flat_field_id`: :func:`flat_field_ids` of a station, or
+    :func:`configured_flat_field_ids`) divided out, or None.
 
     The cameras are compared by ``details["flat_fields"]`` (a file without it had none), and
-    each flat field by ``details["flat_field_ids"]`` against the file ``config`` names (a
-    calibration from before the ids is compared by camera only). Reading a file can raise
-    :class:`FlatFieldFileError`."""
+    each flat field by ``details["flat_field_ids"]`` (a calibration from before the ids is
+    compared by camera only)."""
     used = sorted(cal.details.get("flat_fields", []))
-    now = sorted(config.flat_field.paths)
+    now = sorted(divided)
     if used != now:
         return (f"the calibration was measured with the flat field of "
                 f"{', '.join(used) or 'no camera'}, the station divides out that of "
                 f"{', '.join(now) or 'no camera'}: run chipcell calibrate again")
     recorded = cal.details.get("flat_field_ids", {})
     for name in now:
-        path = config.flat_field.paths[name]
-        if name in recorded and flat_field_id(load_flat_field(path, name)) != recorded[name]:
-            return (f"the flat field of {name} in {path} is not the one the calibration was "
-                    f"measured with (measured again since): run chipcell calibrate again")
+        if name in recorded and recorded[name] != divided[name]:
+            return (f"the flat field divided out of camera {name} ({divided[name]}) is not the "
+                    f"one the calibration was measured with ({recorded[name]}; measured again "
+                    f"since): run chipcell calibrate again")
     return None
 
 

@@ -146,6 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from controller.flat_fields import (
         FlatFieldFileError,
         calibration_mismatch,
+        configured_flat_field_ids,
         install_flat_fields,
         load_flat_field,
     )
@@ -216,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 try:
                     cal = load_calibration(cal_path, config.station_id,
                                            config.calibration.max_age_s)
-                    mismatch = calibration_mismatch(cal, config)
+                    mismatch = calibration_mismatch(cal, configured_flat_field_ids(config))
                     if mismatch:
                         _say(f"calibration needed: {mismatch}")
                         cal = None

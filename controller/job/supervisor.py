@@ -38,7 +38,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from controller.flat_fields import calibration_mismatch
+from controller.flat_fields import calibration_mismatch, flat_field_ids
 from controller.job.acting import ActingRoutines
 from controller.job.context import JobContext, cycle_settings
 from controller.job.recipe import Job
@@ -360,7 +360,8 @@ class JobSupervisor:
         """Build the runner of ``pending.job``; JobStartError when it cannot start."""
         session, config, job = self.session, self.config, pending.job
         cal = load_job_calibration(config, self.nominal)
-        mismatch = None if self.nominal else calibration_mismatch(cal, config)
+        mismatch = None if self.nominal else calibration_mismatch(
+            cal, flat_field_ids(session.station))
         if mismatch:
             session.say(f"warning: {mismatch}")
         journal = session.open_journal()

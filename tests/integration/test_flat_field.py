@@ -18,7 +18,12 @@ from controller.calibration import main as calibrate_main
 from controller.calibration_model import load_calibration
 from controller.config import FlatFieldConfig, load_station_config
 from controller.flat_field_command import main as flat_field_main
-from controller.flat_fields import FlatFieldCamera, calibration_mismatch, install_flat_fields
+from controller.flat_fields import (
+    FlatFieldCamera,
+    calibration_mismatch,
+    configured_flat_field_ids,
+    install_flat_fields,
+)
 from controller.job.run import run_job
 from controller.job.session import JobStartError
 from drivers.station import Station
@@ -147,10 +152,10 @@ def test_a_job_runs_on_corrected_frames(tmp_path: Path) -> None:
         run_job(raw, job_with(1, **{"job.id": "raw-frames"}), time_scale=float(TIME_SCALE),
                 api=False, progress=False, say=warned.append, operator_timeout_s=1.0)
         cal = load_calibration(config.calibration.path, "sim-1", None)
-        fits = calibration_mismatch(cal, config)
+        fits = calibration_mismatch(cal, configured_flat_field_ids(config))
         # the flat field measured again (fresh frames): the calibration no longer fits it
         assert _flat_field_cli(station).returncode == 0
-        again = calibration_mismatch(cal, config)
+        again = calibration_mismatch(cal, configured_flat_field_ids(config))
     assert result.status == "complete", result.message
     assert "flat field divided out of camera top" in said
     assert not [line for line in said if line.startswith("warning:")], said
@@ -159,7 +164,7 @@ def test_a_job_runs_on_corrected_frames(tmp_path: Path) -> None:
             "divides out that of no camera: run chipcell calibrate again") in warned
     errors = placement_errors(truth)
     assert len(errors) == 3 and all(e < 5.0 and a < 0.05 for _, e, a in errors), errors
-    assert "(measured again since): run chipcell calibrate again" in str(again)
+    assert "measured again since): run chipcell calibrate again" in str(again)
 
 
 def _demo(out: Path, *extra: str) -> str:

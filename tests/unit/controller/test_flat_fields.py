@@ -16,6 +16,7 @@ from controller.flat_fields import (
     FlatFieldCamera,
     FlatFieldFileError,
     calibration_mismatch,
+    configured_flat_field_ids,
     flat_field_cameras,
     flat_field_ids,
     install_flat_fields,
@@ -159,13 +160,14 @@ def test_a_calibration_is_matched_to_the_flat_fields_it_was_measured_on(tmp_path
     assert flat_field_cameras(station) == ["top"]
     with_top = SimpleNamespace(details={"flat_fields": ["top"]})
     older = SimpleNamespace(details={})  # a file from before flat fields: none
-    assert calibration_mismatch(with_top, corrected) is None
-    assert calibration_mismatch(older, _config(tmp_path)) is None
-    assert calibration_mismatch(older, corrected) == (
+    assert calibration_mismatch(with_top, flat_field_ids(station)) is None
+    assert calibration_mismatch(with_top, configured_flat_field_ids(corrected)) is None
+    assert calibration_mismatch(older, configured_flat_field_ids(_config(tmp_path))) is None
+    assert calibration_mismatch(older, flat_field_ids(station)) == (
         "the calibration was measured with the flat field of no camera, the station divides "
         "out that of top: run chipcell calibrate again")
     assert "of top, the station divides out that of no camera" in str(
-        calibration_mismatch(with_top, _config(tmp_path)))
+        calibration_mismatch(with_top, {}))
 
 
 def test_a_flat_field_measured_again_after_the_calibration_is_told(tmp_path: Path) -> None:
@@ -173,13 +175,19 @@ def test_a_flat_field_measured_again_after_the_calibration_is_told(tmp_path: Pat
     ids = flat_field_ids(station)
     assert list(ids) == ["top"] and len(ids["top"]) == 16
     cal = SimpleNamespace(details={"flat_fields": ["top"], "flat_field_ids": ids})
-    assert calibration_mismatch(cal, config) is None  # the file it was measured with
+    assert calibration_mismatch(cal, configured_flat_field_ids(config)) is None  # that file
     # the same camera measured again, under light 1 % brighter on one side
     again = FlatField.from_frames([200.0 * _light() * np.linspace(1.0, 1.01, W)[None, :]])
     save_flat_field(again, tmp_path / "top.npz", camera="top", frames=1, level=1.0)
-    assert calibration_mismatch(cal, config) == (
-        f"the flat field of top in {tmp_path / 'top.npz'} is not the one the calibration was "
-        "measured with (measured again since): run chipcell calibrate again")
+    new_id = configured_flat_field_ids(config)["top"]
+    assert new_id != ids["top"]
+    assert calibration_mismatch(cal, configured_flat_field_ids(config)) == (
+        f"the flat field divided out of camera top ({new_id}) is not the one the calibration "
+        f"was measured with ({ids['top']}; measured again since): run chipcell calibrate again")
+    # a running station still divides out the flat field it loaded: that one fits
+    assert calibration_mismatch(cal, flat_field_ids(station)) is None
     # a calibration from before the ids: compared by camera only
     assert calibration_mismatch(SimpleNamespace(details={"flat_fields": ["top"]}),
-                                config) is None
+                                configured_flat_field_ids(config)) is None
+    with pytest.raises(FlatFieldFileError, match="does not exist"):
+        configured_flat_field_ids(_config(tmp_path, top="missing.npz"))
