@@ -965,9 +965,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     (0 done, 2 bad config/arguments, 3 station/driver failure, 4 calibration aborted or the
     machine still warming after --warm-up-timeout-min)."""
     from controller.config import load_station_config
-    from controller.demo.ready import station_drivers
+    from controller.demo.ready import connect_station, station_drivers
     from drivers.errors import DriverError
-    from drivers.station import Station
 
     args = _parser().parse_args(argv)
 
@@ -986,10 +985,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"chipcell calibrate: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else config.calibration.path
-    try:
-        station = Station.connect(drivers)
-    except DriverError as exc:
-        print(f"chipcell calibrate: cannot connect the station: {exc}", file=sys.stderr)
+    station = connect_station(drivers, "chipcell calibrate")
+    if station is None:
         return 3
     try:
         corrected = install_flat_fields(station, config)

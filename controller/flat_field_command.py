@@ -109,9 +109,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """`chipcell flat-field ...`; returns the exit code (see the module docstring)."""
     from controller.calibration import home_axes
     from controller.config import load_station_config
-    from controller.demo.ready import station_drivers
+    from controller.demo.ready import connect_station, station_drivers
     from drivers.errors import DriverError
-    from drivers.station import Station
 
     args = _parser().parse_args(argv)
 
@@ -134,10 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         print(f"chipcell flat-field: {exc}", file=sys.stderr)
         return 2
-    try:
-        station = Station.connect(drivers)
-    except DriverError as exc:
-        print(f"chipcell flat-field: cannot connect the station: {exc}", file=sys.stderr)
+    station = connect_station(drivers, "chipcell flat-field")
+    if station is None:
         return 3
     try:
         home_axes(station, log)

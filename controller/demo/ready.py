@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.config import DriversConfig
-from drivers.errors import DriverConfigError
+from drivers.errors import DriverConfigError, DriverError
 
 
 class ReadyFileError(ValueError):
@@ -135,3 +135,17 @@ def station_drivers(drivers: DriversConfig | None, ready_path: str | None, sourc
     if drivers is None:
         raise ValueError(f"{source}: no [drivers] table; add one or pass --ready")
     return drivers, time_scale
+
+
+def connect_station(drivers: DriversConfig, command: str) -> Any:
+    """The connected :class:`drivers.station.Station` of ``drivers``, or None after printing
+    "``command``: cannot connect the station: ..." to stderr (the caller exits 3)."""
+    import sys
+
+    from drivers.station import Station
+
+    try:
+        return Station.connect(drivers)
+    except DriverError as exc:
+        print(f"{command}: cannot connect the station: {exc}", file=sys.stderr)
+        return None
