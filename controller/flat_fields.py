@@ -125,7 +125,7 @@ def raw_camera(camera: Any) -> Any:
 
 def flat_field_cameras(station: Any) -> list[str]:
     """The cameras of ``station`` that have a flat field divided out, sorted."""
-    return sorted(n for n, c in station.cameras.items() if isinstance(c, FlatFieldCamera))
+    return sorted(flat_field_ids(station))
 
 
 def flat_field_ids(station: Any) -> dict[str, str]:
