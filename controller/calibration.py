@@ -904,8 +904,8 @@ def _parser() -> argparse.ArgumentParser:
                                 description="Calibrate the station's cameras, nozzle and theta.")
     p.add_argument("--config", required=True, help="station.toml")
     p.add_argument("--out", help="calibration file to write (default: [calibration] path)")
-    p.add_argument("--ready", help="file with the simulator's ready line, used for [drivers] "
-                   "when station.toml has none")
+    p.add_argument("--ready", help="file with a running chipcell-sim's ready line: its "
+                   "endpoints replace station.toml's [drivers], and its time scale is used")
     p.add_argument("--grid", type=int, default=CalibrationPlan.grid, help="grid size n (n x n)")
     p.add_argument("--theta-steps", type=int, default=CalibrationPlan.theta_steps)
     p.add_argument("--theta-die", metavar="X,Y", help="machine position (mm) of a spare or "

@@ -44,8 +44,8 @@ def _parser() -> argparse.ArgumentParser:
                                             "correction) from frames of a uniform target.")
     p.add_argument("--config", required=True, help="station.toml")
     p.add_argument("--camera", required=True, choices=("top", "bottom"))
-    p.add_argument("--ready", help="file with the simulator's ready line, used for [drivers] "
-                   "when station.toml has none")
+    p.add_argument("--ready", help="file with a running chipcell-sim's ready line: its "
+                   "endpoints replace station.toml's [drivers], and its time scale is used")
     p.add_argument("--frames", type=int, help="frames to average (default [flat_field] frames)")
     p.add_argument("--order", type=int, help="fit a 2-D polynomial of this degree (0-8) to the "
                    "mean frame: the fall-off only, for a target with a texture of its own "
